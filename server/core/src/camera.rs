@@ -1,0 +1,271 @@
+//! The wrist camera: intrinsics, poses in the OpenCV convention, and rendering of RGB,
+//! metric depth and per-pixel labels through MuJoCo's own renderer on OSMesa.
+//!
+//! Each env owns one `Renderer` (an OSMesa context with MuJoCo's GL context for the env's
+//! current model), made current on whichever rayon thread steps the env and released after.
+//! Depth and labels are drawn with the robot's collision geoms only (group 2), which are far
+//! lighter for llvmpipe than the visual meshes and all a mask needs.
+
+use mujoco_rs::mujoco_c::{mjtFramebuffer, mjtObj, mjtRndFlag};
+use mujoco_rs::prelude::*;
+use mujoco_rs::wrappers::mj_model::traits::ModelType;
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+
+use crate::error::CoreError;
+use crate::osmesa::OsMesaContext;
+
+/// Per-pixel class. The numeric values are the observation's mask convention for 0 and 1.
+#[repr(u8)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Label {
+    Target = 0,
+    Obstacle = 1,
+    Robot = 2,
+    Background = 3,
+}
+
+/// Pinhole intrinsics in the OpenCV convention (pixel centres at integer coordinates,
+/// u right, v down).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Intrinsics {
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+impl Intrinsics {
+    pub fn from_fov(size: u32, fov_deg: f64) -> Self {
+        let f = size as f64 / 2.0 / (fov_deg.to_radians() / 2.0).tan();
+        let c = (size as f64 - 1.0) / 2.0;
+        Self { width: size, height: size, fx: f, fy: f, cx: c, cy: c }
+    }
+
+    /// The camera-frame point at depth `z_m` along pixel (u, v).
+    pub fn back_project(&self, u: f64, v: f64, z_m: f64) -> Vector3<f64> {
+        Vector3::new((u - self.cx) / self.fx * z_m, (v - self.cy) / self.fy * z_m, z_m)
+    }
+
+    /// Pixel (u, v) and depth of a camera-frame point, if it is in front of the camera.
+    pub fn project(&self, p: &Vector3<f64>) -> Option<(f64, f64, f64)> {
+        (p.z > 1e-9).then(|| (self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy, p.z))
+    }
+}
+
+/// The OpenCV camera frame's pose in the world from MuJoCo's camera (which looks along -z,
+/// y up): OpenCV's x, y, z are MuJoCo's x, -y, -z.
+pub fn world_from_camera(data: &MjData<impl ModelType>, cam_id: usize) -> Isometry3<f64> {
+    let p = data.cam_xpos()[cam_id];
+    let m = data.cam_xmat()[cam_id];
+    let r_mj = Matrix3::new(m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8]);
+    let flip = Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0));
+    let rot = Rotation3::from_matrix_unchecked(r_mj * flip);
+    Isometry3::from_parts(Translation3::new(p[0], p[1], p[2]), UnitQuaternion::from_rotation_matrix(&rot))
+}
+
+/// World point seen by the camera, as a `Point3`.
+pub fn point(v: [f64; 3]) -> Point3<f64> {
+    Point3::new(v[0], v[1], v[2])
+}
+
+/// Image buffers of one frame, rows top-down (v = 0 first).
+#[derive(Clone, Debug, Default)]
+pub struct Frame {
+    pub size: u32,
+    pub depth_m: Vec<f32>,
+    pub labels: Vec<u8>,
+}
+
+impl Frame {
+    pub fn new(size: u32) -> Self {
+        let n = (size * size) as usize;
+        Self { size, depth_m: vec![0.0; n], labels: vec![Label::Background as u8; n] }
+    }
+}
+
+struct GlState {
+    context: MjrContext,
+    scene: MjvScene,
+}
+
+/// Renders one env's wrist camera.
+pub struct Renderer {
+    gl: Option<GlState>,
+    osmesa: OsMesaContext,
+    size: u32,
+    near_m: f64,
+    far_m: f64,
+    rgb_scratch: Vec<u8>,
+    depth_scratch: Vec<f32>,
+    scene_labels: Vec<u8>,
+}
+
+// SAFETY: the GL objects inside are only touched between `osmesa.make_current()` and
+// `osmesa.release()` on the calling thread (see `with_gl`), including when they are dropped.
+unsafe impl Send for Renderer {}
+
+impl Renderer {
+    pub fn new(size: u32, near_m: f64, far_m: f64) -> Result<Self, CoreError> {
+        let n = (size * size) as usize;
+        Ok(Self {
+            gl: None,
+            osmesa: OsMesaContext::new(size)?,
+            size,
+            near_m,
+            far_m,
+            rgb_scratch: vec![0; 3 * n],
+            depth_scratch: vec![0.0; n],
+            scene_labels: Vec::new(),
+        })
+    }
+
+    /// Uploads a (new) model's meshes and textures; call after every recompile.
+    pub fn bind(&mut self, model: &MjModel) -> Result<(), CoreError> {
+        self.osmesa.make_current()?;
+        self.gl = None; // frees the previous GL context while ours is current
+        // SAFETY: our OSMesa context is current on this thread.
+        let mut context = unsafe { MjrContext::new(model) };
+        context.offscreen();
+        let mut scene = MjvScene::new(model, 2000);
+        {
+            // SAFETY: plain flag bytes of the scene struct.
+            let s = unsafe { scene.ffi_mut() };
+            s.flags[mjtRndFlag::mjRND_SHADOW as usize] = 0;
+            s.flags[mjtRndFlag::mjRND_REFLECTION as usize] = 0;
+            s.flags[mjtRndFlag::mjRND_SKYBOX as usize] = 0;
+        }
+        self.gl = Some(GlState { context, scene });
+        self.osmesa.release();
+        Ok(())
+    }
+
+    /// Renders depth (metres; 0 where nothing is within `far`) and labels of the wrist camera.
+    /// `geom_labels` maps each model geom id to its `Label`.
+    pub fn depth_and_labels<M: ModelType>(
+        &mut self,
+        data: &mut MjData<M>,
+        cam_id: usize,
+        geom_labels: &[u8],
+        frame: &mut Frame,
+    ) -> Result<(), CoreError> {
+        let size = self.size as usize;
+        let (near, far) = (self.near_m as f32, self.far_m as f32);
+        self.draw(data, cam_id, DrawMode::Segmentation)?;
+        // Scene geom index -> label, from the objid of each drawn geom.
+        let gl = self.gl.as_ref().expect("bound");
+        let scene = gl.scene.ffi();
+        self.scene_labels.clear();
+        for i in 0..scene.ngeom as usize {
+            // SAFETY: i < ngeom <= maxgeom, geoms points to maxgeom entries.
+            let g = unsafe { &*scene.geoms.add(i) };
+            let label = if g.objtype == mjtObj::mjOBJ_GEOM as i32 && (g.objid as usize) < geom_labels.len() {
+                geom_labels[g.objid as usize]
+            } else {
+                Label::Background as u8
+            };
+            self.scene_labels.push(label);
+        }
+        for row in 0..size {
+            let v = size - 1 - row; // GL rows are bottom-up
+            for u in 0..size {
+                let src = row * size + u;
+                let dst = v * size + u;
+                let d = self.depth_scratch[src];
+                let z = near / (1.0 - d * (1.0 - near / far));
+                let rgb = &self.rgb_scratch[3 * src..3 * src + 3];
+                let id = rgb[0] as usize | (rgb[1] as usize) << 8 | (rgb[2] as usize) << 16;
+                let mut label = if id == 0 {
+                    Label::Background as u8
+                } else {
+                    self.scene_labels.get(id - 1).copied().unwrap_or(Label::Background as u8)
+                };
+                let background = d >= 1.0;
+                if background {
+                    label = Label::Background as u8;
+                }
+                frame.depth_m[dst] = if background { 0.0 } else { z };
+                frame.labels[dst] = label;
+            }
+        }
+        Ok(())
+    }
+
+    /// Renders an RGB picture (rows top-down, 3 bytes a pixel) of the wrist camera.
+    pub fn rgb<M: ModelType>(&mut self, data: &mut MjData<M>, cam_id: usize, has_visual: bool, out: &mut Vec<u8>) -> Result<(), CoreError> {
+        let size = self.size as usize;
+        self.draw(data, cam_id, DrawMode::Color { visual_meshes: has_visual })?;
+        out.resize(3 * size * size, 0);
+        for row in 0..size {
+            let v = size - 1 - row;
+            out[3 * v * size..3 * (v + 1) * size].copy_from_slice(&self.rgb_scratch[3 * row * size..3 * (row + 1) * size]);
+        }
+        Ok(())
+    }
+
+    fn draw<M: ModelType>(&mut self, data: &mut MjData<M>, cam_id: usize, mode: DrawMode) -> Result<(), CoreError> {
+        self.osmesa.make_current()?;
+        let result = self.draw_current(data, cam_id, mode);
+        self.osmesa.release();
+        result
+    }
+
+    fn draw_current<M: ModelType>(&mut self, data: &mut MjData<M>, cam_id: usize, mode: DrawMode) -> Result<(), CoreError> {
+        let gl = self.gl.as_mut().ok_or_else(|| CoreError::Render("renderer has no model bound".into()))?;
+        let mut opt = MjvOption::default();
+        opt.geomgroup = [0; 6];
+        opt.geomgroup[1] = 1;
+        let segment = matches!(mode, DrawMode::Segmentation);
+        match mode {
+            DrawMode::Color { visual_meshes: true } => opt.geomgroup[0] = 1,
+            _ => opt.geomgroup[2] = 1,
+        }
+        opt.sitegroup = [0; 6];
+        let mut cam = MjvCamera::new_fixed(cam_id);
+        let pert = MjvPerturb::default();
+        gl.scene.update(data, &opt, &pert, &mut cam);
+        {
+            // SAFETY: plain flag bytes of the scene struct.
+            let s = unsafe { gl.scene.ffi_mut() };
+            s.flags[mjtRndFlag::mjRND_SEGMENT as usize] = segment as u8;
+            s.flags[mjtRndFlag::mjRND_IDCOLOR as usize] = segment as u8;
+        }
+        gl.context.set_buffer(mjtFramebuffer::mjFB_OFFSCREEN);
+        let viewport = MjrRectangle::new(0, 0, self.size as i32, self.size as i32);
+        gl.scene.render(&viewport, &gl.context);
+        gl.context
+            .read_pixels(Some(&mut self.rgb_scratch), Some(&mut self.depth_scratch), &viewport)
+            .map_err(|e| CoreError::Render(e.to_string()))
+    }
+}
+
+impl Drop for Renderer {
+    fn drop(&mut self) {
+        if self.gl.is_some() && self.osmesa.make_current().is_ok() {
+            self.gl = None;
+            self.osmesa.release();
+        }
+    }
+}
+
+#[derive(Clone, Copy)]
+enum DrawMode {
+    Segmentation,
+    Color { visual_meshes: bool },
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn projection_round_trips() {
+        let k = Intrinsics::from_fov(224, 90.0);
+        assert!((k.fx - 112.0).abs() < 1e-9);
+        assert!((k.cx - 111.5).abs() < 1e-9);
+        let p = k.back_project(30.0, 200.0, 0.7);
+        let (u, v, z) = k.project(&p).unwrap();
+        assert!((u - 30.0).abs() < 1e-9 && (v - 200.0).abs() < 1e-9 && (z - 0.7).abs() < 1e-12);
+    }
+}

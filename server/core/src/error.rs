@@ -1,0 +1,28 @@
+//! The one error type of the simulation core. A physics instability is not an error:
+//! it ends the episode with `Termination::Unstable`.
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CoreError {
+    #[error("asset {path}: {reason}")]
+    Asset { path: PathBuf, reason: String },
+    #[error("invalid config: {field} = {value}: {reason}")]
+    Config { field: &'static str, value: String, reason: String },
+    #[error("env {env}: action[{index}] is {value}, not a finite number")]
+    NonFiniteAction { env: usize, index: usize, value: f32 },
+    #[error("expected {expected} actions (one per env), got {got}")]
+    ActionCount { expected: usize, got: usize },
+    #[error("env {env}: the episode is over; reset it before stepping")]
+    EpisodeOver { env: usize },
+    #[error("env id {env} out of range for a pool of {size}")]
+    UnknownEnv { env: usize, size: usize },
+    #[error("MuJoCo could not compile the scene (seed {seed}): {message}")]
+    Compile { seed: u64, message: String },
+    #[error("no valid scene after {attempts} attempts (seed {seed}); last rejection: {last}")]
+    SceneRejected { seed: u64, attempts: usize, last: String },
+    #[error("rendering: {0}")]
+    Render(String),
+    #[error("building the rayon pool: {0}")]
+    ThreadPool(String),
+}

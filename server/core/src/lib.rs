@@ -1,0 +1,35 @@
+//! HCG's simulation core: Franka Panda clutter-grasping episodes in MuJoCo, the wrist camera
+//! rendered headless through OSMesa, aggregated point-cloud observations, and a pool of envs
+//! stepped in parallel on rayon. Depends on no async runtime, gRPC or protobuf crate.
+//!
+//! Frames: `world` is the robot base (z up, x forward); `ee` is the Panda hand (z toward the
+//! fingers, y along finger motion); `camera` follows OpenCV (z forward, x right, y down).
+
+pub mod camera;
+pub mod cloud;
+pub mod config;
+pub mod env;
+pub mod episode;
+pub mod error;
+pub mod mjcf;
+pub mod objects;
+mod osmesa;
+pub mod pool;
+pub mod rng;
+pub mod robot;
+pub mod scene;
+pub mod scripted;
+
+pub use config::EnvConfig;
+pub use env::Env;
+pub use episode::{StepInfo, Termination};
+pub use error::CoreError;
+pub use pool::{EnvPool, PoolConfig};
+
+/// Where scripts/setup.sh unpacked the pinned registry assets: `HCG_DEPS_DIR` at run time,
+/// else the checkout's `.deps` as known at build time.
+pub fn deps_dir() -> std::path::PathBuf {
+    std::env::var_os("HCG_DEPS_DIR")
+        .map(Into::into)
+        .unwrap_or_else(|| std::path::PathBuf::from(env!("HCG_DEPS_DIR")))
+}
