@@ -76,7 +76,7 @@ impl Default for EnvConfig {
             max_translation_m: 0.1,
             max_rotation_rad: std::f64::consts::FRAC_PI_6,
             visual_meshes: false,
-            min_target_pixels: 100,
+            min_target_pixels: 40,
         }
     }
 }

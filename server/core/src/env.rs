@@ -36,6 +36,17 @@ const BETWEEN_FINGERS_Z_M: (f32, f32) = (0.085, 0.115);
 /// Start pose sanity check: TCP distance to the target.
 const START_DISTANCE_M: (f64, f64) = (0.2, 0.65);
 
+/// Wall-clock seconds spent in each part of the steps so far (for benchmarks).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StepTimings {
+    pub steps: u64,
+    pub ik_s: f64,
+    pub physics_s: f64,
+    pub render_s: f64,
+    pub cloud_s: f64,
+    pub total_s: f64,
+}
+
 /// Number of joint values in an observation: 7 arm + 2 fingers.
 pub const JOINT_DIMS: usize = 9;
 
@@ -83,6 +94,7 @@ pub struct Env {
     pub points: Vec<f32>,
     pub joints: [f32; JOINT_DIMS],
     pub info: StepInfo,
+    pub timings: StepTimings,
 }
 
 enum Reject {
@@ -134,6 +146,7 @@ impl Env {
             done: true,
             joints: [0.0; JOINT_DIMS],
             info: StepInfo::default(),
+            timings: StepTimings::default(),
             cfg,
         })
     }
@@ -234,8 +247,21 @@ impl Env {
         }
         // Let the objects settle with the arm held at home; unstable placements are resampled.
         let placed: Vec<[f64; 3]> = object_bodies.iter().map(|&b| data.xpos()[b]).collect();
-        for _ in 0..(SETTLE_S / self.cfg.timestep_s) as usize {
+        let settle_steps = (SETTLE_S / self.cfg.timestep_s) as usize;
+        let late_steps = (0.1 / self.cfg.timestep_s) as usize;
+        let mut late: Vec<[f64; 3]> = Vec::new();
+        for k in 0..settle_steps {
+            if k + late_steps == settle_steps {
+                late = object_bodies.iter().map(|&b| data.xpos()[b]).collect();
+            }
             data.step();
+        }
+        for (i, &b) in object_bodies.iter().enumerate() {
+            let p = data.xpos()[b];
+            let drift = ((p[0] - late[i][0]).powi(2) + (p[1] - late[i][1]).powi(2) + (p[2] - late[i][2]).powi(2)).sqrt();
+            if !(drift < 0.002) {
+                return Err(Reject::Retry(format!("object {i} ({}) still moving after settling", layout[i].model.name)));
+            }
         }
         for (i, &b) in object_bodies.iter().enumerate() {
             let p = data.xpos()[b];
@@ -302,6 +328,7 @@ impl Env {
             let bound = if i < 3 { tmax } else { rmax };
             (action[i] as f64).clamp(-bound, bound)
         });
+        let started = std::time::Instant::now();
         self.t += 1;
         let mut info = StepInfo { step: self.t, episode: self.episode, scene_seed: self.scene_seed, ..Default::default() };
         if grasp {
@@ -310,8 +337,12 @@ impl Env {
             let sim = self.sim.as_mut().expect("checked");
             let q_now = sim.ids.arm_q(&sim.data);
             let goal = apply_delta(&body_pose(&sim.data, sim.ids.hand_body), &delta);
+            let t_ik = std::time::Instant::now();
             let ik = solve_ik(&mut sim.scratch, &sim.ids, &q_now, &goal, &IkParams::default());
+            let t_physics = std::time::Instant::now();
             let moved = move_arm(sim, &self.cfg, &q_now, &ik.q, true);
+            self.timings.ik_s += (t_physics - t_ik).as_secs_f64();
+            self.timings.physics_s += t_physics.elapsed().as_secs_f64();
             if moved.unstable {
                 info.end(Termination::Unstable);
             } else if moved.collision {
@@ -330,6 +361,8 @@ impl Env {
         }
         self.done = info.done;
         self.info = info;
+        self.timings.steps += 1;
+        self.timings.total_s += started.elapsed().as_secs_f64();
         Ok(&self.info)
     }
 
@@ -386,12 +419,16 @@ impl Env {
     /// Renders the wrist camera, adds the frame to the cloud, writes the observation buffers.
     fn observe_into(&mut self, info: &mut StepInfo) -> Result<(), CoreError> {
         let sim = self.sim.as_mut().expect("env has a scene");
+        let t_render = std::time::Instant::now();
         self.renderer.depth_and_labels(&mut sim.data, sim.ids.camera, &sim.geom_labels, &mut self.frame)?;
+        let t_cloud = std::time::Instant::now();
         let world_from_cam = world_from_camera(&sim.data, sim.ids.camera);
         info.target_pixels = self.frame.labels.iter().filter(|&&l| l == Label::Target as u8).count() as u32;
         info.fresh_target_points = self.cloud.add_frame(&self.cloud_cfg, &self.frame, &self.intrinsics, &world_from_cam, &mut self.obs_rng) as u32;
         let world_from_ee = body_pose(&sim.data, sim.ids.hand_body);
         self.cloud.observe(&self.cloud_cfg, &world_from_ee, &mut self.obs_rng, &mut self.points);
+        self.timings.render_s += (t_cloud - t_render).as_secs_f64();
+        self.timings.cloud_s += t_cloud.elapsed().as_secs_f64();
         let q = sim.ids.arm_q(&sim.data);
         let f = sim.ids.finger_q(&sim.data);
         for j in 0..ARM_JOINTS {
@@ -407,6 +444,13 @@ impl Env {
     pub fn render_rgb(&mut self, out: &mut Vec<u8>) -> Result<(), CoreError> {
         let sim = self.sim.as_mut().ok_or(CoreError::EpisodeOver { env: self.id })?;
         self.renderer.rgb(&mut sim.data, sim.ids.camera, self.cfg.visual_meshes, out)
+    }
+
+    /// An RGB picture from the fixed overview camera that looks at the table from the side.
+    pub fn render_overview(&mut self, out: &mut Vec<u8>) -> Result<(), CoreError> {
+        let sim = self.sim.as_mut().ok_or(CoreError::EpisodeOver { env: self.id })?;
+        let cam = sim.data.model().name_to_id(MjtObjBase::mjOBJ_CAMERA, "overview").expect("overview camera");
+        self.renderer.rgb(&mut sim.data, cam, self.cfg.visual_meshes, out)
     }
 
     /// World pose of the hand (`ee` frame).

@@ -155,6 +155,7 @@ pub fn scene_xml(cfg: &EnvConfig, deps_dir: &Path, objects: &[PlacedObject]) -> 
   </default>
   <worldbody>
     <geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.1" rgba="0.35 0.35 0.38 1" group="1"/>
+    <camera name="overview" pos="1.25 -0.75 0.75" xyaxes="0.684 0.73 0 -0.372 0.349 0.863" fovy="55"/>
     <body name="table" pos="{tx} {ty} {tz}">
       <geom name="table_top" type="box" size="{hx} {hy} 0.025" rgba="0.62 0.5 0.38 1" group="1" friction="0.8 0.01 0.001"/>
     </body>

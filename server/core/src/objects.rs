@@ -127,7 +127,9 @@ fn procedural_object(index: usize, rng: &mut Rng) -> ObjectModel {
         1 => ("cylinder", Shape::Cylinder { radius_m: w / 2.0, half_height_m: rng.uniform(0.025, 0.07) }),
         2 => ("capsule", Shape::Capsule { radius_m: (w / 2.0).min(0.025), half_length_m: rng.uniform(0.02, 0.05) }),
         3 => {
-            let r = [w / 2.0, rng.uniform(w, 0.09) / 2.0, rng.uniform(0.015, 0.035)];
+            // Resting on its shortest axis, the only stable pose of an ellipsoid.
+            let rx = (w / 2.0).max(0.017);
+            let r = [rx, rng.uniform(2.0 * rx, 0.09) / 2.0, rx * rng.uniform(0.7, 0.9)];
             ("ellipsoid", Shape::Ellipsoid { radii_m: r })
         }
         _ => {

@@ -182,6 +182,38 @@ impl EnvPool {
         Ok(&self.batch)
     }
 
+    /// Steps only the envs in `ids` (with `actions[i]` and `grasp[i]` indexed by env id);
+    /// the others keep their state. Returns the infos of `ids`, in order.
+    pub fn step_some(&mut self, ids: &[usize], actions: &[[f32; 6]], grasp: &[bool]) -> Result<Vec<StepInfo>, CoreError> {
+        if actions.len() != self.envs.len() || grasp.len() != self.envs.len() {
+            return Err(CoreError::ActionCount { expected: self.envs.len(), got: actions.len().min(grasp.len()) });
+        }
+        let mut selected = vec![false; self.envs.len()];
+        for &i in ids {
+            if i >= self.envs.len() {
+                return Err(CoreError::UnknownEnv { env: i, size: self.envs.len() });
+            }
+            if let Some((index, &value)) = actions[i].iter().enumerate().find(|(_, v)| !v.is_finite()) {
+                return Err(CoreError::NonFiniteAction { env: i, index, value });
+            }
+            if self.envs[i].is_done() {
+                return Err(CoreError::EpisodeOver { env: i });
+            }
+            selected[i] = true;
+        }
+        let envs = &mut self.envs;
+        let results: Vec<Result<(), CoreError>> = self.threads.install(|| {
+            envs.par_iter_mut()
+                .enumerate()
+                .filter(|(i, _)| selected[*i])
+                .map(|(i, env)| env.step(&actions[i], grasp[i]).map(|_| ()))
+                .collect()
+        });
+        results.into_iter().collect::<Result<(), _>>()?;
+        self.gather();
+        Ok(ids.iter().map(|&i| self.batch.infos[i]).collect())
+    }
+
     /// Copies each env's observation into the batch buffers.
     fn gather(&mut self) {
         let p = 4 * self.cfg.env.num_points;

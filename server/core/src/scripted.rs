@@ -44,10 +44,27 @@ impl TopDownGrasp {
         let _ = lo;
         let tcp_z = (top_z - self.depth_below_top_m).max(0.018);
         let yaw_obj = pose.rotation.euler_angles().2 + obj.model.grasp_axis_yaw();
-        let hand_rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_obj - std::f64::consts::FRAC_PI_2)
-            * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
-        // hand y (finger motion) must point along the object's narrow axis: after the flip
-        // about x, the yaw above puts hand y at yaw_obj.
+        // Hand y (finger motion) along the object's narrow axis, z down. A parallel gripper is
+        // symmetric under a half turn, so take whichever of the two yaws is nearer the hand's
+        // (the other may be past joint 7's limit).
+        let candidate = |yaw: f64| {
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw - std::f64::consts::FRAC_PI_2)
+                * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+        };
+        let (a, b) = (candidate(yaw_obj), candidate(yaw_obj + std::f64::consts::PI));
+        let hand_rot = match (env.world_from_ee(), env.arm_q()) {
+            (Some(h), Some(q)) => {
+                // Joint 7 turns the hand about its own z: the twist a yaw needs must stay
+                // inside joint 7's range (+-2.897 rad), else the nearer yaw is unreachable.
+                let cost = |c: &UnitQuaternion<f64>| {
+                    let twist = (h.rotation.inverse() * c).scaled_axis().z;
+                    let j7 = q[6] + twist;
+                    h.rotation.angle_to(c) + if j7.abs() > 2.75 { 10.0 } else { 0.0 }
+                };
+                if cost(&b) < cost(&a) { b } else { a }
+            }
+            _ => a,
+        };
         let lift = if self.phase == Phase::PreGrasp { self.approach_height_m } else { 0.0 };
         let tcp = Vector3::new(pose.translation.vector.x, pose.translation.vector.y, tcp_z + lift);
         let hand_origin = tcp - hand_rot * Vector3::from(TCP_IN_HAND_M);

@@ -1,0 +1,95 @@
+//! `hcg-server bench`: what one env step costs, part by part, and how a pool scales with
+//! threads. Every number comes from real episodes driven by the scripted policy.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use hcg_core::env::StepTimings;
+use hcg_core::pool::{EnvPool, PoolConfig};
+use hcg_core::scripted::TopDownGrasp;
+
+struct Run {
+    threads: usize,
+    env_steps: u64,
+    wall_s: f64,
+    resets: u64,
+    reset_s: f64,
+    timings: StepTimings,
+}
+
+fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
+    let cfg = PoolConfig { threads, auto_reset: false, ..cfg.clone() };
+    let mut pool = EnvPool::new(cfg, &hcg_core::deps_dir())?;
+    let t0 = Instant::now();
+    pool.reset(&[], None)?;
+    let mut reset_s = t0.elapsed().as_secs_f64();
+    let mut resets = pool.len() as u64;
+    let mut policies: Vec<TopDownGrasp> = (0..pool.len()).map(|_| TopDownGrasp::new(0)).collect();
+    let mut wall_s = 0.0;
+    let mut env_steps = 0u64;
+    for _ in 0..steps {
+        let mut actions = vec![[0.0f32; 6]; pool.len()];
+        let mut grasp = vec![false; pool.len()];
+        for i in 0..pool.len() {
+            (actions[i], grasp[i]) = policies[i].act(pool.env(i).expect("env"));
+        }
+        let t = Instant::now();
+        pool.step(&actions, Some(&grasp))?;
+        wall_s += t.elapsed().as_secs_f64();
+        env_steps += pool.len() as u64;
+        let done: Vec<usize> = (0..pool.len()).filter(|&i| pool.env(i).is_some_and(|e| e.is_done())).collect();
+        if !done.is_empty() {
+            let t = Instant::now();
+            pool.reset(&done, None)?;
+            reset_s += t.elapsed().as_secs_f64();
+            resets += done.len() as u64;
+            for i in done {
+                policies[i] = TopDownGrasp::new(0);
+            }
+        }
+    }
+    let mut timings = StepTimings::default();
+    for i in 0..pool.len() {
+        let t = pool.env(i).expect("env").timings;
+        timings.steps += t.steps;
+        timings.ik_s += t.ik_s;
+        timings.physics_s += t.physics_s;
+        timings.render_s += t.render_s;
+        timings.cloud_s += t.cloud_s;
+        timings.total_s += t.total_s;
+    }
+    Ok(Run { threads: pool.num_threads(), env_steps, wall_s, resets, reset_s, timings })
+}
+
+pub fn run(cfg: PoolConfig, thread_counts: &[usize], steps: usize) -> Result<()> {
+    println!(
+        "HCG simulation core benchmark: {} envs, {} pool steps each run, {} points, {}x{} camera, dt {} s x {} substeps",
+        cfg.num_envs, steps, cfg.env.num_points, cfg.env.image_size, cfg.env.image_size, cfg.env.timestep_s, cfg.env.substeps()
+    );
+    let runs: Vec<Run> = thread_counts.iter().map(|&t| run_pool(&cfg, t, steps)).collect::<Result<_>>()?;
+    println!("\nPer env step, one core's work (ms, mean over all steps of the run):");
+    println!("| threads | physics | IK | render | cloud | whole step | reset (per episode) |");
+    println!("|---:|---:|---:|---:|---:|---:|---:|");
+    for r in &runs {
+        let n = r.timings.steps.max(1) as f64;
+        println!(
+            "| {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1} |",
+            r.threads,
+            1e3 * r.timings.physics_s / n,
+            1e3 * r.timings.ik_s / n,
+            1e3 * r.timings.render_s / n,
+            1e3 * r.timings.cloud_s / n,
+            1e3 * r.timings.total_s / n,
+            1e3 * r.reset_s / r.resets.max(1) as f64 * r.threads as f64,
+        );
+    }
+    println!("\nPool throughput (env steps per second of stepping wall time; resets excluded):");
+    println!("| threads | env steps | wall s | steps/s | speed-up |");
+    println!("|---:|---:|---:|---:|---:|");
+    let base = runs.first().map(|r| r.env_steps as f64 / r.wall_s).unwrap_or(1.0);
+    for r in &runs {
+        let sps = r.env_steps as f64 / r.wall_s;
+        println!("| {} | {} | {:.2} | {:.0} | {:.2}x |", r.threads, r.env_steps, r.wall_s, sps, sps / base);
+    }
+    Ok(())
+}

@@ -1,0 +1,135 @@
+//! `hcg-server`: the command line of HCG's server. `demo` (the main job for now), `snapshot`
+//! (pictures of one scene) and `bench` (cost tables). The gRPC `serve` command comes with the
+//! service.
+
+mod bench;
+mod demo;
+mod images;
+mod snapshot;
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use hcg_core::objects::{ObjectSet, Split};
+use hcg_core::pool::PoolConfig;
+use hcg_core::EnvConfig;
+
+#[derive(Parser)]
+#[command(name = "hcg-server", version, about = "Panda clutter-grasping simulation server (MuJoCo + OSMesa)")]
+struct Cli {
+    /// JSON file with an EnvConfig (fields not given keep their defaults).
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    /// Object set: procedural or household.
+    #[arg(long, global = true, value_parser = parse_set)]
+    objects: Option<ObjectSet>,
+    /// Split of the object set: train, test or all.
+    #[arg(long, global = true, value_parser = parse_split)]
+    split: Option<Split>,
+    /// Obstacle count range, e.g. 3-7 or 5.
+    #[arg(long, global = true)]
+    obstacles: Option<String>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run seeded episodes with the scripted grasp policy; write pictures and print a summary.
+    Demo {
+        #[arg(long, default_value_t = 8)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 4)]
+        envs: usize,
+        /// Worker threads (0: one per core).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        #[arg(long, default_value = "out/demo")]
+        out: PathBuf,
+    },
+    /// Write rgb.png, depth.png, labels.png, overview.png, cloud.ply and scene.json of one scene.
+    Snapshot {
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        /// Scripted steps toward the target before the pictures are taken.
+        #[arg(long, default_value_t = 0)]
+        steps: u32,
+    },
+    /// Print the cost of physics, rendering, clouds and whole steps, and pool scaling.
+    Bench {
+        #[arg(long, default_value_t = 4)]
+        envs: usize,
+        /// Pool steps per run.
+        #[arg(long, default_value_t = 60)]
+        steps: usize,
+        /// Thread counts to compare, e.g. 1,2.
+        #[arg(long, default_value = "1,2", value_delimiter = ',')]
+        threads: Vec<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+fn parse_set(s: &str) -> Result<ObjectSet, String> {
+    match s {
+        "procedural" => Ok(ObjectSet::Procedural),
+        "household" => Ok(ObjectSet::Household),
+        _ => Err(format!("unknown object set {s:?} (procedural, household)")),
+    }
+}
+
+fn parse_split(s: &str) -> Result<Split, String> {
+    match s {
+        "train" => Ok(Split::Train),
+        "test" => Ok(Split::Test),
+        "all" => Ok(Split::All),
+        _ => Err(format!("unknown split {s:?} (train, test, all)")),
+    }
+}
+
+/// Defaults, then the config file, then flags.
+fn env_config(cli: &Cli) -> Result<EnvConfig> {
+    let mut cfg = match &cli.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?
+        }
+        None => EnvConfig::default(),
+    };
+    if let Some(set) = cli.objects {
+        cfg.object_set = set;
+    }
+    if let Some(split) = cli.split {
+        cfg.split = split;
+    }
+    if let Some(range) = &cli.obstacles {
+        let (lo, hi) = match range.split_once('-') {
+            Some((a, b)) => (a.trim().parse()?, b.trim().parse()?),
+            None => {
+                let n = range.trim().parse()?;
+                (n, n)
+            }
+        };
+        cfg.min_obstacles = lo;
+        cfg.max_obstacles = hi;
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    let env = env_config(&cli)?;
+    match cli.command {
+        Command::Demo { episodes, seed, envs, threads, ref out } => {
+            demo::run(PoolConfig { num_envs: envs, threads, seed, auto_reset: false, env }, episodes, out)
+        }
+        Command::Snapshot { seed, ref out, steps } => snapshot::run(env, seed, steps, out),
+        Command::Bench { envs, steps, ref threads, seed } => bench::run(PoolConfig { num_envs: envs, threads: 1, seed, auto_reset: false, env }, threads, steps),
+    }
+}
