@@ -18,7 +18,11 @@ struct Run {
 }
 
 fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
-    let cfg = PoolConfig { threads, auto_reset: false, ..cfg.clone() };
+    let cfg = PoolConfig {
+        threads,
+        auto_reset: false,
+        ..cfg.clone()
+    };
     let mut pool = EnvPool::new(cfg, &hcg_core::deps_dir())?;
     let t0 = Instant::now();
     pool.reset(&[], None)?;
@@ -37,7 +41,9 @@ fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
         pool.step(&actions, Some(&grasp))?;
         wall_s += t.elapsed().as_secs_f64();
         env_steps += pool.len() as u64;
-        let done: Vec<usize> = (0..pool.len()).filter(|&i| pool.env(i).is_some_and(|e| e.is_done())).collect();
+        let done: Vec<usize> = (0..pool.len())
+            .filter(|&i| pool.env(i).is_some_and(|e| e.is_done()))
+            .collect();
         if !done.is_empty() {
             let t = Instant::now();
             pool.reset(&done, None)?;
@@ -58,15 +64,31 @@ fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
         timings.cloud_s += t.cloud_s;
         timings.total_s += t.total_s;
     }
-    Ok(Run { threads: pool.num_threads(), env_steps, wall_s, resets, reset_s, timings })
+    Ok(Run {
+        threads: pool.num_threads(),
+        env_steps,
+        wall_s,
+        resets,
+        reset_s,
+        timings,
+    })
 }
 
 pub fn run(cfg: PoolConfig, thread_counts: &[usize], steps: usize) -> Result<()> {
     println!(
         "HCG simulation core benchmark: {} envs, {} pool steps each run, {} points, {}x{} camera, dt {} s x {} substeps",
-        cfg.num_envs, steps, cfg.env.num_points, cfg.env.image_size, cfg.env.image_size, cfg.env.timestep_s, cfg.env.substeps()
+        cfg.num_envs,
+        steps,
+        cfg.env.num_points,
+        cfg.env.image_size,
+        cfg.env.image_size,
+        cfg.env.timestep_s,
+        cfg.env.substeps()
     );
-    let runs: Vec<Run> = thread_counts.iter().map(|&t| run_pool(&cfg, t, steps)).collect::<Result<_>>()?;
+    let runs: Vec<Run> = thread_counts
+        .iter()
+        .map(|&t| run_pool(&cfg, t, steps))
+        .collect::<Result<_>>()?;
     println!("\nPer env step, one core's work (ms, mean over all steps of the run):");
     println!("| threads | physics | IK | render | cloud | whole step | reset (per episode) |");
     println!("|---:|---:|---:|---:|---:|---:|---:|");
@@ -86,10 +108,20 @@ pub fn run(cfg: PoolConfig, thread_counts: &[usize], steps: usize) -> Result<()>
     println!("\nPool throughput (env steps per second of stepping wall time; resets excluded):");
     println!("| threads | env steps | wall s | steps/s | speed-up |");
     println!("|---:|---:|---:|---:|---:|");
-    let base = runs.first().map(|r| r.env_steps as f64 / r.wall_s).unwrap_or(1.0);
+    let base = runs
+        .first()
+        .map(|r| r.env_steps as f64 / r.wall_s)
+        .unwrap_or(1.0);
     for r in &runs {
         let sps = r.env_steps as f64 / r.wall_s;
-        println!("| {} | {} | {:.2} | {:.0} | {:.2}x |", r.threads, r.env_steps, r.wall_s, sps, sps / base);
+        println!(
+            "| {} | {} | {:.2} | {:.0} | {:.2}x |",
+            r.threads,
+            r.env_steps,
+            r.wall_s,
+            sps,
+            sps / base
+        );
     }
     Ok(())
 }

@@ -18,8 +18,16 @@ pub fn run(mut cfg: PoolConfig, episodes: usize, out: &Path) -> Result<()> {
     let size = cfg.env.image_size;
     let started = Instant::now();
     let mut pool = EnvPool::new(cfg.clone(), &hcg_core::deps_dir())?;
-    println!("pool of {} envs on {} threads, seed {}", pool.len(), pool.num_threads(), cfg.seed);
-    println!("{:>7} {:>20} {:>9} {:>14} {:>5} {:>13} {:>6} {:>8}", "episode", "scene seed", "obstacles", "target", "steps", "termination", "reward", "lifted");
+    println!(
+        "pool of {} envs on {} threads, seed {}",
+        pool.len(),
+        pool.num_threads(),
+        cfg.seed
+    );
+    println!(
+        "{:>7} {:>20} {:>9} {:>14} {:>5} {:>13} {:>6} {:>8}",
+        "episode", "scene seed", "obstacles", "target", "steps", "termination", "reward", "lifted"
+    );
     let mut counts: BTreeMap<&'static str, usize> = BTreeMap::new();
     let mut done_episodes = 0;
     let mut total_steps = 0u64;
@@ -27,12 +35,17 @@ pub fn run(mut cfg: PoolConfig, episodes: usize, out: &Path) -> Result<()> {
     while done_episodes < episodes {
         pool.reset(&[], None)?;
         let n = pool.len().min(episodes - done_episodes);
-        let mut policies: Vec<TopDownGrasp> = (0..pool.len()).map(|_| TopDownGrasp::new(0)).collect();
+        let mut policies: Vec<TopDownGrasp> =
+            (0..pool.len()).map(|_| TopDownGrasp::new(0)).collect();
         let mut finished = vec![false; pool.len()];
         for i in 0..n {
             let env = pool.env_mut(i).expect("env");
             env.render_overview(&mut rgb)?;
-            write_png_rgb(&out.join(format!("episode{:03}_start.png", done_episodes + i)), size, &rgb)?;
+            write_png_rgb(
+                &out.join(format!("episode{:03}_start.png", done_episodes + i)),
+                size,
+                &rgb,
+            )?;
         }
         while !finished.iter().take(n).all(|f| *f) {
             let mut actions = vec![[0.0f32; 6]; pool.len()];
@@ -42,8 +55,7 @@ pub fn run(mut cfg: PoolConfig, episodes: usize, out: &Path) -> Result<()> {
                     (actions[i], grasp[i]) = policies[i].act(pool.env(i).expect("env"));
                 }
             }
-            // Finished envs wait: step only the live ones by stepping all and ignoring the rest
-            // would need auto-reset, so each live env is stepped on its own thread via the pool.
+            // Finished envs wait for the others; only the live ones are stepped (in parallel).
             let batch = step_live(&mut pool, &actions, &grasp, &finished)?;
             total_steps += batch.iter().filter(|x| x.is_some()).count() as u64;
             for (i, info) in batch.into_iter().enumerate() {
@@ -53,7 +65,11 @@ pub fn run(mut cfg: PoolConfig, episodes: usize, out: &Path) -> Result<()> {
                     if i < n {
                         let env = pool.env_mut(i).expect("env");
                         env.render_overview(&mut rgb)?;
-                        write_png_rgb(&out.join(format!("episode{:03}_end.png", done_episodes + i)), size, &rgb)?;
+                        write_png_rgb(
+                            &out.join(format!("episode{:03}_end.png", done_episodes + i)),
+                            size,
+                            &rgb,
+                        )?;
                         let objects = env.objects();
                         let why = info.termination.map(|t| t.as_str()).unwrap_or("-");
                         *counts.entry(why).or_default() += 1;
@@ -76,19 +92,31 @@ pub fn run(mut cfg: PoolConfig, episodes: usize, out: &Path) -> Result<()> {
     }
     let secs = started.elapsed().as_secs_f64();
     let summary: Vec<String> = counts.iter().map(|(k, v)| format!("{k} {v}")).collect();
-    println!("\n{episodes} episodes, {total_steps} env steps in {secs:.1} s: {}", summary.join(", "));
-    println!("success rate {:.2}; pictures in {}", *counts.get("success").unwrap_or(&0) as f64 / episodes as f64, out.display());
+    println!(
+        "\n{episodes} episodes, {total_steps} env steps in {secs:.1} s: {}",
+        summary.join(", ")
+    );
+    println!(
+        "success rate {:.2}; pictures in {}",
+        *counts.get("success").unwrap_or(&0) as f64 / episodes as f64,
+        out.display()
+    );
     Ok(())
 }
 
 /// Steps the envs that are still running, in parallel on the pool's threads.
-fn step_live(pool: &mut EnvPool, actions: &[[f32; 6]], grasp: &[bool], finished: &[bool]) -> Result<Vec<Option<hcg_core::StepInfo>>> {
+fn step_live(
+    pool: &mut EnvPool,
+    actions: &[[f32; 6]],
+    grasp: &[bool],
+    finished: &[bool],
+) -> Result<Vec<Option<hcg_core::StepInfo>>> {
     let mut out = Vec::with_capacity(pool.len());
     let live: Vec<usize> = (0..pool.len()).filter(|&i| !finished[i]).collect();
     let infos = pool.step_some(&live, actions, grasp)?;
     let mut k = 0;
-    for i in 0..pool.len() {
-        if finished[i] {
+    for &done in finished.iter().take(pool.len()) {
+        if done {
             out.push(None);
         } else {
             out.push(Some(infos[k]));

@@ -35,9 +35,21 @@ fn colour_map(t: f32) -> [u8; 3] {
 /// Depth as colours between the nearest and farthest valid pixel; background black.
 pub fn depth_to_rgb(frame: &Frame) -> Vec<u8> {
     let valid = frame.depth_m.iter().copied().filter(|d| *d > 0.0);
-    let (lo, hi) = valid.fold((f32::INFINITY, 0.0f32), |(lo, hi), d| (lo.min(d), hi.max(d)));
+    let (lo, hi) = valid.fold((f32::INFINITY, 0.0f32), |(lo, hi), d| {
+        (lo.min(d), hi.max(d))
+    });
     let span = (hi - lo).max(1e-6);
-    frame.depth_m.iter().flat_map(|&d| if d > 0.0 { colour_map((d - lo) / span) } else { [0, 0, 0] }).collect()
+    frame
+        .depth_m
+        .iter()
+        .flat_map(|&d| {
+            if d > 0.0 {
+                colour_map((d - lo) / span)
+            } else {
+                [0, 0, 0]
+            }
+        })
+        .collect()
 }
 
 pub fn label_colour(label: u8) -> [u8; 3] {
@@ -56,10 +68,20 @@ pub fn labels_to_rgb(frame: &Frame) -> Vec<u8> {
 /// ASCII PLY of (x, y, z, mask) rows with a colour per mask, so any viewer shows the classes.
 pub fn write_ply(path: &Path, points: &[f32]) -> Result<()> {
     let n = points.len() / 4;
-    let mut w = BufWriter::new(File::create(path).with_context(|| format!("creating {}", path.display()))?);
-    writeln!(w, "ply\nformat ascii 1.0\ncomment HCG observation cloud, ee frame (metres); mask 0 target, 1 obstacle")?;
-    writeln!(w, "element vertex {n}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar mask")?;
-    writeln!(w, "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header")?;
+    let mut w =
+        BufWriter::new(File::create(path).with_context(|| format!("creating {}", path.display()))?);
+    writeln!(
+        w,
+        "ply\nformat ascii 1.0\ncomment HCG observation cloud, ee frame (metres); mask 0 target, 1 obstacle"
+    )?;
+    writeln!(
+        w,
+        "element vertex {n}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar mask"
+    )?;
+    writeln!(
+        w,
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header"
+    )?;
     for p in points.chunks(4) {
         let [r, g, b] = label_colour(p[3] as u8);
         writeln!(w, "{} {} {} {} {r} {g} {b}", p[0], p[1], p[2], p[3] as u8)?;

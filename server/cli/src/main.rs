@@ -11,12 +11,16 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use hcg_core::EnvConfig;
 use hcg_core::objects::{ObjectSet, Split};
 use hcg_core::pool::PoolConfig;
-use hcg_core::EnvConfig;
 
 #[derive(Parser)]
-#[command(name = "hcg-server", version, about = "Panda clutter-grasping simulation server (MuJoCo + OSMesa)")]
+#[command(
+    name = "hcg-server",
+    version,
+    about = "Panda clutter-grasping simulation server (MuJoCo + OSMesa)"
+)]
 struct Cli {
     /// JSON file with an EnvConfig (fields not given keep their defaults).
     #[arg(long, global = true)]
@@ -96,7 +100,8 @@ fn parse_split(s: &str) -> Result<Split, String> {
 fn env_config(cli: &Cli) -> Result<EnvConfig> {
     let mut cfg = match &cli.config {
         Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
             serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?
         }
         None => EnvConfig::default(),
@@ -126,10 +131,43 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     let env = env_config(&cli)?;
     match cli.command {
-        Command::Demo { episodes, seed, envs, threads, ref out } => {
-            demo::run(PoolConfig { num_envs: envs, threads, seed, auto_reset: false, env }, episodes, out)
-        }
-        Command::Snapshot { seed, ref out, steps } => snapshot::run(env, seed, steps, out),
-        Command::Bench { envs, steps, ref threads, seed } => bench::run(PoolConfig { num_envs: envs, threads: 1, seed, auto_reset: false, env }, threads, steps),
+        Command::Demo {
+            episodes,
+            seed,
+            envs,
+            threads,
+            ref out,
+        } => demo::run(
+            PoolConfig {
+                num_envs: envs,
+                threads,
+                seed,
+                auto_reset: false,
+                env,
+            },
+            episodes,
+            out,
+        ),
+        Command::Snapshot {
+            seed,
+            ref out,
+            steps,
+        } => snapshot::run(env, seed, steps, out),
+        Command::Bench {
+            envs,
+            steps,
+            ref threads,
+            seed,
+        } => bench::run(
+            PoolConfig {
+                num_envs: envs,
+                threads: 1,
+                seed,
+                auto_reset: false,
+                env,
+            },
+            threads,
+            steps,
+        ),
     }
 }

@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 use hcg_core::{Env, EnvConfig};
 use serde_json::json;
 
-use crate::images::{depth_to_rgb, labels_to_rgb, write_png_rgb, write_ply};
+use crate::images::{depth_to_rgb, labels_to_rgb, write_ply, write_png_rgb};
 
 fn pose_json(p: &nalgebra::Isometry3<f64>) -> serde_json::Value {
     let t = p.translation.vector;
@@ -16,7 +16,10 @@ fn pose_json(p: &nalgebra::Isometry3<f64>) -> serde_json::Value {
 
 pub fn run(cfg: EnvConfig, seed: u64, steps_toward_target: u32, out: &Path) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let cfg = EnvConfig { visual_meshes: true, ..cfg };
+    let cfg = EnvConfig {
+        visual_meshes: true,
+        ..cfg
+    };
     let mut env = Env::new(0, cfg.clone(), &hcg_core::deps_dir())?;
     env.reset(seed)?;
     // Optionally walk the scripted policy a few steps so the view shows an approach.
@@ -58,7 +61,13 @@ pub fn run(cfg: EnvConfig, seed: u64, steps_toward_target: u32, out: &Path) -> R
         "info": env.info,
         "config": cfg,
     });
-    std::fs::write(out.join("scene.json"), serde_json::to_string_pretty(&scene)?)?;
-    println!("wrote rgb.png overview.png depth.png labels.png cloud.ply scene.json to {}", out.display());
+    std::fs::write(
+        out.join("scene.json"),
+        serde_json::to_string_pretty(&scene)?,
+    )?;
+    println!(
+        "wrote rgb.png overview.png depth.png labels.png cloud.ply scene.json to {}",
+        out.display()
+    );
     Ok(())
 }

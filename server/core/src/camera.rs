@@ -9,7 +9,7 @@
 use mujoco_rs::mujoco_c::{mjtFramebuffer, mjtObj, mjtRndFlag};
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::traits::ModelType;
-use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 use crate::error::CoreError;
 use crate::osmesa::OsMesaContext;
@@ -40,17 +40,34 @@ impl Intrinsics {
     pub fn from_fov(size: u32, fov_deg: f64) -> Self {
         let f = size as f64 / 2.0 / (fov_deg.to_radians() / 2.0).tan();
         let c = (size as f64 - 1.0) / 2.0;
-        Self { width: size, height: size, fx: f, fy: f, cx: c, cy: c }
+        Self {
+            width: size,
+            height: size,
+            fx: f,
+            fy: f,
+            cx: c,
+            cy: c,
+        }
     }
 
     /// The camera-frame point at depth `z_m` along pixel (u, v).
     pub fn back_project(&self, u: f64, v: f64, z_m: f64) -> Vector3<f64> {
-        Vector3::new((u - self.cx) / self.fx * z_m, (v - self.cy) / self.fy * z_m, z_m)
+        Vector3::new(
+            (u - self.cx) / self.fx * z_m,
+            (v - self.cy) / self.fy * z_m,
+            z_m,
+        )
     }
 
     /// Pixel (u, v) and depth of a camera-frame point, if it is in front of the camera.
     pub fn project(&self, p: &Vector3<f64>) -> Option<(f64, f64, f64)> {
-        (p.z > 1e-9).then(|| (self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy, p.z))
+        (p.z > 1e-9).then(|| {
+            (
+                self.fx * p.x / p.z + self.cx,
+                self.fy * p.y / p.z + self.cy,
+                p.z,
+            )
+        })
     }
 }
 
@@ -62,12 +79,10 @@ pub fn world_from_camera(data: &MjData<impl ModelType>, cam_id: usize) -> Isomet
     let r_mj = Matrix3::new(m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8]);
     let flip = Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0));
     let rot = Rotation3::from_matrix_unchecked(r_mj * flip);
-    Isometry3::from_parts(Translation3::new(p[0], p[1], p[2]), UnitQuaternion::from_rotation_matrix(&rot))
-}
-
-/// World point seen by the camera, as a `Point3`.
-pub fn point(v: [f64; 3]) -> Point3<f64> {
-    Point3::new(v[0], v[1], v[2])
+    Isometry3::from_parts(
+        Translation3::new(p[0], p[1], p[2]),
+        UnitQuaternion::from_rotation_matrix(&rot),
+    )
 }
 
 /// Image buffers of one frame, rows top-down (v = 0 first).
@@ -81,7 +96,11 @@ pub struct Frame {
 impl Frame {
     pub fn new(size: u32) -> Self {
         let n = (size * size) as usize;
-        Self { size, depth_m: vec![0.0; n], labels: vec![Label::Background as u8; n] }
+        Self {
+            size,
+            depth_m: vec![0.0; n],
+            labels: vec![Label::Background as u8; n],
+        }
     }
 }
 
@@ -160,7 +179,9 @@ impl Renderer {
         for i in 0..scene.ngeom as usize {
             // SAFETY: i < ngeom <= maxgeom, geoms points to maxgeom entries.
             let g = unsafe { &*scene.geoms.add(i) };
-            let label = if g.objtype == mjtObj::mjOBJ_GEOM as i32 && (g.objid as usize) < geom_labels.len() {
+            let label = if g.objtype == mjtObj::mjOBJ_GEOM as i32
+                && (g.objid as usize) < geom_labels.len()
+            {
                 geom_labels[g.objid as usize]
             } else {
                 Label::Background as u8
@@ -179,7 +200,10 @@ impl Renderer {
                 let mut label = if id == 0 {
                     Label::Background as u8
                 } else {
-                    self.scene_labels.get(id - 1).copied().unwrap_or(Label::Background as u8)
+                    self.scene_labels
+                        .get(id - 1)
+                        .copied()
+                        .unwrap_or(Label::Background as u8)
                 };
                 let background = d >= 1.0;
                 if background {
@@ -193,35 +217,64 @@ impl Renderer {
     }
 
     /// Renders an RGB picture (rows top-down, 3 bytes a pixel) of the wrist camera.
-    pub fn rgb<M: ModelType>(&mut self, data: &mut MjData<M>, cam_id: usize, has_visual: bool, out: &mut Vec<u8>) -> Result<(), CoreError> {
+    pub fn rgb<M: ModelType>(
+        &mut self,
+        data: &mut MjData<M>,
+        cam_id: usize,
+        has_visual: bool,
+        out: &mut Vec<u8>,
+    ) -> Result<(), CoreError> {
         let size = self.size as usize;
-        self.draw(data, cam_id, DrawMode::Color { visual_meshes: has_visual })?;
+        self.draw(
+            data,
+            cam_id,
+            DrawMode::Color {
+                visual_meshes: has_visual,
+            },
+        )?;
         out.resize(3 * size * size, 0);
         for row in 0..size {
             let v = size - 1 - row;
-            out[3 * v * size..3 * (v + 1) * size].copy_from_slice(&self.rgb_scratch[3 * row * size..3 * (row + 1) * size]);
+            out[3 * v * size..3 * (v + 1) * size]
+                .copy_from_slice(&self.rgb_scratch[3 * row * size..3 * (row + 1) * size]);
         }
         Ok(())
     }
 
-    fn draw<M: ModelType>(&mut self, data: &mut MjData<M>, cam_id: usize, mode: DrawMode) -> Result<(), CoreError> {
+    fn draw<M: ModelType>(
+        &mut self,
+        data: &mut MjData<M>,
+        cam_id: usize,
+        mode: DrawMode,
+    ) -> Result<(), CoreError> {
         self.osmesa.make_current()?;
         let result = self.draw_current(data, cam_id, mode);
         self.osmesa.release();
         result
     }
 
-    fn draw_current<M: ModelType>(&mut self, data: &mut MjData<M>, cam_id: usize, mode: DrawMode) -> Result<(), CoreError> {
-        let gl = self.gl.as_mut().ok_or_else(|| CoreError::Render("renderer has no model bound".into()))?;
-        let mut opt = MjvOption::default();
-        opt.geomgroup = [0; 6];
-        opt.geomgroup[1] = 1;
+    fn draw_current<M: ModelType>(
+        &mut self,
+        data: &mut MjData<M>,
+        cam_id: usize,
+        mode: DrawMode,
+    ) -> Result<(), CoreError> {
+        let gl = self
+            .gl
+            .as_mut()
+            .ok_or_else(|| CoreError::Render("renderer has no model bound".into()))?;
+        let mut opt = MjvOption {
+            geomgroup: [0, 1, 0, 0, 0, 0],
+            sitegroup: [0; 6],
+            ..Default::default()
+        };
         let segment = matches!(mode, DrawMode::Segmentation);
         match mode {
-            DrawMode::Color { visual_meshes: true } => opt.geomgroup[0] = 1,
+            DrawMode::Color {
+                visual_meshes: true,
+            } => opt.geomgroup[0] = 1,
             _ => opt.geomgroup[2] = 1,
         }
-        opt.sitegroup = [0; 6];
         let mut cam = MjvCamera::new_fixed(cam_id);
         let pert = MjvPerturb::default();
         gl.scene.update(data, &opt, &pert, &mut cam);
@@ -235,7 +288,11 @@ impl Renderer {
         let viewport = MjrRectangle::new(0, 0, self.size as i32, self.size as i32);
         gl.scene.render(&viewport, &gl.context);
         gl.context
-            .read_pixels(Some(&mut self.rgb_scratch), Some(&mut self.depth_scratch), &viewport)
+            .read_pixels(
+                Some(&mut self.rgb_scratch),
+                Some(&mut self.depth_scratch),
+                &viewport,
+            )
             .map_err(|e| CoreError::Render(e.to_string()))
     }
 }

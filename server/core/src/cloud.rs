@@ -37,19 +37,61 @@ impl CloudMemory {
     }
 
     /// Adds one frame's target and obstacle points; returns the number of target points added.
-    pub fn add_frame(&mut self, cfg: &CloudConfig, frame: &Frame, k: &Intrinsics, world_from_camera: &Isometry3<f64>, rng: &mut Rng) -> usize {
-        let budget = if self.frames == 0 { cfg.first_frame_points } else { cfg.frame_points };
+    pub fn add_frame(
+        &mut self,
+        cfg: &CloudConfig,
+        frame: &Frame,
+        k: &Intrinsics,
+        world_from_camera: &Isometry3<f64>,
+        rng: &mut Rng,
+    ) -> usize {
+        let budget = if self.frames == 0 {
+            cfg.first_frame_points
+        } else {
+            cfg.frame_points
+        };
         self.frames += 1;
-        let target_added = self.add_class(frame, k, world_from_camera, Label::Target, budget / 2, rng, true);
-        self.add_class(frame, k, world_from_camera, Label::Obstacle, budget - target_added, rng, false);
+        let target_added = self.add_class(
+            frame,
+            k,
+            world_from_camera,
+            Label::Target,
+            budget / 2,
+            rng,
+            true,
+        );
+        self.add_class(
+            frame,
+            k,
+            world_from_camera,
+            Label::Obstacle,
+            budget - target_added,
+            rng,
+            false,
+        );
         target_added
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn add_class(&mut self, frame: &Frame, k: &Intrinsics, world_from_camera: &Isometry3<f64>, label: Label, budget: usize, rng: &mut Rng, target: bool) -> usize {
+    fn add_class(
+        &mut self,
+        frame: &Frame,
+        k: &Intrinsics,
+        world_from_camera: &Isometry3<f64>,
+        label: Label,
+        budget: usize,
+        rng: &mut Rng,
+        target: bool,
+    ) -> usize {
         self.pixel_scratch.clear();
         self.pixel_scratch.extend(
-            frame.labels.iter().zip(&frame.depth_m).enumerate().filter(|(_, (l, d))| **l == label as u8 && **d > 0.0).map(|(i, _)| i as u32),
+            frame
+                .labels
+                .iter()
+                .zip(&frame.depth_m)
+                .enumerate()
+                .filter(|(_, (l, d))| **l == label as u8 && **d > 0.0)
+                .map(|(i, _)| i as u32),
         );
         if self.pixel_scratch.is_empty() || budget == 0 {
             return 0;
@@ -57,7 +99,12 @@ impl CloudMemory {
         // FPS is quadratic: first thin to a few times the budget at random.
         let cap = 4 * budget;
         let pixels: &[u32] = if self.pixel_scratch.len() > cap {
-            rng.choose_distinct(self.pixel_scratch.len(), cap, &mut self.index_scratch, &mut self.chosen);
+            rng.choose_distinct(
+                self.pixel_scratch.len(),
+                cap,
+                &mut self.index_scratch,
+                &mut self.chosen,
+            );
             for c in &mut self.chosen {
                 *c = self.pixel_scratch[*c as usize];
             }
@@ -75,39 +122,74 @@ impl CloudMemory {
         }
         let keep = budget.min(self.candidates.len());
         let start = rng.below(self.candidates.len());
-        let out = if target { &mut self.target_world } else { &mut self.obstacle_world };
-        farthest_point_sample(&self.candidates, keep, start, &mut self.distances, |p| out.push(p));
+        let out = if target {
+            &mut self.target_world
+        } else {
+            &mut self.obstacle_world
+        };
+        farthest_point_sample(&self.candidates, keep, start, &mut self.distances, |p| {
+            out.push(p)
+        });
         keep
     }
 
     /// Writes the observation: `num_points` rows of (x, y, z, mask) in the frame `ee`, at most
     /// `max_target_points` on the target (mask 0), the rest obstacles (mask 1), padded by
     /// repeating points when memory holds fewer. Returns false when memory is empty.
-    pub fn observe(&self, cfg: &CloudConfig, world_from_ee: &Isometry3<f64>, rng: &mut Rng, out: &mut [f32]) -> bool {
+    pub fn observe(
+        &self,
+        cfg: &CloudConfig,
+        world_from_ee: &Isometry3<f64>,
+        rng: &mut Rng,
+        out: &mut [f32],
+    ) -> bool {
         debug_assert_eq!(out.len(), 4 * cfg.num_points);
         let (nt, no) = (self.target_world.len(), self.obstacle_world.len());
         if nt + no == 0 {
             out.fill(0.0);
             return false;
         }
-        let want_target = if no == 0 { cfg.num_points } else { cfg.max_target_points.min(cfg.num_points) };
-        let take_target = if nt == 0 { 0 } else { want_target.min(cfg.num_points) };
+        let want_target = if no == 0 {
+            cfg.num_points
+        } else {
+            cfg.max_target_points.min(cfg.num_points)
+        };
+        let take_target = if nt == 0 {
+            0
+        } else {
+            want_target.min(cfg.num_points)
+        };
         let ee_from_world = world_from_ee.inverse();
         let mut row = 0;
         let mut write = |p: [f32; 3], mask: f32, row: &mut usize| {
             let q = ee_from_world * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-            out[4 * *row..4 * *row + 4].copy_from_slice(&[q.x as f32, q.y as f32, q.z as f32, mask]);
+            out[4 * *row..4 * *row + 4]
+                .copy_from_slice(&[q.x as f32, q.y as f32, q.z as f32, mask]);
             *row += 1;
         };
         // Target rows: a random subset when there are more than wanted, all of them plus random
         // repeats otherwise (only when there is nothing else to fill with).
-        let n_target_rows = if no == 0 { take_target } else { take_target.min(nt) };
-        sample_indices(nt, n_target_rows, rng, |i| write(self.target_world[i], Label::Target as u8 as f32, &mut row));
+        let n_target_rows = if no == 0 {
+            take_target
+        } else {
+            take_target.min(nt)
+        };
+        sample_indices(nt, n_target_rows, rng, |i| {
+            write(self.target_world[i], Label::Target as u8 as f32, &mut row)
+        });
         let rest = cfg.num_points - row;
         if no > 0 {
-            sample_indices(no, rest, rng, |i| write(self.obstacle_world[i], Label::Obstacle as u8 as f32, &mut row));
+            sample_indices(no, rest, rng, |i| {
+                write(
+                    self.obstacle_world[i],
+                    Label::Obstacle as u8 as f32,
+                    &mut row,
+                )
+            });
         } else if nt > 0 && rest > 0 {
-            sample_indices(nt, rest, rng, |i| write(self.target_world[i], Label::Target as u8 as f32, &mut row));
+            sample_indices(nt, rest, rng, |i| {
+                write(self.target_world[i], Label::Target as u8 as f32, &mut row)
+            });
         }
         true
     }
@@ -138,7 +220,13 @@ fn sample_indices(n: usize, k: usize, rng: &mut Rng, mut f: impl FnMut(usize)) {
 }
 
 /// Greedy farthest-point sampling of `k` points from `points`, starting at `start`.
-pub fn farthest_point_sample(points: &[[f32; 3]], k: usize, start: usize, distances: &mut Vec<f32>, mut emit: impl FnMut([f32; 3])) {
+pub fn farthest_point_sample(
+    points: &[[f32; 3]],
+    k: usize,
+    start: usize,
+    distances: &mut Vec<f32>,
+    mut emit: impl FnMut([f32; 3]),
+) {
     if points.is_empty() || k == 0 {
         return;
     }
@@ -179,17 +267,28 @@ mod tests {
 
     #[test]
     fn observation_respects_target_cap_and_pads() {
-        let cfg = CloudConfig { num_points: 64, max_target_points: 16, first_frame_points: 8, frame_points: 8 };
-        let mut mem = CloudMemory::default();
-        mem.target_world = (0..40).map(|i| [i as f32, 0.0, 0.0]).collect();
-        mem.obstacle_world = (0..10).map(|i| [0.0, i as f32, 1.0]).collect();
+        let cfg = CloudConfig {
+            num_points: 64,
+            max_target_points: 16,
+            first_frame_points: 8,
+            frame_points: 8,
+        };
+        let mem = CloudMemory {
+            target_world: (0..40).map(|i| [i as f32, 0.0, 0.0]).collect(),
+            obstacle_world: (0..10).map(|i| [0.0, i as f32, 1.0]).collect(),
+            ..Default::default()
+        };
         let mut out = vec![0.0; 4 * 64];
         assert!(mem.observe(&cfg, &Isometry3::identity(), &mut Rng::new(3), &mut out));
         let targets = out.chunks(4).filter(|r| r[3] == 0.0).count();
         assert_eq!(targets, 16);
         assert_eq!(out.chunks(4).filter(|r| r[3] == 1.0).count(), 48);
         // The 10 obstacle points all appear before repeats are drawn.
-        let mut seen: Vec<i32> = out.chunks(4).filter(|r| r[3] == 1.0).map(|r| r[1] as i32).collect();
+        let mut seen: Vec<i32> = out
+            .chunks(4)
+            .filter(|r| r[3] == 1.0)
+            .map(|r| r[1] as i32)
+            .collect();
         seen.sort();
         seen.dedup();
         assert_eq!(seen.len(), 10);

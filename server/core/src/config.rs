@@ -89,35 +89,71 @@ impl EnvConfig {
 
     pub fn validate(&self) -> Result<(), CoreError> {
         let bad = |field: &'static str, value: String, reason: &str| {
-            Err(CoreError::Config { field, value, reason: reason.to_string() })
+            Err(CoreError::Config {
+                field,
+                value,
+                reason: reason.to_string(),
+            })
         };
         if self.max_obstacles > 8 {
-            return bad("max_obstacles", self.max_obstacles.to_string(), "at most 8 fit around the target");
+            return bad(
+                "max_obstacles",
+                self.max_obstacles.to_string(),
+                "at most 8 fit around the target",
+            );
         }
         if self.min_obstacles > self.max_obstacles {
-            return bad("min_obstacles", self.min_obstacles.to_string(), "must not exceed max_obstacles");
+            return bad(
+                "min_obstacles",
+                self.min_obstacles.to_string(),
+                "must not exceed max_obstacles",
+            );
         }
         if self.horizon == 0 || self.horizon > 10_000 {
             return bad("horizon", self.horizon.to_string(), "must be in 1..=10000");
         }
         if !(self.timestep_s > 0.0005 && self.timestep_s <= 0.01) {
-            return bad("timestep_s", self.timestep_s.to_string(), "must be in (0.0005, 0.01]");
+            return bad(
+                "timestep_s",
+                self.timestep_s.to_string(),
+                "must be in (0.0005, 0.01]",
+            );
         }
         let ratio = self.control_dt_s / self.timestep_s;
         if !(ratio >= 1.0 && (ratio - ratio.round()).abs() < 1e-6) {
-            return bad("control_dt_s", self.control_dt_s.to_string(), "must be a whole multiple of timestep_s");
+            return bad(
+                "control_dt_s",
+                self.control_dt_s.to_string(),
+                "must be a whole multiple of timestep_s",
+            );
         }
         if self.num_points == 0 || self.num_points > 65_536 {
-            return bad("num_points", self.num_points.to_string(), "must be in 1..=65536");
+            return bad(
+                "num_points",
+                self.num_points.to_string(),
+                "must be in 1..=65536",
+            );
         }
         if self.max_target_points == 0 || self.max_target_points > self.num_points {
-            return bad("max_target_points", self.max_target_points.to_string(), "must be in 1..=num_points");
+            return bad(
+                "max_target_points",
+                self.max_target_points.to_string(),
+                "must be in 1..=num_points",
+            );
         }
         if self.frame_points == 0 || self.first_frame_points == 0 {
-            return bad("frame_points", self.frame_points.to_string(), "must be positive");
+            return bad(
+                "frame_points",
+                self.frame_points.to_string(),
+                "must be positive",
+            );
         }
         if !(16..=1024).contains(&self.image_size) {
-            return bad("image_size", self.image_size.to_string(), "must be in 16..=1024");
+            return bad(
+                "image_size",
+                self.image_size.to_string(),
+                "must be in 16..=1024",
+            );
         }
         if !(10.0..=150.0).contains(&self.fov_deg) {
             return bad("fov_deg", self.fov_deg.to_string(), "must be in 10..=150");
@@ -126,7 +162,11 @@ impl EnvConfig {
             return bad("near_m", self.near_m.to_string(), "need 0 < near_m < far_m");
         }
         if !(self.max_translation_m > 0.0 && self.max_rotation_rad > 0.0) {
-            return bad("max_translation_m", self.max_translation_m.to_string(), "action bounds must be positive");
+            return bad(
+                "max_translation_m",
+                self.max_translation_m.to_string(),
+                "action bounds must be positive",
+            );
         }
         Ok(())
     }
@@ -146,10 +186,28 @@ mod tests {
 
     #[test]
     fn bad_values_name_the_field() {
-        let c = EnvConfig { min_obstacles: 5, max_obstacles: 3, ..Default::default() };
-        assert!(c.validate().unwrap_err().to_string().contains("min_obstacles"));
-        let c = EnvConfig { control_dt_s: 0.1, timestep_s: 0.003, ..Default::default() };
-        assert!(c.validate().unwrap_err().to_string().contains("control_dt_s"));
+        let c = EnvConfig {
+            min_obstacles: 5,
+            max_obstacles: 3,
+            ..Default::default()
+        };
+        assert!(
+            c.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("min_obstacles")
+        );
+        let c = EnvConfig {
+            control_dt_s: 0.1,
+            timestep_s: 0.003,
+            ..Default::default()
+        };
+        assert!(
+            c.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("control_dt_s")
+        );
     }
 
     #[test]

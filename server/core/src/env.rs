@@ -18,7 +18,10 @@ use crate::error::CoreError;
 use crate::mjcf::{PlacedObject, TABLE_TOP_Z_M, object_body_name, scene_xml};
 use crate::objects::{ObjectModel, catalogue};
 use crate::rng::{Rng, mix_seed};
-use crate::robot::{ARM_JOINTS, FINGER_OPEN_M, HOME_Q, IkParams, RobotIds, TCP_IN_HAND_M, apply_delta, body_pose, solve_ik};
+use crate::robot::{
+    ARM_JOINTS, FINGER_OPEN_M, HOME_Q, IkParams, RobotIds, TCP_IN_HAND_M, apply_delta, body_pose,
+    solve_ik,
+};
 use crate::scene::{sample_layout, sample_start_pose};
 
 const MAX_SCENE_ATTEMPTS: usize = 40;
@@ -114,13 +117,22 @@ impl Env {
         cfg.validate()?;
         let objects = catalogue(cfg.object_set, cfg.split, deps_dir)?;
         if objects.is_empty() {
-            return Err(CoreError::Config { field: "split", value: format!("{:?}", cfg.split), reason: "this object set has no objects in that split".into() });
+            return Err(CoreError::Config {
+                field: "split",
+                value: format!("{:?}", cfg.split),
+                reason: "this object set has no objects in that split".into(),
+            });
         }
         Self::with_catalogue(id, cfg, deps_dir, Arc::new(objects))
     }
 
     /// Like `new`, sharing an already loaded catalogue.
-    pub fn with_catalogue(id: usize, cfg: EnvConfig, deps_dir: &Path, catalogue: Arc<Vec<ObjectModel>>) -> Result<Self, CoreError> {
+    pub fn with_catalogue(
+        id: usize,
+        cfg: EnvConfig,
+        deps_dir: &Path,
+        catalogue: Arc<Vec<ObjectModel>>,
+    ) -> Result<Self, CoreError> {
         cfg.validate()?;
         let cloud_cfg = CloudConfig {
             num_points: cfg.num_points,
@@ -195,7 +207,11 @@ impl Env {
                     self.done = false;
                     self.cloud.clear();
                     self.obs_rng = Rng::new(mix_seed(&[scene_seed, 0x6f6273]));
-                    self.info = StepInfo { episode: self.episode, scene_seed, ..Default::default() };
+                    self.info = StepInfo {
+                        episode: self.episode,
+                        scene_seed,
+                        ..Default::default()
+                    };
                     self.observe()?;
                     return Ok(());
                 }
@@ -203,18 +219,31 @@ impl Env {
                 Err(Reject::Fatal(e)) => return Err(e),
             }
         }
-        Err(CoreError::SceneRejected { seed: scene_seed, attempts: MAX_SCENE_ATTEMPTS, last })
+        Err(CoreError::SceneRejected {
+            seed: scene_seed,
+            attempts: MAX_SCENE_ATTEMPTS,
+            last,
+        })
     }
 
     fn try_scene(&mut self, seed: u64, rng: &mut Rng) -> Result<(), Reject> {
         let layout = sample_layout(&self.cfg, &self.catalogue, rng);
         let xml = scene_xml(&self.cfg, &self.deps_dir, &layout);
-        let model = Arc::new(MjModel::from_xml_string(&xml).map_err(|e| CoreError::Compile { seed, message: e.to_string() })?);
+        let model = Arc::new(
+            MjModel::from_xml_string(&xml).map_err(|e| CoreError::Compile {
+                seed,
+                message: e.to_string(),
+            })?,
+        );
         let mut data = MjData::new(model.clone());
         let scratch = MjData::new(model.clone());
         let ids = RobotIds::find(&model)?;
         let object_bodies: Vec<usize> = (0..layout.len())
-            .map(|i| model.name_to_id(MjtObjBase::mjOBJ_BODY, &object_body_name(i)).expect("object body"))
+            .map(|i| {
+                model
+                    .name_to_id(MjtObjBase::mjOBJ_BODY, &object_body_name(i))
+                    .expect("object body")
+            })
             .collect();
         let nbody = model.ffi().nbody as usize;
         let body_class: Vec<BodyClass> = (0..nbody)
@@ -258,16 +287,28 @@ impl Env {
         }
         for (i, &b) in object_bodies.iter().enumerate() {
             let p = data.xpos()[b];
-            let drift = ((p[0] - late[i][0]).powi(2) + (p[1] - late[i][1]).powi(2) + (p[2] - late[i][2]).powi(2)).sqrt();
-            if !(drift < 0.002) {
-                return Err(Reject::Retry(format!("object {i} ({}) still moving after settling", layout[i].model.name)));
+            let drift = ((p[0] - late[i][0]).powi(2)
+                + (p[1] - late[i][1]).powi(2)
+                + (p[2] - late[i][2]).powi(2))
+            .sqrt();
+            if drift.is_nan() || drift >= 0.002 {
+                return Err(Reject::Retry(format!(
+                    "object {i} ({}) still moving after settling",
+                    layout[i].model.name
+                )));
             }
         }
         for (i, &b) in object_bodies.iter().enumerate() {
             let p = data.xpos()[b];
-            let moved = ((p[0] - placed[i][0]).powi(2) + (p[1] - placed[i][1]).powi(2) + (p[2] - placed[i][2]).powi(2)).sqrt();
+            let moved = ((p[0] - placed[i][0]).powi(2)
+                + (p[1] - placed[i][1]).powi(2)
+                + (p[2] - placed[i][2]).powi(2))
+            .sqrt();
             if !moved.is_finite() || moved > SETTLE_TOLERANCE_M {
-                return Err(Reject::Retry(format!("object {i} ({}) moved {moved:.3} m while settling", layout[i].model.name)));
+                return Err(Reject::Retry(format!(
+                    "object {i} ({}) moved {moved:.3} m while settling",
+                    layout[i].model.name
+                )));
             }
         }
         let mut sim = Sim {
@@ -285,12 +326,22 @@ impl Env {
         let mut last = String::new();
         for _ in 0..START_POSE_ATTEMPTS {
             let hand_goal = sample_start_pose(&target, rng);
-            let ik = solve_ik(&mut sim.scratch, &sim.ids, &HOME_Q, &hand_goal, &IkParams { max_iterations: 200, ..Default::default() });
+            let ik = solve_ik(
+                &mut sim.scratch,
+                &sim.ids,
+                &HOME_Q,
+                &hand_goal,
+                &IkParams {
+                    max_iterations: 200,
+                    ..Default::default()
+                },
+            );
             if !ik.converged(&IkParams::default()) {
                 last = format!("start pose out of reach ({:.3} m off)", ik.position_error_m);
                 continue;
             }
-            sim.ids.set_configuration(&mut sim.data, &ik.q, FINGER_OPEN_M);
+            sim.ids
+                .set_configuration(&mut sim.data, &ik.q, FINGER_OPEN_M);
             sim.data.forward();
             if robot_in_contact(&sim) {
                 last = "arm touches the scene at the start pose".into();
@@ -302,8 +353,18 @@ impl Env {
                 last = format!("gripper {distance:.2} m from the target");
                 continue;
             }
-            self.renderer.depth_and_labels(&mut sim.data, sim.ids.camera, &sim.geom_labels, &mut self.frame)?;
-            let visible = self.frame.labels.iter().filter(|&&l| l == Label::Target as u8).count();
+            self.renderer.depth_and_labels(
+                &mut sim.data,
+                sim.ids.camera,
+                &sim.geom_labels,
+                &mut self.frame,
+            )?;
+            let visible = self
+                .frame
+                .labels
+                .iter()
+                .filter(|&&l| l == Label::Target as u8)
+                .count();
             if visible < self.cfg.min_target_pixels {
                 last = format!("target barely visible ({visible} pixels)");
                 continue;
@@ -318,7 +379,11 @@ impl Env {
     /// frame, clipped to the configured bounds. `grasp` asks for the grasp now.
     pub fn step(&mut self, action: &[f32; 6], grasp: bool) -> Result<&StepInfo, CoreError> {
         if let Some((index, &value)) = action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            return Err(CoreError::NonFiniteAction { env: self.id, index, value });
+            return Err(CoreError::NonFiniteAction {
+                env: self.id,
+                index,
+                value,
+            });
         }
         if self.done || self.sim.is_none() {
             return Err(CoreError::EpisodeOver { env: self.id });
@@ -330,7 +395,12 @@ impl Env {
         });
         let started = std::time::Instant::now();
         self.t += 1;
-        let mut info = StepInfo { step: self.t, episode: self.episode, scene_seed: self.scene_seed, ..Default::default() };
+        let mut info = StepInfo {
+            step: self.t,
+            episode: self.episode,
+            scene_seed: self.scene_seed,
+            ..Default::default()
+        };
         if grasp {
             self.execute_grasp(&mut info);
         } else {
@@ -338,7 +408,13 @@ impl Env {
             let q_now = sim.ids.arm_q(&sim.data);
             let goal = apply_delta(&body_pose(&sim.data, sim.ids.hand_body), &delta);
             let t_ik = std::time::Instant::now();
-            let ik = solve_ik(&mut sim.scratch, &sim.ids, &q_now, &goal, &IkParams::default());
+            let ik = solve_ik(
+                &mut sim.scratch,
+                &sim.ids,
+                &q_now,
+                &goal,
+                &IkParams::default(),
+            );
             let t_physics = std::time::Instant::now();
             let moved = move_arm(sim, &self.cfg, &q_now, &ik.q, true);
             self.timings.ik_s += (t_physics - t_ik).as_secs_f64();
@@ -380,7 +456,13 @@ impl Env {
             let q_now = sim.ids.arm_q(&sim.data);
             let mut goal = body_pose(&sim.data, sim.ids.hand_body);
             goal.translation.vector.z += LIFT_STEP_M;
-            let ik = solve_ik(&mut sim.scratch, &sim.ids, &q_now, &goal, &IkParams::default());
+            let ik = solve_ik(
+                &mut sim.scratch,
+                &sim.ids,
+                &q_now,
+                &goal,
+                &IkParams::default(),
+            );
             unstable |= move_arm(sim, &self.cfg, &q_now, &ik.q, false).unstable;
         }
         let lifted = target_lift(sim);
@@ -394,7 +476,9 @@ impl Env {
     }
 
     fn grasp_triggered(&self) -> bool {
-        let Some(sim) = self.sim.as_ref() else { return false };
+        let Some(sim) = self.sim.as_ref() else {
+            return false;
+        };
         let ee_from_world = body_pose(&sim.data, sim.ids.hand_body).inverse();
         let between = self
             .cloud
@@ -403,7 +487,9 @@ impl Env {
             .filter(|p| {
                 let q = ee_from_world * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
                 let (x, y, z) = (q.x as f32, q.y as f32, q.z as f32);
-                x.abs() <= BETWEEN_FINGERS_HALF_X_M && y.abs() <= BETWEEN_FINGERS_HALF_Y_M && (BETWEEN_FINGERS_Z_M.0..=BETWEEN_FINGERS_Z_M.1).contains(&z)
+                x.abs() <= BETWEEN_FINGERS_HALF_X_M
+                    && y.abs() <= BETWEEN_FINGERS_HALF_Y_M
+                    && (BETWEEN_FINGERS_Z_M.0..=BETWEEN_FINGERS_Z_M.1).contains(&z)
             })
             .count();
         between >= self.cfg.grasp_trigger_points
@@ -420,13 +506,34 @@ impl Env {
     fn observe_into(&mut self, info: &mut StepInfo) -> Result<(), CoreError> {
         let sim = self.sim.as_mut().expect("env has a scene");
         let t_render = std::time::Instant::now();
-        self.renderer.depth_and_labels(&mut sim.data, sim.ids.camera, &sim.geom_labels, &mut self.frame)?;
+        self.renderer.depth_and_labels(
+            &mut sim.data,
+            sim.ids.camera,
+            &sim.geom_labels,
+            &mut self.frame,
+        )?;
         let t_cloud = std::time::Instant::now();
         let world_from_cam = world_from_camera(&sim.data, sim.ids.camera);
-        info.target_pixels = self.frame.labels.iter().filter(|&&l| l == Label::Target as u8).count() as u32;
-        info.fresh_target_points = self.cloud.add_frame(&self.cloud_cfg, &self.frame, &self.intrinsics, &world_from_cam, &mut self.obs_rng) as u32;
+        info.target_pixels = self
+            .frame
+            .labels
+            .iter()
+            .filter(|&&l| l == Label::Target as u8)
+            .count() as u32;
+        info.fresh_target_points = self.cloud.add_frame(
+            &self.cloud_cfg,
+            &self.frame,
+            &self.intrinsics,
+            &world_from_cam,
+            &mut self.obs_rng,
+        ) as u32;
         let world_from_ee = body_pose(&sim.data, sim.ids.hand_body);
-        self.cloud.observe(&self.cloud_cfg, &world_from_ee, &mut self.obs_rng, &mut self.points);
+        self.cloud.observe(
+            &self.cloud_cfg,
+            &world_from_ee,
+            &mut self.obs_rng,
+            &mut self.points,
+        );
         self.timings.render_s += (t_cloud - t_render).as_secs_f64();
         self.timings.cloud_s += t_cloud.elapsed().as_secs_f64();
         let q = sim.ids.arm_q(&sim.data);
@@ -442,30 +549,48 @@ impl Env {
 
     /// An RGB picture of the wrist camera (rows top-down).
     pub fn render_rgb(&mut self, out: &mut Vec<u8>) -> Result<(), CoreError> {
-        let sim = self.sim.as_mut().ok_or(CoreError::EpisodeOver { env: self.id })?;
-        self.renderer.rgb(&mut sim.data, sim.ids.camera, self.cfg.visual_meshes, out)
+        let sim = self
+            .sim
+            .as_mut()
+            .ok_or(CoreError::EpisodeOver { env: self.id })?;
+        self.renderer
+            .rgb(&mut sim.data, sim.ids.camera, self.cfg.visual_meshes, out)
     }
 
     /// An RGB picture from the fixed overview camera that looks at the table from the side.
     pub fn render_overview(&mut self, out: &mut Vec<u8>) -> Result<(), CoreError> {
-        let sim = self.sim.as_mut().ok_or(CoreError::EpisodeOver { env: self.id })?;
-        let cam = sim.data.model().name_to_id(MjtObjBase::mjOBJ_CAMERA, "overview").expect("overview camera");
-        self.renderer.rgb(&mut sim.data, cam, self.cfg.visual_meshes, out)
+        let sim = self
+            .sim
+            .as_mut()
+            .ok_or(CoreError::EpisodeOver { env: self.id })?;
+        let cam = sim
+            .data
+            .model()
+            .name_to_id(MjtObjBase::mjOBJ_CAMERA, "overview")
+            .expect("overview camera");
+        self.renderer
+            .rgb(&mut sim.data, cam, self.cfg.visual_meshes, out)
     }
 
     /// World pose of the hand (`ee` frame).
     pub fn world_from_ee(&self) -> Option<Isometry3<f64>> {
-        self.sim.as_ref().map(|s| body_pose(&s.data, s.ids.hand_body))
+        self.sim
+            .as_ref()
+            .map(|s| body_pose(&s.data, s.ids.hand_body))
     }
 
     /// World pose of the camera (OpenCV convention).
     pub fn world_from_camera(&self) -> Option<Isometry3<f64>> {
-        self.sim.as_ref().map(|s| world_from_camera(&s.data, s.ids.camera))
+        self.sim
+            .as_ref()
+            .map(|s| world_from_camera(&s.data, s.ids.camera))
     }
 
     /// The objects of the scene where they are now (object 0 is the target).
     pub fn objects(&self) -> Vec<ObjectState> {
-        let Some(sim) = self.sim.as_ref() else { return Vec::new() };
+        let Some(sim) = self.sim.as_ref() else {
+            return Vec::new();
+        };
         sim.layout
             .iter()
             .zip(&sim.object_bodies)
@@ -497,10 +622,19 @@ struct Moved {
 
 /// Moves the arm's position targets from `q_from` to `q_to` over one control step (smoothly
 /// in the first 70% of it, then holding), checking contacts after every substep.
-fn move_arm(sim: &mut Sim, cfg: &EnvConfig, q_from: &[f64; ARM_JOINTS], q_to: &[f64; ARM_JOINTS], check_collision: bool) -> Moved {
+fn move_arm(
+    sim: &mut Sim,
+    cfg: &EnvConfig,
+    q_from: &[f64; ARM_JOINTS],
+    q_to: &[f64; ARM_JOINTS],
+    check_collision: bool,
+) -> Moved {
     let n = cfg.substeps();
     let ramp = ((n as f64) * 0.7).max(1.0);
-    let mut moved = Moved { collision: false, unstable: false };
+    let mut moved = Moved {
+        collision: false,
+        unstable: false,
+    };
     for k in 0..n {
         let s = ((k + 1) as f64 / ramp).min(1.0);
         let s = s * s * (3.0 - 2.0 * s);

@@ -85,7 +85,10 @@ pub enum BodyClass {
 /// Does a contact between these two classes count as a collision during the approach?
 pub fn is_collision(a: BodyClass, b: BodyClass) -> bool {
     use BodyClass::*;
-    matches!((a, b), (Robot, Obstacle) | (Obstacle, Robot) | (Robot, Static) | (Static, Robot))
+    matches!(
+        (a, b),
+        (Robot, Obstacle) | (Obstacle, Robot) | (Robot, Static) | (Static, Robot)
+    )
 }
 
 #[cfg(test)]

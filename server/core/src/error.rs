@@ -8,9 +8,17 @@ pub enum CoreError {
     #[error("asset {path}: {reason}")]
     Asset { path: PathBuf, reason: String },
     #[error("invalid config: {field} = {value}: {reason}")]
-    Config { field: &'static str, value: String, reason: String },
+    Config {
+        field: &'static str,
+        value: String,
+        reason: String,
+    },
     #[error("env {env}: action[{index}] is {value}, not a finite number")]
-    NonFiniteAction { env: usize, index: usize, value: f32 },
+    NonFiniteAction {
+        env: usize,
+        index: usize,
+        value: f32,
+    },
     #[error("expected {expected} actions (one per env), got {got}")]
     ActionCount { expected: usize, got: usize },
     #[error("env {env}: the episode is over; reset it before stepping")]
@@ -20,7 +28,11 @@ pub enum CoreError {
     #[error("MuJoCo could not compile the scene (seed {seed}): {message}")]
     Compile { seed: u64, message: String },
     #[error("no valid scene after {attempts} attempts (seed {seed}); last rejection: {last}")]
-    SceneRejected { seed: u64, attempts: usize, last: String },
+    SceneRejected {
+        seed: u64,
+        attempts: usize,
+        last: String,
+    },
     #[error("rendering: {0}")]
     Render(String),
     #[error("building the rayon pool: {0}")]

@@ -5,6 +5,9 @@
 //! Frames: `world` is the robot base (z up, x forward); `ee` is the Panda hand (z toward the
 //! fingers, y along finger motion); `camera` follows OpenCV (z forward, x right, y down).
 
+// Joint loops index several parallel arrays (addresses, targets, limits) by joint number.
+#![allow(clippy::needless_range_loop)]
+
 pub mod camera;
 pub mod cloud;
 pub mod config;

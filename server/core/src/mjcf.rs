@@ -9,7 +9,9 @@ use crate::config::EnvConfig;
 use crate::objects::{ObjectModel, Shape};
 
 const PANDA_TEMPLATE: &str = include_str!("../../../assets/mjcf/panda.xml");
-const VISUAL_LINKS: [&str; 9] = ["link0", "link1", "link2", "link3", "link4", "link5", "link6", "link7", "hand"];
+const VISUAL_LINKS: [&str; 9] = [
+    "link0", "link1", "link2", "link3", "link4", "link5", "link6", "link7", "hand",
+];
 
 /// Table top height (world z of its upper face) and its half extents.
 pub const TABLE_TOP_Z_M: f64 = 0.0;
@@ -58,21 +60,44 @@ fn panda_sections(deps_dir: &Path, cfg: &EnvConfig) -> (String, String, String, 
     let mut text = PANDA_TEMPLATE.replace("@PANDA@", &panda_dir.display().to_string());
     let q = camera_quat();
     text = text
-        .replace("@CAM_POS@", &format!("{} {} {}", CAMERA_POS_IN_HAND_M[0], CAMERA_POS_IN_HAND_M[1], CAMERA_POS_IN_HAND_M[2]))
-        .replace("@CAM_QUAT@", &format!("{:.9} {:.9} {:.9} {:.9}", q[0], q[1], q[2], q[3]));
+        .replace(
+            "@CAM_POS@",
+            &format!(
+                "{} {} {}",
+                CAMERA_POS_IN_HAND_M[0], CAMERA_POS_IN_HAND_M[1], CAMERA_POS_IN_HAND_M[2]
+            ),
+        )
+        .replace(
+            "@CAM_QUAT@",
+            &format!("{:.9} {:.9} {:.9} {:.9}", q[0], q[1], q[2], q[3]),
+        );
     let mut assets = String::new();
     for link in VISUAL_LINKS {
         let placeholder = format!("@VIS_{link}@");
         if cfg.visual_meshes {
-            let _ = writeln!(assets, r#"<mesh name="{link}_vis" file="{}/visual/{link}.stl"/>"#, panda_dir.display());
-            text = text.replace(&placeholder, &format!(r#"<geom class="panda_visual" mesh="{link}_vis"/>"#));
+            let _ = writeln!(
+                assets,
+                r#"<mesh name="{link}_vis" file="{}/visual/{link}.stl"/>"#,
+                panda_dir.display()
+            );
+            text = text.replace(
+                &placeholder,
+                &format!(r#"<geom class="panda_visual" mesh="{link}_vis"/>"#),
+            );
         } else {
             text = text.replace(&placeholder, "");
         }
     }
     if cfg.visual_meshes {
-        let _ = writeln!(assets, r#"<mesh name="finger_vis" file="{}/collision/finger.stl"/>"#, panda_dir.display());
-        text = text.replace("@VIS_finger@", r#"<geom class="panda_visual" mesh="finger_vis"/>"#);
+        let _ = writeln!(
+            assets,
+            r#"<mesh name="finger_vis" file="{}/collision/finger.stl"/>"#,
+            panda_dir.display()
+        );
+        text = text.replace(
+            "@VIS_finger@",
+            r#"<geom class="panda_visual" mesh="finger_vis"/>"#,
+        );
     } else {
         text = text.replace("@VIS_finger@", "");
     }
@@ -88,7 +113,8 @@ fn panda_sections(deps_dir: &Path, cfg: &EnvConfig) -> (String, String, String, 
 
 /// The whole scene as MJCF text.
 pub fn scene_xml(cfg: &EnvConfig, deps_dir: &Path, objects: &[PlacedObject]) -> String {
-    let (panda_assets, panda_defaults, panda_body, panda_equality, panda_actuators) = panda_sections(deps_dir, cfg);
+    let (panda_assets, panda_defaults, panda_body, panda_equality, panda_actuators) =
+        panda_sections(deps_dir, cfg);
     let mut assets = panda_assets;
     let mut bodies = String::new();
     for (i, obj) in objects.iter().enumerate() {
@@ -99,17 +125,36 @@ pub fn scene_xml(cfg: &EnvConfig, deps_dir: &Path, objects: &[PlacedObject]) -> 
             obj.model.density_kg_m3
         );
         let geom = match &obj.model.shape {
-            Shape::Box { half_m: h } => format!(r#"<geom type="box" size="{} {} {}" {common}/>"#, h[0], h[1], h[2]),
-            Shape::Cylinder { radius_m, half_height_m } => {
+            Shape::Box { half_m: h } => format!(
+                r#"<geom type="box" size="{} {} {}" {common}/>"#,
+                h[0], h[1], h[2]
+            ),
+            Shape::Cylinder {
+                radius_m,
+                half_height_m,
+            } => {
                 format!(r#"<geom type="cylinder" size="{radius_m} {half_height_m}" {common}/>"#)
             }
-            Shape::Capsule { radius_m, half_length_m } => format!(
+            Shape::Capsule {
+                radius_m,
+                half_length_m,
+            } => format!(
                 r#"<geom type="capsule" size="{radius_m} {half_length_m}" quat="0.70710678 0 0.70710678 0" {common}/>"#
             ),
-            Shape::Ellipsoid { radii_m: r } => format!(r#"<geom type="ellipsoid" size="{} {} {}" {common}/>"#, r[0], r[1], r[2]),
+            Shape::Ellipsoid { radii_m: r } => format!(
+                r#"<geom type="ellipsoid" size="{} {} {}" {common}/>"#,
+                r[0], r[1], r[2]
+            ),
             Shape::Hull { points_m } => {
-                let verts: Vec<String> = points_m.iter().map(|p| format!("{:.6} {:.6} {:.6}", p[0], p[1], p[2])).collect();
-                let _ = writeln!(assets, r#"<mesh name="{name}_mesh" vertex="{}"/>"#, verts.join(" "));
+                let verts: Vec<String> = points_m
+                    .iter()
+                    .map(|p| format!("{:.6} {:.6} {:.6}", p[0], p[1], p[2]))
+                    .collect();
+                let _ = writeln!(
+                    assets,
+                    r#"<mesh name="{name}_mesh" vertex="{}"/>"#,
+                    verts.join(" ")
+                );
                 format!(r#"<geom type="mesh" mesh="{name}_mesh" {common}/>"#)
             }
             Shape::Mesh { file, scale } => {

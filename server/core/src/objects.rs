@@ -35,14 +35,29 @@ pub enum Split {
 #[derive(Clone, Debug, Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Shape {
-    Box { half_m: [f64; 3] },
-    Cylinder { radius_m: f64, half_height_m: f64 },
+    Box {
+        half_m: [f64; 3],
+    },
+    Cylinder {
+        radius_m: f64,
+        half_height_m: f64,
+    },
     /// Lying on its side: the axis is the body's x axis.
-    Capsule { radius_m: f64, half_length_m: f64 },
-    Ellipsoid { radii_m: [f64; 3] },
+    Capsule {
+        radius_m: f64,
+        half_length_m: f64,
+    },
+    Ellipsoid {
+        radii_m: [f64; 3],
+    },
     /// Convex hull of these points (MuJoCo computes the hull).
-    Hull { points_m: Vec<[f64; 3]> },
-    Mesh { file: PathBuf, scale: [f64; 3] },
+    Hull {
+        points_m: Vec<[f64; 3]>,
+    },
+    Mesh {
+        file: PathBuf,
+        scale: [f64; 3],
+    },
 }
 
 /// One object model of a set.
@@ -73,7 +88,11 @@ impl ObjectModel {
     /// Yaw (in the body frame) of the narrow horizontal axis: the direction fingers close along.
     pub fn grasp_axis_yaw(&self) -> f64 {
         let (lo, hi) = self.bounds_m;
-        if hi[0] - lo[0] <= hi[1] - lo[1] { 0.0 } else { std::f64::consts::FRAC_PI_2 }
+        if hi[0] - lo[0] <= hi[1] - lo[1] {
+            0.0
+        } else {
+            std::f64::consts::FRAC_PI_2
+        }
     }
 }
 
@@ -92,7 +111,11 @@ const HOUSEHOLD: [(&str, [f64; 3], [f32; 4]); 6] = [
 const HOUSEHOLD_TRAIN: usize = 3;
 
 /// The objects of `set` in `split`.
-pub fn catalogue(set: ObjectSet, split: Split, deps_dir: &Path) -> Result<Vec<ObjectModel>, CoreError> {
+pub fn catalogue(
+    set: ObjectSet,
+    split: Split,
+    deps_dir: &Path,
+) -> Result<Vec<ObjectModel>, CoreError> {
     let all = match set {
         ObjectSet::Procedural => procedural_catalogue(),
         ObjectSet::Household => household_catalogue(deps_dir)?,
@@ -110,50 +133,95 @@ pub fn catalogue(set: ObjectSet, split: Split, deps_dir: &Path) -> Result<Vec<Ob
 
 fn procedural_catalogue() -> Vec<ObjectModel> {
     let mut rng = Rng::new(CATALOGUE_SEED);
-    (0..PROCEDURAL_COUNT).map(|i| procedural_object(i, &mut rng)).collect()
+    (0..PROCEDURAL_COUNT)
+        .map(|i| procedural_object(i, &mut rng))
+        .collect()
 }
 
 fn procedural_object(index: usize, rng: &mut Rng) -> ObjectModel {
     // The narrow side w fits between the fingers (8 cm) with room to spare.
     let w = rng.uniform(0.025, 0.06);
-    let rgba = [rng.uniform(0.2, 0.95) as f32, rng.uniform(0.2, 0.95) as f32, rng.uniform(0.2, 0.95) as f32, 1.0];
+    let rgba = [
+        rng.uniform(0.2, 0.95) as f32,
+        rng.uniform(0.2, 0.95) as f32,
+        rng.uniform(0.2, 0.95) as f32,
+        1.0,
+    ];
     let density = rng.uniform(300.0, 900.0);
     let kind = index % 5;
     let (name, shape) = match kind {
         0 => {
-            let half = [w / 2.0, rng.uniform(w, 0.1) / 2.0, rng.uniform(0.04, 0.14) / 2.0];
+            let half = [
+                w / 2.0,
+                rng.uniform(w, 0.1) / 2.0,
+                rng.uniform(0.04, 0.14) / 2.0,
+            ];
             ("box", Shape::Box { half_m: half })
         }
-        1 => ("cylinder", Shape::Cylinder { radius_m: w / 2.0, half_height_m: rng.uniform(0.025, 0.07) }),
-        2 => ("capsule", Shape::Capsule { radius_m: (w / 2.0).min(0.025), half_length_m: rng.uniform(0.02, 0.05) }),
+        1 => (
+            "cylinder",
+            Shape::Cylinder {
+                radius_m: w / 2.0,
+                half_height_m: rng.uniform(0.025, 0.07),
+            },
+        ),
+        2 => (
+            "capsule",
+            Shape::Capsule {
+                radius_m: (w / 2.0).min(0.025),
+                half_length_m: rng.uniform(0.02, 0.05),
+            },
+        ),
         3 => {
             // Resting on its shortest axis, the only stable pose of an ellipsoid.
             let rx = (w / 2.0).max(0.017);
-            let r = [rx, rng.uniform(2.0 * rx, 0.09) / 2.0, rx * rng.uniform(0.7, 0.9)];
+            let r = [
+                rx,
+                rng.uniform(2.0 * rx, 0.09) / 2.0,
+                rx * rng.uniform(0.7, 0.9),
+            ];
             ("ellipsoid", Shape::Ellipsoid { radii_m: r })
         }
         _ => {
             let (hx, hy, hz) = (w / 2.0, rng.uniform(w, 0.09) / 2.0, rng.uniform(0.02, 0.06));
             let n = 10 + rng.below(8);
             let mut pts: Vec<[f64; 3]> = (0..n)
-                .map(|_| [rng.uniform(-hx, hx), rng.uniform(-hy, hy), rng.uniform(-hz, hz)])
+                .map(|_| {
+                    [
+                        rng.uniform(-hx, hx),
+                        rng.uniform(-hy, hy),
+                        rng.uniform(-hz, hz),
+                    ]
+                })
                 .collect();
             // A flat base (four points on the bottom face) makes the hull rest stably upright.
             for (sx, sy) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
-                pts.push([sx * hx * rng.uniform(0.6, 0.9), sy * hy * rng.uniform(0.6, 0.9), -hz]);
+                pts.push([
+                    sx * hx * rng.uniform(0.6, 0.9),
+                    sy * hy * rng.uniform(0.6, 0.9),
+                    -hz,
+                ]);
             }
             ("hull", Shape::Hull { points_m: pts })
         }
     };
     let bounds = shape_bounds(&shape);
-    ObjectModel { name: format!("{name}_{index:03}"), shape, rgba, density_kg_m3: density, bounds_m: bounds }
+    ObjectModel {
+        name: format!("{name}_{index:03}"),
+        shape,
+        rgba,
+        density_kg_m3: density,
+        bounds_m: bounds,
+    }
 }
 
 fn household_catalogue(deps_dir: &Path) -> Result<Vec<ObjectModel>, CoreError> {
     HOUSEHOLD
         .iter()
         .map(|&(name, scale, rgba)| {
-            let file = deps_dir.join("assets/household").join(format!("{name}.stl"));
+            let file = deps_dir
+                .join("assets/household")
+                .join(format!("{name}.stl"));
             let (lo, hi) = stl_bounds(&file)?;
             let s = |v: [f64; 3]| [v[0] * scale[0], v[1] * scale[1], v[2] * scale[2]];
             Ok(ObjectModel {
@@ -171,8 +239,14 @@ fn shape_bounds(shape: &Shape) -> ([f64; 3], [f64; 3]) {
     let sym = |h: [f64; 3]| ([-h[0], -h[1], -h[2]], h);
     match shape {
         Shape::Box { half_m } => sym(*half_m),
-        Shape::Cylinder { radius_m, half_height_m } => sym([*radius_m, *radius_m, *half_height_m]),
-        Shape::Capsule { radius_m, half_length_m } => sym([half_length_m + radius_m, *radius_m, *radius_m]),
+        Shape::Cylinder {
+            radius_m,
+            half_height_m,
+        } => sym([*radius_m, *radius_m, *half_height_m]),
+        Shape::Capsule {
+            radius_m,
+            half_length_m,
+        } => sym([half_length_m + radius_m, *radius_m, *radius_m]),
         Shape::Ellipsoid { radii_m } => sym(*radii_m),
         Shape::Hull { points_m } => points_bounds(points_m.iter().copied()),
         Shape::Mesh { .. } => unreachable!("mesh bounds come from the file"),
@@ -197,7 +271,10 @@ fn stl_bounds(path: &Path) -> Result<([f64; 3], [f64; 3]), CoreError> {
         path: path.to_path_buf(),
         reason: format!("{e} (run scripts/setup.sh)"),
     })?;
-    let bad = |reason: &str| CoreError::Asset { path: path.to_path_buf(), reason: reason.to_string() };
+    let bad = |reason: &str| CoreError::Asset {
+        path: path.to_path_buf(),
+        reason: reason.to_string(),
+    };
     if bytes.len() < 84 {
         return Err(bad("too short for a binary STL"));
     }
@@ -207,10 +284,16 @@ fn stl_bounds(path: &Path) -> Result<([f64; 3], [f64; 3]), CoreError> {
     }
     let vertex = |tri: usize, k: usize| {
         let o = 84 + 50 * tri + 12 + 12 * k;
-        let f = |j: usize| f32::from_le_bytes(bytes[o + 4 * j..o + 4 * j + 4].try_into().unwrap()) as f64;
+        let f = |j: usize| {
+            f32::from_le_bytes(bytes[o + 4 * j..o + 4 * j + 4].try_into().unwrap()) as f64
+        };
         [f(0), f(1), f(2)]
     };
-    Ok(points_bounds((0..n).flat_map(|t| (0..3).map(move |k| (t, k))).map(|(t, k)| vertex(t, k))))
+    Ok(points_bounds(
+        (0..n)
+            .flat_map(|t| (0..3).map(move |k| (t, k)))
+            .map(|(t, k)| vertex(t, k)),
+    ))
 }
 
 #[cfg(test)]
@@ -227,7 +310,11 @@ mod tests {
             assert_eq!(x.bounds_m, y.bounds_m);
             let (lo, hi) = x.bounds_m;
             let narrow = (hi[0] - lo[0]).min(hi[1] - lo[1]);
-            assert!(narrow < 0.075, "{} is {narrow} m across its narrow side", x.name);
+            assert!(
+                narrow < 0.075,
+                "{} is {narrow} m across its narrow side",
+                x.name
+            );
             assert!(hi[2] - lo[2] > 0.02, "{} is too flat", x.name);
         }
     }
@@ -243,7 +330,8 @@ mod tests {
 
     #[test]
     fn missing_household_mesh_is_a_clear_error() {
-        let err = catalogue(ObjectSet::Household, Split::All, Path::new("/nonexistent")).unwrap_err();
+        let err =
+            catalogue(ObjectSet::Household, Split::All, Path::new("/nonexistent")).unwrap_err();
         assert!(err.to_string().contains("setup.sh"), "{err}");
     }
 }

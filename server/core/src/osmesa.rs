@@ -8,8 +8,20 @@ use crate::error::CoreError;
 
 #[link(name = "OSMesa")]
 unsafe extern "C" {
-    fn OSMesaCreateContextExt(format: u32, depth_bits: i32, stencil_bits: i32, accum_bits: i32, share: *mut c_void) -> *mut c_void;
-    fn OSMesaMakeCurrent(ctx: *mut c_void, buffer: *mut c_void, kind: u32, width: i32, height: i32) -> u8;
+    fn OSMesaCreateContextExt(
+        format: u32,
+        depth_bits: i32,
+        stencil_bits: i32,
+        accum_bits: i32,
+        share: *mut c_void,
+    ) -> *mut c_void;
+    fn OSMesaMakeCurrent(
+        ctx: *mut c_void,
+        buffer: *mut c_void,
+        kind: u32,
+        width: i32,
+        height: i32,
+    ) -> u8;
     fn OSMesaDestroyContext(ctx: *mut c_void);
 }
 
@@ -33,15 +45,27 @@ impl OsMesaContext {
     pub fn new(size: u32) -> Result<Self, CoreError> {
         let ctx = unsafe { OSMesaCreateContextExt(GL_RGBA, 24, 8, 0, std::ptr::null_mut()) };
         if ctx.is_null() {
-            return Err(CoreError::Render("OSMesaCreateContextExt failed (is libosmesa6 installed?)".into()));
+            return Err(CoreError::Render(
+                "OSMesaCreateContextExt failed (is libosmesa6 installed?)".into(),
+            ));
         }
-        Ok(Self { ctx, buffer: vec![0u8; (size * size * 4) as usize], size: size as i32 })
+        Ok(Self {
+            ctx,
+            buffer: vec![0u8; (size * size * 4) as usize],
+            size: size as i32,
+        })
     }
 
     /// Makes this context current on the calling thread.
     pub fn make_current(&mut self) -> Result<(), CoreError> {
         let ok = unsafe {
-            OSMesaMakeCurrent(self.ctx, self.buffer.as_mut_ptr().cast(), GL_UNSIGNED_BYTE, self.size, self.size)
+            OSMesaMakeCurrent(
+                self.ctx,
+                self.buffer.as_mut_ptr().cast(),
+                GL_UNSIGNED_BYTE,
+                self.size,
+                self.size,
+            )
         };
         if ok == 0 {
             return Err(CoreError::Render("OSMesaMakeCurrent failed".into()));
@@ -52,7 +76,13 @@ impl OsMesaContext {
     /// Unbinds whatever context is current on the calling thread.
     pub fn release(&mut self) {
         unsafe {
-            OSMesaMakeCurrent(std::ptr::null_mut(), std::ptr::null_mut(), GL_UNSIGNED_BYTE, 0, 0);
+            OSMesaMakeCurrent(
+                std::ptr::null_mut(),
+                std::ptr::null_mut(),
+                GL_UNSIGNED_BYTE,
+                0,
+                0,
+            );
         }
     }
 }

@@ -29,7 +29,13 @@ pub struct PoolConfig {
 
 impl Default for PoolConfig {
     fn default() -> Self {
-        Self { num_envs: 4, threads: 0, seed: 0, auto_reset: true, env: EnvConfig::default() }
+        Self {
+            num_envs: 4,
+            threads: 0,
+            seed: 0,
+            auto_reset: true,
+            env: EnvConfig::default(),
+        }
     }
 }
 
@@ -57,11 +63,19 @@ impl EnvPool {
     pub fn new(cfg: PoolConfig, deps_dir: &Path) -> Result<Self, CoreError> {
         cfg.env.validate()?;
         if cfg.num_envs == 0 {
-            return Err(CoreError::Config { field: "num_envs", value: "0".into(), reason: "a pool needs at least one env".into() });
+            return Err(CoreError::Config {
+                field: "num_envs",
+                value: "0".into(),
+                reason: "a pool needs at least one env".into(),
+            });
         }
         let objects = Arc::new(catalogue(cfg.env.object_set, cfg.env.split, deps_dir)?);
         if objects.is_empty() {
-            return Err(CoreError::Config { field: "split", value: format!("{:?}", cfg.env.split), reason: "no objects in that split".into() });
+            return Err(CoreError::Config {
+                field: "split",
+                value: format!("{:?}", cfg.env.split),
+                reason: "no objects in that split".into(),
+            });
         }
         let envs = (0..cfg.num_envs)
             .map(|i| Env::with_catalogue(i, cfg.env.clone(), deps_dir, objects.clone()))
@@ -78,7 +92,13 @@ impl EnvPool {
             remaining: vec![0; b],
             infos: vec![StepInfo::default(); b],
         };
-        Ok(Self { envs, episodes: vec![0; b], threads, cfg, batch })
+        Ok(Self {
+            envs,
+            episodes: vec![0; b],
+            threads,
+            cfg,
+            batch,
+        })
     }
 
     pub fn len(&self) -> usize {
@@ -107,16 +127,27 @@ impl EnvPool {
 
     /// Resets the envs in `ids` (all when empty), with explicit scene seeds if given.
     pub fn reset(&mut self, ids: &[usize], seeds: Option<&[u64]>) -> Result<&Batch, CoreError> {
-        let all: Vec<usize> = if ids.is_empty() { (0..self.envs.len()).collect() } else { ids.to_vec() };
+        let all: Vec<usize> = if ids.is_empty() {
+            (0..self.envs.len()).collect()
+        } else {
+            ids.to_vec()
+        };
         for &i in &all {
             if i >= self.envs.len() {
-                return Err(CoreError::UnknownEnv { env: i, size: self.envs.len() });
+                return Err(CoreError::UnknownEnv {
+                    env: i,
+                    size: self.envs.len(),
+                });
             }
         }
         if let Some(s) = seeds
             && s.len() != all.len()
         {
-            return Err(CoreError::Config { field: "seeds", value: s.len().to_string(), reason: format!("need one seed per env reset ({})", all.len()) });
+            return Err(CoreError::Config {
+                field: "seeds",
+                value: s.len().to_string(),
+                reason: format!("need one seed per env reset ({})", all.len()),
+            });
         }
         let mut plan: Vec<Option<u64>> = vec![None; self.envs.len()];
         for (k, &i) in all.iter().enumerate() {
@@ -129,7 +160,10 @@ impl EnvPool {
         }
         let envs = &mut self.envs;
         let results: Vec<Result<(), CoreError>> = self.threads.install(|| {
-            envs.par_iter_mut().zip(plan.par_iter()).map(|(env, seed)| seed.map_or(Ok(()), |s| env.reset(s))).collect()
+            envs.par_iter_mut()
+                .zip(plan.par_iter())
+                .map(|(env, seed)| seed.map_or(Ok(()), |s| env.reset(s)))
+                .collect()
         });
         results.into_iter().collect::<Result<(), _>>()?;
         self.gather();
@@ -138,14 +172,24 @@ impl EnvPool {
 
     /// Steps every env with its action (`grasp[i]` asks env i to grasp now). All actions are
     /// checked before any env moves, so a bad request changes nothing.
-    pub fn step(&mut self, actions: &[[f32; 6]], grasp: Option<&[bool]>) -> Result<&Batch, CoreError> {
+    pub fn step(
+        &mut self,
+        actions: &[[f32; 6]],
+        grasp: Option<&[bool]>,
+    ) -> Result<&Batch, CoreError> {
         if actions.len() != self.envs.len() {
-            return Err(CoreError::ActionCount { expected: self.envs.len(), got: actions.len() });
+            return Err(CoreError::ActionCount {
+                expected: self.envs.len(),
+                got: actions.len(),
+            });
         }
         if let Some(g) = grasp
             && g.len() != self.envs.len()
         {
-            return Err(CoreError::ActionCount { expected: self.envs.len(), got: g.len() });
+            return Err(CoreError::ActionCount {
+                expected: self.envs.len(),
+                got: g.len(),
+            });
         }
         for (env, a) in actions.iter().enumerate() {
             if let Some((index, &value)) = a.iter().enumerate().find(|(_, v)| !v.is_finite()) {
@@ -158,7 +202,11 @@ impl EnvPool {
             return Err(CoreError::EpisodeOver { env });
         }
         let seeds: Vec<Option<u64>> = (0..self.envs.len())
-            .map(|i| self.envs[i].is_done().then(|| self.scene_seed(i, self.episodes[i])))
+            .map(|i| {
+                self.envs[i]
+                    .is_done()
+                    .then(|| self.scene_seed(i, self.episodes[i]))
+            })
             .collect();
         for (i, s) in seeds.iter().enumerate() {
             if s.is_some() {
@@ -184,17 +232,34 @@ impl EnvPool {
 
     /// Steps only the envs in `ids` (with `actions[i]` and `grasp[i]` indexed by env id);
     /// the others keep their state. Returns the infos of `ids`, in order.
-    pub fn step_some(&mut self, ids: &[usize], actions: &[[f32; 6]], grasp: &[bool]) -> Result<Vec<StepInfo>, CoreError> {
+    pub fn step_some(
+        &mut self,
+        ids: &[usize],
+        actions: &[[f32; 6]],
+        grasp: &[bool],
+    ) -> Result<Vec<StepInfo>, CoreError> {
         if actions.len() != self.envs.len() || grasp.len() != self.envs.len() {
-            return Err(CoreError::ActionCount { expected: self.envs.len(), got: actions.len().min(grasp.len()) });
+            return Err(CoreError::ActionCount {
+                expected: self.envs.len(),
+                got: actions.len().min(grasp.len()),
+            });
         }
         let mut selected = vec![false; self.envs.len()];
         for &i in ids {
             if i >= self.envs.len() {
-                return Err(CoreError::UnknownEnv { env: i, size: self.envs.len() });
+                return Err(CoreError::UnknownEnv {
+                    env: i,
+                    size: self.envs.len(),
+                });
             }
-            if let Some((index, &value)) = actions[i].iter().enumerate().find(|(_, v)| !v.is_finite()) {
-                return Err(CoreError::NonFiniteAction { env: i, index, value });
+            if let Some((index, &value)) =
+                actions[i].iter().enumerate().find(|(_, v)| !v.is_finite())
+            {
+                return Err(CoreError::NonFiniteAction {
+                    env: i,
+                    index,
+                    value,
+                });
             }
             if self.envs[i].is_done() {
                 return Err(CoreError::EpisodeOver { env: i });

@@ -72,7 +72,13 @@ impl Rng {
     }
 
     /// Picks k distinct indices of 0..n (k <= n) into `out`, in random order.
-    pub fn choose_distinct(&mut self, n: usize, k: usize, scratch: &mut Vec<u32>, out: &mut Vec<u32>) {
+    pub fn choose_distinct(
+        &mut self,
+        n: usize,
+        k: usize,
+        scratch: &mut Vec<u32>,
+        out: &mut Vec<u32>,
+    ) {
         scratch.clear();
         scratch.extend(0..n as u32);
         out.clear();

@@ -3,8 +3,8 @@
 //! Owns no episode rules and no rendering.
 
 use mujoco_rs::mujoco_c::{mj_comPos, mj_jacBody, mj_kinematics};
-use mujoco_rs::wrappers::mj_model::MjtObjBase as mjtObj;
 use mujoco_rs::prelude::*;
+use mujoco_rs::wrappers::mj_model::MjtObjBase as mjtObj;
 use mujoco_rs::wrappers::mj_model::traits::ModelType;
 use nalgebra::{Isometry3, Matrix6, SMatrix, Translation3, UnitQuaternion, Vector3, Vector6};
 
@@ -34,8 +34,12 @@ pub struct RobotIds {
 
 impl RobotIds {
     pub fn find(model: &MjModel) -> Result<Self, CoreError> {
-        let missing = |what: &str| CoreError::Compile { seed: 0, message: format!("robot part {what} not in the model") };
-        let id = |kind: mjtObj, name: &str| model.name_to_id(kind, name).ok_or_else(|| missing(name));
+        let missing = |what: &str| CoreError::Compile {
+            seed: 0,
+            message: format!("robot part {what} not in the model"),
+        };
+        let id =
+            |kind: mjtObj, name: &str| model.name_to_id(kind, name).ok_or_else(|| missing(name));
         let mut arm_qpos = [0; ARM_JOINTS];
         let mut arm_dof = [0; ARM_JOINTS];
         let mut arm_range = [[0.0; 2]; ARM_JOINTS];
@@ -55,7 +59,10 @@ impl RobotIds {
             arm_qpos,
             arm_dof,
             arm_range,
-            finger_qpos: [model.jnt_qposadr()[left] as usize, model.jnt_qposadr()[right] as usize],
+            finger_qpos: [
+                model.jnt_qposadr()[left] as usize,
+                model.jnt_qposadr()[right] as usize,
+            ],
             arm_actuators,
             finger_actuator: id(mjtObj::mjOBJ_ACTUATOR, "act_fingers")?,
             hand_body: id(mjtObj::mjOBJ_BODY, "hand")?,
@@ -79,7 +86,12 @@ impl RobotIds {
     }
 
     /// Teleports the arm (and fingers) and sets the actuators to hold the pose.
-    pub fn set_configuration<M: ModelType>(&self, data: &mut MjData<M>, q: &[f64; ARM_JOINTS], finger_m: f64) {
+    pub fn set_configuration<M: ModelType>(
+        &self,
+        data: &mut MjData<M>,
+        q: &[f64; ARM_JOINTS],
+        finger_m: f64,
+    ) {
         for j in 0..ARM_JOINTS {
             data.qpos_mut()[self.arm_qpos[j]] = q[j];
             data.qvel_mut()[self.arm_dof[j]] = 0.0;
@@ -123,7 +135,14 @@ pub struct IkParams {
 
 impl Default for IkParams {
     fn default() -> Self {
-        Self { max_iterations: 60, damping: 0.05, max_step_rad: 0.2, tolerance_m: 5e-4, tolerance_rad: 2e-3, posture_gain: 0.05 }
+        Self {
+            max_iterations: 60,
+            damping: 0.05,
+            max_step_rad: 0.2,
+            tolerance_m: 5e-4,
+            tolerance_rad: 2e-3,
+            posture_gain: 0.05,
+        }
     }
 }
 
@@ -136,7 +155,8 @@ pub struct IkSolution {
 
 impl IkSolution {
     pub fn converged(&self, params: &IkParams) -> bool {
-        self.position_error_m < params.tolerance_m * 10.0 && self.rotation_error_rad < params.tolerance_rad * 10.0
+        self.position_error_m < params.tolerance_m * 10.0
+            && self.rotation_error_rad < params.tolerance_rad * 10.0
     }
 }
 
@@ -154,7 +174,11 @@ pub fn solve_ik<M: ModelType>(
     let mut jacp = vec![0.0; 3 * nv];
     let mut jacr = vec![0.0; 3 * nv];
     let mut q = *q_start;
-    let mut solution = IkSolution { q, position_error_m: f64::INFINITY, rotation_error_rad: f64::INFINITY };
+    let mut solution = IkSolution {
+        q,
+        position_error_m: f64::INFINITY,
+        rotation_error_rad: f64::INFINITY,
+    };
     for _ in 0..params.max_iterations {
         for j in 0..ARM_JOINTS {
             scratch.qpos_mut()[ids.arm_qpos[j]] = q[j];
@@ -165,12 +189,22 @@ pub fn solve_ik<M: ModelType>(
             let d = scratch.ffi_mut() as *mut _;
             mj_kinematics(m, d);
             mj_comPos(m, d);
-            mj_jacBody(m, d, jacp.as_mut_ptr(), jacr.as_mut_ptr(), ids.hand_body as i32);
+            mj_jacBody(
+                m,
+                d,
+                jacp.as_mut_ptr(),
+                jacr.as_mut_ptr(),
+                ids.hand_body as i32,
+            );
         }
         let pose = body_pose(scratch, ids.hand_body);
         let dp = world_from_hand_target.translation.vector - pose.translation.vector;
         let dr = (world_from_hand_target.rotation * pose.rotation.inverse()).scaled_axis();
-        solution = IkSolution { q, position_error_m: dp.norm(), rotation_error_rad: dr.norm() };
+        solution = IkSolution {
+            q,
+            position_error_m: dp.norm(),
+            rotation_error_rad: dr.norm(),
+        };
         if dp.norm() < params.tolerance_m && dr.norm() < params.tolerance_rad {
             break;
         }
@@ -187,7 +221,8 @@ pub fn solve_ik<M: ModelType>(
         let pinv = jac.transpose() * chol.inverse();
         let mut dq = pinv * err;
         // Secondary task in the null space: stay near the home posture.
-        let posture = nalgebra::SVector::<f64, ARM_JOINTS>::from_fn(|j, _| HOME_Q[j] - q[j]) * params.posture_gain;
+        let posture = nalgebra::SVector::<f64, ARM_JOINTS>::from_fn(|j, _| HOME_Q[j] - q[j])
+            * params.posture_gain;
         dq += (SMatrix::<f64, ARM_JOINTS, ARM_JOINTS>::identity() - pinv * jac) * posture;
         let biggest = dq.amax();
         if biggest > params.max_step_rad {

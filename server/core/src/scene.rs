@@ -25,13 +25,24 @@ const WORKSPACE_MIN_M: [f64; 3] = [0.15, -0.4, 0.25];
 const WORKSPACE_MAX_M: [f64; 3] = [0.65, 0.4, 0.65];
 
 /// A sampled table layout: object 0 is the target.
-pub fn sample_layout(cfg: &EnvConfig, catalogue: &[ObjectModel], rng: &mut Rng) -> Vec<PlacedObject> {
+pub fn sample_layout(
+    cfg: &EnvConfig,
+    catalogue: &[ObjectModel],
+    rng: &mut Rng,
+) -> Vec<PlacedObject> {
     let n_obstacles = cfg.min_obstacles + rng.below(cfg.max_obstacles - cfg.min_obstacles + 1);
     let target_model = catalogue[rng.below(catalogue.len())].clone();
     let target_xy = [rng.uniform(0.50, 0.55), rng.uniform(-0.125, 0.125)];
-    let mut placed = vec![place(target_model, target_xy, rng.uniform(0.0, std::f64::consts::TAU))];
+    let mut placed = vec![place(
+        target_model,
+        target_xy,
+        rng.uniform(0.0, std::f64::consts::TAU),
+    )];
     // Eight grid cells around the target, in random order.
-    let mut cells: Vec<(i32, i32)> = (-1..=1).flat_map(|i| (-1..=1).map(move |j| (i, j))).filter(|c| *c != (0, 0)).collect();
+    let mut cells: Vec<(i32, i32)> = (-1..=1)
+        .flat_map(|i| (-1..=1).map(move |j| (i, j)))
+        .filter(|c| *c != (0, 0))
+        .collect();
     for i in (1..cells.len()).rev() {
         let j = rng.below(i + 1);
         cells.swap(i, j);
@@ -41,10 +52,14 @@ pub fn sample_layout(cfg: &EnvConfig, catalogue: &[ObjectModel], rng: &mut Rng) 
             break;
         }
         let model = catalogue[rng.below(catalogue.len())].clone();
-        let x = target_xy[0] + i as f64 * GRID_SPACING_M + rng.uniform(-GRID_JITTER_M, GRID_JITTER_M);
-        let y = target_xy[1] + j as f64 * GRID_SPACING_M + rng.uniform(-GRID_JITTER_M, GRID_JITTER_M);
+        let x =
+            target_xy[0] + i as f64 * GRID_SPACING_M + rng.uniform(-GRID_JITTER_M, GRID_JITTER_M);
+        let y =
+            target_xy[1] + j as f64 * GRID_SPACING_M + rng.uniform(-GRID_JITTER_M, GRID_JITTER_M);
         let yaw = rng.uniform(0.0, std::f64::consts::TAU);
-        if !(OBSTACLE_X_M.0..=OBSTACLE_X_M.1).contains(&x) || !(OBSTACLE_Y_M.0..=OBSTACLE_Y_M.1).contains(&y) {
+        if !(OBSTACLE_X_M.0..=OBSTACLE_X_M.1).contains(&x)
+            || !(OBSTACLE_Y_M.0..=OBSTACLE_Y_M.1).contains(&y)
+        {
             continue;
         }
         let r = model.footprint_radius_m();
@@ -63,7 +78,11 @@ fn place(model: ObjectModel, xy: [f64; 2], yaw: f64) -> PlacedObject {
     let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
     // 1 mm above the table so nothing touches at placement; settling lowers it.
     let z = TABLE_TOP_Z_M + model.rest_height_m() + 0.001;
-    PlacedObject { model, pos_m: [xy[0], xy[1], z], quat: [q.w, q.i, q.j, q.k] }
+    PlacedObject {
+        model,
+        pos_m: [xy[0], xy[1], z],
+        quat: [q.w, q.i, q.j, q.k],
+    }
 }
 
 /// A start pose of the hand: on a hemisphere around `target_m`, clipped to the workspace,
@@ -73,7 +92,11 @@ pub fn sample_start_pose(target_m: &Vector3<f64>, rng: &mut Rng) -> Isometry3<f6
     // Facing the robot side of the target: azimuth around -x, elevation well above the table.
     let azimuth = std::f64::consts::PI + rng.uniform(-1.0, 1.0);
     let elevation = rng.uniform(0.6, 1.35);
-    let dir = Vector3::new(elevation.cos() * azimuth.cos(), elevation.cos() * azimuth.sin(), elevation.sin());
+    let dir = Vector3::new(
+        elevation.cos() * azimuth.cos(),
+        elevation.cos() * azimuth.sin(),
+        elevation.sin(),
+    );
     let mut p = target_m + dir * radius;
     for k in 0..3 {
         p[k] = p[k].clamp(WORKSPACE_MIN_M[k], WORKSPACE_MAX_M[k]);
@@ -92,7 +115,8 @@ pub fn look_at(eye_m: &Vector3<f64>, at_m: &Vector3<f64>, roll: f64) -> Isometry
     let y = y.normalize();
     let x = y.cross(&z);
     let rot = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
-    let rolled = UnitQuaternion::from_rotation_matrix(&rot) * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll);
+    let rolled = UnitQuaternion::from_rotation_matrix(&rot)
+        * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll);
     Isometry3::from_parts(Translation3::from(*eye_m), rolled)
 }
 
@@ -103,16 +127,30 @@ mod tests {
 
     #[test]
     fn layouts_are_seeded_and_apart() {
-        let cat = catalogue(crate::objects::ObjectSet::Procedural, Split::Train, std::path::Path::new("/")).unwrap();
-        let cfg = EnvConfig { min_obstacles: 7, max_obstacles: 7, ..Default::default() };
+        let cat = catalogue(
+            crate::objects::ObjectSet::Procedural,
+            Split::Train,
+            std::path::Path::new("/"),
+        )
+        .unwrap();
+        let cfg = EnvConfig {
+            min_obstacles: 7,
+            max_obstacles: 7,
+            ..Default::default()
+        };
         for seed in 0..50 {
             let a = sample_layout(&cfg, &cat, &mut Rng::new(seed));
             let b = sample_layout(&cfg, &cat, &mut Rng::new(seed));
             assert_eq!(a.len(), b.len());
-            assert!(a.iter().zip(&b).all(|(x, y)| x.pos_m == y.pos_m && x.model.name == y.model.name));
+            assert!(
+                a.iter()
+                    .zip(&b)
+                    .all(|(x, y)| x.pos_m == y.pos_m && x.model.name == y.model.name)
+            );
             for (i, o) in a.iter().enumerate() {
                 for p in &a[i + 1..] {
-                    let d = ((o.pos_m[0] - p.pos_m[0]).powi(2) + (o.pos_m[1] - p.pos_m[1]).powi(2)).sqrt();
+                    let d = ((o.pos_m[0] - p.pos_m[0]).powi(2) + (o.pos_m[1] - p.pos_m[1]).powi(2))
+                        .sqrt();
                     assert!(d > o.model.footprint_radius_m() + p.model.footprint_radius_m());
                 }
             }

@@ -9,7 +9,11 @@ use nalgebra::{Point3, Vector3};
 
 #[test]
 fn rendered_depth_agrees_with_mj_ray() {
-    let mut env = env_with(EnvConfig { min_obstacles: 5, max_obstacles: 5, ..Default::default() });
+    let mut env = env_with(EnvConfig {
+        min_obstacles: 5,
+        max_obstacles: 5,
+        ..Default::default()
+    });
     env.reset(7).unwrap();
     let k = *env.intrinsics();
     let world_from_cam = env.world_from_camera().unwrap();
@@ -28,7 +32,8 @@ fn rendered_depth_agrees_with_mj_ray() {
             let dir_cam = k.back_project(u as f64, v as f64, 1.0);
             let dir = world_from_cam.rotation * dir_cam.normalize();
             let origin = world_from_cam.translation.vector;
-            let (hit, dist) = data.ray(&origin.into(), &dir.into(), Some(&groups), true, None, None);
+            let (hit, dist) =
+                data.ray(&origin.into(), &dir.into(), Some(&groups), true, None, None);
             if hit.is_none() {
                 continue;
             }
@@ -46,7 +51,11 @@ fn rendered_depth_agrees_with_mj_ray() {
 
 #[test]
 fn target_points_in_the_ee_cloud_lie_on_the_target() {
-    let mut env = env_with(EnvConfig { min_obstacles: 3, max_obstacles: 6, ..Default::default() });
+    let mut env = env_with(EnvConfig {
+        min_obstacles: 3,
+        max_obstacles: 6,
+        ..Default::default()
+    });
     for seed in [2, 9] {
         env.reset(seed).unwrap();
         let world_from_ee = env.world_from_ee().unwrap();
@@ -55,17 +64,25 @@ fn target_points_in_the_ee_cloud_lie_on_the_target() {
         let (lo, hi) = target.model.bounds_m;
         let tol = 0.004;
         let mut n = 0;
-        for p in env.points.chunks(4).filter(|p| p[3] == Label::Target as u8 as f32) {
+        for p in env
+            .points
+            .chunks(4)
+            .filter(|p| p[3] == Label::Target as u8 as f32)
+        {
             let world = world_from_ee * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
             let q = object_from_world * world;
             for k in 0..3 {
-                assert!(q[k] >= lo[k] - tol && q[k] <= hi[k] + tol, "seed {seed}: point {q:?} outside {lo:?}..{hi:?}");
+                assert!(
+                    q[k] >= lo[k] - tol && q[k] <= hi[k] + tol,
+                    "seed {seed}: point {q:?} outside {lo:?}..{hi:?}"
+                );
             }
             n += 1;
         }
         assert!(n > 50, "seed {seed}: {n} target points");
         // And a known world point comes out where the transform says: the target's centre.
-        let centre_ee = world_from_ee.inverse() * Point3::from(target.world_from_object.translation.vector);
+        let centre_ee =
+            world_from_ee.inverse() * Point3::from(target.world_from_object.translation.vector);
         let mean: Vector3<f64> = env
             .points
             .chunks(4)
@@ -73,13 +90,20 @@ fn target_points_in_the_ee_cloud_lie_on_the_target() {
             .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
             .sum::<Vector3<f64>>()
             / n as f64;
-        assert!((mean - centre_ee.coords).norm() < target.model.footprint_radius_m() + 0.05, "seed {seed}: cloud centre {mean:?} vs {centre_ee:?}");
+        assert!(
+            (mean - centre_ee.coords).norm() < target.model.footprint_radius_m() + 0.05,
+            "seed {seed}: cloud centre {mean:?} vs {centre_ee:?}"
+        );
     }
 }
 
 #[test]
 fn observation_has_the_documented_shape_and_masks() {
-    let cfg = EnvConfig { num_points: 1024, max_target_points: 256, ..Default::default() };
+    let cfg = EnvConfig {
+        num_points: 1024,
+        max_target_points: 256,
+        ..Default::default()
+    };
     let mut env = env_with(cfg);
     env.reset(4).unwrap();
     assert_eq!(env.points.len(), 4 * 1024);

@@ -1,15 +1,29 @@
 //! Same seed, same actions: bit-identical scenes and observations, whatever the thread count.
 
+use hcg_core::EnvConfig;
 use hcg_core::pool::{EnvPool, PoolConfig};
 use hcg_core::scripted::TopDownGrasp;
-use hcg_core::EnvConfig;
 
 fn rollout(threads: usize) -> (Vec<Vec<f32>>, Vec<Vec<f32>>, Vec<String>) {
-    let cfg = PoolConfig { num_envs: 3, threads, seed: 42, auto_reset: true, env: EnvConfig { num_points: 1024, max_target_points: 256, ..Default::default() } };
+    let cfg = PoolConfig {
+        num_envs: 3,
+        threads,
+        seed: 42,
+        auto_reset: true,
+        env: EnvConfig {
+            num_points: 1024,
+            max_target_points: 256,
+            ..Default::default()
+        },
+    };
     let mut pool = EnvPool::new(cfg, &hcg_core::deps_dir()).unwrap();
     pool.reset(&[], None).unwrap();
     let mut policies: Vec<TopDownGrasp> = (0..3).map(|_| TopDownGrasp::new(0)).collect();
-    let (mut points, mut joints, mut infos) = (vec![pool.batch.points.clone()], vec![pool.batch.joints.clone()], Vec::new());
+    let (mut points, mut joints, mut infos) = (
+        vec![pool.batch.points.clone()],
+        vec![pool.batch.joints.clone()],
+        Vec::new(),
+    );
     for _ in 0..14 {
         let mut actions = vec![[0.0f32; 6]; 3];
         let mut grasp = vec![false; 3];
@@ -33,10 +47,16 @@ fn one_and_two_threads_give_bit_identical_rollouts() {
     let b = rollout(2);
     assert_eq!(a.2, b.2, "infos differ");
     for (t, (x, y)) in a.0.iter().zip(&b.0).enumerate() {
-        assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "points differ at step {t}");
+        assert!(
+            x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()),
+            "points differ at step {t}"
+        );
     }
     for (x, y) in a.1.iter().zip(&b.1) {
-        assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "joints differ");
+        assert!(
+            x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()),
+            "joints differ"
+        );
     }
 }
 
@@ -55,5 +75,10 @@ fn scenes_are_a_function_of_the_seed() {
         assert_eq!(x.world_from_object, y.world_from_object);
     }
     assert_eq!(a.arm_q(), b.arm_q());
-    assert!(a.points.iter().zip(&b.points).all(|(p, q)| p.to_bits() == q.to_bits()));
+    assert!(
+        a.points
+            .iter()
+            .zip(&b.points)
+            .all(|(p, q)| p.to_bits() == q.to_bits())
+    );
 }

@@ -8,25 +8,45 @@ use hcg_core::{EnvConfig, Termination};
 
 #[test]
 fn scripted_top_down_grasp_lifts_an_isolated_object() {
-    let mut env = env_with(EnvConfig { min_obstacles: 0, max_obstacles: 0, ..Default::default() });
+    let mut env = env_with(EnvConfig {
+        min_obstacles: 0,
+        max_obstacles: 0,
+        ..Default::default()
+    });
     for seed in [1, 2, 3, 4, 5] {
         env.reset(seed).unwrap();
         let info = run_scripted(&mut env, &mut TopDownGrasp::new(0));
-        assert_eq!(info.termination, Some(Termination::Success), "seed {seed}: {info:?}");
+        assert_eq!(
+            info.termination,
+            Some(Termination::Success),
+            "seed {seed}: {info:?}"
+        );
         assert_eq!(info.reward, 1.0);
-        assert!(info.lifted_m > 0.04, "seed {seed}: lifted only {} m", info.lifted_m);
+        assert!(
+            info.lifted_m > 0.04,
+            "seed {seed}: lifted only {} m",
+            info.lifted_m
+        );
         // The object really is in the hand: above the table and between the fingers.
         let target = env.objects()[0].world_from_object.translation.vector;
         let hand = env.world_from_ee().unwrap().translation.vector;
         assert!(target.z > 0.05, "seed {seed}: target at z {}", target.z);
-        assert!((target.xy() - hand.xy()).norm() < 0.06, "seed {seed}: target not under the hand");
+        assert!(
+            (target.xy() - hand.xy()).norm() < 0.06,
+            "seed {seed}: target not under the hand"
+        );
     }
 }
 
 #[test]
 fn driving_the_hand_into_an_obstacle_is_a_collision() {
     // No automatic grasp, so the hand keeps pushing down onto the obstacle.
-    let cfg = EnvConfig { min_obstacles: 3, max_obstacles: 3, grasp_trigger_points: usize::MAX, ..Default::default() };
+    let cfg = EnvConfig {
+        min_obstacles: 3,
+        max_obstacles: 3,
+        grasp_trigger_points: usize::MAX,
+        ..Default::default()
+    };
     let mut env = env_with(cfg);
     env.reset(11).unwrap();
     let mut policy = TopDownGrasp::new(1);
@@ -39,7 +59,12 @@ fn driving_the_hand_into_an_obstacle_is_a_collision() {
 
 #[test]
 fn driving_the_hand_into_the_table_is_a_collision() {
-    let cfg = EnvConfig { min_obstacles: 0, max_obstacles: 0, grasp_trigger_points: usize::MAX, ..Default::default() };
+    let cfg = EnvConfig {
+        min_obstacles: 0,
+        max_obstacles: 0,
+        grasp_trigger_points: usize::MAX,
+        ..Default::default()
+    };
     let mut env = env_with(cfg);
     env.reset(5).unwrap();
     let mut info = None;
@@ -58,17 +83,29 @@ fn driving_the_hand_into_the_table_is_a_collision() {
 
 #[test]
 fn explicit_grasp_in_the_air_fails_cleanly_and_timeout_ends_episodes() {
-    let mut env = env_with(EnvConfig { min_obstacles: 0, max_obstacles: 2, ..Default::default() });
+    let mut env = env_with(EnvConfig {
+        min_obstacles: 0,
+        max_obstacles: 2,
+        ..Default::default()
+    });
     env.reset(21).unwrap();
     let info = *env.step(&[0.0; 6], true).unwrap();
     assert!(info.grasp_attempted);
     assert_eq!(info.termination, Some(Termination::FailedGrasp));
     assert_eq!(info.reward, 0.0);
-    assert!(env.step(&[0.0; 6], false).is_err(), "stepping a finished episode must be refused");
+    assert!(
+        env.step(&[0.0; 6], false).is_err(),
+        "stepping a finished episode must be refused"
+    );
 
-    let mut env = env_with(EnvConfig { horizon: 3, ..Default::default() });
+    let mut env = env_with(EnvConfig {
+        horizon: 3,
+        ..Default::default()
+    });
     env.reset(22).unwrap();
-    let infos: Vec<_> = (0..3).map(|_| *env.step(&[0.0; 6], false).unwrap()).collect();
+    let infos: Vec<_> = (0..3)
+        .map(|_| *env.step(&[0.0; 6], false).unwrap())
+        .collect();
     assert!(!infos[1].done);
     assert_eq!(infos[2].termination, Some(Termination::Timeout));
     assert_eq!(env.remaining(), 0);
@@ -79,7 +116,9 @@ fn non_finite_actions_are_refused_and_change_nothing() {
     let mut env = env_with(EnvConfig::default());
     env.reset(3).unwrap();
     let before = env.arm_q().unwrap();
-    let err = env.step(&[0.0, f32::NAN, 0.0, 0.0, 0.0, 0.0], false).unwrap_err();
+    let err = env
+        .step(&[0.0, f32::NAN, 0.0, 0.0, 0.0, 0.0], false)
+        .unwrap_err();
     assert!(err.to_string().contains("action[1]"), "{err}");
     assert_eq!(env.arm_q().unwrap(), before);
     assert_eq!(env.steps_taken(), 0);
