@@ -62,7 +62,7 @@ impl Default for EnvConfig {
             max_obstacles: 7,
             horizon: 50,
             control_dt_s: 0.15,
-            timestep_s: 0.003,
+            timestep_s: 0.005,
             num_points: 4096,
             max_target_points: 1024,
             first_frame_points: 2048,
@@ -180,7 +180,7 @@ mod tests {
     fn defaults_are_valid_and_match_the_method() {
         let c = EnvConfig::default();
         c.validate().unwrap();
-        assert_eq!(c.substeps(), 50);
+        assert_eq!(c.substeps(), 30);
         assert_eq!(c.horizon, 50);
     }
 
