@@ -137,7 +137,7 @@ impl CloudMemory {
     /// `max_target_points` on the target (mask 0), the rest obstacles (mask 1), padded by
     /// repeating points when memory holds fewer. Returns false when memory is empty.
     pub fn observe(
-        &self,
+        &mut self,
         cfg: &CloudConfig,
         world_from_ee: &Isometry3<f64>,
         rng: &mut Rng,
@@ -160,6 +160,11 @@ impl CloudMemory {
             want_target.min(cfg.num_points)
         };
         let ee_from_world = world_from_ee.inverse();
+        let (targets, obstacles, scratch) = (
+            &self.target_world,
+            &self.obstacle_world,
+            &mut self.index_scratch,
+        );
         let mut row = 0;
         let mut write = |p: [f32; 3], mask: f32, row: &mut usize| {
             let q = ee_from_world * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
@@ -174,21 +179,17 @@ impl CloudMemory {
         } else {
             take_target.min(nt)
         };
-        sample_indices(nt, n_target_rows, rng, |i| {
-            write(self.target_world[i], Label::Target as u8 as f32, &mut row)
+        sample_indices(nt, n_target_rows, rng, scratch, |i| {
+            write(targets[i], Label::Target as u8 as f32, &mut row)
         });
         let rest = cfg.num_points - row;
         if no > 0 {
-            sample_indices(no, rest, rng, |i| {
-                write(
-                    self.obstacle_world[i],
-                    Label::Obstacle as u8 as f32,
-                    &mut row,
-                )
+            sample_indices(no, rest, rng, scratch, |i| {
+                write(obstacles[i], Label::Obstacle as u8 as f32, &mut row)
             });
         } else if nt > 0 && rest > 0 {
-            sample_indices(nt, rest, rng, |i| {
-                write(self.target_world[i], Label::Target as u8 as f32, &mut row)
+            sample_indices(nt, rest, rng, scratch, |i| {
+                write(targets[i], Label::Target as u8 as f32, &mut row)
             });
         }
         true
@@ -197,19 +198,24 @@ impl CloudMemory {
 
 /// Calls `f` with `k` indices of 0..n: distinct while k <= n, then every index once and random
 /// repeats.
-fn sample_indices(n: usize, k: usize, rng: &mut Rng, mut f: impl FnMut(usize)) {
+fn sample_indices(
+    n: usize,
+    k: usize,
+    rng: &mut Rng,
+    scratch: &mut Vec<u32>,
+    mut f: impl FnMut(usize),
+) {
     if n == 0 || k == 0 {
         return;
     }
     if k <= n {
-        // Floyd-free sparse shuffle: a partial Fisher-Yates over a lazily permuted range.
-        let mut swapped: std::collections::HashMap<usize, usize> = std::collections::HashMap::new();
+        // Partial Fisher-Yates over a reused index buffer: no allocation once it has grown.
+        scratch.clear();
+        scratch.extend(0..n as u32);
         for i in 0..k {
             let j = i + rng.below(n - i);
-            let vj = *swapped.get(&j).unwrap_or(&j);
-            let vi = *swapped.get(&i).unwrap_or(&i);
-            swapped.insert(j, vi);
-            f(vj);
+            scratch.swap(i, j);
+            f(scratch[i] as usize);
         }
     } else {
         (0..n).for_each(&mut f);
@@ -273,7 +279,7 @@ mod tests {
             first_frame_points: 8,
             frame_points: 8,
         };
-        let mem = CloudMemory {
+        let mut mem = CloudMemory {
             target_world: (0..40).map(|i| [i as f32, 0.0, 0.0]).collect(),
             obstacle_world: (0..10).map(|i| [0.0, i as f32, 1.0]).collect(),
             ..Default::default()

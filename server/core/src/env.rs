@@ -29,6 +29,8 @@ const START_POSE_ATTEMPTS: usize = 8;
 const SETTLE_S: f64 = 0.4;
 /// An object that moves more than this while settling was not placed stably.
 const SETTLE_TOLERANCE_M: f64 = 0.015;
+/// ... and one that moves more than this in the last 0.1 s of settling is still rolling.
+const SETTLED_DRIFT_M: f64 = 0.002;
 const GRASP_CLOSE_S: f64 = 0.45;
 const LIFT_STEPS: usize = 5;
 const LIFT_STEP_M: f64 = 0.03;
@@ -48,6 +50,14 @@ pub struct StepTimings {
     pub render_s: f64,
     pub cloud_s: f64,
     pub total_s: f64,
+}
+
+/// Refuses an action with a NaN or infinite component, naming env and index.
+pub fn check_action(env: usize, action: &[f32; 6]) -> Result<(), CoreError> {
+    match action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        Some((index, &value)) => Err(CoreError::NonFiniteAction { env, index, value }),
+        None => Ok(()),
+    }
 }
 
 /// Number of joint values in an observation: 7 arm + 2 fingers.
@@ -285,28 +295,20 @@ impl Env {
             }
             data.step();
         }
+        let distance =
+            |a: [f64; 3], b: [f64; 3]| Vector3::from(a).metric_distance(&Vector3::from(b));
         for (i, &b) in object_bodies.iter().enumerate() {
             let p = data.xpos()[b];
-            let drift = ((p[0] - late[i][0]).powi(2)
-                + (p[1] - late[i][1]).powi(2)
-                + (p[2] - late[i][2]).powi(2))
-            .sqrt();
-            if drift.is_nan() || drift >= 0.002 {
-                return Err(Reject::Retry(format!(
-                    "object {i} ({}) still moving after settling",
-                    layout[i].model.name
-                )));
-            }
-        }
-        for (i, &b) in object_bodies.iter().enumerate() {
-            let p = data.xpos()[b];
-            let moved = ((p[0] - placed[i][0]).powi(2)
-                + (p[1] - placed[i][1]).powi(2)
-                + (p[2] - placed[i][2]).powi(2))
-            .sqrt();
+            let moved = distance(p, placed[i]);
             if !moved.is_finite() || moved > SETTLE_TOLERANCE_M {
                 return Err(Reject::Retry(format!(
                     "object {i} ({}) moved {moved:.3} m while settling",
+                    layout[i].model.name
+                )));
+            }
+            if distance(p, late[i]) >= SETTLED_DRIFT_M {
+                return Err(Reject::Retry(format!(
+                    "object {i} ({}) still moving after settling",
                     layout[i].model.name
                 )));
             }
@@ -378,13 +380,7 @@ impl Env {
     /// Advances one control step with an action `[dx, dy, dz, rx, ry, rz]` in the current `ee`
     /// frame, clipped to the configured bounds. `grasp` asks for the grasp now.
     pub fn step(&mut self, action: &[f32; 6], grasp: bool) -> Result<&StepInfo, CoreError> {
-        if let Some((index, &value)) = action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            return Err(CoreError::NonFiniteAction {
-                env: self.id,
-                index,
-                value,
-            });
-        }
+        check_action(self.id, action)?;
         if self.done || self.sim.is_none() {
             return Err(CoreError::EpisodeOver { env: self.id });
         }

@@ -9,7 +9,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::EnvConfig;
-use crate::env::{Env, JOINT_DIMS};
+use crate::env::{Env, JOINT_DIMS, check_action};
 use crate::episode::StepInfo;
 use crate::error::CoreError;
 use crate::objects::catalogue;
@@ -192,9 +192,7 @@ impl EnvPool {
             });
         }
         for (env, a) in actions.iter().enumerate() {
-            if let Some((index, &value)) = a.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-                return Err(CoreError::NonFiniteAction { env, index, value });
-            }
+            check_action(env, a)?;
         }
         if !self.cfg.auto_reset
             && let Some(env) = self.envs.iter().position(|e| e.is_done())
@@ -252,15 +250,7 @@ impl EnvPool {
                     size: self.envs.len(),
                 });
             }
-            if let Some((index, &value)) =
-                actions[i].iter().enumerate().find(|(_, v)| !v.is_finite())
-            {
-                return Err(CoreError::NonFiniteAction {
-                    env: i,
-                    index,
-                    value,
-                });
-            }
+            check_action(i, &actions[i])?;
             if self.envs[i].is_done() {
                 return Err(CoreError::EpisodeOver { env: i });
             }
