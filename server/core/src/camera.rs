@@ -94,6 +94,11 @@ pub struct Frame {
 }
 
 impl Frame {
+    /// Pixels of this frame with `label`.
+    pub fn count(&self, label: Label) -> usize {
+        self.labels.iter().filter(|&&l| l == label as u8).count()
+    }
+
     pub fn new(size: u32) -> Self {
         let n = (size * size) as usize;
         Self {

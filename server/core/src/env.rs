@@ -361,12 +361,7 @@ impl Env {
                 &sim.geom_labels,
                 &mut self.frame,
             )?;
-            let visible = self
-                .frame
-                .labels
-                .iter()
-                .filter(|&&l| l == Label::Target as u8)
-                .count();
+            let visible = self.frame.count(Label::Target);
             if visible < self.cfg.min_target_pixels {
                 last = format!("target barely visible ({visible} pixels)");
                 continue;
@@ -510,12 +505,7 @@ impl Env {
         )?;
         let t_cloud = std::time::Instant::now();
         let world_from_cam = world_from_camera(&sim.data, sim.ids.camera);
-        info.target_pixels = self
-            .frame
-            .labels
-            .iter()
-            .filter(|&&l| l == Label::Target as u8)
-            .count() as u32;
+        info.target_pixels = self.frame.count(Label::Target) as u32;
         info.fresh_target_points = self.cloud.add_frame(
             &self.cloud_cfg,
             &self.frame,
