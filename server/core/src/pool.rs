@@ -49,18 +49,36 @@ pub struct Batch {
     /// (B,) steps left in each episode.
     pub remaining: Vec<u32>,
     pub infos: Vec<StepInfo>,
+    /// (B,) env i was reset by the last call (for `step`: auto-reset, its action ignored).
+    pub was_reset: Vec<bool>,
 }
 
 pub struct EnvPool {
     envs: Vec<Env>,
     episodes: Vec<u64>,
-    threads: rayon::ThreadPool,
+    threads: Arc<rayon::ThreadPool>,
     cfg: PoolConfig,
     pub batch: Batch,
 }
 
 impl EnvPool {
+    /// A pool with its own `cfg.threads` worker threads.
     pub fn new(cfg: PoolConfig, deps_dir: &Path) -> Result<Self, CoreError> {
+        let threads = rayon::ThreadPoolBuilder::new()
+            .num_threads(cfg.threads)
+            .thread_name(|i| format!("hcg-env-{i}"))
+            .build()
+            .map_err(|e| CoreError::ThreadPool(e.to_string()))?;
+        Self::with_thread_pool(cfg, deps_dir, Arc::new(threads))
+    }
+
+    /// A pool stepped on a rayon pool shared with others (a server's pools share one, so that
+    /// many pools do not oversubscribe the cores); `cfg.threads` is ignored.
+    pub fn with_thread_pool(
+        cfg: PoolConfig,
+        deps_dir: &Path,
+        threads: Arc<rayon::ThreadPool>,
+    ) -> Result<Self, CoreError> {
         cfg.env.validate()?;
         if cfg.num_envs == 0 {
             return Err(CoreError::Config {
@@ -80,17 +98,13 @@ impl EnvPool {
         let envs = (0..cfg.num_envs)
             .map(|i| Env::with_catalogue(i, cfg.env.clone(), deps_dir, objects.clone()))
             .collect::<Result<Vec<_>, _>>()?;
-        let threads = rayon::ThreadPoolBuilder::new()
-            .num_threads(cfg.threads)
-            .thread_name(|i| format!("hcg-env-{i}"))
-            .build()
-            .map_err(|e| CoreError::ThreadPool(e.to_string()))?;
         let b = cfg.num_envs;
         let batch = Batch {
             points: vec![0.0; b * 4 * cfg.env.num_points],
             joints: vec![0.0; b * JOINT_DIMS],
             remaining: vec![0; b],
             infos: vec![StepInfo::default(); b],
+            was_reset: vec![false; b],
         };
         Ok(Self {
             envs,
@@ -167,6 +181,9 @@ impl EnvPool {
         });
         results.into_iter().collect::<Result<(), _>>()?;
         self.gather();
+        for (flag, seed) in self.batch.was_reset.iter_mut().zip(&plan) {
+            *flag = seed.is_some();
+        }
         Ok(&self.batch)
     }
 
@@ -225,6 +242,9 @@ impl EnvPool {
         });
         results.into_iter().collect::<Result<(), _>>()?;
         self.gather();
+        for (flag, seed) in self.batch.was_reset.iter_mut().zip(&seeds) {
+            *flag = seed.is_some();
+        }
         Ok(&self.batch)
     }
 
@@ -266,6 +286,7 @@ impl EnvPool {
         });
         results.into_iter().collect::<Result<(), _>>()?;
         self.gather();
+        self.batch.was_reset.fill(false);
         Ok(ids.iter().map(|&i| self.batch.infos[i]).collect())
     }
 

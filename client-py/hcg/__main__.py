@@ -1,0 +1,5 @@
+import sys
+
+from hcg.cli import main
+
+sys.exit(main())

@@ -1,0 +1,79 @@
+"""``python -m hcg``: the command line. ``info ADDRESS`` describes a server; ``render ADDRESS``
+writes pictures of a few seeded scenes."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from hcg.client import Client, HcgError
+from hcg.v1 import sim_pb2 as pb
+
+
+def cmd_info(args: argparse.Namespace) -> None:
+    with Client(args.address, timeout_s=args.timeout) as client:
+        info = client.info()
+    o = info.default_options
+    rows = [
+        ("server", f"hcg-server {info.server_version} (API {info.api_version})"),
+        ("MuJoCo", info.mujoco_version),
+        ("simulation threads", info.threads),
+        ("envs in use", f"{info.envs_in_use} in {info.pools_open} pools"),
+        ("limits", f"{info.max_envs_per_pool} envs per pool, {info.max_envs_total} in all"),
+        ("idle pools closed after", f"{info.idle_timeout_s:g} s"),
+        ("default objects", f"{pb.ObjectSet.Name(o.object_set)} / {pb.Split.Name(o.split)}"),
+        ("default obstacles", f"{o.min_obstacles}-{o.max_obstacles}"),
+        ("default points", f"{o.num_points} (at most {o.max_target_points} on the target)"),
+        ("default horizon", f"{o.horizon} steps"),
+        ("camera", f"{o.image_size} x {o.image_size} px"),
+        ("action bounds", f"+-{info.max_translation_m:g} m, +-{info.max_rotation_rad:.4f} rad"),
+        ("image kinds", ", ".join(info.image_kinds)),
+    ]
+    width = max(len(k) for k, _ in rows)
+    print(f"HCG server at {args.address}")
+    for k, v in rows:
+        print(f"  {k:<{width}}  {v}")
+
+
+def cmd_render(args: argparse.Namespace) -> None:
+    from hcg.images import depth_to_rgb, labels_to_rgb, write_png
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with Client(args.address, timeout_s=args.timeout) as client:
+        pool = client.create_pool(args.envs, seed=args.seed, auto_reset=False)
+        try:
+            client.reset(pool.pool_id)
+            images = client.render(pool.pool_id, kinds=("rgb", "depth", "labels", "overview"))
+        finally:
+            client.close_pool(pool.pool_id)
+    for i in range(args.envs):
+        write_png(out / f"env{i}_rgb.png", images["rgb"][i])
+        write_png(out / f"env{i}_depth.png", depth_to_rgb(images["depth"][i]))
+        write_png(out / f"env{i}_labels.png", labels_to_rgb(images["labels"][i]))
+        write_png(out / f"env{i}_overview.png", images["overview"][i])
+    print(f"wrote {4 * args.envs} pictures to {out}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m hcg", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("info", help="describe a server: versions, limits, defaults")
+    p.add_argument("address", nargs="?", default="127.0.0.1:50051")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the server")
+    p.set_defaults(func=cmd_info)
+    p = sub.add_parser("render", help="write RGB, depth, label and overview PNGs of seeded scenes")
+    p.add_argument("address", nargs="?", default="127.0.0.1:50051")
+    p.add_argument("--envs", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="out/render")
+    p.add_argument("--timeout", type=float, default=5.0)
+    p.set_defaults(func=cmd_render)
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except HcgError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 0

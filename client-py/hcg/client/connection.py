@@ -1,0 +1,246 @@
+"""The low-level client: one gRPC channel to a server, pools, and batched calls that return
+numpy arrays. Every failure is raised as ``HcgError``."""
+
+from __future__ import annotations
+
+import queue
+import threading
+from dataclasses import dataclass
+from typing import Any, Iterator, Sequence
+
+import grpc
+import numpy as np
+
+from hcg.client.errors import HcgError
+from hcg.client.tensor import decode, encode
+from hcg.v1 import sim_pb2 as pb
+from hcg.v1 import sim_pb2_grpc as pb_grpc
+
+# Observations of large pools are tens of MB.
+_CHANNEL_OPTIONS = [
+    ("grpc.max_receive_message_length", 1 << 30),
+    ("grpc.max_send_message_length", 256 << 20),
+]
+
+OBJECT_SETS = {"procedural": pb.OBJECT_SET_PROCEDURAL, "household": pb.OBJECT_SET_HOUSEHOLD}
+SPLITS = {"train": pb.SPLIT_TRAIN, "test": pb.SPLIT_TEST, "all": pb.SPLIT_ALL}
+IMAGE_KINDS = {
+    "rgb": pb.IMAGE_KIND_RGB,
+    "depth": pb.IMAGE_KIND_DEPTH,
+    "labels": pb.IMAGE_KIND_LABELS,
+    "overview": pb.IMAGE_KIND_OVERVIEW,
+}
+TERMINATIONS = {
+    pb.TERMINATION_NONE: "",
+    pb.TERMINATION_SUCCESS: "success",
+    pb.TERMINATION_COLLISION: "collision",
+    pb.TERMINATION_DROPPED: "dropped",
+    pb.TERMINATION_TIMEOUT: "timeout",
+    pb.TERMINATION_FAILED_GRASP: "failed_grasp",
+    pb.TERMINATION_UNSTABLE: "unstable",
+}
+_TERMINATION_NAMES = np.array([TERMINATIONS[c] for c in sorted(TERMINATIONS)] + ["?"])
+
+# PoolOptions fields a caller may set, with the Python type each takes.
+POOL_OPTIONS = {
+    "object_set": str,
+    "split": str,
+    "min_obstacles": int,
+    "max_obstacles": int,
+    "num_points": int,
+    "max_target_points": int,
+    "horizon": int,
+    "auto_reset": bool,
+    "image_size": int,
+    "visual_meshes": bool,
+}
+
+
+def pool_options(**options: Any) -> pb.PoolOptions:
+    """``PoolOptions`` from keyword arguments; unknown names and bad values raise ValueError."""
+    unknown = sorted(set(options) - set(POOL_OPTIONS))
+    if unknown:
+        raise TypeError(f"unknown pool option(s) {unknown}; known: {sorted(POOL_OPTIONS)}")
+    o = pb.PoolOptions()
+    for name, value in options.items():
+        if value is None:
+            continue
+        if name == "object_set":
+            if value not in OBJECT_SETS:
+                raise ValueError(f"object_set must be one of {sorted(OBJECT_SETS)}, got {value!r}")
+            o.object_set = OBJECT_SETS[value]
+        elif name == "split":
+            if value not in SPLITS:
+                raise ValueError(f"split must be one of {sorted(SPLITS)}, got {value!r}")
+            o.split = SPLITS[value]
+        elif POOL_OPTIONS[name] is bool:
+            setattr(o, name, bool(value))
+        else:
+            if int(value) != value or value < 0:
+                raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+            setattr(o, name, int(value))
+    return o
+
+
+@dataclass
+class Batch:
+    """One reply of Reset or Step: observation and info arrays over the pool's envs."""
+
+    points: np.ndarray  # float32 (B, P, 4): x, y, z in `ee`, mask (0 target, 1 obstacle)
+    joints: np.ndarray  # float32 (B, 9)
+    remaining: np.ndarray  # uint32 (B,)
+    info: dict[str, np.ndarray]
+    server_time_s: float
+
+    @classmethod
+    def from_reply(cls, reply: pb.StepResponse) -> "Batch":
+        obs, inf = reply.observation, reply.info
+        info = {f.name: decode(v) for f, v in inf.ListFields()}
+        codes = info["termination"]
+        info["termination_name"] = _TERMINATION_NAMES[np.minimum(codes, len(_TERMINATION_NAMES) - 1)]
+        return cls(
+            points=decode(obs.points),
+            joints=decode(obs.joints),
+            remaining=decode(obs.remaining),
+            info=info,
+            server_time_s=reply.server_time_s,
+        )
+
+
+class Client:
+    """A connection to an HCG server, e.g. ``Client("127.0.0.1:50051")``."""
+
+    def __init__(self, address: str, timeout_s: float = 10.0):
+        self.address = address
+        self.channel = grpc.insecure_channel(address, options=_CHANNEL_OPTIONS)
+        self.stub = pb_grpc.SimulatorStub(self.channel)
+        try:
+            grpc.channel_ready_future(self.channel).result(timeout=timeout_s)
+        except grpc.FutureTimeoutError:
+            self.channel.close()
+            raise HcgError(
+                grpc.StatusCode.UNAVAILABLE,
+                f"no HCG server answered at {address} within {timeout_s:.0f} s "
+                "(start one with `hcg-server serve`)",
+                "connect",
+            ) from None
+
+    def _call(self, method: str, request):
+        try:
+            return getattr(self.stub, method)(request)
+        except grpc.RpcError as e:
+            raise HcgError.from_rpc(e, method) from None
+
+    def info(self) -> pb.ServerInfo:
+        return self._call("GetServerInfo", pb.GetServerInfoRequest())
+
+    def create_pool(self, num_envs: int, seed: int = 0, **options: Any) -> pb.CreatePoolResponse:
+        req = pb.CreatePoolRequest(num_envs=num_envs, seed=seed, options=pool_options(**options))
+        return self._call("CreatePool", req)
+
+    def close_pool(self, pool_id: str) -> None:
+        self._call("ClosePool", pb.ClosePoolRequest(pool_id=pool_id))
+
+    def reset(
+        self,
+        pool_id: str,
+        env_ids: Sequence[int] | None = None,
+        seeds: Sequence[int] | None = None,
+    ) -> Batch:
+        req = pb.ResetRequest(
+            pool_id=pool_id,
+            env_ids=[] if env_ids is None else [int(i) for i in env_ids],
+            seeds=[] if seeds is None else [int(s) for s in seeds],
+        )
+        return Batch.from_reply(self._call("Reset", req))
+
+    def step(self, pool_id: str, actions: np.ndarray, grasp: np.ndarray | None = None) -> Batch:
+        return Batch.from_reply(self._call("Step", step_request(pool_id, actions, grasp)))
+
+    def stream(self) -> "StepStream":
+        """A bidirectional stream for pipelined steps (see ``StepStream``)."""
+        return StepStream(self.stub)
+
+    def render(
+        self, pool_id: str, kinds: Sequence[str] = ("rgb",), env_ids: Sequence[int] | None = None
+    ) -> dict[str, np.ndarray]:
+        """Pictures of the envs: ``{kind: array (N, H, W[, 3])}`` for kinds among
+        rgb, depth, labels, overview."""
+        bad = [k for k in kinds if k not in IMAGE_KINDS]
+        if bad:
+            raise ValueError(f"unknown image kind(s) {bad}; known: {list(IMAGE_KINDS)}")
+        req = pb.RenderRequest(
+            pool_id=pool_id,
+            env_ids=[] if env_ids is None else [int(i) for i in env_ids],
+            kinds=[IMAGE_KINDS[k] for k in kinds],
+        )
+        reply = self._call("Render", req)
+        names = {v: k for k, v in IMAGE_KINDS.items()}
+        return {names[img.kind]: decode(img.pixels) for img in reply.images}
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def step_request(pool_id: str, actions: np.ndarray, grasp: np.ndarray | None) -> pb.StepRequest:
+    req = pb.StepRequest(pool_id=pool_id, actions=encode(actions, np.float32))
+    if grasp is not None:
+        req.grasp.CopyFrom(encode(np.asarray(grasp, dtype=bool), np.bool_))
+    return req
+
+
+_END = object()
+
+
+class StepStream:
+    """Pipelined stepping over one gRPC stream: ``send`` queues a step, ``recv`` returns the
+    replies in order. ``step`` is send + recv. A refused step raises ``HcgError`` from ``recv``
+    and ends the stream (the pool stays usable; open a new stream)."""
+
+    def __init__(self, stub: pb_grpc.SimulatorStub):
+        self._requests: queue.Queue = queue.Queue()
+        self._replies: Iterator[pb.StepResponse] = stub.StepStream(self._request_iter())
+        self._pending = 0
+        self._lock = threading.Lock()
+
+    def _request_iter(self):
+        while True:
+            req = self._requests.get()
+            if req is _END:
+                return
+            yield req
+
+    def send(self, pool_id: str, actions: np.ndarray, grasp: np.ndarray | None = None) -> None:
+        self._requests.put(step_request(pool_id, actions, grasp))
+        with self._lock:
+            self._pending += 1
+
+    def recv(self) -> Batch:
+        with self._lock:
+            if self._pending == 0:
+                raise RuntimeError("recv() without a pending send()")
+            self._pending -= 1
+        try:
+            return Batch.from_reply(next(self._replies))
+        except grpc.RpcError as e:
+            raise HcgError.from_rpc(e, "StepStream") from None
+        except StopIteration:
+            raise HcgError(
+                grpc.StatusCode.UNAVAILABLE, "the server ended the stream", "StepStream"
+            ) from None
+
+    def step(self, pool_id: str, actions: np.ndarray, grasp: np.ndarray | None = None) -> Batch:
+        self.send(pool_id, actions, grasp)
+        return self.recv()
+
+    def close(self) -> None:
+        self._requests.put(_END)
+        cancel = getattr(self._replies, "cancel", None)
+        if cancel is not None:
+            cancel()

@@ -1,0 +1,22 @@
+//! The gRPC service over the simulation core: the generated `hcg.v1` code, tensors on the wire,
+//! the pool registry, connection tracking, and the handlers. Only handlers touch tonic types
+//! and only `error` maps errors to statuses.
+
+pub mod connection;
+pub mod error;
+pub mod options;
+pub mod registry;
+pub mod simulator;
+pub mod tensor;
+
+pub mod proto {
+    tonic::include_proto!("hcg.v1");
+}
+
+/// MuJoCo's version string, e.g. "3.17.0".
+pub fn mujoco_version() -> String {
+    // SAFETY: mj_versionString returns a pointer to a static NUL-terminated string.
+    unsafe { std::ffi::CStr::from_ptr(mujoco_rs::mujoco_c::mj_versionString()) }
+        .to_string_lossy()
+        .into_owned()
+}

@@ -1,0 +1,218 @@
+//! Pool options from the wire to the core's `PoolConfig` and back, and the server's limits.
+//! Unset fields take the server's default `EnvConfig` (embedded, or the `--config` file).
+
+use hcg_core::objects::{ObjectSet, Split};
+use hcg_core::{EnvConfig, PoolConfig};
+
+use super::error::ServiceError;
+use super::proto;
+
+/// What one server allows.
+#[derive(Clone, Debug)]
+pub struct Limits {
+    pub max_envs_per_pool: usize,
+    pub max_envs_total: usize,
+    /// A pool unused this long is closed.
+    pub idle_timeout: std::time::Duration,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_envs_per_pool: 128,
+            max_envs_total: 256,
+            idle_timeout: std::time::Duration::from_secs(600),
+        }
+    }
+}
+
+/// Builds a pool's config from a create request; every value is validated (the core's
+/// `EnvConfig::validate` names the field).
+pub fn pool_config(
+    req: &proto::CreatePoolRequest,
+    defaults: &EnvConfig,
+    limits: &Limits,
+) -> Result<PoolConfig, ServiceError> {
+    let n = req.num_envs as usize;
+    if n == 0 {
+        return Err(ServiceError::invalid(
+            "num_envs",
+            "must be at least 1".into(),
+        ));
+    }
+    if n > limits.max_envs_per_pool {
+        return Err(ServiceError::Exhausted(format!(
+            "num_envs = {n} is past this server's limit of {} envs per pool (--max-envs-per-pool)",
+            limits.max_envs_per_pool
+        )));
+    }
+    let o = req.options.unwrap_or_default();
+    let mut env = defaults.clone();
+    match proto::ObjectSet::try_from(o.object_set) {
+        Ok(proto::ObjectSet::Unspecified) => {}
+        Ok(proto::ObjectSet::Procedural) => env.object_set = ObjectSet::Procedural,
+        Ok(proto::ObjectSet::Household) => env.object_set = ObjectSet::Household,
+        Err(_) => {
+            return Err(ServiceError::invalid(
+                "options.object_set",
+                format!("unknown value {}", o.object_set),
+            ));
+        }
+    }
+    match proto::Split::try_from(o.split) {
+        Ok(proto::Split::Unspecified) => {}
+        Ok(proto::Split::Train) => env.split = Split::Train,
+        Ok(proto::Split::Test) => env.split = Split::Test,
+        Ok(proto::Split::All) => env.split = Split::All,
+        Err(_) => {
+            return Err(ServiceError::invalid(
+                "options.split",
+                format!("unknown value {}", o.split),
+            ));
+        }
+    }
+    if let Some(v) = o.min_obstacles {
+        env.min_obstacles = v as usize;
+    }
+    if let Some(v) = o.max_obstacles {
+        env.max_obstacles = v as usize;
+    }
+    if let Some(v) = o.num_points {
+        env.num_points = v as usize;
+        if o.max_target_points.is_none() {
+            // Keep the default share of target points (1024 of 4096).
+            env.max_target_points = (env.num_points / 4).max(1);
+        }
+    }
+    if let Some(v) = o.max_target_points {
+        env.max_target_points = v as usize;
+    }
+    if let Some(v) = o.horizon {
+        env.horizon = v;
+    }
+    if let Some(v) = o.image_size {
+        env.image_size = v;
+    }
+    if let Some(v) = o.visual_meshes {
+        env.visual_meshes = v;
+    }
+    env.validate().map_err(|e| match e {
+        hcg_core::CoreError::Config {
+            field,
+            value,
+            reason,
+        } => ServiceError::InvalidArgument {
+            field,
+            reason: format!("options.{field} = {value}: {reason}"),
+        },
+        other => other.into(),
+    })?;
+    Ok(PoolConfig {
+        num_envs: n,
+        threads: 0,
+        seed: req.seed,
+        auto_reset: o.auto_reset.unwrap_or(true),
+        env,
+    })
+}
+
+/// The options a pool really runs with (defaults filled in).
+pub fn pool_options(cfg: &PoolConfig) -> proto::PoolOptions {
+    let e = &cfg.env;
+    proto::PoolOptions {
+        object_set: match e.object_set {
+            ObjectSet::Procedural => proto::ObjectSet::Procedural,
+            ObjectSet::Household => proto::ObjectSet::Household,
+        } as i32,
+        split: match e.split {
+            Split::Train => proto::Split::Train,
+            Split::Test => proto::Split::Test,
+            Split::All => proto::Split::All,
+        } as i32,
+        min_obstacles: Some(e.min_obstacles as u32),
+        max_obstacles: Some(e.max_obstacles as u32),
+        num_points: Some(e.num_points as u32),
+        max_target_points: Some(e.max_target_points as u32),
+        horizon: Some(e.horizon),
+        auto_reset: Some(cfg.auto_reset),
+        image_size: Some(e.image_size),
+        visual_meshes: Some(e.visual_meshes),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn request(n: u32, options: proto::PoolOptions) -> proto::CreatePoolRequest {
+        proto::CreatePoolRequest {
+            num_envs: n,
+            seed: 7,
+            options: Some(options),
+        }
+    }
+
+    #[test]
+    fn unset_options_keep_the_defaults_and_set_ones_apply() {
+        let defaults = EnvConfig::default();
+        let cfg = pool_config(
+            &request(3, Default::default()),
+            &defaults,
+            &Limits::default(),
+        )
+        .unwrap();
+        assert_eq!(cfg.env, defaults);
+        assert!(cfg.auto_reset);
+        let o = proto::PoolOptions {
+            split: proto::Split::Test as i32,
+            num_points: Some(512),
+            max_obstacles: Some(3),
+            ..Default::default()
+        };
+        let cfg = pool_config(&request(3, o), &defaults, &Limits::default()).unwrap();
+        assert_eq!(
+            (cfg.env.split, cfg.env.num_points, cfg.env.max_target_points),
+            (Split::Test, 512, 128)
+        );
+        assert_eq!(pool_options(&cfg).max_obstacles, Some(3));
+    }
+
+    #[test]
+    fn out_of_range_options_and_limits_are_refused_by_name() {
+        let d = EnvConfig::default();
+        let l = Limits::default();
+        let o = proto::PoolOptions {
+            max_obstacles: Some(12),
+            ..Default::default()
+        };
+        let e = pool_config(&request(2, o), &d, &l).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                ServiceError::InvalidArgument {
+                    field: "max_obstacles",
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(matches!(
+            pool_config(&request(0, Default::default()), &d, &l),
+            Err(ServiceError::InvalidArgument { .. })
+        ));
+        assert!(matches!(
+            pool_config(&request(129, Default::default()), &d, &l),
+            Err(ServiceError::Exhausted(_))
+        ));
+        let o = proto::PoolOptions {
+            object_set: 9,
+            ..Default::default()
+        };
+        assert!(
+            pool_config(&request(1, o), &d, &l)
+                .unwrap_err()
+                .to_string()
+                .contains("object_set")
+        );
+    }
+}

@@ -1,0 +1,195 @@
+//! The open pools of all clients: ids, owners, limits, and the rules that free a pool (closed by
+//! its client, its client's connection gone, or idle past the timeout).
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use hcg_core::EnvPool;
+
+use super::connection::ConnectionId;
+use super::error::ServiceError;
+use super::options::Limits;
+
+/// One open pool. The async mutex serialises requests on the pool; the guard is moved into the
+/// rayon job that does the work, so no async thread ever waits on the simulation.
+pub struct PoolEntry {
+    pub id: String,
+    pub num_envs: usize,
+    pub owner: Option<ConnectionId>,
+    pub pool: Arc<tokio::sync::Mutex<EnvPool>>,
+    last_used: Mutex<Instant>,
+    in_flight: AtomicUsize,
+}
+
+impl PoolEntry {
+    /// Marks the pool busy until the guard drops, so the idle reaper leaves it alone.
+    pub fn begin_use(self: &Arc<Self>) -> UseGuard {
+        self.in_flight.fetch_add(1, Ordering::SeqCst);
+        *self.last_used.lock().unwrap() = Instant::now();
+        UseGuard(self.clone())
+    }
+
+    fn idle_since(&self) -> Option<Instant> {
+        (self.in_flight.load(Ordering::SeqCst) == 0).then(|| *self.last_used.lock().unwrap())
+    }
+}
+
+pub struct UseGuard(Arc<PoolEntry>);
+
+impl Drop for UseGuard {
+    fn drop(&mut self) {
+        *self.0.last_used.lock().unwrap() = Instant::now();
+        self.0.in_flight.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+#[derive(Default)]
+struct State {
+    pools: HashMap<String, Arc<PoolEntry>>,
+    /// Envs of pools being built, counted against the total limit before they exist.
+    reserved_envs: usize,
+    created: u64,
+}
+
+impl State {
+    fn envs(&self) -> usize {
+        self.pools.values().map(|p| p.num_envs).sum::<usize>() + self.reserved_envs
+    }
+}
+
+pub struct Registry {
+    state: Mutex<State>,
+    pub limits: Limits,
+    /// Makes pool ids of different server runs differ.
+    salt: u64,
+}
+
+/// Envs counted against the limit while their pool is built; released on drop unless the pool
+/// was inserted.
+pub struct Reservation<'a> {
+    registry: &'a Registry,
+    envs: usize,
+}
+
+impl Drop for Reservation<'_> {
+    fn drop(&mut self) {
+        self.registry.state.lock().unwrap().reserved_envs -= self.envs;
+    }
+}
+
+impl Registry {
+    pub fn new(limits: Limits) -> Self {
+        let salt = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos() as u64)
+            .unwrap_or(0)
+            ^ std::process::id() as u64;
+        Self {
+            state: Mutex::default(),
+            limits,
+            salt: hcg_core::rng::mix_seed(&[salt]),
+        }
+    }
+
+    /// Counts `envs` against the server's total before the pool is built.
+    pub fn reserve(&self, envs: usize) -> Result<Reservation<'_>, ServiceError> {
+        let mut s = self.state.lock().unwrap();
+        let in_use = s.envs();
+        if in_use + envs > self.limits.max_envs_total {
+            return Err(ServiceError::Exhausted(format!(
+                "num_envs = {envs} would bring this server to {} envs, past its limit of {} \
+                 (--max-envs-total); close pools you no longer use",
+                in_use + envs,
+                self.limits.max_envs_total
+            )));
+        }
+        s.reserved_envs += envs;
+        Ok(Reservation {
+            registry: self,
+            envs,
+        })
+    }
+
+    /// Registers a built pool under a new id.
+    pub fn insert(
+        &self,
+        reservation: Reservation<'_>,
+        pool: EnvPool,
+        owner: Option<ConnectionId>,
+    ) -> Arc<PoolEntry> {
+        let mut s = self.state.lock().unwrap();
+        s.created += 1;
+        let id = format!(
+            "pool-{}-{:08x}",
+            s.created,
+            hcg_core::rng::mix_seed(&[self.salt, s.created]) as u32
+        );
+        let entry = Arc::new(PoolEntry {
+            id: id.clone(),
+            num_envs: pool.len(),
+            owner,
+            pool: Arc::new(tokio::sync::Mutex::new(pool)),
+            last_used: Mutex::new(Instant::now()),
+            in_flight: AtomicUsize::new(0),
+        });
+        s.pools.insert(id, entry.clone());
+        // The envs are now counted by the pool itself.
+        s.reserved_envs -= reservation.envs;
+        std::mem::forget(reservation);
+        entry
+    }
+
+    pub fn get(&self, id: &str) -> Result<Arc<PoolEntry>, ServiceError> {
+        self.state
+            .lock()
+            .unwrap()
+            .pools
+            .get(id)
+            .cloned()
+            .ok_or_else(|| ServiceError::UnknownPool {
+                pool: id.to_string(),
+            })
+    }
+
+    pub fn remove(&self, id: &str) -> Option<Arc<PoolEntry>> {
+        self.state.lock().unwrap().pools.remove(id)
+    }
+
+    /// Removes the pools a closed connection created.
+    pub fn remove_owned_by(&self, conn: ConnectionId) -> Vec<Arc<PoolEntry>> {
+        self.remove_where(|p| p.owner == Some(conn))
+    }
+
+    /// Removes the pools nobody used for longer than the idle timeout.
+    pub fn remove_idle(&self, now: Instant) -> Vec<Arc<PoolEntry>> {
+        let timeout = self.limits.idle_timeout;
+        self.remove_where(|p| {
+            p.idle_since()
+                .is_some_and(|t| now.duration_since(t) > timeout)
+        })
+    }
+
+    /// Removes every pool (shutdown).
+    pub fn remove_all(&self) -> Vec<Arc<PoolEntry>> {
+        self.remove_where(|_| true)
+    }
+
+    fn remove_where(&self, pred: impl Fn(&PoolEntry) -> bool) -> Vec<Arc<PoolEntry>> {
+        let mut s = self.state.lock().unwrap();
+        let ids: Vec<String> = s
+            .pools
+            .values()
+            .filter(|p| pred(p))
+            .map(|p| p.id.clone())
+            .collect();
+        ids.iter().filter_map(|id| s.pools.remove(id)).collect()
+    }
+
+    /// (pools open, envs in use or being built).
+    pub fn usage(&self) -> (usize, usize) {
+        let s = self.state.lock().unwrap();
+        (s.pools.len(), s.envs())
+    }
+}
