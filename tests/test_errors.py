@@ -4,10 +4,9 @@ and the server (and the other pools) carry on."""
 from __future__ import annotations
 
 import grpc
+import hcg
 import numpy as np
 import pytest
-
-import hcg
 from hcg.client.tensor import encode
 from hcg.v1 import sim_pb2 as pb
 
@@ -171,7 +170,9 @@ def test_limits_are_resource_exhausted_and_freed_on_close(start_server):
         first = client.create_pool(3)
         with pytest.raises(hcg.HcgError) as e:
             client.create_pool(2)
-        assert e.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED and "limit of 4" in e.value.message
+        assert (
+            e.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED and "limit of 4" in e.value.message
+        )
         assert client.info().envs_in_use == 3
         client.close_pool(first.pool_id)
         second = client.create_pool(2)

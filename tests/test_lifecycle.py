@@ -9,9 +9,8 @@ import textwrap
 import threading
 import time
 
-import numpy as np
-
 import hcg
+import numpy as np
 
 
 def wait_until(predicate, timeout_s: float = 10.0) -> bool:
@@ -124,7 +123,9 @@ def test_a_killed_client_frees_its_pool(start_server):
         time.sleep(600)
         """
     )
-    proc = subprocess.Popen([sys.executable, "-c", script, server.address], stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script, server.address], stdout=subprocess.PIPE, text=True
+    )
     try:
         assert proc.stdout.readline().strip() == "ready"
         with hcg.Client(server.address) as watcher:

@@ -6,9 +6,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
-import numpy as np
-
 import hcg
+import numpy as np
 from hcg.v1 import sim_pb2 as pb
 
 
@@ -35,7 +34,9 @@ def test_reset_and_step_shapes_dtypes_and_spaces(server):
         # At most a quarter of the points are on the target (the default share).
         assert ((obs["points"][..., 3] == 0).sum(axis=1) <= 256).all()
         assert (info["episode"] == 1).all() and info["_success"].all()
-        obs, reward, terminated, truncated, info = env.step(random_actions(np.random.default_rng(0), 3))
+        obs, reward, terminated, truncated, info = env.step(
+            random_actions(np.random.default_rng(0), 3)
+        )
         assert reward.shape == (3,) and reward.dtype == np.float32
         assert terminated.dtype == bool and truncated.dtype == bool
         assert (info["step"] == 1).all() and (obs["remaining"] == 49).all()
@@ -63,7 +64,7 @@ def rollout(address: str, seed: int, steps: int, transport: str = "stream"):
 def test_same_seed_gives_bit_identical_rollouts_on_either_transport(server):
     a = rollout(server.address, seed=11, steps=6, transport="stream")
     b = rollout(server.address, seed=11, steps=6, transport="unary")
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         assert x.tobytes() == y.tobytes()
     c = rollout(server.address, seed=12, steps=0)
     assert c[0].tobytes() != a[0].tobytes()
@@ -119,7 +120,7 @@ def test_pipelined_stream_matches_one_by_one_steps(server, client):
         piped = [stream.recv() for _ in actions]
         stream.close()
         single = [client.step(other.pool_id, a) for a in actions]
-        for p, s in zip(piped, single):
+        for p, s in zip(piped, single, strict=True):
             assert p.points.tobytes() == s.points.tobytes()
             assert p.info["step"].tolist() == s.info["step"].tolist()
     finally:
@@ -149,7 +150,9 @@ def test_grasp_on_request_and_info_fields(server):
     env = hcg.make_vec(server.address, 2, seed=6, max_obstacles=1, auto_reset=True)
     try:
         env.reset()
-        _, _, term, trunc, info = env.step(np.zeros((2, 6), np.float32), grasp=np.array([True, False]))
+        _, _, term, trunc, info = env.step(
+            np.zeros((2, 6), np.float32), grasp=np.array([True, False])
+        )
         assert info["grasp_attempted"].tolist() == [True, False]
         # A grasp from the start pose, far above the target, cannot lift it.
         assert term[0] and info["termination_name"][0] == "failed_grasp"
@@ -167,7 +170,17 @@ def test_cli_info(server):
 
 
 def test_cli_render_writes_pngs(server, tmp_path):
-    cmd = [sys.executable, "-m", "hcg", "render", server.address, "--envs", "1", "--out", str(tmp_path)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "hcg",
+        "render",
+        server.address,
+        "--envs",
+        "1",
+        "--out",
+        str(tmp_path),
+    ]
     out = subprocess.run(cmd, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))

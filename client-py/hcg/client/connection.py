@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import queue
 import threading
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import grpc
 import numpy as np
@@ -93,11 +94,13 @@ class Batch:
     server_time_s: float
 
     @classmethod
-    def from_reply(cls, reply: pb.StepResponse) -> "Batch":
+    def from_reply(cls, reply: pb.StepResponse) -> Batch:
         obs, inf = reply.observation, reply.info
         info = {f.name: decode(v) for f, v in inf.ListFields()}
         codes = info["termination"]
-        info["termination_name"] = _TERMINATION_NAMES[np.minimum(codes, len(_TERMINATION_NAMES) - 1)]
+        info["termination_name"] = _TERMINATION_NAMES[
+            np.minimum(codes, len(_TERMINATION_NAMES) - 1)
+        ]
         return cls(
             points=decode(obs.points),
             joints=decode(obs.joints),
@@ -157,7 +160,7 @@ class Client:
     def step(self, pool_id: str, actions: np.ndarray, grasp: np.ndarray | None = None) -> Batch:
         return Batch.from_reply(self._call("Step", step_request(pool_id, actions, grasp)))
 
-    def stream(self) -> "StepStream":
+    def stream(self) -> StepStream:
         """A bidirectional stream for pipelined steps (see ``StepStream``)."""
         return StepStream(self.stub)
 
@@ -181,7 +184,7 @@ class Client:
     def close(self) -> None:
         self.channel.close()
 
-    def __enter__(self) -> "Client":
+    def __enter__(self) -> Client:
         return self
 
     def __exit__(self, *exc) -> None:

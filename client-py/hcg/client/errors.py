@@ -21,7 +21,7 @@ class HcgError(RuntimeError):
         self.method = method
 
     @classmethod
-    def from_rpc(cls, err: grpc.RpcError, method: str) -> "HcgError":
+    def from_rpc(cls, err: grpc.RpcError, method: str) -> HcgError:
         code = err.code() if hasattr(err, "code") else grpc.StatusCode.UNKNOWN
         details = err.details() if hasattr(err, "details") else str(err)
         return cls(code, details or "", method)

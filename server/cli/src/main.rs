@@ -7,6 +7,7 @@ mod images;
 mod serve;
 mod service;
 mod snapshot;
+mod throughput;
 
 use std::path::PathBuf;
 
@@ -88,6 +89,26 @@ enum Command {
         /// Scripted steps toward the target before the pictures are taken.
         #[arg(long, default_value_t = 0)]
         steps: u32,
+    },
+    /// Env steps per second of one pool stepped in-process with a fixed action pattern (the
+    /// baseline of benchmarks/service_throughput.py).
+    Throughput {
+        #[arg(long, default_value_t = 8)]
+        envs: usize,
+        /// Untimed pool steps after the reset.
+        #[arg(long, default_value_t = 5)]
+        warmup: usize,
+        /// Timed pool steps after those.
+        #[arg(long, default_value_t = 30)]
+        steps: usize,
+        /// Worker threads (0: one per core).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print one JSON object instead of a sentence.
+        #[arg(long)]
+        json: bool,
     },
     /// Print the cost of physics, rendering, clouds and whole steps, and pool scaling.
     Bench {
@@ -210,6 +231,25 @@ fn main() -> Result<()> {
             ref out,
             steps,
         } => snapshot::run(env, seed, steps, out),
+        Command::Throughput {
+            envs,
+            warmup,
+            steps,
+            threads,
+            seed,
+            json,
+        } => throughput::run(
+            PoolConfig {
+                num_envs: envs,
+                threads,
+                seed,
+                auto_reset: true,
+                env,
+            },
+            warmup,
+            steps,
+            json,
+        ),
         Command::Bench {
             envs,
             steps,

@@ -193,3 +193,38 @@ impl Registry {
         (s.pools.len(), s.envs())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn registry(total: usize) -> Registry {
+        Registry::new(Limits {
+            max_envs_total: total,
+            ..Limits::default()
+        })
+    }
+
+    #[test]
+    fn reservations_count_against_the_total_until_dropped() {
+        let r = registry(10);
+        let a = r.reserve(6).unwrap();
+        let e = r.reserve(5).err().expect("past the limit");
+        assert!(
+            matches!(e, ServiceError::Exhausted(ref m) if m.contains("limit of 10")),
+            "{e}"
+        );
+        assert_eq!(r.usage(), (0, 6));
+        drop(a); // a pool that failed to build gives its envs back
+        assert_eq!(r.usage(), (0, 0));
+        let _b = r.reserve(10).unwrap();
+    }
+
+    #[test]
+    fn unknown_pools_are_named() {
+        let r = registry(4);
+        let e = r.get("pool-7-deadbeef").err().unwrap();
+        assert!(e.to_string().contains("pool-7-deadbeef"));
+        assert!(r.remove("pool-7-deadbeef").is_none());
+    }
+}
