@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -52,13 +53,22 @@ class Server:
         if self.alive():
             self.proc.send_signal(signal.SIGTERM)
         try:
-            return self.proc.wait(timeout=timeout_s)
+            code = self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             raise
+        self._drain.join(timeout=5)  # the last log lines
+        return code
 
     def log_text(self) -> str:
         return "".join(self.log)
+
+    def wait_for_log(self, text: str, timeout_s: float = 10.0) -> bool:
+        """Waits until the server has logged `text` (the log is read by another thread)."""
+        deadline = time.monotonic() + timeout_s
+        while text not in self.log_text() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return text in self.log_text()
 
 
 @pytest.fixture(scope="session")

@@ -179,3 +179,13 @@ def test_limits_are_resource_exhausted_and_freed_on_close(start_server):
         assert client.info().envs_in_use == 2
         client.close_pool(second.pool_id)
     assert server.alive()
+
+
+def test_unknown_or_repeated_step_images(client):
+    with pytest.raises(ValueError, match="images"):
+        client.create_pool(1, images=("thermal",))
+    for images in ([9], [pb.IMAGE_KIND_DEPTH, pb.IMAGE_KIND_DEPTH]):
+        req = pb.CreatePoolRequest(num_envs=1, options=pb.PoolOptions(images=images))
+        with pytest.raises(grpc.RpcError) as e:
+            client.stub.CreatePool(req)
+        assert e.value.code() == INVALID and "options.images" in e.value.details()

@@ -98,7 +98,7 @@ def test_a_client_that_disconnects_mid_stream_frees_its_pool(start_server):
         assert out.returncode == 0, out.stderr
         pool = out.stdout.strip()
         assert wait_until(lambda: watcher.info().pools_open == 0), server.log_text()
-        assert "client disconnected" in server.log_text()
+        assert server.wait_for_log("client disconnected"), server.log_text()
         try:
             watcher.reset(pool)
             raise AssertionError("the vanished client's pool is still open")
@@ -148,7 +148,7 @@ def test_idle_pools_are_closed(start_server):
             raise AssertionError("an idle pool was kept")
         except hcg.HcgError as e:
             assert e.code.name == "NOT_FOUND" and pool in e.message
-    assert "idle timeout" in server.log_text()
+    assert server.wait_for_log("idle timeout"), server.log_text()
 
 
 def test_sigterm_shuts_down_gracefully_with_a_stream_open(start_server):

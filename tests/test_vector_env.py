@@ -195,3 +195,22 @@ def test_cli_reports_an_absent_server():
         text=True,
     )
     assert out.returncode == 1 and "no HCG server answered" in out.stderr
+
+
+def test_images_with_every_observation(server):
+    env = hcg.make_vec(
+        server.address, 2, seed=3, max_obstacles=2, image_size=64, images=("depth", "labels", "rgb")
+    )
+    try:
+        obs, info = env.reset()
+        assert env.observation_space.contains(obs)
+        assert obs["depth"].shape == (2, 64, 64) and obs["labels"].dtype == np.uint8
+        assert obs["rgb"].shape == (2, 64, 64, 3)
+        # The labels are the frame the cloud came from: its target pixels are the info's count.
+        assert ((obs["labels"] == 0).sum(axis=(1, 2)) == info["target_pixels"]).all()
+        obs, *_ = env.step(np.zeros((2, 6), np.float32))
+        rendered = env.render_images(("depth", "rgb"))
+        assert rendered["depth"].tobytes() == obs["depth"].tobytes()
+        assert rendered["rgb"].tobytes() == obs["rgb"].tobytes()
+    finally:
+        env.close()

@@ -31,6 +31,7 @@ IMAGE_KINDS = {
     "labels": pb.IMAGE_KIND_LABELS,
     "overview": pb.IMAGE_KIND_OVERVIEW,
 }
+_IMAGE_NAMES = {v: k for k, v in IMAGE_KINDS.items()}
 TERMINATIONS = {
     pb.TERMINATION_NONE: "",
     pb.TERMINATION_SUCCESS: "success",
@@ -54,6 +55,7 @@ POOL_OPTIONS = {
     "auto_reset": bool,
     "image_size": int,
     "visual_meshes": bool,
+    "images": tuple,
 }
 
 
@@ -74,6 +76,11 @@ def pool_options(**options: Any) -> pb.PoolOptions:
             if value not in SPLITS:
                 raise ValueError(f"split must be one of {sorted(SPLITS)}, got {value!r}")
             o.split = SPLITS[value]
+        elif name == "images":
+            bad = [k for k in value if k not in IMAGE_KINDS]
+            if bad or isinstance(value, str):
+                raise ValueError(f"images must be a list of {list(IMAGE_KINDS)}, got {value!r}")
+            o.images.extend(IMAGE_KINDS[k] for k in value)
         elif POOL_OPTIONS[name] is bool:
             setattr(o, name, bool(value))
         else:
@@ -92,6 +99,8 @@ class Batch:
     remaining: np.ndarray  # uint32 (B,)
     info: dict[str, np.ndarray]
     server_time_s: float
+    # The pool's `images` option: {kind: (B, H, W[, 3])}, e.g. {"depth": ...}.
+    images: dict[str, np.ndarray]
 
     @classmethod
     def from_reply(cls, reply: pb.StepResponse) -> Batch:
@@ -107,6 +116,7 @@ class Batch:
             remaining=decode(obs.remaining),
             info=info,
             server_time_s=reply.server_time_s,
+            images={_IMAGE_NAMES[img.kind]: decode(img.pixels) for img in reply.images},
         )
 
 
@@ -178,8 +188,7 @@ class Client:
             kinds=[IMAGE_KINDS[k] for k in kinds],
         )
         reply = self._call("Render", req)
-        names = {v: k for k, v in IMAGE_KINDS.items()}
-        return {names[img.kind]: decode(img.pixels) for img in reply.images}
+        return {_IMAGE_NAMES[img.kind]: decode(img.pixels) for img in reply.images}
 
     def close(self) -> None:
         self.channel.close()

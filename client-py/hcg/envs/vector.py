@@ -1,7 +1,9 @@
 """``HcgVectorEnv``: a ``gymnasium.vector.VectorEnv`` over one pool of a server.
 
 Observation (dict): ``points`` float32 (B, P, 4) in each env's ``ee`` frame with a mask channel
-(0 target, 1 obstacle), ``joints`` float32 (B, 9), ``remaining`` uint32 (B,). Action: float32
+(0 target, 1 obstacle), ``joints`` float32 (B, 9), ``remaining`` uint32 (B,); plus the images
+named by the ``images`` option (``rgb``/``overview`` uint8 (B, H, W, 3), ``depth`` float32
+(B, H, W) in metres, ``labels`` uint8 (B, H, W)). Action: float32
 (B, 6) ``[dx, dy, dz, rx, ry, rz]`` in the current ``ee`` frame, clipped by the server to the
 declared bounds. Autoreset follows gymnasium's next-step mode: the step after an env's episode
 ends resets it (that env's action is ignored, reward 0, ``info["was_reset"]`` true).
@@ -16,7 +18,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from hcg.client.connection import Batch, Client, StepStream
+from hcg.client.connection import IMAGE_KINDS, Batch, Client, StepStream
 from hcg.v1 import sim_pb2 as pb
 
 # Episode-info fields returned in `info`, each with gymnasium's `_name` mask.
@@ -58,26 +60,39 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         self.client = Client(address)
         self.transport = transport
         self.render_mode = render_mode
-        info = self.client.info()
-        created = self.client.create_pool(num_envs, seed=seed, **options)
+        try:
+            info = self.client.info()
+            created = self.client.create_pool(num_envs, seed=seed, **options)
+        except BaseException:
+            self.client.close()
+            raise
         self.pool_id = created.pool_id
         self.pool_options = created.options
         self.intrinsics = {"fx": created.fx, "fy": created.fy, "cx": created.cx, "cy": created.cy}
         self.num_envs = created.num_envs
         o = created.options
+        self.image_kinds = [k for k, v in IMAGE_KINDS.items() if v in set(o.images)]
+        self.image_kinds.sort(key=lambda k: list(o.images).index(IMAGE_KINDS[k]))
         mask_low = np.array([-np.inf, -np.inf, -np.inf, 0.0], dtype=np.float32)
         mask_high = np.array([np.inf, np.inf, np.inf, 1.0], dtype=np.float32)
-        self.single_observation_space = gym.spaces.Dict(
-            {
-                "points": gym.spaces.Box(
-                    np.broadcast_to(mask_low, (o.num_points, 4)),
-                    np.broadcast_to(mask_high, (o.num_points, 4)),
-                    dtype=np.float32,
-                ),
-                "joints": gym.spaces.Box(-np.inf, np.inf, (9,), dtype=np.float32),
-                "remaining": gym.spaces.Box(0, o.horizon, (), dtype=np.uint32),
-            }
-        )
+        spaces = {
+            "points": gym.spaces.Box(
+                np.broadcast_to(mask_low, (o.num_points, 4)),
+                np.broadcast_to(mask_high, (o.num_points, 4)),
+                dtype=np.float32,
+            ),
+            "joints": gym.spaces.Box(-np.inf, np.inf, (9,), dtype=np.float32),
+            "remaining": gym.spaces.Box(0, o.horizon, (), dtype=np.uint32),
+        }
+        side = o.image_size
+        for kind in self.image_kinds:
+            spaces[kind] = {
+                "rgb": gym.spaces.Box(0, 255, (side, side, 3), dtype=np.uint8),
+                "overview": gym.spaces.Box(0, 255, (side, side, 3), dtype=np.uint8),
+                "depth": gym.spaces.Box(0, np.inf, (side, side), dtype=np.float32),
+                "labels": gym.spaces.Box(0, 3, (side, side), dtype=np.uint8),
+            }[kind]
+        self.single_observation_space = gym.spaces.Dict(spaces)
         t, r = info.max_translation_m, info.max_rotation_rad
         bound = np.array([t, t, t, r, r, r], dtype=np.float32)
         self.single_action_space = gym.spaces.Box(-bound, bound, dtype=np.float32)
@@ -159,7 +174,9 @@ class HcgVectorEnv(gym.vector.VectorEnv):
 
     @staticmethod
     def _obs(batch: Batch) -> dict[str, np.ndarray]:
-        return {"points": batch.points, "joints": batch.joints, "remaining": batch.remaining}
+        obs = {"points": batch.points, "joints": batch.joints, "remaining": batch.remaining}
+        obs.update(batch.images)
+        return obs
 
     def _info(self, batch: Batch) -> dict[str, np.ndarray]:
         info: dict[str, Any] = {}
@@ -176,7 +193,8 @@ def make_vec(address: str, num_envs: int, seed: int = 0, **options: Any) -> HcgV
 
     Options (unset ones take the server's defaults): ``object_set`` ("procedural" or
     "household"), ``split`` ("train", "test", "all"), ``min_obstacles``, ``max_obstacles``,
-    ``num_points``, ``max_target_points``, ``horizon``, ``image_size``, ``visual_meshes``;
+    ``num_points``, ``max_target_points``, ``horizon``, ``image_size``, ``visual_meshes``,
+    ``images`` (e.g. ``("depth", "labels")``: sent with every observation);
     plus ``render_mode`` (``"rgb_array"`` or None) and ``transport`` ("stream" or "unary").
     """
     return HcgVectorEnv(address, num_envs, seed=seed, **options)

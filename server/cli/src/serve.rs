@@ -45,14 +45,18 @@ fn init_logging(json: bool) {
     unsafe { mujoco_rs::logging::install_logging_hook() };
 }
 
-async fn shutdown_signal() {
-    let ctrl_c = tokio::signal::ctrl_c();
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        .expect("installing the SIGTERM handler");
-    tokio::select! {
-        _ = ctrl_c => tracing::info!("SIGINT: shutting down"),
-        _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
-    }
+/// Resolves on SIGINT or SIGTERM. The handlers are installed when this is called, not when the
+/// future is first polled, so a signal right after start-up is not lost.
+fn shutdown_signal() -> Result<impl std::future::Future<Output = ()>> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut int = signal(SignalKind::interrupt()).context("installing the SIGINT handler")?;
+    let mut term = signal(SignalKind::terminate()).context("installing the SIGTERM handler")?;
+    Ok(async move {
+        tokio::select! {
+            _ = int.recv() => tracing::info!("SIGINT: shutting down"),
+            _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
+        }
+    })
 }
 
 pub fn run(defaults: EnvConfig, args: ServeArgs) -> Result<()> {
@@ -108,6 +112,7 @@ async fn serve(service: Arc<SimulatorService>, args: ServeArgs) -> Result<()> {
         mujoco = %crate::service::mujoco_version(),
         "serving hcg.v1"
     );
+    let shutdown = shutdown_signal()?;
     // Tests and scripts read this line to learn the port when they bind port 0.
     println!("listening on {local}");
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
@@ -118,7 +123,7 @@ async fn serve(service: Arc<SimulatorService>, args: ServeArgs) -> Result<()> {
                 .max_encoding_message_size(1 << 30),
         )
         .serve_with_incoming_shutdown(tracked_incoming(listener, closed_tx), async move {
-            shutdown_signal().await;
+            shutdown.await;
             let _ = stop_tx.send(true);
         });
     let grace = args.grace;

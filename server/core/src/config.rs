@@ -49,7 +49,8 @@ pub struct EnvConfig {
     pub max_rotation_rad: f64,
     /// Draw the robot's visual meshes in RGB images (slower; for pictures, not training).
     pub visual_meshes: bool,
-    /// Smallest number of target pixels in the first view for a scene to be kept.
+    /// Smallest number of target pixels in the first view for a scene to be kept, for a
+    /// 224 x 224 image; other sizes scale it with the image area (`min_target_pixels_scaled`).
     pub min_target_pixels: usize,
 }
 
@@ -82,6 +83,12 @@ impl Default for EnvConfig {
 }
 
 impl EnvConfig {
+    /// `min_target_pixels` for this image size (at least 1).
+    pub fn min_target_pixels_scaled(&self) -> usize {
+        let area = (self.image_size as f64 / 224.0).powi(2);
+        ((self.min_target_pixels as f64 * area).round() as usize).max(1)
+    }
+
     /// Substeps of physics per control step.
     pub fn substeps(&self) -> usize {
         (self.control_dt_s / self.timestep_s).round() as usize

@@ -362,7 +362,7 @@ impl Env {
                 &mut self.frame,
             )?;
             let visible = self.frame.count(Label::Target);
-            if visible < self.cfg.min_target_pixels {
+            if visible < self.cfg.min_target_pixels_scaled() {
                 last = format!("target barely visible ({visible} pixels)");
                 continue;
             }

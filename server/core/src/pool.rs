@@ -290,6 +290,43 @@ impl EnvPool {
         Ok(ids.iter().map(|&i| self.batch.infos[i]).collect())
     }
 
+    /// RGB pictures (rows top-down, 3 bytes a pixel) of the envs in `ids`, rendered in parallel
+    /// and concatenated in `ids` order: the wrist camera, or the overview camera if `overview`.
+    pub fn render_rgb(&mut self, ids: &[usize], overview: bool) -> Result<Vec<u8>, CoreError> {
+        let mut slot = vec![usize::MAX; self.envs.len()];
+        for (k, &i) in ids.iter().enumerate() {
+            if i >= self.envs.len() {
+                return Err(CoreError::UnknownEnv {
+                    env: i,
+                    size: self.envs.len(),
+                });
+            }
+            slot[i] = k;
+        }
+        let envs = &mut self.envs;
+        let mut pictures: Vec<(usize, Result<Vec<u8>, CoreError>)> = self.threads.install(|| {
+            envs.par_iter_mut()
+                .enumerate()
+                .filter(|(i, _)| slot[*i] != usize::MAX)
+                .map(|(i, env)| {
+                    let mut rgb = Vec::new();
+                    let drawn = if overview {
+                        env.render_overview(&mut rgb)
+                    } else {
+                        env.render_rgb(&mut rgb)
+                    };
+                    (slot[i], drawn.map(|_| rgb))
+                })
+                .collect()
+        });
+        pictures.sort_by_key(|(k, _)| *k);
+        let mut out = Vec::new();
+        for (_, rgb) in pictures {
+            out.extend_from_slice(&rgb?);
+        }
+        Ok(out)
+    }
+
     /// Copies each env's observation into the batch buffers.
     fn gather(&mut self) {
         let p = 4 * self.cfg.env.num_points;

@@ -46,7 +46,7 @@ pub fn pool_config(
             limits.max_envs_per_pool
         )));
     }
-    let o = req.options.unwrap_or_default();
+    let o = req.options.clone().unwrap_or_default();
     let mut env = defaults.clone();
     match proto::ObjectSet::try_from(o.object_set) {
         Ok(proto::ObjectSet::Unspecified) => {}
@@ -116,8 +116,36 @@ pub fn pool_config(
     })
 }
 
+/// The images a pool's replies carry, checked.
+pub fn step_images(
+    options: Option<&proto::PoolOptions>,
+) -> Result<Vec<proto::ImageKind>, ServiceError> {
+    let Some(o) = options else {
+        return Ok(Vec::new());
+    };
+    let mut kinds: Vec<proto::ImageKind> = Vec::new();
+    for &k in &o.images {
+        match proto::ImageKind::try_from(k) {
+            Ok(proto::ImageKind::Unspecified) | Err(_) => {
+                return Err(ServiceError::invalid(
+                    "options.images",
+                    format!("unknown image kind {k}"),
+                ));
+            }
+            Ok(kind) if kinds.contains(&kind) => {
+                return Err(ServiceError::invalid(
+                    "options.images",
+                    format!("{} is listed twice", kind.as_str_name()),
+                ));
+            }
+            Ok(kind) => kinds.push(kind),
+        }
+    }
+    Ok(kinds)
+}
+
 /// The options a pool really runs with (defaults filled in).
-pub fn pool_options(cfg: &PoolConfig) -> proto::PoolOptions {
+pub fn pool_options(cfg: &PoolConfig, images: &[proto::ImageKind]) -> proto::PoolOptions {
     let e = &cfg.env;
     proto::PoolOptions {
         object_set: match e.object_set {
@@ -137,6 +165,7 @@ pub fn pool_options(cfg: &PoolConfig) -> proto::PoolOptions {
         auto_reset: Some(cfg.auto_reset),
         image_size: Some(e.image_size),
         visual_meshes: Some(e.visual_meshes),
+        images: images.iter().map(|&k| k as i32).collect(),
     }
 }
 
@@ -174,7 +203,7 @@ mod tests {
             (cfg.env.split, cfg.env.num_points, cfg.env.max_target_points),
             (Split::Test, 512, 128)
         );
-        assert_eq!(pool_options(&cfg).max_obstacles, Some(3));
+        assert_eq!(pool_options(&cfg, &[]).max_obstacles, Some(3));
     }
 
     #[test]

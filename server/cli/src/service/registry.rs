@@ -11,6 +11,7 @@ use hcg_core::EnvPool;
 use super::connection::ConnectionId;
 use super::error::ServiceError;
 use super::options::Limits;
+use super::proto::ImageKind;
 
 /// One open pool. The async mutex serialises requests on the pool; the guard is moved into the
 /// rayon job that does the work, so no async thread ever waits on the simulation.
@@ -18,6 +19,8 @@ pub struct PoolEntry {
     pub id: String,
     pub num_envs: usize,
     pub owner: Option<ConnectionId>,
+    /// Images sent with every Reset and Step reply of this pool.
+    pub step_images: Vec<ImageKind>,
     pub pool: Arc<tokio::sync::Mutex<EnvPool>>,
     last_used: Mutex<Instant>,
     in_flight: AtomicUsize,
@@ -118,6 +121,7 @@ impl Registry {
         reservation: Reservation<'_>,
         pool: EnvPool,
         owner: Option<ConnectionId>,
+        step_images: Vec<ImageKind>,
     ) -> Arc<PoolEntry> {
         let mut s = self.state.lock().unwrap();
         s.created += 1;
@@ -130,6 +134,7 @@ impl Registry {
             id: id.clone(),
             num_envs: pool.len(),
             owner,
+            step_images,
             pool: Arc::new(tokio::sync::Mutex::new(pool)),
             last_used: Mutex::new(Instant::now()),
             in_flight: AtomicUsize::new(0),

@@ -15,7 +15,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::connection::ConnectionInfo;
 use super::error::ServiceError;
-use super::options::{pool_config, pool_options};
+use super::options::{pool_config, pool_options, step_images};
 use super::proto::{self, simulator_server::Simulator};
 use super::registry::{PoolEntry, Registry};
 use super::tensor;
@@ -28,20 +28,28 @@ pub struct SimulatorService {
     pub deps_dir: PathBuf,
 }
 
+/// How a job on the rayon pool failed.
+enum JobError {
+    /// The work refused the request (bad input, or a core error).
+    Refused(ServiceError),
+    /// The work panicked; the message says where.
+    Panicked(String),
+}
+
 /// Runs `work` on the rayon pool and waits for it without blocking the async runtime. A panic
 /// becomes an error instead of taking down the server.
 async fn on_rayon<R: Send + 'static>(
     threads: &rayon::ThreadPool,
     work: impl FnOnce() -> Result<R, ServiceError> + Send + 'static,
-) -> Result<R, Result<ServiceError, String>> {
+) -> Result<R, JobError> {
     let (tx, rx) = oneshot::channel();
     threads.spawn(move || {
         let _ = tx.send(catch_unwind(AssertUnwindSafe(work)));
     });
     match rx.await {
-        Ok(Ok(result)) => result.map_err(Ok),
-        Ok(Err(panic)) => Err(Err(panic_message(&panic))),
-        Err(_) => Err(Err("the worker dropped the job".into())),
+        Ok(Ok(result)) => result.map_err(JobError::Refused),
+        Ok(Err(panic)) => Err(JobError::Panicked(panic_message(&panic))),
+        Err(_) => Err(JobError::Panicked("the worker dropped the job".into())),
     }
 }
 
@@ -55,18 +63,20 @@ fn panic_message(panic: &Box<dyn std::any::Any + Send>) -> String {
 
 impl SimulatorService {
     /// Runs `work` on pool `id` with exclusive access to it; a panic closes that pool only.
+    /// `work` also gets the images the pool's replies carry.
     async fn with_pool<R: Send + 'static>(
         &self,
         id: &str,
-        work: impl FnOnce(&mut EnvPool) -> Result<R, ServiceError> + Send + 'static,
+        work: impl FnOnce(&mut EnvPool, &[proto::ImageKind]) -> Result<R, ServiceError> + Send + 'static,
     ) -> Result<R, ServiceError> {
         let entry = self.registry.get(id)?;
         let _in_use = entry.begin_use();
         let mut pool = entry.pool.clone().lock_owned().await;
-        match on_rayon(&self.threads, move || work(&mut pool)).await {
+        let images = entry.step_images.clone();
+        match on_rayon(&self.threads, move || work(&mut pool, &images)).await {
             Ok(r) => Ok(r),
-            Err(Ok(e)) => Err(e),
-            Err(Err(message)) => {
+            Err(JobError::Refused(e)) => Err(e),
+            Err(JobError::Panicked(message)) => {
                 tracing::error!(pool = %entry.id, %message, "simulation panicked; closing the pool");
                 self.registry.remove(&entry.id);
                 Err(ServiceError::Panicked {
@@ -79,11 +89,11 @@ impl SimulatorService {
 
     async fn step(&self, req: proto::StepRequest) -> Result<proto::StepResponse, ServiceError> {
         let started = Instant::now();
-        self.with_pool(&req.pool_id.clone(), move |pool| {
+        self.with_pool(&req.pool_id.clone(), move |pool, images| {
             let actions = tensor::decode_actions(req.actions.as_ref(), pool.len())?;
             let grasp = tensor::decode_grasp(req.grasp.as_ref(), pool.len())?;
             pool.step(&actions, grasp.as_deref())?;
-            Ok(batch_response(pool, started))
+            batch_response(pool, images, started)
         })
         .await
     }
@@ -110,8 +120,23 @@ impl SimulatorService {
     }
 }
 
-/// Packs the whole pool's batch into one reply, one buffer per field.
-fn batch_response(pool: &EnvPool, started: Instant) -> proto::StepResponse {
+/// Packs the whole pool's batch into one reply, one buffer per field, with the images the
+/// pool asked for.
+fn batch_response(
+    pool: &mut EnvPool,
+    images: &[proto::ImageKind],
+    started: Instant,
+) -> Result<proto::StepResponse, ServiceError> {
+    let all: Vec<usize> = (0..pool.len()).collect();
+    let images = images
+        .iter()
+        .map(|&kind| {
+            Ok(proto::RenderedImages {
+                kind: kind as i32,
+                pixels: Some(render_images(pool, &all, kind)?),
+            })
+        })
+        .collect::<Result<Vec<_>, ServiceError>>()?;
     let b = pool.len();
     let p = pool.config().env.num_points;
     let batch = &pool.batch;
@@ -126,7 +151,7 @@ fn batch_response(pool: &EnvPool, started: Instant) -> proto::StepResponse {
         tensor::u64s(&infos.iter().map(f).collect::<Vec<_>>(), &[b])
     };
     let bool_of = |f: fn(&hcg_core::StepInfo) -> bool| tensor::bools(infos.iter().map(f), &[b]);
-    proto::StepResponse {
+    Ok(proto::StepResponse {
         observation: Some(proto::Observation {
             points: Some(tensor::f32s(&batch.points, &[b, p, 4])),
             joints: Some(tensor::f32s(&batch.joints, &[b, hcg_core::env::JOINT_DIMS])),
@@ -154,7 +179,8 @@ fn batch_response(pool: &EnvPool, started: Instant) -> proto::StepResponse {
             was_reset: Some(tensor::bools(batch.was_reset.iter().copied(), &[b])),
         }),
         server_time_s: started.elapsed().as_secs_f64(),
-    }
+        images,
+    })
 }
 
 fn termination_code(t: Option<Termination>) -> proto::Termination {
@@ -209,19 +235,9 @@ fn render_images(
             )));
         }
     }
-    let mut rgb = Vec::new();
     Ok(match kind {
         proto::ImageKind::Rgb | proto::ImageKind::Overview => {
-            let mut out = Vec::with_capacity(n * size * size * 3);
-            for &i in ids {
-                let env = pool.env_mut(i).expect("checked");
-                if kind == proto::ImageKind::Rgb {
-                    env.render_rgb(&mut rgb)?;
-                } else {
-                    env.render_overview(&mut rgb)?;
-                }
-                out.extend_from_slice(&rgb);
-            }
+            let out = pool.render_rgb(ids, kind == proto::ImageKind::Overview)?;
             tensor::u8s(out, &[n, size, size, 3])
         }
         proto::ImageKind::Depth => {
@@ -271,7 +287,7 @@ impl Simulator for Arc<SimulatorService> {
             envs_in_use: envs as u32,
             pools_open: pools as u32,
             idle_timeout_s: limits.idle_timeout.as_secs_f64(),
-            default_options: Some(pool_options(&defaults)),
+            default_options: Some(pool_options(&defaults, &[])),
             max_translation_m: self.defaults.max_translation_m,
             max_rotation_rad: self.defaults.max_rotation_rad,
             image_kinds: ["rgb", "depth", "labels", "overview"]
@@ -287,6 +303,7 @@ impl Simulator for Arc<SimulatorService> {
         let owner = req.extensions().get::<ConnectionInfo>().map(|c| c.id);
         let req = req.into_inner();
         let cfg = pool_config(&req, &self.defaults, &self.registry.limits)?;
+        let images = step_images(req.options.as_ref())?;
         let reservation = self.registry.reserve(cfg.num_envs)?;
         let (threads, deps) = (self.threads.clone(), self.deps_dir.clone());
         let built = on_rayon(&self.threads, move || {
@@ -295,16 +312,16 @@ impl Simulator for Arc<SimulatorService> {
         .await;
         let pool = match built {
             Ok(pool) => pool,
-            Err(Ok(e)) => return Err(e.into()),
-            Err(Err(message)) => {
+            Err(JobError::Refused(e)) => return Err(e.into()),
+            Err(JobError::Panicked(message)) => {
                 return Err(Status::internal(format!(
                     "building the pool panicked: {message}"
                 )));
             }
         };
         let intrinsics = *pool.env(0).expect("pools have envs").intrinsics();
-        let options = pool_options(pool.config());
-        let entry = self.registry.insert(reservation, pool, owner);
+        let options = pool_options(pool.config(), &images);
+        let entry = self.registry.insert(reservation, pool, owner, images);
         tracing::info!(pool = %entry.id, envs = entry.num_envs, seed = req.seed, connection = owner.map(|c| c.0), "pool created");
         Ok(Response::new(proto::CreatePoolResponse {
             pool_id: entry.id.clone(),
@@ -337,7 +354,7 @@ impl Simulator for Arc<SimulatorService> {
         let req = req.into_inner();
         let started = Instant::now();
         let reply = self
-            .with_pool(&req.pool_id.clone(), move |pool| {
+            .with_pool(&req.pool_id.clone(), move |pool, images| {
                 let ids = if req.env_ids.is_empty() {
                     Vec::new()
                 } else {
@@ -359,7 +376,7 @@ impl Simulator for Arc<SimulatorService> {
                 }
                 let seeds = (!req.seeds.is_empty()).then_some(req.seeds.as_slice());
                 pool.reset(&ids, seeds)?;
-                Ok(batch_response(pool, started))
+                batch_response(pool, images, started)
             })
             .await?;
         Ok(Response::new(reply))
@@ -422,7 +439,7 @@ impl Simulator for Arc<SimulatorService> {
             kinds.push(proto::ImageKind::Rgb);
         }
         let images = self
-            .with_pool(&req.pool_id.clone(), move |pool| {
+            .with_pool(&req.pool_id.clone(), move |pool, _| {
                 let ids = env_ids(&req.env_ids, pool.len())?;
                 kinds
                     .into_iter()
