@@ -3,6 +3,7 @@
 
 mod bench;
 mod demo;
+mod expert_eval;
 mod images;
 mod serve;
 mod service;
@@ -109,6 +110,25 @@ enum Command {
         /// Print one JSON object instead of a sentence.
         #[arg(long)]
         json: bool,
+    },
+    /// The expert planner's success / collision / planning-time table over seeded scenes,
+    /// one row per obstacle count.
+    Expert {
+        #[arg(long, default_value_t = 20)]
+        scenes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Obstacle counts, one row each, e.g. 0,3,5,7.
+        #[arg(long, default_value = "0,3,5,7", value_delimiter = ',')]
+        counts: Vec<usize>,
+        /// Envs planned and stepped in parallel.
+        #[arg(long, default_value_t = 2)]
+        envs: usize,
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        /// Wall-clock budget of one plan, seconds.
+        #[arg(long, default_value_t = 1.0)]
+        budget_s: f64,
     },
     /// Print the cost of physics, rendering, clouds and whole steps, and pool scaling.
     Bench {
@@ -249,6 +269,29 @@ fn main() -> Result<()> {
             warmup,
             steps,
             json,
+        ),
+        Command::Expert {
+            scenes,
+            seed,
+            ref counts,
+            envs,
+            threads,
+            budget_s,
+        } => expert_eval::run(
+            PoolConfig {
+                num_envs: envs,
+                threads,
+                seed,
+                auto_reset: false,
+                env,
+            },
+            scenes,
+            seed,
+            counts,
+            hcg_core::expert::planner::PlannerParams {
+                time_budget_s: budget_s,
+                ..Default::default()
+            },
         ),
         Command::Bench {
             envs,

@@ -15,6 +15,7 @@ use crate::cloud::{CloudConfig, CloudMemory};
 use crate::config::EnvConfig;
 use crate::episode::{BodyClass, StepInfo, Termination, is_collision};
 use crate::error::CoreError;
+use crate::expert::planner::{self, ExpertCache, Plan, PlanFailure, PlanInput, PlannerParams};
 use crate::mjcf::{PlacedObject, TABLE_TOP_Z_M, object_body_name, scene_xml};
 use crate::objects::{ObjectModel, catalogue};
 use crate::rng::{Rng, mix_seed};
@@ -37,7 +38,7 @@ const LIFT_STEP_M: f64 = 0.03;
 /// Region between the finger pads, hand frame: |x| <= half width, |y| <= opening, z range.
 const BETWEEN_FINGERS_HALF_X_M: f32 = 0.012;
 const BETWEEN_FINGERS_HALF_Y_M: f32 = 0.04;
-const BETWEEN_FINGERS_Z_M: (f32, f32) = (0.085, 0.115);
+const BETWEEN_FINGERS_Z_M: (f32, f32) = (0.085, 0.100);
 /// Start pose sanity check: TCP distance to the target.
 const START_DISTANCE_M: (f64, f64) = (0.2, 0.65);
 
@@ -588,6 +589,50 @@ impl Env {
                 model: o.model.clone(),
             })
             .collect()
+    }
+
+    /// The expert's plan from the current state to a grasp of the target (see `expert`).
+    pub fn plan_expert(
+        &mut self,
+        cache: &ExpertCache,
+        params: &PlannerParams,
+    ) -> Result<Plan, PlanFailure> {
+        let objects = self.objects();
+        let sim = self.sim.as_mut().ok_or(PlanFailure::NoScene)?;
+        let qpos = sim.data.qpos().to_vec();
+        let target_model = sim.layout[0].model.clone();
+        planner::plan(
+            PlanInput {
+                scratch: &mut sim.scratch,
+                qpos: &qpos,
+                ids: &sim.ids,
+                body_class: &sim.body_class,
+                objects: &objects,
+                target_model: &target_model,
+            },
+            cache,
+            params,
+        )
+    }
+
+    /// The first configuration of a joint path (fingers open, objects where they are now) at
+    /// which a robot link touches an obstacle or the table, under MuJoCo's own contacts; the
+    /// target counts too unless `allow_target`.
+    pub fn first_robot_contact(
+        &mut self,
+        path: &[[f64; ARM_JOINTS]],
+        allow_target: bool,
+    ) -> Option<usize> {
+        let sim = self.sim.as_mut()?;
+        let qpos = sim.data.qpos().to_vec();
+        sim.scratch.qpos_mut().copy_from_slice(&qpos);
+        planner::first_contact(
+            &mut sim.scratch,
+            &sim.ids,
+            &sim.body_class,
+            path,
+            allow_target,
+        )
     }
 
     /// Direct access to the simulation, for tests and tools (not for policies).

@@ -14,6 +14,7 @@ pub mod config;
 pub mod env;
 pub mod episode;
 pub mod error;
+pub mod expert;
 pub mod mjcf;
 pub mod objects;
 mod osmesa;

@@ -267,6 +267,11 @@ fn points_bounds(points: impl Iterator<Item = [f64; 3]>) -> ([f64; 3], [f64; 3])
 
 /// Bounds of a binary STL file's vertices.
 fn stl_bounds(path: &Path) -> Result<([f64; 3], [f64; 3]), CoreError> {
+    Ok(points_bounds(stl_vertices(path)?.into_iter()))
+}
+
+/// The vertices of a binary STL file (three per triangle, repeats included).
+pub fn stl_vertices(path: &Path) -> Result<Vec<[f64; 3]>, CoreError> {
     let bytes = std::fs::read(path).map_err(|e| CoreError::Asset {
         path: path.to_path_buf(),
         reason: format!("{e} (run scripts/setup.sh)"),
@@ -289,11 +294,10 @@ fn stl_bounds(path: &Path) -> Result<([f64; 3], [f64; 3]), CoreError> {
         };
         [f(0), f(1), f(2)]
     };
-    Ok(points_bounds(
-        (0..n)
-            .flat_map(|t| (0..3).map(move |k| (t, k)))
-            .map(|(t, k)| vertex(t, k)),
-    ))
+    Ok((0..n)
+        .flat_map(|t| (0..3).map(move |k| (t, k)))
+        .map(|(t, k)| vertex(t, k))
+        .collect())
 }
 
 #[cfg(test)]

@@ -12,6 +12,7 @@ use crate::config::EnvConfig;
 use crate::env::{Env, JOINT_DIMS, check_action};
 use crate::episode::StepInfo;
 use crate::error::CoreError;
+use crate::expert::planner::{ExpertCache, Plan, PlanFailure, PlannerParams};
 use crate::objects::catalogue;
 use crate::rng::mix_seed;
 
@@ -58,6 +59,7 @@ pub struct EnvPool {
     episodes: Vec<u64>,
     threads: Arc<rayon::ThreadPool>,
     cfg: PoolConfig,
+    expert: Arc<ExpertCache>,
     pub batch: Batch,
 }
 
@@ -111,6 +113,7 @@ impl EnvPool {
             episodes: vec![0; b],
             threads,
             cfg,
+            expert: Arc::new(ExpertCache::default()),
             batch,
         })
     }
@@ -288,6 +291,38 @@ impl EnvPool {
         self.gather();
         self.batch.was_reset.fill(false);
         Ok(ids.iter().map(|&i| self.batch.infos[i]).collect())
+    }
+
+    /// The expert's plans for the envs in `ids` from their current states, computed in
+    /// parallel; grasp sets are cached across the pool's scenes.
+    pub fn plan_expert(
+        &mut self,
+        ids: &[usize],
+        params: &PlannerParams,
+    ) -> Result<Vec<Result<Plan, PlanFailure>>, CoreError> {
+        let mut selected = vec![false; self.envs.len()];
+        for &i in ids {
+            if i >= self.envs.len() {
+                return Err(CoreError::UnknownEnv {
+                    env: i,
+                    size: self.envs.len(),
+                });
+            }
+            selected[i] = true;
+        }
+        let cache = self.expert.clone();
+        let envs = &mut self.envs;
+        let mut plans: Vec<(usize, Result<Plan, PlanFailure>)> = self.threads.install(|| {
+            envs.par_iter_mut()
+                .enumerate()
+                .filter(|(i, _)| selected[*i])
+                .map(|(i, env)| (i, env.plan_expert(&cache, params)))
+                .collect()
+        });
+        let order: std::collections::HashMap<usize, usize> =
+            ids.iter().enumerate().map(|(k, &i)| (i, k)).collect();
+        plans.sort_by_key(|(i, _)| order[i]);
+        Ok(plans.into_iter().map(|(_, p)| p).collect())
     }
 
     /// RGB pictures (rows top-down, 3 bytes a pixel) of the envs in `ids`, rendered in parallel
