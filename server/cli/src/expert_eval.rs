@@ -22,6 +22,8 @@ pub struct Outcome {
     pub grasp_error_m: Option<f64>,
     pub plan_steps: usize,
     pub lifted_m: f32,
+    pub target: String,
+    pub approach_z: f64,
 }
 
 /// Runs the expert on scenes `seeds`, `cfg.num_envs` at a time.
@@ -41,14 +43,24 @@ pub fn run_scenes(cfg: &PoolConfig, seeds: &[u64], params: &PlannerParams) -> Re
         let plans = pool.plan_expert(&ids, params)?;
         let mut results: Vec<Outcome> = plans
             .iter()
-            .map(|p| match p {
+            .enumerate()
+            .map(|(i, p)| match p {
                 Ok(plan) => Outcome {
+                    target: pool
+                        .env(i)
+                        .map(|e| e.objects()[0].name.clone())
+                        .unwrap_or_default(),
+                    approach_z: (plan.world_from_grasp.rotation * nalgebra::Vector3::z()).z,
                     planned: true,
                     plan_s: plan.planning_time_s,
                     plan_steps: plan.world_from_hand.len(),
                     ..Default::default()
                 },
                 Err(e) => Outcome {
+                    target: pool
+                        .env(i)
+                        .map(|e| e.objects()[0].name.clone())
+                        .unwrap_or_default(),
                     failure: Some(e.to_string()),
                     ..Default::default()
                 },
@@ -157,8 +169,14 @@ pub fn run(
             *reasons.entry(key).or_default() += 1;
             if std::env::var_os("HCG_EXPERT_DEBUG").is_some() {
                 eprintln!(
-                    "  {:?} steps {} of {} grasp error {:?} lifted {:.3}",
-                    o.termination, o.steps, o.plan_steps, o.grasp_error_m, o.lifted_m
+                    "  {:?} steps {} of {} grasp error {:?} lifted {:.3} target {} approach z {:.2}",
+                    o.termination,
+                    o.steps,
+                    o.plan_steps,
+                    o.grasp_error_m,
+                    o.lifted_m,
+                    o.target,
+                    o.approach_z
                 );
             }
         }

@@ -635,6 +635,13 @@ impl Env {
         )
     }
 
+    /// The hand pose (world) at arm configuration `q`, by forward kinematics on scratch data.
+    pub fn hand_pose_at(&mut self, q: &[f64; ARM_JOINTS]) -> Option<Isometry3<f64>> {
+        let sim = self.sim.as_mut()?;
+        crate::expert::arm_model::pose_arm(&mut sim.scratch, &sim.ids, q);
+        Some(body_pose(&sim.scratch, sim.ids.hand_body))
+    }
+
     /// Direct access to the simulation, for tests and tools (not for policies).
     pub fn sim_data_mut(&mut self) -> Option<&mut MjData<Arc<MjModel>>> {
         self.sim.as_mut().map(|s| &mut s.data)

@@ -10,7 +10,9 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use parry3d_f64::math::Pose;
 use parry3d_f64::query::Ray;
+use parry3d_f64::shape::SharedShape;
 
 use super::geometry::{ObjectShape, from_vec, gripper_hits, to_pose, vec};
 use crate::error::CoreError;
@@ -51,7 +53,7 @@ impl Default for GraspParams {
             approaches: 8,
             max_normal_angle_rad: 0.35,
             max_width_m: 0.074,
-            max_grasps: 400,
+            max_grasps: 1000,
         }
     }
 }
@@ -111,40 +113,90 @@ pub fn sample_grasps(model: &ObjectModel, params: &GraspParams) -> Result<Vec<Gr
             continue;
         }
         let centre_point = 0.5 * (p1 + p2);
-        let perp = axis
-            .cross(&if axis.z.abs() < 0.9 {
-                Vector3::z()
-            } else {
-                Vector3::x()
-            })
-            .normalize();
-        for k in 0..params.approaches {
-            let angle = std::f64::consts::TAU * (k as f64 + rng.unit()) / params.approaches as f64;
-            let approach =
-                UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle) * perp;
-            // Resting objects cannot be grasped from below the table.
-            if approach.z > 0.3 {
-                continue;
+        let mut pairs = vec![(centre_point, axis, width, quality)];
+        // The same pair with a level closing axis, if it still holds: a tilted axis tilts the
+        // wide fingers, and the lower one reaches the table first.
+        if axis.z.abs() > 1e-3 && axis.z.abs() < 0.5 {
+            let level = Vector3::new(axis.x, axis.y, 0.0).normalize();
+            if let Some((w, q)) = antipodal_along(&shape.shape, &pose, &centre_point, &level, reach)
+            {
+                if w <= params.max_width_m && q >= cos_max {
+                    pairs.push((centre_point, level, w, q));
+                }
             }
-            let x = axis.cross(&approach);
-            let rot = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, axis, approach]));
-            let rotation = UnitQuaternion::from_rotation_matrix(&rot);
-            let tcp = Vector3::from(TCP_IN_HAND_M);
-            let origin = centre_point - rotation * tcp;
-            let object_from_hand = Isometry3::from_parts(Translation3::from(origin), rotation);
-            if gripper_hits(&object_from_hand, &placed, 0.002) {
-                continue;
+        }
+        for (centre_point, axis, width, quality) in pairs {
+            let perp = axis
+                .cross(&if axis.z.abs() < 0.9 {
+                    Vector3::z()
+                } else {
+                    Vector3::x()
+                })
+                .normalize();
+            // Random approaches around the closing axis, plus the most nearly top-down one.
+            let down = Vector3::new(0.0, 0.0, -1.0);
+            let straight_down = (down - axis * axis.dot(&down)).try_normalize(1e-6);
+            for k in 0..=params.approaches {
+                let approach = if k == params.approaches {
+                    match straight_down {
+                        Some(v) => v,
+                        None => continue,
+                    }
+                } else {
+                    let angle =
+                        std::f64::consts::TAU * (k as f64 + rng.unit()) / params.approaches as f64;
+                    UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle)
+                        * perp
+                };
+                // Resting objects cannot be grasped from below the table.
+                if approach.z > 0.3 {
+                    continue;
+                }
+                let x = axis.cross(&approach);
+                let rot =
+                    Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, axis, approach]));
+                let rotation = UnitQuaternion::from_rotation_matrix(&rot);
+                let tcp = Vector3::from(TCP_IN_HAND_M);
+                let origin = centre_point - rotation * tcp;
+                let object_from_hand = Isometry3::from_parts(Translation3::from(origin), rotation);
+                if gripper_hits(&object_from_hand, &placed, 0.002) {
+                    continue;
+                }
+                grasps.push(Grasp {
+                    object_from_hand,
+                    width_m: width,
+                    quality,
+                });
             }
-            grasps.push(Grasp {
-                object_from_hand,
-                width_m: width,
-                quality,
-            });
         }
     }
-    grasps.sort_by(|a, b| b.quality.total_cmp(&a.quality));
+    // Keep a spread of approach directions: many grasps tie on quality (flat faces), and
+    // truncating by it alone can drop every top-down grasp of a low object.
+    for i in (1..grasps.len()).rev() {
+        grasps.swap(i, rng.below(i + 1));
+    }
     grasps.truncate(params.max_grasps);
+    grasps.sort_by(|a, b| b.quality.total_cmp(&a.quality));
     Ok(grasps)
+}
+
+/// The two contacts of fingers closing along `axis` through `centre`: (their distance, the
+/// worst cosine between a contact normal and the axis), or None if a ray misses.
+pub fn antipodal_along(
+    shape: &SharedShape,
+    pose: &Pose,
+    centre: &Vector3<f64>,
+    axis: &Vector3<f64>,
+    reach: f64,
+) -> Option<(f64, f64)> {
+    let hit = |from: Vector3<f64>, dir: Vector3<f64>| {
+        shape
+            .cast_ray_and_get_normal(pose, &Ray::new(vec(&from), vec(&dir)), 2.0 * reach, true)
+            .map(|h| (from + dir * h.time_of_impact, from_vec(h.normal)))
+    };
+    let (p1, n1) = hit(centre + axis * reach, -axis)?;
+    let (p2, n2) = hit(centre - axis * reach, *axis)?;
+    Some(((p1 - p2).norm(), n1.dot(axis).min(-n2.dot(axis))))
 }
 
 fn random_unit(rng: &mut Rng) -> Vector3<f64> {
@@ -160,7 +212,7 @@ fn random_unit(rng: &mut Rng) -> Vector3<f64> {
 #[derive(Default)]
 pub struct GraspCache {
     sets: Mutex<HashMap<String, Arc<Vec<Grasp>>>>,
-    params: GraspParams,
+    pub params: GraspParams,
 }
 
 impl GraspCache {

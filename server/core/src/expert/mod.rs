@@ -8,3 +8,4 @@ pub mod chomp;
 pub mod geometry;
 pub mod grasps;
 pub mod planner;
+pub mod rollout;

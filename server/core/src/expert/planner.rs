@@ -18,7 +18,7 @@ use super::geometry::{
     ObjectShape, PlacedShape, SceneGeometry, gripper_hits, gripper_lowest_z, signed_distance,
     to_pose,
 };
-use super::grasps::{GraspCache, GraspParams};
+use super::grasps::{GraspCache, GraspParams, antipodal_along, grasp_centre};
 use crate::env::ObjectState;
 use crate::episode::BodyClass;
 use crate::error::CoreError;
@@ -198,6 +198,8 @@ pub fn plan(
     let hand_now = body_pose(scratch, ids.hand_body);
 
     // Goal set: grasps in the scene, preferred top-down and close to the current orientation.
+    // (Rejections counted for the debug line.)
+    let rejected = std::cell::RefCell::new([0usize; 5]);
     let mut candidates: Vec<(f64, Isometry3<f64>, Isometry3<f64>)> = grasps
         .iter()
         .filter_map(|g| {
@@ -208,9 +210,15 @@ pub fn plan(
             if low > 0.0 && approach.z < -0.3 {
                 let back = low / -approach.z;
                 if back > MAX_SHALLOWER_M {
+                    rejected.borrow_mut()[3] += 1;
                     return None;
                 }
                 grasp.translation.vector -= approach * back;
+                // Higher up, a curved side may no longer hold: the contacts must stay antipodal.
+                if !still_antipodal(&target, &grasp, &cache.grasps.params) {
+                    rejected.borrow_mut()[4] += 1;
+                    return None;
+                }
             }
             let standoff = Isometry3::from_parts(
                 Translation3::from(grasp.translation.vector - approach * params.standoff_m),
@@ -224,7 +232,12 @@ pub fn plan(
                         .filter(|o| with_target || !o.is_target)
                         .all(|o| !gripper_hits(pose, o, 0.004))
             };
-            if !free(&grasp, false) || !free(&standoff, true) {
+            if !free(&grasp, false) {
+                rejected.borrow_mut()[0] += 1;
+                return None;
+            }
+            if !free(&standoff, true) {
+                rejected.borrow_mut()[1] += 1;
                 return None;
             }
             // The straight approach must stay clear of the obstacles too.
@@ -234,6 +247,7 @@ pub fn plan(
                     grasp.rotation,
                 );
                 if !free(&mid, false) {
+                    rejected.borrow_mut()[2] += 1;
                     return None;
                 }
             }
@@ -249,21 +263,25 @@ pub fn plan(
         ..IkParams::default()
     };
     let mut goals = Vec::new();
+    let (mut unreached, mut touching) = (0, 0);
     for (_, grasp, standoff) in &candidates {
         if goals.len() >= params.max_goals || Instant::now() > deadline {
             break;
         }
         let s = solve_ik(scratch, ids, &q_now, standoff, &ik);
         if !s.converged(&ik) {
+            unreached += 1;
             continue;
         }
         let g = solve_ik(scratch, ids, &s.q, grasp, &ik);
         if !g.converged(&ik) {
+            unreached += 1;
             continue;
         }
         if first_contact(scratch, ids, body_class, &[s.q], true).is_some()
             || first_contact(scratch, ids, body_class, &[g.q], false).is_some()
         {
+            touching += 1;
             continue;
         }
         goals.push(Goal {
@@ -275,8 +293,9 @@ pub fn plan(
     }
     if std::env::var_os("HCG_EXPERT_DEBUG").is_some() {
         eprintln!(
-            "plan: {} grasps, {} free in the scene, {} goals",
+            "plan: {} grasps, rejected {:?} (grasp, standoff, approach, too low, slips when raised), {} free, {unreached} unreached, {touching} touching, {} goals",
             grasps.len(),
+            rejected.borrow(),
             candidates.len(),
             goals.len()
         );
@@ -317,7 +336,9 @@ pub fn plan(
             &ids.arm_range,
             &params.chomp,
             &mut cost,
-            || Instant::now() < deadline,
+            // A fixed iteration count keeps plans deterministic; the budget is checked between
+            // goals.
+            || true,
         );
         let to_standoff = trajectory.waypoints;
         if first_contact(scratch, ids, body_class, &densify(&to_standoff, 0.02), true).is_some() {
@@ -363,6 +384,23 @@ pub fn plan(
         goals: goals.len(),
         tried,
     })
+}
+
+/// Are the contacts where the closed fingers would meet `target` from the grasp centre of
+/// `world_from_hand` still antipodal? The pads' friction (1.0 against the objects' 1.0) holds
+/// up to 45 degrees; the sampler asks 20, a raised grasp gets 30.
+fn still_antipodal(
+    target: &PlacedShape,
+    world_from_hand: &Isometry3<f64>,
+    params: &GraspParams,
+) -> bool {
+    let centre = grasp_centre(world_from_hand).coords;
+    let axis = world_from_hand.rotation * Vector3::y();
+    antipodal_along(&target.shape, &target.pose, &centre, &axis, 0.2).is_some_and(
+        |(width, quality)| {
+            width <= params.max_width_m && quality >= (params.max_normal_angle_rad + 0.17).cos()
+        },
+    )
 }
 
 /// The straight approach from the standoff to the grasp, by IK at a few points along it.

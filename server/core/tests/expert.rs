@@ -1,0 +1,154 @@
+//! The expert on real scenes: plans are collision-free under MuJoCo's own contacts, end at the
+//! chosen grasp, are the same for the same seed, and executing one closed-loop grasps.
+
+use hcg_core::expert::planner::{ExpertCache, PlannerParams, densify};
+use hcg_core::expert::rollout::{RolloutParams, run_rollouts};
+use hcg_core::pool::{EnvPool, PoolConfig};
+use hcg_core::robot::delta_between;
+use hcg_core::{Env, EnvConfig, Termination};
+
+fn env_with_obstacles(n: usize) -> Env {
+    let cfg = EnvConfig {
+        min_obstacles: n,
+        max_obstacles: n,
+        num_points: 1024,
+        max_target_points: 256,
+        ..Default::default()
+    };
+    Env::new(0, cfg, &hcg_core::deps_dir()).expect("env (did scripts/setup.sh run?)")
+}
+
+#[test]
+fn plans_are_collision_free_and_end_at_the_grasp() {
+    let mut env = env_with_obstacles(5);
+    let cache = ExpertCache::default();
+    let params = PlannerParams::default();
+    let mut planned = 0;
+    for seed in 0..8 {
+        env.reset(700 + seed).unwrap();
+        let Ok(plan) = env.plan_expert(&cache, &params) else {
+            continue;
+        };
+        planned += 1;
+        let path = densify(&plan.joint_path, 0.01);
+        assert_eq!(
+            env.first_robot_contact(&path, true),
+            None,
+            "seed {seed}: the arm touches an obstacle or the table"
+        );
+        let end = env.hand_pose_at(plan.joint_path.last().unwrap()).unwrap();
+        let err = (end.translation.vector - plan.world_from_grasp.translation.vector).norm();
+        assert!(
+            err < 0.01,
+            "seed {seed}: the path ends {err} m from the grasp"
+        );
+        assert!(plan.world_from_grasp.rotation.angle_to(&end.rotation) < 0.05);
+        assert_eq!(plan.world_from_hand.last(), Some(&plan.world_from_grasp));
+        assert_eq!(plan.actions.len(), plan.world_from_hand.len());
+        assert!(
+            plan.planning_time_s < 2.0,
+            "seed {seed}: {} s",
+            plan.planning_time_s
+        );
+    }
+    assert!(planned >= 6, "only {planned} of 8 scenes planned");
+}
+
+#[test]
+fn the_same_seed_gives_the_same_plan() {
+    let mut env = env_with_obstacles(3);
+    let params = PlannerParams::default();
+    env.reset(42).unwrap();
+    let a = env.plan_expert(&ExpertCache::default(), &params).unwrap();
+    env.reset(42).unwrap();
+    let b = env.plan_expert(&ExpertCache::default(), &params).unwrap();
+    assert_eq!(a.joint_path, b.joint_path);
+    assert_eq!(a.actions, b.actions);
+}
+
+#[test]
+fn executing_a_plan_closed_loop_reaches_the_grasp_and_lifts() {
+    let mut env = env_with_obstacles(3);
+    let cache = ExpertCache::default();
+    let mut successes = 0;
+    for seed in 0..4 {
+        env.reset(900 + seed).unwrap();
+        let plan = env.plan_expert(&cache, &PlannerParams::default()).unwrap();
+        let mut info = None;
+        for target in &plan.world_from_hand {
+            let now = env.world_from_ee().unwrap();
+            let a = delta_between(&now, target).map(|v| v as f32);
+            let i = *env.step(&a, false).unwrap();
+            if i.done {
+                info = Some(i);
+                break;
+            }
+        }
+        let info = match info {
+            Some(i) => i,
+            None => {
+                let err = (env.world_from_ee().unwrap().translation.vector
+                    - plan.world_from_grasp.translation.vector)
+                    .norm();
+                assert!(
+                    err < 0.01,
+                    "seed {seed}: the hand stopped {err} m from the grasp"
+                );
+                *env.step(&[0.0; 6], true).unwrap()
+            }
+        };
+        assert_ne!(
+            info.termination,
+            Some(Termination::Collision),
+            "seed {seed}"
+        );
+        successes += (info.termination == Some(Termination::Success)) as usize;
+    }
+    assert!(
+        successes >= 3,
+        "{successes} of 4 expert grasps lifted the target"
+    );
+}
+
+#[test]
+fn perturbed_rollouts_replan_and_label_every_step() {
+    let cfg = PoolConfig {
+        num_envs: 2,
+        threads: 2,
+        seed: 0,
+        auto_reset: false,
+        env: EnvConfig {
+            max_obstacles: 3,
+            num_points: 512,
+            max_target_points: 128,
+            ..Default::default()
+        },
+    };
+    let mut pool = EnvPool::new(cfg, &hcg_core::deps_dir()).unwrap();
+    let params = RolloutParams {
+        perturb_probability: 0.5,
+        noise_seed: 1,
+        ..Default::default()
+    };
+    let mut episodes = Vec::new();
+    run_rollouts(&mut pool, &[5, 6, 7], &params, |e| {
+        episodes.push(e);
+        true
+    })
+    .unwrap();
+    assert_eq!(episodes.len(), 3);
+    let mut seeds: Vec<u64> = episodes.iter().map(|e| e.scene_seed).collect();
+    seeds.sort();
+    assert_eq!(seeds, vec![5, 6, 7]);
+    let mut replans = 0;
+    for e in episodes.iter().filter(|e| e.failure.is_none()) {
+        assert!(!e.steps.is_empty() && e.steps.last().unwrap().info.done);
+        for s in &e.steps {
+            assert_eq!(s.points.len(), 512 * 4);
+            assert_eq!(s.perturbed, s.executed_action != s.expert_action);
+            assert!(s.expert_grasp || !s.ee_from_plan.is_empty());
+        }
+        replans += e.replans;
+    }
+    assert!(replans > 0, "no step was perturbed and replanned");
+}
