@@ -119,10 +119,10 @@ pub fn sample_grasps(model: &ObjectModel, params: &GraspParams) -> Result<Vec<Gr
         if axis.z.abs() > 1e-3 && axis.z.abs() < 0.5 {
             let level = Vector3::new(axis.x, axis.y, 0.0).normalize();
             if let Some((w, q)) = antipodal_along(&shape.shape, &pose, &centre_point, &level, reach)
+                && w <= params.max_width_m
+                && q >= cos_max
             {
-                if w <= params.max_width_m && q >= cos_max {
-                    pairs.push((centre_point, level, w, q));
-                }
+                pairs.push((centre_point, level, w, q));
             }
         }
         for (centre_point, axis, width, quality) in pairs {
