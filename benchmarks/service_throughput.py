@@ -27,8 +27,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-import hcg  # noqa: E402
 from conftest import BINARY, Server  # noqa: E402  (the tests' real-server launcher)
+
+import hcg  # noqa: E402
 
 
 def pattern_actions(t: int, n: int) -> np.ndarray:

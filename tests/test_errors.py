@@ -4,9 +4,10 @@ and the server (and the other pools) carry on."""
 from __future__ import annotations
 
 import grpc
-import hcg
 import numpy as np
 import pytest
+
+import hcg
 from hcg.client.tensor import encode
 from hcg.v1 import sim_pb2 as pb
 

@@ -9,8 +9,9 @@ import textwrap
 import threading
 import time
 
-import hcg
 import numpy as np
+
+import hcg
 
 
 def wait_until(predicate, timeout_s: float = 10.0) -> bool:

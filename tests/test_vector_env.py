@@ -6,8 +6,9 @@ from __future__ import annotations
 import subprocess
 import sys
 
-import hcg
 import numpy as np
+
+import hcg
 from hcg.v1 import sim_pb2 as pb
 
 

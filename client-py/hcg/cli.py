@@ -1,5 +1,6 @@
 """``python -m hcg``: the command line. ``info ADDRESS`` describes a server; ``render ADDRESS``
-writes pictures of a few seeded scenes."""
+writes pictures of a few seeded scenes; ``collect ADDRESS --out DIR`` writes expert episodes
+to a dataset (resumable)."""
 
 from __future__ import annotations
 
@@ -56,6 +57,72 @@ def cmd_render(args: argparse.Namespace) -> None:
     print(f"wrote {4 * args.envs} pictures to {out}")
 
 
+def parse_range(text: str) -> tuple[int, int]:
+    lo, _, hi = text.partition("-")
+    return int(lo), int(hi or lo)
+
+
+def cmd_collect(args: argparse.Namespace) -> None:
+    import hcg
+    from hcg.data import ExpertDatasetWriter
+
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        tqdm = None
+    lo, hi = parse_range(args.obstacles)
+    options = {
+        "object_set": args.objects,
+        "split": args.split,
+        "min_obstacles": lo,
+        "max_obstacles": hi,
+        "num_points": args.num_points,
+    }
+    rollout = {
+        "perturb_probability": args.perturb,
+        "noise_seed": args.noise_seed,
+        "time_budget_s": args.budget,
+    }
+    with Client(args.address, timeout_s=args.timeout) as client:
+        info = client.info()
+        meta = {
+            "format": "hcg-expert-v1",
+            "hcg_version": hcg.__version__,
+            "server_version": info.server_version,
+            "api_version": info.api_version,
+            "mujoco_version": info.mujoco_version,
+            "options": options,
+            "rollout": rollout,
+            "requested_seeds": {"first": args.seed, "count": args.scenes},
+        }
+        writer = ExpertDatasetWriter(args.out, meta, chunk_episodes=args.chunk)
+        wanted = range(args.seed, args.seed + args.scenes)
+        done = writer.done_seeds()
+        todo = [s for s in wanted if s not in done]
+        bar = (
+            tqdm(total=len(wanted), initial=len(wanted) - len(todo), unit="episode")
+            if tqdm
+            else None
+        )
+        ends: dict[str, int] = {}
+        try:
+            if todo:
+                for ep in client.rollout(todo, num_envs=args.envs, **rollout, **options):
+                    writer.add(ep)
+                    key = ep["termination"] if not ep["failure"] else "no plan"
+                    ends[key] = ends.get(key, 0) + 1
+                    if bar:
+                        bar.update(1)
+                        bar.set_postfix(ends)
+        finally:
+            writer.flush()
+            if bar:
+                bar.close()
+    total = len(writer.index)
+    steps = sum(e["steps"] for e in writer.index)
+    print(f"{args.out}: {total} episodes ({steps} steps); this run: {ends or 'nothing to do'}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hcg", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -70,10 +137,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="out/render")
     p.add_argument("--timeout", type=float, default=5.0)
     p.set_defaults(func=cmd_render)
+    p = sub.add_parser("collect", help="write expert episodes to a dataset folder (resumable)")
+    p.add_argument("address", nargs="?", default="127.0.0.1:50051")
+    p.add_argument("--out", required=True, help="dataset folder (created, or resumed)")
+    p.add_argument("--scenes", type=int, default=100, help="episodes: seeds SEED .. SEED+N-1")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--envs", type=int, default=4, help="envs the server steps in parallel")
+    p.add_argument("--obstacles", default="0-7", help="obstacle count or range, e.g. 3-7")
+    p.add_argument("--objects", default="procedural", choices=["procedural", "household"])
+    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p.add_argument("--num-points", type=int, default=4096)
+    p.add_argument("--perturb", type=float, default=0.0, help="DART: chance per step of noise")
+    p.add_argument("--noise-seed", type=int, default=0)
+    p.add_argument("--budget", type=float, default=1.0, help="seconds per plan")
+    p.add_argument("--chunk", type=int, default=16, help="episodes per chunk file")
+    p.add_argument("--timeout", type=float, default=5.0)
+    p.set_defaults(func=cmd_collect)
     args = parser.parse_args(argv)
     try:
         args.func(args)
-    except HcgError as e:
+    except (HcgError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     return 0

@@ -190,6 +190,69 @@ class Client:
         reply = self._call("Render", req)
         return {_IMAGE_NAMES[img.kind]: decode(img.pixels) for img in reply.images}
 
+    def plan(
+        self,
+        pool_id: str,
+        env_ids: Sequence[int] | None = None,
+        time_budget_s: float | None = None,
+    ) -> list[dict[str, Any]]:
+        """The expert's plans from the envs' current states, one dict per env: ``found``,
+        ``failure``, ``world_from_hand`` (K, 4, 4), ``joint_path`` (M, 7), ``actions`` (K, 6),
+        ``world_from_grasp`` (4, 4), ``planning_time_s``, ``goals``."""
+        req = pb.PlanRequest(
+            pool_id=pool_id,
+            env_ids=[] if env_ids is None else [int(i) for i in env_ids],
+        )
+        if time_budget_s is not None:
+            req.time_budget_s = time_budget_s
+        reply = self._call("Plan", req)
+        out = []
+        for p in reply.plans:
+            d: dict[str, Any] = {
+                "env_id": p.env_id,
+                "found": p.found,
+                "failure": p.failure,
+                "planning_time_s": p.planning_time_s,
+                "goals": p.goals,
+            }
+            for name in ("world_from_hand", "joint_path", "actions", "world_from_grasp"):
+                d[name] = decode(getattr(p, name)) if p.found else None
+            out.append(d)
+        return out
+
+    def rollout(
+        self,
+        scene_seeds: Sequence[int],
+        num_envs: int = 4,
+        perturb_probability: float = 0.0,
+        perturb_translation_m: float | None = None,
+        perturb_rotation_rad: float | None = None,
+        noise_seed: int = 0,
+        time_budget_s: float | None = None,
+        **options: Any,
+    ) -> Iterator[dict[str, Any]]:
+        """Expert episodes on the seeded scenes, as they finish (not in seed order): dicts of
+        per-step arrays (see ``RolloutEpisode`` in the proto) plus ``scene_seed``,
+        ``termination`` (a name), ``failure``, ``replans``, ``planning_time_s``."""
+        req = pb.RolloutRequest(
+            scene_seeds=[int(s) for s in scene_seeds],
+            num_envs=num_envs,
+            options=pool_options(**options),
+            perturb_probability=perturb_probability,
+            noise_seed=noise_seed,
+        )
+        if perturb_translation_m is not None:
+            req.perturb_translation_m = perturb_translation_m
+        if perturb_rotation_rad is not None:
+            req.perturb_rotation_rad = perturb_rotation_rad
+        if time_budget_s is not None:
+            req.time_budget_s = time_budget_s
+        try:
+            for ep in self.stub.Rollout(req):
+                yield episode_dict(ep)
+        except grpc.RpcError as e:
+            raise HcgError.from_rpc(e, "Rollout") from None
+
     def close(self) -> None:
         self.channel.close()
 
@@ -198,6 +261,36 @@ class Client:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+EPISODE_ARRAYS = (
+    "points",
+    "joints",
+    "remaining",
+    "expert_action",
+    "expert_goal",
+    "expert_grasp",
+    "executed_action",
+    "perturbed",
+    "ee_from_plan",
+    "plan_length",
+    "reward",
+    "done",
+)
+
+
+def episode_dict(ep: pb.RolloutEpisode) -> dict[str, Any]:
+    d: dict[str, Any] = {
+        "scene_seed": ep.scene_seed,
+        "failure": ep.failure,
+        "termination": TERMINATIONS.get(ep.termination, "?"),
+        "steps": ep.steps,
+        "replans": ep.replans,
+        "planning_time_s": ep.planning_time_s,
+    }
+    for name in EPISODE_ARRAYS:
+        d[name] = decode(getattr(ep, name))
+    return d
 
 
 def step_request(pool_id: str, actions: np.ndarray, grasp: np.ndarray | None) -> pb.StepRequest:

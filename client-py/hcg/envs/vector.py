@@ -35,6 +35,7 @@ INFO_KEYS = (
     "fresh_target_points",
     "grasp_attempted",
     "was_reset",
+    "world_from_ee",
 )
 
 
@@ -159,6 +160,12 @@ class HcgVectorEnv(gym.vector.VectorEnv):
     def render_images(self, kinds=("rgb", "depth", "labels", "overview"), env_ids=None):
         """Pictures for people: ``{kind: array}`` over ``env_ids`` (default all)."""
         return self.client.render(self.pool_id, kinds=kinds, env_ids=env_ids)
+
+    def expert_plan(self, env_ids=None, time_budget_s: float | None = None) -> list[dict]:
+        """The expert's plan for each env (default all) from its current state: numpy arrays
+        ``world_from_hand`` (K, 4, 4), ``actions`` (K, 6), ``joint_path``, ``world_from_grasp``,
+        with ``found``/``failure``. Following ``actions`` then grasping reaches the grasp."""
+        return self.client.plan(self.pool_id, env_ids=env_ids, time_budget_s=time_budget_s)
 
     def close_extras(self, **kwargs) -> None:
         if self._stream is not None:

@@ -660,6 +660,10 @@ struct Moved {
 
 /// Moves the arm's position targets from `q_from` to `q_to` over one control step (smoothly
 /// in the first 70% of it, then holding), checking contacts after every substep.
+/// Share of a control step over which the joint targets ramp to the IK solution; the rest lets
+/// the arm settle, so a step lands close to the pose it asked for.
+const RAMP_FRACTION: f64 = 0.5;
+
 fn move_arm(
     sim: &mut Sim,
     cfg: &EnvConfig,
@@ -668,7 +672,7 @@ fn move_arm(
     check_collision: bool,
 ) -> Moved {
     let n = cfg.substeps();
-    let ramp = ((n as f64) * 0.7).max(1.0);
+    let ramp = ((n as f64) * RAMP_FRACTION).max(1.0);
     let mut moved = Moved {
         collision: false,
         unstable: false,

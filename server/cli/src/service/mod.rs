@@ -4,6 +4,7 @@
 
 pub mod connection;
 pub mod error;
+pub mod expert;
 pub mod options;
 pub mod registry;
 pub mod simulator;

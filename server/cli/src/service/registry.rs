@@ -69,14 +69,14 @@ pub struct Registry {
     salt: u64,
 }
 
-/// Envs counted against the limit while their pool is built; released on drop unless the pool
-/// was inserted.
-pub struct Reservation<'a> {
-    registry: &'a Registry,
+/// Envs counted against the limit while their pool is built (or, for a rollout, while it
+/// runs); released on drop unless the pool was inserted.
+pub struct Reservation {
+    registry: Arc<Registry>,
     envs: usize,
 }
 
-impl Drop for Reservation<'_> {
+impl Drop for Reservation {
     fn drop(&mut self) {
         self.registry.state.lock().unwrap().reserved_envs -= self.envs;
     }
@@ -97,7 +97,7 @@ impl Registry {
     }
 
     /// Counts `envs` against the server's total before the pool is built.
-    pub fn reserve(&self, envs: usize) -> Result<Reservation<'_>, ServiceError> {
+    pub fn reserve(self: &Arc<Self>, envs: usize) -> Result<Reservation, ServiceError> {
         let mut s = self.state.lock().unwrap();
         let in_use = s.envs();
         if in_use + envs > self.limits.max_envs_total {
@@ -110,7 +110,7 @@ impl Registry {
         }
         s.reserved_envs += envs;
         Ok(Reservation {
-            registry: self,
+            registry: self.clone(),
             envs,
         })
     }
@@ -118,7 +118,7 @@ impl Registry {
     /// Registers a built pool under a new id.
     pub fn insert(
         &self,
-        reservation: Reservation<'_>,
+        mut reservation: Reservation,
         pool: EnvPool,
         owner: Option<ConnectionId>,
         step_images: Vec<ImageKind>,
@@ -140,9 +140,10 @@ impl Registry {
             in_flight: AtomicUsize::new(0),
         });
         s.pools.insert(id, entry.clone());
-        // The envs are now counted by the pool itself.
+        // The envs are now counted by the pool itself (the emptied reservation drops after the
+        // lock is released).
         s.reserved_envs -= reservation.envs;
-        std::mem::forget(reservation);
+        reservation.envs = 0;
         entry
     }
 
@@ -203,11 +204,11 @@ impl Registry {
 mod tests {
     use super::*;
 
-    fn registry(total: usize) -> Registry {
-        Registry::new(Limits {
+    fn registry(total: usize) -> Arc<Registry> {
+        Arc::new(Registry::new(Limits {
             max_envs_total: total,
             ..Limits::default()
-        })
+        }))
     }
 
     #[test]

@@ -15,6 +15,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::connection::ConnectionInfo;
 use super::error::ServiceError;
+use super::expert;
 use super::options::{pool_config, pool_options, step_images};
 use super::proto::{self, simulator_server::Simulator};
 use super::registry::{PoolEntry, Registry};
@@ -139,6 +140,15 @@ fn batch_response(
         .collect::<Result<Vec<_>, ServiceError>>()?;
     let b = pool.len();
     let p = pool.config().env.num_points;
+    let world_from_ee: Vec<f64> = (0..b)
+        .flat_map(|i| {
+            let pose = pool
+                .env(i)
+                .and_then(|e| e.world_from_ee())
+                .unwrap_or_else(nalgebra::Isometry3::identity);
+            expert::matrix(&pose)
+        })
+        .collect();
     let batch = &pool.batch;
     let infos = &batch.infos;
     let f32_of = |f: fn(&hcg_core::StepInfo) -> f32| {
@@ -177,13 +187,14 @@ fn batch_response(
             fresh_target_points: Some(u32_of(|i| i.fresh_target_points)),
             grasp_attempted: Some(bool_of(|i| i.grasp_attempted)),
             was_reset: Some(tensor::bools(batch.was_reset.iter().copied(), &[b])),
+            world_from_ee: Some(tensor::f64s(&world_from_ee, &[b, 4, 4])),
         }),
         server_time_s: started.elapsed().as_secs_f64(),
         images,
     })
 }
 
-fn termination_code(t: Option<Termination>) -> proto::Termination {
+pub fn termination_code(t: Option<Termination>) -> proto::Termination {
     match t {
         None => proto::Termination::None,
         Some(Termination::Success) => proto::Termination::Success,
@@ -419,6 +430,98 @@ impl Simulator for Arc<SimulatorService> {
                 }
             }
         });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn plan(
+        &self,
+        req: Request<proto::PlanRequest>,
+    ) -> Result<Response<proto::PlanResponse>, Status> {
+        let req = req.into_inner();
+        let params = expert::planner_params(req.time_budget_s)?;
+        let plans = self
+            .with_pool(&req.pool_id.clone(), move |pool, _| {
+                let ids = env_ids(&req.env_ids, pool.len())?;
+                for &i in &ids {
+                    if pool.env(i).and_then(|e| e.world_from_ee()).is_none() {
+                        return Err(ServiceError::Precondition(format!(
+                            "env {i} has no scene yet: call Reset first"
+                        )));
+                    }
+                }
+                let plans = pool.plan_expert(&ids, &params)?;
+                Ok(ids
+                    .iter()
+                    .zip(plans)
+                    .map(|(&i, p)| expert::env_plan(i, p))
+                    .collect())
+            })
+            .await?;
+        Ok(Response::new(proto::PlanResponse { plans }))
+    }
+
+    type RolloutStream = Pin<Box<dyn Stream<Item = Result<proto::RolloutEpisode, Status>> + Send>>;
+
+    async fn rollout(
+        &self,
+        req: Request<proto::RolloutRequest>,
+    ) -> Result<Response<Self::RolloutStream>, Status> {
+        let req = req.into_inner();
+        if req.scene_seeds.is_empty() || req.scene_seeds.len() > 1_000_000 {
+            return Err(ServiceError::invalid(
+                "scene_seeds",
+                format!("{} seeds: give 1 to 1000000", req.scene_seeds.len()),
+            )
+            .into());
+        }
+        let create = proto::CreatePoolRequest {
+            num_envs: if req.num_envs == 0 { 4 } else { req.num_envs },
+            seed: 0,
+            options: req.options.clone(),
+        };
+        let mut cfg = pool_config(&create, &self.defaults, &self.registry.limits)?;
+        cfg.auto_reset = false;
+        let params =
+            expert::rollout_params(&req, cfg.env.max_translation_m, cfg.env.max_rotation_rad)?;
+        let reservation = self.registry.reserve(cfg.num_envs)?;
+        let options = pool_options(&cfg, &[]);
+        let (tx, rx) = mpsc::channel(4);
+        let (threads, deps) = (self.threads.clone(), self.deps_dir.clone());
+        let seeds = req.scene_seeds;
+        tracing::info!(
+            envs = cfg.num_envs,
+            scenes = seeds.len(),
+            perturb = params.perturb_probability,
+            "rollout started"
+        );
+        // A thread of its own coordinates the rollout; the envs step on the shared rayon pool.
+        std::thread::Builder::new()
+            .name("hcg-rollout".into())
+            .spawn(move || {
+                let _reservation = reservation;
+                let num_points = cfg.env.num_points;
+                let outcome = catch_unwind(AssertUnwindSafe(|| {
+                    let mut pool = EnvPool::with_thread_pool(cfg, &deps, threads)?;
+                    hcg_core::expert::rollout::run_rollouts(&mut pool, &seeds, &params, |episode| {
+                        tx.blocking_send(Ok(expert::rollout_episode(episode, num_points, &options)))
+                            .is_ok()
+                    })
+                }));
+                let error = match outcome {
+                    Ok(Ok(())) => None,
+                    Ok(Err(e)) => Some(Status::from(ServiceError::Core(e))),
+                    Err(panic) => Some(Status::internal(format!(
+                        "the rollout panicked: {}",
+                        panic_message(&panic)
+                    ))),
+                };
+                if let Some(status) = error {
+                    tracing::warn!(error = %status.message(), "rollout failed");
+                    let _ = tx.blocking_send(Err(status));
+                }
+                tracing::info!("rollout finished");
+            })
+            .map_err(|e| Status::internal(format!("starting the rollout thread: {e}")))?;
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 

@@ -21,6 +21,10 @@ pub fn f32s(values: &[f32], shape: &[usize]) -> Tensor {
     tensor(Dtype::Float32, shape, bytemuck::cast_slice(values).to_vec())
 }
 
+pub fn f64s(values: &[f64], shape: &[usize]) -> Tensor {
+    tensor(Dtype::Float64, shape, bytemuck::cast_slice(values).to_vec())
+}
+
 pub fn u32s(values: &[u32], shape: &[usize]) -> Tensor {
     tensor(Dtype::Uint32, shape, bytemuck::cast_slice(values).to_vec())
 }

@@ -1,0 +1,168 @@
+//! The expert through the API: plans for envs of a pool, and streamed batch rollouts. Request
+//! checks and conversions only; the planner and the rollout loop live in the core.
+
+use hcg_core::expert::planner::{Plan, PlanFailure, PlannerParams};
+use hcg_core::expert::rollout::{RolloutEpisode, RolloutParams};
+use nalgebra::Isometry3;
+
+use super::error::ServiceError;
+use super::proto;
+use super::tensor;
+
+/// The planner's settings for a request's optional time budget.
+pub fn planner_params(time_budget_s: Option<f64>) -> Result<PlannerParams, ServiceError> {
+    let mut p = PlannerParams::default();
+    if let Some(t) = time_budget_s {
+        if !(t.is_finite() && t > 0.0 && t <= 60.0) {
+            return Err(ServiceError::invalid(
+                "time_budget_s",
+                format!("{t} is not in (0, 60] seconds"),
+            ));
+        }
+        p.time_budget_s = t;
+    }
+    Ok(p)
+}
+
+/// Rollout settings from a request, checked against the action bounds.
+pub fn rollout_params(
+    req: &proto::RolloutRequest,
+    max_translation_m: f64,
+    max_rotation_rad: f64,
+) -> Result<RolloutParams, ServiceError> {
+    let mut p = RolloutParams {
+        planner: planner_params(req.time_budget_s)?,
+        perturb_probability: req.perturb_probability,
+        noise_seed: req.noise_seed,
+        ..Default::default()
+    };
+    if !(0.0..=1.0).contains(&p.perturb_probability) {
+        return Err(ServiceError::invalid(
+            "perturb_probability",
+            format!("{} is not in [0, 1]", req.perturb_probability),
+        ));
+    }
+    if let Some(t) = req.perturb_translation_m {
+        if !(0.0..=max_translation_m).contains(&t) {
+            return Err(ServiceError::invalid(
+                "perturb_translation_m",
+                format!("{t} is not in [0, {max_translation_m}]"),
+            ));
+        }
+        p.perturb_translation_m = t;
+    }
+    if let Some(r) = req.perturb_rotation_rad {
+        if !(0.0..=max_rotation_rad).contains(&r) {
+            return Err(ServiceError::invalid(
+                "perturb_rotation_rad",
+                format!("{r} is not in [0, {max_rotation_rad}]"),
+            ));
+        }
+        p.perturb_rotation_rad = r;
+    }
+    Ok(p)
+}
+
+/// A pose as a row-major 4 x 4 homogeneous matrix.
+pub fn matrix(iso: &Isometry3<f64>) -> [f64; 16] {
+    let m = iso.to_homogeneous();
+    std::array::from_fn(|k| m[(k / 4, k % 4)])
+}
+
+fn poses(list: &[Isometry3<f64>]) -> proto::Tensor {
+    let flat: Vec<f64> = list.iter().flat_map(matrix).collect();
+    tensor::f64s(&flat, &[list.len(), 4, 4])
+}
+
+pub fn env_plan(env_id: usize, plan: Result<Plan, PlanFailure>) -> proto::EnvPlan {
+    match plan {
+        Ok(p) => {
+            let joints: Vec<f64> = p.joint_path.iter().flatten().copied().collect();
+            let actions: Vec<f32> = p.actions.iter().flatten().map(|&v| v as f32).collect();
+            proto::EnvPlan {
+                env_id: env_id as u32,
+                found: true,
+                failure: String::new(),
+                world_from_hand: Some(poses(&p.world_from_hand)),
+                joint_path: Some(tensor::f64s(&joints, &[p.joint_path.len(), 7])),
+                actions: Some(tensor::f32s(&actions, &[p.actions.len(), 6])),
+                world_from_grasp: Some(tensor::f64s(&matrix(&p.world_from_grasp), &[4, 4])),
+                planning_time_s: p.planning_time_s,
+                goals: p.goals as u32,
+            }
+        }
+        Err(why) => proto::EnvPlan {
+            env_id: env_id as u32,
+            found: false,
+            failure: why.to_string(),
+            ..Default::default()
+        },
+    }
+}
+
+/// Packs an episode: one row per step, plan poses padded with identity to the longest.
+pub fn rollout_episode(
+    e: RolloutEpisode,
+    num_points: usize,
+    options: &proto::PoolOptions,
+) -> proto::RolloutEpisode {
+    let t = e.steps.len();
+    let k = e
+        .steps
+        .iter()
+        .map(|s| s.ee_from_plan.len())
+        .max()
+        .unwrap_or(0);
+    let f32s6 = |f: &dyn Fn(&hcg_core::expert::rollout::RolloutStep) -> [f64; 6]| {
+        let flat: Vec<f32> = e
+            .steps
+            .iter()
+            .flat_map(|s| f(s).map(|v| v as f32))
+            .collect();
+        tensor::f32s(&flat, &[t, 6])
+    };
+    let identity = matrix(&Isometry3::identity()).map(|v| v as f32);
+    let mut plan = Vec::with_capacity(t * k * 16);
+    for s in &e.steps {
+        for j in 0..k {
+            match s.ee_from_plan.get(j) {
+                Some(p) => plan.extend(matrix(p).map(|v| v as f32)),
+                None => plan.extend(identity),
+            }
+        }
+    }
+    let points: Vec<f32> = e
+        .steps
+        .iter()
+        .flat_map(|s| s.points.iter().copied())
+        .collect();
+    let joints: Vec<f32> = e.steps.iter().flat_map(|s| s.joints).collect();
+    let remaining: Vec<u32> = e.steps.iter().map(|s| s.remaining).collect();
+    let reward: Vec<f32> = e.steps.iter().map(|s| s.info.reward).collect();
+    let plan_length: Vec<u32> = e
+        .steps
+        .iter()
+        .map(|s| s.ee_from_plan.len() as u32)
+        .collect();
+    proto::RolloutEpisode {
+        scene_seed: e.scene_seed,
+        failure: e.failure.unwrap_or_default(),
+        termination: super::simulator::termination_code(e.termination) as i32,
+        steps: t as u32,
+        planning_time_s: e.planning_time_s,
+        replans: e.replans,
+        points: Some(tensor::f32s(&points, &[t, num_points, 4])),
+        joints: Some(tensor::f32s(&joints, &[t, 9])),
+        remaining: Some(tensor::u32s(&remaining, &[t])),
+        expert_action: Some(f32s6(&|s| s.expert_action)),
+        expert_goal: Some(f32s6(&|s| s.expert_goal)),
+        expert_grasp: Some(tensor::bools(e.steps.iter().map(|s| s.expert_grasp), &[t])),
+        executed_action: Some(f32s6(&|s| s.executed_action)),
+        perturbed: Some(tensor::bools(e.steps.iter().map(|s| s.perturbed), &[t])),
+        ee_from_plan: Some(tensor::f32s(&plan, &[t, k, 4, 4])),
+        plan_length: Some(tensor::u32s(&plan_length, &[t])),
+        reward: Some(tensor::f32s(&reward, &[t])),
+        done: Some(tensor::bools(e.steps.iter().map(|s| s.info.done), &[t])),
+        options: Some(options.clone()),
+    }
+}
