@@ -122,6 +122,7 @@ pub fn run(
     seed: u64,
     counts: &[usize],
     params: PlannerParams,
+    verbose: bool,
 ) -> Result<()> {
     println!(
         "Expert planner, {} scenes per row from seed {seed}, objects {:?}/{:?}, budget {} s per plan, {} envs in parallel",
@@ -167,7 +168,7 @@ pub fn run(
                 (None, None) => "unfinished".into(),
             };
             *reasons.entry(key).or_default() += 1;
-            if std::env::var_os("HCG_EXPERT_DEBUG").is_some() {
+            if verbose {
                 eprintln!(
                     "  {:?} steps {} of {} grasp error {:?} lifted {:.3} target {} approach z {:.2}",
                     o.termination,

@@ -5,6 +5,7 @@ mod bench;
 mod demo;
 mod expert_eval;
 mod images;
+mod plan_drawing;
 mod serve;
 mod service;
 mod snapshot;
@@ -90,6 +91,9 @@ enum Command {
         /// Scripted steps toward the target before the pictures are taken.
         #[arg(long, default_value_t = 0)]
         steps: u32,
+        /// Also plan with the expert and draw the plan (plan_rgb.png, plan_overview.png).
+        #[arg(long)]
+        plan: bool,
     },
     /// Env steps per second of one pool stepped in-process with a fixed action pattern (the
     /// baseline of benchmarks/service_throughput.py).
@@ -129,6 +133,9 @@ enum Command {
         /// Wall-clock budget of one plan, seconds.
         #[arg(long, default_value_t = 1.0)]
         budget_s: f64,
+        /// One line per scene on stderr: its end, target, steps and lift.
+        #[arg(long)]
+        verbose: bool,
     },
     /// Print the cost of physics, rendering, clouds and whole steps, and pool scaling.
     Bench {
@@ -250,7 +257,8 @@ fn main() -> Result<()> {
             seed,
             ref out,
             steps,
-        } => snapshot::run(env, seed, steps, out),
+            plan,
+        } => snapshot::run(env, seed, steps, plan, out),
         Command::Throughput {
             envs,
             warmup,
@@ -277,6 +285,7 @@ fn main() -> Result<()> {
             envs,
             threads,
             budget_s,
+            verbose,
         } => expert_eval::run(
             PoolConfig {
                 num_envs: envs,
@@ -292,6 +301,7 @@ fn main() -> Result<()> {
                 time_budget_s: budget_s,
                 ..Default::default()
             },
+            verbose,
         ),
         Command::Bench {
             envs,

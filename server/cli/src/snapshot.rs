@@ -1,4 +1,5 @@
-//! `hcg-server snapshot`: one scene as pictures, a PLY cloud and a JSON description.
+//! `hcg-server snapshot`: one scene as pictures, a PLY cloud and a JSON description; with
+//! `--plan`, the expert's plan drawn into the wrist and overview pictures.
 
 use std::path::Path;
 
@@ -7,6 +8,7 @@ use hcg_core::{Env, EnvConfig};
 use serde_json::json;
 
 use crate::images::{depth_to_rgb, labels_to_rgb, write_ply, write_png_rgb};
+use crate::plan_drawing::Canvas;
 
 fn pose_json(p: &nalgebra::Isometry3<f64>) -> serde_json::Value {
     let t = p.translation.vector;
@@ -14,7 +16,13 @@ fn pose_json(p: &nalgebra::Isometry3<f64>) -> serde_json::Value {
     json!({"position_m": [t.x, t.y, t.z], "quat_wxyz": [q.w, q.i, q.j, q.k]})
 }
 
-pub fn run(cfg: EnvConfig, seed: u64, steps_toward_target: u32, out: &Path) -> Result<()> {
+pub fn run(
+    cfg: EnvConfig,
+    seed: u64,
+    steps_toward_target: u32,
+    draw_plan: bool,
+    out: &Path,
+) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let cfg = EnvConfig {
         visual_meshes: true,
@@ -39,6 +47,53 @@ pub fn run(cfg: EnvConfig, seed: u64, steps_toward_target: u32, out: &Path) -> R
     write_png_rgb(&out.join("depth.png"), size, &depth_to_rgb(env.frame()))?;
     write_png_rgb(&out.join("labels.png"), size, &labels_to_rgb(env.frame()))?;
     write_ply(&out.join("cloud.ply"), &env.points)?;
+    let mut plan_json = serde_json::Value::Null;
+    if draw_plan {
+        let cache = hcg_core::expert::planner::ExpertCache::default();
+        match env.plan_expert(&cache, &hcg_core::expert::planner::PlannerParams::default()) {
+            Ok(plan) => {
+                let start = env.world_from_ee().expect("scene");
+                for (name, wrist) in [("plan_rgb.png", true), ("plan_overview.png", false)] {
+                    let (world_from_camera, intrinsics) = if wrist {
+                        (env.world_from_camera().expect("scene"), *env.intrinsics())
+                    } else {
+                        env.overview_camera().expect("scene")
+                    };
+                    if wrist {
+                        env.render_rgb(&mut rgb)?;
+                    } else {
+                        env.render_overview(&mut rgb)?;
+                    }
+                    let mut canvas = Canvas {
+                        rgb: &mut rgb,
+                        size,
+                        world_from_camera,
+                        intrinsics,
+                    };
+                    canvas.plan(&start, &plan.world_from_hand, &plan.world_from_grasp);
+                    write_png_rgb(&out.join(name), size, &rgb)?;
+                }
+                plan_json = json!({
+                    "world_from_hand": plan.world_from_hand.iter().map(pose_json).collect::<Vec<_>>(),
+                    "world_from_grasp": pose_json(&plan.world_from_grasp),
+                    "actions": plan.actions,
+                    "joint_path": plan.joint_path,
+                    "planning_time_s": plan.planning_time_s,
+                    "goals": plan.goals,
+                });
+                println!(
+                    "expert plan: {} steps, {} goals, {:.3} s",
+                    plan.actions.len(),
+                    plan.goals,
+                    plan.planning_time_s
+                );
+            }
+            Err(why) => {
+                println!("expert plan: none ({why})");
+                plan_json = json!({"failure": why.to_string()});
+            }
+        }
+    }
     let k = env.intrinsics();
     let objects: Vec<_> = env
         .objects()
@@ -59,6 +114,7 @@ pub fn run(cfg: EnvConfig, seed: u64, steps_toward_target: u32, out: &Path) -> R
         "joints": env.joints,
         "cloud": {"file": "cloud.ply", "frame": "ee", "points": env.points.len() / 4},
         "info": env.info,
+        "expert_plan": plan_json,
         "config": cfg,
     });
     std::fs::write(

@@ -573,6 +573,21 @@ impl Env {
             .map(|s| world_from_camera(&s.data, s.ids.camera))
     }
 
+    /// The fixed overview camera: its pose (OpenCV convention) and intrinsics, for drawing on
+    /// `render_overview` pictures.
+    pub fn overview_camera(&self) -> Option<(Isometry3<f64>, Intrinsics)> {
+        let sim = self.sim.as_ref()?;
+        let cam = sim
+            .data
+            .model()
+            .name_to_id(MjtObjBase::mjOBJ_CAMERA, "overview")?;
+        let fovy = sim.data.model().cam_fovy()[cam];
+        Some((
+            world_from_camera(&sim.data, cam),
+            Intrinsics::from_fov(self.cfg.image_size, fovy),
+        ))
+    }
+
     /// The objects of the scene where they are now (object 0 is the target).
     pub fn objects(&self) -> Vec<ObjectState> {
         let Some(sim) = self.sim.as_ref() else {

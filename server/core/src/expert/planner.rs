@@ -89,8 +89,16 @@ pub struct Plan {
 pub enum PlanFailure {
     #[error("the target has no grasps")]
     NoGrasps,
-    #[error("none of the target's {grasps} grasps is collision-free and reachable here")]
-    NoGoal { grasps: usize },
+    #[error(
+        "none of the target's {grasps} grasps is collision-free and reachable here ({blocked} blocked \
+         by objects or the table, {too_low} too low to hold, {unreachable} out of reach or touching)"
+    )]
+    NoGoal {
+        grasps: usize,
+        blocked: usize,
+        too_low: usize,
+        unreachable: usize,
+    },
     #[error("no collision-free path to any of {goals} goals ({tried} optimised)")]
     NoPath { goals: usize, tried: usize },
     #[error("the time budget ran out after {tried} of {goals} goals")]
@@ -291,18 +299,13 @@ pub fn plan(
             q_grasp: g.q,
         });
     }
-    if std::env::var_os("HCG_EXPERT_DEBUG").is_some() {
-        eprintln!(
-            "plan: {} grasps, rejected {:?} (grasp, standoff, approach, too low, slips when raised), {} free, {unreached} unreached, {touching} touching, {} goals",
-            grasps.len(),
-            rejected.borrow(),
-            candidates.len(),
-            goals.len()
-        );
-    }
     if goals.is_empty() {
+        let r = rejected.borrow();
         return Err(PlanFailure::NoGoal {
             grasps: grasps.len(),
+            blocked: r[0] + r[1] + r[2],
+            too_low: r[3] + r[4],
+            unreachable: unreached + touching,
         });
     }
 
