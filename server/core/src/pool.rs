@@ -265,19 +265,12 @@ impl EnvPool {
                 got: actions.len().min(grasp.len()),
             });
         }
-        let mut selected = vec![false; self.envs.len()];
+        let selected = self.selection(ids)?;
         for &i in ids {
-            if i >= self.envs.len() {
-                return Err(CoreError::UnknownEnv {
-                    env: i,
-                    size: self.envs.len(),
-                });
-            }
             check_action(i, &actions[i])?;
             if self.envs[i].is_done() {
                 return Err(CoreError::EpisodeOver { env: i });
             }
-            selected[i] = true;
         }
         let envs = &mut self.envs;
         let results: Vec<Result<(), CoreError>> = self.threads.install(|| {
@@ -300,16 +293,7 @@ impl EnvPool {
         ids: &[usize],
         params: &PlannerParams,
     ) -> Result<Vec<Result<Plan, PlanFailure>>, CoreError> {
-        let mut selected = vec![false; self.envs.len()];
-        for &i in ids {
-            if i >= self.envs.len() {
-                return Err(CoreError::UnknownEnv {
-                    env: i,
-                    size: self.envs.len(),
-                });
-            }
-            selected[i] = true;
-        }
+        let selected = self.selection(ids)?;
         let cache = self.expert.clone();
         let envs = &mut self.envs;
         let mut plans: Vec<(usize, Result<Plan, PlanFailure>)> = self.threads.install(|| {
@@ -360,6 +344,21 @@ impl EnvPool {
             out.extend_from_slice(&rgb?);
         }
         Ok(out)
+    }
+
+    /// Which envs `ids` names, checked against the pool size.
+    fn selection(&self, ids: &[usize]) -> Result<Vec<bool>, CoreError> {
+        let mut selected = vec![false; self.envs.len()];
+        for &i in ids {
+            if i >= self.envs.len() {
+                return Err(CoreError::UnknownEnv {
+                    env: i,
+                    size: self.envs.len(),
+                });
+            }
+            selected[i] = true;
+        }
+        Ok(selected)
     }
 
     /// Copies each env's observation into the batch buffers.
