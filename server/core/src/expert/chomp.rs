@@ -84,13 +84,12 @@ pub fn optimise(
     let mut iterations = 0;
     let mut grads = vec![[0.0; ARM_JOINTS]; n];
     let mut column = vec![0.0; n];
-    let mut total = f64::INFINITY;
     for _ in 0..params.max_iterations {
         if !keep_going() {
             break;
         }
         iterations += 1;
-        total = 0.0;
+        let mut total = 0.0;
         for (i, g) in grads.iter_mut().enumerate() {
             *g = [0.0; ARM_JOINTS];
             total += cost.cost(&xi[i], Some(g));
@@ -136,7 +135,6 @@ pub fn optimise(
     waypoints.push(*start);
     waypoints.extend(xi);
     waypoints.push(*end);
-    let _ = total;
     Trajectory {
         waypoints,
         obstacle_cost,
