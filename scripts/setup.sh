@@ -78,7 +78,8 @@ for m in $HOUSEHOLD_MESHES; do prefixes+=("$HOUSEHOLD_MESH_PREFIX/$m.stl"); done
 unpack "$DEPS/household.stamp" "$house" "$DEPS/assets/household" "${prefixes[@]}"
 
 # The Python client: a venv with uv (which caches wheels, unlike pip here), the `hcg` package
-# editable with its pinned dependencies. Redone when the package's metadata or the proto change.
+# editable with its pinned dependencies, torch included (the `train` extra: a 3 GB download
+# the first time). Redone when the package's metadata or the proto change.
 PY_STAMP="$ROOT/.venv/.hcg-stamp"
 py_inputs=$(cat "$ROOT/client-py/pyproject.toml" "$ROOT/client-py/setup.py" "$ROOT"/proto/hcg/v1/*.proto \
   | sha256sum | cut -d' ' -f1)
@@ -87,7 +88,10 @@ if [ "$(cat "$PY_STAMP" 2>/dev/null)" != "$py_inputs-$UV_VERSION" ] \
   log "installing the Python client into .venv"
   [ -x "$ROOT/.venv/bin/python" ] || python3 -m venv "$ROOT/.venv"
   "$ROOT/.venv/bin/python" -m pip install --quiet --disable-pip-version-check "uv==$UV_VERSION"
-  VIRTUAL_ENV="$ROOT/.venv" "$ROOT/.venv/bin/uv" pip install --quiet -e "$ROOT/client-py[test]"
+  # --compile-bytecode: torch's files are otherwise recompiled on every import where
+  # PYTHONDONTWRITEBYTECODE is set (about 10 s).
+  VIRTUAL_ENV="$ROOT/.venv" "$ROOT/.venv/bin/uv" pip install --quiet --compile-bytecode \
+    -e "$ROOT/client-py[test,train]"
   echo "$py_inputs-$UV_VERSION" > "$PY_STAMP"
 fi
 

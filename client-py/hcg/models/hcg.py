@@ -1,0 +1,316 @@
+"""The networks of HCG (hierarchical policies with latent plans): the state encoder, the plan
+encoder that embeds an expert plan into a latent z, the plan-conditioned policy, the conditional
+VAE plan sampler, the twin-headed plan critic, the option classifier and the single-object
+policy. Each network owns its own state encoder.
+
+Inputs, per batch entry: ``points`` (B, P, 4), x, y, z in metres in the current ``ee`` frame
+and a mask channel (0 target, 1 obstacle); ``joints`` (B, 9), 7 arm + 2 finger; ``remaining``
+(B,) steps left in the episode (any numeric dtype), fed as remaining / horizon. Poses (actions,
+goals) are (B, 6): translation (m) and rotation vector (rad) in the current ``ee`` frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from hcg.models.pointnet2 import PointNet2Config, PointNet2Encoder, PointwiseMLP, gather_points
+
+POSE_DIM = 6
+
+
+@dataclass(frozen=True)
+class HCGConfig:
+    """Sizes of every HCG network. ``num_points`` is the cloud size the preset is meant for (the
+    env's ``num_points``); the networks accept any P. Hidden sizes are per-layer widths."""
+
+    encoder: PointNet2Config
+    num_points: int
+    horizon: int = 50
+    num_joints: int = 9
+    z_dim: int = 64
+    latent_dim: int = 2
+    plan_local_widths: tuple[int, ...] = (64, 128, 256)
+    plan_global_widths: tuple[int, ...] = (64, 128, 256)
+    plan_hidden: tuple[int, ...] = (256, 256)
+    policy_hidden: tuple[int, ...] = (512, 256)
+    sampler_hidden: tuple[int, ...] = (256, 256)
+    critic_hidden: tuple[int, ...] = (256, 256)
+    classifier_hidden: tuple[int, ...] = (256, 256)
+
+    @classmethod
+    def paper(cls) -> HCGConfig:
+        """The method's sizes: PointNet++ 512/256/128 centres to a 1024-d feature, z 64-d, a 2-d
+        sampler latent, critic hidden 256."""
+        return cls(encoder=PointNet2Config.paper(), num_points=1024)
+
+    @classmethod
+    def cpu_small(cls) -> HCGConfig:
+        """Narrow networks for 512-point clouds, fast enough for CPU tests and smoke runs."""
+        return cls(
+            encoder=PointNet2Config.cpu_small(),
+            num_points=512,
+            plan_local_widths=(16, 32, 64),
+            plan_global_widths=(16, 32, 64),
+            plan_hidden=(64,),
+            policy_hidden=(128,),
+            sampler_hidden=(64,),
+            critic_hidden=(64, 64),
+            classifier_hidden=(64,),
+        )
+
+    @classmethod
+    def preset(cls, name: str) -> HCGConfig:
+        """``"paper"`` or ``"cpu_small"``."""
+        presets = {"paper": cls.paper, "cpu_small": cls.cpu_small}
+        if name not in presets:
+            raise ValueError(f"unknown preset {name!r}; choose from {sorted(presets)}")
+        return presets[name]()
+
+
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    """Linear + ReLU per hidden width, then a linear output layer."""
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [nn.Linear(in_dim, width), nn.ReLU(inplace=True)]
+        in_dim = width
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+def normalised_time(remaining: torch.Tensor, horizon: int, dtype: torch.dtype) -> torch.Tensor:
+    """Remaining steps (B,) -> remaining / horizon as (B, 1)."""
+    return (remaining.to(dtype) / float(horizon)).reshape(-1, 1)
+
+
+def target_only_points(points: torch.Tensor) -> torch.Tensor:
+    """Clouds (B, P, 4) with every obstacle point (mask 1) replaced by a target point, cycling
+    through the targets so P stays fixed. A cloud without target points is kept whole."""
+    _, p, _ = points.shape
+    is_target = points[..., 3] < 0.5
+    count = is_target.sum(-1, keepdim=True)
+    order = torch.argsort((~is_target).to(torch.uint8), dim=-1, stable=True)  # targets first
+    j = torch.arange(p, device=points.device).expand_as(is_target)
+    pos = torch.where(count > 0, j % count.clamp_min(1), j)
+    return gather_points(points, order.gather(-1, pos))
+
+
+def broadcast_feature(feature: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """A per-sample feature (B, F) expanded to the leading dims of ``like`` (B, ..., D)."""
+    shape = (feature.shape[0],) + (1,) * (like.dim() - 2) + (feature.shape[-1],)
+    return feature.reshape(shape).expand(*like.shape[:-1], feature.shape[-1])
+
+
+def points_in_plan_frames(xyz_ee: torch.Tensor, ee_from_plan: torch.Tensor) -> torch.Tensor:
+    """The cloud (B, P, 3), ``ee`` frame, seen from each plan pose (B, K, 4, 4): the inverse of
+    ``ee_from_plan[k]`` applied to every point -> (B, K, P, 3)."""
+    plan = ee_from_plan.to(xyz_ee.dtype)
+    rotation = plan[:, :, None, :3, :3]  # (B, K, 1, 3, 3)
+    translation = plan[:, :, None, :3, 3]  # (B, K, 1, 3)
+    # plan_from_ee on row vectors: R^T (x - t) is (x - t) @ R.
+    xyz = xyz_ee[:, None] - translation
+    return (xyz.unsqueeze(-2) @ rotation).squeeze(-2)
+
+
+class StateEncoder(nn.Module):
+    """PointNet++ over the cloud, with the mask, the joints and the normalised remaining time as
+    per-point features: (points, joints, remaining) -> (B, feature_dim)."""
+
+    def __init__(self, config: HCGConfig):
+        super().__init__()
+        self.config = config
+        self.pointnet = PointNet2Encoder(config.encoder, in_features=1 + config.num_joints + 1)
+        self.feature_dim = self.pointnet.feature_dim
+
+    def forward(
+        self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor
+    ) -> torch.Tensor:
+        b, p, _ = points.shape
+        t = normalised_time(remaining, self.config.horizon, points.dtype)
+        per_cloud = torch.cat([joints.to(points.dtype), t], dim=-1)
+        features = torch.cat([points[..., 3:4], per_cloud.unsqueeze(1).expand(b, p, -1)], dim=-1)
+        return self.pointnet(points[..., :3], features)
+
+
+class PlanEncoder(nn.Module):
+    """Embeds an expert plan into z (B, z_dim). The current cloud is moved into each plan
+    waypoint's frame (inverse of ``ee_from_plan[k]`` applied to xyz), giving a cloud trajectory.
+    A local PointNet encodes each step; a global PointNet (with a time channel k / horizon)
+    max-pools over every point of every valid step. Per step, [local, global] goes through an
+    MLP to z_dim, then z is the max over the valid steps. GroupNorm statistics are per step
+    cloud, so padded steps (index >= plan_length) cannot change z. An empty plan gives z = 0."""
+
+    def __init__(self, config: HCGConfig):
+        super().__init__()
+        self.config = config
+        groups = config.encoder.norm_groups
+        self.local = PointwiseMLP(4, config.plan_local_widths, groups)
+        self.global_ = PointwiseMLP(5, config.plan_global_widths, groups)
+        self.head = mlp(
+            self.local.out_channels + self.global_.out_channels, config.plan_hidden, config.z_dim
+        )
+
+    def forward(
+        self, points: torch.Tensor, ee_from_plan: torch.Tensor, plan_length: torch.Tensor
+    ) -> torch.Tensor:
+        b, p, _ = points.shape
+        k = ee_from_plan.shape[1]
+        xyz = points_in_plan_frames(points[..., :3], ee_from_plan)
+        mask = points[:, None, :, 3:4].expand(b, k, p, 1)
+        step = torch.arange(k, device=points.device, dtype=points.dtype)
+        time = (step / float(self.config.horizon)).reshape(1, k, 1, 1).expand(b, k, p, 1)
+
+        def per_step(net: PointwiseMLP, x: torch.Tensor) -> torch.Tensor:
+            # (B, K, P, C) -> one cloud per (B, K) entry -> max over its points -> (B, K, C_out)
+            out = net(x.reshape(b * k, p, -1).transpose(1, 2).unsqueeze(-1).contiguous())
+            return out.amax(dim=(2, 3)).reshape(b, k, -1)
+
+        length = plan_length.to(device=points.device, dtype=torch.long).reshape(b, 1)
+        valid = torch.arange(k, device=points.device) < length
+        local = per_step(self.local, torch.cat([xyz, mask], dim=-1))
+        global_steps = per_step(self.global_, torch.cat([xyz, mask, time], dim=-1))
+        global_ = masked_max(global_steps, valid)  # max over every point of every valid step
+        fused = torch.cat([local, global_.unsqueeze(1).expand(b, k, -1)], dim=-1)
+        return masked_max(self.head(fused), valid)
+
+
+def masked_max(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Max of ``x`` (B, K, C) over the K entries with ``valid`` (B, K) set; 0 where none is."""
+    filled = torch.where(valid.unsqueeze(-1), x, torch.full_like(x, float("-inf")))
+    out = filled.amax(dim=1)
+    return torch.where(valid.any(dim=1, keepdim=True), out, torch.zeros_like(out))
+
+
+class PlanConditionedPolicy(nn.Module):
+    """The low-level policy: (state feature, remaining time, z) -> action (B, 6) and goal pose
+    (B, 6), both in the current ``ee`` frame."""
+
+    def __init__(self, config: HCGConfig):
+        super().__init__()
+        self.config = config
+        self.encoder = StateEncoder(config)
+        self.head = mlp(
+            self.encoder.feature_dim + 1 + config.z_dim, config.policy_hidden, 2 * POSE_DIM
+        )
+
+    def forward(
+        self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor, z: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        s = self.encoder(points, joints, remaining)
+        t = normalised_time(remaining, self.config.horizon, s.dtype)
+        out = self.head(torch.cat([s, t, z], dim=-1))
+        return out[:, :POSE_DIM], out[:, POSE_DIM:]
+
+
+class PlanSampler(nn.Module):
+    """Conditional VAE over latent plans: posterior q(c | s, z) with a ``latent_dim``-d c, and
+    decoder z = D(s, c). ``sample`` draws c ~ N(0, I) to propose plans for a state."""
+
+    def __init__(self, config: HCGConfig):
+        super().__init__()
+        self.config = config
+        self.encoder = StateEncoder(config)
+        f = self.encoder.feature_dim
+        self.posterior = mlp(f + config.z_dim, config.sampler_hidden, 2 * config.latent_dim)
+        self.decoder = mlp(f + config.latent_dim, config.sampler_hidden, config.z_dim)
+
+    def encode_state(
+        self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor
+    ) -> torch.Tensor:
+        return self.encoder(points, joints, remaining)
+
+    def posterior_params(
+        self, state: torch.Tensor, z: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mu, logvar) of q(c | s, z), each (B, latent_dim); logvar clamped to [-10, 10]."""
+        mu, logvar = self.posterior(torch.cat([state, z], dim=-1)).chunk(2, dim=-1)
+        return mu, logvar.clamp(-10.0, 10.0)
+
+    def decode(self, state: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """State features (B, F) and latents (B, ..., latent_dim) -> z (B, ..., z_dim)."""
+        return self.decoder(torch.cat([broadcast_feature(state, c), c], dim=-1))
+
+    def forward(
+        self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor, z: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Reconstructs z through a reparameterised c: (recon_z, mu, logvar)."""
+        s = self.encode_state(points, joints, remaining)
+        mu, logvar = self.posterior_params(s, z)
+        c = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
+        return self.decode(s, c), mu, logvar
+
+    def sample(
+        self,
+        points: torch.Tensor,
+        joints: torch.Tensor,
+        remaining: torch.Tensor,
+        n: int,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """``n`` plan latents per state from the prior: (B, n, z_dim)."""
+        return self.sample_from_state(self.encode_state(points, joints, remaining), n, generator)
+
+    def sample_from_state(
+        self, state: torch.Tensor, n: int, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """``n`` plan latents per encoded state (B, F), c ~ N(0, I): (B, n, z_dim)."""
+        shape = (state.shape[0], n, self.config.latent_dim)
+        c = torch.randn(shape, generator=generator, dtype=state.dtype, device=state.device)
+        return self.decode(state, c)
+
+
+class PlanCritic(nn.Module):
+    """Twin Q(s, z) heads over (state feature, remaining time, z). ``z`` (B, z_dim) or several
+    per state (B, n, z_dim); returns (q1, q2), each of z's leading shape."""
+
+    def __init__(self, config: HCGConfig):
+        super().__init__()
+        self.config = config
+        self.encoder = StateEncoder(config)
+        in_dim = self.encoder.feature_dim + 1 + config.z_dim
+        self.q1 = mlp(in_dim, config.critic_hidden, 1)
+        self.q2 = mlp(in_dim, config.critic_hidden, 1)
+
+    def forward(
+        self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor, z: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        s = self.encoder(points, joints, remaining)
+        t = normalised_time(remaining, self.config.horizon, s.dtype)
+        x = torch.cat([broadcast_feature(torch.cat([s, t], dim=-1), z), z], dim=-1)
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+
+class OptionClassifier(nn.Module):
+    """G(s): the logit (B,) of switching to the single-object policy."""
+
+    def __init__(self, config: HCGConfig):
+        super().__init__()
+        self.config = config
+        self.encoder = StateEncoder(config)
+        self.head = mlp(self.encoder.feature_dim, config.classifier_hidden, 1)
+
+    def forward(
+        self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor
+    ) -> torch.Tensor:
+        return self.head(self.encoder(points, joints, remaining)).squeeze(-1)
+
+
+class SingleObjectPolicy(nn.Module):
+    """The policy for the last stretch to an isolated target: it sees only the target points
+    (selected by the mask, see ``target_only_points``), the joints and the remaining time, and
+    returns an action (B, 6)."""
+
+    def __init__(self, config: HCGConfig):
+        super().__init__()
+        self.config = config
+        self.encoder = StateEncoder(config)
+        self.head = mlp(self.encoder.feature_dim + 1, config.policy_hidden, POSE_DIM)
+
+    def forward(
+        self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor
+    ) -> torch.Tensor:
+        s = self.encoder(target_only_points(points), joints, remaining)
+        t = normalised_time(remaining, self.config.horizon, s.dtype)
+        return self.head(torch.cat([s, t], dim=-1))

@@ -1,0 +1,217 @@
+"""PointNet++ in plain torch: farthest-point sampling, ball query, grouping, set-abstraction
+layers with GroupNorm, and the encoder that stacks them into one global feature per cloud.
+
+Clouds are channels-last: ``xyz`` (B, N, 3) in metres, per-point features (B, N, C). Sampling and
+neighbour search carry no gradient (they return indices); the shared MLPs do.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class SetAbstractionConfig:
+    """One set-abstraction level: ``npoint`` centres, neighbours within ``radius_m`` (at most
+    ``nsample``), and the widths of its shared MLP."""
+
+    npoint: int
+    radius_m: float
+    nsample: int
+    widths: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class PointNet2Config:
+    """A PointNet++ encoder: the set-abstraction levels, the global level's MLP widths (over all
+    remaining centres, then max-pooled), and the fully connected layer to ``feature_dim``."""
+
+    levels: tuple[SetAbstractionConfig, ...]
+    global_widths: tuple[int, ...]
+    feature_dim: int
+    norm_groups: int = 16
+
+    @classmethod
+    def paper(cls) -> PointNet2Config:
+        """The method's sizes: 512/256/128 centres, radii 0.1/0.2/0.4 m, 64 neighbours, global
+        layer to 512, then a 1024-d feature."""
+        return cls(
+            levels=(
+                SetAbstractionConfig(512, 0.1, 64, (32, 32, 64)),
+                SetAbstractionConfig(256, 0.2, 64, (64, 64, 128)),
+                SetAbstractionConfig(128, 0.4, 64, (128, 128, 256)),
+            ),
+            global_widths=(256, 512),
+            feature_dim=1024,
+            norm_groups=16,
+        )
+
+    @classmethod
+    def cpu_small(cls) -> PointNet2Config:
+        """Narrow and shallow-sampled, for CPU tests and smoke runs (same radii as the paper)."""
+        return cls(
+            levels=(
+                SetAbstractionConfig(128, 0.1, 16, (16, 16, 32)),
+                SetAbstractionConfig(64, 0.2, 16, (32, 32, 64)),
+                SetAbstractionConfig(16, 0.4, 16, (64, 64, 128)),
+            ),
+            global_widths=(128, 256),
+            feature_dim=256,
+            norm_groups=8,
+        )
+
+
+def square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Squared Euclidean distances (B, S, N) between ``a`` (B, S, 3) and ``b`` (B, N, 3)."""
+    d2 = (a * a).sum(-1, keepdim=True) + (b * b).sum(-1).unsqueeze(1) - 2.0 * a @ b.transpose(1, 2)
+    return d2.clamp_min(0.0)
+
+
+@torch.no_grad()
+def farthest_point_sample(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
+    """Indices (B, npoint) of ``npoint`` points picked greedily, each the farthest from those
+    already picked; starts at point 0. Distinct as long as the cloud has ``npoint`` distinct
+    points."""
+    b, n, _ = xyz.shape
+    if not 0 < npoint <= n:
+        raise ValueError(f"npoint must be in 1..{n}, got {npoint}")
+    idx = torch.empty(b, npoint, dtype=torch.long, device=xyz.device)
+    nearest_d2 = torch.full((b, n), math.inf, dtype=xyz.dtype, device=xyz.device)
+    farthest = torch.zeros(b, dtype=torch.long, device=xyz.device)
+    rows = torch.arange(b, device=xyz.device)
+    for i in range(npoint):
+        idx[:, i] = farthest
+        centre = xyz[rows, farthest].unsqueeze(1)  # (B, 1, 3)
+        nearest_d2 = torch.minimum(nearest_d2, ((xyz - centre) ** 2).sum(-1))
+        farthest = nearest_d2.argmax(-1)
+    return idx
+
+
+@torch.no_grad()
+def ball_query(
+    radius_m: float, nsample: int, xyz: torch.Tensor, centres: torch.Tensor
+) -> torch.Tensor:
+    """Indices (B, S, nsample) of up to ``nsample`` points of ``xyz`` (B, N, 3) within
+    ``radius_m`` of each centre (B, S, 3), lowest indices first. Short balls are padded with
+    their first index; an empty ball falls back to the centre's nearest point."""
+    _, n, _ = xyz.shape
+    d2 = square_distance(centres, xyz)  # (B, S, N)
+    order = torch.arange(n, device=xyz.device).expand_as(d2)
+    key = torch.where(d2 <= radius_m * radius_m, order, n)
+    k = min(nsample, n)
+    idx = key.topk(k, dim=-1, largest=False, sorted=True).values  # (B, S, k)
+    first = idx[..., :1]
+    first = torch.where(first == n, d2.argmin(-1, keepdim=True), first)
+    idx = torch.where(idx == n, first, idx)
+    if k < nsample:
+        idx = torch.cat([idx, first.expand(*first.shape[:-1], nsample - k)], dim=-1)
+    return idx
+
+
+def gather_points(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``points`` (B, N, C) picked by ``idx`` (B, ...) into (B, ..., C)."""
+    b, _, c = points.shape
+    flat = idx.reshape(b, -1, 1).expand(-1, -1, c)
+    return torch.gather(points, 1, flat).reshape(*idx.shape, c)
+
+
+def group_norm(channels: int, groups: int) -> nn.GroupNorm:
+    """GroupNorm with the largest group count <= ``groups`` that divides ``channels``."""
+    return nn.GroupNorm(math.gcd(channels, groups), channels)
+
+
+class PointwiseMLP(nn.Module):
+    """Shared per-point MLP on channels-first tensors (B, C, H, W): 1x1 convolutions, each
+    followed by GroupNorm and ReLU. Normalisation statistics are per sample (per B entry)."""
+
+    def __init__(self, in_channels: int, widths: tuple[int, ...], norm_groups: int):
+        super().__init__()
+        layers: list[nn.Module] = []
+        for width in widths:
+            layers += [
+                nn.Conv2d(in_channels, width, 1, bias=False),
+                group_norm(width, norm_groups),
+                nn.ReLU(inplace=True),
+            ]
+            in_channels = width
+        self.net = nn.Sequential(*layers)
+        self.out_channels = in_channels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class SetAbstraction(nn.Module):
+    """One PointNet++ level: sample centres by FPS, group neighbours by ball query, run the shared
+    MLP on (neighbour xyz relative to its centre, neighbour features), max-pool each ball."""
+
+    def __init__(self, config: SetAbstractionConfig, in_features: int, norm_groups: int):
+        super().__init__()
+        self.config = config
+        self.mlp = PointwiseMLP(3 + in_features, config.widths, norm_groups)
+        self.out_features = self.mlp.out_channels
+
+    def forward(
+        self, xyz: torch.Tensor, features: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, N, 3), (B, N, C) or None -> centres (B, S, 3), their features (B, S, C_out)."""
+        cfg = self.config
+        centre_idx = farthest_point_sample(xyz, min(cfg.npoint, xyz.shape[1]))
+        centres = gather_points(xyz, centre_idx)
+        ball_idx = ball_query(cfg.radius_m, cfg.nsample, xyz, centres)
+        grouped = gather_points(xyz, ball_idx) - centres.unsqueeze(2)  # (B, S, K, 3)
+        if features is not None:
+            grouped = torch.cat([grouped, gather_points(features, ball_idx)], dim=-1)
+        out = self.mlp(grouped.permute(0, 3, 1, 2).contiguous())  # (B, C_out, S, K)
+        return centres, out.amax(dim=-1).transpose(1, 2)
+
+
+class GlobalSetAbstraction(nn.Module):
+    """The last PointNet++ level: the shared MLP over every point (xyz, features), max-pooled
+    into one vector per cloud."""
+
+    def __init__(self, in_features: int, widths: tuple[int, ...], norm_groups: int):
+        super().__init__()
+        self.mlp = PointwiseMLP(3 + in_features, widths, norm_groups)
+        self.out_features = self.mlp.out_channels
+
+    def forward(self, xyz: torch.Tensor, features: torch.Tensor | None) -> torch.Tensor:
+        """(B, N, 3), (B, N, C) or None -> (B, C_out)."""
+        x = xyz if features is None else torch.cat([xyz, features], dim=-1)
+        out = self.mlp(x.transpose(1, 2).unsqueeze(-1).contiguous())  # (B, C_out, N, 1)
+        return out.amax(dim=(2, 3))
+
+
+class PointNet2Encoder(nn.Module):
+    """Set-abstraction levels, the global level, then Linear + GroupNorm + ReLU to
+    ``config.feature_dim``: a cloud (B, N, 3) with features (B, N, C) -> (B, feature_dim)."""
+
+    def __init__(self, config: PointNet2Config, in_features: int):
+        super().__init__()
+        self.config = config
+        self.in_features = in_features
+        levels = []
+        channels = in_features
+        for level in config.levels:
+            sa = SetAbstraction(level, channels, config.norm_groups)
+            levels.append(sa)
+            channels = sa.out_features
+        self.levels = nn.ModuleList(levels)
+        self.global_level = GlobalSetAbstraction(channels, config.global_widths, config.norm_groups)
+        self.fc = nn.Sequential(
+            nn.Linear(self.global_level.out_features, config.feature_dim, bias=False),
+            group_norm(config.feature_dim, config.norm_groups),
+            nn.ReLU(inplace=True),
+        )
+        self.feature_dim = config.feature_dim
+
+    def forward(self, xyz: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
+        if features is not None and features.shape[-1] != self.in_features:
+            raise ValueError(f"expected {self.in_features} features, got {features.shape[-1]}")
+        for level in self.levels:
+            xyz, features = level(xyz, features)
+        return self.fc(self.global_level(xyz, features))
