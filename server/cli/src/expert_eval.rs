@@ -7,26 +7,23 @@ use std::time::Instant;
 use anyhow::Result;
 use hcg_core::Termination;
 use hcg_core::expert::planner::PlannerParams;
+use hcg_core::expert::rollout::{RolloutParams, run_rollouts};
 use hcg_core::pool::{EnvPool, PoolConfig};
-use hcg_core::robot::delta_between;
 
 /// One scene's outcome.
 #[derive(Clone, Debug, Default)]
 pub struct Outcome {
-    pub planned: bool,
+    pub scene_seed: u64,
+    /// Why the expert had no plan, if it had none.
     pub failure: Option<String>,
     pub termination: Option<Termination>,
     pub plan_s: f64,
     pub steps: u32,
-    /// Distance of the hand from the planned grasp pose when the grasp was asked for.
-    pub grasp_error_m: Option<f64>,
-    pub plan_steps: usize,
     pub lifted_m: f32,
-    pub target: String,
-    pub approach_z: f64,
 }
 
-/// Runs the expert on scenes `seeds`, `cfg.num_envs` at a time.
+/// Runs the expert closed-loop, unperturbed, on scenes `seeds`, `cfg.num_envs` at a time (the
+/// core's rollout loop, with nothing recorded beyond the outcome).
 pub fn run_scenes(cfg: &PoolConfig, seeds: &[u64], params: &PlannerParams) -> Result<Vec<Outcome>> {
     let mut pool = EnvPool::new(
         PoolConfig {
@@ -35,84 +32,23 @@ pub fn run_scenes(cfg: &PoolConfig, seeds: &[u64], params: &PlannerParams) -> Re
         },
         &hcg_core::deps_dir(),
     )?;
-    let b = pool.len();
+    let rollout = RolloutParams {
+        planner: params.clone(),
+        ..Default::default()
+    };
     let mut outcomes = Vec::with_capacity(seeds.len());
-    for wave in seeds.chunks(b) {
-        let ids: Vec<usize> = (0..wave.len()).collect();
-        pool.reset(&ids, Some(wave))?;
-        let plans = pool.plan_expert(&ids, params)?;
-        let mut results: Vec<Outcome> = plans
-            .iter()
-            .enumerate()
-            .map(|(i, p)| match p {
-                Ok(plan) => Outcome {
-                    target: pool
-                        .env(i)
-                        .map(|e| e.objects()[0].name.clone())
-                        .unwrap_or_default(),
-                    approach_z: (plan.world_from_grasp.rotation * nalgebra::Vector3::z()).z,
-                    planned: true,
-                    plan_s: plan.planning_time_s,
-                    plan_steps: plan.world_from_hand.len(),
-                    ..Default::default()
-                },
-                Err(e) => Outcome {
-                    target: pool
-                        .env(i)
-                        .map(|e| e.objects()[0].name.clone())
-                        .unwrap_or_default(),
-                    failure: Some(e.to_string()),
-                    ..Default::default()
-                },
-            })
-            .collect();
-        let targets: Vec<Vec<nalgebra::Isometry3<f64>>> = plans
-            .iter()
-            .map(|p| {
-                p.as_ref()
-                    .map(|p| p.world_from_hand.clone())
-                    .unwrap_or_default()
-            })
-            .collect();
-        let longest = targets.iter().map(Vec::len).max().unwrap_or(0);
-        // Step k aims at pose k; one more step grasps.
-        for k in 0..=longest {
-            let active: Vec<usize> = ids
-                .iter()
-                .copied()
-                .filter(|&i| {
-                    results[i].planned && results[i].termination.is_none() && k <= targets[i].len()
-                })
-                .collect();
-            if active.is_empty() {
-                break;
-            }
-            let mut actions = vec![[0.0f32; 6]; b];
-            let mut grasp = vec![false; b];
-            for &i in &active {
-                if k == targets[i].len() {
-                    grasp[i] = true;
-                    let now = pool.env(i).and_then(|e| e.world_from_ee()).expect("scene");
-                    let goal = targets[i].last().expect("plans end at a grasp");
-                    results[i].grasp_error_m =
-                        Some((now.translation.vector - goal.translation.vector).norm());
-                } else {
-                    let now = pool.env(i).and_then(|e| e.world_from_ee()).expect("scene");
-                    let d = delta_between(&now, &targets[i][k]);
-                    actions[i] = d.map(|v| v as f32);
-                }
-            }
-            let infos = pool.step_some(&active, &actions, &grasp)?;
-            for (&i, info) in active.iter().zip(infos) {
-                results[i].steps = info.step;
-                results[i].lifted_m = info.lifted_m;
-                if info.done {
-                    results[i].termination = info.termination;
-                }
-            }
-        }
-        outcomes.extend(results);
-    }
+    run_rollouts(&mut pool, seeds, &rollout, |e| {
+        let last = e.steps.last().map(|s| s.info);
+        outcomes.push(Outcome {
+            scene_seed: e.scene_seed,
+            failure: e.failure,
+            termination: e.termination,
+            plan_s: e.planning_time_s,
+            steps: last.map_or(0, |i| i.step),
+            lifted_m: last.map_or(0.0, |i| i.lifted_m),
+        });
+        true
+    })?;
     Ok(outcomes)
 }
 
@@ -146,9 +82,13 @@ pub fn run(
         };
         let success = count(&|o| o.termination == Some(Termination::Success));
         let collision = count(&|o| o.termination == Some(Termination::Collision));
-        let no_plan = count(&|o| !o.planned);
+        let no_plan = count(&|o| o.failure.is_some());
         let other = 1.0 - success - collision - no_plan;
-        let mut times: Vec<f64> = out.iter().map(|o| o.plan_s).filter(|&t| t > 0.0).collect();
+        let mut times: Vec<f64> = out
+            .iter()
+            .filter(|o| o.failure.is_none())
+            .map(|o| o.plan_s)
+            .collect();
         times.sort_by(f64::total_cmp);
         let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
         let p95 = times
@@ -170,14 +110,15 @@ pub fn run(
             *reasons.entry(key).or_default() += 1;
             if verbose {
                 eprintln!(
-                    "  {:?} steps {} of {} grasp error {:?} lifted {:.3} target {} approach z {:.2}",
+                    "  seed {}: {:?} after {} steps, lifted {:.3} m{}",
+                    o.scene_seed,
                     o.termination,
                     o.steps,
-                    o.plan_steps,
-                    o.grasp_error_m,
                     o.lifted_m,
-                    o.target,
-                    o.approach_z
+                    o.failure
+                        .as_deref()
+                        .map(|f| format!(" ({f})"))
+                        .unwrap_or_default()
                 );
             }
         }

@@ -133,7 +133,7 @@ enum Command {
         /// Wall-clock budget of one plan, seconds.
         #[arg(long, default_value_t = 1.0)]
         budget_s: f64,
-        /// One line per scene on stderr: its end, target, steps and lift.
+        /// One line per scene on stderr: its seed, end, steps and lift.
         #[arg(long)]
         verbose: bool,
     },
