@@ -232,6 +232,19 @@ fn env_ids(ids: &[u32], num_envs: usize) -> Result<Vec<usize>, ServiceError> {
         .collect()
 }
 
+/// Refuses envs that were never reset (they have nothing to draw or plan from).
+fn require_scenes(pool: &EnvPool, ids: &[usize]) -> Result<(), ServiceError> {
+    match ids
+        .iter()
+        .find(|&&i| pool.env(i).and_then(|e| e.world_from_ee()).is_none())
+    {
+        Some(i) => Err(ServiceError::Precondition(format!(
+            "env {i} has no scene yet: call Reset first"
+        ))),
+        None => Ok(()),
+    }
+}
+
 fn render_images(
     pool: &mut EnvPool,
     ids: &[usize],
@@ -239,13 +252,7 @@ fn render_images(
 ) -> Result<proto::Tensor, ServiceError> {
     let size = pool.config().env.image_size as usize;
     let n = ids.len();
-    for &i in ids {
-        if pool.env(i).and_then(|e| e.world_from_ee()).is_none() {
-            return Err(ServiceError::Precondition(format!(
-                "env {i} has no scene yet: call Reset first"
-            )));
-        }
-    }
+    require_scenes(pool, ids)?;
     Ok(match kind {
         proto::ImageKind::Rgb | proto::ImageKind::Overview => {
             let out = pool.render_rgb(ids, kind == proto::ImageKind::Overview)?;
@@ -442,13 +449,7 @@ impl Simulator for Arc<SimulatorService> {
         let plans = self
             .with_pool(&req.pool_id.clone(), move |pool, _| {
                 let ids = env_ids(&req.env_ids, pool.len())?;
-                for &i in &ids {
-                    if pool.env(i).and_then(|e| e.world_from_ee()).is_none() {
-                        return Err(ServiceError::Precondition(format!(
-                            "env {i} has no scene yet: call Reset first"
-                        )));
-                    }
-                }
+                require_scenes(pool, &ids)?;
                 let plans = pool.plan_expert(&ids, &params)?;
                 Ok(ids
                     .iter()

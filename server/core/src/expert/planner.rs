@@ -18,7 +18,7 @@ use super::geometry::{
     ObjectShape, PlacedShape, SceneGeometry, gripper_hits, gripper_lowest_z, signed_distance,
     to_pose,
 };
-use super::grasps::{GraspCache, GraspParams, antipodal_along, grasp_centre};
+use super::grasps::{Grasp, GraspCache, GraspParams, antipodal_along, grasp_centre};
 use crate::env::ObjectState;
 use crate::episode::BodyClass;
 use crate::error::CoreError;
@@ -206,64 +206,16 @@ pub fn plan(
     let hand_now = body_pose(scratch, ids.hand_body);
 
     // Goal set: grasps in the scene, preferred top-down and close to the current orientation.
-    // (Rejections counted for the debug line.)
-    let rejected = std::cell::RefCell::new([0usize; 5]);
-    let mut candidates: Vec<(f64, Isometry3<f64>, Isometry3<f64>)> = grasps
-        .iter()
-        .filter_map(|g| {
-            let mut grasp = target.world_from_object * g.object_from_hand;
-            let approach = grasp.rotation * Vector3::z();
-            // Low objects: hold them higher up rather than put the fingertips into the table.
-            let low = TABLE_CLEARANCE_M - gripper_lowest_z(&grasp, 0.0);
-            if low > 0.0 && approach.z < -0.3 {
-                let back = low / -approach.z;
-                if back > MAX_SHALLOWER_M {
-                    rejected.borrow_mut()[3] += 1;
-                    return None;
-                }
-                grasp.translation.vector -= approach * back;
-                // Higher up, a curved side may no longer hold: the contacts must stay antipodal.
-                if !still_antipodal(&target, &grasp, &cache.grasps.params) {
-                    rejected.borrow_mut()[4] += 1;
-                    return None;
-                }
-            }
-            let standoff = Isometry3::from_parts(
-                Translation3::from(grasp.translation.vector - approach * params.standoff_m),
-                grasp.rotation,
-            );
-            let free = |pose: &Isometry3<f64>, with_target: bool| {
-                gripper_lowest_z(pose, 0.0) > TABLE_CLEARANCE_M - 1e-9
-                    && geometry
-                        .objects
-                        .iter()
-                        .filter(|o| with_target || !o.is_target)
-                        .all(|o| !gripper_hits(pose, o, 0.004))
-            };
-            if !free(&grasp, false) {
-                rejected.borrow_mut()[0] += 1;
-                return None;
-            }
-            if !free(&standoff, true) {
-                rejected.borrow_mut()[1] += 1;
-                return None;
-            }
-            // The straight approach must stay clear of the obstacles too.
-            for s in [0.33, 0.66] {
-                let mid = Isometry3::from_parts(
-                    Translation3::from(grasp.translation.vector - approach * params.standoff_m * s),
-                    grasp.rotation,
-                );
-                if !free(&mid, false) {
-                    rejected.borrow_mut()[2] += 1;
-                    return None;
-                }
-            }
-            let down = -approach.z;
-            let turn = hand_now.rotation.angle_to(&grasp.rotation) / std::f64::consts::PI;
-            Some((down + 0.5 * g.quality - 0.5 * turn, grasp, standoff))
-        })
-        .collect();
+    // Rejections are counted so that a failure can say why.
+    let (mut blocked, mut too_low) = (0, 0);
+    let mut candidates: Vec<(f64, Isometry3<f64>, Isometry3<f64>)> = Vec::new();
+    for g in grasps.iter() {
+        match scene_grasp(g, &target, &geometry, &hand_now, cache, params) {
+            Ok(c) => candidates.push(c),
+            Err(Rejected::Blocked) => blocked += 1,
+            Err(Rejected::TooLow) => too_low += 1,
+        }
+    }
     candidates.sort_by(|a, b| b.0.total_cmp(&a.0));
 
     let ik = IkParams {
@@ -271,25 +223,25 @@ pub fn plan(
         ..IkParams::default()
     };
     let mut goals = Vec::new();
-    let (mut unreached, mut touching) = (0, 0);
+    let mut unreachable = 0;
     for (_, grasp, standoff) in &candidates {
         if goals.len() >= params.max_goals || Instant::now() > deadline {
             break;
         }
         let s = solve_ik(scratch, ids, &q_now, standoff, &ik);
         if !s.converged(&ik) {
-            unreached += 1;
+            unreachable += 1;
             continue;
         }
         let g = solve_ik(scratch, ids, &s.q, grasp, &ik);
         if !g.converged(&ik) {
-            unreached += 1;
+            unreachable += 1;
             continue;
         }
         if first_contact(scratch, ids, body_class, &[s.q], true).is_some()
             || first_contact(scratch, ids, body_class, &[g.q], false).is_some()
         {
-            touching += 1;
+            unreachable += 1;
             continue;
         }
         goals.push(Goal {
@@ -300,19 +252,17 @@ pub fn plan(
         });
     }
     if goals.is_empty() {
-        let r = rejected.borrow();
         return Err(PlanFailure::NoGoal {
             grasps: grasps.len(),
-            blocked: r[0] + r[1] + r[2],
-            too_low: r[3] + r[4],
-            unreachable: unreached + touching,
+            blocked,
+            too_low,
+            unreachable,
         });
     }
 
-    let spheres = cache
+    let spheres: &[ArmSphere] = cache
         .spheres
-        .get_or_init(|| arm_spheres(scratch.model(), ids))
-        .clone();
+        .get_or_init(|| arm_spheres(scratch.model(), ids));
     let mut tried = 0;
     for goal in &goals {
         if Instant::now() > deadline {
@@ -325,7 +275,7 @@ pub fn plan(
         let mut cost = SceneCost {
             scratch,
             ids,
-            spheres: &spheres,
+            spheres,
             geometry: &geometry,
             params,
             buffer: SpheresAt {
@@ -387,6 +337,71 @@ pub fn plan(
         goals: goals.len(),
         tried,
     })
+}
+
+/// Why a grasp is no goal in this scene.
+enum Rejected {
+    /// Its gripper, standoff or approach meets another object or the table.
+    Blocked,
+    /// The object is too low to hold without the fingertips in the table.
+    TooLow,
+}
+
+/// A grasp placed in the scene: (preference, grasp pose, standoff pose), or why not.
+fn scene_grasp(
+    g: &Grasp,
+    target: &PlacedShape,
+    geometry: &SceneGeometry,
+    hand_now: &Isometry3<f64>,
+    cache: &ExpertCache,
+    params: &PlannerParams,
+) -> Result<(f64, Isometry3<f64>, Isometry3<f64>), Rejected> {
+    let mut grasp = target.world_from_object * g.object_from_hand;
+    let approach = grasp.rotation * Vector3::z();
+    // Low objects: hold them higher up rather than put the fingertips into the table.
+    let low = TABLE_CLEARANCE_M - gripper_lowest_z(&grasp, 0.0);
+    if low > 0.0 && approach.z < -0.3 {
+        let back = low / -approach.z;
+        if back > MAX_SHALLOWER_M {
+            return Err(Rejected::TooLow);
+        }
+        grasp.translation.vector -= approach * back;
+        // Higher up, a curved side may no longer hold: the contacts must stay antipodal.
+        if !still_antipodal(target, &grasp, &cache.grasps.params) {
+            return Err(Rejected::TooLow);
+        }
+    }
+    let standoff = Isometry3::from_parts(
+        Translation3::from(grasp.translation.vector - approach * params.standoff_m),
+        grasp.rotation,
+    );
+    let free = |pose: &Isometry3<f64>, with_target: bool| {
+        gripper_lowest_z(pose, 0.0) > TABLE_CLEARANCE_M - 1e-9
+            && geometry
+                .objects
+                .iter()
+                .filter(|o| with_target || !o.is_target)
+                .all(|o| !gripper_hits(pose, o, 0.004))
+    };
+    if !free(&grasp, false) {
+        return Err(Rejected::Blocked);
+    }
+    if !free(&standoff, true) {
+        return Err(Rejected::Blocked);
+    }
+    // The straight approach must stay clear of the obstacles too.
+    for s in [0.33, 0.66] {
+        let mid = Isometry3::from_parts(
+            Translation3::from(grasp.translation.vector - approach * params.standoff_m * s),
+            grasp.rotation,
+        );
+        if !free(&mid, false) {
+            return Err(Rejected::Blocked);
+        }
+    }
+    let down = -approach.z;
+    let turn = hand_now.rotation.angle_to(&grasp.rotation) / std::f64::consts::PI;
+    Ok((down + 0.5 * g.quality - 0.5 * turn, grasp, standoff))
 }
 
 /// Are the contacts where the closed fingers would meet `target` from the grasp centre of
