@@ -31,7 +31,7 @@ IMAGE_KINDS = {
     "labels": pb.IMAGE_KIND_LABELS,
     "overview": pb.IMAGE_KIND_OVERVIEW,
 }
-_IMAGE_NAMES = {v: k for k, v in IMAGE_KINDS.items()}
+IMAGE_NAMES = {v: k for k, v in IMAGE_KINDS.items()}
 TERMINATIONS = {
     pb.TERMINATION_NONE: "",
     pb.TERMINATION_SUCCESS: "success",
@@ -116,7 +116,7 @@ class Batch:
             remaining=decode(obs.remaining),
             info=info,
             server_time_s=reply.server_time_s,
-            images={_IMAGE_NAMES[img.kind]: decode(img.pixels) for img in reply.images},
+            images={IMAGE_NAMES[img.kind]: decode(img.pixels) for img in reply.images},
         )
 
 
@@ -188,7 +188,7 @@ class Client:
             kinds=[IMAGE_KINDS[k] for k in kinds],
         )
         reply = self._call("Render", req)
-        return {_IMAGE_NAMES[img.kind]: decode(img.pixels) for img in reply.images}
+        return {IMAGE_NAMES[img.kind]: decode(img.pixels) for img in reply.images}
 
     def plan(
         self,

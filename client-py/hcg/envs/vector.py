@@ -18,7 +18,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from hcg.client.connection import IMAGE_KINDS, Batch, Client, StepStream
+from hcg.client.connection import IMAGE_NAMES, Batch, Client, StepStream
 from hcg.v1 import sim_pb2 as pb
 
 # Episode-info fields returned in `info`, each with gymnasium's `_name` mask.
@@ -72,8 +72,7 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         self.intrinsics = {"fx": created.fx, "fy": created.fy, "cx": created.cx, "cy": created.cy}
         self.num_envs = created.num_envs
         o = created.options
-        self.image_kinds = [k for k, v in IMAGE_KINDS.items() if v in set(o.images)]
-        self.image_kinds.sort(key=lambda k: list(o.images).index(IMAGE_KINDS[k]))
+        self.image_kinds = [IMAGE_NAMES[k] for k in o.images]
         mask_low = np.array([-np.inf, -np.inf, -np.inf, 0.0], dtype=np.float32)
         mask_high = np.array([np.inf, np.inf, np.inf, 1.0], dtype=np.float32)
         spaces = {

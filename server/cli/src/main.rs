@@ -82,7 +82,8 @@ enum Command {
         #[arg(long, default_value = "out/demo")]
         out: PathBuf,
     },
-    /// Write rgb.png, depth.png, labels.png, overview.png, cloud.ply and scene.json of one scene.
+    /// Write rgb.png, depth.png, labels.png, overview.png, cloud.ply and scene.json of one scene
+    /// (with --plan also plan_rgb.png and plan_overview.png).
     Snapshot {
         #[arg(long, default_value_t = 0)]
         seed: u64,
