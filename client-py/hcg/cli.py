@@ -1,6 +1,7 @@
 """``python -m hcg``: the command line. ``info ADDRESS`` describes a server; ``render ADDRESS``
 writes pictures of a few seeded scenes; ``collect ADDRESS --out DIR`` writes expert episodes
-to a dataset (resumable)."""
+to a dataset (resumable); ``train offline|online``, ``eval`` and ``story`` train and evaluate
+the HCG hierarchy (``hcg.train``, needs the train extra)."""
 
 from __future__ import annotations
 
@@ -63,13 +64,8 @@ def parse_range(text: str) -> tuple[int, int]:
 
 
 def cmd_collect(args: argparse.Namespace) -> None:
-    import hcg
-    from hcg.data import ExpertDatasetWriter
+    from hcg.data.collect import collect
 
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover - tqdm is a dependency
-        tqdm = None
     lo, hi = parse_range(args.obstacles)
     options = {
         "object_set": args.objects,
@@ -77,50 +73,28 @@ def cmd_collect(args: argparse.Namespace) -> None:
         "min_obstacles": lo,
         "max_obstacles": hi,
         "num_points": args.num_points,
+        "max_target_points": args.max_target_points or min(1024, args.num_points // 4),
     }
     rollout = {
         "perturb_probability": args.perturb,
         "noise_seed": args.noise_seed,
         "time_budget_s": args.budget,
     }
-    with Client(args.address, timeout_s=args.timeout) as client:
-        info = client.info()
-        meta = {
-            "format": "hcg-expert-v1",
-            "hcg_version": hcg.__version__,
-            "server_version": info.server_version,
-            "api_version": info.api_version,
-            "mujoco_version": info.mujoco_version,
-            "options": options,
-            "rollout": rollout,
-            "requested_seeds": {"first": args.seed, "count": args.scenes},
-        }
-        writer = ExpertDatasetWriter(args.out, meta, chunk_episodes=args.chunk)
-        wanted = range(args.seed, args.seed + args.scenes)
-        done = writer.done_seeds()
-        todo = [s for s in wanted if s not in done]
-        bar = (
-            tqdm(total=len(wanted), initial=len(wanted) - len(todo), unit="episode")
-            if tqdm
-            else None
-        )
-        ends: dict[str, int] = {}
-        try:
-            if todo:
-                for ep in client.rollout(todo, num_envs=args.envs, **rollout, **options):
-                    writer.add(ep)
-                    key = ep["termination"] if not ep["failure"] else "no plan"
-                    ends[key] = ends.get(key, 0) + 1
-                    if bar:
-                        bar.update(1)
-                        bar.set_postfix(ends)
-        finally:
-            writer.flush()
-            if bar:
-                bar.close()
+    writer = collect(
+        args.address,
+        args.out,
+        scenes=args.scenes,
+        seed=args.seed,
+        options=options,
+        rollout=rollout,
+        envs=args.envs,
+        chunk=args.chunk,
+        timeout_s=args.timeout,
+    )
     total = len(writer.index)
     steps = sum(e["steps"] for e in writer.index)
-    print(f"{args.out}: {total} episodes ({steps} steps); this run: {ends or 'nothing to do'}")
+    ran = writer.this_run or "nothing to do"
+    print(f"{args.out}: {total} episodes ({steps} steps); this run: {ran}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -147,12 +121,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--objects", default="procedural", choices=["procedural", "household"])
     p.add_argument("--split", default="train", choices=["train", "test", "all"])
     p.add_argument("--num-points", type=int, default=4096)
+    p.add_argument(
+        "--max-target-points", type=int, default=0, help="default: a quarter of the points"
+    )
     p.add_argument("--perturb", type=float, default=0.0, help="DART: chance per step of noise")
     p.add_argument("--noise-seed", type=int, default=0)
     p.add_argument("--budget", type=float, default=1.0, help="seconds per plan")
     p.add_argument("--chunk", type=int, default=16, help="episodes per chunk file")
     p.add_argument("--timeout", type=float, default=5.0)
     p.set_defaults(func=cmd_collect)
+    from hcg.train.commands import add_commands
+
+    add_commands(sub)
     args = parser.parse_args(argv)
     try:
         args.func(args)

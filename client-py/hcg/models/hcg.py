@@ -32,6 +32,9 @@ class HCGConfig:
     num_joints: int = 9
     z_dim: int = 64
     latent_dim: int = 2
+    # Points of the cloud the plan encoder moves along the plan (evenly spaced picks; None: all).
+    # It sees one cloud per plan step, so this sets most of its cost.
+    plan_points: int | None = None
     plan_local_widths: tuple[int, ...] = (64, 128, 256)
     plan_global_widths: tuple[int, ...] = (64, 128, 256)
     plan_hidden: tuple[int, ...] = (256, 256)
@@ -52,6 +55,7 @@ class HCGConfig:
         return cls(
             encoder=PointNet2Config.cpu_small(),
             num_points=512,
+            plan_points=64,
             plan_local_widths=(16, 32, 64),
             plan_global_widths=(16, 32, 64),
             plan_hidden=(64,),
@@ -155,6 +159,10 @@ class PlanEncoder(nn.Module):
     def forward(
         self, points: torch.Tensor, ee_from_plan: torch.Tensor, plan_length: torch.Tensor
     ) -> torch.Tensor:
+        keep = self.config.plan_points
+        if keep is not None and points.shape[1] > keep:
+            pick = torch.linspace(0, points.shape[1] - 1, keep, device=points.device).long()
+            points = points[:, pick]
         b, p, _ = points.shape
         k = ee_from_plan.shape[1]
         xyz = points_in_plan_frames(points[..., :3], ee_from_plan)

@@ -52,12 +52,12 @@ class PointNet2Config:
 
     @classmethod
     def cpu_small(cls) -> PointNet2Config:
-        """Narrow and shallow-sampled, for CPU tests and smoke runs (same radii as the paper)."""
+        """Two narrow levels (64 then 16 centres, 16 neighbours) for 512-point clouds: about a
+        fifth of the three-level cost on a CPU, for tests and the 2-core pipeline."""
         return cls(
             levels=(
-                SetAbstractionConfig(128, 0.1, 16, (16, 16, 32)),
-                SetAbstractionConfig(64, 0.2, 16, (32, 32, 64)),
-                SetAbstractionConfig(16, 0.4, 16, (64, 64, 128)),
+                SetAbstractionConfig(64, 0.1, 16, (16, 32)),
+                SetAbstractionConfig(16, 0.25, 16, (32, 64)),
             ),
             global_widths=(128, 256),
             feature_dim=256,

@@ -1,0 +1,273 @@
+"""Acting with trained networks, one batch of envs at a time, in every mode the evaluation
+compares:
+
+- ``hcg``: the full hierarchy. Every ``replan_every`` steps the plan sampler proposes
+  ``num_latents`` latent plans, the critic picks the one with the highest min(Q1, Q2) (with
+  ``random_latent_prob`` a random one while exploring), the plan-conditioned policy follows it;
+  when the option classifier's G(s) passes ``option_threshold`` the single-object policy takes
+  over for the rest of the episode.
+- ``expert_plan``: the plan-conditioned policy given the expert's plan (replanned by the server
+  every ``replan_every`` steps from the true state) through the plan encoder.
+- ``bc``: the latent-free policy. ``zero_latent``: the plan-conditioned policy with z = 0.
+- ``no_replan``: one latent plan, chosen by the critic on the first step, kept to the end.
+- ``open_loop_expert``: the expert plans once from the first step's state, then its poses are
+  tracked (each step aims at the next plan pose from where the hand is) and it grasps at the
+  end; no later observation changes the plan.
+- ``untrained``: ``hcg`` with freshly initialised networks (same seed), the floor to beat.
+
+Network time (forward passes only, not env or planner calls) accumulates in ``network_s``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from hcg.models import pose6_to_matrix
+from hcg.poses import delta_between
+from hcg.train.config import TrainConfig
+from hcg.train.data import resample_plan
+from hcg.train.networks import Networks
+
+MODES = (
+    "hcg",
+    "expert_plan",
+    "bc",
+    "zero_latent",
+    "no_replan",
+    "open_loop_expert",
+    "untrained",
+)
+MODE_NAMES = {
+    "hcg": "HCG (full)",
+    "expert_plan": "policy + expert plan",
+    "bc": "BC (no latent)",
+    "zero_latent": "policy + zero latent",
+    "no_replan": "HCG, no replanning",
+    "open_loop_expert": "open-loop expert",
+    "untrained": "untrained HCG",
+}
+TCP_IN_HAND_M = (0.0, 0.0, 0.1034)  # the grasp centre between the pads, hand frame
+
+
+def observation_tensors(obs: dict, device: torch.device, rows=None) -> tuple[torch.Tensor, ...]:
+    sel = slice(None) if rows is None else rows
+    points = torch.as_tensor(np.asarray(obs["points"][sel]), dtype=torch.float32, device=device)
+    joints = torch.as_tensor(np.asarray(obs["joints"][sel]), dtype=torch.float32, device=device)
+    remaining = torch.as_tensor(np.asarray(obs["remaining"][sel]).astype(np.int64), device=device)
+    return points, joints, remaining
+
+
+class Agent:
+    def __init__(
+        self,
+        nets: Networks | None,
+        mode: str,
+        config: TrainConfig,
+        num_envs: int,
+        device: torch.device,
+        seed: int = 0,
+        explore: bool = False,
+        switch_prob: float = 0.0,
+    ):
+        if mode not in MODES:
+            raise ValueError(f"unknown mode {mode!r}; choose from {MODES}")
+        if nets is None and mode != "open_loop_expert":
+            raise ValueError(f"mode {mode!r} needs networks")
+        self.nets, self.mode, self.device = nets, mode, device
+        self.online = config.online
+        self.plan_steps = config.offline.plan_steps
+        self.explore = explore
+        self.switch_prob = switch_prob  # online: chance an episode tries the option at random
+        self.rng = np.random.default_rng(seed)
+        self.generator = torch.Generator(device=device).manual_seed(seed)
+        self.num_envs = num_envs
+        z_dim = nets.config.z_dim if nets is not None else 1
+        self.z = torch.zeros(num_envs, z_dim, device=device)
+        self.t = np.zeros(num_envs, np.int64)  # steps acted in the current episode
+        self.switched = np.zeros(num_envs, bool)
+        self.switch_at = np.full(num_envs, -1)
+        self.plans: list[dict | None] = [None] * num_envs
+        self.network_s = 0.0
+        self.network_calls = 0
+
+    def begin(self, mask: np.ndarray) -> None:
+        """Envs in ``mask`` start a new episode with their next observation."""
+        mask = np.asarray(mask, bool)
+        self.t[mask] = 0
+        self.switched[mask] = False
+        self.z[torch.as_tensor(mask.copy(), device=self.device)] = 0.0
+        for i in np.flatnonzero(mask):
+            self.plans[i] = None
+            lo, hi = 5, max(6, self.online.replan_every * 3)
+            self.switch_at[i] = (
+                self.rng.integers(lo, hi) if self.rng.random() < self.switch_prob else -1
+            )
+
+    @torch.no_grad()
+    def act(self, obs: dict, info: dict, env, active: np.ndarray | None = None):
+        """Actions (B, 6) float32 and grasp requests (B,) bool for the envs' current
+        observations; envs outside ``active`` get zeros."""
+        b = self.num_envs
+        active = np.ones(b, bool) if active is None else np.asarray(active, bool)
+        actions = np.zeros((b, 6), np.float32)
+        grasp = np.zeros(b, bool)
+        rows = np.flatnonzero(active)
+        if len(rows) == 0:
+            return actions, grasp
+        if self.mode == "open_loop_expert":
+            self._open_loop(rows, info, env, actions, grasp)
+        else:
+            self._replan(rows, obs, info, env)
+            started = time.perf_counter()
+            actions[rows] = self._policy_actions(rows, obs)
+            self.network_s += time.perf_counter() - started
+            self.network_calls += 1
+        self.t[rows] += 1
+        return actions, grasp
+
+    # -- latent plans --------------------------------------------------------------------------
+
+    def _needs_plan(self, rows: np.ndarray) -> np.ndarray:
+        t = self.t[rows]
+        if self.mode in ("bc", "zero_latent"):
+            return rows[:0]
+        if self.mode == "no_replan":
+            return rows[t == 0]
+        return rows[(t % self.online.replan_every == 0) & ~self.switched[rows]]
+
+    def _replan(self, rows, obs, info, env) -> None:
+        need = self._needs_plan(rows)
+        if len(need) == 0:
+            return
+        if self.mode == "expert_plan":
+            self._expert_latents(need, obs, info, env)
+            return
+        started = time.perf_counter()
+        self.z[torch.as_tensor(need, device=self.device)] = self.choose_latents(obs, need)[0]
+        self.network_s += time.perf_counter() - started
+
+    def choose_latents(self, obs: dict, rows: np.ndarray):
+        """Samples latent plans for ``rows`` and picks one each by the critic:
+        (chosen z (R, z_dim), all z (R, n, z_dim), min-Q (R, n), chosen index (R,))."""
+        nets = self.nets
+        points, joints, remaining = observation_tensors(obs, self.device, rows)
+        state = nets.sampler.encode_state(points, joints, remaining)
+        zs = nets.sampler.sample_from_state(state, self.online.num_latents, self.generator)
+        q1, q2 = nets.critic(points, joints, remaining, zs)
+        q = torch.minimum(q1, q2)
+        pick = q.argmax(dim=1)
+        if self.explore:
+            rand = torch.as_tensor(self.rng.random(len(rows)) < self.online.random_latent_prob)
+            other = torch.as_tensor(self.rng.integers(0, zs.shape[1], len(rows)))
+            pick = torch.where(rand.to(self.device), other.to(self.device), pick)
+        chosen = zs[torch.arange(len(rows), device=self.device), pick]
+        return chosen, zs, q, pick
+
+    def _expert_latents(self, need, obs, info, env) -> None:
+        plans = env.expert_plan(env_ids=[int(i) for i in need])
+        found = [(i, p) for i, p in zip(need, plans, strict=True) if p["found"]]
+        if not found:
+            return
+        frames, lengths = [], []
+        for i, p in found:
+            ee_from_world = np.linalg.inv(info["world_from_ee"][i])
+            ee_from_plan = (ee_from_world @ p["world_from_hand"]).astype(np.float32)
+            frame, length = resample_plan(ee_from_plan, len(ee_from_plan), self.plan_steps)
+            frames.append(frame)
+            lengths.append(length)
+        started = time.perf_counter()
+        idx = np.array([i for i, _ in found])
+        points = torch.as_tensor(np.asarray(obs["points"][idx]), device=self.device)
+        z = self.nets.plan_encoder(
+            points,
+            torch.as_tensor(np.stack(frames), device=self.device),
+            torch.as_tensor(lengths, device=self.device),
+        )
+        self.z[torch.as_tensor(idx, device=self.device)] = z
+        self.network_s += time.perf_counter() - started
+
+    # -- actions -------------------------------------------------------------------------------
+
+    def _policy_actions(self, rows, obs) -> np.ndarray:
+        nets = self.nets
+        points, joints, remaining = observation_tensors(obs, self.device, rows)
+        if self.mode == "bc":
+            zero = nets.zero_z(len(rows), self.device)
+            return nets.bc_policy(points, joints, remaining, zero)[0].cpu().numpy()
+        z = self.z[torch.as_tensor(rows, device=self.device)]
+        if self.mode == "zero_latent":
+            z = torch.zeros_like(z)
+        out = nets.policy(points, joints, remaining, z)[0]
+        if self.mode in ("hcg", "untrained"):
+            self._update_switch(rows, points, joints, remaining)
+            sw = torch.as_tensor(self.switched[rows], device=self.device)
+            if sw.any():
+                single = nets.single(points[sw], joints[sw], remaining[sw])
+                out[sw] = single
+        return out.cpu().numpy()
+
+    def _update_switch(self, rows, points, joints, remaining) -> None:
+        forced = (self.switch_at[rows] >= 0) & (self.t[rows] >= self.switch_at[rows])
+        if self.online.option_threshold <= 1.0:
+            g = torch.sigmoid(self.nets.classifier(points, joints, remaining)).cpu().numpy()
+            forced |= g > self.online.option_threshold
+        self.switched[rows] |= forced
+
+    def _open_loop(self, rows, info, env, actions, grasp) -> None:
+        first = [int(i) for i in rows if self.plans[i] is None]
+        if first:
+            for i, p in zip(first, env.expert_plan(env_ids=first), strict=True):
+                self.plans[i] = p
+        for i in rows:
+            p = self.plans[i]
+            if not p["found"]:
+                continue
+            k, t = len(p["world_from_hand"]), self.t[i]
+            if t < k:
+                actions[i] = delta_between(info["world_from_ee"][i], p["world_from_hand"][t])
+            elif t == k:
+                grasp[i] = True
+
+
+@torch.no_grad()
+def imagine_latent_plans(
+    agent: Agent, obs: dict, world_from_ee: np.ndarray, env_index: int, steps: int = 12
+):
+    """For one env: the sampled latent plans, each rolled forward ``steps`` times through the
+    policy with the cloud moved by each predicted action (joints held, no new observation),
+    as world-frame grasp-centre paths (n, steps + 1, 3), predicted goal poses (n, 4, 4), the
+    critic's min-Q (n,) and the index the critic picks."""
+    nets = agent.nets
+    rows = np.array([env_index])
+    _, zs, q, pick = agent.choose_latents(obs, rows)
+    n = zs.shape[1]
+    points, joints, remaining = observation_tensors(obs, agent.device, rows)
+    points, joints = points.expand(n, -1, -1).clone(), joints.expand(n, -1)
+    remaining = remaining.expand(n).clone()
+    z = zs[0]
+    world_from_ee0 = torch.as_tensor(world_from_ee, dtype=torch.float32, device=agent.device)
+    pose = world_from_ee0.expand(n, 4, 4).clone()
+    tcp = torch.tensor((*TCP_IN_HAND_M, 1.0), device=agent.device)
+    paths = [(pose @ tcp)[:, :3]]
+    goals = None
+    for _ in range(steps):
+        action, goal = nets.policy(points, joints, remaining, z)
+        if goals is None:
+            goals = pose @ pose6_to_matrix(goal)
+        step = pose6_to_matrix(action)  # ee_from_next
+        pose = pose @ step
+        paths.append((pose @ tcp)[:, :3])
+        # The cloud in the next ee frame: next_from_ee applied to each point.
+        inv = torch.linalg.inv(step)
+        xyz = points[..., :3] @ inv[:, :3, :3].transpose(1, 2) + inv[:, None, :3, 3]
+        points = torch.cat([xyz, points[..., 3:]], dim=-1)
+        remaining = (remaining - 1).clamp_min(0)
+    return (
+        torch.stack(paths, dim=1).cpu().numpy(),
+        goals.cpu().numpy(),
+        q[0].cpu().numpy(),
+        int(pick[0]),
+    )

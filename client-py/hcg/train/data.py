@@ -1,0 +1,90 @@
+"""Expert steps in memory for training: every step of a dataset folder as torch tensors, plans
+resampled to a fixed number of poses, and train/validation splits by episode (steps of one
+episode never land on both sides)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hcg.data import ExpertDataset
+
+
+@dataclass
+class ExpertSteps:
+    """Stacked expert steps. ``ee_from_plan`` (N, K, 4, 4) holds up to K plan poses per step,
+    identity-padded past ``plan_length``."""
+
+    points: torch.Tensor  # (N, P, 4) float32
+    joints: torch.Tensor  # (N, 9)
+    remaining: torch.Tensor  # (N,) int64
+    action: torch.Tensor  # (N, 6) the expert's action
+    goal: torch.Tensor  # (N, 6) the expert's grasp pose from the current hand
+    ee_from_plan: torch.Tensor  # (N, K, 4, 4)
+    plan_length: torch.Tensor  # (N,) int64
+    episode: torch.Tensor  # (N,) int64, index into the dataset's episodes
+
+    def __len__(self) -> int:
+        return self.points.shape[0]
+
+    def subset(self, idx: torch.Tensor) -> ExpertSteps:
+        return ExpertSteps(**{k: getattr(self, k)[idx] for k in self.__dataclass_fields__})
+
+    def batch(self, idx: torch.Tensor, device: torch.device) -> dict[str, torch.Tensor]:
+        return {k: getattr(self, k)[idx].to(device) for k in self.__dataclass_fields__}
+
+
+def resample_plan(ee_from_plan: np.ndarray, length: int, k: int) -> tuple[np.ndarray, int]:
+    """At most ``k`` of the first ``length`` poses, evenly spaced, first and last (the grasp)
+    kept; identity-padded to (k, 4, 4)."""
+    out = np.broadcast_to(np.eye(4, dtype=np.float32), (k, 4, 4)).copy()
+    if length == 0:
+        return out, 0
+    pick = np.unique(np.round(np.linspace(0, length - 1, min(length, k))).astype(int))
+    out[: len(pick)] = ee_from_plan[pick]
+    return out, len(pick)
+
+
+def load_expert_steps(root: str | Path, plan_steps: int) -> ExpertSteps:
+    """Every stored step of the dataset at ``root``. Raises ValueError on an empty dataset."""
+    dataset = ExpertDataset(root)
+    if len(dataset) == 0:
+        raise ValueError(f"{root}: no stored expert episodes (collect some first)")
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ExpertSteps.__dataclass_fields__}
+    for i, ep in enumerate(dataset.episodes()):
+        n = ep["points"].shape[0]
+        plans = np.empty((n, plan_steps, 4, 4), np.float32)
+        lengths = np.empty(n, np.int64)
+        for t in range(n):
+            plans[t], lengths[t] = resample_plan(
+                ep["ee_from_plan"][t], int(ep["plan_length"][t]), plan_steps
+            )
+        parts["points"].append(ep["points"].astype(np.float32))
+        parts["joints"].append(ep["joints"].astype(np.float32))
+        parts["remaining"].append(ep["remaining"].astype(np.int64))
+        parts["action"].append(ep["expert_action"].astype(np.float32))
+        parts["goal"].append(ep["expert_goal"].astype(np.float32))
+        parts["ee_from_plan"].append(plans)
+        parts["plan_length"].append(lengths)
+        parts["episode"].append(np.full(n, i, np.int64))
+    return ExpertSteps(**{k: torch.from_numpy(np.concatenate(v)) for k, v in parts.items()})
+
+
+def split_episodes(
+    steps: ExpertSteps, val_fraction: float, seed: int
+) -> tuple[ExpertSteps, ExpertSteps | None]:
+    """(train, validation) by whole episodes; validation is None when it would be empty or
+    would take every episode."""
+    episodes = torch.unique(steps.episode)
+    n_val = int(round(val_fraction * len(episodes)))
+    if n_val == 0 or n_val >= len(episodes):
+        return steps, None
+    g = torch.Generator().manual_seed(seed)
+    val_eps = episodes[torch.randperm(len(episodes), generator=g)[:n_val]]
+    is_val = torch.isin(steps.episode, val_eps)
+    return steps.subset(torch.nonzero(~is_val).squeeze(1)), steps.subset(
+        torch.nonzero(is_val).squeeze(1)
+    )
