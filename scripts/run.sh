@@ -1,8 +1,12 @@
 #!/usr/bin/env bash
 # The main job on the embedded default: set up, build, run seeded episodes of the scripted
-# grasp policy in the simulation core, write pictures to out/demo and print a summary; then a
-# scene with the expert's plan drawn in (out/plan) and the expert's table on a few scenes.
-# Extra arguments go to `hcg-server demo` (e.g. --episodes 20 --obstacles 3-7).
+# grasp policy in the simulation core, write pictures to out/demo and print a summary; a scene
+# with the expert's plan drawn in (out/plan) and the expert's table on a few scenes; then the
+# whole HCG story against a server started here: collect expert data, train the cpu-small
+# hierarchy offline and online, evaluate it beside its baselines, all into out/hcg (resumable:
+# a rerun continues where it stopped). Extra arguments go to `hcg-server demo`
+# (e.g. --episodes 20 --obstacles 3-7); HCG_STORY_ARGS to `python -m hcg story`
+# (e.g. "--config paper" on a GPU machine, or "--set eval.runs=1").
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -15,3 +19,19 @@ cargo build --release --quiet -p hcg-server
 ./target/release/hcg-server --obstacles 5 snapshot --seed 3 --plan --out out/plan
 # The expert on 10 seeded scenes per obstacle count.
 ./target/release/hcg-server expert --scenes 10 --counts 0,3,5,7
+
+# The HCG story: a server on a free port for as long as this script runs.
+server_log="$(mktemp)"
+./target/release/hcg-server serve --address 127.0.0.1:0 >"$server_log" 2>&1 &
+server_pid=$!
+trap 'kill "$server_pid" 2>/dev/null; wait "$server_pid" 2>/dev/null; rm -f "$server_log"' EXIT
+address=""
+for _ in $(seq 100); do
+  address="$(sed -n 's/^listening on //p' "$server_log")"
+  [ -n "$address" ] && break
+  kill -0 "$server_pid" 2>/dev/null || { cat "$server_log" >&2; exit 1; }
+  sleep 0.1
+done
+[ -n "$address" ] || { echo "hcg-server did not start" >&2; cat "$server_log" >&2; exit 1; }
+# shellcheck disable=SC2086
+.venv/bin/python -m hcg story "$address" --out out/hcg --config cpu-small ${HCG_STORY_ARGS:-}

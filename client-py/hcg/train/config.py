@@ -75,9 +75,10 @@ class OnlineConfig:
 @dataclass
 class EvalConfig:
     """The fixed test protocol: for each obstacle count, ``scenes_per_count`` seeded scenes of
-    held-out objects; run r uses seeds ``seed + 1000 * r + ...``, identical for every row."""
+    held-out objects (the procedural test split: the training set's kind; ``household`` for the
+    real-object meshes); run r uses seeds ``seed + 1000 * r + ...``, identical for every row."""
 
-    object_set: str = "household"
+    object_set: str = "procedural"
     split: str = "test"
     obstacle_counts: tuple[int, ...] = (3, 4, 5, 6, 7)
     scenes_per_count: int = 4

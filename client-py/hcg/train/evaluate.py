@@ -7,7 +7,6 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -102,7 +101,6 @@ def evaluate(
     jobs = [(k, r, m) for k in e.obstacle_counts for r in range(e.runs) for m in rows]
     total = len(jobs) * e.scenes_per_count
     bar = progress_bar(progress, total=total, desc="eval", unit="episode")
-    timing: dict[str, list[float]] = {}
     with open(out / "episodes.jsonl", "a") as log:
         for k in e.obstacle_counts:
             env = eval_env(address, config, k)
@@ -115,25 +113,24 @@ def evaluate(
                         for start in range(0, len(todo), env.num_envs):
                             chunk = todo[start : start + env.num_envs]
                             agent = make_agent(mode, nets, untrained, config, env, device, run)
-                            started = time.perf_counter()
-                            for ep in run_episodes(env, agent, chunk):
-                                ep.update(mode=mode, obstacles=k, run=run)
+                            episodes = run_episodes(env, agent, chunk)
+                            ms = (
+                                1000 * agent.network_s / agent.network_calls
+                                if agent.network_calls
+                                else None
+                            )
+                            for ep in episodes:
+                                ep.update(mode=mode, obstacles=k, run=run, network_ms=ms)
                                 log.write(json.dumps(ep) + "\n")
                                 done[(mode, ep["seed"])] = ep
                                 bar.update(1)
                             log.flush()
-                            if agent.network_calls:
-                                per_call = agent.network_s / agent.network_calls
-                                timing.setdefault(mode, []).append(per_call)
-                            timing.setdefault(f"{mode}/wall", []).append(
-                                time.perf_counter() - started
-                            )
                 if k == e.obstacle_counts[0] and "hcg" in rows:
                     draw_latent_plans(env, nets, config, device, out, k)
             finally:
                 env.close()
     bar.close()
-    results = summarise(done, rows, config, timing, trained, device)
+    results = summarise(done, rows, config, trained, device)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     (out / "results.md").write_text(markdown(results))
     from hcg.train.plots import eval_bars
@@ -164,7 +161,7 @@ def read_episodes(path: Path) -> dict[tuple[str, int], dict]:
     return done
 
 
-def summarise(done, rows, config, timing, trained, device) -> dict:
+def summarise(done, rows, config, trained, device) -> dict:
     """Per row: mean and std over runs of each run's rates; success and collision by obstacle
     count (mean over runs); network milliseconds per batched step."""
     e = config.eval
@@ -194,15 +191,16 @@ def summarise(done, rows, config, timing, trained, device) -> dict:
         for m, v in per_run.items():
             row[f"{m}_mean"] = float(np.mean(v))
             row[f"{m}_std"] = float(np.std(v))
-        calls = timing.get(mode)
-        row["network_ms_per_step"] = 1000 * float(np.mean(calls)) if calls else None
-        row["episodes"] = sum(
-            1
+        eps = [
+            done[(mode, s)]
             for k in e.obstacle_counts
             for r in range(e.runs)
             for s in scene_seeds(config, k, r)
             if (mode, s) in done
-        )
+        ]
+        ms = [ep["network_ms"] for ep in eps if ep.get("network_ms") is not None]
+        row["network_ms_per_step"] = float(np.mean(ms)) if ms else None
+        row["episodes"] = len(eps)
         out_rows.append(row)
     return {
         "title": f"{e.object_set}/{e.split}, obstacles {list(e.obstacle_counts)}, "
@@ -283,6 +281,5 @@ def draw_latent_plans(env, nets: Networks, config, device, out: Path, obstacles:
         q,
         chosen,
         out / "latent_plans.png",
-        title=f"{len(q)} sampled latent plans, scene seed "
-        f"{scene_seeds(config, obstacles, 0)[0]} ({obstacles} obstacles)",
+        title=f"scene seed {scene_seeds(config, obstacles, 0)[0]} ({obstacles} obstacles)",
     )

@@ -14,6 +14,7 @@ interrupted one from its checkpoint.
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -172,6 +173,7 @@ def run_phase(nets, phase, train, val, config, device, run_dir, log, progress) -
         optimizer.load_state_dict(ckpt["optimizer"])
         generator.set_state(ckpt["generator"])
         start = ckpt["step"]
+        print(f"{tag}: resuming at step {start} of {phase.steps}", file=sys.stderr, flush=True)
     log.truncate(tag, start)
     for m in modules:
         m.train()

@@ -13,6 +13,7 @@ classifier, optimisers, replay, counters) is written every ``checkpoint_every`` 
 
 from __future__ import annotations
 
+import sys
 from collections import deque
 from pathlib import Path
 
@@ -137,6 +138,9 @@ def train_online(
         replay.load_state_dict(ckpt["replay"])
         rng = ckpt["rng"]
         env_steps, updates, episodes = ckpt["env_steps"], ckpt["updates"], ckpt["episodes"]
+        print(
+            f"{TAG}: resuming at env step {env_steps} of {o.env_steps}", file=sys.stderr, flush=True
+        )
     log = RunLog(run_dir)
     log.truncate(TAG, env_steps)
     # Scenes continue where the last checkpoint stopped, so a resumed run meets new ones.

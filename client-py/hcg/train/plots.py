@@ -265,7 +265,7 @@ def eval_bars(results: dict, out_png: str | Path) -> Path:
         ax_bars.set_xlim(-0.5, len(_METRICS) - 0.5)
         ax_bars.set_ylabel("rate (fraction of episodes)")
         ax_reward.set_ylabel("mean episode reward (right group)")
-        ax_bars.set_title("Evaluation (mean ± std over seeds)")
+        ax_bars.set_title("Evaluation (mean ± std over runs)")
         ax_bars.grid(axis="y", alpha=0.3)
         swatches = [
             Patch(facecolor=colours[i % len(colours)], edgecolor="black", lw=0.5, label=name)

@@ -1,0 +1,220 @@
+"""HCG training end to end through the real server: a tiny collect, offline training killed
+mid-phase and resumed, online critic/classifier updates, and the evaluation's tables and
+pictures. Learning is checked where a tiny run can show it: on held-out expert steps the
+trained plan-conditioned policy beats both the untrained networks and the zero latent."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("matplotlib")
+
+from hcg.train import config as cfg  # noqa: E402
+from hcg.train.data import load_expert_steps, split_episodes  # noqa: E402
+from hcg.train.networks import load_networks, seeded_networks  # noqa: E402
+from hcg.train.offline import imitation_loss  # noqa: E402
+
+TINY = [
+    "collect.clutter_scenes=24",
+    "collect.single_scenes=4",
+    "offline.policy_steps=160",
+    "offline.bc_steps=10",
+    "offline.sampler_steps=20",
+    "offline.single_steps=10",
+    "offline.log_every=10",
+    "offline.checkpoint_every=20",
+    "offline.val_fraction=0.25",
+    "online.envs=4",
+    "online.env_steps=120",
+    "online.warmup_steps=40",
+    "online.updates_per_step=0.25",
+    "online.log_every=40",
+    "online.checkpoint_every=60",
+    "eval.obstacle_counts=[3]",
+    "eval.scenes_per_count=2",
+    "eval.runs=1",
+    "eval.envs=2",
+    'eval.rows=["hcg","zero_latent","open_loop_expert"]',
+]
+
+
+def hcg_cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "hcg", *args]
+
+
+def sets(items: list[str]) -> list[str]:
+    return [x for item in items for x in ("--set", item)]
+
+
+@pytest.fixture(scope="module")
+def datasets(server, tmp_path_factory):
+    root = tmp_path_factory.mktemp("hcg-data")
+    common = ["--num-points", "512", "--envs", "2", "--perturb", "0.2"]
+    for name, extra in (
+        ("clutter", ["--scenes", "24", "--obstacles", "3-5"]),
+        ("single", ["--scenes", "4", "--seed", "1000000", "--obstacles", "0"]),
+    ):
+        subprocess.run(
+            hcg_cli("collect", server.address, "--out", str(root / name), *extra, *common),
+            check=True,
+            capture_output=True,
+            timeout=300,
+        )
+    return root / "clutter", root / "single"
+
+
+def test_config_presets_and_errors(tmp_path):
+    small, paper = cfg.load("cpu-small"), cfg.load("paper")
+    assert small.model == "cpu_small" and paper.model == "paper"
+    assert paper.collect.num_points == 4096 and small.collect.num_points == 512
+    assert cfg.load("cpu-small", ["offline.policy_steps=7"]).offline.policy_steps == 7
+    with pytest.raises(ValueError, match="offline.polcy_steps"):
+        cfg.load("cpu-small", ["offline.polcy_steps=7"])
+    with pytest.raises(ValueError, match="unknown preset"):
+        cfg.load("gpu-huge")
+    small.save(tmp_path / "c.json")
+    assert cfg.load(tmp_path / "c.json").to_dict() == small.to_dict()
+
+
+def test_train_resume_and_evaluate(server, datasets, tmp_path):
+    clutter, single = datasets
+    run = tmp_path / "run"
+    offline = hcg_cli(
+        "train",
+        "offline",
+        "--run",
+        str(run),
+        "--data",
+        str(clutter),
+        "--single-data",
+        str(single),
+        "--config",
+        "cpu-small",
+        "--quiet",
+        *sets(TINY),
+    )
+    # Kill the first attempt once the policy phase has checkpointed, then resume it.
+    proc = subprocess.Popen(offline, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = run / "checkpoints" / "offline_policy.pt"
+    deadline = time.monotonic() + 240
+    while not ckpt.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    proc.kill()
+    proc.wait()
+    assert ckpt.exists(), "no checkpoint before the kill"
+    first_step = torch.load(ckpt, weights_only=False)["step"]
+    assert first_step < 160
+    # Continuing needs no --config; another config is refused.
+    resumed = subprocess.run(
+        hcg_cli(
+            "train",
+            "offline",
+            "--run",
+            str(run),
+            "--data",
+            str(clutter),
+            "--single-data",
+            str(single),
+            "--quiet",
+        ),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"resuming at step {first_step} of 160" in resumed.stderr
+    other = subprocess.run(
+        hcg_cli(
+            "train",
+            "offline",
+            "--run",
+            str(run),
+            "--data",
+            str(clutter),
+            "--quiet",
+            "--set",
+            "offline.policy_steps=5",
+        ),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert other.returncode == 1 and "another config" in other.stderr
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in records if r["phase"] == "offline/policy"]
+    assert steps == list(range(10, 161, 10)), steps  # nothing lost, nothing twice
+    assert {r["phase"] for r in records} >= {f"offline/{p}" for p in ("bc", "sampler", "single")}
+
+    # Learning: held-out steps, trained vs untrained networks and vs the zero latent.
+    config = cfg.load(run / "config.json")
+    device = torch.device("cpu")
+    nets, trained = load_networks(config.model_config(), run / "models.pt", device)
+    assert all(trained[p] for p in ("policy", "bc", "sampler", "single"))
+    _, val = split_episodes(
+        load_expert_steps(clutter, config.offline.plan_steps),
+        config.offline.val_fraction,
+        config.seed,
+    )
+    b = val.batch(torch.arange(min(len(val), 256)), device)
+    fresh = seeded_networks(config.model_config(), config.seed + 1)
+    with torch.no_grad():
+
+        def loss(n, zero=False):
+            z = n.plan_encoder(b["points"], b["ee_from_plan"], b["plan_length"])
+            return imitation_loss(n.policy, torch.zeros_like(z) if zero else z, b, config)[0]
+
+        trained_loss, untrained_loss, zero_loss = loss(nets), loss(fresh), loss(nets, True)
+    assert trained_loss < 0.5 * untrained_loss, (trained_loss, untrained_loss)
+    assert trained_loss < zero_loss, (trained_loss, zero_loss)
+
+    online = subprocess.run(
+        hcg_cli("train", "online", server.address, "--run", str(run), "--quiet"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert online.returncode == 0, online.stderr
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    online_records = [r for r in records if r["phase"] == "online"]
+    assert online_records and any("critic_loss" in r for r in online_records)
+    assert (run / "learning_curves.png").stat().st_size > 10_000
+    assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+
+    result = subprocess.run(
+        hcg_cli("eval", server.address, "--run", str(run), "--quiet"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr
+    out = run / "eval"
+    results = json.loads((out / "results.json").read_text())
+    rows = {r["key"]: r for r in results["rows"]}
+    assert list(rows) == ["hcg", "zero_latent", "open_loop_expert"]
+    for r in rows.values():
+        assert r["episodes"] == 2
+        assert 0.0 <= r["success_mean"] <= 1.0 and set(r["by_obstacles"]) == {"3"}
+    assert rows["open_loop_expert"]["success_mean"] > 0  # the expert grasps these scenes
+    assert rows["hcg"]["network_ms_per_step"] > 0
+    assert "| HCG (full) |" in (out / "results.md").read_text()
+    for png in ("eval_bars.png", "latent_plans.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # A second eval reuses every recorded episode and gives the same table.
+    again = subprocess.run(
+        hcg_cli("eval", server.address, "--run", str(run), "--quiet"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert again.returncode == 0, again.stderr
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 6
+    assert json.loads((out / "results.json").read_text())["rows"] == results["rows"]
+    assert np.isfinite(rows["hcg"]["reward_mean"])
