@@ -81,6 +81,14 @@ def test_config_presets_and_errors(tmp_path):
         cfg.load("gpu-huge")
     small.save(tmp_path / "c.json")
     assert cfg.load(tmp_path / "c.json").to_dict() == small.to_dict()
+    # Online training before offline training is a clear error, not a traceback.
+    result = subprocess.run(
+        hcg_cli("train", "online", "127.0.0.1:1", "--run", str(tmp_path / "empty"), "--quiet"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 1 and "run `train offline` first" in result.stderr
 
 
 def test_train_resume_and_evaluate(server, datasets, tmp_path):

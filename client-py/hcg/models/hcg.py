@@ -45,9 +45,11 @@ class HCGConfig:
 
     @classmethod
     def paper(cls) -> HCGConfig:
-        """The method's sizes: PointNet++ 512/256/128 centres to a 1024-d feature, z 64-d, a 2-d
-        sampler latent, critic hidden 256."""
-        return cls(encoder=PointNet2Config.paper(), num_points=1024)
+        """The method's sizes: 4096-point clouds, PointNet++ 512/256/128 centres to a 1024-d
+        feature, z 64-d, a 2-d sampler latent, critic hidden 256; the plan encoder moves 1024 of
+        the points along the plan (all 4096 at 25 plan steps would not fit a GPU's memory at
+        batch 64)."""
+        return cls(encoder=PointNet2Config.paper(), num_points=4096, plan_points=1024)
 
     @classmethod
     def cpu_small(cls) -> HCGConfig:

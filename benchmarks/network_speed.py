@@ -1,0 +1,120 @@
+"""Milliseconds per call of the HCG networks on this machine, per preset, side by side: acting
+(one batched forward of the plan-conditioned policy, and a replanning step: sampler + critic
+over the latents), and one training step of each offline phase and of the online critic.
+Prints a Markdown table. Inputs are synthetic clouds of the preset's size; nothing is trained.
+
+    .venv/bin/python benchmarks/network_speed.py --presets cpu_small,paper --batch 8,32 --repeats 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import torch
+
+from hcg.models import HCGConfig, pose_loss, vae_loss
+from hcg.train.networks import seeded_networks
+
+
+def synthetic_batch(config: HCGConfig, b: int, k: int = 12) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    p = config.num_points
+    points = torch.randn(b, p, 4, generator=g) * 0.1
+    points[..., 2] += 0.3
+    points[..., 3] = (torch.arange(p) >= p // 4).float()
+    plan = torch.eye(4).expand(b, k, 4, 4).clone()
+    plan[:, :, 2, 3] = torch.linspace(0, 0.3, k)
+    return {
+        "points": points,
+        "joints": torch.randn(b, 9, generator=g),
+        "remaining": torch.full((b,), 40),
+        "plan": plan,
+        "length": torch.full((b,), k),
+        "target": torch.randn(b, 6, generator=g) * 0.01,
+    }
+
+
+def timed(fn, repeats: int) -> float:
+    fn()  # warm-up (allocator, lazy init)
+    started = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return 1000 * (time.perf_counter() - started) / repeats
+
+
+def measure(preset: str, b: int, repeats: int, num_latents: int = 8) -> dict[str, float]:
+    config = HCGConfig.preset(preset)
+    nets = seeded_networks(config, 0)
+    x = synthetic_batch(config, b)
+    pts, joints, rem = x["points"], x["joints"], x["remaining"]
+    out = {}
+    with torch.no_grad():
+        z = nets.plan_encoder(pts, x["plan"], x["length"])
+        out["act"] = timed(lambda: nets.policy(pts, joints, rem, z), repeats)
+
+        def replan():
+            zs = nets.sampler.sample(pts, joints, rem, num_latents)
+            nets.critic(pts, joints, rem, zs)
+
+        out["replan"] = timed(replan, repeats)
+
+    def policy_step():
+        zz = nets.plan_encoder(pts, x["plan"], x["length"])
+        action, goal = nets.policy(pts, joints, rem, zz)
+        (pose_loss(action, x["target"]) + pose_loss(goal, x["target"])).backward()
+
+    def sampler_step():
+        with torch.no_grad():
+            zz = nets.plan_encoder(pts, x["plan"], x["length"])
+        recon, mu, logvar = nets.sampler(pts, joints, rem, zz)
+        vae_loss(recon, zz, mu, logvar)[0].backward()
+
+    def critic_step():
+        with torch.no_grad():
+            zs = nets.sampler.sample(pts, joints, rem, num_latents)
+            q1, q2 = nets.critic_target(pts, joints, rem, zs)
+            y = torch.minimum(q1, q2).amax(1)
+        q1, q2 = nets.critic(pts, joints, rem, z)
+        ((q1 - y) ** 2 + (q2 - y) ** 2).mean().backward()
+
+    out["train policy"] = timed(policy_step, repeats)
+    out["train sampler"] = timed(sampler_step, repeats)
+    out["train critic"] = timed(critic_step, repeats)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--presets", default="cpu_small,paper")
+    parser.add_argument("--batch", default="8,32", help="batch sizes, comma-separated")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.set_default_device(args.device)
+    where = platform.processor() or platform.machine()
+    print(
+        f"torch {torch.__version__} on {args.device} ({where}), {torch.get_num_threads()} "
+        f"threads; ms per call, mean of {args.repeats}\n"
+    )
+    cols = ["act", "replan", "train policy", "train sampler", "train critic"]
+    print("| preset | points | B | " + " | ".join(cols) + " |")
+    print("|---|---:|---:|" + "---:|" * len(cols))
+    for preset in args.presets.split(","):
+        points = HCGConfig.preset(preset).num_points
+        for b in (int(v) for v in args.batch.split(",")):
+            row = measure(preset, b, args.repeats)
+            print(
+                f"| {preset} | {points} | {b} | "
+                + " | ".join(f"{row[c]:.0f}" for c in cols)
+                + " |",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()

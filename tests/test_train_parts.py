@@ -1,0 +1,158 @@
+"""The training pieces that need no server: plan resampling, Monte-Carlo targets, the replay
+ring, the metrics log's resume truncation, and the agent's replanning and option switch on
+synthetic observations."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from hcg.train.agent import Agent, imagine_latent_plans  # noqa: E402
+from hcg.train.config import load  # noqa: E402
+from hcg.train.data import resample_plan  # noqa: E402
+from hcg.train.networks import seeded_networks  # noqa: E402
+from hcg.train.replay import Replay, episode_targets  # noqa: E402
+from hcg.train.runlog import RunLog  # noqa: E402
+
+
+def poses(n: int) -> np.ndarray:
+    out = np.broadcast_to(np.eye(4, dtype=np.float32), (n, 4, 4)).copy()
+    out[:, 0, 3] = np.arange(n)  # pose k sits at x = k
+    return out
+
+
+def test_resample_plan_keeps_first_and_grasp():
+    frames, length = resample_plan(poses(30), 30, 12)
+    assert length == 12 and frames[0, 0, 3] == 0 and frames[11, 0, 3] == 29
+    assert np.all(np.diff(frames[:12, 0, 3]) > 0)
+    frames, length = resample_plan(poses(5), 5, 12)
+    assert length == 5 and np.allclose(frames[5:], np.eye(4))
+    frames, length = resample_plan(poses(3), 0, 12)
+    assert length == 0 and np.allclose(frames, np.eye(4))
+
+
+def test_episode_targets_by_hand():
+    t = episode_targets(np.array([0.0, 0.0, 1.0], np.float32), True, 0.9)
+    np.testing.assert_allclose(t["mc_return"], [0.81, 0.9, 1.0], rtol=1e-6)
+    np.testing.assert_array_equal(t["success"], [1.0, 1.0, 1.0])
+    t = episode_targets(np.array([0.0, -1.0], np.float32), False, 0.5)
+    np.testing.assert_allclose(t["mc_return"], [-0.5, -1.0])
+    assert not t["success"].any()
+
+
+def episode(n: int, value: float, switched_from: int | None = None) -> dict:
+    switched = np.zeros(n, bool)
+    if switched_from is not None:
+        switched[switched_from:] = True
+    return {
+        "points": np.full((n, 8, 4), value, np.float32),
+        "joints": np.zeros((n, 9), np.float32),
+        "remaining": np.arange(n),
+        "z": np.zeros((n, 4), np.float32),
+        "reward": np.zeros(n, np.float32),
+        "done": np.zeros(n, np.float32),
+        "mc_return": np.zeros(n, np.float32),
+        "next_points": np.zeros((n, 8, 4), np.float32),
+        "next_joints": np.zeros((n, 9), np.float32),
+        "next_remaining": np.arange(n),
+        "switched": switched,
+        "option_mask": switched.copy(),
+        "success": np.zeros(n, np.float32),
+    }
+
+
+def test_replay_ring_and_filtered_sampling():
+    replay = Replay(capacity=10, num_points=8, z_dim=4)
+    rng = np.random.default_rng(0)
+    assert replay.sample(4, rng, torch.device("cpu")) is None
+    replay.add_episode(episode(6, 1.0))
+    assert replay.sample(4, rng, torch.device("cpu"), where="option_mask") is None
+    replay.add_episode(episode(6, 2.0, switched_from=4))  # wraps: 2 rows overwrite episode 1
+    assert replay.size == 10 and replay.next == 2
+    assert replay.count("option_mask") == 2
+    batch = replay.sample(64, rng, torch.device("cpu"), where="option_mask")
+    assert batch["option_mask"].all() and torch.all(batch["points"] == 2.0)
+    assert batch["points"].dtype == torch.float32
+    state = replay.state_dict()
+    copy = Replay(capacity=10, num_points=8, z_dim=4)
+    copy.load_state_dict(state)
+    assert copy.size == 10 and np.array_equal(copy.data["points"], replay.data["points"])
+
+
+def test_runlog_truncates_a_resumed_phase(tmp_path):
+    log = RunLog(tmp_path, tensorboard=False)
+    for step in (10, 20, 30):
+        log.log("offline/policy", step, loss=1.0 / step)
+    log.log("offline/bc", 10, loss=float("nan"))
+    log.truncate("offline/policy", 20)
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["phase"], r["step"]) for r in records] == [
+        ("offline/policy", 10),
+        ("offline/policy", 20),
+        ("offline/bc", 10),
+    ]
+    assert records[-1]["loss"] is None  # NaN is written as null, not as invalid JSON
+
+
+def synthetic_obs(b: int, p: int = 128, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    points = rng.normal(0, 0.1, (b, p, 4)).astype(np.float32)
+    points[..., 2] += 0.3
+    points[..., 3] = (np.arange(p) >= p // 4).astype(np.float32)
+    return {
+        "points": points,
+        "joints": rng.normal(0, 0.5, (b, 9)).astype(np.float32),
+        "remaining": np.full(b, 50, np.uint32),
+    }
+
+
+def test_agent_replans_every_k_steps_and_switches():
+    config = load("cpu-small", ["online.replan_every=3", "online.option_threshold=2.0"])
+    nets = seeded_networks(config.model_config(), 0).eval()
+    agent = Agent(nets, "hcg", config, 2, torch.device("cpu"), seed=1)
+    agent.begin(np.ones(2, bool))
+    zs = []
+    for t in range(7):
+        actions, grasp = agent.act(synthetic_obs(2, seed=t), {}, env=None)
+        assert actions.shape == (2, 6) and actions.dtype == np.float32 and not grasp.any()
+        zs.append(agent.z.clone())
+    changed = [not torch.equal(zs[t], zs[t - 1]) for t in range(1, 7)]
+    assert changed == [False, False, True, False, False, True]  # new plans at t = 3 and 6
+    # Only env 1 starts over: its step count restarts, env 0's goes on.
+    agent.begin(np.array([False, True]))
+    assert agent.t.tolist() == [7, 0]
+    # A threshold below any probability switches to the single-object policy at once.
+    config = load("cpu-small", ["online.option_threshold=-1.0"])
+    agent = Agent(nets, "hcg", config, 2, torch.device("cpu"))
+    agent.begin(np.ones(2, bool))
+    obs = synthetic_obs(2)
+    actions, _ = agent.act(obs, {}, env=None)
+    assert agent.switched.all()
+    with torch.no_grad():
+        pts = torch.as_tensor(obs["points"])
+        expected = nets.single(pts, torch.as_tensor(obs["joints"]), torch.full((2,), 50))
+    np.testing.assert_allclose(actions, expected.numpy(), atol=1e-5)
+    # Zero latent and BC never sample plans; envs outside `active` get zeros.
+    agent = Agent(nets, "zero_latent", config, 2, torch.device("cpu"))
+    agent.begin(np.ones(2, bool))
+    actions, _ = agent.act(obs, {}, env=None, active=np.array([True, False]))
+    assert torch.all(agent.z == 0) and np.all(actions[1] == 0) and np.any(actions[0] != 0)
+    with pytest.raises(ValueError, match="unknown mode"):
+        Agent(nets, "oracle", config, 2, torch.device("cpu"))
+
+
+def test_imagined_latent_plans_shapes():
+    config = load("cpu-small")
+    nets = seeded_networks(config.model_config(), 0).eval()
+    agent = Agent(nets, "hcg", config, 1, torch.device("cpu"))
+    world_from_ee = np.eye(4)
+    world_from_ee[:3, 3] = (0.4, 0.0, 0.5)
+    paths, goals, q, chosen = imagine_latent_plans(agent, synthetic_obs(1), world_from_ee, 0, 5)
+    n = config.online.num_latents
+    assert paths.shape == (n, 6, 3) and goals.shape == (n, 4, 4) and q.shape == (n,)
+    np.testing.assert_allclose(paths[:, 0], [[0.4, 0.0, 0.6034]] * n, atol=1e-5)
+    assert 0 <= chosen < n and q[chosen] == q.max()
