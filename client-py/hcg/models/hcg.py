@@ -47,8 +47,8 @@ class HCGConfig:
     def paper(cls) -> HCGConfig:
         """The method's sizes: 4096-point clouds, PointNet++ 512/256/128 centres to a 1024-d
         feature, z 64-d, a 2-d sampler latent, critic hidden 256; the plan encoder moves 1024 of
-        the points along the plan (all 4096 at 25 plan steps would not fit a GPU's memory at
-        batch 64)."""
+        the points along the plan (all 4096 at 25 plan steps and batch 64 would hold tens of GB of
+        activations)."""
         return cls(encoder=PointNet2Config.paper(), num_points=4096, plan_points=1024)
 
     @classmethod
