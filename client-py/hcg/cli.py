@@ -12,6 +12,8 @@ from pathlib import Path
 from hcg.client import Client, HcgError
 from hcg.v1 import sim_pb2 as pb
 
+TRAIN_EXTRA = ("torch", "matplotlib", "tensorboard")
+
 
 def cmd_info(args: argparse.Namespace) -> None:
     with Client(args.address, timeout_s=args.timeout) as client:
@@ -138,5 +140,14 @@ def main(argv: list[str] | None = None) -> int:
         args.func(args)
     except (HcgError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
+        return 1
+    except ModuleNotFoundError as e:
+        if e.name not in TRAIN_EXTRA:
+            raise
+        print(
+            f"error: {e.name} is not installed; `{args.command}` needs the train extra: "
+            "pip install -e 'client-py[train]' (scripts/setup.sh installs it)",
+            file=sys.stderr,
+        )
         return 1
     return 0

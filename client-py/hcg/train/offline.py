@@ -30,7 +30,7 @@ from hcg.train.progress import progress_bar
 from hcg.train.runlog import RunLog
 
 PHASES = ("policy", "bc", "sampler", "single")
-VAL_STEPS = 512  # validation steps scored at each log (a fixed subset)
+VAL_STEPS = 256  # validation steps scored at each log (a fixed subset)
 
 
 @dataclass

@@ -208,12 +208,11 @@ def train_online(
                 record.update(
                     success_rate=float(np.mean([s for s, _ in recent])),
                     collision_rate=float(np.mean([c for _, c in recent])),
-                    episodes=episodes,
-                    updates=updates,
-                    replay=replay.size,
                 )
                 log.log(TAG, env_steps, **record)
-                bar.set_postfix(success=f"{record['success_rate']:.2f}", updates=updates)
+                bar.set_postfix(
+                    success=f"{record['success_rate']:.2f}", episodes=episodes, updates=updates
+                )
                 stats = {}
             if env_steps // o.checkpoint_every != (env_steps - n) // o.checkpoint_every:
                 save_atomic(
