@@ -43,6 +43,7 @@ class OfflineConfig:
     single_steps: int = 400  # the single-object policy
     lr: float = 3e-4
     encoder_lr: float = 1e-3  # the PointNet++ state encoders
+    lr_final_fraction: float = 0.1  # cosine decay of both rates to this fraction at the end
     kl_weight: float = 0.02
     goal_weight: float = 0.5  # weight of the auxiliary goal-pose loss
     plan_steps: int = 12  # plan poses fed to the plan encoder (evenly spaced, the grasp kept)

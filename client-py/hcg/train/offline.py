@@ -14,6 +14,7 @@ interrupted one from its checkpoint.
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -164,6 +165,15 @@ def run_phase(nets, phase, train, val, config, device, run_dir, log, progress) -
     tag = f"offline/{phase.name}"
     modules = phase.modules(nets)
     optimizer = make_optimizer(modules, config)
+    # Cosine decay to lr_final_fraction: the last steps average over the noise of the
+    # constant-rate walk, which closed-loop success turned out to be very sensitive to.
+    final = config.offline.lr_final_fraction
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer,
+        lambda s: (
+            final + (1 - final) * 0.5 * (1 + math.cos(math.pi * min(s, phase.steps) / phase.steps))
+        ),
+    )
     generator = torch.Generator().manual_seed(config.seed * 1000 + PHASES.index(phase.name))
     ckpt_path = run_dir / "checkpoints" / f"offline_{phase.name}.pt"
     start = 0
@@ -171,6 +181,7 @@ def run_phase(nets, phase, train, val, config, device, run_dir, log, progress) -
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         nets.load_state_dict(ckpt["networks"])
         optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
         generator.set_state(ckpt["generator"])
         start = ckpt["step"]
         print(f"{tag}: resuming at step {start} of {phase.steps}", file=sys.stderr, flush=True)
@@ -186,6 +197,7 @@ def run_phase(nets, phase, train, val, config, device, run_dir, log, progress) -
         loss.backward()
         nn.utils.clip_grad_norm_([p for m in modules for p in m.parameters()], 10.0)
         optimizer.step()
+        scheduler.step()
         bar.update(1)
         if step % o.log_every == 0 or step == phase.steps:
             record = {"loss": loss.item(), **parts}
@@ -199,6 +211,7 @@ def run_phase(nets, phase, train, val, config, device, run_dir, log, progress) -
                     "step": step,
                     "networks": nets.state_dict(),
                     "optimizer": optimizer.state_dict(),
+                    "scheduler": scheduler.state_dict(),
                     "generator": generator.get_state(),
                 },
                 ckpt_path,
