@@ -32,7 +32,8 @@ TINY = [
     "offline.checkpoint_every=20",
     "offline.val_fraction=0.25",
     "online.envs=4",
-    "online.env_steps=120",
+    # 4 envs x the 50-step horizon: every actor has ended an episode (filled the replay) by 200.
+    "online.env_steps=240",
     "online.warmup_steps=40",
     "online.updates_per_step=0.25",
     "online.log_every=40",

@@ -203,15 +203,20 @@ def train_online(
                 for k, v in learner.update(replay, rng).items():
                     stats.setdefault(k, []).append(v)
                 updates += 1
-            if env_steps // o.log_every != (env_steps - n) // o.log_every and recent:
+            boundary = env_steps // o.log_every != (env_steps - n) // o.log_every
+            if (boundary or env_steps >= o.env_steps) and (stats or recent):
+                # Rates only once an episode has ended: long first episodes leave none yet.
                 record = {k: float(np.mean(v)) for k, v in stats.items()}
-                record.update(
-                    success_rate=float(np.mean([s for s, _ in recent])),
-                    collision_rate=float(np.mean([c for _, c in recent])),
-                )
+                if recent:
+                    record.update(
+                        success_rate=float(np.mean([s for s, _ in recent])),
+                        collision_rate=float(np.mean([c for _, c in recent])),
+                    )
                 log.log(TAG, env_steps, **record)
                 bar.set_postfix(
-                    success=f"{record['success_rate']:.2f}", episodes=episodes, updates=updates
+                    success=f"{record.get('success_rate', float('nan')):.2f}",
+                    episodes=episodes,
+                    updates=updates,
                 )
                 stats = {}
             if env_steps // o.checkpoint_every != (env_steps - n) // o.checkpoint_every:
