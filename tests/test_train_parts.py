@@ -13,7 +13,7 @@ torch = pytest.importorskip("torch")
 
 from hcg.train.agent import Agent, imagine_latent_plans  # noqa: E402
 from hcg.train.config import load  # noqa: E402
-from hcg.train.data import resample_plan  # noqa: E402
+from hcg.train.data import ExpertSteps, resample_plan, split_episodes  # noqa: E402
 from hcg.train.networks import seeded_networks  # noqa: E402
 from hcg.train.replay import Replay, episode_targets  # noqa: E402
 from hcg.train.runlog import RunLog  # noqa: E402
@@ -33,6 +33,39 @@ def test_resample_plan_keeps_first_and_grasp():
     assert length == 5 and np.allclose(frames[5:], np.eye(4))
     frames, length = resample_plan(poses(3), 0, 12)
     assert length == 0 and np.allclose(frames, np.eye(4))
+
+
+def test_held_latents_come_from_earlier_steps_of_the_same_episode():
+    # Episodes of 5, 30 and 12 steps; the policy's plan encoder reads a step up to 11 before.
+    lengths = [5, 30, 12]
+    n = sum(lengths)
+    episode = torch.cat([torch.full((k,), i) for i, k in enumerate(lengths)])
+    step = torch.cat([torch.arange(k) for k in lengths])
+    steps = ExpertSteps(
+        points=torch.arange(n, dtype=torch.float32)[:, None, None].expand(n, 8, 4).clone(),
+        joints=torch.zeros(n, 9),
+        remaining=torch.zeros(n, dtype=torch.int64),
+        action=torch.zeros(n, 6),
+        goal=torch.zeros(n, 6),
+        ee_from_plan=torch.eye(4).expand(n, 3, 4, 4).clone(),
+        plan_length=torch.arange(n),
+        episode=episode,
+        step=step,
+    )
+    train, val = split_episodes(steps, 1 / 3, seed=0)
+    g = torch.Generator().manual_seed(0)
+    for part in (train, val):
+        idx = torch.arange(len(part)).repeat(20)
+        src = part.earlier(idx, 11, g)
+        assert torch.equal(part.episode[src], part.episode[idx])
+        lag = part.step[idx] - part.step[src]
+        assert lag.min() == 0 and lag.max() <= 11
+        b = part.batch(idx, torch.device("cpu"), src)
+        # The plan encoder's inputs are the earlier step's; the policy's are the step's own.
+        assert torch.equal(b["plan_length"], part.plan_length[src])
+        assert torch.equal(b["plan_points"][:, 0, 0], part.points[src][:, 0, 0])
+        assert torch.equal(b["points"], part.points[idx])
+    assert (lag > 0).any() and (lag <= part.step[idx]).all()
 
 
 def test_episode_targets_by_hand():

@@ -1,6 +1,6 @@
 """Expert steps in memory for training: every step of a dataset folder as torch tensors, plans
 resampled to a fixed number of poses, and train/validation splits by episode (steps of one
-episode never land on both sides)."""
+episode never land on both sides; an episode's steps stay contiguous and in order)."""
 
 from __future__ import annotations
 
@@ -26,6 +26,7 @@ class ExpertSteps:
     ee_from_plan: torch.Tensor  # (N, K, 4, 4)
     plan_length: torch.Tensor  # (N,) int64
     episode: torch.Tensor  # (N,) int64, index into the dataset's episodes
+    step: torch.Tensor  # (N,) int64, the step's index within its episode
 
     def __len__(self) -> int:
         return self.points.shape[0]
@@ -33,8 +34,23 @@ class ExpertSteps:
     def subset(self, idx: torch.Tensor) -> ExpertSteps:
         return ExpertSteps(**{k: getattr(self, k)[idx] for k in self.__dataclass_fields__})
 
-    def batch(self, idx: torch.Tensor, device: torch.device) -> dict[str, torch.Tensor]:
-        return {k: getattr(self, k)[idx].to(device) for k in self.__dataclass_fields__}
+    def batch(
+        self, idx: torch.Tensor, device: torch.device, plan_idx: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """The steps ``idx``; ``plan_points``, ``ee_from_plan`` and ``plan_length`` (what the
+        plan encoder reads) come from the steps ``plan_idx`` (by default the same ones)."""
+        out = {k: getattr(self, k)[idx].to(device) for k in self.__dataclass_fields__}
+        src = idx if plan_idx is None else plan_idx
+        out["plan_points"] = self.points[src].to(device)
+        out["ee_from_plan"] = self.ee_from_plan[src].to(device)
+        out["plan_length"] = self.plan_length[src].to(device)
+        return out
+
+    def earlier(self, idx: torch.Tensor, max_lag: int, generator: torch.Generator) -> torch.Tensor:
+        """For each step in ``idx`` the same episode's step 0..``max_lag`` steps before it
+        (uniformly, never before the episode's start)."""
+        lag = torch.randint(max_lag + 1, idx.shape, generator=generator)
+        return idx - torch.minimum(lag, self.step[idx])
 
 
 def resample_plan(ee_from_plan: np.ndarray, length: int, k: int) -> tuple[np.ndarray, int]:
@@ -70,6 +86,7 @@ def load_expert_steps(root: str | Path, plan_steps: int) -> ExpertSteps:
         parts["ee_from_plan"].append(plans)
         parts["plan_length"].append(lengths)
         parts["episode"].append(np.full(n, i, np.int64))
+        parts["step"].append(np.arange(n, dtype=np.int64))
     return ExpertSteps(**{k: torch.from_numpy(np.concatenate(v)) for k, v in parts.items()})
 
 

@@ -2,7 +2,8 @@
 
 1. ``policy``: the plan encoder and the plan-conditioned policy, jointly, on the point-matching
    pose loss of the expert's action plus (weighted) its goal; z is the embedding of the plan
-   the expert was following at that step.
+   the expert was following up to ``replan_every - 1`` steps earlier (the cloud and plan of
+   that step), because the agent holds a latent plan that long between replans.
 2. ``bc``: the same policy architecture with z = 0 throughout (the latent-free baseline).
 3. ``sampler``: the conditional VAE on the frozen plan encoder's z (ELBO, KL weight 0.02).
 4. ``single``: the single-object policy on single-object expert data.
@@ -51,7 +52,7 @@ def imitation_loss(policy: nn.Module, z: torch.Tensor, b: dict, config: TrainCon
 
 
 def policy_loss(nets: Networks, b: dict, config: TrainConfig):
-    z = nets.plan_encoder(b["points"], b["ee_from_plan"], b["plan_length"])
+    z = nets.plan_encoder(b["plan_points"], b["ee_from_plan"], b["plan_length"])
     return imitation_loss(nets.policy, z, b, config)
 
 
@@ -104,10 +105,11 @@ def validation_loss(nets: Networks, phase: Phase, val: ExpertSteps, config, devi
     """Mean validation losses of ``phase`` over (up to) VAL_STEPS fixed steps; the policy phase
     also scores its policy with z = 0, which shows how much the plan latent carries."""
     idx = torch.arange(min(len(val), VAL_STEPS))
+    lags = torch.Generator().manual_seed(0)  # the same held latents at every log
     totals: dict[str, float] = {}
     count = 0
     for chunk in idx.split(64):
-        b = val.batch(chunk, device)
+        b = val.batch(chunk, device, plan_source(phase, val, chunk, config, lags))
         loss, parts = phase.loss(nets, b, config)
         parts = {"val_loss": loss.item(), **{f"val_{k}": v for k, v in parts.items()}}
         if phase.name == "policy":
@@ -117,6 +119,15 @@ def validation_loss(nets: Networks, phase: Phase, val: ExpertSteps, config, devi
             totals[k] = totals.get(k, 0.0) + v * len(chunk)
         count += len(chunk)
     return {k: v / count for k, v in totals.items()}
+
+
+def plan_source(phase: Phase, steps: ExpertSteps, idx, config: TrainConfig, generator):
+    """Where the plan encoder's inputs come from: for the policy, a step up to
+    ``replan_every - 1`` earlier (a latent held between replans, as when acting); for the
+    sampler, the step itself (it proposes latents at the replanning step)."""
+    if phase.name != "policy":
+        return None
+    return steps.earlier(idx, config.online.replan_every - 1, generator)
 
 
 def train_offline(
@@ -192,7 +203,8 @@ def run_phase(nets, phase, train, val, config, device, run_dir, log, progress) -
     bar = progress_bar(progress, total=phase.steps, initial=start, desc=tag, unit="step")
     for step in range(start + 1, phase.steps + 1):
         idx = torch.randint(len(train), (o.batch_size,), generator=generator)
-        loss, parts = phase.loss(nets, train.batch(idx, device), config)
+        plan_idx = plan_source(phase, train, idx, config, generator)
+        loss, parts = phase.loss(nets, train.batch(idx, device, plan_idx), config)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_([p for m in modules for p in m.parameters()], 10.0)
