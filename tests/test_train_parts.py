@@ -65,7 +65,7 @@ def test_held_latents_come_from_earlier_steps_of_the_same_episode():
         assert torch.equal(b["plan_length"], part.plan_length[src])
         assert torch.equal(b["plan_points"][:, 0, 0], part.points[src][:, 0, 0])
         assert torch.equal(b["points"], part.points[idx])
-    assert (lag > 0).any() and (lag <= part.step[idx]).all()
+        assert (lag > 0).any() and (lag <= part.step[idx]).all()
 
 
 def test_episode_targets_by_hand():

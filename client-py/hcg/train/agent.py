@@ -248,7 +248,8 @@ def imagine_latent_plans(
     points, joints = points.expand(n, -1, -1).clone(), joints.expand(n, -1)
     remaining = remaining.expand(n).clone()
     z = zs[0]
-    world_from_ee0 = torch.tensor(np.array(world_from_ee), dtype=torch.float32, device=agent.device)
+    # torch.tensor copies (the pose may be a read-only view of a response buffer).
+    world_from_ee0 = torch.tensor(world_from_ee, dtype=torch.float32, device=agent.device)
     pose = world_from_ee0.expand(n, 4, 4).clone()
     tcp = torch.tensor((*TCP_IN_HAND_M, 1.0), device=agent.device)
     paths = [(pose @ tcp)[:, :3]]

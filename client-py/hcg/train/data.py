@@ -12,6 +12,8 @@ import torch
 
 from hcg.data import ExpertDataset
 
+PLAN_FIELDS = ("ee_from_plan", "plan_length")  # gathered from a batch's plan steps
+
 
 @dataclass
 class ExpertSteps:
@@ -39,11 +41,12 @@ class ExpertSteps:
     ) -> dict[str, torch.Tensor]:
         """The steps ``idx``; ``plan_points``, ``ee_from_plan`` and ``plan_length`` (what the
         plan encoder reads) come from the steps ``plan_idx`` (by default the same ones)."""
-        out = {k: getattr(self, k)[idx].to(device) for k in self.__dataclass_fields__}
         src = idx if plan_idx is None else plan_idx
-        out["plan_points"] = self.points[src].to(device)
-        out["ee_from_plan"] = self.ee_from_plan[src].to(device)
-        out["plan_length"] = self.plan_length[src].to(device)
+        out = {
+            k: getattr(self, k)[src if k in PLAN_FIELDS else idx].to(device)
+            for k in self.__dataclass_fields__
+        }
+        out["plan_points"] = out["points"] if plan_idx is None else self.points[plan_idx].to(device)
         return out
 
     def earlier(self, idx: torch.Tensor, max_lag: int, generator: torch.Generator) -> torch.Tensor:
