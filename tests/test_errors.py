@@ -120,10 +120,18 @@ def test_unknown_env_ids_and_seed_counts(client, pool):
     ],
 )
 def test_options_out_of_range(client, options, field):
+    before = client.info().pools_open
     with pytest.raises(hcg.HcgError) as e:
         client.create_pool(2, **options)
     assert e.value.code == INVALID and f"options.{field}" in e.value.message
-    assert client.info().pools_open >= 0  # still serving
+    # The refused pool was never made; a good one still is, and counts.
+    assert client.info().pools_open == before
+    created = client.create_pool(1, max_obstacles=1)
+    try:
+        assert client.info().pools_open == before + 1
+    finally:
+        client.close_pool(created.pool_id)
+    assert client.info().pools_open == before
 
 
 def test_zero_envs_and_unknown_enum_values(client):

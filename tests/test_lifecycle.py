@@ -9,7 +9,9 @@ import textwrap
 import threading
 import time
 
+import grpc
 import numpy as np
+import pytest
 
 import hcg
 
@@ -59,11 +61,13 @@ def test_pools_of_different_clients_are_independent(server):
             a.step(pa, np.full((1, 6), 0.01, np.float32))
         # b's env did not move while a stepped; a bad request from a leaves b alone too.
         assert b.step(pb_, np.zeros((1, 6), np.float32)).info["step"].tolist() == [1]
-        try:
+        with pytest.raises(hcg.HcgError) as e:
             a.step(pa, np.full((1, 6), np.nan, np.float32))
-        except hcg.HcgError:
-            pass
+        assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
+        assert "env 0" in e.value.message and "action[0]" in e.value.message, e.value.message
         assert b.step(pb_, np.zeros((1, 6), np.float32)).info["step"].tolist() == [2]
+        # The refused step moved nothing: a's pool steps on from its third step.
+        assert a.step(pa, np.zeros((1, 6), np.float32)).info["step"].tolist() == [4]
         a.close_pool(pa)
         b.close_pool(pb_)
     finally:

@@ -3,6 +3,7 @@ and one Adam step, the plan encoder's masking, and the losses. Needs torch, no s
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import subprocess
 import sys
@@ -168,8 +169,9 @@ def test_network_output_shapes(config):
         assert s.shape == (B, config.encoder.feature_dim)
         z = PlanEncoder(config)(x["points"], x["ee_from_plan"], x["plan_length"])
         assert z.shape == (B, z_dim)
-        action, goal = PlanConditionedPolicy(config)(*obs, z)
+        action, goal, grasp_logit, steps_to_go = PlanConditionedPolicy(config)(*obs, z)
         assert action.shape == (B, 6) and goal.shape == (B, 6)
+        assert grasp_logit.shape == steps_to_go.shape == (B,)
         sampler = PlanSampler(config)
         recon, mu, logvar = sampler(*obs, z)
         assert recon.shape == (B, z_dim)
@@ -188,11 +190,43 @@ def test_network_output_shapes(config):
         assert q1n.shape == q2n.shape == (B, 3)
         torch.testing.assert_close(q1n[:, 0], q1)  # one encoding serves every sample
         assert OptionClassifier(config)(*obs).shape == (B,)
-        assert SingleObjectPolicy(config)(*obs).shape == (B, 6)
+        single = SingleObjectPolicy(config)(*obs)
+        assert single.action.shape == single.goal.shape == (B, 6)
+        assert single.grasp_logit.shape == (B,)
     # Other dtypes of `remaining` (the env's uint32) and other cloud sizes work too.
     obs512 = make_batch(p=512)
     rem = torch.from_numpy(np.array([50, 3], dtype=np.uint32))
     assert StateEncoder(config)(obs512["points"], obs512["joints"], rem).shape[0] == B
+
+
+def test_acting_networks_ignore_time_unless_asked(config):
+    # Demonstrations end within ~15 of 50 steps: the acting networks see no time by default,
+    # so a learned episode still going at step 30 looks like the steps they were trained on.
+    torch.manual_seed(0)
+    x = make_batch()
+    late = x["remaining"].clone() - 30
+    z = torch.randn(B, config.z_dim)
+    policy, single = PlanConditionedPolicy(config), SingleObjectPolicy(config)
+    critic = PlanCritic(config)
+    with torch.no_grad():
+        a = policy(x["points"], x["joints"], x["remaining"], z)
+        b = policy(x["points"], x["joints"], late, z)
+        torch.testing.assert_close(a.action, b.action)
+        torch.testing.assert_close(
+            single(x["points"], x["joints"], x["remaining"]).action,
+            single(x["points"], x["joints"], late).action,
+        )
+        # The critic's value depends on the time left.
+        q_now, _ = critic(x["points"], x["joints"], x["remaining"], z)
+        q_late, _ = critic(x["points"], x["joints"], late, z)
+        assert not torch.allclose(q_now, q_late)
+    timed = dataclasses.replace(config, policy_time=True)
+    torch.manual_seed(0)
+    policy = PlanConditionedPolicy(timed)
+    with torch.no_grad():
+        a = policy(x["points"], x["joints"], x["remaining"], z)
+        b = policy(x["points"], x["joints"], late, z)
+    assert not torch.allclose(a.action, b.action)
 
 
 def test_plan_encoder_ignores_padded_steps(config):
@@ -254,7 +288,7 @@ def _policy_step(config, x):
 
     def loss():
         z = enc(x["points"], x["ee_from_plan"], x["plan_length"])
-        action, goal = policy(*obs, z)
+        action, goal = policy(*obs, z)[:2]
         return pose_loss(action, x["action"]) + pose_loss(goal, x["goal"])
 
     return [enc, policy], loss
@@ -304,7 +338,7 @@ def _single_object_step(config, x):
     policy = SingleObjectPolicy(config)
 
     def loss():
-        return pose_loss(policy(x["points"], x["joints"], x["remaining"]), x["action"])
+        return pose_loss(policy(x["points"], x["joints"], x["remaining"]).action, x["action"])
 
     return [policy], loss
 

@@ -131,6 +131,63 @@ def test_eval_bars_without_per_obstacle_results(tmp_path):
         plots.eval_bars({"rows": []}, tmp_path / "none.png")
 
 
+def interval(count: int, n: int) -> dict:
+    """A rate as the evaluation writes it (a symmetric stand-in for the Wilson interval)."""
+    r = count / n
+    half = 1.96 * math.sqrt(r * (1 - r) / n) + 0.01
+    return {"count": count, "n": n, "rate": r, "lo": max(0.0, r - half), "hi": min(1.0, r + half)}
+
+
+def set_row(name: str, key: str, successes: int, n: int = 60) -> dict:
+    return {
+        "name": name,
+        "key": key,
+        "episodes": n,
+        "success": interval(successes, n),
+        "collision": interval(n // 4, n),
+        "by_obstacles": {
+            str(k): {
+                "episodes": n // 5,
+                "success": interval(max(0, successes // 5 - k + 3), n // 5),
+            }
+            for k in range(3, 8)
+        },
+    }
+
+
+def test_eval_bars_draws_wilson_intervals_per_set_and_across_sets(tmp_path):
+    rows = [
+        set_row("HCG (full)", "hcg", 21),
+        set_row("expert, planned once from the true state", "open_loop_expert", 51),
+        set_row("untrained HCG", "untrained", 0),
+    ]
+    rows[2]["collision"] = {"count": 0, "n": 0, "rate": None, "lo": None, "hi": None}
+    one = {"title": "test: held-out procedural objects", "rows": rows}
+    assert_png(plots.eval_bars(one, tmp_path / "test.png"))
+    sets = {
+        "validation": {"rows": rows[:1]},
+        "test": one,
+        "household": {"rows": [set_row("HCG (full)", "hcg", 5, n=20), rows[2]]},
+    }
+    assert_png(plots.eval_bars({"title": "three sets", "sets": sets}, tmp_path / "all.png"))
+    with pytest.raises(ValueError, match="sets"):
+        plots.eval_bars({"sets": {}}, tmp_path / "none.png")
+    with pytest.raises(ValueError, match="household"):
+        plots.eval_bars({"sets": {"household": {"rows": []}}}, tmp_path / "none.png")
+    assert not (tmp_path / "none.png").exists()
+
+
+def test_rate_reads_intervals_or_falls_back_to_means():
+    assert plots._rate({"success": {"rate": 0.5, "lo": 0.3, "hi": 0.7}}, "success") == (
+        0.5,
+        0.3,
+        0.7,
+    )
+    assert plots._rate({"success_mean": 0.4}, "success") == (0.4, 0.4, 0.4)  # no interval
+    assert plots._rate({"success": {"rate": None}}, "success") is None
+    assert plots._rate({"success_mean": float("nan")}, "success") is None
+
+
 def hand_pose(position, approach) -> np.ndarray:
     """A hand pose at `position` whose +z points along `approach`."""
     z = np.asarray(approach, float) / np.linalg.norm(approach)

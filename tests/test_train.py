@@ -10,7 +10,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -18,6 +17,7 @@ pytest.importorskip("matplotlib")
 
 from hcg.train import config as cfg  # noqa: E402
 from hcg.train.data import load_expert_steps, split_episodes  # noqa: E402
+from hcg.train.evaluate import wilson_interval  # noqa: E402
 from hcg.train.networks import load_networks, seeded_networks  # noqa: E402
 from hcg.train.offline import imitation_loss  # noqa: E402
 
@@ -26,7 +26,6 @@ TINY = [
     "collect.single_scenes=4",
     "offline.policy_steps=160",
     "offline.bc_steps=10",
-    "offline.sampler_steps=20",
     "offline.single_steps=10",
     "offline.log_every=10",
     "offline.checkpoint_every=20",
@@ -43,6 +42,12 @@ TINY = [
     "eval.runs=1",
     "eval.envs=2",
     'eval.rows=["hcg","zero_latent","open_loop_expert"]',
+    "eval.validation_scenes_per_count=1",
+    "eval.validation_runs=1",
+    "eval.household_scenes_per_count=1",
+    "eval.household_runs=1",
+    'eval.validation_rows=["hcg","zero_latent"]',
+    "eval.diversity_scenes=2",
 ]
 
 
@@ -159,13 +164,16 @@ def test_train_resume_and_evaluate(server, datasets, tmp_path):
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     steps = [r["step"] for r in records if r["phase"] == "offline/policy"]
     assert steps == list(range(10, 161, 10)), steps  # nothing lost, nothing twice
-    assert {r["phase"] for r in records} >= {f"offline/{p}" for p in ("bc", "sampler", "single")}
+    assert {r["phase"] for r in records} >= {f"offline/{p}" for p in ("bc", "single")}
+    # The sampler is trained inside the policy phase (Algorithm 1): its losses are logged there.
+    policy_records = [r for r in records if r["phase"] == "offline/policy"]
+    assert all({"kl", "recon", "sampled_action_loss"} <= set(r) for r in policy_records)
 
     # Learning: held-out steps, trained vs untrained networks and vs the zero latent.
     config = cfg.load(run / "config.json")
     device = torch.device("cpu")
     nets, trained = load_networks(config.model_config(), run / "models.pt", device)
-    assert all(trained[p] for p in ("policy", "bc", "sampler", "single"))
+    assert all(trained[p] for p in ("policy", "bc", "single"))
     _, val = split_episodes(
         load_expert_steps(clutter, config.offline.plan_steps),
         config.offline.val_fraction,
@@ -205,17 +213,30 @@ def test_train_resume_and_evaluate(server, datasets, tmp_path):
     assert result.returncode == 0, result.stderr
     out = run / "eval"
     results = json.loads((out / "results.json").read_text())
-    rows = {r["key"]: r for r in results["rows"]}
+    assert list(results["sets"]) == ["validation", "test", "household"]
+    rows = {r["key"]: r for r in results["sets"]["test"]["rows"]}
     assert list(rows) == ["hcg", "zero_latent", "open_loop_expert"]
     for r in rows.values():
-        assert r["episodes"] == 2
-        assert 0.0 <= r["success_mean"] <= 1.0 and set(r["by_obstacles"]) == {"3"}
-    assert rows["open_loop_expert"]["success_mean"] > 0  # the expert grasps these scenes
+        e = r["endings"]
+        assert r["episodes"] == 2 and set(r["by_obstacles"]) == {"3"}
+        assert sum(v["count"] for v in e.values()) == 2
+        assert r["success"]["count"] == e["success"]["count"]
+        assert r["collision"]["count"] == e["collision"]["count"]
+        expected_reward = (r["success"]["count"] - r["collision"]["count"]) / 2
+        assert r["reward"]["mean"] == pytest.approx(expected_reward)
+        assert (r["success"]["lo"], r["success"]["hi"]) == wilson_interval(r["success"]["count"], 2)
+    assert rows["open_loop_expert"]["success"]["count"] >= 1  # the expert grasps these scenes
+    assert rows["open_loop_expert"]["network_ms_per_step"] is None
     assert rows["hcg"]["network_ms_per_step"] > 0
+    spread = rows["hcg"]["latent_spread"]
+    assert spread["scenes"] == 2 and spread["latents"] == 8 and spread["end_spread_m"] >= 0
+    episodes = [json.loads(x) for x in (out / "test" / "episodes.jsonl").read_text().splitlines()]
+    # Every row ran on the same scenes.
+    assert len({frozenset(e["seed"] for e in episodes if e["mode"] == m) for m in rows}) == 1
     assert "| HCG (full) |" in (out / "results.md").read_text()
-    for png in ("eval_bars.png", "latent_plans.png"):
+    for png in ("eval_bars.png", "latent_plans.png", "test/eval_bars.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    # A second eval reuses every recorded episode and gives the same table.
+    # A second eval reuses every recorded episode and gives the same tables.
     again = subprocess.run(
         hcg_cli("eval", server.address, "--run", str(run), "--quiet"),
         capture_output=True,
@@ -223,7 +244,8 @@ def test_train_resume_and_evaluate(server, datasets, tmp_path):
         timeout=600,
     )
     assert again.returncode == 0, again.stderr
-    lines = (out / "episodes.jsonl").read_text().splitlines()
-    assert len(lines) == 6
-    assert json.loads((out / "results.json").read_text())["rows"] == results["rows"]
-    assert np.isfinite(rows["hcg"]["reward_mean"])
+    for name, count in (("validation", 2), ("test", 6), ("household", 3)):
+        assert len((out / name / "episodes.jsonl").read_text().splitlines()) == count, name
+    second = json.loads((out / "results.json").read_text())
+    for name in results["sets"]:
+        assert second["sets"][name]["rows"] == results["sets"][name]["rows"], name

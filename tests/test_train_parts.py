@@ -47,6 +47,8 @@ def test_held_latents_come_from_earlier_steps_of_the_same_episode():
         remaining=torch.zeros(n, dtype=torch.int64),
         action=torch.zeros(n, 6),
         goal=torch.zeros(n, 6),
+        grasp=torch.zeros(n),
+        steps_to_go=torch.zeros(n),
         ee_from_plan=torch.eye(4).expand(n, 3, 4, 4).clone(),
         plan_length=torch.arange(n),
         episode=episode,
@@ -65,6 +67,9 @@ def test_held_latents_come_from_earlier_steps_of_the_same_episode():
         assert torch.equal(b["plan_length"], part.plan_length[src])
         assert torch.equal(b["plan_points"][:, 0, 0], part.points[src][:, 0, 0])
         assert torch.equal(b["points"], part.points[idx])
+        # The sampler encodes the state where the agent replanned: the earlier step's.
+        assert torch.equal(b["plan_joints"], part.joints[src])
+        assert torch.equal(b["plan_remaining"], part.remaining[src])
         assert (lag > 0).any() and (lag <= part.step[idx]).all()
 
 
@@ -144,7 +149,10 @@ def synthetic_obs(b: int, p: int = 128, seed: int = 0) -> dict:
 
 
 def test_agent_replans_every_k_steps_and_switches():
-    config = load("cpu-small", ["online.replan_every=3", "online.option_threshold=2.0"])
+    config = load(
+        "cpu-small",
+        ["online.replan_every=3", "online.option_threshold=2.0", "online.grasp_threshold=2.0"],
+    )
     nets = seeded_networks(config.model_config(), 0).eval()
     agent = Agent(nets, "hcg", config, 2, torch.device("cpu"), seed=1)
     agent.begin(np.ones(2, bool))
@@ -158,17 +166,30 @@ def test_agent_replans_every_k_steps_and_switches():
     # Only env 1 starts over: its step count restarts, env 0's goes on.
     agent.begin(np.array([False, True]))
     assert agent.t.tolist() == [7, 0]
-    # A threshold below any probability switches to the single-object policy at once.
-    config = load("cpu-small", ["online.option_threshold=-1.0"])
+    # A threshold below any probability switches to the single-object policy at once, inside
+    # the option window (here: every plan step); outside it, never.
+    obs = synthetic_obs(2)
+    for window, switches in ((1000, True), (-1000, False)):
+        config = load(
+            "cpu-small", ["online.option_threshold=-1.0", f"online.option_window={window}"]
+        )
+        agent = Agent(nets, "hcg", config, 2, torch.device("cpu"))
+        agent.begin(np.ones(2, bool))
+        actions, grasp = agent.act(obs, {}, env=None)
+        assert agent.switched.all() == switches and agent.switched.any() == switches
+    config = load("cpu-small", ["online.option_threshold=-1.0", "online.option_window=1000"])
     agent = Agent(nets, "hcg", config, 2, torch.device("cpu"))
     agent.begin(np.ones(2, bool))
-    obs = synthetic_obs(2)
-    actions, _ = agent.act(obs, {}, env=None)
-    assert agent.switched.all()
+    actions, grasp = agent.act(obs, {}, env=None)
     with torch.no_grad():
         pts = torch.as_tensor(obs["points"])
         expected = nets.single(pts, torch.as_tensor(obs["joints"]), torch.full((2,), 50))
-    np.testing.assert_allclose(actions, expected.numpy(), atol=1e-5)
+    np.testing.assert_allclose(actions, expected.action.numpy(), atol=1e-5)
+    # The grasp request is the acting policy's own decision (sigmoid of its logit).
+    assert np.array_equal(grasp, torch.sigmoid(expected.grasp_logit).numpy() > 0.5)
+    always = load("cpu-small", ["online.grasp_threshold=-1.0"])
+    _, grasp = Agent(nets, "bc", always, 2, torch.device("cpu")).act(obs, {}, env=None)
+    assert grasp.all()
     # Zero latent and BC never sample plans; envs outside `active` get zeros.
     agent = Agent(nets, "zero_latent", config, 2, torch.device("cpu"))
     agent.begin(np.ones(2, bool))

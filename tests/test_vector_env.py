@@ -34,7 +34,10 @@ def test_reset_and_step_shapes_dtypes_and_spaces(server):
         assert set(np.unique(obs["points"][..., 3])) <= {0.0, 1.0}
         # At most a quarter of the points are on the target (the default share).
         assert ((obs["points"][..., 3] == 0).sum(axis=1) <= 256).all()
-        assert (info["episode"] == 1).all() and info["_success"].all()
+        # A fresh episode: nothing has ended, every env was just reset.
+        assert (info["episode"] == 1).all() and (info["step"] == 0).all()
+        assert not info["success"].any() and (info["termination_name"] == "").all()
+        assert info["was_reset"].all()
         obs, reward, terminated, truncated, info = env.step(
             random_actions(np.random.default_rng(0), 3)
         )
@@ -81,6 +84,30 @@ def test_reset_seeds_choose_scenes_whatever_the_env(server):
         assert info["scene_seed"].tolist() == [5, 6]
         _, info = env.reset(options={"reset_mask": np.array([False, True])})
         assert info["was_reset"].tolist() == [False, True]
+    finally:
+        env.close()
+
+
+def test_episode_info_agrees_with_the_endings(server):
+    """success, collision and done follow each env's termination, step by step, through
+    episodes that end in different ways."""
+    env = hcg.make_vec(server.address, 3, seed=8, max_obstacles=3, horizon=6)
+    rng = np.random.default_rng(2)
+    ended = set()
+    try:
+        env.reset()
+        for t in range(14):
+            grasp = np.array([t % 5 == 2, False, False])
+            _, reward, term, trunc, info = env.step(random_actions(rng, 3), grasp=grasp)
+            names = info["termination_name"]
+            np.testing.assert_array_equal(info["success"], names == "success")
+            np.testing.assert_array_equal(info["collision"], names == "collision")
+            np.testing.assert_array_equal(term | trunc, names != "")
+            np.testing.assert_array_equal(trunc, names == "timeout")
+            np.testing.assert_array_equal(reward, info["success"] * 1.0 - info["collision"])
+            ended |= set(names[names != ""].tolist())
+        # Env 0's early grasp fails; the others run into the 6-step horizon.
+        assert {"failed_grasp", "timeout"} <= ended, ended
     finally:
         env.close()
 

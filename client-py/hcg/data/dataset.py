@@ -157,7 +157,9 @@ class ExpertDataset:
 
     def _load(self, chunk: int):
         if self._chunk is None or self._chunk[0] != chunk:
-            self._chunk = (chunk, np.load(self.root / "chunks" / f"chunk_{chunk:06d}.npz"))
+            # Read every array once: an NpzFile re-reads an array from the zip on each access.
+            with np.load(self.root / "chunks" / f"chunk_{chunk:06d}.npz") as npz:
+                self._chunk = (chunk, {name: npz[name] for name in npz.files})
         return self._chunk[1]
 
     def episode(self, i: int) -> dict[str, np.ndarray]:

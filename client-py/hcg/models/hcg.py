@@ -5,13 +5,16 @@ policy. Each network owns its own state encoder.
 
 Inputs, per batch entry: ``points`` (B, P, 4), x, y, z in metres in the current ``ee`` frame
 and a mask channel (0 target, 1 obstacle); ``joints`` (B, 9), 7 arm + 2 finger; ``remaining``
-(B,) steps left in the episode (any numeric dtype), fed as remaining / horizon. Poses (actions,
-goals) are (B, 6): translation (m) and rotation vector (rad) in the current ``ee`` frame.
+(B,) steps left in the episode (any numeric dtype), fed as remaining / horizon to the critic and
+the option classifier, and to the acting networks only when ``HCGConfig.policy_time`` is set.
+Poses (actions, goals) are (B, 6): translation (m) and rotation vector (rad) in the current
+``ee`` frame.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -42,6 +45,11 @@ class HCGConfig:
     sampler_hidden: tuple[int, ...] = (256, 256)
     critic_hidden: tuple[int, ...] = (256, 256)
     classifier_hidden: tuple[int, ...] = (256, 256)
+    # Do the acting networks (policies, sampler) see the remaining time? Off by default: expert
+    # demonstrations end within ~15 of the 50 steps, so a learned episode still going at step 20
+    # would feed them a time they never saw. The critic and option classifier always see it (the
+    # value of a state depends on the time left).
+    policy_time: bool = False
 
     @classmethod
     def paper(cls) -> HCGConfig:
@@ -122,19 +130,26 @@ def points_in_plan_frames(xyz_ee: torch.Tensor, ee_from_plan: torch.Tensor) -> t
 
 class StateEncoder(nn.Module):
     """PointNet++ over the cloud, with the mask, the joints and the normalised remaining time as
-    per-point features: (points, joints, remaining) -> (B, feature_dim)."""
+    per-point features: (points, joints, remaining) -> (B, feature_dim). With ``use_time``
+    False the time channel is held at 0."""
 
-    def __init__(self, config: HCGConfig):
+    def __init__(self, config: HCGConfig, use_time: bool = True):
         super().__init__()
         self.config = config
+        self.use_time = use_time
         self.pointnet = PointNet2Encoder(config.encoder, in_features=1 + config.num_joints + 1)
         self.feature_dim = self.pointnet.feature_dim
+
+    def time(self, remaining: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """The time feature (B, 1) this encoder's network sees."""
+        t = normalised_time(remaining, self.config.horizon, dtype)
+        return t if self.use_time else torch.zeros_like(t)
 
     def forward(
         self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor
     ) -> torch.Tensor:
         b, p, _ = points.shape
-        t = normalised_time(remaining, self.config.horizon, points.dtype)
+        t = self.time(remaining, points.dtype)
         per_cloud = torch.cat([joints.to(points.dtype), t], dim=-1)
         features = torch.cat([points[..., 3:4], per_cloud.unsqueeze(1).expand(b, p, -1)], dim=-1)
         return self.pointnet(points[..., :3], features)
@@ -193,25 +208,50 @@ def masked_max(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return torch.where(valid.any(dim=1, keepdim=True), out, torch.zeros_like(out))
 
 
+POLICY_OUT = 2 * POSE_DIM + 2  # action, goal, grasp logit, steps to go
+STEPS_SCALE = 10.0  # steps_to_go is predicted in units of 10 steps (outputs near 1)
+
+
+class PolicyOutput(NamedTuple):
+    """What a low-level policy predicts, each in the current ``ee`` frame: the action (B, 6),
+    the grasp pose (B, 6, auxiliary), the logit (B,) of grasping on this step (the expert's
+    grasp decision), and the plan steps left before the grasp (B,), which the option window
+    reads."""
+
+    action: torch.Tensor
+    goal: torch.Tensor
+    grasp_logit: torch.Tensor
+    steps_to_go: torch.Tensor
+
+
+def policy_output(out: torch.Tensor) -> PolicyOutput:
+    return PolicyOutput(
+        out[:, :POSE_DIM], out[:, POSE_DIM : 2 * POSE_DIM], out[:, -2], out[:, -1] * STEPS_SCALE
+    )
+
+
 class PlanConditionedPolicy(nn.Module):
-    """The low-level policy: (state feature, remaining time, z) -> action (B, 6) and goal pose
-    (B, 6), both in the current ``ee`` frame."""
+    """The low-level policy: (state feature, remaining time, z) -> ``PolicyOutput`` (action,
+    goal pose, grasp logit, plan steps to go)."""
 
     def __init__(self, config: HCGConfig):
         super().__init__()
         self.config = config
-        self.encoder = StateEncoder(config)
+        self.encoder = StateEncoder(config, use_time=config.policy_time)
         self.head = mlp(
-            self.encoder.feature_dim + 1 + config.z_dim, config.policy_hidden, 2 * POSE_DIM
+            self.encoder.feature_dim + 1 + config.z_dim, config.policy_hidden, POLICY_OUT
         )
 
     def forward(
         self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor, z: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        s = self.encoder(points, joints, remaining)
-        t = normalised_time(remaining, self.config.horizon, s.dtype)
-        out = self.head(torch.cat([s, t, z], dim=-1))
-        return out[:, :POSE_DIM], out[:, POSE_DIM:]
+    ) -> PolicyOutput:
+        return self.act(self.encoder(points, joints, remaining), remaining, z)
+
+    def act(self, state: torch.Tensor, remaining: torch.Tensor, z: torch.Tensor) -> PolicyOutput:
+        """The head alone, on an encoded state (B, F): several latents per state reuse one
+        encoder pass."""
+        t = self.encoder.time(remaining, state.dtype)
+        return policy_output(self.head(torch.cat([state, t, z], dim=-1)))
 
 
 class PlanSampler(nn.Module):
@@ -221,7 +261,7 @@ class PlanSampler(nn.Module):
     def __init__(self, config: HCGConfig):
         super().__init__()
         self.config = config
-        self.encoder = StateEncoder(config)
+        self.encoder = StateEncoder(config, use_time=config.policy_time)
         f = self.encoder.feature_dim
         self.posterior = mlp(f + config.z_dim, config.sampler_hidden, 2 * config.latent_dim)
         self.decoder = mlp(f + config.latent_dim, config.sampler_hidden, config.z_dim)
@@ -309,18 +349,18 @@ class OptionClassifier(nn.Module):
 
 class SingleObjectPolicy(nn.Module):
     """The policy for the last stretch to an isolated target: it sees only the target points
-    (selected by the mask, see ``target_only_points``), the joints and the remaining time, and
-    returns an action (B, 6)."""
+    (selected by the mask, see ``target_only_points``) and the joints, and returns a
+    ``PolicyOutput`` like the plan-conditioned policy's."""
 
     def __init__(self, config: HCGConfig):
         super().__init__()
         self.config = config
-        self.encoder = StateEncoder(config)
-        self.head = mlp(self.encoder.feature_dim + 1, config.policy_hidden, POSE_DIM)
+        self.encoder = StateEncoder(config, use_time=config.policy_time)
+        self.head = mlp(self.encoder.feature_dim + 1, config.policy_hidden, POLICY_OUT)
 
     def forward(
         self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor
-    ) -> torch.Tensor:
+    ) -> PolicyOutput:
         s = self.encoder(target_only_points(points), joints, remaining)
-        t = normalised_time(remaining, self.config.horizon, s.dtype)
-        return self.head(torch.cat([s, t], dim=-1))
+        t = self.encoder.time(remaining, s.dtype)
+        return policy_output(self.head(torch.cat([s, t], dim=-1)))

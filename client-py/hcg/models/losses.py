@@ -83,13 +83,18 @@ def vae_loss(
     mu: torch.Tensor,
     logvar: torch.Tensor,
     kl_weight: float = 0.02,
+    free_nats: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Negative ELBO of the plan sampler: squared reconstruction error of z plus ``kl_weight``
     times KL(N(mu, exp(logvar)) || N(0, I)), each summed over its dimensions and averaged over
-    the batch. Returns (total, {"recon": ..., "kl": ...})."""
+    the batch. With ``free_nats`` > 0 each latent dimension's batch-mean KL is penalised only
+    above that many nats ("free bits"), which keeps the posterior from collapsing onto the
+    prior before the decoder has learnt to use it. Returns (total, {"recon": ..., "kl": ...})
+    with the unclamped KL."""
     recon = ((recon_z - z) ** 2).sum(-1).mean()
-    kl = (-0.5 * (1.0 + logvar - mu * mu - logvar.exp()).sum(-1)).mean()
-    return recon + kl_weight * kl, {"recon": recon, "kl": kl}
+    kl_per_dim = (-0.5 * (1.0 + logvar - mu * mu - logvar.exp())).mean(0)
+    penalised = kl_per_dim.clamp_min(free_nats).sum() if free_nats > 0 else kl_per_dim.sum()
+    return recon + kl_weight * penalised, {"recon": recon, "kl": kl_per_dim.sum()}
 
 
 def discounted_final_reward(

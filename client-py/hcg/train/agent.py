@@ -9,11 +9,18 @@ compares:
 - ``expert_plan``: the plan-conditioned policy given the expert's plan (replanned by the server
   every ``replan_every`` steps from the true state) through the plan encoder.
 - ``bc``: the latent-free policy. ``zero_latent``: the plan-conditioned policy with z = 0.
-- ``no_replan``: one latent plan, chosen by the critic on the first step, kept to the end.
+- ``no_replan``: ``hcg`` with one latent plan, chosen by the critic on the first step, kept to
+  the end (the option switch as in ``hcg``).
+- ``no_option``: ``hcg`` without the option switch (the plan-conditioned policy to the end).
+- ``single``: the single-object policy alone from the first step (DAgger on single-object
+  scenes acts with it).
 - ``open_loop_expert``: the expert plans once from the first step's state, then its poses are
   tracked (each step aims at the next plan pose from where the hand is) and it grasps at the
   end; no later observation changes the plan.
 - ``untrained``: ``hcg`` with freshly initialised networks (same seed), the floor to beat.
+
+Every learned mode decides the grasp itself (its grasp logit past ``grasp_threshold``, the rule
+its expert's labels teach); the env's automatic trigger stays on for every row alike.
 
 Network time (forward passes only, not env or planner calls) accumulates in ``network_s``.
 """
@@ -37,17 +44,22 @@ MODES = (
     "bc",
     "zero_latent",
     "no_replan",
+    "no_option",
     "open_loop_expert",
     "untrained",
+    "single",
 )
+SWITCHING = ("hcg", "no_replan", "untrained")  # modes with the option to the single policy
 MODE_NAMES = {
     "hcg": "HCG (full)",
     "expert_plan": "policy + expert plan",
     "bc": "BC (no latent)",
     "zero_latent": "policy + zero latent",
     "no_replan": "HCG, no replanning",
-    "open_loop_expert": "open-loop expert",
+    "no_option": "HCG, no option switch",
+    "open_loop_expert": "expert, planned once from the true state",
     "untrained": "untrained HCG",
+    "single": "single-object policy alone",
 }
 TCP_IN_HAND_M = (0.0, 0.0, 0.1034)  # the grasp centre between the pads, hand frame
 
@@ -88,7 +100,9 @@ class Agent:
         self.z = torch.zeros(num_envs, z_dim, device=device)
         self.t = np.zeros(num_envs, np.int64)  # steps acted in the current episode
         self.switched = np.zeros(num_envs, bool)
-        self.switch_at = np.full(num_envs, -1)
+        # Online exploration: an episode may switch at a random point of the option window,
+        # when the plan steps to go first fall to switch_at (-1: only G decides).
+        self.switch_at = np.full(num_envs, -1.0)
         self.plans: list[dict | None] = [None] * num_envs
         self.network_s = 0.0
         self.network_calls = 0
@@ -101,15 +115,17 @@ class Agent:
         self.z[torch.as_tensor(mask.copy(), device=self.device)] = 0.0
         for i in np.flatnonzero(mask):
             self.plans[i] = None
-            lo, hi = 5, max(6, self.online.replan_every * 3)
+            window = self.online.option_window
             self.switch_at[i] = (
-                self.rng.integers(lo, hi) if self.rng.random() < self.switch_prob else -1
+                self.rng.uniform(0.5, window + 0.5) if self.rng.random() < self.switch_prob else -1
             )
 
     @torch.no_grad()
-    def act(self, obs: dict, info: dict, env, active: np.ndarray | None = None):
+    def act(self, obs: dict, info: dict, env, active: np.ndarray | None = None, plans=None):
         """Actions (B, 6) float32 and grasp requests (B,) bool for the envs' current
-        observations; envs outside ``active`` get zeros."""
+        observations; envs outside ``active`` get zeros. ``plans`` (env index -> the expert's
+        plan from this state), when the caller has them, spare the ``expert_plan`` mode its
+        own planner call."""
         b = self.num_envs
         active = np.ones(b, bool) if active is None else np.asarray(active, bool)
         actions = np.zeros((b, 6), np.float32)
@@ -120,9 +136,9 @@ class Agent:
         if self.mode == "open_loop_expert":
             self._open_loop(rows, info, env, actions, grasp)
         else:
-            self._replan(rows, obs, info, env)
+            self._replan(rows, obs, info, env, plans)
             started = time.perf_counter()
-            actions[rows] = self._policy_actions(rows, obs)
+            actions[rows], grasp[rows] = self._policy_actions(rows, obs)
             self.network_s += time.perf_counter() - started
             self.network_calls += 1
         self.t[rows] += 1
@@ -132,18 +148,18 @@ class Agent:
 
     def _needs_plan(self, rows: np.ndarray) -> np.ndarray:
         t = self.t[rows]
-        if self.mode in ("bc", "zero_latent"):
+        if self.mode in ("bc", "zero_latent", "single"):
             return rows[:0]
         if self.mode == "no_replan":
-            return rows[t == 0]
+            return rows[(t == 0) & ~self.switched[rows]]
         return rows[(t % self.online.replan_every == 0) & ~self.switched[rows]]
 
-    def _replan(self, rows, obs, info, env) -> None:
+    def _replan(self, rows, obs, info, env, plans=None) -> None:
         need = self._needs_plan(rows)
         if len(need) == 0:
             return
         if self.mode == "expert_plan":
-            self._expert_latents(need, obs, info, env)
+            self._expert_latents(need, obs, info, env, plans)
             return
         started = time.perf_counter()
         self.z[torch.as_tensor(need, device=self.device)] = self.choose_latents(obs, need)[0]
@@ -166,8 +182,11 @@ class Agent:
         chosen = zs[torch.arange(len(rows), device=self.device), pick]
         return chosen, zs, q, pick
 
-    def _expert_latents(self, need, obs, info, env) -> None:
-        plans = env.expert_plan(env_ids=[int(i) for i in need])
+    def _expert_latents(self, need, obs, info, env, known=None) -> None:
+        if known is not None and all(int(i) in known for i in need):
+            plans = [known[int(i)] for i in need]
+        else:
+            plans = env.expert_plan(env_ids=[int(i) for i in need])
         found = [(i, p) for i, p in zip(need, plans, strict=True) if p["found"]]
         if not found:
             return
@@ -191,29 +210,41 @@ class Agent:
 
     # -- actions -------------------------------------------------------------------------------
 
-    def _policy_actions(self, rows, obs) -> np.ndarray:
+    def _policy_actions(self, rows, obs) -> tuple[np.ndarray, np.ndarray]:
         nets = self.nets
         points, joints, remaining = observation_tensors(obs, self.device, rows)
         if self.mode == "bc":
-            zero = nets.zero_z(len(rows), self.device)
-            return nets.bc_policy(points, joints, remaining, zero)[0].cpu().numpy()
+            out = nets.bc_policy(points, joints, remaining, nets.zero_z(len(rows), self.device))
+            return self._decide(out.action, out.grasp_logit)
+        if self.mode == "single":
+            out = nets.single(points, joints, remaining)
+            return self._decide(out.action, out.grasp_logit)
         z = self.z[torch.as_tensor(rows, device=self.device)]
         if self.mode == "zero_latent":
             z = torch.zeros_like(z)
-        out = nets.policy(points, joints, remaining, z)[0]
-        if self.mode in ("hcg", "untrained"):
-            self._update_switch(rows, points, joints, remaining)
+        out = nets.policy(points, joints, remaining, z)
+        action, logit = out.action, out.grasp_logit
+        if self.mode in SWITCHING:
+            self._update_switch(rows, points, joints, remaining, out.steps_to_go)
             sw = torch.as_tensor(self.switched[rows], device=self.device)
             if sw.any():
                 single = nets.single(points[sw], joints[sw], remaining[sw])
-                out[sw] = single
-        return out.cpu().numpy()
+                action, logit = action.clone(), logit.clone()
+                action[sw], logit[sw] = single.action, single.grasp_logit
+        return self._decide(action, logit)
 
-    def _update_switch(self, rows, points, joints, remaining) -> None:
-        forced = (self.switch_at[rows] >= 0) & (self.t[rows] >= self.switch_at[rows])
-        if self.online.option_threshold <= 1.0:
+    def _decide(self, action: torch.Tensor, grasp_logit: torch.Tensor):
+        grasp = torch.sigmoid(grasp_logit) > self.online.grasp_threshold
+        return action.cpu().numpy(), grasp.cpu().numpy()
+
+    def _update_switch(self, rows, points, joints, remaining, steps_to_go) -> None:
+        """The option may fire only inside its window: the last ``option_window`` plan steps."""
+        to_go = steps_to_go.cpu().numpy()
+        in_window = to_go <= self.online.option_window
+        forced = (self.switch_at[rows] >= 0) & (to_go <= self.switch_at[rows])
+        if self.online.option_threshold <= 1.0 and in_window.any():
             g = torch.sigmoid(self.nets.classifier(points, joints, remaining)).cpu().numpy()
-            forced |= g > self.online.option_threshold
+            forced |= in_window & (g > self.online.option_threshold)
         self.switched[rows] |= forced
 
     def _open_loop(self, rows, info, env, actions, grasp) -> None:
@@ -255,7 +286,7 @@ def imagine_latent_plans(
     paths = [(pose @ tcp)[:, :3]]
     goals = None
     for _ in range(steps):
-        action, goal = nets.policy(points, joints, remaining, z)
+        action, goal = nets.policy(points, joints, remaining, z)[:2]
         if goals is None:
             goals = pose @ pose6_to_matrix(goal)
         step = pose6_to_matrix(action)  # ee_from_next

@@ -21,6 +21,15 @@ def add_commands(sub) -> None:
     q.add_argument("--data", required=True, help="cluttered-scene expert dataset folder")
     q.add_argument("--single-data", help="single-object expert dataset folder")
     q.set_defaults(func=cmd_train_offline)
+    q = stage.add_parser(
+        "dagger",
+        help="offline training with DAgger rounds on the server's expert (policy, single, bc)",
+    )
+    q.add_argument("address", nargs="?", default="127.0.0.1:50051")
+    add_run_args(q)
+    q.add_argument("--data", required=True, help="cluttered-scene expert dataset folder")
+    q.add_argument("--single-data", required=True, help="single-object expert dataset folder")
+    q.set_defaults(func=cmd_train_dagger)
     q = stage.add_parser("online", help="critic + option classifier against the server")
     q.add_argument("address", nargs="?", default="127.0.0.1:50051")
     add_run_args(q)
@@ -29,6 +38,11 @@ def add_commands(sub) -> None:
     p.add_argument("address", nargs="?", default="127.0.0.1:50051")
     add_run_args(p)
     p.add_argument("--rows", help="comma-separated subset of the config's eval rows")
+    p.add_argument(
+        "--sets",
+        help="comma-separated evaluation sets (validation, test, household); "
+        "default: the config's eval.sets",
+    )
     p.add_argument("--out", help="output folder (default RUN/eval)")
     p.set_defaults(func=cmd_eval)
     p = sub.add_parser("story", help="collect, train offline and online, evaluate: one folder")
@@ -93,6 +107,17 @@ def cmd_train_offline(args: argparse.Namespace) -> None:
     print(f"offline training done: {Path(args.run) / 'models.pt'}")
 
 
+def cmd_train_dagger(args: argparse.Namespace) -> None:
+    from hcg.train.dagger import train_with_dagger
+
+    config, device = run_config(args)
+    train_with_dagger(
+        args.address, args.run, config, args.data, args.single_data, device, not args.quiet
+    )
+    draw_curves(Path(args.run))
+    print(f"offline training with DAgger done: {Path(args.run) / 'models.pt'}")
+
+
 def cmd_train_online(args: argparse.Namespace) -> None:
     from hcg.train.online import train_online
 
@@ -107,19 +132,34 @@ def cmd_eval(args: argparse.Namespace) -> None:
 
     config, device = run_config(args)
     rows = args.rows.split(",") if args.rows else None
+    sets = getattr(args, "sets", None)  # --sets validation,test (default: the config's)
+    sets = [s.strip() for s in sets.split(",") if s.strip()] if sets else None
     out = Path(args.out) if args.out else Path(args.run) / "eval"
-    evaluate(
-        args.address, args.run, config, device, rows=rows, out_dir=out, progress=not args.quiet
+    results = evaluate(
+        args.address,
+        args.run,
+        config,
+        device,
+        rows=rows,
+        out_dir=out,
+        progress=not args.quiet,
+        sets=sets,
     )
     print((out / "results.md").read_text())
-    print(f"wrote {out}/results.md, results.json, eval_bars.png, latent_plans.png")
+    latent = ", latent_plans.png" if (out / "latent_plans.png").exists() else ""
+    pictures = "eval_bars.png" + latent
+    print(
+        f"wrote {out}/results.md, results.json, {pictures}; per set "
+        + ", ".join(f"{out}/{name}/" for name in results["sets"])
+        + " (results.md, results.json, episodes.jsonl, eval_bars.png)"
+    )
 
 
 def cmd_story(args: argparse.Namespace) -> None:
     """The whole pipeline on one server, resumable step by step; timings in timings.json."""
     from hcg.data.collect import collect
+    from hcg.train.dagger import train_with_dagger
     from hcg.train.evaluate import evaluate
-    from hcg.train.offline import train_offline
     from hcg.train.online import env_options, train_online
 
     config, device = run_config(args)
@@ -165,7 +205,7 @@ def cmd_story(args: argparse.Namespace) -> None:
             ),
         ),
     )
-    stage("train offline", lambda: train_offline(run, config, clutter, single, device, progress))
+    train_with_dagger(args.address, run, config, clutter, single, device, progress, stage)
     stage("train online", lambda: train_online(args.address, run, config, device, progress))
     stage("eval", lambda: evaluate(args.address, run, config, device, progress=progress))
     draw_curves(run)

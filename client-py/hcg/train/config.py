@@ -37,19 +37,41 @@ class CollectConfig:
 @dataclass
 class OfflineConfig:
     batch_size: int = 32
-    policy_steps: int = 1500  # plan encoder + plan-conditioned policy, jointly
+    policy_steps: int = 1500  # plan encoder + plan-conditioned policy + sampler, jointly
     bc_steps: int = 600  # the policy without a latent (a baseline row)
-    sampler_steps: int = 800  # the plan VAE on frozen plan embeddings
     single_steps: int = 400  # the single-object policy
     lr: float = 3e-4
     encoder_lr: float = 1e-3  # the PointNet++ state encoders
     lr_final_fraction: float = 0.1  # cosine decay of both rates to this fraction at the end
     kl_weight: float = 0.02
+    kl_free_nats: float = 0.5  # per sampler latent dimension, KL below this is not penalised
     goal_weight: float = 0.5  # weight of the auxiliary goal-pose loss
+    grasp_weight: float = 0.05  # weight of the grasp decision's cross-entropy
+    steps_weight: float = 0.02  # weight of the plan-steps-to-go error
     plan_steps: int = 12  # plan poses fed to the plan encoder (evenly spaced, the grasp kept)
     val_fraction: float = 0.1  # episodes held out for the validation loss
     log_every: int = 25
     checkpoint_every: int = 200
+
+
+@dataclass
+class DaggerConfig:
+    """DAgger on the server's expert: each round runs the current policy on fresh training
+    scenes, asks the expert for its plan from every state the policy visits, stores those
+    labelled states as a dataset and fine-tunes on the expert data plus every round so far.
+    The plan-conditioned policy acts with the expert's own plan as its latent (re-embedded
+    every ``online.replan_every`` steps); the single-object policy acts alone on scenes
+    without obstacles. Seeds: 2_000_000 + 100_000 * round (clutter), + 50_000 (single)."""
+
+    rounds: int = 1
+    episodes: int = 64  # cluttered-scene episodes per round
+    single_rounds: int = 1
+    single_episodes: int = 32
+    envs: int = 8
+    finetune_steps: int = 600  # policy steps after each round
+    single_finetune_steps: int = 300
+    expert_action_prob: float = 0.0  # chance per step of executing the expert's action instead
+    threads: int = 1  # torch threads while the server simulates and plans beside it
 
 
 @dataclass
@@ -68,22 +90,40 @@ class OnlineConfig:
     num_latents: int = 8
     random_latent_prob: float = 0.1
     option_threshold: float = 0.7
-    option_window: int = 10  # G(s) learns from, and may switch in, the last steps of a plan
+    # The option may switch only in the last option_window steps of the plan (the policy's
+    # predicted plan steps to go), and G(s) learns from the steps after a switch.
+    option_window: int = 4
+    grasp_threshold: float = 0.5  # the learned policies grasp when sigmoid(grasp logit) > this
     log_every: int = 200  # env steps
     checkpoint_every: int = 1000  # env steps
+    threads: int = 1  # torch threads while the server simulates beside it (0: unchanged)
 
 
 @dataclass
 class EvalConfig:
-    """The fixed test protocol: for each obstacle count, ``scenes_per_count`` seeded scenes of
-    held-out objects (the procedural test split: the training set's kind; ``household`` for the
-    real-object meshes); run r uses seeds ``seed + 1000 * r + ...``, identical for every row."""
+    """The evaluation protocol: named scene sets, each of seeded scenes per obstacle count,
+    every row of a set on exactly the same scenes (``hcg.train.evaluate.EVAL_SETS``):
 
-    object_set: str = "procedural"
-    split: str = "test"
+    - ``validation``: procedural objects of the train split, seeds ``seed + 200_000 + ...``
+      (disjoint from the training data's 0.. and 1_000_000..); for every tuning decision,
+      with its own sizes and rows (``validation_*``).
+    - ``test``: procedural objects of the held-out test split, seeds ``seed + ...``;
+      ``scenes_per_count`` x ``runs`` per obstacle count.
+    - ``household``: the held-out household meshes, seeds ``seed + 100_000 + ...``.
+
+    Run r of a set uses seeds ``base + 1000 * r + 100 * obstacles + i``. ``diversity_scenes``
+    test scenes measure how far apart the sampler's latent plans end (the ``hcg`` row)."""
+
+    sets: tuple[str, ...] = ("validation", "test", "household")
     obstacle_counts: tuple[int, ...] = (3, 4, 5, 6, 7)
-    scenes_per_count: int = 4
-    runs: int = 2
+    scenes_per_count: int = 4  # test
+    runs: int = 2  # test
+    validation_scenes_per_count: int = 4
+    validation_runs: int = 1
+    validation_rows: tuple[str, ...] = ("hcg", "expert_plan", "bc", "zero_latent")
+    household_scenes_per_count: int = 4
+    household_runs: int = 1
+    diversity_scenes: int = 10
     envs: int = 8
     seed: int = 500_000
     rows: tuple[str, ...] = (
@@ -92,6 +132,7 @@ class EvalConfig:
         "bc",
         "zero_latent",
         "no_replan",
+        "no_option",
         "open_loop_expert",
         "untrained",
     )
@@ -106,6 +147,7 @@ class TrainConfig:
     threads: int = 0  # torch CPU threads; 0 leaves torch's default
     collect: CollectConfig = field(default_factory=CollectConfig)
     offline: OfflineConfig = field(default_factory=OfflineConfig)
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)
     online: OnlineConfig = field(default_factory=OnlineConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
@@ -124,6 +166,7 @@ class TrainConfig:
 SECTIONS = {
     "collect": CollectConfig,
     "offline": OfflineConfig,
+    "dagger": DaggerConfig,
     "online": OnlineConfig,
     "eval": EvalConfig,
 }

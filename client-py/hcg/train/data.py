@@ -13,6 +13,8 @@ import torch
 from hcg.data import ExpertDataset
 
 PLAN_FIELDS = ("ee_from_plan", "plan_length")  # gathered from a batch's plan steps
+# The replanning step's state, for the sampler (it proposes latents where the agent replans).
+PLAN_STATE = {"plan_points": "points", "plan_joints": "joints", "plan_remaining": "remaining"}
 
 
 @dataclass
@@ -25,6 +27,8 @@ class ExpertSteps:
     remaining: torch.Tensor  # (N,) int64
     action: torch.Tensor  # (N, 6) the expert's action
     goal: torch.Tensor  # (N, 6) the expert's grasp pose from the current hand
+    grasp: torch.Tensor  # (N,) float32, 1 where the expert grasps on this step
+    steps_to_go: torch.Tensor  # (N,) float32, the expert's plan steps left before the grasp
     ee_from_plan: torch.Tensor  # (N, K, 4, 4)
     plan_length: torch.Tensor  # (N,) int64
     episode: torch.Tensor  # (N,) int64, index into the dataset's episodes
@@ -39,14 +43,16 @@ class ExpertSteps:
     def batch(
         self, idx: torch.Tensor, device: torch.device, plan_idx: torch.Tensor | None = None
     ) -> dict[str, torch.Tensor]:
-        """The steps ``idx``; ``plan_points``, ``ee_from_plan`` and ``plan_length`` (what the
-        plan encoder reads) come from the steps ``plan_idx`` (by default the same ones)."""
+        """The steps ``idx``; ``ee_from_plan`` and ``plan_length`` (what the plan encoder reads)
+        and ``plan_points``, ``plan_joints``, ``plan_remaining`` (the state there) come from the
+        steps ``plan_idx`` (by default the same ones)."""
         src = idx if plan_idx is None else plan_idx
         out = {
             k: getattr(self, k)[src if k in PLAN_FIELDS else idx].to(device)
             for k in self.__dataclass_fields__
         }
-        out["plan_points"] = out["points"] if plan_idx is None else self.points[plan_idx].to(device)
+        for key, name in PLAN_STATE.items():
+            out[key] = out[name] if plan_idx is None else getattr(self, name)[plan_idx].to(device)
         return out
 
     def earlier(self, idx: torch.Tensor, max_lag: int, generator: torch.Generator) -> torch.Tensor:
@@ -67,30 +73,41 @@ def resample_plan(ee_from_plan: np.ndarray, length: int, k: int) -> tuple[np.nda
     return out, len(pick)
 
 
-def load_expert_steps(root: str | Path, plan_steps: int) -> ExpertSteps:
-    """Every stored step of the dataset at ``root``. Raises ValueError on an empty dataset."""
-    dataset = ExpertDataset(root)
-    if len(dataset) == 0:
-        raise ValueError(f"{root}: no stored expert episodes (collect some first)")
+def load_expert_steps(roots: str | Path | list, plan_steps: int) -> ExpertSteps:
+    """Every stored step of the dataset(s) at ``roots`` (one folder or a list: expert data and
+    DAgger rounds alike), episodes numbered across them. Raises ValueError on an empty one."""
+    roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ExpertSteps.__dataclass_fields__}
-    for i, ep in enumerate(dataset.episodes()):
-        n = ep["points"].shape[0]
-        plans = np.empty((n, plan_steps, 4, 4), np.float32)
-        lengths = np.empty(n, np.int64)
-        for t in range(n):
-            plans[t], lengths[t] = resample_plan(
-                ep["ee_from_plan"][t], int(ep["plan_length"][t]), plan_steps
-            )
-        parts["points"].append(ep["points"].astype(np.float32))
-        parts["joints"].append(ep["joints"].astype(np.float32))
-        parts["remaining"].append(ep["remaining"].astype(np.int64))
-        parts["action"].append(ep["expert_action"].astype(np.float32))
-        parts["goal"].append(ep["expert_goal"].astype(np.float32))
-        parts["ee_from_plan"].append(plans)
-        parts["plan_length"].append(lengths)
-        parts["episode"].append(np.full(n, i, np.int64))
-        parts["step"].append(np.arange(n, dtype=np.int64))
+    i = 0
+    for root in roots:
+        dataset = ExpertDataset(root)
+        if len(dataset) == 0:
+            raise ValueError(f"{root}: no stored expert episodes (collect some first)")
+        for ep in dataset.episodes():
+            _append_episode(parts, ep, i, plan_steps)
+            i += 1
     return ExpertSteps(**{k: torch.from_numpy(np.concatenate(v)) for k, v in parts.items()})
+
+
+def _append_episode(parts: dict, ep: dict, i: int, plan_steps: int) -> None:
+    n = ep["points"].shape[0]
+    plans = np.empty((n, plan_steps, 4, 4), np.float32)
+    lengths = np.empty(n, np.int64)
+    for t in range(n):
+        plans[t], lengths[t] = resample_plan(
+            ep["ee_from_plan"][t], int(ep["plan_length"][t]), plan_steps
+        )
+    parts["points"].append(ep["points"].astype(np.float32))
+    parts["joints"].append(ep["joints"].astype(np.float32))
+    parts["remaining"].append(ep["remaining"].astype(np.int64))
+    parts["action"].append(ep["expert_action"].astype(np.float32))
+    parts["goal"].append(ep["expert_goal"].astype(np.float32))
+    parts["grasp"].append(ep["expert_grasp"].astype(np.float32))
+    parts["steps_to_go"].append(ep["plan_length"].astype(np.float32))
+    parts["ee_from_plan"].append(plans)
+    parts["plan_length"].append(lengths)
+    parts["episode"].append(np.full(n, i, np.int64))
+    parts["step"].append(np.arange(n, dtype=np.int64))
 
 
 def split_episodes(

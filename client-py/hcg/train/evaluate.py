@@ -1,12 +1,27 @@
-"""The evaluation protocol: a fixed, seeded set of test scenes (held-out objects by default),
-``runs`` scene sets per obstacle count, every row on exactly the same scenes. Writes
-``results.json``, ``results.md`` (overall table, success by obstacle count, network time),
-``episodes.jsonl`` (one line per episode: a rerun skips what is there), ``eval_bars.png`` and
-``latent_plans.png``."""
+"""The evaluation protocol: named scene sets (``EVAL_SETS``), each of seeded scenes per obstacle
+count, every row of a set on exactly the same scenes.
+
+- ``validation``: procedural objects of the train split on seeds no training data uses; for
+  every tuning decision (its own sizes and rows: ``eval.validation_*``).
+- ``test``: held-out procedural objects (the test split); for reporting.
+- ``household``: the held-out household meshes (test split); for reporting.
+
+Per set, ``OUT/<set>/``: ``results.json``, ``results.md`` (success and collision rates with 95%
+Wilson score intervals over the row's episodes, mean ± std over runs, reward ± standard error,
+the episode endings, success by obstacle count, paired comparisons with HCG on the same scenes),
+``episodes.jsonl`` (one line per episode: a rerun skips what is there) and ``eval_bars.png``.
+``OUT/results.json`` and ``OUT/results.md`` hold every set, ``OUT/eval_bars.png`` compares them,
+``OUT/latent_plans.png`` draws the sampled plans of the first test scene, and the ``hcg`` row of
+the test set carries the measured spread of its sampled plans (``latent_spread``)."""
 
 from __future__ import annotations
 
 import json
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,22 +34,284 @@ from hcg.train.networks import Networks, load_networks, seeded_networks
 from hcg.train.progress import progress_bar
 
 METRICS = ("success", "collision", "reward")
+# Episode endings in table order (the env's termination names); others found are appended.
+ENDINGS = ("success", "collision", "timeout", "failed_grasp", "dropped", "unstable")
+# The env's info key for the number of obstacles a scene really holds, when the server reports
+# one; without it episodes carry the count asked for.
+REAL_OBSTACLES_KEYS = ("num_obstacles", "obstacles")
+Z_95 = 1.959963984540054
+SEED_RUN_STRIDE, SEED_COUNT_STRIDE, SET_SEED_SPAN = 1000, 100, 100_000
+# Seeds of the expert data (hcg.train.commands: clutter from 0, single objects from 1_000_000).
+CLUTTER_SEED, SINGLE_SEED = 0, 1_000_000
 
 
-def scene_seeds(config: TrainConfig, obstacles: int, run: int) -> list[int]:
+@dataclass(frozen=True)
+class EvalSet:
+    """A named scene set: its objects, split, and where its seeds start (from ``eval.seed``)."""
+
+    name: str
+    object_set: str
+    split: str
+    seed_offset: int
+    label: str
+
+
+EVAL_SETS = {
+    s.name: s
+    for s in (
+        EvalSet("validation", "procedural", "train", 200_000, "procedural objects, train split"),
+        EvalSet("test", "procedural", "test", 0, "held-out procedural objects, test split"),
+        EvalSet("household", "household", "test", 100_000, "held-out household meshes, test split"),
+    )
+}
+
+
+@dataclass(frozen=True)
+class SetPlan:
+    """What one set evaluates: run r, obstacle count k holds seeds
+    ``seed + 1000 r + 100 k + i`` for i < ``scenes_per_count``."""
+
+    spec: EvalSet
+    obstacle_counts: tuple[int, ...]
+    scenes_per_count: int
+    runs: int
+    rows: tuple[str, ...]
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    def seeds(self, obstacles: int, run: int) -> list[int]:
+        base = self.seed + SEED_RUN_STRIDE * run + SEED_COUNT_STRIDE * obstacles
+        return [base + i for i in range(self.scenes_per_count)]
+
+    @property
+    def episodes_per_row(self) -> int:
+        return len(self.obstacle_counts) * self.runs * self.scenes_per_count
+
+
+def row_name(mode: str) -> str:
+    return MODE_NAMES.get(mode, mode)
+
+
+def set_plan(config: TrainConfig, name: str, rows: Sequence[str] | None = None) -> SetPlan:
+    """The plan of set ``name`` from ``config.eval``; ``rows`` (if given) replaces the set's
+    rows. Raises ValueError for unknown sets or rows, sizes the seed layout cannot hold, and
+    validation seeds that meet the training data's."""
+    if name not in EVAL_SETS:
+        raise ValueError(f"unknown eval set {name!r}; choose from {list(EVAL_SETS)}")
     e = config.eval
-    return [e.seed + 1000 * run + 100 * obstacles + i for i in range(e.scenes_per_count)]
+    spec = EVAL_SETS[name]
+    if name == "validation":
+        scenes, runs, default_rows = (
+            e.validation_scenes_per_count,
+            e.validation_runs,
+            e.validation_rows,
+        )
+    elif name == "household":
+        scenes, runs, default_rows = e.household_scenes_per_count, e.household_runs, e.rows
+    else:
+        scenes, runs, default_rows = e.scenes_per_count, e.runs, e.rows
+    chosen = tuple(rows) if rows else tuple(default_rows)
+    unknown = [r for r in chosen if r not in MODES]
+    if unknown:
+        raise ValueError(f"unknown eval rows {unknown}; choose from {list(MODES)}")
+    if len(set(chosen)) != len(chosen) or not chosen:
+        raise ValueError(f"eval rows of {name!r} must be distinct and not empty: {list(chosen)}")
+    if not 1 <= scenes <= SEED_COUNT_STRIDE:
+        raise ValueError(f"{name}: scenes per count must be 1..{SEED_COUNT_STRIDE}, got {scenes}")
+    if not 1 <= runs <= SET_SEED_SPAN // SEED_RUN_STRIDE:
+        raise ValueError(f"{name}: runs must be 1..{SET_SEED_SPAN // SEED_RUN_STRIDE}, got {runs}")
+    counts = tuple(int(k) for k in e.obstacle_counts)
+    if not counts or any(not 0 <= k < SEED_RUN_STRIDE // SEED_COUNT_STRIDE for k in counts):
+        raise ValueError(f"eval.obstacle_counts must be in 0..9, got {list(counts)}")
+    plan = SetPlan(spec, counts, scenes, runs, chosen, e.seed + spec.seed_offset)
+    if name == "validation":
+        lo, hi = plan.seed, plan.seed + SET_SEED_SPAN
+        for first, n, what in training_seed_ranges(config):
+            if n > 0 and lo < first + n and first < hi:
+                raise ValueError(
+                    f"validation seeds {lo}..{hi - 1} meet the {what} training seeds "
+                    f"{first}..{first + n - 1}; move eval.seed"
+                )
+    return plan
 
 
-def eval_env(address: str, config: TrainConfig, obstacles: int):
+def training_seed_ranges(config: TrainConfig) -> list[tuple[int, int, str]]:
+    """(first seed, count, what) of every scene the training data is made from: the expert
+    datasets and the DAgger rounds (online actors draw hashed 64-bit seeds)."""
+    from hcg.train.dagger import round_seeds
+
+    c, d = config.collect, config.dagger
+    ranges = [
+        (CLUTTER_SEED, c.clutter_scenes, "clutter"),
+        (SINGLE_SEED, c.single_scenes, "single-object"),
+    ]
+    for kind, rounds in (("clutter", d.rounds), ("single", d.single_rounds)):
+        for r in range(1, rounds + 1):
+            seeds = round_seeds(config, kind, r)
+            if seeds:
+                ranges.append((seeds[0], len(seeds), f"DAgger {kind} round {r}"))
+    return ranges
+
+
+# -- statistics ----------------------------------------------------------------------------------
+
+
+def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, float]:
+    """The Wilson score interval of a binomial rate (z = 1.96: 95%). For n = 0 the whole
+    range (0, 1): no episodes, no information."""
+    if n < 0 or not 0 <= successes <= n:
+        raise ValueError(f"need 0 <= successes <= n, got {successes} of {n}")
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    z2 = z * z
+    denom = 1.0 + z2 / n
+    centre = (p + z2 / (2 * n)) / denom
+    half = z / denom * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)
+    hi = 1.0 if successes == n else min(1.0, centre + half)
+    return lo, hi
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value: under 'no difference' each discordant scene (one of
+    the two succeeded) is a fair coin."""
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    k = min(only_a, only_b)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n
+    return min(1.0, 2.0 * tail)
+
+
+def rate(episodes: Sequence[dict], key: str) -> dict:
+    """``{"count", "n", "rate", "lo", "hi"}``: episodes with ``key`` set, and the 95% Wilson
+    interval (rate, lo and hi None without episodes)."""
+    n = len(episodes)
+    count = int(sum(float(ep[key]) >= 0.5 for ep in episodes))
+    if n == 0:
+        return {"count": 0, "n": 0, "rate": None, "lo": None, "hi": None}
+    lo, hi = wilson_interval(count, n)
+    return {"count": count, "n": n, "rate": count / n, "lo": lo, "hi": hi}
+
+
+def mean_se(values: Sequence[float]) -> dict:
+    """Mean, sample std and standard error of the mean (None where undefined)."""
+    v = np.asarray(values, float)
+    if len(v) == 0:
+        return {"mean": None, "std": None, "se": None, "n": 0}
+    std = float(v.std(ddof=1)) if len(v) > 1 else None
+    se = std / math.sqrt(len(v)) if std is not None else None
+    return {"mean": float(v.mean()), "std": std, "se": se, "n": len(v)}
+
+
+def endings_table(episodes: Sequence[dict]) -> dict[str, dict]:
+    """Per termination name (``ENDINGS`` first, then any other found, in order of first
+    appearance): ``{"count", "fraction"}`` of the episodes."""
+    names = list(ENDINGS)
+    for ep in episodes:
+        t = str(ep.get("termination", ""))
+        if t not in names:
+            names.append(t)
+    n = len(episodes)
+    out = {}
+    for name in names:
+        count = sum(1 for ep in episodes if str(ep.get("termination", "")) == name)
+        out[name] = {"count": count, "fraction": count / n if n else None}
+    return out
+
+
+def paired_with(reference: Sequence[dict], other: Sequence[dict]) -> dict:
+    """Success of two rows on the scenes (seeds) both ran: how many both / only the reference /
+    only the other / neither solved, and the exact McNemar p-value."""
+    ref = {ep["seed"]: float(ep["success"]) >= 0.5 for ep in reference}
+    oth = {ep["seed"]: float(ep["success"]) >= 0.5 for ep in other}
+    common = [s for s in ref if s in oth]
+    both = sum(ref[s] and oth[s] for s in common)
+    only_ref = sum(ref[s] and not oth[s] for s in common)
+    only_other = sum(oth[s] and not ref[s] for s in common)
+    return {
+        "scenes": len(common),
+        "both": both,
+        "only_reference": only_ref,
+        "only_this": only_other,
+        "neither": len(common) - both - only_ref - only_other,
+        "p_mcnemar": mcnemar_exact(only_ref, only_other),
+    }
+
+
+# -- plan diversity ------------------------------------------------------------------------------
+
+
+def _mean_pairwise(x: np.ndarray) -> float:
+    """Mean Euclidean distance over the pairs of rows of ``x`` (n, d); 0 for one row."""
+    n = len(x)
+    if n < 2:
+        return 0.0
+    d = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=-1)
+    return float(d[np.triu_indices(n, 1)].mean())
+
+
+@torch.no_grad()
+def latent_spread(
+    agent: Agent,
+    obs: dict,
+    world_from_ee: np.ndarray,
+    env_ids: Sequence[int] | None = None,
+    steps: int = 12,
+) -> dict:
+    """How different the sampler's latent plans are: for each env in ``env_ids`` (default all)
+    the agent samples its ``online.num_latents`` latents and rolls each ``steps`` steps through
+    the policy (``imagine_latent_plans``). Per scene: the mean pairwise distance (m) of the
+    final grasp-centre positions (``end_spread_m``) and of the predicted goal positions
+    (``goal_spread_m``), how far the grasp centre travels (``travel_m``, mean over latents),
+    and the span of the critic's values (``q_span``, max - min); the summary means them over
+    the scenes (``latent_spread_summary``)."""
+    world_from_ee = np.asarray(world_from_ee)
+    ids = range(len(world_from_ee)) if env_ids is None else env_ids
+    per_scene = []
+    for i in ids:
+        paths, goals, q, _ = imagine_latent_plans(agent, obs, world_from_ee[i], int(i), steps)
+        per_scene.append(
+            {
+                "end_spread_m": _mean_pairwise(paths[:, -1]),
+                "goal_spread_m": _mean_pairwise(goals[:, :3, 3]),
+                "travel_m": float(np.linalg.norm(paths[:, -1] - paths[:, 0], axis=-1).mean()),
+                "q_span": float(np.max(q) - np.min(q)),
+                "latents": len(q),
+            }
+        )
+    return latent_spread_summary(per_scene, steps)
+
+
+def latent_spread_summary(per_scene: Sequence[dict], steps: int = 12) -> dict:
+    """Means over scenes of ``latent_spread``'s per-scene values (kept under ``per_scene``)."""
+    per_scene = list(per_scene)
+    out: dict = {"scenes": len(per_scene), "steps": steps, "per_scene": per_scene}
+    out["latents"] = per_scene[0]["latents"] if per_scene else None
+    for key in ("end_spread_m", "goal_spread_m", "travel_m", "q_span"):
+        values = [s[key] for s in per_scene]
+        out[key] = float(np.mean(values)) if values else None
+    out["q_span_max"] = max((s["q_span"] for s in per_scene), default=None)
+    return out
+
+
+# -- running episodes ----------------------------------------------------------------------------
+
+
+def eval_env(address: str, config: TrainConfig, plan: SetPlan, obstacles: int):
+    """One pool for a set's scenes with ``obstacles`` obstacles (asked as min = max)."""
     e, c = config.eval, config.collect
-    envs = min(e.envs, e.scenes_per_count)
+    envs = max(1, min(e.envs, plan.scenes_per_count * plan.runs))
     return hcg.make_vec(
         address,
         envs,
-        seed=e.seed,
-        object_set=e.object_set,
-        split=e.split,
+        seed=plan.seed,
+        object_set=plan.spec.object_set,
+        split=plan.spec.split,
         min_obstacles=obstacles,
         max_obstacles=obstacles,
         num_points=c.num_points,
@@ -42,112 +319,88 @@ def eval_env(address: str, config: TrainConfig, obstacles: int):
     )
 
 
-def run_episodes(env, agent: Agent, seeds: list[int]) -> list[dict]:
-    """One episode per seed (at most ``env.num_envs`` seeds): each env's first episode after
-    the seeded reset, acted by ``agent``."""
+def real_obstacles(info: dict, i: int) -> int | None:
+    """The obstacles env ``i``'s scene really holds, if the env's info reports them."""
+    for key in REAL_OBSTACLES_KEYS:
+        if key in info:
+            return int(np.asarray(info[key])[i])
+    return None
+
+
+def reset_some(env, seeds: Sequence[int]):
+    """Resets envs 0..len(seeds)-1 to ``seeds`` (the others keep their state)."""
+    mask = np.arange(env.num_envs) < len(seeds)
+    if mask.all():
+        return env.reset(seed=[int(s) for s in seeds])
+    return env.reset(seed=[int(s) for s in seeds], options={"reset_mask": mask})
+
+
+def run_episodes(
+    env, agent: Agent, seeds: Sequence[int], on_episode: Callable[[dict], None] | None = None
+) -> list[dict]:
+    """One episode per seed, acted by ``agent``. The first ``num_envs`` seeds start together;
+    whenever an env's episode ends it takes the next seed (a masked reset), so no env runs
+    scenes nobody counts while seeds are left. Returns the episodes in the order of ``seeds``;
+    ``on_episode`` sees each as it ends."""
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        return []
     b = env.num_envs
-    tracked = np.arange(b) < len(seeds)
-    padded = list(seeds) + [seeds[-1] + 10_000 + i for i in range(b - len(seeds))]
+    horizon = int(env.pool_options.horizon)
+    start = seeds[:b]
+    # Envs beyond the seeds run a scene no episode counts.
+    padded = start + [start[-1] + 10_000 + i for i in range(b - len(start))]
     obs, info = env.reset(seed=padded)
     agent.begin(np.ones(b, bool))
-    active = tracked.copy()
+    slot = np.full(b, -1, np.int64)  # index into seeds of each env's episode, -1: none
+    slot[: len(start)] = np.arange(len(start))
+    pending = deque(range(len(start), len(seeds)))
     total = np.zeros(b)
-    results: list[dict | None] = [None] * b
-    horizon = int(env.pool_options.horizon)
-    for _ in range(horizon + 2):
-        if not active.any():
-            break
+    age = np.zeros(b, np.int64)
+    results: list[dict | None] = [None] * len(seeds)
+    while (slot >= 0).any():
+        active = slot >= 0
         actions, grasp = agent.act(obs, info, env, active)
         obs, reward, term, trunc, info = env.step(actions, grasp=grasp)
         total[active] += reward[active]
-        for i in np.flatnonzero(active & (term | trunc)):
-            results[i] = {
-                "seed": int(padded[i]),
+        age[active] += 1
+        ended = np.flatnonzero(active & (term | trunc))
+        for i in ended:
+            ep = {
+                "seed": seeds[slot[i]],
                 "success": float(info["success"][i]),
                 "collision": float(info["collision"][i]),
                 "reward": float(total[i]),
                 "steps": int(info["step"][i]),
                 "termination": str(info["termination_name"][i]),
             }
-            active[i] = False
-    if active.any():
-        raise RuntimeError(f"episodes of seeds {np.asarray(padded)[active]} did not end")
+            real = real_obstacles(info, i)
+            if real is not None:
+                ep["obstacles_real"] = real
+            results[slot[i]] = ep
+            slot[i] = -1
+            if on_episode is not None:
+                on_episode(ep)
+        stuck = (slot >= 0) & (age > horizon + 1)
+        if stuck.any():
+            raise RuntimeError(f"episodes of seeds {[seeds[j] for j in slot[stuck]]} did not end")
+        refill = ended[: len(pending)]
+        if len(refill):
+            mask = np.zeros(b, bool)
+            mask[refill] = True
+            nxt = [pending.popleft() for _ in refill]
+            obs, info = env.reset(seed=[seeds[j] for j in nxt], options={"reset_mask": mask})
+            agent.begin(mask)
+            slot[refill] = nxt
+            total[refill] = 0.0
+            age[refill] = 0
     return [r for r in results if r is not None]
 
 
-def evaluate(
-    address: str,
-    run_dir: str | Path,
-    config: TrainConfig,
-    device: torch.device,
-    rows: list[str] | None = None,
-    out_dir: str | Path | None = None,
-    progress: bool = True,
-) -> dict:
-    run_dir = Path(run_dir)
-    out = Path(out_dir) if out_dir else run_dir / "eval"
-    out.mkdir(parents=True, exist_ok=True)
-    rows = list(rows or config.eval.rows)
-    unknown = [r for r in rows if r not in MODES]
-    if unknown:
-        raise ValueError(f"unknown eval rows {unknown}; choose from {list(MODES)}")
-    model_config = config.model_config()
-    nets, trained = load_networks(model_config, run_dir / "models.pt", device)
-    untrained = seeded_networks(model_config, config.seed + 1).to(device)
-    nets.eval()
-    untrained.eval()
-    done = read_episodes(out / "episodes.jsonl")
-    e = config.eval
-    jobs = [(k, r, m) for k in e.obstacle_counts for r in range(e.runs) for m in rows]
-    total = len(jobs) * e.scenes_per_count
-    bar = progress_bar(progress, total=total, desc="eval", unit="episode")
-    with open(out / "episodes.jsonl", "a") as log:
-        for k in e.obstacle_counts:
-            env = eval_env(address, config, k)
-            try:
-                for run in range(e.runs):
-                    seeds = scene_seeds(config, k, run)
-                    for mode in rows:
-                        todo = [s for s in seeds if (mode, s) not in done]
-                        bar.update(len(seeds) - len(todo))
-                        for start in range(0, len(todo), env.num_envs):
-                            chunk = todo[start : start + env.num_envs]
-                            agent = make_agent(mode, nets, untrained, config, env, device, run)
-                            episodes = run_episodes(env, agent, chunk)
-                            ms = (
-                                1000 * agent.network_s / agent.network_calls
-                                if agent.network_calls
-                                else None
-                            )
-                            for ep in episodes:
-                                ep.update(mode=mode, obstacles=k, run=run, network_ms=ms)
-                                log.write(json.dumps(ep) + "\n")
-                                done[(mode, ep["seed"])] = ep
-                                bar.update(1)
-                            log.flush()
-                if k == e.obstacle_counts[0] and "hcg" in rows:
-                    draw_latent_plans(env, nets, config, device, out, k)
-            finally:
-                env.close()
-    bar.close()
-    results = summarise(done, rows, config, trained, device)
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    (out / "results.md").write_text(markdown(results))
-    from hcg.train.plots import eval_bars
-
-    eval_bars(results, out / "eval_bars.png")
-    return results
-
-
-def make_agent(mode, nets, untrained, config, env, device, run) -> Agent:
+def make_agent(mode, nets, untrained, config, env, device, seed: int) -> Agent:
     networks = untrained if mode == "untrained" else nets
     return Agent(
-        networks,
-        "hcg" if mode == "untrained" else mode,
-        config,
-        env.num_envs,
-        device,
-        seed=config.eval.seed + run,
+        networks, "hcg" if mode == "untrained" else mode, config, env.num_envs, device, seed
     )
 
 
@@ -161,112 +414,427 @@ def read_episodes(path: Path) -> dict[tuple[str, int], dict]:
     return done
 
 
-def summarise(done, rows, config, trained, device) -> dict:
-    """Per row: mean and std over runs of each run's rates; success and collision by obstacle
-    count (mean over runs); network milliseconds per batched step."""
+def diversity_quota(total: int, counts: Sequence[int]) -> dict[int, int]:
+    """``total`` scenes spread over the obstacle counts, the first counts taking the rest."""
+    n = len(counts)
+    return {k: total // n + (1 if j < total % n else 0) for j, k in enumerate(counts)}
+
+
+def evaluate(
+    address: str,
+    run_dir: str | Path,
+    config: TrainConfig,
+    device: torch.device,
+    rows: list[str] | None = None,
+    out_dir: str | Path | None = None,
+    progress: bool = True,
+    sets: Sequence[str] | None = None,
+) -> dict:
+    """Evaluates the run's networks on ``sets`` (default ``eval.sets``) into ``out_dir``
+    (default RUN/eval), resuming from each set's ``episodes.jsonl``; returns the combined
+    results (``{"sets": {name: set results}, ...}``, as in ``OUT/results.json``)."""
+    run_dir = Path(run_dir)
+    out = Path(out_dir) if out_dir else run_dir / "eval"
+    names = list(sets or config.eval.sets)
+    if not names or len(set(names)) != len(names):
+        raise ValueError(f"eval sets must be distinct and not empty: {names}")
+    plans = [set_plan(config, name, rows) for name in names]
+    out.mkdir(parents=True, exist_ok=True)
+    model_config = config.model_config()
+    nets, trained = load_networks(model_config, run_dir / "models.pt", device)
+    untrained = seeded_networks(model_config, config.seed + 1).to(device)
+    nets.eval()
+    untrained.eval()
     e = config.eval
-    out_rows = []
-    for mode in rows:
-        per_run = {m: [] for m in METRICS}
-        by_obstacles = {}
-        for k in e.obstacle_counts:
-            per_k = {m: [] for m in METRICS}
-            for run in range(e.runs):
-                eps = [done[(mode, s)] for s in scene_seeds(config, k, run) if (mode, s) in done]
-                for m in METRICS:
-                    per_k[m].extend(ep[m] for ep in eps)
-            by_obstacles[str(k)] = {
-                f"{m}_mean": float(np.mean(v)) if v else float("nan") for m, v in per_k.items()
-            }
-        for run in range(e.runs):
-            eps = [
-                done[(mode, s)]
-                for k in e.obstacle_counts
-                for s in scene_seeds(config, k, run)
-                if (mode, s) in done
-            ]
-            for m in METRICS:
-                per_run[m].append(float(np.mean([ep[m] for ep in eps])) if eps else float("nan"))
-        row = {"key": mode, "name": MODE_NAMES[mode], "by_obstacles": by_obstacles}
-        for m, v in per_run.items():
-            row[f"{m}_mean"] = float(np.mean(v))
-            row[f"{m}_std"] = float(np.std(v))
-        eps = [
-            done[(mode, s)]
-            for k in e.obstacle_counts
-            for r in range(e.runs)
-            for s in scene_seeds(config, k, r)
-            if (mode, s) in done
-        ]
-        ms = [ep["network_ms"] for ep in eps if ep.get("network_ms") is not None]
-        row["network_ms_per_step"] = float(np.mean(ms)) if ms else None
-        row["episodes"] = len(eps)
-        out_rows.append(row)
-    return {
-        "title": f"{e.object_set}/{e.split}, obstacles {list(e.obstacle_counts)}, "
-        f"{e.scenes_per_count} scenes x {e.runs} runs per count",
-        "protocol": {
-            "object_set": e.object_set,
-            "split": e.split,
-            "obstacle_counts": list(e.obstacle_counts),
-            "scenes_per_count": e.scenes_per_count,
-            "runs": e.runs,
-            "seed": e.seed,
-            "horizon_steps": None,
-        },
+    with_hcg = [p for p in plans if "hcg" in p.rows]
+    picture_set = next((p for p in with_hcg if p.name == "test"), with_hcg[0] if with_hcg else None)
+    bar = progress_bar(
+        progress,
+        total=sum(len(p.rows) * p.episodes_per_row for p in plans),
+        desc="eval",
+        unit="episode",
+    )
+    per_set = {}
+    try:
+        for plan in plans:
+            started = time.perf_counter()
+            set_out = out / plan.name
+            set_out.mkdir(parents=True, exist_ok=True)
+            done = read_episodes(set_out / "episodes.jsonl")
+            spread: list[dict] = []
+            quota = diversity_quota(e.diversity_scenes, plan.obstacle_counts)
+            with open(set_out / "episodes.jsonl", "a") as log:
+                for k in plan.obstacle_counts:
+                    env = eval_env(address, config, plan, k)
+                    try:
+                        for mode in plan.rows:
+                            wanted = [(s, r) for r in range(plan.runs) for s in plan.seeds(k, r)]
+                            todo = [(s, r) for s, r in wanted if (mode, s) not in done]
+                            bar.update(len(wanted) - len(todo))
+                            if not todo:
+                                continue
+                            agent = make_agent(
+                                mode, nets, untrained, config, env, device, plan.seed + k
+                            )
+                            record = episode_logger(
+                                log, done, bar, mode, plan.name, k, dict(todo), agent
+                            )
+                            run_episodes(env, agent, [s for s, _ in todo], on_episode=record)
+                            log.flush()
+                        if plan is picture_set and k == plan.obstacle_counts[0]:
+                            draw_latent_plans(env, nets, config, device, out, plan, k)
+                        if plan.name == "test" and "hcg" in plan.rows and quota[k] > 0:
+                            spread += scene_spreads(env, nets, config, device, plan, k, quota[k])
+                    finally:
+                        env.close()
+            results = summarise_set(plan, done)
+            if spread:
+                summary = latent_spread_summary(spread)
+                for row in results["rows"]:
+                    if row["key"] == "hcg":
+                        row["latent_spread"] = summary
+            results["wall_s"] = time.perf_counter() - started
+            write_set(results, set_out)
+            per_set[plan.name] = results
+    finally:
+        bar.close()
+    combined = {
+        "title": "HCG evaluation: " + ", ".join(per_set),
         "preset": config.preset,
         "device": str(device),
         "trained": trained,
+        "protocol": {
+            "sets": names,
+            "seed": e.seed,
+            "interval": "95% Wilson score interval over the row's episodes",
+        },
+        "sets": per_set,
+    }
+    (out / "results.json").write_text(json.dumps(combined, indent=2) + "\n")
+    (out / "results.md").write_text(markdown(combined))
+    from hcg.train.plots import eval_bars
+
+    eval_bars(combined, out / "eval_bars.png")
+    return combined
+
+
+def episode_logger(log, done, bar, mode: str, set_name: str, k: int, run_of: dict, agent: Agent):
+    """A ``run_episodes`` callback: labels each episode, appends it to ``log`` and ``done``."""
+
+    def record(ep: dict) -> None:
+        calls = agent.network_calls
+        ep.update(
+            mode=mode,
+            set=set_name,
+            obstacles=k,
+            run=run_of[ep["seed"]],
+            network_ms=1000 * agent.network_s / calls if calls else None,
+        )
+        log.write(json.dumps(ep) + "\n")
+        done[(mode, ep["seed"])] = ep
+        bar.update(1)
+
+    return record
+
+
+def write_set(results: dict, set_out: Path) -> None:
+    from hcg.train.plots import eval_bars
+
+    (set_out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    (set_out / "results.md").write_text(markdown_set(results, level=1))
+    eval_bars(results, set_out / "eval_bars.png")
+
+
+def scene_spreads(env, nets, config, device, plan: SetPlan, k: int, n: int) -> list[dict]:
+    """``latent_spread``'s per-scene values on the first ``n`` scenes of run 0 with ``k``
+    obstacles."""
+    seeds = plan.seeds(k, 0)[:n]
+    agent = Agent(nets, "hcg", config, env.num_envs, device, seed=plan.seed + k)
+    out = []
+    for start in range(0, len(seeds), env.num_envs):
+        chunk = seeds[start : start + env.num_envs]
+        obs, info = reset_some(env, chunk)
+        summary = latent_spread(agent, obs, info["world_from_ee"], range(len(chunk)))
+        out += summary["per_scene"]
+    return out
+
+
+# -- summaries -----------------------------------------------------------------------------------
+
+
+def summarise_set(plan: SetPlan, done: dict[tuple[str, int], dict]) -> dict:
+    """Per row over the set's episodes found in ``done``: pooled rates with Wilson intervals,
+    mean ± std over runs, reward ± s.e., endings, success by obstacle count, network time,
+    and (rows other than ``hcg``) the paired comparison with ``hcg``."""
+    episodes = {
+        mode: [
+            done[(mode, s)]
+            for k in plan.obstacle_counts
+            for r in range(plan.runs)
+            for s in plan.seeds(k, r)
+            if (mode, s) in done
+        ]
+        for mode in plan.rows
+    }
+    every = [ep for eps in episodes.values() for ep in eps]
+    real = bool(every) and all("obstacles_real" in ep for ep in every)
+    count_key = "obstacles_real" if real else "obstacles"
+    differing = sum(1 for ep in every if real and ep["obstacles_real"] != ep["obstacles"])
+    out_rows = []
+    for mode in plan.rows:
+        eps = episodes[mode]
+        row: dict = {"key": mode, "name": row_name(mode), "episodes": len(eps)}
+        row["success"] = rate(eps, "success")
+        row["collision"] = rate(eps, "collision")
+        row["reward"] = mean_se([ep["reward"] for ep in eps])
+        per_run = {m: [] for m in METRICS}
+        for r in range(plan.runs):
+            in_run = [ep for ep in eps if ep.get("run") == r]
+            for m in METRICS:
+                per_run[m].append(float(np.mean([ep[m] for ep in in_run])) if in_run else None)
+        row["per_run"] = per_run
+        for m, values in per_run.items():
+            v = [x for x in values if x is not None]
+            row[f"{m}_mean"] = float(np.mean(v)) if v else None
+            row[f"{m}_std"] = float(np.std(v)) if v else None
+        row["endings"] = endings_table(eps)
+        by_obstacles = {}
+        for k in sorted({int(ep[count_key]) for ep in eps}):
+            at_k = [ep for ep in eps if int(ep[count_key]) == k]
+            by_obstacles[str(k)] = {
+                "episodes": len(at_k),
+                "success": rate(at_k, "success"),
+                "collision": rate(at_k, "collision"),
+            }
+        row["by_obstacles"] = by_obstacles
+        ms = [ep["network_ms"] for ep in eps if ep.get("network_ms") is not None]
+        row["network_ms_per_step"] = float(np.mean(ms)) if ms else None
+        if mode != "hcg" and "hcg" in episodes:
+            row["paired_vs_hcg"] = paired_with(episodes["hcg"], eps)
+        out_rows.append(row)
+    p = plan
+    counts = list(p.obstacle_counts)
+    return {
+        "set": p.name,
+        "title": f"{p.name}: {p.spec.label}, obstacles {counts[0]}-{counts[-1]}"
+        if counts == list(range(counts[0], counts[-1] + 1))
+        else f"{p.name}: {p.spec.label}, obstacles {counts}",
+        "protocol": {
+            "set": p.name,
+            "object_set": p.spec.object_set,
+            "split": p.spec.split,
+            "obstacle_counts": counts,
+            "scenes_per_count": p.scenes_per_count,
+            "runs": p.runs,
+            "seed": p.seed,
+            "seeds": f"{p.seed} + {SEED_RUN_STRIDE} run + {SEED_COUNT_STRIDE} obstacles + i, "
+            f"i < {p.scenes_per_count}",
+            "episodes_per_row": p.episodes_per_row,
+            "obstacle_counts_from": "scene" if real else "asked",
+            "episodes_with_other_count": differing if real else None,
+        },
         "rows": out_rows,
     }
 
 
-def markdown(results: dict) -> str:
+# -- markdown ------------------------------------------------------------------------------------
+
+
+def _f(x, digits: int = 3) -> str:
+    return (
+        "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}f}"
+    )
+
+
+def _rate_cell(r: dict | None, digits: int = 3) -> str:
+    if not r or r.get("rate") is None:
+        return "-"
+    return f"{r['rate']:.{digits}f} [{r['lo']:.{digits}f}, {r['hi']:.{digits}f}]"
+
+
+def _counts_phrase(counts: Sequence[int]) -> str:
+    counts = list(counts)
+    if len(counts) > 1 and counts == list(range(counts[0], counts[-1] + 1)):
+        return f"{counts[0]}-{counts[-1]}"
+    return ", ".join(str(k) for k in counts)
+
+
+def spread_line(s: dict) -> str:
+    return (
+        f"Latent plan diversity (HCG): on {s['scenes']} test scenes, {s['latents']} sampled "
+        f"latents each rolled {s['steps']} steps through the policy end "
+        f"{100 * s['end_spread_m']:.2f} cm apart (mean pairwise distance of the final "
+        f"grasp-centre positions; their predicted goals {100 * s['goal_spread_m']:.2f} cm) while "
+        f"the grasp centre travels {100 * s['travel_m']:.1f} cm; the critic's values across "
+        f"the latents span {s['q_span']:.4f} (max - min, mean over scenes; largest "
+        f"{s['q_span_max']:.4f})."
+    )
+
+
+def markdown_set(results: dict, level: int = 2) -> str:
+    """One set's tables; ``level`` is its heading's level."""
+    h = "#" * level
+    p = results["protocol"]
+    rows = results["rows"]
+    counts = p["obstacle_counts"]
     lines = [
-        f"# Evaluation: {results['title']}",
+        f"{h} Evaluation set {results['title']}",
         "",
-        f"Preset `{results['preset']}`, networks on `{results['device']}`. "
-        "Mean ± std over runs (each run: every obstacle count, its own scene set).",
+        f"{p['episodes_per_row']} episodes per row: {p['scenes_per_count']} scenes for each "
+        f"obstacle count {_counts_phrase(counts)} x {p['runs']} run(s), each run its own "
+        f"scenes (seeds {p['seeds']}). Every row ran on exactly these scenes (the same seeds: "
+        "the same layouts, targets and start poses), so rows differ only in the policy. "
+        "Rates: pooled over the row's episodes, with the 95% Wilson score interval; reward: "
+        "mean ± standard error (+1 success, -1 collision, 0 otherwise).",
         "",
-        "| policy | success | collision | reward | episodes | network ms / step |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| policy | success [95% CI] | collision [95% CI] | reward ± s.e. | episodes "
+        "| success per run, mean ± std | network ms / step |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
-    for r in results["rows"]:
-        ms = r["network_ms_per_step"]
+    for r in rows:
+        rw = r["reward"]
+        reward = f"{_f(rw['mean'])} ± {_f(rw['se'])}" if rw["mean"] is not None else "-"
         lines.append(
-            f"| {r['name']} | {r['success_mean']:.3f} ± {r['success_std']:.3f} "
-            f"| {r['collision_mean']:.3f} ± {r['collision_std']:.3f} "
-            f"| {r['reward_mean']:.3f} ± {r['reward_std']:.3f} | {r['episodes']} "
-            f"| {'-' if ms is None else f'{ms:.1f}'} |"
+            f"| {r['name']} | {_rate_cell(r['success'])} | {_rate_cell(r['collision'])} "
+            f"| {reward} | {r['episodes']} "
+            f"| {_f(r['success_mean'])} ± {_f(r['success_std'])} "
+            f"| {_f(r['network_ms_per_step'], 1)} |"
         )
-    counts = results["protocol"]["obstacle_counts"]
+    endings = []
+    for r in rows:
+        for name in r["endings"]:
+            if name not in endings:
+                endings.append(name)
     lines += [
         "",
-        "Success (collision) by obstacle count:",
+        "Episode endings, count (fraction of the row's episodes):",
         "",
-        "| policy | " + " | ".join(str(k) for k in counts) + " |",
-        "|---|" + "---:|" * len(counts),
+        "| policy | " + " | ".join(n or "(none)" for n in endings) + " |",
+        "|---|" + "---:|" * len(endings),
     ]
-    for r in results["rows"]:
-        cells = [
-            f"{r['by_obstacles'][str(k)]['success_mean']:.2f} "
-            f"({r['by_obstacles'][str(k)]['collision_mean']:.2f})"
-            for k in counts
-        ]
+    for r in rows:
+        cells = []
+        for name in endings:
+            c = r["endings"].get(name, {"count": 0, "fraction": None})
+            frac = c["fraction"]
+            cells.append(f"{c['count']} ({_f(frac, 2)})" if frac is not None else "-")
         lines.append(f"| {r['name']} | " + " | ".join(cells) + " |")
+    keys = sorted({int(k) for r in rows for k in r["by_obstacles"]})
+    sizes = {b["episodes"] for r in rows for b in r["by_obstacles"].values()}
+    n_each = next(iter(sizes)) if len(sizes) == 1 else None
+    if p["obstacle_counts_from"] == "scene":
+        source = (
+            "obstacle counts are those the scenes really hold (the env's info); "
+            f"{p['episodes_with_other_count']} episode(s) held a count other than asked"
+        )
+    else:
+        source = (
+            "obstacle counts are as asked (min = max = the count; the env's info does not "
+            "report the count placed, and the scene generator places exactly the asked count)"
+        )
     lines += [
         "",
-        "Network ms / step: forward passes for one batched step of all envs "
-        "(sampler and critic included on replanning steps), on the device above.",
+        "Success by obstacle count, rate [95% CI]"
+        + (f" over {n_each} episodes each" if n_each else " (episodes)")
+        + f"; {source}:",
+        "",
+        "| policy | " + " | ".join(str(k) for k in keys) + " |",
+        "|---|" + "---:|" * len(keys),
     ]
+    for r in rows:
+        cells = []
+        for k in keys:
+            b = r["by_obstacles"].get(str(k))
+            if b is None:
+                cells.append("-")
+                continue
+            cell = _rate_cell(b["success"], 2)
+            cells.append(cell if n_each else f"{cell} ({b['episodes']})")
+        lines.append(f"| {r['name']} | " + " | ".join(cells) + " |")
+    paired = [r for r in rows if "paired_vs_hcg" in r]
+    if paired:
+        lines += [
+            "",
+            "Paired with HCG (full) on the same scenes: scenes both rows solved, only HCG, only "
+            "the row, neither; p: two-sided exact McNemar test on the scenes only one solved.",
+            "",
+            "| policy | scenes | both | only HCG | only this row | neither | p |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        for r in paired:
+            c = r["paired_vs_hcg"]
+            lines.append(
+                f"| {r['name']} | {c['scenes']} | {c['both']} | {c['only_reference']} "
+                f"| {c['only_this']} | {c['neither']} | {c['p_mcnemar']:.3g} |"
+            )
+    for r in rows:
+        if r.get("latent_spread"):
+            lines += ["", spread_line(r["latent_spread"])]
+    notes = [
+        "Network ms / step: forward passes for one batched step of the acting envs (sampler "
+        "and critic included on replanning steps; planner calls not included)."
+    ]
+    if any(r["key"] == "open_loop_expert" for r in rows):
+        notes.append(
+            f"'{row_name('open_loop_expert')}' plans once, on the first step, from the "
+            "simulator's privileged state and then tracks that plan: a reference, not the "
+            "paper's open-loop baseline (which plans from the observed cloud)."
+        )
+    if results.get("wall_s") is not None:
+        notes.append(f"This call took {results['wall_s']:.0f} s (episodes read back cost none).")
+    lines += ["", " ".join(notes)]
     return "\n".join(lines) + "\n"
 
 
-def draw_latent_plans(env, nets: Networks, config, device, out: Path, obstacles: int) -> None:
-    """Sampled latent plans of the first test scene, drawn over its cloud in the world frame."""
+def markdown(results: dict) -> str:
+    """Every set: a success table across the sets, then each set's tables."""
+    sets = results["sets"]
+    trained = results.get("trained") or {}
+    phases = ", ".join(k for k, v in trained.items() if v) or "none"
+    lines = [
+        f"# {results['title']}",
+        "",
+        f"Preset `{results['preset']}`, networks on `{results['device']}`, trained phases: "
+        f"{phases}. Sets: "
+        + "; ".join(f"`{name}` ({s['title'].split(': ', 1)[-1]})" for name, s in sets.items())
+        + ". Tune on `validation` (train-split objects, scenes no training data used); "
+        "`test` and `household` are for reporting. Within a set every row runs on the same "
+        "scenes. Rates carry 95% Wilson score intervals over the row's episodes.",
+        "",
+    ]
+    keys: list[str] = []
+    names: dict[str, str] = {}
+    for s in sorted(sets.values(), key=lambda s: len(s["rows"]), reverse=True):
+        for r in s["rows"]:
+            if r["key"] not in keys:
+                keys.append(r["key"])
+                names[r["key"]] = r["name"]
+    lines += [
+        "Success rate [95% CI] (episodes) by set:",
+        "",
+        "| policy | " + " | ".join(sets) + " |",
+        "|---|" + "---:|" * len(sets),
+    ]
+    for key in keys:
+        cells = []
+        for s in sets.values():
+            row = next((r for r in s["rows"] if r["key"] == key), None)
+            cells.append(
+                "-" if row is None else f"{_rate_cell(row['success'])} ({row['episodes']})"
+            )
+        lines.append(f"| {names[key]} | " + " | ".join(cells) + " |")
+    for s in sets.values():
+        lines += ["", markdown_set(s, level=2).rstrip("\n")]
+    return "\n".join(lines) + "\n"
+
+
+def draw_latent_plans(env, nets: Networks, config, device, out: Path, plan: SetPlan, k: int):
+    """Sampled latent plans of the set's first scene with ``k`` obstacles, drawn over its
+    cloud in the world frame, into ``out/latent_plans.png``."""
     from hcg.train.plots import latent_plans
 
-    obs, info = env.reset(seed=scene_seeds(config, obstacles, 0)[0])
+    seed = plan.seeds(k, 0)[0]
+    obs, info = reset_some(env, [seed])
     agent = Agent(nets, "hcg", config, env.num_envs, device, seed=config.eval.seed)
     world_from_ee = info["world_from_ee"][0]
     paths, goals, q, chosen = imagine_latent_plans(agent, obs, world_from_ee, 0)
@@ -281,5 +849,5 @@ def draw_latent_plans(env, nets: Networks, config, device, out: Path, obstacles:
         q,
         chosen,
         out / "latent_plans.png",
-        title=f"scene seed {scene_seeds(config, obstacles, 0)[0]} ({obstacles} obstacles)",
+        title=f"{plan.name} scene seed {seed} ({k} obstacles)",
     )

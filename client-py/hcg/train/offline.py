@@ -1,37 +1,50 @@
-"""Offline training from expert datasets, in four resumable phases:
+"""Offline training from expert (and DAgger) datasets, in resumable phases:
 
-1. ``policy``: the plan encoder and the plan-conditioned policy, jointly, on the point-matching
-   pose loss of the expert's action plus (weighted) its goal; z is the embedding of the plan
-   the expert was following up to ``replan_every - 1`` steps earlier (the cloud and plan of
-   that step), because the agent holds a latent plan that long between replans.
-2. ``bc``: the same policy architecture with z = 0 throughout (the latent-free baseline).
-3. ``sampler``: the conditional VAE on the frozen plan encoder's z (ELBO, KL weight 0.02).
-4. ``single``: the single-object policy on single-object expert data.
+- ``policy``: the plan encoder, the plan-conditioned policy and the plan sampler jointly, as
+  the paper's Algorithm 1: L_traj(z_theta, pi) for the embedding and policy, and in the same
+  step L_sampler = beta KL + ||z_theta - z_phi||^2 + L_traj(z_phi, pi), so a sampled latent is
+  trained to be executable by the policy. z embeds the plan the expert was following up to
+  ``replan_every - 1`` steps earlier (the cloud and plan of that step), because the agent holds
+  a latent plan that long between replans; the sampler encodes the state of that step, where
+  the agent would have replanned.
+- ``single``: the single-object policy on single-object expert data.
+- ``policy@rN`` / ``single@rN``: the same losses, fine-tuned after DAgger round N on the expert
+  data plus every DAgger round so far (``hcg.train.dagger``).
+- ``bc``: the policy architecture with z = 0 (the latent-free baseline), on the same data as
+  the last policy phase.
 
-Each phase checkpoints every ``checkpoint_every`` steps (networks, optimiser, sampling
-generator) and, when done, writes ``models.pt``; a rerun skips finished phases and continues an
-interrupted one from its checkpoint.
+L_traj is the point-matching pose loss of the expert's action, plus ``goal_weight`` times its
+goal's, plus ``grasp_weight`` times the binary cross-entropy of the grasp decision (the
+expert's grasp label: one grasp rule for the expert and the learned policies) and
+``steps_weight`` times the error in plan steps left (which the option window reads).
+
+Each phase checkpoints every ``checkpoint_every`` steps (networks, optimiser, scheduler,
+sampling generator) and, when done, marks itself in ``models.pt``; a rerun skips finished
+phases and continues an interrupted one from its checkpoint.
 """
 
 from __future__ import annotations
 
 import math
 import sys
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
-from hcg.models import pose_loss, vae_loss
+from hcg.models import PolicyOutput, pose_loss, vae_loss
+from hcg.models.hcg import STEPS_SCALE
 from hcg.train.config import TrainConfig
 from hcg.train.data import ExpertSteps, load_expert_steps, split_episodes
 from hcg.train.networks import Networks, load_networks, save_atomic, save_networks
 from hcg.train.progress import progress_bar
 from hcg.train.runlog import RunLog
 
-PHASES = ("policy", "bc", "sampler", "single")
+BASE_PHASES = ("policy", "bc", "single")  # what ``train offline`` runs without DAgger
 VAL_STEPS = 256  # validation steps scored at each log (a fixed subset)
 
 
@@ -42,18 +55,48 @@ class Phase:
     data: str  # "clutter" or "single"
     modules: Callable[[Networks], list[nn.Module]]  # what this phase trains
     loss: Callable[[Networks, dict, TrainConfig], tuple[torch.Tensor, dict[str, float]]]
+    lag: bool = False  # z from a step up to replan_every - 1 earlier (a held latent)
+
+    @property
+    def kind(self) -> str:
+        return self.name.split("@")[0]
+
+
+def trajectory_loss(out: PolicyOutput, b: dict, config: TrainConfig):
+    """L_traj of one prediction: pose loss of action and goal, grasp BCE, steps-to-go error."""
+    o = config.offline
+    la, lg = pose_loss(out.action, b["action"]), pose_loss(out.goal, b["goal"])
+    lgr = F.binary_cross_entropy_with_logits(out.grasp_logit, b["grasp"])
+    ls = F.smooth_l1_loss(out.steps_to_go / STEPS_SCALE, b["steps_to_go"] / STEPS_SCALE)
+    total = la + o.goal_weight * lg + o.grasp_weight * lgr + o.steps_weight * ls
+    return total, {"action_loss": la.item(), "goal_loss": lg.item(), "grasp_loss": lgr.item()}
 
 
 def imitation_loss(policy: nn.Module, z: torch.Tensor, b: dict, config: TrainConfig):
-    """Pose loss of a plan-conditioned policy's action plus ``goal_weight`` times its goal's."""
-    action, goal = policy(b["points"], b["joints"], b["remaining"], z)
-    la, lg = pose_loss(action, b["action"]), pose_loss(goal, b["goal"])
-    return la + config.offline.goal_weight * lg, {"action_loss": la.item(), "goal_loss": lg.item()}
+    """L_traj of a plan-conditioned policy given latents ``z``."""
+    return trajectory_loss(policy(b["points"], b["joints"], b["remaining"], z), b, config)
 
 
 def policy_loss(nets: Networks, b: dict, config: TrainConfig):
-    z = nets.plan_encoder(b["plan_points"], b["ee_from_plan"], b["plan_length"])
-    return imitation_loss(nets.policy, z, b, config)
+    """Algorithm 1's joint step: L_traj(z_theta, pi) + beta KL + ||z_theta - z_phi||^2 +
+    L_traj(z_phi, pi)."""
+    z_theta = nets.plan_encoder(b["plan_points"], b["ee_from_plan"], b["plan_length"])
+    state = nets.policy.encoder(b["points"], b["joints"], b["remaining"])
+    l_theta, parts = trajectory_loss(nets.policy.act(state, b["remaining"], z_theta), b, config)
+    s_plan = nets.sampler.encode_state(b["plan_points"], b["plan_joints"], b["plan_remaining"])
+    mu, logvar = nets.sampler.posterior_params(s_plan, z_theta)
+    c = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
+    z_phi = nets.sampler.decode(s_plan, c)
+    # The sampler reconstructs z_theta; z_theta itself learns from L_traj only, or the embedding
+    # would shrink toward what the state alone predicts and leave the sampler nothing to encode.
+    elbo, vae_parts = vae_loss(
+        z_phi, z_theta.detach(), mu, logvar, config.offline.kl_weight, config.offline.kl_free_nats
+    )
+    l_phi, phi_parts = trajectory_loss(nets.policy.act(state, b["remaining"], z_phi), b, config)
+    total = l_theta + elbo + l_phi
+    parts.update({k: v.item() for k, v in vae_parts.items()})
+    parts["sampled_action_loss"] = phi_parts["action_loss"]
+    return total, parts
 
 
 def bc_loss(nets: Networks, b: dict, config: TrainConfig):
@@ -62,30 +105,31 @@ def bc_loss(nets: Networks, b: dict, config: TrainConfig):
     )
 
 
-def sampler_loss(nets: Networks, b: dict, config: TrainConfig):
-    with torch.no_grad():
-        z = nets.plan_encoder(b["points"], b["ee_from_plan"], b["plan_length"])
-    recon, mu, logvar = nets.sampler(b["points"], b["joints"], b["remaining"], z)
-    total, parts = vae_loss(recon, z, mu, logvar, config.offline.kl_weight)
-    return total, {k: v.item() for k, v in parts.items()}
-
-
 def single_loss(nets: Networks, b: dict, config: TrainConfig):
-    action = nets.single(b["points"], b["joints"], b["remaining"])
-    la = pose_loss(action, b["action"])
-    return la, {"action_loss": la.item()}
+    return trajectory_loss(nets.single(b["points"], b["joints"], b["remaining"]), b, config)
 
 
-def phases(config: TrainConfig) -> list[Phase]:
+def make_phase(name: str, config: TrainConfig) -> Phase:
+    """The phase called ``name``: ``policy``, ``bc``, ``single`` or a DAgger fine-tune
+    ``policy@rN`` / ``single@rN``."""
     o = config.offline
-    return [
-        Phase(
-            "policy", o.policy_steps, "clutter", lambda n: [n.plan_encoder, n.policy], policy_loss
-        ),
-        Phase("bc", o.bc_steps, "clutter", lambda n: [n.bc_policy], bc_loss),
-        Phase("sampler", o.sampler_steps, "clutter", lambda n: [n.sampler], sampler_loss),
-        Phase("single", o.single_steps, "single", lambda n: [n.single], single_loss),
-    ]
+    kind, _, tag = name.partition("@")
+    fine_tune = config.dagger.finetune_steps if tag else None
+    if kind == "policy":
+        return Phase(
+            name,
+            fine_tune or o.policy_steps,
+            "clutter",
+            lambda n: [n.plan_encoder, n.policy, n.sampler],
+            policy_loss,
+            lag=True,
+        )
+    if kind == "bc":
+        return Phase(name, o.bc_steps, "clutter", lambda n: [n.bc_policy], bc_loss)
+    if kind == "single":
+        steps = config.dagger.single_finetune_steps if tag else o.single_steps
+        return Phase(name, steps, "single", lambda n: [n.single], single_loss)
+    raise ValueError(f"unknown offline phase {name!r}")
 
 
 def make_optimizer(modules: list[nn.Module], config: TrainConfig) -> torch.optim.Adam:
@@ -106,26 +150,28 @@ def validation_loss(nets: Networks, phase: Phase, val: ExpertSteps, config, devi
     also scores its policy with z = 0, which shows how much the plan latent carries."""
     idx = torch.arange(min(len(val), VAL_STEPS))
     lags = torch.Generator().manual_seed(0)  # the same held latents at every log
+    noise = torch.random.fork_rng(devices=[])  # the sampler's noise must not move training's
     totals: dict[str, float] = {}
     count = 0
-    for chunk in idx.split(64):
-        b = val.batch(chunk, device, plan_source(phase, val, chunk, config, lags))
-        loss, parts = phase.loss(nets, b, config)
-        parts = {"val_loss": loss.item(), **{f"val_{k}": v for k, v in parts.items()}}
-        if phase.name == "policy":
-            zero = nets.zero_z(len(chunk), device)
-            parts["val_loss_zero_z"] = imitation_loss(nets.policy, zero, b, config)[0].item()
-        for k, v in parts.items():
-            totals[k] = totals.get(k, 0.0) + v * len(chunk)
-        count += len(chunk)
+    with noise:
+        torch.manual_seed(0)
+        for chunk in idx.split(64):
+            b = val.batch(chunk, device, plan_source(phase, val, chunk, config, lags))
+            loss, parts = phase.loss(nets, b, config)
+            parts = {"val_loss": loss.item(), **{f"val_{k}": v for k, v in parts.items()}}
+            if phase.kind == "policy":
+                zero = nets.zero_z(len(chunk), device)
+                parts["val_loss_zero_z"] = imitation_loss(nets.policy, zero, b, config)[0].item()
+            for k, v in parts.items():
+                totals[k] = totals.get(k, 0.0) + v * len(chunk)
+            count += len(chunk)
     return {k: v / count for k, v in totals.items()}
 
 
 def plan_source(phase: Phase, steps: ExpertSteps, idx, config: TrainConfig, generator):
-    """Where the plan encoder's inputs come from: for the policy, a step up to
-    ``replan_every - 1`` earlier (a latent held between replans, as when acting); for the
-    sampler, the step itself (it proposes latents at the replanning step)."""
-    if phase.name != "policy":
+    """Where the plan encoder's (and sampler's) inputs come from: for the policy, a step up to
+    ``replan_every - 1`` earlier (a latent held between replans, as when acting)."""
+    if not phase.lag:
         return None
     return steps.earlier(idx, config.online.replan_every - 1, generator)
 
@@ -133,12 +179,15 @@ def plan_source(phase: Phase, steps: ExpertSteps, idx, config: TrainConfig, gene
 def train_offline(
     run_dir: str | Path,
     config: TrainConfig,
-    clutter_data: str | Path,
-    single_data: str | Path | None,
+    clutter_data,
+    single_data,
     device: torch.device,
     progress: bool = True,
+    phases: tuple[str, ...] = BASE_PHASES,
 ) -> Networks:
-    """Runs the unfinished offline phases; returns the networks (also in ``models.pt``)."""
+    """Runs the unfinished ``phases``; returns the networks (also in ``models.pt``).
+    ``clutter_data`` and ``single_data`` are a dataset folder or a list of them (None: no such
+    data; a phase that needs it is an error)."""
     run_dir = Path(run_dir)
     (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
     model_config = config.model_config()
@@ -148,18 +197,18 @@ def train_offline(
     else:
         torch.manual_seed(config.seed)
         nets, trained = Networks(model_config).to(device), {}
-    todo = [p for p in phases(config) if not trained.get(p.name)]
+    todo = [make_phase(p, config) for p in phases if not trained.get(p)]
     if not todo:
         return nets
+    roots = {"clutter": clutter_data, "single": single_data}
     datasets: dict[str, tuple[ExpertSteps, ExpertSteps | None]] = {}
     log = RunLog(run_dir)
     try:
         for phase in todo:
             if phase.data not in datasets:
-                root = clutter_data if phase.data == "clutter" else single_data
-                if root is None:
+                if not roots[phase.data]:
                     raise ValueError(f"phase {phase.name} needs a {phase.data} dataset")
-                steps = load_expert_steps(root, config.offline.plan_steps)
+                steps = load_expert_steps(roots[phase.data], config.offline.plan_steps)
                 datasets[phase.data] = split_episodes(
                     steps, config.offline.val_fraction, config.seed
                 )
@@ -185,8 +234,8 @@ def run_phase(nets, phase, train, val, config, device, run_dir, log, progress) -
             final + (1 - final) * 0.5 * (1 + math.cos(math.pi * min(s, phase.steps) / phase.steps))
         ),
     )
-    generator = torch.Generator().manual_seed(config.seed * 1000 + PHASES.index(phase.name))
-    ckpt_path = run_dir / "checkpoints" / f"offline_{phase.name}.pt"
+    generator = torch.Generator().manual_seed(config.seed * 1000 + zlib.crc32(phase.name.encode()))
+    ckpt_path = run_dir / "checkpoints" / f"offline_{phase.name.replace('@', '_')}.pt"
     start = 0
     if ckpt_path.exists():
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
@@ -204,6 +253,7 @@ def run_phase(nets, phase, train, val, config, device, run_dir, log, progress) -
     for step in range(start + 1, phase.steps + 1):
         idx = torch.randint(len(train), (o.batch_size,), generator=generator)
         plan_idx = plan_source(phase, train, idx, config, generator)
+        # The split data are episode-contiguous, so a lagged index stays in its episode.
         loss, parts = phase.loss(nets, train.batch(idx, device, plan_idx), config)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -3,8 +3,9 @@
 The plan sampler and both policies stay frozen (from ``train offline``). Parallel actors (one
 vector env on the server) act with the full hierarchy, exploring: the critic picks among
 ``num_latents`` sampled plans every ``replan_every`` steps, a random one with probability
-``random_latent_prob``, and an episode switches to the single-object policy at a random step
-with probability ``SWITCH_PROB`` (so G learns what switching leads to). Finished episodes go
+``random_latent_prob``, and with probability ``SWITCH_PROB`` an episode switches to the
+single-object policy at a random point of its option window (so G learns what switching there
+leads to). Finished episodes go
 into the replay buffer; updates regress the twin critic on the mixed target
 0.5 (r + gamma max_z' Q_target(s', z')) + 0.5 gamma^(T-t) r_T, over steps the plan policy acted,
 and G on the episode's success, over steps at or after the switch. A checkpoint (critic, target,
@@ -25,6 +26,7 @@ import hcg
 from hcg.models import critic_target, option_loss
 from hcg.train.agent import Agent
 from hcg.train.config import TrainConfig
+from hcg.train.dagger import torch_threads
 from hcg.train.networks import Networks, load_networks, save_atomic, save_networks
 from hcg.train.progress import progress_bar
 from hcg.train.replay import Replay, episode_targets
@@ -115,6 +117,11 @@ def train_online(
 ) -> Networks:
     """Trains the critic and the classifier until ``online.env_steps``; resumes from the last
     checkpoint. Needs ``models.pt`` from ``train offline``."""
+    with torch_threads(config.online.threads):
+        return _train_online(address, run_dir, config, device, progress)
+
+
+def _train_online(address, run_dir, config: TrainConfig, device, progress) -> Networks:
     run_dir = Path(run_dir)
     models_path = run_dir / "models.pt"
     if not models_path.exists():

@@ -22,7 +22,6 @@ import numpy as np  # noqa: E402
 from matplotlib.cm import ScalarMappable  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 DPI = 110
@@ -194,133 +193,190 @@ def learning_curves(metrics_path: str | Path, out_png: str | Path) -> Path:
 # --------------------------------------------------------------------------------------------
 # Evaluation bars
 
-_METRICS = (("success", "success rate"), ("collision", "collision rate"), ("reward", "reward"))
+SUCCESS_COLOUR = "#1a9850"
+COLLISION_COLOUR = "#d73027"
 
 
-def _row_value(row: dict, key: str) -> float:
-    """A float from `row`, NaN when absent or null."""
-    v = _finite_float(row.get(key))
-    return math.nan if v is None else v
+def _rate(row: dict, metric: str) -> tuple[float, float, float] | None:
+    """(rate, lo, hi) of `metric` in an evaluation row: its interval when the row carries one
+    (``row[metric] = {"rate", "lo", "hi"}``), else ``row[metric + "_mean"]`` with none; None
+    when the row has no finite value."""
+    value = row.get(metric)
+    if isinstance(value, dict):
+        r = _finite_float(value.get("rate"))
+        if r is None:
+            return None
+        lo, hi = _finite_float(value.get("lo")), _finite_float(value.get("hi"))
+        return r, r if lo is None else min(lo, r), r if hi is None else max(hi, r)
+    r = _finite_float(row.get(f"{metric}_mean"))
+    return None if r is None else (r, r, r)
+
+
+def _rows_of(results: Any, where: str = "results") -> list[dict]:
+    rows = results.get("rows") if isinstance(results, dict) else None
+    if not isinstance(rows, Sequence) or isinstance(rows, str) or not rows:
+        raise ValueError(f"{where}['rows'] must be a non-empty list of dicts")
+    if not all(isinstance(r, dict) for r in rows):
+        raise ValueError(f"every entry of {where}['rows'] must be a dict")
+    return list(rows)
+
+
+def _row_label(row: dict, i: int) -> str:
+    name = str(row.get("name", row.get("key", f"row {i}")))
+    n = row.get("episodes")
+    return f"{name}\n(n = {n})" if isinstance(n, int) and not isinstance(n, bool) else name
+
+
+def _rate_bars(ax: Any, rows: list[dict | None], metrics, labels: list[str] | None) -> None:
+    """Horizontal bars, one group per row from the top, one bar per (metric, label, colour),
+    each with its interval as an error bar and its value written beside it."""
+    height = 0.8 / len(metrics)
+    for j, (metric, label, colour) in enumerate(metrics):
+        for i, row in enumerate(rows):
+            y = i - 0.4 + height * (j + 0.5)
+            value = _rate(row, metric) if row is not None else None
+            if value is None:
+                ax.text(0.01, y, "not run", va="center", fontsize=7, color="grey")
+                continue
+            r, lo, hi = value
+            ax.barh(y, r, height * 0.9, color=colour, edgecolor="black", lw=0.5, label=label)
+            if hi > lo:
+                ax.errorbar(
+                    r, y, xerr=[[r - lo], [hi - r]], fmt="none", ecolor="black", capsize=3, lw=1
+                )
+            ax.text(hi + 0.012, y, f"{r:.2f}", va="center", fontsize=7.5)
+    if labels is not None:
+        ax.set_yticks(range(len(rows)), labels)
+    else:  # a panel sharing another's rows: its labels stay on that one
+        ax.tick_params(labelleft=False)
+    ax.set_ylim(len(rows) - 0.5, -0.5)
+    ax.set_xlim(0.0, 1.13)
+    ax.set_xlabel("fraction of episodes")
+    ax.grid(axis="x", alpha=0.3)
+    handles, names = ax.get_legend_handles_labels()
+    unique = dict(zip(names, handles, strict=True))
+    if len(metrics) > 1 and unique:
+        ax.legend(unique.values(), unique.keys(), fontsize=8, loc="lower right", framealpha=0.85)
+
+
+def _by_obstacles(ax: Any, rows: list[dict], colours) -> bool:
+    """Success against the obstacle count, one line per row with its intervals; False when no
+    row has per-count results."""
+    drawn = False
+    offsets = np.linspace(-0.15, 0.15, len(rows)) if len(rows) > 1 else np.zeros(1)
+    for i, row in enumerate(rows):
+        by_obs = row.get("by_obstacles")
+        if not isinstance(by_obs, dict):
+            continue
+        pts = []
+        for count, stats in by_obs.items():
+            try:
+                k = int(count)
+            except (TypeError, ValueError):
+                continue
+            value = _rate(stats, "success") if isinstance(stats, dict) else None
+            if value is not None:
+                pts.append((k, *value))
+        if not pts:
+            continue
+        pts.sort()
+        k, r, lo, hi = (np.array(v, float) for v in zip(*pts, strict=True))
+        ax.errorbar(
+            k + offsets[i],
+            r,
+            yerr=[r - lo, hi - r],
+            fmt="-o",
+            ms=4,
+            capsize=2.5,
+            lw=1.3,
+            color=colours[i % len(colours)],
+            label=str(row.get("name", row.get("key", f"row {i}"))),
+        )
+        drawn = True
+    if drawn:
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.legend(
+            fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncols=3, frameon=False
+        )
+    else:
+        ax.text(
+            0.5,
+            0.5,
+            "no per-obstacle results",
+            ha="center",
+            va="center",
+            transform=ax.transAxes,
+            color="grey",
+        )
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("number of obstacles in the scene")
+    ax.set_ylabel("success rate")
+    ax.set_title("Success by clutter (95% intervals)")
+    ax.grid(alpha=0.3)
+    return drawn
 
 
 def eval_bars(results: dict, out_png: str | Path) -> Path:
-    """Compares evaluated agents: grouped bars of success, collision and reward (with std), and
-    the success rate against the number of obstacles."""
-    rows = results.get("rows") if isinstance(results, dict) else None
-    if not isinstance(rows, Sequence) or isinstance(rows, str) or not rows:
-        raise ValueError("results['rows'] must be a non-empty list of dicts")
-    if not all(isinstance(r, dict) for r in rows):
-        raise ValueError("every entry of results['rows'] must be a dict")
-    names = [str(r.get("name", r.get("key", f"row {i}"))) for i, r in enumerate(rows)]
-    colours = plt.get_cmap("tab10").colors
-    fig = plt.figure(figsize=(13.0, 5.0), layout="constrained")
-    try:
-        ax_bars, ax_obs = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.35, 1.0]})
-        ax_reward = ax_bars.twinx()
-        n = len(rows)
-        width = 0.8 / n
-        rate_top, reward_lo, reward_hi = 1.0, 0.0, 0.0
-        for j, (metric, _) in enumerate(_METRICS):
-            target = ax_reward if metric == "reward" else ax_bars
-            for i, row in enumerate(rows):
-                mean = _row_value(row, f"{metric}_mean")
-                std = _row_value(row, f"{metric}_std")
-                if math.isnan(mean):
-                    continue
-                std = 0.0 if math.isnan(std) else abs(std)
-                x = j - 0.4 + width * (i + 0.5)
-                target.bar(
-                    x,
-                    mean,
-                    width * 0.92,
-                    yerr=std,
-                    capsize=3,
-                    color=colours[i % len(colours)],
-                    edgecolor="black",
-                    lw=0.5,
-                )
-                end = mean + std if mean >= 0 else mean - std
-                target.annotate(
-                    f"{mean:.2f}",
-                    (x, end),
-                    xytext=(0, 3 if mean >= 0 else -3),
-                    textcoords="offset points",
-                    ha="center",
-                    va="bottom" if mean >= 0 else "top",
-                    fontsize=7,
-                )
-                if metric == "reward":
-                    reward_lo, reward_hi = min(reward_lo, end), max(reward_hi, end)
-                else:
-                    rate_top = max(rate_top, end)
-        # Put zero at the same height on both axes, so that every bar starts from one baseline.
-        span = max(reward_hi - reward_lo, 1e-6)
-        r_lo = reward_lo - 0.12 * span if reward_lo < 0 else 0.0
-        r_hi = max(reward_hi + 0.15 * span, 1e-6)
-        ax_reward.set_ylim(r_lo, r_hi)
-        ax_bars.set_ylim(rate_top * 1.15 * r_lo / r_hi, rate_top * 1.15)
-        ax_bars.axhline(0.0, color="black", lw=0.8)
-        ax_bars.axvline(1.5, color="grey", lw=0.8, ls=":")
-        ax_bars.set_xticks(range(len(_METRICS)), [label for _, label in _METRICS])
-        ax_bars.set_xlim(-0.5, len(_METRICS) - 0.5)
-        ax_bars.set_ylabel("rate (fraction of episodes)")
-        ax_reward.set_ylabel("mean episode reward (right group)")
-        ax_bars.set_title("Evaluation (mean ± std over runs)")
-        ax_bars.grid(axis="y", alpha=0.3)
-        swatches = [
-            Patch(facecolor=colours[i % len(colours)], edgecolor="black", lw=0.5, label=name)
-            for i, name in enumerate(names)
-        ]
-        fig.legend(
-            handles=swatches, fontsize=8, loc="outside lower center", ncols=min(len(names), 5)
-        )
+    """Evaluation rates with their 95% (Wilson) intervals as error bars.
 
-        drawn = False
-        for i, row in enumerate(rows):
-            by_obs = row.get("by_obstacles")
-            if not isinstance(by_obs, dict) or not by_obs:
-                continue
-            pts = []
-            for count, stats in by_obs.items():
-                try:
-                    k = int(count)
-                except (TypeError, ValueError):
-                    continue
-                v = _finite_float(stats.get("success_mean")) if isinstance(stats, dict) else None
-                if v is not None:
-                    pts.append((k, v))
-            if not pts:
-                continue
-            pts.sort()
-            ax_obs.plot(
-                [k for k, _ in pts],
-                [v for _, v in pts],
-                "-o",
-                ms=5,
-                color=colours[i % len(colours)],
-                label=names[i],
-            )
-            drawn = True
-        if drawn:
-            ax_obs.xaxis.set_major_locator(MaxNLocator(integer=True))
-        else:
-            ax_obs.text(
-                0.5,
-                0.5,
-                "no per-obstacle results",
-                ha="center",
-                va="center",
-                transform=ax_obs.transAxes,
-                color="grey",
-            )
-        ax_obs.set_ylim(0.0, 1.05)
-        ax_obs.set_xlabel("number of obstacles in the scene")
-        ax_obs.set_ylabel("success rate (fraction of episodes)")
-        ax_obs.set_title("Success rate by clutter")
-        ax_obs.grid(alpha=0.3)
+    One set's results (``{"rows": [...]}``): success and collision per row, and success
+    against the number of obstacles. Combined results (``{"sets": {name: set results}}``):
+    success per row, one panel per set, rows aligned across the panels. Rows without
+    intervals (only ``success_mean``) get bars without error bars."""
+    if isinstance(results, dict) and "sets" in results:
+        return _eval_sets(results, out_png)
+    rows = _rows_of(results)
+    labels = [_row_label(r, i) for i, r in enumerate(rows)]
+    colours = plt.get_cmap("tab10").colors
+    height = max(4.6, 1.4 + 0.62 * len(rows))
+    fig = plt.figure(figsize=(14.0, height), layout="constrained")
+    try:
+        ax_rates, ax_obs = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.15, 1.0]})
+        metrics = (
+            ("success", "success", SUCCESS_COLOUR),
+            ("collision", "collision", COLLISION_COLOUR),
+        )
+        _rate_bars(ax_rates, rows, metrics, labels)
+        ax_rates.set_title("Success and collision (95% intervals)")
+        _by_obstacles(ax_obs, rows, colours)
         title = results.get("title")
         if title:
             fig.suptitle(str(title))
+    except BaseException:
+        plt.close(fig)
+        raise
+    return _save(fig, out_png)
+
+
+def _eval_sets(results: dict, out_png: str | Path) -> Path:
+    sets = results.get("sets")
+    if not isinstance(sets, dict) or not sets:
+        raise ValueError("results['sets'] must be a non-empty dict of set results")
+    per_set = {str(name): _rows_of(s, f"results['sets'][{name!r}]") for name, s in sets.items()}
+    keys: list[str] = []
+    names: dict[str, str] = {}
+    # Rows in the order of the set with the most rows, then any others.
+    for rows in sorted(per_set.values(), key=len, reverse=True):
+        for i, r in enumerate(rows):
+            key = str(r.get("key", r.get("name", f"row {i}")))
+            if key not in keys:
+                keys.append(key)
+                names[key] = str(r.get("name", key))
+    height = max(4.2, 1.6 + 0.45 * len(keys))
+    fig = plt.figure(figsize=(4.4 + 3.6 * len(per_set), height), layout="constrained")
+    try:
+        axes = fig.subplots(1, len(per_set), squeeze=False, sharey=True)[0]
+        for j, (ax, (name, rows)) in enumerate(zip(axes, per_set.items(), strict=True)):
+            by_key = {str(r.get("key", r.get("name", f"row {i}"))): r for i, r in enumerate(rows)}
+            aligned = [by_key.get(k) for k in keys]
+            labels = [names[k] for k in keys] if j == 0 else None
+            _rate_bars(ax, aligned, (("success", "success", SUCCESS_COLOUR),), labels)
+            counts = {r.get("episodes") for r in rows}
+            n = counts.pop() if len(counts) == 1 else None
+            ax.set_title(f"{name}" + (f" ({n} episodes per row)" if isinstance(n, int) else ""))
+            ax.set_xlabel("success rate (95% interval)")
+        title = results.get("title")
+        fig.suptitle(str(title) if title else "Success by evaluation set")
     except BaseException:
         plt.close(fig)
         raise

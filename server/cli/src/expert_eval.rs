@@ -1,12 +1,12 @@
 //! `hcg-server expert`: the expert planner's success, collision and planning-time table over
 //! seeded scenes, executed closed-loop in the real env (each step aims the hand at the plan's
-//! next pose from where it really is; a grasp step after the last pose).
+//! next pose from where it really is; a grasp step after the last pose, or at once when the
+//! plan is empty). With `--perturb`, DART-perturbed steps as in the rollouts, each replanned.
 
 use std::time::Instant;
 
 use anyhow::Result;
 use hcg_core::Termination;
-use hcg_core::expert::planner::PlannerParams;
 use hcg_core::expert::rollout::{RolloutParams, run_rollouts};
 use hcg_core::pool::{EnvPool, PoolConfig};
 
@@ -20,11 +20,16 @@ pub struct Outcome {
     pub plan_s: f64,
     pub steps: u32,
     pub lifted_m: f32,
+    pub replans: u32,
 }
 
-/// Runs the expert closed-loop, unperturbed, on scenes `seeds`, `cfg.num_envs` at a time (the
-/// core's rollout loop, with nothing recorded beyond the outcome).
-pub fn run_scenes(cfg: &PoolConfig, seeds: &[u64], params: &PlannerParams) -> Result<Vec<Outcome>> {
+/// Runs the expert closed-loop on scenes `seeds`, `cfg.num_envs` at a time (the core's rollout
+/// loop, with nothing recorded beyond the outcome).
+pub fn run_scenes(
+    cfg: &PoolConfig,
+    seeds: &[u64],
+    rollout: &RolloutParams,
+) -> Result<Vec<Outcome>> {
     let mut pool = EnvPool::new(
         PoolConfig {
             auto_reset: false,
@@ -32,12 +37,8 @@ pub fn run_scenes(cfg: &PoolConfig, seeds: &[u64], params: &PlannerParams) -> Re
         },
         &hcg_core::deps_dir(),
     )?;
-    let rollout = RolloutParams {
-        planner: params.clone(),
-        ..Default::default()
-    };
     let mut outcomes = Vec::with_capacity(seeds.len());
-    run_rollouts(&mut pool, seeds, &rollout, |e| {
+    run_rollouts(&mut pool, seeds, rollout, |e| {
         let last = e.steps.last().map(|s| s.info);
         outcomes.push(Outcome {
             scene_seed: e.scene_seed,
@@ -46,6 +47,7 @@ pub fn run_scenes(cfg: &PoolConfig, seeds: &[u64], params: &PlannerParams) -> Re
             plan_s: e.planning_time_s,
             steps: last.map_or(0, |i| i.step),
             lifted_m: last.map_or(0.0, |i| i.lifted_m),
+            replans: e.replans,
         });
         true
     })?;
@@ -57,12 +59,22 @@ pub fn run(
     scenes: usize,
     seed: u64,
     counts: &[usize],
-    params: PlannerParams,
+    params: RolloutParams,
     verbose: bool,
 ) -> Result<()> {
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&params.perturb_probability),
+        "--perturb {} is not in [0, 1]",
+        params.perturb_probability
+    );
     println!(
-        "Expert planner, {} scenes per row from seed {seed}, objects {:?}/{:?}, budget {} s per plan, {} envs in parallel",
-        scenes, cfg.env.object_set, cfg.env.split, params.time_budget_s, cfg.num_envs
+        "Expert planner, {} scenes per row from seed {seed}, objects {:?}/{:?}, budget {} s per plan, {} envs in parallel, perturbation chance {} per step",
+        scenes,
+        cfg.env.object_set,
+        cfg.env.split,
+        params.planner.time_budget_s,
+        cfg.num_envs,
+        params.perturb_probability
     );
     println!(
         "\n| obstacles | scenes | success | collision | no plan | other ends | plan s (mean) | plan s (p95) | steps (mean) |"
@@ -122,8 +134,9 @@ pub fn run(
                 );
             }
         }
+        let replans: u32 = out.iter().map(|o| o.replans).sum();
         eprintln!(
-            "obstacles {n}: {reasons:?} in {:.1} s",
+            "obstacles {n}: {reasons:?}, {replans} replans, in {:.1} s",
             started.elapsed().as_secs_f64()
         );
     }

@@ -134,6 +134,9 @@ enum Command {
         /// Wall-clock budget of one plan, seconds.
         #[arg(long, default_value_t = 1.0)]
         budget_s: f64,
+        /// DART perturbation chance per step (0: the expert alone); perturbed steps replan.
+        #[arg(long, default_value_t = 0.0)]
+        perturb: f64,
         /// One line per scene on stderr: its seed, end, steps and lift.
         #[arg(long)]
         verbose: bool,
@@ -286,6 +289,7 @@ fn main() -> Result<()> {
             envs,
             threads,
             budget_s,
+            perturb,
             verbose,
         } => expert_eval::run(
             PoolConfig {
@@ -298,8 +302,12 @@ fn main() -> Result<()> {
             scenes,
             seed,
             counts,
-            hcg_core::expert::planner::PlannerParams {
-                time_budget_s: budget_s,
+            hcg_core::expert::rollout::RolloutParams {
+                planner: hcg_core::expert::planner::PlannerParams {
+                    time_budget_s: budget_s,
+                    ..Default::default()
+                },
+                perturb_probability: perturb,
                 ..Default::default()
             },
             verbose,

@@ -238,7 +238,11 @@ impl Env {
     }
 
     fn try_scene(&mut self, seed: u64, rng: &mut Rng) -> Result<(), Reject> {
-        let layout = sample_layout(&self.cfg, &self.catalogue, rng);
+        let Some(layout) = sample_layout(&self.cfg, &self.catalogue, rng) else {
+            return Err(Reject::Retry(
+                "the drawn obstacles do not fit on the table".into(),
+            ));
+        };
         let xml = scene_xml(&self.cfg, &self.deps_dir, &layout);
         let model = Arc::new(
             MjModel::from_xml_string(&xml).map_err(|e| CoreError::Compile {

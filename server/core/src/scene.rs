@@ -3,7 +3,8 @@
 //!
 //! Layout follows the method's environment: the target in front of the robot
 //! (x 0.50-0.55 m, y +-0.125 m, uniform yaw), obstacles on a jittered 3 x 3 grid around it,
-//! footprints kept apart. The start pose lies on a hemisphere 0.6-0.8 m around the target,
+//! footprints kept apart, exactly as many as drawn (a layout that cannot hold them all is
+//! rejected and drawn again). The start pose lies on a hemisphere 0.6-0.8 m around the target,
 //! clipped to a workspace box, with the hand looking at the target.
 
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
@@ -17,6 +18,9 @@ use crate::rng::Rng;
 const FOOTPRINT_GAP_M: f64 = 0.01;
 const GRID_SPACING_M: f64 = 0.13;
 const GRID_JITTER_M: f64 = 0.025;
+/// Further passes over the grid cells still empty (a new model, jitter and yaw each time)
+/// before a layout that cannot hold its obstacle count is given up.
+const REFILL_PASSES: usize = 8;
 /// Where obstacles may stand.
 const OBSTACLE_X_M: (f64, f64) = (0.27, 0.68);
 const OBSTACLE_Y_M: (f64, f64) = (-0.28, 0.28);
@@ -24,12 +28,13 @@ const OBSTACLE_Y_M: (f64, f64) = (-0.28, 0.28);
 const WORKSPACE_MIN_M: [f64; 3] = [0.15, -0.4, 0.25];
 const WORKSPACE_MAX_M: [f64; 3] = [0.65, 0.4, 0.65];
 
-/// A sampled table layout: object 0 is the target.
+/// A sampled table layout: object 0 is the target, then exactly the drawn number of
+/// obstacles; none when they do not all fit (the caller draws a new layout from the same rng).
 pub fn sample_layout(
     cfg: &EnvConfig,
     catalogue: &[ObjectModel],
     rng: &mut Rng,
-) -> Vec<PlacedObject> {
+) -> Option<Vec<PlacedObject>> {
     let n_obstacles = cfg.min_obstacles + rng.below(cfg.max_obstacles - cfg.min_obstacles + 1);
     let target_model = catalogue[rng.below(catalogue.len())].clone();
     let target_xy = [rng.uniform(0.50, 0.55), rng.uniform(-0.125, 0.125)];
@@ -47,31 +52,53 @@ pub fn sample_layout(
         let j = rng.below(i + 1);
         cells.swap(i, j);
     }
-    for &(i, j) in &cells {
+    // One pass over the cells in that order, then, while obstacles are missing, passes over the
+    // cells left empty. The first pass alone draws what it always drew, so layouts that fit at
+    // once are the same as before.
+    let mut empty = cells;
+    for _ in 0..=REFILL_PASSES {
+        let mut still_empty = Vec::new();
+        for &(i, j) in &empty {
+            if placed.len() > n_obstacles {
+                break;
+            }
+            match try_cell(catalogue, target_xy, (i, j), &placed, rng) {
+                Some(o) => placed.push(o),
+                None => still_empty.push((i, j)),
+            }
+        }
         if placed.len() > n_obstacles {
-            break;
+            return Some(placed);
         }
-        let model = catalogue[rng.below(catalogue.len())].clone();
-        let x =
-            target_xy[0] + i as f64 * GRID_SPACING_M + rng.uniform(-GRID_JITTER_M, GRID_JITTER_M);
-        let y =
-            target_xy[1] + j as f64 * GRID_SPACING_M + rng.uniform(-GRID_JITTER_M, GRID_JITTER_M);
-        let yaw = rng.uniform(0.0, std::f64::consts::TAU);
-        if !(OBSTACLE_X_M.0..=OBSTACLE_X_M.1).contains(&x)
-            || !(OBSTACLE_Y_M.0..=OBSTACLE_Y_M.1).contains(&y)
-        {
-            continue;
-        }
-        let r = model.footprint_radius_m();
-        let clear = placed.iter().all(|o| {
-            let d = ((o.pos_m[0] - x).powi(2) + (o.pos_m[1] - y).powi(2)).sqrt();
-            d > r + o.model.footprint_radius_m() + FOOTPRINT_GAP_M
-        });
-        if clear {
-            placed.push(place(model, [x, y], yaw));
-        }
+        empty = still_empty;
     }
-    placed
+    None
+}
+
+/// An obstacle of a random model, jitter and yaw in grid cell `(i, j)` around the target, if it
+/// lies in the obstacle area and clear of the footprints already placed.
+fn try_cell(
+    catalogue: &[ObjectModel],
+    target_xy: [f64; 2],
+    (i, j): (i32, i32),
+    placed: &[PlacedObject],
+    rng: &mut Rng,
+) -> Option<PlacedObject> {
+    let model = catalogue[rng.below(catalogue.len())].clone();
+    let x = target_xy[0] + i as f64 * GRID_SPACING_M + rng.uniform(-GRID_JITTER_M, GRID_JITTER_M);
+    let y = target_xy[1] + j as f64 * GRID_SPACING_M + rng.uniform(-GRID_JITTER_M, GRID_JITTER_M);
+    let yaw = rng.uniform(0.0, std::f64::consts::TAU);
+    if !(OBSTACLE_X_M.0..=OBSTACLE_X_M.1).contains(&x)
+        || !(OBSTACLE_Y_M.0..=OBSTACLE_Y_M.1).contains(&y)
+    {
+        return None;
+    }
+    let r = model.footprint_radius_m();
+    let clear = placed.iter().all(|o| {
+        let d = ((o.pos_m[0] - x).powi(2) + (o.pos_m[1] - y).powi(2)).sqrt();
+        d > r + o.model.footprint_radius_m() + FOOTPRINT_GAP_M
+    });
+    clear.then(|| place(model, [x, y], yaw))
 }
 
 fn place(model: ObjectModel, xy: [f64; 2], yaw: f64) -> PlacedObject {
@@ -138,9 +165,20 @@ mod tests {
             max_obstacles: 7,
             ..Default::default()
         };
+        let mut fitted = 0;
         for seed in 0..50 {
             let a = sample_layout(&cfg, &cat, &mut Rng::new(seed));
             let b = sample_layout(&cfg, &cat, &mut Rng::new(seed));
+            assert_eq!(a.is_some(), b.is_some());
+            let (Some(a), Some(b)) = (a, b) else {
+                continue;
+            };
+            fitted += 1;
+            assert_eq!(
+                a.len(),
+                8,
+                "seed {seed}: the target and exactly 7 obstacles"
+            );
             assert_eq!(a.len(), b.len());
             assert!(
                 a.iter()
@@ -155,6 +193,8 @@ mod tests {
                 }
             }
         }
+        // A layout that does not fit is drawn again by the env; most fit at the first draw.
+        assert!(fitted >= 40, "only {fitted} of 50 layouts held 7 obstacles");
     }
 
     #[test]

@@ -1,11 +1,13 @@
 //! The expert on real scenes: plans are collision-free under MuJoCo's own contacts, end at the
-//! chosen grasp, are the same for the same seed, and executing one closed-loop grasps.
+//! chosen grasp, are the same for the same seed, go on (not back) from the approach, and
+//! executing one closed-loop grasps.
 
-use hcg_core::expert::planner::{ExpertCache, PlannerParams, densify};
+use hcg_core::expert::planner::{ExpertCache, Plan, PlannerParams, densify};
 use hcg_core::expert::rollout::{RolloutParams, run_rollouts};
 use hcg_core::pool::{EnvPool, PoolConfig};
-use hcg_core::robot::delta_between;
+use hcg_core::robot::{FINGER_OPEN_M, RobotIds, delta_between};
 use hcg_core::{Env, EnvConfig, Termination};
+use nalgebra::Vector3;
 
 fn env_with_obstacles(n: usize) -> Env {
     let cfg = EnvConfig {
@@ -151,4 +153,106 @@ fn perturbed_rollouts_replan_and_label_every_step() {
         replans += e.replans;
     }
     assert!(replans > 0, "no step was perturbed and replanned");
+}
+
+/// Steps the env closed-loop toward `plan`'s poses `from..to`; false if the episode ended.
+fn follow(env: &mut Env, plan: &Plan, from: usize, to: usize) -> bool {
+    for target in &plan.world_from_hand[from..to] {
+        let now = env.world_from_ee().unwrap();
+        let a = delta_between(&now, target).map(|v| v as f32);
+        if env.step(&a, false).unwrap().done {
+            return false;
+        }
+    }
+    true
+}
+
+/// A replan from the approach must not back off: at most the approach steps left (plus one to
+/// take the hand back onto the axis), the first pose nearer the grasp than the hand is, and
+/// the path free of obstacles and the table.
+fn assert_goes_on(env: &mut Env, replan: &Plan, steps_left: usize, what: &str) {
+    let hand = env.world_from_ee().unwrap();
+    let grasp = replan.world_from_grasp.translation.vector;
+    assert!(
+        !replan.world_from_hand.is_empty() && replan.world_from_hand.len() <= steps_left + 1,
+        "{what}: {} poses for {steps_left} approach steps left",
+        replan.world_from_hand.len()
+    );
+    let first = (replan.world_from_hand[0].translation.vector - grasp).norm();
+    let now = (hand.translation.vector - grasp).norm();
+    assert!(
+        first < now,
+        "{what}: the first pose is {first} m from the grasp, the hand {now} m"
+    );
+    assert_eq!(
+        replan.world_from_hand.last(),
+        Some(&replan.world_from_grasp)
+    );
+    assert_eq!(replan.actions.len(), replan.world_from_hand.len());
+    let path = densify(&replan.joint_path, 0.01);
+    assert_eq!(env.first_robot_contact(&path, true), None, "{what}");
+}
+
+#[test]
+fn replans_on_the_approach_go_on_and_at_the_grasp_grasp_now() {
+    let mut env = env_with_obstacles(3);
+    let cache = ExpertCache::default();
+    let params = PlannerParams::default();
+    let mut checked = 0;
+    for seed in 0..6 {
+        env.reset(900 + seed).unwrap();
+        let plan = env.plan_expert(&cache, &params).unwrap();
+        let g = plan.world_from_grasp;
+        let standoff = g.translation.vector - g.rotation * Vector3::z() * params.standoff_m;
+        let k = plan
+            .world_from_hand
+            .iter()
+            .position(|p| (p.translation.vector - standoff).norm() < 1e-9)
+            .expect("the plan passes the standoff");
+        let approach_steps = plan.world_from_hand.len() - 1 - k;
+        // At the standoff (where the closed loop landed, a few mm off).
+        if !follow(&mut env, &plan, 0, k + 1) {
+            continue;
+        }
+        let at_standoff = env.plan_expert(&cache, &params).unwrap();
+        assert_goes_on(
+            &mut env,
+            &at_standoff,
+            approach_steps,
+            &format!("seed {seed}, standoff"),
+        );
+        // Two steps further along.
+        if !follow(&mut env, &at_standoff, 0, 2) {
+            continue;
+        }
+        let part_way = env.plan_expert(&cache, &params).unwrap();
+        let left = at_standoff.world_from_hand.len() - 2;
+        assert_goes_on(&mut env, &part_way, left, &format!("seed {seed}, part-way"));
+        // Put the arm at the grasp configuration (the closed loop might trigger the grasp on
+        // its way there): the plan is to grasp now.
+        let q = *part_way.joint_path.last().unwrap();
+        let data = env.sim_data_mut().unwrap();
+        let ids = RobotIds::find(data.model()).unwrap();
+        ids.set_configuration(data, &q, FINGER_OPEN_M);
+        data.forward();
+        let now = env.plan_expert(&cache, &params).unwrap();
+        assert!(
+            now.world_from_hand.is_empty() && now.actions.is_empty(),
+            "seed {seed}: {} poses from the grasp pose",
+            now.world_from_hand.len()
+        );
+        assert_eq!(now.joint_path, vec![q]);
+        let off = (now.world_from_grasp.translation.vector
+            - part_way.world_from_grasp.translation.vector)
+            .norm();
+        assert!(
+            off < 0.01,
+            "seed {seed}: grasp now {off} m from the planned grasp"
+        );
+        checked += 1;
+    }
+    assert!(
+        checked >= 4,
+        "only {checked} of 6 scenes reached the approach"
+    );
 }

@@ -166,3 +166,31 @@ pub fn rollout_episode(
         options: Some(options.clone()),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_grasp_now_plan_encodes_as_empty_arrays() {
+        let grasp = Isometry3::translation(0.5, 0.0, 0.1);
+        let plan = Plan {
+            joint_path: vec![[0.1; 7]],
+            world_from_hand: Vec::new(),
+            actions: Vec::new(),
+            world_from_grasp: grasp,
+            planning_time_s: 0.01,
+            goals: 1,
+            goals_tried: 0,
+        };
+        let p = env_plan(3, Ok(plan));
+        assert!(p.found && p.failure.is_empty());
+        let hand = p.world_from_hand.unwrap();
+        assert_eq!((hand.shape, hand.data.len()), (vec![0, 4, 4], 0));
+        let actions = p.actions.unwrap();
+        assert_eq!((actions.shape, actions.data.len()), (vec![0, 6], 0));
+        let joints = p.joint_path.unwrap();
+        assert_eq!((joints.shape, joints.data.len()), (vec![1, 7], 7 * 8));
+        assert_eq!(p.world_from_grasp.unwrap().shape, vec![4, 4]);
+    }
+}

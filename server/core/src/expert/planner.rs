@@ -2,7 +2,10 @@
 //! grasps whose open gripper is free of the other objects and the table and whose grasp and
 //! standoff poses have IK solutions; then, goal by goal in order of preference, optimise a
 //! joint path to the standoff with CHOMP, check it (and the straight approach to the grasp)
-//! against MuJoCo's own contacts, and resample the first good one into env steps.
+//! against MuJoCo's own contacts, and resample the first good one into env steps. A hand that
+//! is already at a grasp gets an empty plan (grasp now), and one already on a grasp's approach
+//! goes straight on to it, so states near the target (a perturbed approach, a learned policy's
+//! visit) are labelled forward, not back to the standoff.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
@@ -48,6 +51,19 @@ pub struct PlannerParams {
     pub step_m: f64,
     pub step_rad: f64,
     pub approach_step_m: f64,
+    /// A hand this close to a grasp pose (position, and rotation angle) grasps now: an empty
+    /// plan. The env's steps land within about 3 mm (up to 9 mm) and a degree of their pose.
+    pub grasp_now_m: f64,
+    pub grasp_now_rad: f64,
+    /// A hand on a grasp's approach corridor goes straight on to the grasp instead of back to
+    /// the standoff: turned at most `approach_rad` from the grasp orientation, at most
+    /// `approach_lateral_m` off the approach axis, and along it between the standoff and the
+    /// grasp, `approach_along_m` of slack at either end. Wide enough to hold about half the
+    /// DART perturbations of the approach (+-3 cm, +-0.2 rad per axis; at 0.15 rad and 1.5 cm
+    /// most of them backed off); the path back onto the axis is contact-checked like any.
+    pub approach_rad: f64,
+    pub approach_lateral_m: f64,
+    pub approach_along_m: f64,
 }
 
 impl Default for PlannerParams {
@@ -63,6 +79,11 @@ impl Default for PlannerParams {
             step_m: 0.05,
             step_rad: 0.3,
             approach_step_m: 0.02,
+            grasp_now_m: 0.01,
+            grasp_now_rad: 0.1,
+            approach_rad: 0.25,
+            approach_lateral_m: 0.025,
+            approach_along_m: 0.01,
         }
     }
 }
@@ -70,16 +91,21 @@ impl Default for PlannerParams {
 /// A plan from the current state to a grasp.
 #[derive(Clone, Debug)]
 pub struct Plan {
-    /// Joint path from the current configuration through the standoff to the grasp.
+    /// Joint path from the current configuration through the standoff to the grasp (from a
+    /// hand on the approach, straight to the grasp; just the current configuration when the
+    /// plan is to grasp now).
     pub joint_path: Vec<Q>,
     /// Hand poses (world) the env steps should reach, one per step; the last is the grasp.
+    /// Empty when the hand is at the grasp already: grasp on this step.
     pub world_from_hand: Vec<Isometry3<f64>>,
     /// The env actions that follow them from the current hand pose (relative transforms in the
-    /// current `ee` frame, the env's own action type). Grasp on the last one.
+    /// current `ee` frame, the env's own action type). Grasp after the last one (at once when
+    /// there is none).
     pub actions: Vec<[f64; 6]>,
     pub world_from_grasp: Isometry3<f64>,
     pub planning_time_s: f64,
-    /// Goals (reachable, collision-free grasps) found, and how many were optimised.
+    /// Goals (reachable, collision-free grasps) found, and how many were optimised (1 and 0
+    /// when the hand was at or on the approach of a grasp: no search).
     pub goals: usize,
     pub goals_tried: usize,
 }
@@ -222,6 +248,39 @@ pub fn plan(
         max_iterations: 150,
         ..IkParams::default()
     };
+    // Near the target already: grasp now, or go straight on along the approach, in the goals'
+    // order. Backing off to the standoff would undo a perturbed approach and teach a policy
+    // near the target to retreat.
+    let found = |joint_path: Vec<Q>, world_from_hand: Vec<Isometry3<f64>>, grasp| Plan {
+        joint_path,
+        actions: actions_along(&hand_now, &world_from_hand),
+        world_from_hand,
+        world_from_grasp: grasp,
+        planning_time_s: started.elapsed().as_secs_f64(),
+        goals: 1,
+        goals_tried: 0,
+    };
+    if let Some((_, grasp, _)) = candidates
+        .iter()
+        .find(|(_, g, _)| at_grasp(&hand_now, g, params))
+    {
+        return Ok(found(vec![q_now], Vec::new(), *grasp));
+    }
+    // At most `max_goals` of them, like the goal set: a count, not the clock, keeps it
+    // deterministic.
+    let on_corridor = candidates
+        .iter()
+        .filter(|(_, g, _)| on_approach(&hand_now, g, params))
+        .take(params.max_goals);
+    for (_, grasp, _) in on_corridor {
+        let Some((path, poses)) = straight_on(scratch, ids, &q_now, &hand_now, grasp, &ik, params)
+        else {
+            continue;
+        };
+        if first_contact(scratch, ids, body_class, &densify(&path, 0.02), false).is_none() {
+            return Ok(found(path, poses, *grasp));
+        }
+    }
     let mut goals = Vec::new();
     let mut unreachable = 0;
     for (_, grasp, standoff) in &candidates {
@@ -314,19 +373,10 @@ pub fn plan(
         );
         let mut path = to_standoff;
         path.extend(approach.into_iter().skip(1));
-        let mut from = hand_now;
-        let actions = world_from_hand
-            .iter()
-            .map(|to| {
-                let a = delta_between(&from, to);
-                from = *to;
-                a
-            })
-            .collect();
         return Ok(Plan {
             joint_path: path,
+            actions: actions_along(&hand_now, &world_from_hand),
             world_from_hand,
-            actions,
             world_from_grasp: goal.grasp,
             planning_time_s: started.elapsed().as_secs_f64(),
             goals: goals.len(),
@@ -419,6 +469,77 @@ fn still_antipodal(
             width <= params.max_width_m && quality >= (params.max_normal_angle_rad + 0.17).cos()
         },
     )
+}
+
+/// The env actions that take the hand from `hand_now` through `poses`, one per pose.
+fn actions_along(hand_now: &Isometry3<f64>, poses: &[Isometry3<f64>]) -> Vec<[f64; 6]> {
+    let mut from = *hand_now;
+    poses
+        .iter()
+        .map(|to| {
+            let a = delta_between(&from, to);
+            from = *to;
+            a
+        })
+        .collect()
+}
+
+/// Is the hand within `grasp_now_m` / `grasp_now_rad` of the grasp pose?
+fn at_grasp(hand: &Isometry3<f64>, grasp: &Isometry3<f64>, params: &PlannerParams) -> bool {
+    (hand.translation.vector - grasp.translation.vector).norm() <= params.grasp_now_m
+        && hand.rotation.angle_to(&grasp.rotation) <= params.grasp_now_rad
+}
+
+/// Is the hand on the grasp's approach corridor: turned little from it, close to its approach
+/// axis, and between the standoff and the grasp along it?
+fn on_approach(hand: &Isometry3<f64>, grasp: &Isometry3<f64>, params: &PlannerParams) -> bool {
+    let axis = grasp.rotation * Vector3::z();
+    let offset = hand.translation.vector - grasp.translation.vector;
+    let along = offset.dot(&axis);
+    let lateral = (offset - axis * along).norm();
+    let slack = params.approach_along_m;
+    hand.rotation.angle_to(&grasp.rotation) <= params.approach_rad
+        && lateral <= params.approach_lateral_m
+        && (-params.standoff_m - slack..=slack).contains(&along)
+}
+
+/// The rest of the grasp's approach from a hand on its corridor: poses on the approach axis in
+/// the grasp's orientation, from one step ahead of the hand's depth along it to the grasp, at
+/// most `approach_step_m` apart (the first step also takes the hand back onto the axis, so it
+/// arrives as a full approach would); the joint path by IK at every pose from `q_now`, and the
+/// poses. None when the IK loses the line.
+fn straight_on(
+    scratch: &mut MjData<Arc<MjModel>>,
+    ids: &RobotIds,
+    q_now: &Q,
+    hand_now: &Isometry3<f64>,
+    grasp: &Isometry3<f64>,
+    ik: &IkParams,
+    params: &PlannerParams,
+) -> Option<(Vec<Q>, Vec<Isometry3<f64>>)> {
+    let axis = grasp.rotation * Vector3::z();
+    let behind = (grasp.translation.vector - hand_now.translation.vector)
+        .dot(&axis)
+        .max(0.0);
+    let steps = ((behind / params.approach_step_m).ceil() as usize).max(1);
+    let mut path = vec![*q_now];
+    let mut poses = Vec::with_capacity(steps);
+    let mut q = *q_now;
+    for k in 1..=steps {
+        let left = behind * (steps - k) as f64 / steps as f64;
+        let pose = Isometry3::from_parts(
+            Translation3::from(grasp.translation.vector - axis * left),
+            grasp.rotation,
+        );
+        let sol = solve_ik(scratch, ids, &q, &pose, ik);
+        if !sol.converged(ik) {
+            return None;
+        }
+        q = sol.q;
+        path.push(q);
+        poses.push(pose);
+    }
+    Some((path, poses))
 }
 
 /// The straight approach from the standoff to the grasp, by IK at a few points along it.

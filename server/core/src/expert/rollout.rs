@@ -1,6 +1,8 @@
 //! Closed-loop expert rollouts on seeded scenes, with optional DART-style perturbations: on a
 //! perturbed step the executed action is the expert's plus noise, and the expert replans from
-//! where the arm ends up, so every step's label is the (replanned) expert's action.
+//! where the arm ends up, so every step's label is the (replanned) expert's action. Any step
+//! but the grasp itself may be perturbed, the approach included: from a hand still on the
+//! approach the replan goes straight on to the grasp (or grasps at once), not back.
 
 use nalgebra::Isometry3;
 
@@ -14,11 +16,16 @@ use crate::robot::delta_between;
 #[derive(Clone, Debug)]
 pub struct RolloutParams {
     pub planner: PlannerParams,
-    /// Chance per step (before the approach) that the executed action is perturbed.
+    /// Chance per step (every step but the grasp step, the approach included) that the
+    /// executed action is perturbed; the expert replans after each perturbed step.
     pub perturb_probability: f64,
     /// Uniform noise bounds per axis: translation (m) and rotation vector (rad).
     pub perturb_translation_m: f64,
     pub perturb_rotation_rad: f64,
+    /// The bounds' scale on the approach (within the standoff distance of the grasp): noise
+    /// that is recoverable in the open is a collision or a failed grasp next to the target,
+    /// where the policy must learn precise corrections rather than big ones.
+    pub approach_noise_scale: f64,
     pub noise_seed: u64,
 }
 
@@ -29,6 +36,7 @@ impl Default for RolloutParams {
             perturb_probability: 0.0,
             perturb_translation_m: 0.03,
             perturb_rotation_rad: 0.2,
+            approach_noise_scale: 0.3,
             noise_seed: 0,
         }
     }
@@ -68,7 +76,8 @@ pub struct RolloutEpisode {
 
 struct Active {
     plan: Plan,
-    /// Index of the plan pose the next step aims at; `plan.world_from_hand.len()` = grasp step.
+    /// Index of the plan pose the next step aims at; `plan.world_from_hand.len()` = grasp step
+    /// (at once for an empty plan: the hand is at the grasp).
     next: usize,
     episode: RolloutEpisode,
 }
@@ -145,18 +154,24 @@ pub fn run_rollouts(
                 };
                 let expert_action = delta_between(&now, &target);
                 let mut executed = expert_action;
-                // Perturb only on the way to the standoff: the approach and grasp stay clean.
-                let approach_from = a.plan.world_from_hand.len().saturating_sub(5);
-                if !at_grasp
-                    && a.next < approach_from
-                    && rngs[i].unit() < params.perturb_probability
-                {
+                // Perturb anywhere on the way, the approach too; the grasp step stays clean (a
+                // perturbed grasp would close the fingers where the expert did not choose).
+                if !at_grasp && rngs[i].unit() < params.perturb_probability {
+                    let to_grasp = (target.translation.vector
+                        - a.plan.world_from_grasp.translation.vector)
+                        .norm();
+                    let scale = if to_grasp <= params.planner.standoff_m + 0.01 {
+                        params.approach_noise_scale
+                    } else {
+                        1.0
+                    };
                     for k in 0..6 {
-                        let bound = if k < 3 {
-                            params.perturb_translation_m
-                        } else {
-                            params.perturb_rotation_rad
-                        };
+                        let bound = scale
+                            * if k < 3 {
+                                params.perturb_translation_m
+                            } else {
+                                params.perturb_rotation_rad
+                            };
                         executed[k] += rngs[i].uniform(-bound, bound);
                     }
                     perturbed[i] = true;

@@ -1,0 +1,286 @@
+"""DAgger with the server's expert: label the states the learned policy itself visits.
+
+A round runs the current networks on fresh training scenes; at every step the server's expert
+plans from each env's true state (the ``Plan`` request, the same planner that made the
+demonstrations), and that plan labels the step: the action to its first pose, the grasp pose
+as the goal, "grasp now" when the plan is empty (the hand is at its grasp), and the plan's
+poses for the plan encoder. What is executed is the learner's own action (or, with
+``expert_action_prob``, the expert's). The labelled episodes are stored in the expert dataset
+format, one folder per round, with their provenance in ``meta.json`` (round, which policy,
+which networks file), and are resumable like ``collect``: a rerun skips the seeds already
+stored. Steps where the expert finds no plan are executed but not labelled.
+
+The plan-conditioned policy acts as in the ``expert_plan`` evaluation row (the expert's plan
+embedded every ``replan_every`` steps as its latent); the single-object policy acts alone on
+scenes without obstacles.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import hcg
+from hcg.data.dataset import FORMAT, ExpertDatasetWriter
+from hcg.poses import delta_between
+from hcg.train.agent import Agent
+from hcg.train.config import TrainConfig
+from hcg.train.networks import load_networks
+from hcg.train.progress import progress_bar
+
+KINDS = {"clutter": "expert_plan", "single": "single"}  # dataset kind -> acting mode
+
+
+def round_seeds(config: TrainConfig, kind: str, round_index: int) -> list[int]:
+    """Training-split scenes of round ``round_index`` (1-based), disjoint from the expert
+    data's seeds (0.. and 1_000_000..) and from every evaluation set."""
+    d = config.dagger
+    count = d.episodes if kind == "clutter" else d.single_episodes
+    first = 2_000_000 + 100_000 * round_index + (50_000 if kind == "single" else 0)
+    return list(range(first, first + count))
+
+
+def scene_options(config: TrainConfig, kind: str) -> dict:
+    from hcg.train.online import env_options
+
+    options = env_options(config)
+    if kind == "single":
+        options.update(min_obstacles=0, max_obstacles=0)
+    return options
+
+
+@contextmanager
+def torch_threads(n: int):
+    """torch's CPU threads set to ``n`` inside (0: unchanged): the server simulates and plans
+    beside the learner on the same cores, and torch's spinning OpenMP threads would starve it."""
+    before = torch.get_num_threads()
+    if n > 0:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def expert_label(world_from_ee: np.ndarray, plan: dict) -> dict:
+    """The expert's labels for one state from its plan there (``found`` plans only)."""
+    hands = np.asarray(plan["world_from_hand"], np.float64).reshape(-1, 4, 4)
+    grasp_now = len(hands) == 0
+    action = np.zeros(6, np.float32) if grasp_now else delta_between(world_from_ee, hands[0])
+    ee_from_plan = (np.linalg.inv(world_from_ee) @ hands).astype(np.float32)
+    return {
+        "expert_action": action,
+        "expert_goal": delta_between(world_from_ee, np.asarray(plan["world_from_grasp"])),
+        "expert_grasp": grasp_now,
+        "ee_from_plan": ee_from_plan.reshape(-1, 4, 4),
+        "plan_length": len(hands),
+    }
+
+
+def _episode_arrays(steps: list[dict]) -> dict[str, np.ndarray]:
+    k = max(1, max(s["plan_length"] for s in steps))
+    eye = np.eye(4, dtype=np.float32)
+    plans = np.broadcast_to(eye, (len(steps), k, 4, 4)).copy()
+    for t, s in enumerate(steps):
+        plans[t, : s["plan_length"]] = s["ee_from_plan"]
+    return {
+        "points": np.stack([s["points"] for s in steps]).astype(np.float32),
+        "joints": np.stack([s["joints"] for s in steps]).astype(np.float32),
+        "remaining": np.array([s["remaining"] for s in steps], np.uint32),
+        "expert_action": np.stack([s["expert_action"] for s in steps]).astype(np.float32),
+        "expert_goal": np.stack([s["expert_goal"] for s in steps]).astype(np.float32),
+        "expert_grasp": np.array([s["expert_grasp"] for s in steps], bool),
+        "executed_action": np.stack([s["executed_action"] for s in steps]).astype(np.float32),
+        "perturbed": np.array([s["perturbed"] for s in steps], bool),
+        "ee_from_plan": plans,
+        "plan_length": np.array([s["plan_length"] for s in steps], np.uint32),
+        "reward": np.array([s["reward"] for s in steps], np.float32),
+        "done": np.array([s["done"] for s in steps], bool),
+    }
+
+
+def file_digest(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def dagger_round(
+    address: str,
+    run_dir: str | Path,
+    config: TrainConfig,
+    device: torch.device,
+    kind: str,
+    round_index: int,
+    progress: bool = True,
+) -> Path:
+    """Runs round ``round_index`` for ``kind`` ("clutter" or "single") with the networks in
+    ``run_dir/models.pt`` and stores it under ``run_dir/data/dagger_<kind>_r<N>`` (returned)."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown DAgger kind {kind!r}; choose from {sorted(KINDS)}")
+    run_dir = Path(run_dir)
+    out = run_dir / "data" / f"dagger_{kind}_r{round_index}"
+    models = run_dir / "models.pt"
+    options = scene_options(config, kind)
+    d = config.dagger
+    seeds = round_seeds(config, kind, round_index)
+    with torch_threads(d.threads):
+        nets, trained = load_networks(config.model_config(), models, device)
+        nets.eval()
+        meta = {
+            "format": FORMAT,
+            "hcg_version": hcg.__version__,
+            "source": "dagger",
+            "options": options,
+            "rollout": {
+                "kind": kind,
+                "round": round_index,
+                "acting": KINDS[kind],
+                "expert_action_prob": d.expert_action_prob,
+                "noise_seed": config.seed,
+            },
+            "policy": {"networks": str(models), "phases_trained": sorted(trained)},
+            "requested_seeds": {"first": seeds[0], "count": len(seeds)},
+        }
+        writer = ExpertDatasetWriter(out, meta)
+        done = writer.done_seeds()
+        todo = [s for s in seeds if s not in done]
+        if not todo:
+            return out
+        # The networks file it started from (a resumed round may meet newer weights: say so).
+        with open(writer.root / "policy_digest.txt", "a") as f:
+            f.write(file_digest(models) + "\n")
+        env = hcg.make_vec(address, min(d.envs, len(todo)), seed=seeds[0], **options)
+        bar = progress_bar(
+            progress,
+            total=len(seeds),
+            initial=len(seeds) - len(todo),
+            desc=f"dagger {kind} r{round_index}",
+            unit="episode",
+        )
+        rng = np.random.default_rng([config.seed, round_index, 0 if kind == "clutter" else 1])
+        ends: dict[str, int] = {}
+        try:
+            for start in range(0, len(todo), env.num_envs):
+                wave = todo[start : start + env.num_envs]
+                agent = Agent(
+                    nets, KINDS[kind], config, env.num_envs, device, seed=config.seed + round_index
+                )
+                for ep in run_labelled(env, agent, wave, d.expert_action_prob, rng):
+                    writer.add(ep)
+                    ends[ep["termination"]] = ends.get(ep["termination"], 0) + 1
+                    bar.update(1)
+                    bar.set_postfix(ends)
+        finally:
+            writer.flush()
+            bar.close()
+            env.close()
+    return out
+
+
+def run_labelled(env, agent: Agent, seeds: list[int], expert_prob: float, rng) -> list[dict]:
+    """One episode per seed, acted by ``agent`` and labelled by the expert at every step."""
+    b = env.num_envs
+    padded = list(seeds) + [seeds[-1] + 10_000 + i for i in range(b - len(seeds))]
+    obs, info = env.reset(seed=padded)
+    agent.begin(np.ones(b, bool))
+    active = np.arange(b) < len(seeds)
+    steps: list[list[dict]] = [[] for _ in range(b)]
+    episodes: list[dict | None] = [None] * b
+    planning = np.zeros(b)
+    unlabelled = np.zeros(b, np.int64)
+    horizon = int(env.pool_options.horizon)
+    for _ in range(horizon + 2):
+        rows = [int(i) for i in np.flatnonzero(active)]
+        if not rows:
+            break
+        plans = dict(zip(rows, env.expert_plan(env_ids=rows), strict=True))
+        actions, grasp = agent.act(obs, info, env, active, plans=plans)
+        labels: dict[int, dict] = {}
+        for i in rows:
+            p = plans[i]
+            if not p["found"]:
+                unlabelled[i] += 1
+                continue
+            planning[i] += float(p.get("planning_time_s", 0.0))
+            labels[i] = expert_label(np.asarray(info["world_from_ee"][i]), p)
+            if expert_prob > 0 and rng.random() < expert_prob:
+                actions[i] = labels[i]["expert_action"]
+                grasp[i] = labels[i]["expert_grasp"]
+        before = obs
+        obs, reward, term, trunc, info = env.step(actions, grasp=grasp)
+        done = term | trunc
+        for i in rows:
+            if i in labels:
+                steps[i].append(
+                    {
+                        "points": np.array(before["points"][i]),
+                        "joints": np.array(before["joints"][i]),
+                        "remaining": int(before["remaining"][i]),
+                        "executed_action": actions[i].copy(),
+                        "perturbed": False,
+                        "reward": float(reward[i]),
+                        "done": bool(done[i]),
+                        **labels[i],
+                    }
+                )
+            if done[i]:
+                labelled = steps[i]
+                episodes[i] = {
+                    "scene_seed": int(padded[i]),
+                    "steps": len(labelled),
+                    "termination": str(info["termination_name"][i]),
+                    "failure": None if labelled else "the expert found no plan at any step",
+                    "replans": len(labelled),
+                    "planning_time_s": float(planning[i]),
+                    "unlabelled_steps": int(unlabelled[i]),
+                    **(_episode_arrays(labelled) if labelled else {}),
+                }
+                active[i] = False
+    if active.any():
+        raise RuntimeError(f"episodes of seeds {np.asarray(padded)[active]} did not end")
+    return [e for e in episodes if e is not None]
+
+
+def train_with_dagger(
+    address: str,
+    run_dir: str | Path,
+    config: TrainConfig,
+    clutter: str | Path,
+    single: str | Path,
+    device: torch.device,
+    progress: bool = True,
+    stage=None,
+) -> None:
+    """The offline recipe with DAgger: the policy (with embedding and sampler) and the single
+    policy on expert data; then per round, label the current policy's states and fine-tune on
+    the expert data plus every round so far; last, BC on the same data as the final policy.
+    ``stage(name, fn)`` times each part (the story's timings); resumable throughout."""
+    from hcg.train.offline import train_offline
+
+    stage = stage or (lambda name, fn: fn())
+    run_dir = Path(run_dir)
+    d = config.dagger
+    clutter_roots, single_roots = [Path(clutter)], [Path(single)]
+
+    def fit(phases):
+        train_offline(run_dir, config, clutter_roots, single_roots, device, progress, phases)
+
+    stage("train offline", lambda: fit(("policy", "single")))
+
+    def rounds():
+        for r in range(1, d.rounds + 1):
+            clutter_roots.append(
+                dagger_round(address, run_dir, config, device, "clutter", r, progress)
+            )
+            fit((f"policy@r{r}",))
+        for r in range(1, d.single_rounds + 1):
+            single_roots.append(
+                dagger_round(address, run_dir, config, device, "single", r, progress)
+            )
+            fit((f"single@r{r}",))
+
+    stage("dagger", rounds)
+    stage("train bc", lambda: fit(("bc",)))

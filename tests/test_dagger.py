@@ -1,0 +1,109 @@
+"""DAgger against the real server: a round stores the states the learner visited, each labelled
+with exactly the plan the server's expert makes from that state (checked by replaying the
+stored actions on the same scene and asking the expert again), in the dataset format, with
+its provenance, and resumably."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import hcg  # noqa: E402
+from hcg.data import ExpertDataset  # noqa: E402
+from hcg.train import config as cfg  # noqa: E402
+from hcg.train.dagger import dagger_round, expert_label, scene_options  # noqa: E402
+from hcg.train.networks import save_networks, seeded_networks  # noqa: E402
+
+
+@pytest.fixture
+def tiny_run(tmp_path):
+    config = cfg.load(
+        "cpu-small",
+        [
+            "dagger.episodes=3",
+            "dagger.single_episodes=2",
+            "dagger.envs=2",
+            "collect.obstacles=[3,4]",
+            # No learned grasp requests: a replay then needs only the stored actions.
+            "online.grasp_threshold=2.0",
+        ],
+    )
+    run = tmp_path / "run"
+    run.mkdir()
+    config.save(run / "config.json")
+    save_networks(seeded_networks(config.model_config(), 0), run / "models.pt", {"policy": True})
+    return run, config
+
+
+def replay_and_compare(address, config, kind, episode) -> int:
+    """Replays ``episode``'s executed actions on its scene; at each stored step the expert's
+    plan from the replayed state must give the stored labels. Returns the steps compared."""
+    env = hcg.make_vec(address, 1, seed=0, **scene_options(config, kind))
+    try:
+        obs, info = env.reset(seed=[int(episode["scene_seed"])])
+        compared = 0
+        for t in range(len(episode["remaining"])):
+            if int(obs["remaining"][0]) != int(episode["remaining"][t]):
+                break  # a step without a plan was executed but not stored: stop here
+            np.testing.assert_array_equal(obs["points"][0], episode["points"][t])
+            plan = env.expert_plan()[0]
+            assert plan["found"]
+            label = expert_label(np.asarray(info["world_from_ee"][0]), plan)
+            np.testing.assert_allclose(
+                episode["expert_action"][t], label["expert_action"], atol=1e-6
+            )
+            np.testing.assert_allclose(episode["expert_goal"][t], label["expert_goal"], atol=1e-6)
+            assert bool(episode["expert_grasp"][t]) == label["expert_grasp"]
+            k = int(episode["plan_length"][t])
+            assert k == label["plan_length"]
+            np.testing.assert_allclose(
+                episode["ee_from_plan"][t][:k], label["ee_from_plan"], atol=1e-5
+            )
+            compared += 1
+            obs, _, term, trunc, info = env.step(episode["executed_action"][t][None])
+            if term[0] or trunc[0]:
+                break
+        return compared
+    finally:
+        env.close()
+
+
+def test_dagger_round_labels_are_the_experts_plans(server, tiny_run):
+    run, config = tiny_run
+    out = dagger_round(server.address, run, config, torch.device("cpu"), "clutter", 1, False)
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["source"] == "dagger" and meta["rollout"]["round"] == 1
+    assert meta["rollout"]["acting"] == "expert_plan"
+    assert meta["policy"]["phases_trained"] == ["policy"]
+    data = ExpertDataset(out)
+    index = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(e["scene_seed"] for e in index) == [2_100_000, 2_100_001, 2_100_002]
+    assert len(data) >= 1
+    compared = sum(
+        replay_and_compare(server.address, config, "clutter", data.episode(i))
+        for i in range(len(data))
+    )
+    assert compared >= 3
+    # The learner's own actions were executed, not the expert's.
+    ep = data.episode(0)
+    assert not np.allclose(ep["executed_action"], ep["expert_action"])
+    # A rerun finds every seed stored and adds nothing.
+    lines = (out / "episodes.jsonl").read_text()
+    dagger_round(server.address, run, config, torch.device("cpu"), "clutter", 1, False)
+    assert (out / "episodes.jsonl").read_text() == lines
+
+
+def test_single_object_round_has_no_obstacles(server, tiny_run):
+    run, config = tiny_run
+    out = dagger_round(server.address, run, config, torch.device("cpu"), "single", 1, False)
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["rollout"]["acting"] == "single"
+    assert meta["options"]["max_obstacles"] == 0
+    data = ExpertDataset(out)
+    assert len(data) >= 1
+    ep = data.episode(0)
+    assert (ep["points"][..., 3] < 0.5).all()  # every point is on the target

@@ -1,0 +1,354 @@
+"""The evaluation's pieces that need no server: the Wilson interval and McNemar test, the
+endings table, a set's summary and the markdown of several sets from synthetic episodes, the
+scene sets' seeds, the slot-refilling episode runner on a fake env, and the latent-plan spread
+on small untrained networks."""
+
+from __future__ import annotations
+
+import json
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("matplotlib")
+
+from hcg.train import evaluate as ev  # noqa: E402
+from hcg.train.agent import Agent, imagine_latent_plans  # noqa: E402
+from hcg.train.config import load  # noqa: E402
+from hcg.train.networks import seeded_networks  # noqa: E402
+
+SMALL = [
+    "eval.obstacle_counts=[3,5]",
+    "eval.scenes_per_count=4",
+    "eval.runs=2",
+    "eval.validation_scenes_per_count=2",
+    "eval.validation_runs=1",
+    'eval.rows=["hcg","bc","open_loop_expert"]',
+    'eval.validation_rows=["hcg","bc"]',
+]
+
+
+def test_wilson_interval_against_hand_computed_values():
+    # 3 of 10, z = 1.96: p = 0.3, z^2/n = 0.38416, centre = 0.49208 / 1.38416 = 0.35551,
+    # half = 1.96 / 1.38416 * sqrt(0.021 + 0.009604) = 0.24772.
+    lo, hi = ev.wilson_interval(3, 10, z=1.96)
+    assert lo == pytest.approx(0.10779, abs=1e-4) and hi == pytest.approx(0.60323, abs=1e-4)
+    # None of 10: lo = 0, hi = z^2 / (n + z^2) = 3.8416 / 13.8416.
+    assert ev.wilson_interval(0, 10, z=1.96) == (0.0, pytest.approx(0.27754, abs=1e-4))
+    lo, hi = ev.wilson_interval(10, 10, z=1.96)
+    assert hi == 1.0 and lo == pytest.approx(1 - 0.27754, abs=1e-4)
+    # The default z is the 95% quantile; more episodes, a narrower interval around the rate.
+    assert ev.wilson_interval(3, 10) == pytest.approx((0.10779, 0.60323), abs=1e-4)
+    lo1, hi1 = ev.wilson_interval(30, 100)
+    assert lo1 < 0.3 < hi1 and hi1 - lo1 < 0.60323 - 0.10779
+    assert ev.wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError):
+        ev.wilson_interval(11, 10)
+
+
+def test_mcnemar_exact():
+    assert ev.mcnemar_exact(0, 0) == 1.0
+    assert ev.mcnemar_exact(5, 0) == pytest.approx(2 / 32)  # five heads of five, two-sided
+    assert ev.mcnemar_exact(0, 5) == pytest.approx(2 / 32)
+    assert ev.mcnemar_exact(3, 3) == 1.0
+    # 1 of 8 discordant the other way: 2 * (1 + 8) / 256.
+    assert ev.mcnemar_exact(7, 1) == pytest.approx(18 / 256)
+
+
+def test_endings_table_counts_and_fractions():
+    names = ["success"] * 3 + ["collision"] * 2 + ["timeout", "failed_grasp", "weird"]
+    table = ev.endings_table([{"termination": t} for t in names])
+    assert list(table)[:6] == list(ev.ENDINGS) and list(table)[6:] == ["weird"]
+    assert table["success"] == {"count": 3, "fraction": 3 / 8}
+    assert table["collision"]["count"] == 2 and table["timeout"]["count"] == 1
+    assert table["dropped"] == {"count": 0, "fraction": 0.0}
+    assert sum(v["count"] for v in table.values()) == len(names)
+    assert ev.endings_table([])["success"] == {"count": 0, "fraction": None}
+
+
+def synthetic_done(plan: ev.SetPlan, outcome, real=None) -> dict:
+    """Every episode of `plan`: outcome(mode, k, run, i) -> termination name."""
+    done = {}
+    for mode in plan.rows:
+        for k in plan.obstacle_counts:
+            for run in range(plan.runs):
+                for i, seed in enumerate(plan.seeds(k, run)):
+                    t = outcome(mode, k, run, i)
+                    ep = {
+                        "seed": seed,
+                        "success": float(t == "success"),
+                        "collision": float(t == "collision"),
+                        "reward": 1.0 if t == "success" else -1.0 if t == "collision" else 0.0,
+                        "steps": 20,
+                        "termination": t,
+                        "mode": mode,
+                        "set": plan.name,
+                        "obstacles": k,
+                        "run": run,
+                        "network_ms": 2.0,
+                    }
+                    if real is not None:
+                        ep["obstacles_real"] = real(k, i)
+                    done[(mode, seed)] = ep
+    return done
+
+
+def outcome(mode, k, run, i):
+    if mode == "open_loop_expert":
+        return "success"
+    if mode == "hcg":  # scenes 0 and 1 solved in every run and count, scene 3 collides
+        return "success" if i < 2 else "collision" if i == 3 else "timeout"
+    return "success" if i == 0 else "failed_grasp"  # bc: only scene 0
+
+
+def test_set_summary_rates_endings_counts_and_pairs():
+    config = load("cpu-small", SMALL)
+    plan = ev.set_plan(config, "test")
+    assert plan.seed == 500_000 and plan.episodes_per_row == 16
+    assert plan.seeds(5, 1) == [501_500, 501_501, 501_502, 501_503]
+    results = ev.summarise_set(plan, synthetic_done(plan, outcome))
+    rows = {r["key"]: r for r in results["rows"]}
+    assert list(rows) == ["hcg", "bc", "open_loop_expert"]
+    hcg = rows["hcg"]
+    assert hcg["episodes"] == 16
+    assert hcg["success"]["count"] == 8 and hcg["success"]["rate"] == 0.5
+    assert (hcg["success"]["lo"], hcg["success"]["hi"]) == ev.wilson_interval(8, 16)
+    assert hcg["collision"]["count"] == 4
+    assert hcg["reward"]["mean"] == pytest.approx((8 - 4) / 16)
+    assert hcg["reward"]["se"] == pytest.approx(np.std([1] * 8 + [-1] * 4 + [0] * 4, ddof=1) / 4)
+    assert hcg["per_run"]["success"] == [0.5, 0.5] and hcg["success_std"] == 0.0
+    assert hcg["endings"]["timeout"] == {"count": 4, "fraction": 0.25}
+    assert set(hcg["by_obstacles"]) == {"3", "5"}
+    assert hcg["by_obstacles"]["5"]["success"]["count"] == 4
+    assert results["protocol"]["obstacle_counts_from"] == "asked"
+    # Paired on the same scenes: HCG solves scenes 0 and 1, BC only scene 0.
+    pair = rows["bc"]["paired_vs_hcg"]
+    assert pair == {
+        "scenes": 16,
+        "both": 4,
+        "only_reference": 4,
+        "only_this": 0,
+        "neither": 8,
+        "p_mcnemar": pytest.approx(2 / 16),
+    }
+    assert "paired_vs_hcg" not in hcg
+    assert rows["open_loop_expert"]["success"]["lo"] > 0.75
+    # Episodes outside the plan's seeds (an earlier, larger protocol) are not counted.
+    done = synthetic_done(plan, outcome)
+    done[("hcg", 999)] = dict(done[("hcg", plan.seeds(3, 0)[0])], seed=999)
+    assert ev.summarise_set(plan, done)["rows"][0]["episodes"] == 16
+
+
+def test_rows_by_the_obstacles_a_scene_really_holds():
+    config = load("cpu-small", SMALL)
+    plan = ev.set_plan(config, "test")
+    # Scene 3 of each count holds one obstacle fewer than asked.
+    done = synthetic_done(plan, outcome, real=lambda k, i: k - 1 if i == 3 else k)
+    results = ev.summarise_set(plan, done)
+    assert results["protocol"]["obstacle_counts_from"] == "scene"
+    assert results["protocol"]["episodes_with_other_count"] == 3 * 2 * 2
+    by = results["rows"][0]["by_obstacles"]
+    assert {k: v["episodes"] for k, v in by.items()} == {"2": 2, "3": 6, "4": 2, "5": 6}
+    assert by["2"]["success"]["count"] == 0  # HCG's scene 3 collides
+    text = ev.markdown_set(results)
+    assert "counts are those the scenes really hold" in text and "| 2 | 3 | 4 | 5 |" in text
+
+
+def test_markdown_and_pictures_of_several_sets(tmp_path):
+    config = load("cpu-small", SMALL)
+    per_set = {}
+    for name in ("validation", "test", "household"):
+        plan = ev.set_plan(config, name)
+        per_set[name] = ev.summarise_set(plan, synthetic_done(plan, outcome))
+    spread = ev.latent_spread_summary(
+        [
+            {"end_spread_m": 0.01, "goal_spread_m": 0.02, "travel_m": 0.1, "q_span": 0.003,
+             "latents": 8},
+            {"end_spread_m": 0.03, "goal_spread_m": 0.04, "travel_m": 0.2, "q_span": 0.001,
+             "latents": 8},
+        ]
+    )  # fmt: skip
+    per_set["test"]["rows"][0]["latent_spread"] = spread
+    combined = {
+        "title": "HCG evaluation: validation, test, household",
+        "preset": "cpu-small",
+        "device": "cpu",
+        "trained": {"policy": True, "critic": False},
+        "protocol": {"sets": list(per_set)},
+        "sets": per_set,
+    }
+    json.dumps(combined, allow_nan=False)  # strict JSON: no NaN anywhere
+    text = ev.markdown(combined)
+    assert text.startswith("# HCG evaluation")
+    assert "| policy | validation | test | household |" in text
+    # Validation has no expert row: its cell says so.
+    expert = next(line for line in text.splitlines() if line.startswith("| expert, planned once"))
+    assert expert.split("|")[2].strip() == "-"
+    across = next(line for line in text.splitlines() if line.startswith("| HCG (full) |"))
+    assert across.split("|")[3].strip() == "0.500 [0.280, 0.720] (16)"  # test: 8 of 16
+    for name in ("validation", "test", "household"):
+        assert f"## Evaluation set {name}:" in text
+    assert text.count("Every row ran on exactly these scenes") == 3
+    assert "| policy | success | collision | timeout | failed_grasp | dropped | unstable |" in text
+    assert "| HCG (full) | 8 (0.50) | 4 (0.25) | 4 (0.25) | 0 (0.00) |" in text
+    assert "counts are as asked" in text
+    assert "Latent plan diversity (HCG): on 2 test scenes, 8 sampled latents" in text
+    assert "2.00 cm apart" in text and "span 0.0020" in text
+    assert "plans once, on the first step, from the simulator's privileged state" in text
+    assert "p: two-sided exact McNemar" in text
+    # One set on its own, as OUT/<set>/results.md.
+    assert ev.markdown_set(per_set["test"], level=1).startswith("# Evaluation set test:")
+    from hcg.train.plots import eval_bars
+
+    for name, res in (("combined", combined), ("test", per_set["test"])):
+        out = eval_bars(res, tmp_path / f"{name}.png")
+        assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_set_plans_and_their_seeds():
+    config = load("cpu-small", SMALL)
+    plans = {name: ev.set_plan(config, name) for name in ev.EVAL_SETS}
+    assert plans["validation"].spec.split == "train" and plans["validation"].rows == ("hcg", "bc")
+    assert plans["household"].spec.object_set == "household"
+    assert plans["validation"].episodes_per_row == 4
+    seeds = {
+        name: {s for k in p.obstacle_counts for r in range(p.runs) for s in p.seeds(k, r)}
+        for name, p in plans.items()
+    }
+    assert not (seeds["validation"] & seeds["test"]) and not (seeds["test"] & seeds["household"])
+    assert plans["validation"].seed == 700_000 and min(seeds["validation"]) == 700_300
+    # Explicit rows replace every set's.
+    assert ev.set_plan(config, "validation", ["bc"]).rows == ("bc",)
+    with pytest.raises(ValueError, match="unknown eval set"):
+        ev.set_plan(config, "train")
+    with pytest.raises(ValueError, match="unknown eval rows"):
+        ev.set_plan(config, "test", ["oracle"])
+    with pytest.raises(ValueError, match="scenes per count"):
+        ev.set_plan(load("cpu-small", ["eval.scenes_per_count=101"]), "test")
+    # Validation scenes must not be training scenes.
+    clash = load("cpu-small", ["eval.seed=-199500"])  # validation from 500: clutter 0..799
+    with pytest.raises(ValueError, match="clutter training seeds"):
+        ev.set_plan(clash, "validation")
+
+
+class FakeEnv:
+    """Episodes whose length is the seed mod 7 + 1 steps; success when the seed is even."""
+
+    def __init__(self, num_envs: int, horizon: int = 50):
+        self.num_envs = num_envs
+        self.pool_options = SimpleNamespace(horizon=horizon)
+        self.seed = np.zeros(num_envs, np.int64)
+        self.t = np.zeros(num_envs, np.int64)
+        self.resets: list[list[int]] = []
+
+    def _obs(self):
+        obs = {"remaining": (50 - self.t).astype(np.uint32)}
+        info = {"world_from_ee": np.broadcast_to(np.eye(4), (self.num_envs, 4, 4))}
+        return obs, info
+
+    def reset(self, seed, options=None):
+        ids = np.arange(self.num_envs)
+        if options and "reset_mask" in options:
+            ids = np.flatnonzero(options["reset_mask"])
+        assert len(seed) == len(ids)
+        self.seed[ids], self.t[ids] = seed, 0
+        self.resets.append([int(s) for s in seed])
+        return self._obs()
+
+    def step(self, actions, grasp=None):
+        self.t += 1
+        end = self.t >= self.seed % 7 + 1
+        success = end & (self.seed % 2 == 0)
+        names = np.where(end, np.where(success, "success", "timeout"), "")
+        info = {
+            "success": success,
+            "collision": np.zeros(self.num_envs, bool),
+            "step": self.t.copy(),
+            "termination_name": names,
+            "num_obstacles": self.seed % 3,
+        }
+        obs, extra = self._obs()
+        info.update(extra)
+        reward = success.astype(np.float32)
+        return obs, reward, end & success, end & ~success, info
+
+
+class CountingAgent:
+    def __init__(self):
+        self.begun = []
+
+    def begin(self, mask):
+        self.begun.append(np.asarray(mask).copy())
+
+    def act(self, obs, info, env, active):
+        return np.zeros((env.num_envs, 6), np.float32), np.zeros(env.num_envs, bool)
+
+
+def test_run_episodes_refills_envs_as_episodes_end():
+    env, agent = FakeEnv(3), CountingAgent()
+    seeds = [10, 11, 12, 13, 14, 15, 16]
+    seen = []
+    episodes = ev.run_episodes(env, agent, seeds, on_episode=lambda ep: seen.append(ep["seed"]))
+    assert [ep["seed"] for ep in episodes] == seeds  # in the order asked, each once
+    assert sorted(seen) == seeds and seen != seeds  # reported as they end
+    for ep in episodes:
+        assert ep["steps"] == ep["seed"] % 7 + 1
+        assert ep["success"] == float(ep["seed"] % 2 == 0)
+        assert ep["termination"] == ("success" if ep["seed"] % 2 == 0 else "timeout")
+        assert ep["obstacles_real"] == ep["seed"] % 3
+    # First all envs, then only the envs that had ended, with the next seeds.
+    assert env.resets[0] == [10, 11, 12]
+    assert sorted(s for r in env.resets[1:] for s in r) == [13, 14, 15, 16]
+    assert all(m.sum() == len(r) for m, r in zip(agent.begun[1:], env.resets[1:], strict=True))
+    # Fewer seeds than envs: the spare envs are padded and not reported.
+    assert [ep["seed"] for ep in ev.run_episodes(FakeEnv(4), CountingAgent(), [20])] == [20]
+    assert ev.run_episodes(FakeEnv(2), CountingAgent(), []) == []
+
+
+def test_run_episodes_refuses_an_episode_that_never_ends():
+    env = FakeEnv(1, horizon=2)  # seed 6 takes 7 steps, past horizon + 1
+    with pytest.raises(RuntimeError, match="did not end"):
+        ev.run_episodes(env, CountingAgent(), [6])
+
+
+def spread_obs(b: int, p: int = 128) -> dict:
+    rng = np.random.default_rng(0)
+    points = rng.normal(0, 0.1, (b, p, 4)).astype(np.float32)
+    points[..., 2] += 0.3
+    points[..., 3] = (np.arange(p) >= p // 4).astype(np.float32)
+    return {
+        "points": points,
+        "joints": rng.normal(0, 0.5, (b, 9)).astype(np.float32),
+        "remaining": np.full(b, 50, np.uint32),
+    }
+
+
+def test_latent_spread_on_small_untrained_networks():
+    config = load("cpu-small")
+    nets = seeded_networks(config.model_config(), 0).eval()
+    device = torch.device("cpu")
+    obs = spread_obs(2)
+    world = np.broadcast_to(np.eye(4), (2, 4, 4)).copy()
+    world[:, :3, 3] = [(0.4, 0.0, 0.5), (0.3, 0.1, 0.45)]
+    agent = Agent(nets, "hcg", config, 2, device, seed=3)
+    s = ev.latent_spread(agent, obs, world, steps=4)
+    n = config.online.num_latents
+    assert s["scenes"] == 2 and s["latents"] == n and s["steps"] == 4
+    for scene in s["per_scene"]:
+        assert scene["end_spread_m"] > 0 and scene["q_span"] >= 0 and scene["travel_m"] > 0
+    assert s["end_spread_m"] == pytest.approx(np.mean([x["end_spread_m"] for x in s["per_scene"]]))
+    # The same numbers by hand from the same draws.
+    paths, goals, q, _ = imagine_latent_plans(Agent(nets, "hcg", config, 2, device, seed=3), obs,
+                                              world[0], 0, 4)  # fmt: skip
+    ends = paths[:, -1]
+    d = [np.linalg.norm(ends[i] - ends[j]) for i in range(n) for j in range(i + 1, n)]
+    assert s["per_scene"][0]["end_spread_m"] == pytest.approx(np.mean(d), rel=1e-5)
+    assert s["per_scene"][0]["q_span"] == pytest.approx(float(q.max() - q.min()), rel=1e-5)
+    # One latent: no spread at all.
+    one = load("cpu-small", ["online.num_latents=1"])
+    s1 = ev.latent_spread(Agent(nets, "hcg", one, 2, device), obs, world, env_ids=[1], steps=2)
+    assert s1["per_scene"][0]["end_spread_m"] == 0.0 and s1["q_span"] == 0.0
+    assert math.isfinite(s1["travel_m"])
