@@ -3,8 +3,9 @@
 # grasp policy in the simulation core, write pictures to out/demo and print a summary; a scene
 # with the expert's plan drawn in (out/plan) and the expert's table on a few scenes; then the
 # whole HCG story against a server started here: collect expert data, train the cpu-small
-# hierarchy offline and online, evaluate it beside its baselines, all into out/hcg (resumable:
-# a rerun continues where it stopped). Extra arguments go to `hcg-server demo`
+# hierarchy offline with DAgger rounds on the server's expert, then online, and evaluate it on
+# the validation and test sets beside its baselines, all into out/hcg (resumable: a rerun
+# continues where it stopped). Extra arguments go to `hcg-server demo`
 # (e.g. --episodes 20 --obstacles 3-7); HCG_STORY_ARGS to `python -m hcg story`
 # (e.g. "--config paper" on a GPU machine, or "--set eval.runs=1").
 set -euo pipefail

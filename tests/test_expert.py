@@ -184,3 +184,38 @@ def test_collect_writes_resumes_and_never_duplicates(server, tmp_path):
         collect(server.address, out, 8, "--perturb", "0.5"), capture_output=True, text=True
     )
     assert other.returncode == 1 and "other rollout" in other.stderr
+
+
+def test_grasp_trigger_off_grasps_only_on_request(server):
+    """With ``grasp_trigger_points=0`` the expert's plan followed to its grasp pose, without a
+    grasp request, never closes the gripper; with the default trigger the same path grasps."""
+    ends = {}
+    for trigger in (None, 0):
+        env = hcg.make_vec(
+            server.address,
+            2,
+            seed=31,
+            min_obstacles=2,
+            max_obstacles=3,
+            grasp_trigger_points=trigger,
+        )
+        try:
+            assert env.pool_options.grasp_trigger_points == (30 if trigger is None else 0)
+            _, info = env.reset()
+            plans = env.expert_plan()
+            assert all(p["found"] for p in plans)
+            k = max(p["actions"].shape[0] for p in plans)
+            names = [""] * 2
+            for t in range(k + 3):  # to the grasp pose, then hold there
+                actions = np.zeros((2, 6), np.float32)
+                for i, p in enumerate(plans):
+                    target = p["world_from_hand"][min(t, p["actions"].shape[0] - 1)]
+                    actions[i] = delta_between(info["world_from_ee"][i], target)
+                _, _, term, trunc, info = env.step(actions)
+                for i in np.flatnonzero((term | trunc) & np.array([n == "" for n in names])):
+                    names[i] = str(info["termination_name"][i])
+            ends[trigger] = names
+        finally:
+            env.close()
+    assert any(n in ("success", "failed_grasp") for n in ends[None]), ends
+    assert not any(n in ("success", "failed_grasp") for n in ends[0]), ends

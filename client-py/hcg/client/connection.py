@@ -56,6 +56,7 @@ POOL_OPTIONS = {
     "image_size": int,
     "visual_meshes": bool,
     "images": tuple,
+    "grasp_trigger_points": int,
 }
 
 

@@ -32,6 +32,10 @@ class CollectConfig:
     max_target_points: int = 128
     perturb: float = 0.2
     envs: int = 2
+    # The env's automatic grasp trigger for every pool of the run (collect, DAgger, online,
+    # eval); None keeps the server's (30 target points between the pads), 0 turns it off so
+    # that every policy, the expert included, grasps only when it asks to.
+    grasp_trigger_points: int | None = None
 
 
 @dataclass

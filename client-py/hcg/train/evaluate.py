@@ -316,6 +316,7 @@ def eval_env(address: str, config: TrainConfig, plan: SetPlan, obstacles: int):
         max_obstacles=obstacles,
         num_points=c.num_points,
         max_target_points=c.max_target_points,
+        grasp_trigger_points=c.grasp_trigger_points,
     )
 
 

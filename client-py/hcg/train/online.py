@@ -45,6 +45,7 @@ def env_options(config: TrainConfig) -> dict:
         "max_obstacles": c.obstacles[1],
         "num_points": c.num_points,
         "max_target_points": c.max_target_points,
+        "grasp_trigger_points": c.grasp_trigger_points,
     }
 
 

@@ -39,7 +39,8 @@ pub struct EnvConfig {
     /// Near and far clipping planes of the camera, metres.
     pub near_m: f64,
     pub far_m: f64,
-    /// Aggregated target points between the fingers that trigger the grasp.
+    /// Aggregated target points between the fingers that trigger the grasp (0: never; the
+    /// env then grasps only on request).
     pub grasp_trigger_points: usize,
     /// Lift that counts as success, metres.
     pub success_lift_m: f64,

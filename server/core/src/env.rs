@@ -472,6 +472,10 @@ impl Env {
     }
 
     fn grasp_triggered(&self) -> bool {
+        // 0 turns the trigger off: the env grasps only on request.
+        if self.cfg.grasp_trigger_points == 0 {
+            return false;
+        }
         let Some(sim) = self.sim.as_ref() else {
             return false;
         };

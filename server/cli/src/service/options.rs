@@ -96,6 +96,9 @@ pub fn pool_config(
     if let Some(v) = o.visual_meshes {
         env.visual_meshes = v;
     }
+    if let Some(v) = o.grasp_trigger_points {
+        env.grasp_trigger_points = v as usize;
+    }
     env.validate().map_err(|e| match e {
         hcg_core::CoreError::Config {
             field,
@@ -166,6 +169,7 @@ pub fn pool_options(cfg: &PoolConfig, images: &[proto::ImageKind]) -> proto::Poo
         image_size: Some(e.image_size),
         visual_meshes: Some(e.visual_meshes),
         images: images.iter().map(|&k| k as i32).collect(),
+        grasp_trigger_points: Some(e.grasp_trigger_points as u32),
     }
 }
 
