@@ -200,7 +200,8 @@ def make_vec(address: str, num_envs: int, seed: int = 0, **options: Any) -> HcgV
     Options (unset ones take the server's defaults): ``object_set`` ("procedural" or
     "household"), ``split`` ("train", "test", "all"), ``min_obstacles``, ``max_obstacles``,
     ``num_points``, ``max_target_points``, ``horizon``, ``image_size``, ``visual_meshes``,
-    ``grasp_trigger_points`` (0: no automatic grasp), ``images`` (e.g. ``("depth", "labels")``: sent with every observation);
+    ``grasp_trigger_points`` (0: no automatic grasp), ``images`` (e.g.
+    ``("depth", "labels")``: sent with every observation);
     plus ``render_mode`` (``"rgb_array"`` or None) and ``transport`` ("stream" or "unary").
     """
     return HcgVectorEnv(address, num_envs, seed=seed, **options)
