@@ -62,7 +62,7 @@ def measure(preset: str, b: int, repeats: int, num_latents: int = 8) -> dict[str
 
     def policy_step():
         zz = nets.plan_encoder(pts, x["plan"], x["length"])
-        action, goal = nets.policy(pts, joints, rem, zz)
+        action, goal = nets.policy(pts, joints, rem, zz)[:2]
         (pose_loss(action, x["target"]) + pose_loss(goal, x["target"])).backward()
 
     def sampler_step():
