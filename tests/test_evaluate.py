@@ -15,6 +15,8 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("matplotlib")
 
+from test_train_parts import synthetic_obs  # noqa: E402  (the same synthetic clouds)
+
 from hcg.train import evaluate as ev  # noqa: E402
 from hcg.train.agent import Agent, imagine_latent_plans  # noqa: E402
 from hcg.train.config import load  # noqa: E402
@@ -314,23 +316,11 @@ def test_run_episodes_refuses_an_episode_that_never_ends():
         ev.run_episodes(env, CountingAgent(), [6])
 
 
-def spread_obs(b: int, p: int = 128) -> dict:
-    rng = np.random.default_rng(0)
-    points = rng.normal(0, 0.1, (b, p, 4)).astype(np.float32)
-    points[..., 2] += 0.3
-    points[..., 3] = (np.arange(p) >= p // 4).astype(np.float32)
-    return {
-        "points": points,
-        "joints": rng.normal(0, 0.5, (b, 9)).astype(np.float32),
-        "remaining": np.full(b, 50, np.uint32),
-    }
-
-
 def test_latent_spread_on_small_untrained_networks():
     config = load("cpu-small")
     nets = seeded_networks(config.model_config(), 0).eval()
     device = torch.device("cpu")
-    obs = spread_obs(2)
+    obs = synthetic_obs(2)
     world = np.broadcast_to(np.eye(4), (2, 4, 4)).copy()
     world[:, :3, 3] = [(0.4, 0.0, 0.5), (0.3, 0.1, 0.45)]
     agent = Agent(nets, "hcg", config, 2, device, seed=3)

@@ -231,8 +231,8 @@ def policy_output(out: torch.Tensor) -> PolicyOutput:
 
 
 class PlanConditionedPolicy(nn.Module):
-    """The low-level policy: (state feature, remaining time, z) -> ``PolicyOutput`` (action,
-    goal pose, grasp logit, plan steps to go)."""
+    """The low-level policy: (state feature, remaining time if ``policy_time``, z) ->
+    ``PolicyOutput`` (action, goal pose, grasp logit, plan steps to go)."""
 
     def __init__(self, config: HCGConfig):
         super().__init__()

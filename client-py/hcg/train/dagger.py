@@ -190,7 +190,6 @@ def run_labelled(env, agent: Agent, seeds: list[int], expert_prob: float, rng) -
     steps: list[list[dict]] = [[] for _ in range(b)]
     episodes: list[dict | None] = [None] * b
     planning = np.zeros(b)
-    unlabelled = np.zeros(b, np.int64)
     horizon = int(env.pool_options.horizon)
     for _ in range(horizon + 2):
         rows = [int(i) for i in np.flatnonzero(active)]
@@ -202,7 +201,6 @@ def run_labelled(env, agent: Agent, seeds: list[int], expert_prob: float, rng) -
         for i in rows:
             p = plans[i]
             if not p["found"]:
-                unlabelled[i] += 1
                 continue
             planning[i] += float(p.get("planning_time_s", 0.0))
             labels[i] = expert_label(np.asarray(info["world_from_ee"][i]), p)
@@ -235,7 +233,6 @@ def run_labelled(env, agent: Agent, seeds: list[int], expert_prob: float, rng) -
                     "failure": None if labelled else "the expert found no plan at any step",
                     "replans": len(labelled),
                     "planning_time_s": float(planning[i]),
-                    "unlabelled_steps": int(unlabelled[i]),
                     **(_episode_arrays(labelled) if labelled else {}),
                 }
                 active[i] = False

@@ -83,10 +83,10 @@ def policy_loss(nets: Networks, b: dict, config: TrainConfig):
     z_theta = nets.plan_encoder(b["plan_points"], b["ee_from_plan"], b["plan_length"])
     state = nets.policy.encoder(b["points"], b["joints"], b["remaining"])
     l_theta, parts = trajectory_loss(nets.policy.act(state, b["remaining"], z_theta), b, config)
-    s_plan = nets.sampler.encode_state(b["plan_points"], b["plan_joints"], b["plan_remaining"])
-    mu, logvar = nets.sampler.posterior_params(s_plan, z_theta)
-    c = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
-    z_phi = nets.sampler.decode(s_plan, c)
+    # The sampler encodes the state where the latent was chosen, as the agent replans there.
+    z_phi, mu, logvar = nets.sampler(
+        b["plan_points"], b["plan_joints"], b["plan_remaining"], z_theta
+    )
     # The sampler reconstructs z_theta; z_theta itself learns from L_traj only, or the embedding
     # would shrink toward what the state alone predicts and leave the sampler nothing to encode.
     elbo, vae_parts = vae_loss(
@@ -114,11 +114,10 @@ def make_phase(name: str, config: TrainConfig) -> Phase:
     ``policy@rN`` / ``single@rN``."""
     o = config.offline
     kind, _, tag = name.partition("@")
-    fine_tune = config.dagger.finetune_steps if tag else None
     if kind == "policy":
         return Phase(
             name,
-            fine_tune or o.policy_steps,
+            config.dagger.finetune_steps if tag else o.policy_steps,
             "clutter",
             lambda n: [n.plan_encoder, n.policy, n.sampler],
             policy_loss,
