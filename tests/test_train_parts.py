@@ -210,3 +210,28 @@ def test_imagined_latent_plans_shapes():
     assert paths.shape == (n, 6, 3) and goals.shape == (n, 4, 4) and q.shape == (n,)
     np.testing.assert_allclose(paths[:, 0], [[0.4, 0.0, 0.6034]] * n, atol=1e-5)
     assert 0 <= chosen < n and q[chosen] == q.max()
+
+
+def test_eval_may_change_eval_settings_of_a_finished_run_but_nothing_trained(tmp_path):
+    from argparse import Namespace
+
+    from hcg.train.commands import run_config
+    from hcg.train.evaluate import set_plan
+
+    run = tmp_path / "run"
+    made, _ = run_config(Namespace(run=str(run), config="cpu-small", set=[], device="cpu"))
+    saved = (run / "config.json").read_text()
+    again = Namespace(run=str(run), config=None, set=["eval.envs=3"], device="cpu")
+    config, _ = run_config(again, free=("eval", "threads"))
+    assert config.eval.envs == 3 and made.eval.envs != 3
+    assert (run / "config.json").read_text() == saved  # the override is not saved
+    # Training commands keep refusing any change, and eval refuses a change to training.
+    with pytest.raises(ValueError, match="another config"):
+        run_config(again)
+    trained = Namespace(run=str(run), config=None, set=["offline.policy_steps=7"], device="cpu")
+    with pytest.raises(ValueError, match="only eval, threads may change"):
+        run_config(trained, free=("eval", "threads"))
+    # household_rows picks the household set's rows; empty means the test set's.
+    assert set_plan(config, "household").rows == tuple(config.eval.household_rows)
+    config.eval.household_rows = ()
+    assert set_plan(config, "household").rows == set_plan(config, "test").rows

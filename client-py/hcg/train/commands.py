@@ -69,22 +69,27 @@ def add_run_args(p, run_flag: str = "--run") -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def run_config(args):
-    """The run folder's config: read back, or made from --config/--set and saved."""
+def run_config(args, free: tuple[str, ...] = ()):
+    """The run folder's config: read back, or made from --config/--set and saved. Sections
+    named in ``free`` may differ from the saved config (``eval`` for an evaluation, which
+    changes nothing trained); they apply to this command only and are not saved."""
     from hcg.train import config as cfg
 
     run = Path(args.run)
     saved = run / "config.json"
     if saved.exists():
         stored = cfg.load(saved)
+        config = stored
         if args.config or args.set:
             wanted = cfg.load(args.config or saved, args.set)
-            if wanted.to_dict() != stored.to_dict():
+            fixed = {k: v for k, v in wanted.to_dict().items() if k not in free}
+            if fixed != {k: v for k, v in stored.to_dict().items() if k not in free}:
+                also = f" (only {', '.join(free)} may change here)" if free else ""
                 raise ValueError(
-                    f"{run} was made with another config ({saved}); use another folder, "
-                    "or drop --config/--set to continue this run"
+                    f"{run} was made with another config ({saved}){also}; use another "
+                    "folder, or drop --config/--set to continue this run"
                 )
-        config = stored
+            config = wanted
     else:
         config = cfg.load(args.config or DEFAULT_CONFIG, args.set)
         run.mkdir(parents=True, exist_ok=True)
@@ -130,7 +135,7 @@ def cmd_train_online(args: argparse.Namespace) -> None:
 def cmd_eval(args: argparse.Namespace) -> None:
     from hcg.train.evaluate import evaluate
 
-    config, device = run_config(args)
+    config, device = run_config(args, free=("eval", "threads"))
     rows = args.rows.split(",") if args.rows else None
     sets = getattr(args, "sets", None)  # --sets validation,test (default: the config's)
     sets = [s.strip() for s in sets.split(",") if s.strip()] if sets else None

@@ -113,7 +113,8 @@ class EvalConfig:
       with its own sizes and rows (``validation_*``).
     - ``test``: procedural objects of the held-out test split, seeds ``seed + ...``;
       ``scenes_per_count`` x ``runs`` per obstacle count.
-    - ``household``: the held-out household meshes, seeds ``seed + 100_000 + ...``.
+    - ``household``: the held-out household meshes, seeds ``seed + 100_000 + ...``; its own
+      sizes (``household_*``), and the test rows unless ``household_rows`` names others.
 
     Run r of a set uses seeds ``base + 1000 * r + 100 * obstacles + i``. ``diversity_scenes``
     test scenes measure how far apart the sampler's latent plans end (the ``hcg`` row)."""
@@ -127,6 +128,7 @@ class EvalConfig:
     validation_rows: tuple[str, ...] = ("hcg", "expert_plan", "bc", "zero_latent")
     household_scenes_per_count: int = 4
     household_runs: int = 1
+    household_rows: tuple[str, ...] = ()  # empty: the test set's rows
     diversity_scenes: int = 10
     envs: int = 8
     seed: int = 500_000

@@ -110,7 +110,8 @@ def set_plan(config: TrainConfig, name: str, rows: Sequence[str] | None = None) 
             e.validation_rows,
         )
     elif name == "household":
-        scenes, runs, default_rows = e.household_scenes_per_count, e.household_runs, e.rows
+        scenes, runs = e.household_scenes_per_count, e.household_runs
+        default_rows = e.household_rows or e.rows
     else:
         scenes, runs, default_rows = e.scenes_per_count, e.runs, e.rows
     chosen = tuple(rows) if rows else tuple(default_rows)
