@@ -21,6 +21,23 @@ def random_actions(rng: np.random.Generator, n: int) -> np.ndarray:
     return a
 
 
+def test_info_reports_the_obstacles_each_scene_holds(server):
+    env = hcg.make_vec(server.address, 3, seed=11, min_obstacles=4, max_obstacles=4)
+    mixed = hcg.make_vec(server.address, 4, seed=12, min_obstacles=0, max_obstacles=3)
+    try:
+        _, info = env.reset()
+        assert info["num_obstacles"].tolist() == [4, 4, 4] and info["_num_obstacles"].all()
+        _, _, _, _, info = env.step(np.zeros((3, 6), np.float32))
+        assert info["num_obstacles"].tolist() == [4, 4, 4]
+        # Drawn counts differ per scene and stay within the asked range.
+        counts = [mixed.reset(seed=s)[1]["num_obstacles"] for s in (12, 40)]
+        counts = np.concatenate(counts)
+        assert counts.min() >= 0 and counts.max() <= 3 and len(set(counts.tolist())) > 1
+    finally:
+        env.close()
+        mixed.close()
+
+
 def test_reset_and_step_shapes_dtypes_and_spaces(server):
     env = hcg.make_vec(server.address, 3, seed=1, max_obstacles=3, num_points=1024)
     try:

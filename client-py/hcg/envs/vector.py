@@ -30,6 +30,7 @@ INFO_KEYS = (
     "termination_name",
     "episode",
     "scene_seed",
+    "num_obstacles",
     "step",
     "target_pixels",
     "fresh_target_points",

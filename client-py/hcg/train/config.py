@@ -131,6 +131,10 @@ class EvalConfig:
     household_rows: tuple[str, ...] = ()  # empty: the test set's rows
     diversity_scenes: int = 10
     envs: int = 8
+    # torch threads while the server simulates beside the agent (0: unchanged). Outcomes are
+    # reproducible for a fixed envs and threads; float sums differ with either, and closed-loop
+    # episodes amplify that into different endings on some scenes.
+    threads: int = 1
     seed: int = 500_000
     rows: tuple[str, ...] = (
         "hcg",

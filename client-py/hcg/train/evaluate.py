@@ -30,6 +30,7 @@ import torch
 import hcg
 from hcg.train.agent import MODE_NAMES, MODES, Agent, imagine_latent_plans
 from hcg.train.config import TrainConfig
+from hcg.train.dagger import torch_threads
 from hcg.train.networks import Networks, load_networks, seeded_networks
 from hcg.train.progress import progress_bar
 
@@ -433,8 +434,14 @@ def evaluate(
     sets: Sequence[str] | None = None,
 ) -> dict:
     """Evaluates the run's networks on ``sets`` (default ``eval.sets``) into ``out_dir``
-    (default RUN/eval), resuming from each set's ``episodes.jsonl``; returns the combined
-    results (``{"sets": {name: set results}, ...}``, as in ``OUT/results.json``)."""
+    (default RUN/eval), resuming from each set's ``episodes.jsonl``, with torch at
+    ``eval.threads``; returns the combined results (``{"sets": {name: set results}, ...}``, as
+    in ``OUT/results.json``)."""
+    with torch_threads(config.eval.threads):
+        return _evaluate(address, run_dir, config, device, rows, out_dir, progress, sets)
+
+
+def _evaluate(address, run_dir, config, device, rows, out_dir, progress, sets) -> dict:
     run_dir = Path(run_dir)
     out = Path(out_dir) if out_dir else run_dir / "eval"
     names = list(sets or config.eval.sets)
@@ -731,8 +738,8 @@ def markdown_set(results: dict, level: int = 2) -> str:
         )
     else:
         source = (
-            "obstacle counts are as asked (min = max = the count; the env's info does not "
-            "report the count placed, and the scene generator places exactly the asked count)"
+            "obstacle counts are as asked (min = max = the count; this server's info does "
+            "not report the count placed, and its scene generator places exactly the asked count)"
         )
     lines += [
         "",

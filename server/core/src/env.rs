@@ -195,6 +195,13 @@ impl Env {
     pub fn scene_seed(&self) -> u64 {
         self.scene_seed
     }
+
+    /// Obstacles of the current scene (its layout less the target); 0 before the first reset.
+    pub fn num_obstacles(&self) -> u32 {
+        self.sim
+            .as_ref()
+            .map_or(0, |sim| sim.layout.len().saturating_sub(1) as u32)
+    }
     /// The last rendered depth and labels.
     pub fn frame(&self) -> &Frame {
         &self.frame
@@ -221,6 +228,7 @@ impl Env {
                     self.info = StepInfo {
                         episode: self.episode,
                         scene_seed,
+                        num_obstacles: self.num_obstacles(),
                         ..Default::default()
                     };
                     self.observe()?;
@@ -395,6 +403,7 @@ impl Env {
             step: self.t,
             episode: self.episode,
             scene_seed: self.scene_seed,
+            num_obstacles: self.num_obstacles(),
             ..Default::default()
         };
         if grasp {

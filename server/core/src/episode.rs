@@ -60,6 +60,8 @@ pub struct StepInfo {
     pub step: u32,
     pub episode: u64,
     pub scene_seed: u64,
+    /// Obstacles the scene really holds (the target not counted).
+    pub num_obstacles: u32,
 }
 
 impl StepInfo {

@@ -182,6 +182,7 @@ fn batch_response(
             )),
             episode: Some(u64_of(|i| i.episode)),
             scene_seed: Some(u64_of(|i| i.scene_seed)),
+            num_obstacles: Some(u32_of(|i| i.num_obstacles)),
             step: Some(u32_of(|i| i.step)),
             target_pixels: Some(u32_of(|i| i.target_pixels)),
             fresh_target_points: Some(u32_of(|i| i.fresh_target_points)),
