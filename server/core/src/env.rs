@@ -122,6 +122,17 @@ impl From<CoreError> for Reject {
     }
 }
 
+/// Sends MuJoCo's messages to the `log`/`tracing` target `mujoco` instead of its default
+/// handler, which appends warnings to `MUJOCO_LOG.TXT` in the working directory (tests and
+/// tools would write it into the source tree). Done once, before the first env's model loads;
+/// `hcg-server serve` does it at start-up already.
+fn route_mujoco_logs() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    // SAFETY: the first env is made before any MuJoCo model exists in this process, so no
+    // thread uses MuJoCo while the handler is set; later calls return at once.
+    ONCE.call_once(|| unsafe { mujoco_rs::logging::install_logging_hook() });
+}
+
 impl Env {
     /// A new env; call `reset` before stepping.
     pub fn new(id: usize, cfg: EnvConfig, deps_dir: &Path) -> Result<Self, CoreError> {
@@ -145,6 +156,7 @@ impl Env {
         catalogue: Arc<Vec<ObjectModel>>,
     ) -> Result<Self, CoreError> {
         cfg.validate()?;
+        route_mujoco_logs();
         let cloud_cfg = CloudConfig {
             num_points: cfg.num_points,
             max_target_points: cfg.max_target_points,

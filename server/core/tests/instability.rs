@@ -39,4 +39,10 @@ fn a_nan_state_in_one_env_ends_only_its_episode() {
     assert_eq!(batch.infos[1].episode, 2);
     let batch = pool.step(&[[0.0; 6]; 2], None).unwrap();
     assert!(batch.infos.iter().all(|i| !i.done));
+    // MuJoCo's warning about the NaN went to the log, not to a file in the working directory.
+    assert!(
+        !std::path::Path::new("MUJOCO_LOG.TXT").exists(),
+        "MuJoCo wrote MUJOCO_LOG.TXT into {:?}",
+        std::env::current_dir().unwrap()
+    );
 }
