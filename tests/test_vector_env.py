@@ -35,7 +35,7 @@ def test_reset_and_step_shapes_dtypes_and_spaces(server):
         # At most a quarter of the points are on the target (the default share).
         assert ((obs["points"][..., 3] == 0).sum(axis=1) <= 256).all()
         # A fresh episode: nothing has ended, every env was just reset.
-        assert (info["episode"] == 1).all() and (info["step"] == 0).all()
+        assert (info["episode_number"] == 1).all() and (info["step"] == 0).all()
         assert not info["success"].any() and (info["termination_name"] == "").all()
         assert info["was_reset"].all()
         obs, reward, terminated, truncated, info = env.step(
@@ -103,7 +103,7 @@ def test_episode_info_agrees_with_the_endings(server):
             np.testing.assert_array_equal(info["success"], names == "success")
             np.testing.assert_array_equal(info["collision"], names == "collision")
             np.testing.assert_array_equal(term | trunc, names != "")
-            np.testing.assert_array_equal(trunc, names == "timeout")
+            np.testing.assert_array_equal(trunc, np.isin(names, ["timeout", "unstable"]))
             np.testing.assert_array_equal(reward, info["success"] * 1.0 - info["collision"])
             ended |= set(names[names != ""].tolist())
         # Env 0's early grasp fails; the others run into the 6-step horizon.
@@ -125,7 +125,7 @@ def test_next_step_autoreset(server):
         assert info["termination_name"].tolist() == ["timeout", "timeout"]
         # The step after the end resets the env and ignores its action, even a huge one.
         obs, reward, term, trunc, info = env.step(np.full((2, 6), 5.0, np.float32))
-        assert info["was_reset"].all() and (info["episode"] == 2).all()
+        assert info["was_reset"].all() and (info["episode_number"] == 2).all()
         assert (info["step"] == 0).all() and (obs["remaining"] == 3).all()
         assert not (term | trunc).any() and (reward == 0).all()
         _, _, _, _, info = env.step(zeros)
@@ -160,8 +160,11 @@ def test_render_returns_pictures_that_agree_with_the_observation(server):
     env = hcg.make_vec(server.address, 2, seed=2, max_obstacles=3, image_size=96)
     try:
         env.reset()
-        rgb = env.render()
+        frames = env.render()  # one frame per env, as gymnasium's vector RecordVideo wants
+        assert isinstance(frames, list) and len(frames) == 2
+        rgb = np.stack(frames)
         assert rgb.shape == (2, 96, 96, 3) and rgb.dtype == np.uint8 and rgb.std() > 5
+        assert rgb.tobytes() == env.render_images(("rgb",))["rgb"].tobytes()
         images = env.render_images(("depth", "labels", "overview"), env_ids=[1])
         depth, labels = images["depth"], images["labels"]
         assert depth.shape == (1, 96, 96) and depth.dtype == np.float32

@@ -51,3 +51,22 @@ def depth_to_rgb(depth_m: np.ndarray, far_m: float | None = None) -> np.ndarray:
 
 def labels_to_rgb(labels: np.ndarray) -> np.ndarray:
     return LABEL_COLOURS[np.minimum(labels, len(LABEL_COLOURS) - 1)]
+
+
+def to_rgb(kind: str, image: np.ndarray) -> np.ndarray:
+    """A uint8 (H, W, 3) picture of one image of ``kind`` (rgb, overview, depth, labels)."""
+    if kind in ("rgb", "overview"):
+        return np.asarray(image, dtype=np.uint8)
+    if kind == "depth":
+        return depth_to_rgb(image)
+    if kind == "labels":
+        return labels_to_rgb(image)
+    raise ValueError(f"unknown image kind {kind!r}")
+
+
+def side_by_side(images: list[tuple[str, np.ndarray]]) -> np.ndarray:
+    """``(kind, image)`` pictures of one height next to each other, uint8 (H, sum W, 3)."""
+    pictures = [to_rgb(kind, image) for kind, image in images]
+    if len(pictures) == 1:
+        return np.array(pictures[0])  # a copy: the caller may keep or draw on it
+    return np.concatenate(pictures, axis=1)

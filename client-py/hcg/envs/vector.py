@@ -5,8 +5,12 @@ Observation (dict): ``points`` float32 (B, P, 4) in each env's ``ee`` frame with
 named by the ``images`` option (``rgb``/``overview`` uint8 (B, H, W, 3), ``depth`` float32
 (B, H, W) in metres, ``labels`` uint8 (B, H, W)). Action: float32
 (B, 6) ``[dx, dy, dz, rx, ry, rz]`` in the current ``ee`` frame, clipped by the server to the
-declared bounds. Autoreset follows gymnasium's next-step mode: the step after an env's episode
-ends resets it (that env's action is ignored, reward 0, ``info["was_reset"]`` true).
+declared bounds. Spaces come from the pool's options and the server's info
+(``hcg.envs.spaces``); ``info`` holds per-env arrays with ``_key`` masks (``hcg.envs.info``).
+Autoreset follows gymnasium's next-step mode: the step after an env's episode ends resets it
+(that env's action is ignored, reward 0, ``info["was_reset"]`` true). gymnasium's vector
+wrappers (``RecordEpisodeStatistics``, ``DictInfoToList``, ``RecordVideo``, observation
+wrappers) apply as they are.
 """
 
 from __future__ import annotations
@@ -18,51 +22,56 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from hcg.client.connection import IMAGE_NAMES, Batch, Client, StepStream
-from hcg.v1 import sim_pb2 as pb
+from hcg.client.connection import Batch, Client, StepStream
+from hcg.envs import spaces
+from hcg.envs.info import INFO_KEYS, ends, vector_info
+from hcg.images import side_by_side
 
-# Episode-info fields returned in `info`, each with gymnasium's `_name` mask.
-INFO_KEYS = (
-    "success",
-    "collision",
-    "lifted_m",
-    "termination",
-    "termination_name",
-    "episode",
-    "scene_seed",
-    "step",
-    "target_pixels",
-    "fresh_target_points",
-    "grasp_attempted",
-    "was_reset",
-    "world_from_ee",
-)
+__all__ = ["DEFAULT_ADDRESS", "INFO_KEYS", "RENDER_FPS", "HcgVectorEnv", "make_vec"]
+
+DEFAULT_ADDRESS = "127.0.0.1:50051"  # where `hcg-server serve` listens by default
+# Frames per second of videos: one frame per control step (0.15 s, a period the proto does not
+# carry) played at 0.125 s, 1.2 x real time. A power of two: moviepy, which gymnasium's
+# RecordVideo writes with, counts int(frames * (1 / fps) * fps) frames and drops the last one
+# when 1 / fps is inexact (at 7 fps, 6 frames became 5).
+RENDER_FPS = 8
 
 
 class HcgVectorEnv(gym.vector.VectorEnv):
-    metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata = {
+        "render_modes": ["rgb_array"],
+        "render_fps": RENDER_FPS,
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+    }
 
     def __init__(
         self,
-        address: str,
-        num_envs: int,
+        address: str = DEFAULT_ADDRESS,
+        num_envs: int = 1,
         seed: int = 0,
         render_mode: str | None = "rgb_array",
         transport: str = "stream",
+        render_kinds: tuple[str, ...] = ("rgb",),
         **options: Any,
     ):
         if transport not in ("stream", "unary"):
             raise ValueError(f"transport must be 'stream' or 'unary', got {transport!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if isinstance(render_kinds, str) or not render_kinds:
+            raise ValueError(f"render_kinds must be a non-empty tuple, got {render_kinds!r}")
         options.setdefault("auto_reset", True)
         if not options["auto_reset"]:
             raise ValueError("HcgVectorEnv needs auto_reset=True; use hcg.Client for manual resets")
         self.client = Client(address)
         self.transport = transport
         self.render_mode = render_mode
+        self.render_kinds = tuple(render_kinds)
         try:
             info = self.client.info()
+            bad = [k for k in self.render_kinds if k not in info.image_kinds]
+            if bad:
+                raise ValueError(f"render_kinds {bad} unknown; the server has {info.image_kinds}")
             created = self.client.create_pool(num_envs, seed=seed, **options)
         except BaseException:
             self.client.close()
@@ -71,33 +80,14 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         self.pool_options = created.options
         self.intrinsics = {"fx": created.fx, "fy": created.fy, "cx": created.cx, "cy": created.cy}
         self.num_envs = created.num_envs
-        o = created.options
-        self.image_kinds = [IMAGE_NAMES[k] for k in o.images]
-        mask_low = np.array([-np.inf, -np.inf, -np.inf, 0.0], dtype=np.float32)
-        mask_high = np.array([np.inf, np.inf, np.inf, 1.0], dtype=np.float32)
-        spaces = {
-            "points": gym.spaces.Box(
-                np.broadcast_to(mask_low, (o.num_points, 4)),
-                np.broadcast_to(mask_high, (o.num_points, 4)),
-                dtype=np.float32,
-            ),
-            "joints": gym.spaces.Box(-np.inf, np.inf, (9,), dtype=np.float32),
-            "remaining": gym.spaces.Box(0, o.horizon, (), dtype=np.uint32),
-        }
-        side = o.image_size
-        for kind in self.image_kinds:
-            spaces[kind] = {
-                "rgb": gym.spaces.Box(0, 255, (side, side, 3), dtype=np.uint8),
-                "overview": gym.spaces.Box(0, 255, (side, side, 3), dtype=np.uint8),
-                "depth": gym.spaces.Box(0, np.inf, (side, side), dtype=np.float32),
-                "labels": gym.spaces.Box(0, 3, (side, side), dtype=np.uint8),
-            }[kind]
-        self.single_observation_space = gym.spaces.Dict(spaces)
-        t, r = info.max_translation_m, info.max_rotation_rad
-        bound = np.array([t, t, t, r, r, r], dtype=np.float32)
-        self.single_action_space = gym.spaces.Box(-bound, bound, dtype=np.float32)
+        self.image_kinds = spaces.image_kinds(created.options)
+        self.single_observation_space = spaces.observation_space(created.options)
+        self.single_action_space = spaces.action_space(info)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
+        # Seconds the server spent on the last reply's batch (simulation, rendering, packing).
+        self.server_time_s = 0.0
+        self._checked = False
         self._stream: StepStream | None = None
         self.closed = False
 
@@ -143,18 +133,20 @@ class HcgVectorEnv(gym.vector.VectorEnv):
                 raise
         else:
             batch = self.client.step(self.pool_id, actions, grasp)
-        info = batch.info
-        done = info["done"]
-        timeout = info["termination"] == pb.TERMINATION_TIMEOUT
-        terminated = done & ~timeout
-        truncated = done & timeout
-        return self._obs(batch), info["reward"], terminated, truncated, self._info(batch)
+        terminated, truncated = ends(batch)
+        return self._obs(batch), batch.info["reward"], terminated, truncated, self._info(batch)
 
-    def render(self) -> np.ndarray | None:
-        """Wrist-camera RGB pictures of every env, uint8 (B, H, W, 3)."""
+    def render(self) -> list[np.ndarray] | None:
+        """One picture per env, uint8 (H, W, 3): the ``render_kinds`` (default the wrist
+        camera's RGB) side by side, depth and labels in false colour. A list, as gymnasium's
+        vector ``RecordVideo`` and ``HumanRendering`` expect."""
         if self.render_mode is None:
             return None
-        return self.render_images(("rgb",))["rgb"]
+        images = self.render_images(self.render_kinds)
+        return [
+            side_by_side([(kind, images[kind][i]) for kind in self.render_kinds])
+            for i in range(self.num_envs)
+        ]
 
     def render_images(self, kinds=("rgb", "depth", "labels", "overview"), env_ids=None):
         """Pictures for people: ``{kind: array}`` over ``env_ids`` (default all)."""
@@ -178,30 +170,30 @@ class HcgVectorEnv(gym.vector.VectorEnv):
 
     # -- helpers -------------------------------------------------------------------------------
 
-    @staticmethod
-    def _obs(batch: Batch) -> dict[str, np.ndarray]:
+    def _obs(self, batch: Batch) -> dict[str, np.ndarray]:
+        self.server_time_s = batch.server_time_s
+        if not self._checked:
+            spaces.check_batch(self.single_observation_space, batch, self.num_envs)
+            self._checked = True
         obs = {"points": batch.points, "joints": batch.joints, "remaining": batch.remaining}
         obs.update(batch.images)
         return obs
 
-    def _info(self, batch: Batch) -> dict[str, np.ndarray]:
-        info: dict[str, Any] = {}
-        every = np.ones(self.num_envs, dtype=bool)
-        for key in INFO_KEYS:
-            info[key] = batch.info[key]
-            info["_" + key] = every
-        info["server_time_s"] = batch.server_time_s
-        return info
+    @staticmethod
+    def _info(batch: Batch) -> dict[str, np.ndarray]:
+        return vector_info(batch)
 
 
 def make_vec(address: str, num_envs: int, seed: int = 0, **options: Any) -> HcgVectorEnv:
-    """A gymnasium vector env of ``num_envs`` envs on the server at ``address``.
+    """A gymnasium vector env of ``num_envs`` envs on the server at ``address`` (the same as
+    ``gymnasium.make_vec("hcg/PandaClutter-v0", num_envs, address=..., ...)``).
 
     Options (unset ones take the server's defaults): ``object_set`` ("procedural" or
     "household"), ``split`` ("train", "test", "all"), ``min_obstacles``, ``max_obstacles``,
     ``num_points``, ``max_target_points``, ``horizon``, ``image_size``, ``visual_meshes``,
     ``grasp_trigger_points`` (0: no automatic grasp), ``images`` (e.g.
     ``("depth", "labels")``: sent with every observation);
-    plus ``render_mode`` (``"rgb_array"`` or None) and ``transport`` ("stream" or "unary").
+    plus ``render_mode`` (``"rgb_array"`` or None), ``render_kinds`` (what ``render()`` puts
+    side by side, e.g. ``("rgb", "overview")``) and ``transport`` ("stream" or "unary").
     """
     return HcgVectorEnv(address, num_envs, seed=seed, **options)
