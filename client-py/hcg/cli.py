@@ -1,7 +1,8 @@
 """``python -m hcg``: the command line. ``info ADDRESS`` describes a server; ``render ADDRESS``
 writes pictures of a few seeded scenes; ``collect ADDRESS --out DIR`` writes expert episodes
-to a dataset (resumable); ``train offline|online``, ``eval`` and ``story`` train and evaluate
-the HCG hierarchy (``hcg.train``, needs the train extra)."""
+to a dataset (resumable); ``export DATASET --out FILE.hdf5`` writes one as HDF5 in robomimic's
+layout (needs the export extra); ``train offline|online``, ``eval`` and ``story`` train and
+evaluate the HCG hierarchy (``hcg.train``, needs the train extra)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,9 @@ from pathlib import Path
 from hcg.client import Client, HcgError
 from hcg.v1 import sim_pb2 as pb
 
-TRAIN_EXTRA = ("torch", "matplotlib", "tensorboard")
+TRAIN_EXTRA = ("torch", "matplotlib", "tensorboard", "imageio", "imageio_ffmpeg", "PIL")
+# A missing module -> the extra that installs it.
+EXTRAS = {**{name: "train" for name in TRAIN_EXTRA}, "h5py": "export"}
 
 
 def cmd_info(args: argparse.Namespace) -> None:
@@ -99,6 +102,16 @@ def cmd_collect(args: argparse.Namespace) -> None:
     print(f"{args.out}: {total} episodes ({steps} steps); this run: {ran}")
 
 
+def cmd_export(args: argparse.Namespace) -> None:
+    from hcg.data.export import export_hdf5
+
+    done = export_hdf5(args.dataset, args.out, compression=args.compression)
+    mb = done["bytes"] / 1e6
+    print(
+        f"{args.out}: {done['demos']} demos, {done['steps']} steps, {mb:.1f} MB (robomimic layout)"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hcg", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -132,6 +145,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--chunk", type=int, default=16, help="episodes per chunk file")
     p.add_argument("--timeout", type=float, default=5.0)
     p.set_defaults(func=cmd_collect)
+    p = sub.add_parser("export", help="write a dataset folder as one HDF5 file (robomimic layout)")
+    p.add_argument("dataset", help="dataset folder written by collect")
+    p.add_argument("--out", required=True, help="HDF5 file to write, e.g. data/expert.hdf5")
+    p.add_argument("--compression", default="none", choices=["none", "gzip", "lzf"])
+    p.set_defaults(func=cmd_export)
     from hcg.train.commands import add_commands
 
     add_commands(sub)
@@ -142,11 +160,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     except ModuleNotFoundError as e:
-        if e.name not in TRAIN_EXTRA:
+        extra = EXTRAS.get(e.name or "")
+        if extra is None:
             raise
         print(
-            f"error: {e.name} is not installed; `{args.command}` needs the train extra: "
-            "pip install -e 'client-py[train]' (scripts/setup.sh installs it)",
+            f"error: {e.name} is not installed; `{args.command}` needs the {extra} extra: "
+            f"pip install -e 'client-py[{extra}]' (scripts/setup.sh installs it)",
             file=sys.stderr,
         )
         return 1
