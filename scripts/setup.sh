@@ -78,8 +78,9 @@ for m in $HOUSEHOLD_MESHES; do prefixes+=("$HOUSEHOLD_MESH_PREFIX/$m.stl"); done
 unpack "$DEPS/household.stamp" "$house" "$DEPS/assets/household" "${prefixes[@]}"
 
 # The Python client: a venv with uv (which caches wheels, unlike pip here), the `hcg` package
-# editable with its pinned dependencies, torch included (the `train` extra: a 3 GB download
-# the first time). Redone when the package's metadata or the proto change.
+# editable with its pinned dependencies and every extra: `train` (torch's CUDA build with its
+# nvidia libraries: about 5.2 GB to download the first time), `video` (imageio, its ffmpeg,
+# moviepy), `export` (h5py), `test`. Redone when the package's metadata or the proto change.
 PY_STAMP="$ROOT/.venv/.hcg-stamp"
 py_inputs=$(cat "$ROOT/client-py/pyproject.toml" "$ROOT/client-py/setup.py" "$ROOT"/proto/hcg/v1/*.proto \
   | sha256sum | cut -d' ' -f1)
@@ -91,7 +92,7 @@ if [ "$(cat "$PY_STAMP" 2>/dev/null)" != "$py_inputs-$UV_VERSION" ] \
   # --compile-bytecode: torch's files are otherwise recompiled on every import where
   # PYTHONDONTWRITEBYTECODE is set (about 10 s).
   VIRTUAL_ENV="$ROOT/.venv" "$ROOT/.venv/bin/uv" pip install --quiet --compile-bytecode \
-    -e "$ROOT/client-py[test,train]"
+    -e "$ROOT/client-py[test,train,video,export]"
   echo "$py_inputs-$UV_VERSION" > "$PY_STAMP"
 fi
 

@@ -91,6 +91,23 @@ def pool_options(**options: Any) -> pb.PoolOptions:
     return o
 
 
+def options_dict(o: pb.PoolOptions) -> dict[str, Any]:
+    """The keyword arguments that give ``o`` back through ``pool_options`` (set fields only),
+    e.g. to open another pool like an existing one: ``create_pool(n, **options_dict(o))``."""
+    out: dict[str, Any] = {}
+    names = {v: k for k, v in OBJECT_SETS.items()}, {v: k for k, v in SPLITS.items()}
+    if o.object_set in names[0]:
+        out["object_set"] = names[0][o.object_set]
+    if o.split in names[1]:
+        out["split"] = names[1][o.split]
+    for name in POOL_OPTIONS:
+        if name not in ("object_set", "split", "images") and o.HasField(name):
+            out[name] = getattr(o, name)
+    if o.images:
+        out["images"] = tuple(IMAGE_NAMES[k] for k in o.images)
+    return out
+
+
 @dataclass
 class Batch:
     """One reply of Reset or Step: observation and info arrays over the pool's envs."""

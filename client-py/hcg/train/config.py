@@ -140,6 +140,10 @@ class EvalConfig:
         "open_loop_expert",
         "untrained",
     )
+    # Videos (hcg.train.video): this many episodes per row of the set ``video_set`` (or the
+    # first set evaluated), on its first scenes, in OUT/<set>/videos/<row>.mp4; 0: no videos.
+    video_episodes: int = 2
+    video_set: str = "test"
 
 
 @dataclass

@@ -11,8 +11,9 @@ Wilson score intervals over the row's episodes, mean ± std over runs, reward ±
 the episode endings, success by obstacle count, paired comparisons with HCG on the same scenes),
 ``episodes.jsonl`` (one line per episode: a rerun skips what is there) and ``eval_bars.png``.
 ``OUT/results.json`` and ``OUT/results.md`` hold every set, ``OUT/eval_bars.png`` compares them,
-``OUT/latent_plans.png`` draws the sampled plans of the first test scene, and the ``hcg`` row of
-the test set carries the measured spread of its sampled plans (``latent_spread``)."""
+``OUT/latent_plans.png`` draws the sampled plans of the first test scene, the ``hcg`` row of
+the test set carries the measured spread of its sampled plans (``latent_spread``), and
+``OUT/<set>/videos/<row>.mp4`` shows a few episodes of each row (``hcg.train.video``)."""
 
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ from hcg.train.agent import MODE_NAMES, MODES, Agent, imagine_latent_plans
 from hcg.train.config import TrainConfig
 from hcg.train.networks import Networks, load_networks, seeded_networks
 from hcg.train.progress import progress_bar
+from hcg.train.video import record_row_videos
 
 METRICS = ("success", "collision", "reward")
 # Episode endings in table order (the env's termination names); others found are appended.
@@ -449,6 +451,7 @@ def evaluate(
     e = config.eval
     with_hcg = [p for p in plans if "hcg" in p.rows]
     picture_set = next((p for p in with_hcg if p.name == "test"), with_hcg[0] if with_hcg else None)
+    video_set = next((p for p in plans if p.name == e.video_set), plans[0])
     bar = progress_bar(
         progress,
         total=sum(len(p.rows) * p.episodes_per_row for p in plans),
@@ -484,6 +487,18 @@ def evaluate(
                             log.flush()
                         if plan is picture_set and k == plan.obstacle_counts[0]:
                             draw_latent_plans(env, nets, config, device, out, plan, k)
+                        if plan is video_set and k == plan.obstacle_counts[0] and e.video_episodes:
+                            record_row_videos(
+                                address,
+                                env,
+                                [(m, row_name(m)) for m in plan.rows],
+                                plan.seeds(k, 0)[: e.video_episodes],
+                                lambda m, venv, s=plan.seed + k: make_agent(
+                                    m, nets, untrained, config, venv, device, s
+                                ),
+                                set_out / "videos",
+                                plan.seed,
+                            )
                         if plan.name == "test" and "hcg" in plan.rows and quota[k] > 0:
                             spread += scene_spreads(env, nets, config, device, plan, k, quota[k])
                     finally:
