@@ -20,6 +20,7 @@ from hcg.train.data import load_expert_steps, split_episodes  # noqa: E402
 from hcg.train.evaluate import wilson_interval  # noqa: E402
 from hcg.train.networks import load_networks, seeded_networks  # noqa: E402
 from hcg.train.offline import imitation_loss  # noqa: E402
+from hcg.video import read_frames  # noqa: E402
 
 TINY = [
     "collect.clutter_scenes=24",
@@ -48,6 +49,7 @@ TINY = [
     "eval.household_runs=1",
     'eval.validation_rows=["hcg","zero_latent"]',
     "eval.diversity_scenes=2",
+    "eval.video_episodes=1",
 ]
 
 
@@ -123,7 +125,7 @@ def test_train_resume_and_evaluate(server, datasets, tmp_path):
     proc.kill()
     proc.wait()
     assert ckpt.exists(), "no checkpoint before the kill"
-    first_step = torch.load(ckpt, weights_only=False)["step"]
+    first_step = torch.load(ckpt, weights_only=True)["step"]
     assert first_step < 160
     # Continuing needs no --config; another config is refused.
     resumed = subprocess.run(
@@ -236,6 +238,15 @@ def test_train_resume_and_evaluate(server, datasets, tmp_path):
     assert "| HCG (full) |" in (out / "results.md").read_text()
     for png in ("eval_bars.png", "latent_plans.png", "test/eval_bars.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # A video per row of the test set: its first scene, a frame per observation, the outcome
+    # held for a second; it decodes to exactly those frames.
+    for key in rows:
+        summary = json.loads((out / "test" / "videos" / f"{key}.json").read_text())
+        (ep,) = summary["episodes"]
+        assert ep["seed"] == min(e["seed"] for e in episodes if e["mode"] == key)
+        assert summary["frames"] == ep["steps"] + summary["fps"]
+        assert len(read_frames(out / "test" / "videos" / f"{key}.mp4")) == summary["frames"]
+    assert not (out / "validation" / "videos").exists()
     # A second eval reuses every recorded episode and gives the same tables.
     again = subprocess.run(
         hcg_cli("eval", server.address, "--run", str(run), "--quiet"),

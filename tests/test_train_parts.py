@@ -121,6 +121,30 @@ def test_replay_ring_and_filtered_sampling():
     assert copy.size == 10 and np.array_equal(copy.data["points"], replay.data["points"])
 
 
+def test_online_checkpoint_loads_with_weights_only(tmp_path):
+    """What the online phase checkpoints (replay, the numpy RNG's state) loads with
+    torch.load(weights_only=True), and the RNG carries on where it stopped."""
+    from hcg.train.networks import load_checkpoint, save_atomic
+
+    replay = Replay(capacity=10, num_points=8, z_dim=4)
+    replay.add_episode(episode(6, 1.0))
+    rng = np.random.default_rng(3)
+    rng.random(5)
+    save_atomic({"replay": replay.state_dict(), "rng": rng.bit_generator.state}, tmp_path / "c.pt")
+    ckpt = torch.load(tmp_path / "c.pt", weights_only=True)
+    copy = Replay(capacity=10, num_points=8, z_dim=4)
+    copy.load_state_dict(ckpt["replay"])
+    for k in replay.data:
+        assert np.array_equal(copy.data[k], replay.data[k]), k
+    resumed = np.random.default_rng()
+    resumed.bit_generator.state = load_checkpoint(tmp_path / "c.pt")["rng"]
+    assert resumed.random() == rng.random()
+    # A file with numpy objects in it is refused with a message, not run.
+    torch.save({"rng": rng}, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="older hcg"):
+        load_checkpoint(tmp_path / "old.pt")
+
+
 def test_runlog_truncates_a_resumed_phase(tmp_path):
     log = RunLog(tmp_path, tensorboard=False)
     for step in (10, 20, 30):

@@ -23,7 +23,7 @@ OUTCOME_COLOURS = {
 }
 OTHER_COLOUR = (90, 90, 90)
 RUNNING_COLOUR = (30, 30, 30)
-BANNER_PX = 20
+BANNER_PX = 30  # two lines of text
 
 
 @dataclass
@@ -77,23 +77,26 @@ def record_episodes(
     )
 
 
-def caption(frame: np.ndarray, text: str, colour=RUNNING_COLOUR) -> np.ndarray:
-    """``frame`` under a banner of ``BANNER_PX`` rows holding ``text``."""
+def caption(frame: np.ndarray, title: str, status: str, colour=RUNNING_COLOUR) -> np.ndarray:
+    """``frame`` under a banner of ``BANNER_PX`` rows: ``title`` above ``status``."""
     from PIL import Image, ImageDraw, ImageFont
 
-    h, w = frame.shape[:2]
+    w = frame.shape[1]
     banner = Image.new("RGB", (w, BANNER_PX), colour)
     draw = ImageDraw.Draw(banner)
-    draw.text((4, 3), text, fill=(255, 255, 255), font=ImageFont.load_default(size=13))
+    font = ImageFont.load_default(size=12)
+    draw.text((4, 1), title, fill=(255, 255, 255), font=font)
+    draw.text((4, 15), status, fill=(255, 255, 255), font=font)
     return np.concatenate([np.asarray(banner), np.asarray(frame, np.uint8)], axis=0)
 
 
 def episode_frames(ep: Episode, title: str, fps: int) -> list[np.ndarray]:
     """The episode's frames captioned with ``title`` and the step; the last one with the
     outcome, held for ``fps`` frames (a second)."""
-    out = [caption(f, f"{title}  scene {ep.seed}  step {t}") for t, f in enumerate(ep.frames)]
-    end = f"{title}  scene {ep.seed}: {ep.termination or 'not ended'} after {ep.steps} steps"
-    last = caption(ep.frames[-1], end, OUTCOME_COLOURS.get(ep.termination, OTHER_COLOUR))
+    out = [caption(f, title, f"scene {ep.seed}, step {t}") for t, f in enumerate(ep.frames)]
+    end = f"scene {ep.seed}: {ep.termination or 'not ended'} after {ep.steps} steps"
+    colour = OUTCOME_COLOURS.get(ep.termination, OTHER_COLOUR)
+    last = caption(ep.frames[-1], title, end, colour)
     out[-1] = last
     return out + [last] * (fps - 1)
 

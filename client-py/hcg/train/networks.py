@@ -1,12 +1,15 @@
 """All HCG networks of a run in one object, saved to and loaded from one file (``models.pt``):
 the plan encoder and plan-conditioned policy (trained jointly), the BC policy (a latent-free
 baseline), the plan sampler, the twin critic with its target copy, the option classifier and
-the single-object policy."""
+the single-object policy. Every file this package saves (``models.pt``, the checkpoints) holds
+only tensors and plain Python values, so it loads with ``torch.load(..., weights_only=True)``:
+no pickled code runs on load (``load_checkpoint``)."""
 
 from __future__ import annotations
 
 import copy
 import os
+import pickle
 from pathlib import Path
 
 import torch
@@ -49,6 +52,18 @@ def seeded_networks(config: HCGConfig, seed: int) -> Networks:
         return Networks(config)
 
 
+def load_checkpoint(path: str | Path) -> dict:
+    """A file written by ``save_atomic``, loaded with ``weights_only=True`` onto the CPU."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise ValueError(
+            f"{path} holds more than tensors and plain values (an older hcg wrote numpy objects "
+            "into checkpoints); delete it to redo that phase, or load it yourself with "
+            f"torch.load(weights_only=False) if you trust the file: {e}"
+        ) from None
+
+
 def save_atomic(obj, path: str | Path) -> None:
     """torch.save to a temporary name, then rename: a killed run never leaves half a file."""
     path = Path(path)
@@ -65,6 +80,6 @@ def load_networks(
     config: HCGConfig, path: str | Path, device: torch.device
 ) -> tuple[Networks, dict[str, bool]]:
     nets = Networks(config)
-    data = torch.load(path, map_location="cpu", weights_only=False)
+    data = load_checkpoint(path)
     nets.load_state_dict(data["state"])
     return nets.to(device), data["trained"]

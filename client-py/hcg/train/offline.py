@@ -40,7 +40,13 @@ from hcg.models import PolicyOutput, pose_loss, vae_loss
 from hcg.models.hcg import STEPS_SCALE
 from hcg.train.config import TrainConfig
 from hcg.train.data import ExpertSteps, load_expert_steps, split_episodes
-from hcg.train.networks import Networks, load_networks, save_atomic, save_networks
+from hcg.train.networks import (
+    Networks,
+    load_checkpoint,
+    load_networks,
+    save_atomic,
+    save_networks,
+)
 from hcg.train.progress import progress_bar
 from hcg.train.runlog import RunLog
 
@@ -237,7 +243,7 @@ def run_phase(nets, phase, train, val, config, device, run_dir, log, progress) -
     ckpt_path = run_dir / "checkpoints" / f"offline_{phase.name.replace('@', '_')}.pt"
     start = 0
     if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        ckpt = load_checkpoint(ckpt_path)
         nets.load_state_dict(ckpt["networks"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])

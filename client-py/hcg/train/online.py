@@ -27,7 +27,13 @@ from hcg.models import critic_target, option_loss
 from hcg.train.agent import Agent
 from hcg.train.config import TrainConfig
 from hcg.train.dagger import torch_threads
-from hcg.train.networks import Networks, load_networks, save_atomic, save_networks
+from hcg.train.networks import (
+    Networks,
+    load_checkpoint,
+    load_networks,
+    save_atomic,
+    save_networks,
+)
 from hcg.train.progress import progress_bar
 from hcg.train.replay import Replay, episode_targets
 from hcg.train.runlog import RunLog
@@ -138,13 +144,13 @@ def _train_online(address, run_dir, config: TrainConfig, device, progress) -> Ne
     ckpt_path = run_dir / "checkpoints" / "online.pt"
     env_steps, updates, episodes, credit = 0, 0, 0, 0.0
     if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        ckpt = load_checkpoint(ckpt_path)
         nets.critic.load_state_dict(ckpt["critic"])
         nets.critic_target.load_state_dict(ckpt["critic_target"])
         nets.classifier.load_state_dict(ckpt["classifier"])
         learner.load_state_dict(ckpt["learner"])
         replay.load_state_dict(ckpt["replay"])
-        rng = ckpt["rng"]
+        rng.bit_generator.state = ckpt["rng"]
         env_steps, updates, episodes = ckpt["env_steps"], ckpt["updates"], ckpt["episodes"]
         print(
             f"{TAG}: resuming at env step {env_steps} of {o.env_steps}", file=sys.stderr, flush=True
@@ -235,7 +241,7 @@ def _train_online(address, run_dir, config: TrainConfig, device, progress) -> Ne
                         "classifier": nets.classifier.state_dict(),
                         "learner": learner.state_dict(),
                         "replay": replay.state_dict(),
-                        "rng": rng,
+                        "rng": rng.bit_generator.state,
                         "env_steps": env_steps,
                         "updates": updates,
                         "episodes": episodes,

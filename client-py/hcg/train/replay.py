@@ -82,13 +82,14 @@ class Replay:
         return out
 
     def state_dict(self) -> dict:
+        """Tensors (sharing the buffers' memory) and ints: loadable with weights_only=True."""
         return {
             "size": self.size,
             "next": self.next,
-            "data": {k: v[: self.size] for k, v in self.data.items()},
+            "data": {k: torch.from_numpy(v[: self.size]) for k, v in self.data.items()},
         }
 
     def load_state_dict(self, state: dict) -> None:
         self.size, self.next = state["size"], state["next"]
         for k, v in state["data"].items():
-            self.data[k][: len(v)] = v
+            self.data[k][: len(v)] = v.numpy() if isinstance(v, torch.Tensor) else v
