@@ -69,7 +69,7 @@ def write_dataset(root: Path, episodes: int, points: int, plan: int, seed: int) 
 
 class FirstReader:
     """The reader of a0b76c8, kept here to measure against: the NpzFile stays open and each
-    ``arrays[name]`` is a fresh read and decompression of that whole array."""
+    ``arrays[name]`` reads that whole array from the zip again."""
 
     def __init__(self, root: Path):
         self.root = root

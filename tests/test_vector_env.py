@@ -245,3 +245,27 @@ def test_images_with_every_observation(server):
         assert rendered["rgb"].tobytes() == obs["rgb"].tobytes()
     finally:
         env.close()
+
+
+def test_env_client_needs_no_extra(server):
+    """The light install path: `import hcg`, the vector env, the single env and gymnasium's
+    registry with torch, h5py and imageio unimportable (as in a venv without the extras)."""
+    code = f"""
+import sys
+for name in ("torch", "h5py", "imageio", "moviepy", "matplotlib"):
+    sys.modules[name] = None  # any import of them raises ImportError
+import gymnasium as gym
+import numpy as np
+import hcg
+env = hcg.make_vec({server.address!r}, 2, seed=0, max_obstacles=1, num_points=64)
+obs, info = env.reset(seed=3)
+obs, *_ = env.step(np.zeros((2, 6), np.float32))
+assert len(env.render()) == 2
+env.close()
+one = gym.make("hcg/PandaClutter-v0", address={server.address!r}, num_points=64)
+one.reset(seed=3)
+one.close()
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
