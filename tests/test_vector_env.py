@@ -52,7 +52,7 @@ def test_reset_and_step_shapes_dtypes_and_spaces(server):
         # At most a quarter of the points are on the target (the default share).
         assert ((obs["points"][..., 3] == 0).sum(axis=1) <= 256).all()
         # A fresh episode: nothing has ended, every env was just reset.
-        assert (info["episode"] == 1).all() and (info["step"] == 0).all()
+        assert (info["episode_number"] == 1).all() and (info["step"] == 0).all()
         assert not info["success"].any() and (info["termination_name"] == "").all()
         assert info["was_reset"].all()
         obs, reward, terminated, truncated, info = env.step(
@@ -120,7 +120,7 @@ def test_episode_info_agrees_with_the_endings(server):
             np.testing.assert_array_equal(info["success"], names == "success")
             np.testing.assert_array_equal(info["collision"], names == "collision")
             np.testing.assert_array_equal(term | trunc, names != "")
-            np.testing.assert_array_equal(trunc, names == "timeout")
+            np.testing.assert_array_equal(trunc, np.isin(names, ["timeout", "unstable"]))
             np.testing.assert_array_equal(reward, info["success"] * 1.0 - info["collision"])
             ended |= set(names[names != ""].tolist())
         # Env 0's early grasp fails; the others run into the 6-step horizon.
@@ -142,7 +142,7 @@ def test_next_step_autoreset(server):
         assert info["termination_name"].tolist() == ["timeout", "timeout"]
         # The step after the end resets the env and ignores its action, even a huge one.
         obs, reward, term, trunc, info = env.step(np.full((2, 6), 5.0, np.float32))
-        assert info["was_reset"].all() and (info["episode"] == 2).all()
+        assert info["was_reset"].all() and (info["episode_number"] == 2).all()
         assert (info["step"] == 0).all() and (obs["remaining"] == 3).all()
         assert not (term | trunc).any() and (reward == 0).all()
         _, _, _, _, info = env.step(zeros)
@@ -177,8 +177,11 @@ def test_render_returns_pictures_that_agree_with_the_observation(server):
     env = hcg.make_vec(server.address, 2, seed=2, max_obstacles=3, image_size=96)
     try:
         env.reset()
-        rgb = env.render()
+        frames = env.render()  # one frame per env, as gymnasium's vector RecordVideo wants
+        assert isinstance(frames, list) and len(frames) == 2
+        rgb = np.stack(frames)
         assert rgb.shape == (2, 96, 96, 3) and rgb.dtype == np.uint8 and rgb.std() > 5
+        assert rgb.tobytes() == env.render_images(("rgb",))["rgb"].tobytes()
         images = env.render_images(("depth", "labels", "overview"), env_ids=[1])
         depth, labels = images["depth"], images["labels"]
         assert depth.shape == (1, 96, 96) and depth.dtype == np.float32
@@ -259,3 +262,27 @@ def test_images_with_every_observation(server):
         assert rendered["rgb"].tobytes() == obs["rgb"].tobytes()
     finally:
         env.close()
+
+
+def test_env_client_needs_no_extra(server):
+    """The light install path: `import hcg`, the vector env, the single env and gymnasium's
+    registry with torch, h5py and imageio unimportable (as in a venv without the extras)."""
+    code = f"""
+import sys
+for name in ("torch", "h5py", "imageio", "moviepy", "matplotlib"):
+    sys.modules[name] = None  # any import of them raises ImportError
+import gymnasium as gym
+import numpy as np
+import hcg
+env = hcg.make_vec({server.address!r}, 2, seed=0, max_obstacles=1, num_points=64)
+obs, info = env.reset(seed=3)
+obs, *_ = env.step(np.zeros((2, 6), np.float32))
+assert len(env.render()) == 2
+env.close()
+one = gym.make("hcg/PandaClutter-v0", address={server.address!r}, num_points=64)
+one.reset(seed=3)
+one.close()
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
