@@ -18,7 +18,6 @@ use clap::{Parser, Subcommand};
 use hcg_core::EnvConfig;
 use hcg_core::objects::{ObjectSet, Split};
 use hcg_core::pool::PoolConfig;
-use service::options::Limits;
 
 #[derive(Parser)]
 #[command(
@@ -46,28 +45,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Serve the gRPC API (hcg.v1) on a loopback address; the embedded default config needs no files.
-    Serve {
-        /// Address to listen on; port 0 picks a free port (printed as "listening on ADDR").
-        #[arg(long, default_value = "127.0.0.1:50051")]
-        address: std::net::SocketAddr,
-        /// Simulation threads shared by every pool (0: one per core).
-        #[arg(long, default_value_t = 0)]
-        threads: usize,
-        #[arg(long, default_value_t = Limits::default().max_envs_per_pool)]
-        max_envs_per_pool: usize,
-        /// Envs over all pools and clients.
-        #[arg(long, default_value_t = Limits::default().max_envs_total)]
-        max_envs_total: usize,
-        /// Seconds a pool may stay unused before it is closed.
-        #[arg(long, default_value_t = Limits::default().idle_timeout.as_secs_f64())]
-        idle_timeout_s: f64,
-        /// Seconds open streams get to finish after SIGINT/SIGTERM.
-        #[arg(long, default_value_t = 5.0)]
-        grace_s: f64,
-        /// Log as JSON lines instead of text.
-        #[arg(long)]
-        log_json: bool,
-    },
+    Serve(serve::ServeFlags),
     /// Run seeded episodes with the scripted grasp policy; write pictures and print a summary.
     Demo {
         #[arg(long, default_value_t = 8)]
@@ -208,38 +186,7 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     let env = env_config(&cli)?;
     match cli.command {
-        Command::Serve {
-            address,
-            threads,
-            max_envs_per_pool,
-            max_envs_total,
-            idle_timeout_s,
-            grace_s,
-            log_json,
-        } => {
-            anyhow::ensure!(
-                idle_timeout_s.is_finite() && idle_timeout_s > 0.0,
-                "--idle-timeout-s must be a positive number of seconds"
-            );
-            anyhow::ensure!(
-                grace_s.is_finite() && grace_s >= 0.0,
-                "--grace-s must be zero or more seconds"
-            );
-            serve::run(
-                env,
-                serve::ServeArgs {
-                    address,
-                    threads,
-                    limits: Limits {
-                        max_envs_per_pool,
-                        max_envs_total,
-                        idle_timeout: std::time::Duration::from_secs_f64(idle_timeout_s),
-                    },
-                    grace: std::time::Duration::from_secs_f64(grace_s),
-                    log_json,
-                },
-            )
-        }
+        Command::Serve(flags) => serve::run(env, flags.check()?),
         Command::Demo {
             episodes,
             seed,

@@ -1,29 +1,177 @@
-//! `hcg-server serve`: binds the gRPC service, logs, frees the pools of closed connections and
-//! idle pools, and shuts down gracefully on SIGINT or SIGTERM.
+//! `hcg-server serve`: its flags, the gRPC service bound behind the accept loop (and TLS and the
+//! token check when asked for), the housekeeping that frees the pools of closed connections and
+//! idle pools, and a shutdown on SIGINT or SIGTERM that waits for every pool to be freed.
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail, ensure};
 use hcg_core::EnvConfig;
 use tokio::net::TcpListener;
 use tokio::sync::mpsc;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Identity, ServerTlsConfig};
 
-use crate::service::connection::tracked_incoming;
+use crate::service::accept::{self, ConnectionLimits, KEEPALIVE_ANSWER};
+use crate::service::auth::{self, Token};
+use crate::service::budget::{ByteLimits, MAX_REPLY_CEILING_MB, MB, mb};
+use crate::service::connection::Deadlines;
 use crate::service::options::Limits;
 use crate::service::proto::simulator_server::SimulatorServer;
 use crate::service::registry::Registry;
 use crate::service::simulator::SimulatorService;
+use crate::service::teardown::LivePools;
 
+/// The flags of `serve`.
+#[derive(clap::Args)]
+pub struct ServeFlags {
+    /// Address to listen on; port 0 picks a free port (printed as "listening on ADDR").
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    address: SocketAddr,
+    /// Allow an address other than loopback. Anyone who reaches it can use the server: add a
+    /// token (--token-file or HCG_TOKEN), and TLS (--tls-cert, --tls-key) off a trusted network.
+    #[arg(long)]
+    allow_remote: bool,
+    /// PEM certificate chain for TLS (with --tls-key).
+    #[arg(long, requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// PEM private key for TLS (with --tls-cert).
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// File holding the token every request must carry (`authorization: Bearer <token>`);
+    /// without this flag, the HCG_TOKEN environment variable, if set.
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+    /// Simulation threads shared by every pool (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    #[arg(long, default_value_t = Limits::default().max_envs_per_pool)]
+    max_envs_per_pool: usize,
+    /// Envs over all pools and clients.
+    #[arg(long, default_value_t = Limits::default().max_envs_total)]
+    max_envs_total: usize,
+    /// MB (2^20 bytes) one reply may hold, estimated before the work (default: an eighth of
+    /// --max-memory-mb, at most 512).
+    #[arg(long)]
+    max_reply_mb: Option<u64>,
+    /// MB all pools together may use, estimated from their options (default: three quarters of
+    /// this machine's memory, or of its cgroup's limit).
+    #[arg(long)]
+    max_memory_mb: Option<u64>,
+    /// Seconds a pool may stay unused before it is closed.
+    #[arg(long, default_value_t = Limits::default().idle_timeout.as_secs_f64())]
+    idle_timeout_s: f64,
+    /// Open connections at most; past it the oldest connection still silent is closed, or the
+    /// new one refused.
+    #[arg(long, default_value_t = ConnectionLimits::default().max_connections)]
+    max_connections: usize,
+    /// Seconds a new connection may take to send its first bytes (HTTP/2 preface or TLS hello).
+    #[arg(long, default_value_t = ConnectionLimits::default().deadlines.handshake.as_secs_f64())]
+    handshake_timeout_s: f64,
+    /// Seconds a connection that owns no pool may go without a request before it is closed
+    /// (clients reconnect on their next call).
+    #[arg(long, default_value_t = ConnectionLimits::default().deadlines.idle.as_secs_f64())]
+    connection_idle_s: f64,
+    /// Seconds between the server's HTTP/2 pings; a client that does not answer one within 20
+    /// s is disconnected (and its pools freed).
+    #[arg(long, default_value_t = ConnectionLimits::default().keepalive.as_secs_f64())]
+    keepalive_s: f64,
+    /// Seconds open streams get to finish after SIGINT/SIGTERM, and then pools to be freed.
+    #[arg(long, default_value_t = 5.0)]
+    grace_s: f64,
+    /// Log as JSON lines instead of text.
+    #[arg(long)]
+    log_json: bool,
+}
+
+/// `serve`'s settings, checked.
 pub struct ServeArgs {
     pub address: SocketAddr,
     /// Simulation threads shared by all pools (0: one per core).
     pub threads: usize,
     pub limits: Limits,
-    /// After a shutdown signal, how long open streams may take to finish.
+    pub connections: ConnectionLimits,
+    pub tls: Option<ServerTlsConfig>,
+    pub token: Option<Token>,
+    /// After a shutdown signal, how long open streams may take to finish, and then how long
+    /// the pools may take to be freed.
     pub grace: Duration,
     pub log_json: bool,
+}
+
+fn seconds(flag: &str, value: f64, zero_ok: bool) -> Result<Duration> {
+    ensure!(
+        value.is_finite() && (value > 0.0 || (zero_ok && value == 0.0)),
+        "--{flag} must be a {} number of seconds",
+        if zero_ok { "non-negative" } else { "positive" }
+    );
+    Ok(Duration::from_secs_f64(value))
+}
+
+impl ServeFlags {
+    pub fn check(self) -> Result<ServeArgs> {
+        if !self.address.ip().is_loopback() && !self.allow_remote {
+            bail!(
+                "--address {} is not a loopback address: anyone who can reach it could drive this \
+                 server's pools. Pass --allow-remote to serve it anyway, with a token \
+                 (--token-file or HCG_TOKEN) and, off a trusted network, TLS (--tls-cert, --tls-key)",
+                self.address
+            );
+        }
+        let machine = ByteLimits::for_this_machine();
+        let max_memory_bytes = self
+            .max_memory_mb
+            .map_or(machine.max_memory_bytes, |m| m * MB);
+        let max_reply_bytes = match self.max_reply_mb {
+            Some(m) => m * MB,
+            None => (max_memory_bytes / 8).min(machine.max_reply_bytes),
+        };
+        ensure!(
+            max_memory_bytes > 0 && max_reply_bytes > 0,
+            "--max-memory-mb and --max-reply-mb must be positive"
+        );
+        ensure!(
+            max_reply_bytes <= MAX_REPLY_CEILING_MB * MB,
+            "--max-reply-mb must be at most {MAX_REPLY_CEILING_MB} (protobuf's message limit)"
+        );
+        let tls = match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => {
+                let read = |p: &PathBuf| {
+                    std::fs::read(p).with_context(|| format!("reading {}", p.display()))
+                };
+                Some(ServerTlsConfig::new().identity(Identity::from_pem(read(cert)?, read(key)?)))
+            }
+            _ => None,
+        };
+        let token = Token::load(self.token_file.as_deref()).map_err(anyhow::Error::msg)?;
+        Ok(ServeArgs {
+            address: self.address,
+            threads: self.threads,
+            limits: Limits {
+                max_envs_per_pool: self.max_envs_per_pool,
+                max_envs_total: self.max_envs_total,
+                idle_timeout: seconds("idle-timeout-s", self.idle_timeout_s, false)?,
+                bytes: ByteLimits {
+                    max_reply_bytes,
+                    max_memory_bytes,
+                },
+            },
+            connections: ConnectionLimits {
+                max_connections: self.max_connections.max(1),
+                deadlines: Deadlines {
+                    handshake: seconds("handshake-timeout-s", self.handshake_timeout_s, false)?,
+                    idle: seconds("connection-idle-s", self.connection_idle_s, false)?,
+                },
+                keepalive: seconds("keepalive-s", self.keepalive_s, false)?,
+            },
+            tls,
+            token,
+            grace: seconds("grace-s", self.grace_s, true)?,
+            log_json: self.log_json,
+        })
+    }
 }
 
 /// Routes tracing and MuJoCo's own messages to stderr: `RUST_LOG` filters (default: `info`, and
@@ -61,17 +209,26 @@ fn shutdown_signal() -> Result<impl std::future::Future<Output = ()>> {
 
 pub fn run(defaults: EnvConfig, args: ServeArgs) -> Result<()> {
     init_logging(args.log_json);
+    // Every connection takes a descriptor; the usual soft limit of 1024 is reached long
+    // before the machine's.
+    match accept::raise_open_file_limit() {
+        Ok((old, new)) if old != new => tracing::info!(old, new, "raised the open-file limit"),
+        Ok(_) => {}
+        Err(e) => tracing::warn!(error = %e, "could not raise the open-file limit"),
+    }
     let threads = rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads)
         .thread_name(|i| format!("hcg-sim-{i}"))
         .panic_handler(|_| tracing::error!("a simulation job panicked"))
         .build()
         .context("building the simulation thread pool")?;
+    let live = Arc::new(LivePools::default());
     let service = Arc::new(SimulatorService {
         registry: Arc::new(Registry::new(args.limits.clone())),
         threads: Arc::new(threads),
         defaults,
         deps_dir: hcg_core::deps_dir(),
+        live: live.clone(),
     });
     // The async runtime only moves bytes; two threads keep it off the simulation's cores.
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -80,10 +237,25 @@ pub fn run(defaults: EnvConfig, args: ServeArgs) -> Result<()> {
         .enable_all()
         .build()
         .context("building the tokio runtime")?;
-    runtime.block_on(serve(service, args))
+    let served = runtime.block_on(serve(service, &args));
+    // Handlers still running past the grace period hold pools: drop them, then wait for every
+    // pool to be freed, since freeing one while the exit handlers run crashes the process.
+    runtime.shutdown_timeout(Duration::from_millis(500));
+    let left = live.wait_all_freed(args.grace);
+    if left > 0 {
+        tracing::warn!(
+            pools = left,
+            grace_s = args.grace.as_secs_f64(),
+            "pools still being freed after the grace period; exiting without exit handlers"
+        );
+        // SAFETY: _exit ends the process at once; nothing runs after it.
+        unsafe { libc::_exit(i32::from(served.is_err())) };
+    }
+    tracing::info!("all pools freed");
+    served
 }
 
-async fn serve(service: Arc<SimulatorService>, args: ServeArgs) -> Result<()> {
+async fn serve(service: Arc<SimulatorService>, args: &ServeArgs) -> Result<()> {
     let listener = TcpListener::bind(args.address)
         .await
         .with_context(|| format!("binding {}", args.address))?;
@@ -103,29 +275,60 @@ async fn serve(service: Arc<SimulatorService>, args: ServeArgs) -> Result<()> {
             }
         })
     };
+    let limits = &args.limits;
     tracing::info!(
         address = %local,
         threads = service.threads.current_num_threads(),
-        max_envs_per_pool = args.limits.max_envs_per_pool,
-        max_envs_total = args.limits.max_envs_total,
-        idle_timeout_s = args.limits.idle_timeout.as_secs_f64(),
+        max_envs_per_pool = limits.max_envs_per_pool,
+        max_envs_total = limits.max_envs_total,
+        max_reply_mb = mb(limits.bytes.max_reply_bytes),
+        max_memory_mb = mb(limits.bytes.max_memory_bytes),
+        idle_timeout_s = limits.idle_timeout.as_secs_f64(),
+        max_connections = args.connections.max_connections,
+        tls = args.tls.is_some(),
+        token = args.token.is_some(),
         mujoco = %crate::service::mujoco_version(),
         "serving hcg.v1"
     );
+    if !local.ip().is_loopback() {
+        tracing::warn!(address = %local, tls = args.tls.is_some(), token = args.token.is_some(),
+        "serving beyond this machine (--allow-remote): anyone who reaches this address can {}",
+        match (args.token.is_some(), args.tls.is_some()) {
+            (false, _) => "create, step and exhaust pools: set a token (--token-file or HCG_TOKEN)",
+            (true, false) => "read the token and the observations off the wire: add TLS unless the network is trusted",
+            (true, true) => "try tokens; only clients with the token are served",
+        });
+    }
     let shutdown = shutdown_signal()?;
     // Tests and scripts read this line to learn the port when they bind port 0.
     println!("listening on {local}");
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let server = tonic::transport::Server::builder()
-        .add_service(
-            SimulatorServer::new(service.clone())
-                .max_decoding_message_size(256 << 20)
-                .max_encoding_message_size(1 << 30),
-        )
-        .serve_with_incoming_shutdown(tracked_incoming(listener, closed_tx), async move {
-            shutdown.await;
-            let _ = stop_tx.send(true);
-        });
+    let mut builder = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(args.connections.keepalive))
+        .http2_keepalive_timeout(Some(KEEPALIVE_ANSWER));
+    if let Some(tls) = &args.tls {
+        builder = builder
+            .tls_config(tls.clone())
+            .context("the TLS certificate or key")?;
+    }
+    // Replies are refused past --max-reply-mb before they are built; tonic's own limit is only
+    // a backstop above it.
+    let encode_limit = (limits.bytes.max_reply_bytes + 64 * MB).min((2 << 30) - 1) as usize;
+    let token = args.token.clone();
+    let simulator = SimulatorServer::new(service.clone())
+        .max_decoding_message_size(256 << 20)
+        .max_encoding_message_size(encode_limit);
+    let server = builder
+        .add_service(InterceptedService::new(simulator, move |req| {
+            auth::check(token.as_ref(), req)
+        }))
+        .serve_with_incoming_shutdown(
+            accept::incoming(listener, closed_tx, args.connections.clone()),
+            async move {
+                shutdown.await;
+                let _ = stop_tx.send(true);
+            },
+        );
     let grace = args.grace;
     let forced = async move {
         let mut rx = stop_rx;
@@ -137,8 +340,7 @@ async fn serve(service: Arc<SimulatorService>, args: ServeArgs) -> Result<()> {
         _ = forced => tracing::warn!(grace_s = grace.as_secs_f64(), "streams still open after the grace period; stopping anyway"),
     }
     housekeeping.abort();
-    let pools = service.registry.remove_all();
-    tracing::info!(pools = pools.len(), "stopped");
-    drop(pools);
+    let pools = service.close_all();
+    tracing::info!(pools, "stopped");
     Ok(())
 }

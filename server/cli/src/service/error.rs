@@ -8,7 +8,11 @@ use tonic::{Code, Status};
 pub enum ServiceError {
     #[error("{field}: {reason}")]
     InvalidArgument { field: &'static str, reason: String },
-    #[error("no pool {pool:?} (closed, timed out after being idle, or never created)")]
+    /// Also for pools of other connections: ids must not tell which exist.
+    #[error(
+        "no pool {pool:?} on this connection (closed, timed out after being idle, never \
+         created, or created on another connection)"
+    )]
     UnknownPool { pool: String },
     #[error("{0}")]
     Exhausted(String),
@@ -18,6 +22,13 @@ pub enum ServiceError {
     Panicked { pool: String, message: String },
     #[error("the server is shutting down")]
     ShuttingDown,
+    #[error(
+        "this server needs a token: send `authorization: Bearer <token>` (the Python client \
+         takes token= or HCG_TOKEN)"
+    )]
+    Unauthenticated,
+    #[error("{0}")]
+    Internal(String),
     #[error(transparent)]
     Core(#[from] CoreError),
 }
@@ -25,6 +36,20 @@ pub enum ServiceError {
 impl ServiceError {
     pub fn invalid(field: &'static str, reason: String) -> Self {
         Self::InvalidArgument { field, reason }
+    }
+
+    pub fn unknown_pool(id: &str) -> Self {
+        Self::UnknownPool { pool: echo(id) }
+    }
+}
+
+/// A client's value as an error message may quote it: at most `ECHO_CHARS` characters, so a
+/// huge value cannot overflow the client's header limit (statuses travel in headers).
+pub fn echo(value: &str) -> String {
+    const ECHO_CHARS: usize = 64;
+    match value.char_indices().nth(ECHO_CHARS) {
+        None => value.to_string(),
+        Some((cut, _)) => format!("{}... ({} bytes)", &value[..cut], value.len()),
     }
 }
 
@@ -37,6 +62,8 @@ impl From<ServiceError> for Status {
             ServiceError::Precondition(_) => Code::FailedPrecondition,
             ServiceError::Panicked { .. } => Code::Internal,
             ServiceError::ShuttingDown => Code::Unavailable,
+            ServiceError::Unauthenticated => Code::Unauthenticated,
+            ServiceError::Internal(_) => Code::Internal,
             ServiceError::Core(core) => match core {
                 CoreError::Config { .. }
                 | CoreError::NonFiniteAction { .. }
@@ -72,5 +99,16 @@ mod tests {
         assert_eq!(s.code(), Code::NotFound);
         let s: Status = ServiceError::Core(CoreError::EpisodeOver { env: 0 }).into();
         assert_eq!(s.code(), Code::FailedPrecondition);
+    }
+
+    #[test]
+    fn echoed_values_are_capped() {
+        assert_eq!(echo("pool-12"), "pool-12");
+        let huge = "x".repeat(1 << 20);
+        let s: Status = ServiceError::unknown_pool(&huge).into();
+        assert!(s.message().len() < 300, "{}", s.message().len());
+        assert!(s.message().contains("(1048576 bytes)"));
+        // Cuts fall between characters.
+        assert!(echo(&"é".repeat(100)).starts_with(&"é".repeat(64)));
     }
 }

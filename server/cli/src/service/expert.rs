@@ -7,7 +7,7 @@ use nalgebra::Isometry3;
 
 use super::error::ServiceError;
 use super::proto;
-use super::tensor;
+use super::tensor::{self, matrix};
 
 /// The planner's settings for a request's optional time budget.
 pub fn planner_params(time_budget_s: Option<f64>) -> Result<PlannerParams, ServiceError> {
@@ -61,12 +61,6 @@ pub fn rollout_params(
         p.perturb_rotation_rad = r;
     }
     Ok(p)
-}
-
-/// A pose as a row-major 4 x 4 homogeneous matrix.
-pub fn matrix(iso: &Isometry3<f64>) -> [f64; 16] {
-    let m = iso.to_homogeneous();
-    std::array::from_fn(|k| m[(k / 4, k % 4)])
 }
 
 fn poses(list: &[Isometry3<f64>]) -> proto::Tensor {
@@ -147,7 +141,7 @@ pub fn rollout_episode(
     proto::RolloutEpisode {
         scene_seed: e.scene_seed,
         failure: e.failure.unwrap_or_default(),
-        termination: super::simulator::termination_code(e.termination) as i32,
+        termination: super::reply::termination_code(e.termination) as i32,
         steps: t as u32,
         planning_time_s: e.planning_time_s,
         replans: e.replans,

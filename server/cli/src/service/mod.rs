@@ -1,13 +1,20 @@
 //! The gRPC service over the simulation core: the generated `hcg.v1` code, tensors on the wire,
-//! the pool registry, connection tracking, and the handlers. Only handlers touch tonic types
-//! and only `error` maps errors to statuses.
+//! the pool registry (owners, limits in envs and bytes), byte budgets, the token check, the
+//! accept loop and connection tracking, pool teardown, and the handlers. Only handlers touch
+//! tonic request types and only `error` maps errors to statuses.
 
+pub mod accept;
+pub mod auth;
+pub mod budget;
 pub mod connection;
 pub mod error;
 pub mod expert;
+pub mod jobs;
 pub mod options;
 pub mod registry;
+pub mod reply;
 pub mod simulator;
+pub mod teardown;
 pub mod tensor;
 
 pub mod proto {

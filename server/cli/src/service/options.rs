@@ -4,6 +4,7 @@
 use hcg_core::objects::{ObjectSet, Split};
 use hcg_core::{EnvConfig, PoolConfig};
 
+use super::budget::ByteLimits;
 use super::error::ServiceError;
 use super::proto;
 
@@ -14,6 +15,7 @@ pub struct Limits {
     pub max_envs_total: usize,
     /// A pool unused this long is closed.
     pub idle_timeout: std::time::Duration,
+    pub bytes: ByteLimits,
 }
 
 impl Default for Limits {
@@ -22,6 +24,7 @@ impl Default for Limits {
             max_envs_per_pool: 128,
             max_envs_total: 256,
             idle_timeout: std::time::Duration::from_secs(600),
+            bytes: ByteLimits::for_this_machine(),
         }
     }
 }
@@ -123,21 +126,29 @@ pub fn pool_config(
 pub fn step_images(
     options: Option<&proto::PoolOptions>,
 ) -> Result<Vec<proto::ImageKind>, ServiceError> {
-    let Some(o) = options else {
-        return Ok(Vec::new());
-    };
+    match options {
+        Some(o) => image_kinds("options.images", &o.images),
+        None => Ok(Vec::new()),
+    }
+}
+
+/// A list of image kinds, each known and listed once (so a list holds at most four).
+pub fn image_kinds(
+    field: &'static str,
+    list: &[i32],
+) -> Result<Vec<proto::ImageKind>, ServiceError> {
     let mut kinds: Vec<proto::ImageKind> = Vec::new();
-    for &k in &o.images {
+    for &k in list {
         match proto::ImageKind::try_from(k) {
             Ok(proto::ImageKind::Unspecified) | Err(_) => {
                 return Err(ServiceError::invalid(
-                    "options.images",
+                    field,
                     format!("unknown image kind {k}"),
                 ));
             }
             Ok(kind) if kinds.contains(&kind) => {
                 return Err(ServiceError::invalid(
-                    "options.images",
+                    field,
                     format!("{} is listed twice", kind.as_str_name()),
                 ));
             }
@@ -237,6 +248,12 @@ mod tests {
             pool_config(&request(129, Default::default()), &d, &l),
             Err(ServiceError::Exhausted(_))
         ));
+        let e = image_kinds("kinds", &[2, 3, 2]).unwrap_err().to_string();
+        assert!(
+            e.contains("kinds") && e.contains("IMAGE_KIND_DEPTH is listed twice"),
+            "{e}"
+        );
+        assert!(image_kinds("kinds", &[0]).is_err() && image_kinds("kinds", &[9]).is_err());
         let o = proto::PoolOptions {
             object_set: 9,
             ..Default::default()

@@ -1,32 +1,66 @@
-//! The open pools of all clients: ids, owners, limits, and the rules that free a pool (closed by
-//! its client, its client's connection gone, or idle past the timeout).
+//! The open pools of all clients: ids, owners, limits in envs and bytes, and the rules that free
+//! a pool (closed by its client, its client's connection gone, or idle past the timeout). A pool
+//! is only visible to the connection that created it.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use hcg_core::EnvPool;
-
-use super::connection::ConnectionId;
+use super::budget::mb;
+use super::connection::{ConnectionId, ConnectionInfo, Hold};
 use super::error::ServiceError;
 use super::options::Limits;
 use super::proto::ImageKind;
+use super::teardown::LivePool;
+
+/// Random bytes in a pool id: ids cannot be guessed from other ids.
+const ID_RANDOM_BYTES: usize = 16;
+/// Characters of an id that logs show ("pool-" and 8 hex digits): enough to follow a pool
+/// through the log, far too few to use it.
+const LOG_ID_CHARS: usize = 13;
+
+/// The start of a pool id (or of what a client sent as one), for logs.
+pub fn log_prefix(id: &str) -> &str {
+    match id.char_indices().nth(LOG_ID_CHARS) {
+        Some((cut, _)) => &id[..cut],
+        None => id,
+    }
+}
+
+/// A new pool id: "pool-" and 32 hex digits from the OS's random source.
+fn new_pool_id() -> Result<String, ServiceError> {
+    let mut bytes = [0u8; ID_RANDOM_BYTES];
+    getrandom::fill(&mut bytes)
+        .map_err(|e| ServiceError::Internal(format!("the OS random source failed: {e}")))?;
+    let hex: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+    Ok(format!("pool-{hex}"))
+}
 
 /// One open pool. The async mutex serialises requests on the pool; the guard is moved into the
 /// rayon job that does the work, so no async thread ever waits on the simulation.
 pub struct PoolEntry {
     pub id: String,
     pub num_envs: usize,
-    pub owner: Option<ConnectionId>,
+    pub image_size: u32,
+    /// The memory the pool is counted for (`budget::pool_bytes`).
+    pub bytes: u64,
+    owner: Option<ConnectionId>,
+    /// Keeps the owner's connection from idling out while the pool is open.
+    _owner_hold: Option<Hold>,
     /// Images sent with every Reset and Step reply of this pool.
     pub step_images: Vec<ImageKind>,
-    pub pool: Arc<tokio::sync::Mutex<EnvPool>>,
+    pub pool: Arc<tokio::sync::Mutex<LivePool>>,
     last_used: Mutex<Instant>,
     in_flight: AtomicUsize,
 }
 
 impl PoolEntry {
+    /// The start of the id, for logs.
+    pub fn log_id(&self) -> &str {
+        log_prefix(&self.id)
+    }
+
     /// Marks the pool busy until the guard drops, so the idle reaper leaves it alone.
     pub fn begin_use(self: &Arc<Self>) -> UseGuard {
         self.in_flight.fetch_add(1, Ordering::SeqCst);
@@ -51,53 +85,67 @@ impl Drop for UseGuard {
 #[derive(Default)]
 struct State {
     pools: HashMap<String, Arc<PoolEntry>>,
-    /// Envs of pools being built, counted against the total limit before they exist.
+    /// Envs and bytes of pools being built (and of rollouts and renders running), counted
+    /// against the limits before they exist.
     reserved_envs: usize,
-    created: u64,
+    reserved_bytes: u64,
 }
 
 impl State {
     fn envs(&self) -> usize {
         self.pools.values().map(|p| p.num_envs).sum::<usize>() + self.reserved_envs
     }
+
+    fn bytes(&self) -> u64 {
+        self.pools.values().map(|p| p.bytes).sum::<u64>() + self.reserved_bytes
+    }
 }
 
 pub struct Registry {
     state: Mutex<State>,
     pub limits: Limits,
-    /// Makes pool ids of different server runs differ.
-    salt: u64,
 }
 
-/// Envs counted against the limit while their pool is built (or, for a rollout, while it
-/// runs); released on drop unless the pool was inserted.
+/// Envs and bytes counted against the limits while their pool is built (or, for a rollout or
+/// a render, while it runs); released on drop unless the pool was inserted.
 pub struct Reservation {
     registry: Arc<Registry>,
     envs: usize,
+    bytes: u64,
 }
 
 impl Drop for Reservation {
     fn drop(&mut self) {
-        self.registry.state.lock().unwrap().reserved_envs -= self.envs;
+        let mut s = self.registry.state.lock().unwrap();
+        s.reserved_envs -= self.envs;
+        s.reserved_bytes -= self.bytes;
     }
+}
+
+/// The usage of all clients together (no client sees another's pools).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Usage {
+    pub pools: usize,
+    pub envs: usize,
+    pub bytes: u64,
 }
 
 impl Registry {
     pub fn new(limits: Limits) -> Self {
-        let salt = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_nanos() as u64)
-            .unwrap_or(0)
-            ^ std::process::id() as u64;
         Self {
             state: Mutex::default(),
             limits,
-            salt: hcg_core::rng::mix_seed(&[salt]),
         }
     }
 
-    /// Counts `envs` against the server's total before the pool is built.
-    pub fn reserve(self: &Arc<Self>, envs: usize) -> Result<Reservation, ServiceError> {
+    /// Counts `envs` and `bytes` against the server's totals before the work starts; `what`
+    /// says what needs them, for the message.
+    pub fn reserve(
+        self: &Arc<Self>,
+        envs: usize,
+        bytes: u64,
+        what: &str,
+    ) -> Result<Reservation, ServiceError> {
         let mut s = self.state.lock().unwrap();
         let in_use = s.envs();
         if in_use + envs > self.limits.max_envs_total {
@@ -108,59 +156,91 @@ impl Registry {
                 self.limits.max_envs_total
             )));
         }
+        let max = self.limits.bytes.max_memory_bytes;
+        let used = s.bytes();
+        if used + bytes > max {
+            return Err(ServiceError::Exhausted(format!(
+                "{what} needs about {:.0} MB, and the server's pools already use {:.0} MB of \
+                 its {:.0} MB (--max-memory-mb); use fewer envs, smaller images or fewer image \
+                 kinds, or close pools",
+                mb(bytes),
+                mb(used),
+                mb(max)
+            )));
+        }
         s.reserved_envs += envs;
+        s.reserved_bytes += bytes;
         Ok(Reservation {
             registry: self.clone(),
             envs,
+            bytes,
         })
     }
 
-    /// Registers a built pool under a new id.
+    /// Registers a built pool under a new id, owned by `owner`'s connection.
     pub fn insert(
         &self,
         mut reservation: Reservation,
-        pool: EnvPool,
-        owner: Option<ConnectionId>,
+        pool: LivePool,
+        owner: Option<&ConnectionInfo>,
         step_images: Vec<ImageKind>,
-    ) -> Arc<PoolEntry> {
+    ) -> Result<Arc<PoolEntry>, ServiceError> {
+        let id = new_pool_id()?;
         let mut s = self.state.lock().unwrap();
-        s.created += 1;
-        let id = format!(
-            "pool-{}-{:08x}",
-            s.created,
-            hcg_core::rng::mix_seed(&[self.salt, s.created]) as u32
-        );
         let entry = Arc::new(PoolEntry {
             id: id.clone(),
             num_envs: pool.len(),
-            owner,
+            image_size: pool.config().env.image_size,
+            bytes: reservation.bytes,
+            owner: owner.map(|c| c.id),
+            _owner_hold: owner.map(|c| c.activity.hold()),
             step_images,
             pool: Arc::new(tokio::sync::Mutex::new(pool)),
             last_used: Mutex::new(Instant::now()),
             in_flight: AtomicUsize::new(0),
         });
         s.pools.insert(id, entry.clone());
-        // The envs are now counted by the pool itself (the emptied reservation drops after the
-        // lock is released).
+        // The envs and bytes are now counted by the pool itself (the emptied reservation drops
+        // after the lock is released).
         s.reserved_envs -= reservation.envs;
+        s.reserved_bytes -= reservation.bytes;
         reservation.envs = 0;
-        entry
+        reservation.bytes = 0;
+        Ok(entry)
     }
 
-    pub fn get(&self, id: &str) -> Result<Arc<PoolEntry>, ServiceError> {
+    /// Pool `id` if `caller` owns it; anyone else gets the same answer as for an unknown id.
+    pub fn get(
+        &self,
+        id: &str,
+        caller: Option<ConnectionId>,
+    ) -> Result<Arc<PoolEntry>, ServiceError> {
         self.state
             .lock()
             .unwrap()
             .pools
             .get(id)
+            .filter(|p| p.owner == caller)
             .cloned()
-            .ok_or_else(|| ServiceError::UnknownPool {
-                pool: id.to_string(),
-            })
+            .ok_or_else(|| ServiceError::unknown_pool(id))
     }
 
-    pub fn remove(&self, id: &str) -> Option<Arc<PoolEntry>> {
-        self.state.lock().unwrap().pools.remove(id)
+    /// Removes pool `id` if `caller` owns it.
+    pub fn remove(
+        &self,
+        id: &str,
+        caller: Option<ConnectionId>,
+    ) -> Result<Arc<PoolEntry>, ServiceError> {
+        let mut s = self.state.lock().unwrap();
+        match s.pools.get(id) {
+            Some(p) if p.owner == caller => Ok(s.pools.remove(id).expect("present")),
+            _ => Err(ServiceError::unknown_pool(id)),
+        }
+    }
+
+    /// Removes a pool the server itself closes (its simulation panicked).
+    pub fn discard(&self, id: &str) {
+        self.state.lock().unwrap().pools.remove(id);
     }
 
     /// Removes the pools a closed connection created.
@@ -193,44 +273,121 @@ impl Registry {
         ids.iter().filter_map(|id| s.pools.remove(id)).collect()
     }
 
-    /// (pools open, envs in use or being built).
-    pub fn usage(&self) -> (usize, usize) {
+    /// Pools open, envs and bytes in use or being built, over all clients.
+    pub fn usage(&self) -> Usage {
         let s = self.state.lock().unwrap();
-        (s.pools.len(), s.envs())
+        Usage {
+            pools: s.pools.len(),
+            envs: s.envs(),
+            bytes: s.bytes(),
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
+    use super::super::budget::{ByteLimits, MB};
+    use super::super::connection::Activity;
+    use super::super::teardown::LivePools;
     use super::*;
 
-    fn registry(total: usize) -> Arc<Registry> {
+    fn registry(total: usize, max_memory_mb: u64) -> Arc<Registry> {
         Arc::new(Registry::new(Limits {
             max_envs_total: total,
+            bytes: ByteLimits {
+                max_reply_bytes: MB,
+                max_memory_bytes: max_memory_mb * MB,
+            },
             ..Limits::default()
         }))
     }
 
+    fn connection(id: u64) -> ConnectionInfo {
+        ConnectionInfo {
+            id: ConnectionId(id),
+            peer: None,
+            activity: Activity::new(),
+        }
+    }
+
+    fn one_env_pool() -> LivePool {
+        let cfg = hcg_core::PoolConfig {
+            num_envs: 1,
+            threads: 1,
+            ..Default::default()
+        };
+        let pool = hcg_core::EnvPool::new(cfg, &hcg_core::deps_dir()).expect("a pool");
+        Arc::new(LivePools::default()).track(pool)
+    }
+
     #[test]
-    fn reservations_count_against_the_total_until_dropped() {
-        let r = registry(10);
-        let a = r.reserve(6).unwrap();
-        let e = r.reserve(5).err().expect("past the limit");
+    fn reservations_count_against_the_totals_until_dropped() {
+        let r = registry(10, 100);
+        let a = r.reserve(6, 10 * MB, "a").unwrap();
+        let e = r.reserve(5, 0, "b").err().expect("past the env limit");
         assert!(
             matches!(e, ServiceError::Exhausted(ref m) if m.contains("limit of 10")),
             "{e}"
         );
-        assert_eq!(r.usage(), (0, 6));
-        drop(a); // a pool that failed to build gives its envs back
-        assert_eq!(r.usage(), (0, 0));
-        let _b = r.reserve(10).unwrap();
+        let e = r
+            .reserve(1, 91 * MB, "this pool")
+            .err()
+            .expect("past the byte limit");
+        let m = e.to_string();
+        assert!(
+            m.contains("this pool needs about 91 MB") && m.contains("10 MB of its 100 MB"),
+            "{m}"
+        );
+        assert_eq!(
+            r.usage(),
+            Usage {
+                pools: 0,
+                envs: 6,
+                bytes: 10 * MB
+            }
+        );
+        drop(a); // a pool that failed to build gives its envs and bytes back
+        assert_eq!(r.usage().envs + r.usage().bytes as usize, 0);
+        let _b = r.reserve(10, 100 * MB, "c").unwrap();
     }
 
     #[test]
-    fn unknown_pools_are_named() {
-        let r = registry(4);
-        let e = r.get("pool-7-deadbeef").err().unwrap();
-        assert!(e.to_string().contains("pool-7-deadbeef"));
-        assert!(r.remove("pool-7-deadbeef").is_none());
+    fn a_pool_is_invisible_to_other_connections() {
+        let r = registry(4, 1000);
+        let (owner, other) = (connection(1), connection(2));
+        let reservation = r.reserve(1, MB, "a pool").unwrap();
+        let entry = r
+            .insert(reservation, one_env_pool(), Some(&owner), Vec::new())
+            .unwrap();
+        assert_eq!(r.usage().bytes, MB);
+        assert!(
+            owner.activity.hold_count() == 1,
+            "the pool holds its connection"
+        );
+        let theirs = r.get(&entry.id, Some(other.id)).err().unwrap();
+        let unknown = r.get("pool-00", Some(other.id)).err().unwrap();
+        // The same answer as for an id that does not exist, so ids are not an oracle.
+        assert_eq!(
+            theirs.to_string().replace(&entry.id, "ID"),
+            unknown.to_string().replace("pool-00", "ID")
+        );
+        assert!(r.remove(&entry.id, Some(other.id)).is_err());
+        assert!(r.remove(&entry.id, None).is_err());
+        assert!(r.get(&entry.id, Some(owner.id)).is_ok());
+        let removed = r.remove(&entry.id, Some(owner.id)).unwrap();
+        drop((entry, removed));
+        assert_eq!(owner.activity.hold_count(), 0);
+    }
+
+    #[test]
+    fn ids_are_random_and_logs_show_a_prefix() {
+        let ids: Vec<String> = (0..1000).map(|_| new_pool_id().unwrap()).collect();
+        assert!(
+            ids.iter()
+                .all(|id| id.len() == 5 + 32 && id.starts_with("pool-"))
+        );
+        // 64 random bits: a repeat among 1000 ids has odds of 3e-14.
+        let prefixes: std::collections::HashSet<&str> = ids.iter().map(|id| &id[..21]).collect();
+        assert_eq!(prefixes.len(), 1000);
     }
 }

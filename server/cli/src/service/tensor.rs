@@ -2,8 +2,16 @@
 //! field for the whole batch. Encoding copies each buffer once; decoding checks the dtype and
 //! the shape before it reads a byte.
 
+use nalgebra::Isometry3;
+
 use super::error::ServiceError;
 use super::proto::{Dtype, Tensor};
+
+/// A pose as a row-major 4 x 4 homogeneous matrix.
+pub fn matrix(iso: &Isometry3<f64>) -> [f64; 16] {
+    let m = iso.to_homogeneous();
+    std::array::from_fn(|k| m[(k / 4, k % 4)])
+}
 
 // The wire format is little-endian and the buffers are cast, not converted.
 #[cfg(target_endian = "big")]

@@ -1,0 +1,171 @@
+//! Replies from a pool's state: the batch of a Reset or Step (one buffer per field), images,
+//! and the env ids a request lists, checked.
+
+use std::time::Instant;
+
+use hcg_core::EnvPool;
+use hcg_core::episode::Termination;
+
+use super::error::ServiceError;
+use super::proto;
+use super::tensor;
+
+/// Packs the whole pool's batch into one reply, one buffer per field, with the images the
+/// pool asked for.
+pub fn batch_response(
+    pool: &mut EnvPool,
+    images: &[proto::ImageKind],
+    started: Instant,
+) -> Result<proto::StepResponse, ServiceError> {
+    let all: Vec<usize> = (0..pool.len()).collect();
+    let images = images
+        .iter()
+        .map(|&kind| {
+            Ok(proto::RenderedImages {
+                kind: kind as i32,
+                pixels: Some(render_images(pool, &all, kind)?),
+            })
+        })
+        .collect::<Result<Vec<_>, ServiceError>>()?;
+    let b = pool.len();
+    let p = pool.config().env.num_points;
+    let world_from_ee: Vec<f64> = (0..b)
+        .flat_map(|i| {
+            let pose = pool
+                .env(i)
+                .and_then(|e| e.world_from_ee())
+                .unwrap_or_else(nalgebra::Isometry3::identity);
+            tensor::matrix(&pose)
+        })
+        .collect();
+    let batch = &pool.batch;
+    let infos = &batch.infos;
+    let f32_of = |f: fn(&hcg_core::StepInfo) -> f32| {
+        tensor::f32s(&infos.iter().map(f).collect::<Vec<_>>(), &[b])
+    };
+    let u32_of = |f: fn(&hcg_core::StepInfo) -> u32| {
+        tensor::u32s(&infos.iter().map(f).collect::<Vec<_>>(), &[b])
+    };
+    let u64_of = |f: fn(&hcg_core::StepInfo) -> u64| {
+        tensor::u64s(&infos.iter().map(f).collect::<Vec<_>>(), &[b])
+    };
+    let bool_of = |f: fn(&hcg_core::StepInfo) -> bool| tensor::bools(infos.iter().map(f), &[b]);
+    Ok(proto::StepResponse {
+        observation: Some(proto::Observation {
+            points: Some(tensor::f32s(&batch.points, &[b, p, 4])),
+            joints: Some(tensor::f32s(&batch.joints, &[b, hcg_core::env::JOINT_DIMS])),
+            remaining: Some(tensor::u32s(&batch.remaining, &[b])),
+        }),
+        info: Some(proto::EpisodeInfo {
+            reward: Some(f32_of(|i| i.reward)),
+            done: Some(bool_of(|i| i.done)),
+            success: Some(bool_of(|i| i.success)),
+            collision: Some(bool_of(|i| i.collision)),
+            lifted_m: Some(f32_of(|i| i.lifted_m)),
+            termination: Some(tensor::u8s(
+                infos
+                    .iter()
+                    .map(|i| termination_code(i.termination) as u8)
+                    .collect(),
+                &[b],
+            )),
+            episode: Some(u64_of(|i| i.episode)),
+            scene_seed: Some(u64_of(|i| i.scene_seed)),
+            step: Some(u32_of(|i| i.step)),
+            target_pixels: Some(u32_of(|i| i.target_pixels)),
+            fresh_target_points: Some(u32_of(|i| i.fresh_target_points)),
+            grasp_attempted: Some(bool_of(|i| i.grasp_attempted)),
+            was_reset: Some(tensor::bools(batch.was_reset.iter().copied(), &[b])),
+            world_from_ee: Some(tensor::f64s(&world_from_ee, &[b, 4, 4])),
+        }),
+        server_time_s: started.elapsed().as_secs_f64(),
+        images,
+    })
+}
+
+pub fn termination_code(t: Option<Termination>) -> proto::Termination {
+    match t {
+        None => proto::Termination::None,
+        Some(Termination::Success) => proto::Termination::Success,
+        Some(Termination::Collision) => proto::Termination::Collision,
+        Some(Termination::Dropped) => proto::Termination::Dropped,
+        Some(Termination::Timeout) => proto::Termination::Timeout,
+        Some(Termination::FailedGrasp) => proto::Termination::FailedGrasp,
+        Some(Termination::Unstable) => proto::Termination::Unstable,
+    }
+}
+
+/// Checks env ids against the pool size; empty means every env.
+pub fn env_ids(ids: &[u32], num_envs: usize) -> Result<Vec<usize>, ServiceError> {
+    if ids.is_empty() {
+        return Ok((0..num_envs).collect());
+    }
+    let mut seen = vec![false; num_envs];
+    ids.iter()
+        .map(|&i| {
+            let i = i as usize;
+            if i >= num_envs {
+                return Err(ServiceError::invalid(
+                    "env_ids",
+                    format!("env id {i} out of range for a pool of {num_envs}"),
+                ));
+            }
+            if std::mem::replace(&mut seen[i], true) {
+                return Err(ServiceError::invalid(
+                    "env_ids",
+                    format!("env id {i} is listed twice"),
+                ));
+            }
+            Ok(i)
+        })
+        .collect()
+}
+
+/// Refuses envs that were never reset (they have nothing to draw or plan from).
+pub fn require_scenes(pool: &EnvPool, ids: &[usize]) -> Result<(), ServiceError> {
+    match ids
+        .iter()
+        .find(|&&i| pool.env(i).and_then(|e| e.world_from_ee()).is_none())
+    {
+        Some(i) => Err(ServiceError::Precondition(format!(
+            "env {i} has no scene yet: call Reset first"
+        ))),
+        None => Ok(()),
+    }
+}
+
+pub fn render_images(
+    pool: &mut EnvPool,
+    ids: &[usize],
+    kind: proto::ImageKind,
+) -> Result<proto::Tensor, ServiceError> {
+    let size = pool.config().env.image_size as usize;
+    let n = ids.len();
+    require_scenes(pool, ids)?;
+    Ok(match kind {
+        proto::ImageKind::Rgb | proto::ImageKind::Overview => {
+            let out = pool.render_rgb(ids, kind == proto::ImageKind::Overview)?;
+            tensor::u8s(out, &[n, size, size, 3])
+        }
+        proto::ImageKind::Depth => {
+            let mut out = Vec::with_capacity(n * size * size);
+            for &i in ids {
+                out.extend_from_slice(&pool.env(i).expect("checked").frame().depth_m);
+            }
+            tensor::f32s(&out, &[n, size, size])
+        }
+        proto::ImageKind::Labels => {
+            let mut out = Vec::with_capacity(n * size * size);
+            for &i in ids {
+                out.extend_from_slice(&pool.env(i).expect("checked").frame().labels);
+            }
+            tensor::u8s(out, &[n, size, size])
+        }
+        proto::ImageKind::Unspecified => {
+            return Err(ServiceError::invalid(
+                "kinds",
+                "IMAGE_KIND_UNSPECIFIED is not an image".into(),
+            ));
+        }
+    })
+}
