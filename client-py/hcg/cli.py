@@ -25,6 +25,11 @@ def cmd_info(args: argparse.Namespace) -> None:
         ("simulation threads", info.threads),
         ("envs in use", f"{info.envs_in_use} in {info.pools_open} pools"),
         ("limits", f"{info.max_envs_per_pool} envs per pool, {info.max_envs_total} in all"),
+        (
+            "byte limits",
+            f"{info.max_reply_mb:g} MB per reply, {info.max_memory_mb:.0f} MB for all pools "
+            f"({info.memory_in_use_mb:.0f} MB in use)",
+        ),
         ("idle pools closed after", f"{info.idle_timeout_s:g} s"),
         ("default objects", f"{pb.ObjectSet.Name(o.object_set)} / {pb.Split.Name(o.split)}"),
         ("default obstacles", f"{o.min_obstacles}-{o.max_obstacles}"),

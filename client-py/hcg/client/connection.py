@@ -1,12 +1,21 @@
 """The low-level client: one gRPC channel to a server, pools, and batched calls that return
-numpy arrays. Every failure is raised as ``HcgError``."""
+numpy arrays. Every failure is raised as ``HcgError``.
+
+Every unary call has a deadline (``DEADLINES_S``, or ``deadline_s`` for all of them), and the
+channel pings the server every ``keepalive_s`` seconds, so a server that stops answering (frozen,
+stopped, or gone with the network) fails the call, streams included, with an error naming its
+address instead of hanging. A server with a token (``hcg-server serve --token-file``) needs
+``token=`` (or ``HCG_TOKEN``); one with TLS needs ``tls_root_cert=`` (or
+``HCG_TLS_ROOT_CERT``), the PEM certificate that signed the server's."""
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import grpc
@@ -17,11 +26,37 @@ from hcg.client.tensor import decode, encode
 from hcg.v1 import sim_pb2 as pb
 from hcg.v1 import sim_pb2_grpc as pb_grpc
 
-# Observations of large pools are tens of MB.
+# Observations of large pools are tens of MB; the server bounds its replies (--max-reply-mb),
+# so the client takes whatever it sends.
 _CHANNEL_OPTIONS = [
-    ("grpc.max_receive_message_length", 1 << 30),
+    ("grpc.max_receive_message_length", -1),
     ("grpc.max_send_message_length", 256 << 20),
+    # A connection of its own per Client: the server gives a pool to the connection that
+    # created it (and frees it when that connection closes), and gRPC would otherwise share one
+    # connection among the channels of a process.
+    ("grpc.use_local_subchannel_pool", 1),
 ]
+
+# Seconds each unary call may take, generous for a loaded machine: building or resetting 128
+# envs, or planning for them, takes minutes there.
+DEADLINES_S = {
+    "GetServerInfo": 30.0,
+    "ClosePool": 60.0,
+    "Step": 120.0,
+    "Reset": 300.0,
+    "Render": 300.0,
+    "CreatePool": 600.0,
+    "Plan": 600.0,
+}
+# Seconds between keepalive pings; a ping unanswered for as long again fails the calls in
+# flight (the server answers pings even while every simulation thread is busy).
+KEEPALIVE_S = 20.0
+
+
+def _env_float(name: str) -> float | None:
+    value = os.environ.get(name)
+    return float(value) if value else None
+
 
 OBJECT_SETS = {"procedural": pb.OBJECT_SET_PROCEDURAL, "household": pb.OBJECT_SET_HOUSEHOLD}
 SPLITS = {"train": pb.SPLIT_TRAIN, "test": pb.SPLIT_TEST, "all": pb.SPLIT_ALL}
@@ -122,11 +157,49 @@ class Batch:
 
 
 class Client:
-    """A connection to an HCG server, e.g. ``Client("127.0.0.1:50051")``."""
+    """A connection to an HCG server, e.g. ``Client("127.0.0.1:50051")``.
 
-    def __init__(self, address: str, timeout_s: float = 10.0):
+    ``timeout_s``: how long to wait for the server at start. ``deadline_s``: one deadline for
+    every unary call instead of ``DEADLINES_S`` (also ``HCG_DEADLINE_S``). ``keepalive_s``: the
+    ping interval (also ``HCG_KEEPALIVE_S``). ``token``: the server's shared token (default
+    ``HCG_TOKEN``). ``tls_root_cert``: a PEM file (or its bytes) to trust for a TLS server
+    (default ``HCG_TLS_ROOT_CERT``); ``tls_server_name`` when the certificate names another
+    host than ``address``."""
+
+    def __init__(
+        self,
+        address: str,
+        timeout_s: float = 10.0,
+        *,
+        deadline_s: float | None = None,
+        keepalive_s: float | None = None,
+        token: str | None = None,
+        tls_root_cert: str | Path | bytes | None = None,
+        tls_server_name: str | None = None,
+    ):
         self.address = address
-        self.channel = grpc.insecure_channel(address, options=_CHANNEL_OPTIONS)
+        self.deadline_s = deadline_s if deadline_s is not None else _env_float("HCG_DEADLINE_S")
+        keepalive_s = keepalive_s or _env_float("HCG_KEEPALIVE_S") or KEEPALIVE_S
+        token = token if token is not None else os.environ.get("HCG_TOKEN", "").strip()
+        self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        keepalive_ms = int(keepalive_s * 1000)
+        options = _CHANNEL_OPTIONS + [
+            ("grpc.keepalive_time_ms", keepalive_ms),
+            ("grpc.keepalive_timeout_ms", keepalive_ms),
+            ("grpc.keepalive_permit_without_calls", 1),
+            ("grpc.http2.max_pings_without_data", 0),
+        ]
+        if tls_root_cert is None:
+            tls_root_cert = os.environ.get("HCG_TLS_ROOT_CERT") or None
+        if tls_root_cert is None:
+            self.channel = grpc.insecure_channel(address, options=options)
+        else:
+            if not isinstance(tls_root_cert, bytes):
+                tls_root_cert = Path(tls_root_cert).read_bytes()
+            if tls_server_name:
+                options.append(("grpc.ssl_target_name_override", tls_server_name))
+            credentials = grpc.ssl_channel_credentials(root_certificates=tls_root_cert)
+            self.channel = grpc.secure_channel(address, credentials, options=options)
         self.stub = pb_grpc.SimulatorStub(self.channel)
         try:
             grpc.channel_ready_future(self.channel).result(timeout=timeout_s)
@@ -135,15 +208,20 @@ class Client:
             raise HcgError(
                 grpc.StatusCode.UNAVAILABLE,
                 f"no HCG server answered at {address} within {timeout_s:.0f} s "
-                "(start one with `hcg-server serve`)",
+                "(start one with `hcg-server serve`; a TLS server needs tls_root_cert=)",
                 "connect",
             ) from None
 
+    def deadline(self, method: str) -> float:
+        """Seconds `method` may take before it fails with DEADLINE_EXCEEDED."""
+        return self.deadline_s if self.deadline_s is not None else DEADLINES_S[method]
+
     def _call(self, method: str, request):
+        deadline = self.deadline(method)
         try:
-            return getattr(self.stub, method)(request)
+            return getattr(self.stub, method)(request, timeout=deadline, metadata=self.metadata)
         except grpc.RpcError as e:
-            raise HcgError.from_rpc(e, method) from None
+            raise HcgError.from_rpc(e, method, self.address, deadline) from None
 
     def info(self) -> pb.ServerInfo:
         return self._call("GetServerInfo", pb.GetServerInfoRequest())
@@ -173,7 +251,7 @@ class Client:
 
     def stream(self) -> StepStream:
         """A bidirectional stream for pipelined steps (see ``StepStream``)."""
-        return StepStream(self.stub)
+        return StepStream(self.stub, self.metadata, self.address)
 
     def render(
         self, pool_id: str, kinds: Sequence[str] = ("rgb",), env_ids: Sequence[int] | None = None
@@ -249,10 +327,10 @@ class Client:
         if time_budget_s is not None:
             req.time_budget_s = time_budget_s
         try:
-            for ep in self.stub.Rollout(req):
+            for ep in self.stub.Rollout(req, metadata=self.metadata):
                 yield episode_dict(ep)
         except grpc.RpcError as e:
-            raise HcgError.from_rpc(e, "Rollout") from None
+            raise HcgError.from_rpc(e, "Rollout", self.address) from None
 
     def close(self) -> None:
         self.channel.close()
@@ -309,9 +387,12 @@ class StepStream:
     replies in order. ``step`` is send + recv. A refused step raises ``HcgError`` from ``recv``
     and ends the stream (the pool stays usable; open a new stream)."""
 
-    def __init__(self, stub: pb_grpc.SimulatorStub):
+    def __init__(self, stub: pb_grpc.SimulatorStub, metadata=(), address: str | None = None):
         self._requests: queue.Queue = queue.Queue()
-        self._replies: Iterator[pb.StepResponse] = stub.StepStream(self._request_iter())
+        self._address = address
+        self._replies: Iterator[pb.StepResponse] = stub.StepStream(
+            self._request_iter(), metadata=metadata
+        )
         self._pending = 0
         self._lock = threading.Lock()
 
@@ -335,7 +416,7 @@ class StepStream:
         try:
             return Batch.from_reply(next(self._replies))
         except grpc.RpcError as e:
-            raise HcgError.from_rpc(e, "StepStream") from None
+            raise HcgError.from_rpc(e, "StepStream", self._address) from None
         except StopIteration:
             raise HcgError(
                 grpc.StatusCode.UNAVAILABLE, "the server ended the stream", "StepStream"

@@ -9,9 +9,12 @@ class HcgError(RuntimeError):
     """A request the server refused or could not serve.
 
     ``code`` is the ``grpc.StatusCode`` (INVALID_ARGUMENT for bad shapes, NaN/inf or out-of-range
-    values; NOT_FOUND for an unknown pool; RESOURCE_EXHAUSTED past the server's limits;
-    FAILED_PRECONDITION for stepping a finished episode without auto-reset; UNAVAILABLE when no
-    server answers). ``message`` is the server's explanation, which names the field.
+    values; NOT_FOUND for an unknown pool, or one another connection created; RESOURCE_EXHAUSTED
+    past the server's limits in envs or bytes; FAILED_PRECONDITION for stepping a finished
+    episode without auto-reset; UNAUTHENTICATED without the server's token; UNAVAILABLE when no
+    server answers or it stopped answering keepalive pings; DEADLINE_EXCEEDED past a call's
+    deadline). ``message`` is the server's explanation, which names the field, or for the last
+    two the client's, which names the server's address.
     """
 
     def __init__(self, code: grpc.StatusCode, message: str, method: str):
@@ -21,7 +24,26 @@ class HcgError(RuntimeError):
         self.method = method
 
     @classmethod
-    def from_rpc(cls, err: grpc.RpcError, method: str) -> HcgError:
+    def from_rpc(
+        cls,
+        err: grpc.RpcError,
+        method: str,
+        address: str | None = None,
+        deadline_s: float | None = None,
+    ) -> HcgError:
         code = err.code() if hasattr(err, "code") else grpc.StatusCode.UNKNOWN
-        details = err.details() if hasattr(err, "details") else str(err)
-        return cls(code, details or "", method)
+        details = (err.details() if hasattr(err, "details") else str(err)) or ""
+        if address and code == grpc.StatusCode.DEADLINE_EXCEEDED:
+            within = f" within {deadline_s:g} s" if deadline_s else ""
+            details = (
+                f"the HCG server at {address} did not answer{within} (the call's deadline): "
+                "is it stopped, frozen or overloaded? Longer calls take deadline_s= or "
+                f"HCG_DEADLINE_S ({details})"
+            )
+        elif address and code == grpc.StatusCode.UNAVAILABLE:
+            details = (
+                f"lost the HCG server at {address}: it stopped answering (keepalive pings "
+                f"unanswered), exited, or the network failed ({details}); once it answers "
+                "again, rerun: collecting, training and evaluating resume where they stopped"
+            )
+        return cls(code, details, method)

@@ -49,6 +49,9 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         seed: int = 0,
         render_mode: str | None = "rgb_array",
         transport: str = "stream",
+        token: str | None = None,
+        tls_root_cert: str | bytes | None = None,
+        deadline_s: float | None = None,
         **options: Any,
     ):
         if transport not in ("stream", "unary"):
@@ -58,7 +61,9 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         options.setdefault("auto_reset", True)
         if not options["auto_reset"]:
             raise ValueError("HcgVectorEnv needs auto_reset=True; use hcg.Client for manual resets")
-        self.client = Client(address)
+        self.client = Client(
+            address, token=token, tls_root_cert=tls_root_cert, deadline_s=deadline_s
+        )
         self.transport = transport
         self.render_mode = render_mode
         try:
@@ -202,6 +207,8 @@ def make_vec(address: str, num_envs: int, seed: int = 0, **options: Any) -> HcgV
     ``num_points``, ``max_target_points``, ``horizon``, ``image_size``, ``visual_meshes``,
     ``grasp_trigger_points`` (0: no automatic grasp), ``images`` (e.g.
     ``("depth", "labels")``: sent with every observation);
-    plus ``render_mode`` (``"rgb_array"`` or None) and ``transport`` ("stream" or "unary").
+    plus ``render_mode`` (``"rgb_array"`` or None), ``transport`` ("stream" or "unary"), and
+    the connection's ``token``, ``tls_root_cert`` and ``deadline_s`` (see ``hcg.Client``; token
+    and certificate also come from ``HCG_TOKEN`` and ``HCG_TLS_ROOT_CERT``).
     """
     return HcgVectorEnv(address, num_envs, seed=seed, **options)

@@ -22,7 +22,7 @@ use crate::service::options::Limits;
 use crate::service::proto::simulator_server::SimulatorServer;
 use crate::service::registry::Registry;
 use crate::service::simulator::SimulatorService;
-use crate::service::teardown::LivePools;
+use crate::service::teardown::{self, LivePools};
 
 /// The flags of `serve`.
 #[derive(clap::Args)]
@@ -208,6 +208,7 @@ fn shutdown_signal() -> Result<impl std::future::Future<Output = ()>> {
 }
 
 pub fn run(defaults: EnvConfig, args: ServeArgs) -> Result<()> {
+    teardown::map_large_allocations();
     init_logging(args.log_json);
     // Every connection takes a descriptor; the usual soft limit of 1024 is reached long
     // before the machine's.
