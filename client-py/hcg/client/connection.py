@@ -186,6 +186,9 @@ class Client:
         options = _CHANNEL_OPTIONS + [
             ("grpc.keepalive_time_ms", keepalive_ms),
             ("grpc.keepalive_timeout_ms", keepalive_ms),
+            # A keepalive ping joins a flow-control (BDP) ping already in flight, which is
+            # timed by this instead (a minute by default).
+            ("grpc.http2.ping_timeout_ms", keepalive_ms),
             ("grpc.keepalive_permit_without_calls", 1),
             ("grpc.http2.max_pings_without_data", 0),
         ]

@@ -64,9 +64,9 @@ pub struct ServeFlags {
     #[arg(long, default_value_t = Limits::default().idle_timeout.as_secs_f64())]
     idle_timeout_s: f64,
     /// Open connections at most; past it the oldest connection still silent is closed, or the
-    /// new one refused.
-    #[arg(long, default_value_t = ConnectionLimits::default().max_connections)]
-    max_connections: usize,
+    /// new one refused (default: 512, or fewer where the open-file limit is lower).
+    #[arg(long)]
+    max_connections: Option<usize>,
     /// Seconds a new connection may take to send its first bytes (HTTP/2 preface or TLS hello).
     #[arg(long, default_value_t = ConnectionLimits::default().deadlines.handshake.as_secs_f64())]
     handshake_timeout_s: f64,
@@ -159,7 +159,7 @@ impl ServeFlags {
                 },
             },
             connections: ConnectionLimits {
-                max_connections: self.max_connections.max(1),
+                max_connections: self.max_connections.unwrap_or(0),
                 deadlines: Deadlines {
                     handshake: seconds("handshake-timeout-s", self.handshake_timeout_s, false)?,
                     idle: seconds("connection-idle-s", self.connection_idle_s, false)?,
@@ -212,11 +212,21 @@ pub fn run(defaults: EnvConfig, args: ServeArgs) -> Result<()> {
     init_logging(args.log_json);
     // Every connection takes a descriptor; the usual soft limit of 1024 is reached long
     // before the machine's.
-    match accept::raise_open_file_limit() {
-        Ok((old, new)) if old != new => tracing::info!(old, new, "raised the open-file limit"),
-        Ok(_) => {}
-        Err(e) => tracing::warn!(error = %e, "could not raise the open-file limit"),
-    }
+    let open_files = match accept::raise_open_file_limit() {
+        Ok((old, new)) => {
+            if old != new {
+                tracing::info!(old, new, "raised the open-file limit");
+            }
+            Some(new)
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, "could not raise the open-file limit");
+            None
+        }
+    };
+    let mut args = args;
+    args.connections.max_connections =
+        accept::connection_cap(args.connections.max_connections, open_files);
     let threads = rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads)
         .thread_name(|i| format!("hcg-sim-{i}"))

@@ -63,6 +63,26 @@ pub fn raise_open_file_limit() -> io::Result<(u64, u64)> {
     Ok((old, lim.rlim_cur))
 }
 
+/// Descriptors kept for everything but connections (files, the listener, the runtime's own).
+const SPARE_DESCRIPTORS: u64 = 64;
+
+/// The connection cap: `asked` if given (0: not given), else the default, lowered so that
+/// connections alone cannot exhaust `open_files` descriptors.
+pub fn connection_cap(asked: usize, open_files: Option<u64>) -> usize {
+    let fit = open_files.map_or(usize::MAX, |n| n.saturating_sub(SPARE_DESCRIPTORS) as usize);
+    match asked {
+        0 => ConnectionLimits::default().max_connections.min(fit).max(1),
+        n => {
+            if n > fit {
+                tracing::warn!(max_connections = n, open_files = ?open_files,
+                    "--max-connections is above what the open-file limit allows; \
+                     accepting will pause whenever descriptors run out");
+            }
+            n
+        }
+    }
+}
+
 /// Errors that mean "no descriptor or memory for a new socket now": waiting helps, retrying at
 /// once only spins.
 fn is_resource_shortage(e: &io::Error) -> bool {
@@ -217,6 +237,14 @@ mod tests {
         assert!(!is_resource_shortage(&io::Error::from_raw_os_error(
             libc::ECONNABORTED
         )));
+    }
+
+    #[test]
+    fn the_default_cap_fits_the_open_file_limit() {
+        assert_eq!(connection_cap(0, Some(1 << 20)), 512);
+        assert_eq!(connection_cap(0, Some(256)), 192);
+        assert_eq!(connection_cap(1000, Some(256)), 1000);
+        assert_eq!(connection_cap(0, None), 512);
     }
 
     #[test]
