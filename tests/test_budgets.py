@@ -96,3 +96,13 @@ def test_closed_pools_give_their_memory_back(start_server):
     idle = status_mb(pid)["VmRSS"]
     assert full > 4 * fresh, (fresh, full)  # the cycles did fill the server
     assert idle < 2 * fresh, f"idle {idle:.0f} MB after the cycles, {fresh:.0f} MB fresh"
+
+
+def test_an_over_size_request_is_resource_exhausted(start_server):
+    server = start_server("--max-request-mb", "1")
+    with hcg.Client(server.address) as client:
+        # 2.4 MB of actions: past the 1 MB request limit before anything reads them.
+        e = refusal(lambda: client.step("pool-x", np.zeros((100_000, 6), np.float32)))
+        assert e.code == grpc.StatusCode.RESOURCE_EXHAUSTED, e
+        assert "too large" in e.message, e.message
+        assert client.info().pools_open == 0

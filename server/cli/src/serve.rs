@@ -19,6 +19,7 @@ use crate::service::auth::{self, Token};
 use crate::service::budget::{ByteLimits, MAX_REPLY_CEILING_MB, MB, mb};
 use crate::service::connection::Deadlines;
 use crate::service::options::Limits;
+use crate::service::oversize::OversizeAsExhausted;
 use crate::service::proto::simulator_server::SimulatorServer;
 use crate::service::registry::Registry;
 use crate::service::simulator::SimulatorService;
@@ -60,6 +61,9 @@ pub struct ServeFlags {
     /// this machine's memory, or of its cgroup's limit).
     #[arg(long)]
     max_memory_mb: Option<u64>,
+    /// MB one request may hold (tonic refuses larger ones, as RESOURCE_EXHAUSTED).
+    #[arg(long, default_value_t = 256)]
+    max_request_mb: u64,
     /// Seconds a pool may stay unused before it is closed.
     #[arg(long, default_value_t = Limits::default().idle_timeout.as_secs_f64())]
     idle_timeout_s: f64,
@@ -95,6 +99,7 @@ pub struct ServeArgs {
     pub connections: ConnectionLimits,
     pub tls: Option<ServerTlsConfig>,
     pub token: Option<Token>,
+    pub max_request_bytes: u64,
     /// After a shutdown signal, how long open streams may take to finish, and then how long
     /// the pools may take to be freed.
     pub grace: Duration,
@@ -133,6 +138,10 @@ impl ServeFlags {
             "--max-memory-mb and --max-reply-mb must be positive"
         );
         ensure!(
+            (1..=MAX_REPLY_CEILING_MB).contains(&self.max_request_mb),
+            "--max-request-mb must be 1 to {MAX_REPLY_CEILING_MB}"
+        );
+        ensure!(
             max_reply_bytes <= MAX_REPLY_CEILING_MB * MB,
             "--max-reply-mb must be at most {MAX_REPLY_CEILING_MB} (protobuf's message limit)"
         );
@@ -168,6 +177,7 @@ impl ServeFlags {
             },
             tls,
             token,
+            max_request_bytes: self.max_request_mb * MB,
             grace: seconds("grace-s", self.grace_s, true)?,
             log_json: self.log_json,
         })
@@ -327,12 +337,13 @@ async fn serve(service: Arc<SimulatorService>, args: &ServeArgs) -> Result<()> {
     let encode_limit = (limits.bytes.max_reply_bytes + 64 * MB).min((2 << 30) - 1) as usize;
     let token = args.token.clone();
     let simulator = SimulatorServer::new(service.clone())
-        .max_decoding_message_size(256 << 20)
+        .max_decoding_message_size(args.max_request_bytes as usize)
         .max_encoding_message_size(encode_limit);
     let server = builder
-        .add_service(InterceptedService::new(simulator, move |req| {
-            auth::check(token.as_ref(), req)
-        }))
+        .add_service(OversizeAsExhausted(InterceptedService::new(
+            simulator,
+            move |req| auth::check(token.as_ref(), req),
+        )))
         .serve_with_incoming_shutdown(
             accept::incoming(listener, closed_tx, args.connections.clone()),
             async move {

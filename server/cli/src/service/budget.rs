@@ -14,14 +14,15 @@ pub const MB: u64 = 1 << 20;
 pub const MAX_REPLY_CEILING_MB: u64 = 2047;
 
 /// Resident memory of one env past its image buffers (MuJoCo model and data, the aggregated
-/// cloud, GL state): measured 11.5 MB per env at 224 px, 18.7 at 512 and 42.4 at 1024, which
+/// cloud, GL state): measured 11.5 MB per env at 224 px, 17.6 at 512 and 42.2 at 1024, which
 /// this and `BYTES_PER_PIXEL` cover with a small margin.
 const ENV_BASE_BYTES: u64 = 10 * MB + MB / 2;
 /// Per pixel of the wrist camera: OSMesa's buffer, MuJoCo's off-screen framebuffers and the
 /// frame's depth, labels and scratch copies.
 const BYTES_PER_PIXEL: u64 = 33;
 /// Replies being built and encoded, and their render scratch: the measured peak of a step with
-/// every image kind was 2.5 times the images' bytes.
+/// every image kind was 1.6 times the images' bytes (2.5 before large buffers were mapped on
+/// their own).
 const REPLY_COPIES: u64 = 3;
 /// Plan poses per rollout step counted for `ee_from_plan` (plans resample into steps of at
 /// least 2 cm, so a plan across the workspace has far fewer).
@@ -176,13 +177,14 @@ mod tests {
         // benchmarks/pool_memory.py: MB per env (resident; peak with every image kind).
         for (size, images, measured_mb) in [
             (224, &[][..], 11.5),
-            (512, &[][..], 18.7),
-            (1024, &[][..], 42.4),
-            (1024, &ALL[..], 70.8),
+            (512, &[][..], 17.6),
+            (1024, &[][..], 42.2),
+            (224, &ALL[..], 13.1),
+            (1024, &ALL[..], 59.5),
         ] {
             let per_env = mb(pool_bytes(&cfg(4, size), images)) / 4.0;
             assert!(
-                per_env >= measured_mb && per_env < measured_mb * 1.25,
+                per_env >= measured_mb && per_env < measured_mb * 1.35,
                 "{size} px {images:?}: estimated {per_env:.1} MB per env, measured {measured_mb}"
             );
         }

@@ -11,6 +11,7 @@ pub mod error;
 pub mod expert;
 pub mod jobs;
 pub mod options;
+pub mod oversize;
 pub mod registry;
 pub mod reply;
 pub mod simulator;

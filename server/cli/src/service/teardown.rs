@@ -74,8 +74,8 @@ impl Drop for Alive {
 /// Makes every allocation of 256 KiB or more (images, point buffers, replies) a mapping of its
 /// own, returned to the OS when freed. glibc otherwise raises that threshold as large buffers
 /// are freed, moving them onto its heaps, where they stay: an idle server kept 643 MB after
-/// three fill/close cycles with malloc_trim alone at 134 MB, and 88 MB with this (a fresh one
-/// has 57). Call before other threads start.
+/// three fill/close cycles, 134 MB with malloc_trim alone, and 88 MB with this too (a fresh
+/// one has 57). Call before other threads start.
 pub fn map_large_allocations() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only sets an allocator parameter.
