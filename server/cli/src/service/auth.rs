@@ -53,10 +53,11 @@ impl Token {
                 .map_err(|e| format!("{}: {e}", path.display()));
         }
         match std::env::var(TOKEN_ENV) {
-            Ok(text) => Self::new(&text)
+            // Empty counts as unset, as it does for the Python client.
+            Ok(text) if !text.trim().is_empty() => Self::new(&text)
                 .map(Some)
                 .map_err(|e| format!("{TOKEN_ENV}: {e}")),
-            Err(_) => Ok(None),
+            _ => Ok(None),
         }
     }
 

@@ -49,6 +49,9 @@ pub struct Activity {
     started: Instant,
     last_request_ms: AtomicU64,
     holds: AtomicUsize,
+    /// Set before the connection's close is announced, so a pool finished building after it
+    /// is refused instead of left without an owner.
+    closed: AtomicBool,
 }
 
 impl Activity {
@@ -57,6 +60,7 @@ impl Activity {
             started: Instant::now(),
             last_request_ms: AtomicU64::new(0),
             holds: AtomicUsize::new(0),
+            closed: AtomicBool::new(false),
         })
     }
 
@@ -70,6 +74,14 @@ impl Activity {
     pub fn hold(self: &Arc<Self>) -> Hold {
         self.holds.fetch_add(1, Ordering::SeqCst);
         Hold(self.clone())
+    }
+
+    pub fn is_closed(&self) -> bool {
+        self.closed.load(Ordering::SeqCst)
+    }
+
+    pub fn mark_closed(&self) {
+        self.closed.store(true, Ordering::SeqCst);
     }
 
     #[cfg(test)]
@@ -198,6 +210,7 @@ impl TrackedStream {
 
 impl Drop for TrackedStream {
     fn drop(&mut self) {
+        self.info.activity.mark_closed();
         let _ = self.closed.send(self.info.clone());
     }
 }

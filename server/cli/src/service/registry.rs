@@ -177,7 +177,8 @@ impl Registry {
         })
     }
 
-    /// Registers a built pool under a new id, owned by `owner`'s connection.
+    /// Registers a built pool under a new id, owned by `owner`'s connection (refused if that
+    /// connection has closed meanwhile: nobody could use or close the pool).
     pub fn insert(
         &self,
         mut reservation: Reservation,
@@ -187,6 +188,13 @@ impl Registry {
     ) -> Result<Arc<PoolEntry>, ServiceError> {
         let id = new_pool_id()?;
         let mut s = self.state.lock().unwrap();
+        // Checked under the lock that `remove_owned_by` takes after the close is announced:
+        // either this sees the close, or the removal sees this pool.
+        if owner.is_some_and(|c| c.activity.is_closed()) {
+            return Err(ServiceError::Precondition(
+                "the connection that asked for this pool closed while it was built".into(),
+            ));
+        }
         let entry = Arc::new(PoolEntry {
             id: id.clone(),
             num_envs: pool.len(),
@@ -377,6 +385,12 @@ mod tests {
         let removed = r.remove(&entry.id, Some(owner.id)).unwrap();
         drop((entry, removed));
         assert_eq!(owner.activity.hold_count(), 0);
+        // A pool finished after its connection closed has nobody to use it: refused.
+        owner.activity.mark_closed();
+        let reservation = r.reserve(1, MB, "a pool").unwrap();
+        let e = r.insert(reservation, one_env_pool(), Some(&owner), Vec::new());
+        assert!(matches!(e, Err(ServiceError::Precondition(_))));
+        assert_eq!(r.usage().pools + r.usage().envs, 0);
     }
 
     #[test]
