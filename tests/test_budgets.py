@@ -105,4 +105,7 @@ def test_an_over_size_request_is_resource_exhausted(start_server):
         e = refusal(lambda: client.step("pool-x", np.zeros((100_000, 6), np.float32)))
         assert e.code == grpc.StatusCode.RESOURCE_EXHAUSTED, e
         assert "too large" in e.message, e.message
+        stream = client.stream()
+        e = refusal(lambda: stream.step("pool-x", np.zeros((100_000, 6), np.float32)))
+        assert e.code == grpc.StatusCode.RESOURCE_EXHAUSTED, e
         assert client.info().pools_open == 0

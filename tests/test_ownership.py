@@ -44,8 +44,10 @@ def test_a_second_connection_cannot_touch_a_first_connections_pool(server):
             assert theirs.code == grpc.StatusCode.NOT_FOUND, (method, theirs)
             # The same answer as for an id that never existed: ids are not an oracle.
             assert theirs.message.replace(pool, "ID") == never.message.replace(unknown, "ID")
-        # Nothing the other connection tried moved, reset or closed the owner's pool.
+        # Nothing the other connection tried moved, reset or closed the owner's pool, and the
+        # refusals logged no full id.
         assert owner.step(pool, ZERO).info["step"].tolist() == [2]
+        assert server.wait_for_log("stream step refused") and pool not in server.log_text()
         owner.close_pool(pool)
     finally:
         owner.close()

@@ -307,14 +307,22 @@ impl Simulator for Arc<SimulatorService> {
             loop {
                 let req = match inbound.next().await {
                     Some(Ok(req)) => req,
+                    // A request tonic could not read (too large, say): the client hears why.
+                    Some(Err(status)) => {
+                        let _ = tx.send(Err(status)).await;
+                        break;
+                    }
                     // The client finished the stream, or went away.
-                    Some(Err(_)) | None => break,
+                    None => break,
                 };
-                let pool = echo(log_prefix(&req.pool_id));
+                // Errors quote the id as `echo` writes it; logs show only its start.
+                let quoted = echo(&req.pool_id);
+                let pool = log_prefix(&quoted).to_string();
                 let reply = SimulatorService::step(&service, req, caller)
                     .await
                     .map_err(|e| {
-                        tracing::warn!(%pool, error = %e, "stream step refused");
+                        let error = e.to_string().replace(&quoted, &pool);
+                        tracing::warn!(%pool, %error, "stream step refused");
                         Status::from(e)
                     });
                 let failed = reply.is_err();
