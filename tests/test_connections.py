@@ -70,21 +70,23 @@ def cpu_s(pid: int) -> float:
 
 
 def test_1100_silent_sockets_do_not_lock_out_a_client(start_server):
-    server = start_server("--handshake-timeout-s", "4")
+    server = start_server("--handshake-timeout-s", "8")
     socks = silent_sockets(server.address, 1100)
     try:
         # Past the 512-connection cap the oldest silent ones make room: a client gets in at
         # once, without waiting for the handshake timeout.
         started = time.monotonic()
         with hcg.Client(server.address, timeout_s=10) as client:
+            client.info()
+            joined_s = time.monotonic() - started
             pool = client.create_pool(1, max_obstacles=0, image_size=64).pool_id
             client.reset(pool)
             client.step(pool, np.zeros((1, 6), np.float32))
             client.close_pool(pool)
-        assert time.monotonic() - started < 4, "the client waited for the handshake timeout"
+        assert joined_s < 6, f"the client waited {joined_s:.1f} s, as for the handshake timeout"
         assert server.wait_for_log("connection limit reached"), server.log_text()
         # Every silent socket is closed within the timeout (plus slack for a loaded machine).
-        assert wait_until(lambda: all(closed_by_peer(s) for s in socks), 20)
+        assert wait_until(lambda: all(closed_by_peer(s) for s in socks), 30)
     finally:
         for s in socks:
             s.close()

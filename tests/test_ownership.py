@@ -78,10 +78,12 @@ def test_pool_ids_are_unpredictable_and_never_logged_in_full(start_server):
     assert ranked != [i[5:] for i in ids]
     # ServerInfo has totals only: no string of it names a pool.
     assert info.pools_open == 0 and "pool-" not in str(info)
-    assert server.wait_for_log("pool closed")
+    # The short prefix is enough to follow a pool (the log is read by another thread: wait
+    # for the last pool's lines).
+    closed_last = f'pool="{ids[-1][:13]}" envs=1 reason="closed by client"'
+    assert server.wait_for_log(closed_last), server.log_text()[-2000:]
     log = server.log_text()
     assert not any(i in log for i in ids), "a full pool id was logged"
-    assert ids[-1][:13] in log  # the short prefix is enough to follow a pool
 
 
 def test_server_info_counts_every_clients_pools_but_lists_none(server):
