@@ -14,8 +14,9 @@ mkdir -p "$DEPS/wheels"
 
 log() { printf '[setup] %s\n' "$*" >&2; }
 
-# protobuf-compiler: protoc for the server's generated gRPC code (server/cli/build.rs).
-apt_packages=(libosmesa6-dev pkg-config protobuf-compiler)
+# protobuf-compiler: protoc for the server's generated gRPC code (server/cli/build.rs);
+# openssl: the TLS test's throwaway certificate (tests/test_connections.py).
+apt_packages=(libosmesa6-dev pkg-config protobuf-compiler openssl)
 missing=()
 for p in "${apt_packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
