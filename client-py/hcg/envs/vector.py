@@ -52,6 +52,9 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         render_mode: str | None = "rgb_array",
         transport: str = "stream",
         render_kinds: tuple[str, ...] = ("rgb",),
+        token: str | None = None,
+        tls_root_cert: str | bytes | None = None,
+        deadline_s: float | None = None,
         **options: Any,
     ):
         if transport not in ("stream", "unary"):
@@ -63,7 +66,9 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         options.setdefault("auto_reset", True)
         if not options["auto_reset"]:
             raise ValueError("HcgVectorEnv needs auto_reset=True; use hcg.Client for manual resets")
-        self.client = Client(address)
+        self.client = Client(
+            address, token=token, tls_root_cert=tls_root_cert, deadline_s=deadline_s
+        )
         self.transport = transport
         self.render_mode = render_mode
         self.render_kinds = tuple(render_kinds)
@@ -194,6 +199,8 @@ def make_vec(address: str, num_envs: int, seed: int = 0, **options: Any) -> HcgV
     ``grasp_trigger_points`` (0: no automatic grasp), ``images`` (e.g.
     ``("depth", "labels")``: sent with every observation);
     plus ``render_mode`` (``"rgb_array"`` or None), ``render_kinds`` (what ``render()`` puts
-    side by side, e.g. ``("rgb", "overview")``) and ``transport`` ("stream" or "unary").
+    side by side, e.g. ``("rgb", "overview")``), ``transport`` ("stream" or "unary"), and the
+    connection's ``token``, ``tls_root_cert`` and ``deadline_s`` (see ``hcg.Client``; token and
+    certificate also come from ``HCG_TOKEN`` and ``HCG_TLS_ROOT_CERT``).
     """
     return HcgVectorEnv(address, num_envs, seed=seed, **options)
