@@ -1,5 +1,5 @@
 //! `hcg-server serve`: binds the gRPC service, logs, frees the pools of closed connections and
-//! idle pools, and shuts down gracefully on SIGINT or SIGTERM.
+//! idle pools, answers grpc.health.v1, and shuts down gracefully on SIGINT or SIGTERM.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -9,6 +9,7 @@ use anyhow::{Context, Result};
 use hcg_core::EnvConfig;
 use tokio::net::TcpListener;
 use tokio::sync::mpsc;
+use tonic_health::ServingStatus;
 
 use crate::service::connection::tracked_incoming;
 use crate::service::options::Limits;
@@ -116,7 +117,14 @@ async fn serve(service: Arc<SimulatorService>, args: ServeArgs) -> Result<()> {
     // Tests and scripts read this line to learn the port when they bind port 0.
     println!("listening on {local}");
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    // grpc.health.v1 for launchers, Ray actors and Kubernetes probes: "" and hcg.v1.Simulator
+    // answer SERVING while the service is up, NOT_SERVING once shutting down.
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_serving::<SimulatorServer<Arc<SimulatorService>>>()
+        .await;
     let server = tonic::transport::Server::builder()
+        .add_service(health_service)
         .add_service(
             SimulatorServer::new(service.clone())
                 .max_decoding_message_size(256 << 20)
@@ -124,6 +132,12 @@ async fn serve(service: Arc<SimulatorService>, args: ServeArgs) -> Result<()> {
         )
         .serve_with_incoming_shutdown(tracked_incoming(listener, closed_tx), async move {
             shutdown.await;
+            health
+                .set_service_status("", ServingStatus::NotServing)
+                .await;
+            health
+                .set_not_serving::<SimulatorServer<Arc<SimulatorService>>>()
+                .await;
             let _ = stop_tx.send(true);
         });
     let grace = args.grace;
