@@ -421,8 +421,86 @@ def diversity_quota(total: int, counts: Sequence[int]) -> dict[int, int]:
     return {k: total // n + (1 if j < total % n else 0) for j, k in enumerate(counts)}
 
 
-def evaluate(
+@dataclass(frozen=True)
+class EvalUnit:
+    """One unit of the protocol, run exactly so wherever it runs: set ``plan``'s scenes with
+    ``obstacles`` obstacles, every row in order on one pool of ``eval.envs`` envs, each row's
+    agent seeded with ``plan.seed + obstacles`` and fed the row's seeds in order; then (on the
+    same pool) the latent-plan picture's data and ``spread_scenes`` scenes of the plan spread.
+    ``done`` holds the ``(mode, seed)`` pairs already evaluated (skipped).
+
+    Closed-loop results depend on the batch (which scenes share it, in which order) and on
+    torch's thread count, so a distributed evaluation (``hcg.distributed.evaluate``) runs whole
+    units with the same thread count to match a one-machine evaluation bit for bit."""
+
+    plan: SetPlan
+    obstacles: int
+    done: frozenset = frozenset()
+    spread_scenes: int = 0
+    picture: bool = False
+
+
+def evaluate_unit(
     address: str,
+    config: TrainConfig,
+    unit: EvalUnit,
+    nets: Networks,
+    untrained: Networks,
+    device: torch.device,
+    on_episode: Callable[[dict], None],
+) -> dict:
+    """Runs ``unit`` against the server at ``address``; ``on_episode`` sees each labelled
+    episode as it ends. Returns ``{"spread": [per-scene spreads], "picture": arrays or None,
+    "wall_s": seconds}``."""
+    plan, k = unit.plan, unit.obstacles
+    started = time.perf_counter()
+    out: dict = {"spread": [], "picture": None}
+    env = eval_env(address, config, plan, k)
+    try:
+        for mode in plan.rows:
+            wanted = [(s, r) for r in range(plan.runs) for s in plan.seeds(k, r)]
+            todo = [(s, r) for s, r in wanted if (mode, s) not in unit.done]
+            if not todo:
+                continue
+            agent = make_agent(mode, nets, untrained, config, env, device, plan.seed + k)
+            record = episode_labeller(on_episode, mode, plan.name, k, dict(todo), agent)
+            run_episodes(env, agent, [s for s, _ in todo], on_episode=record)
+        if unit.picture:
+            out["picture"] = latent_plan_data(env, nets, config, device, plan, k)
+        if unit.spread_scenes > 0:
+            out["spread"] = scene_spreads(env, nets, config, device, plan, k, unit.spread_scenes)
+    finally:
+        env.close()
+    out["wall_s"] = time.perf_counter() - started
+    return out
+
+
+# A runner runs units and reports back: runner(units, on_episode(unit, ep), on_unit(unit,
+# result)). The local one runs them one after another against one server.
+UnitRunner = Callable[
+    [Sequence[EvalUnit], Callable[[EvalUnit, dict], None], Callable[[EvalUnit, dict], None]], None
+]
+
+
+def local_runner(address: str, config: TrainConfig, nets, untrained, device) -> UnitRunner:
+    def run(units, on_episode, on_unit) -> None:
+        for unit in units:
+            result = evaluate_unit(
+                address,
+                config,
+                unit,
+                nets,
+                untrained,
+                device,
+                lambda ep, unit=unit: on_episode(unit, ep),
+            )
+            on_unit(unit, result)
+
+    return run
+
+
+def evaluate(
+    address: str | None,
     run_dir: str | Path,
     config: TrainConfig,
     device: torch.device,
@@ -430,10 +508,13 @@ def evaluate(
     out_dir: str | Path | None = None,
     progress: bool = True,
     sets: Sequence[str] | None = None,
+    runner: Callable[..., UnitRunner] | None = None,
 ) -> dict:
     """Evaluates the run's networks on ``sets`` (default ``eval.sets``) into ``out_dir``
     (default RUN/eval), resuming from each set's ``episodes.jsonl``; returns the combined
-    results (``{"sets": {name: set results}, ...}``, as in ``OUT/results.json``)."""
+    results (``{"sets": {name: set results}, ...}``, as in ``OUT/results.json``).
+    ``runner(config, nets, untrained, device)`` makes the ``UnitRunner`` (default: every unit
+    here, against the server at ``address``)."""
     run_dir = Path(run_dir)
     out = Path(out_dir) if out_dir else run_dir / "eval"
     names = list(sets or config.eval.sets)
@@ -455,50 +536,51 @@ def evaluate(
         desc="eval",
         unit="episode",
     )
+    done: dict[str, dict] = {}
+    units: list[EvalUnit] = []
+    for plan in plans:
+        (out / plan.name).mkdir(parents=True, exist_ok=True)
+        done[plan.name] = read_episodes(out / plan.name / "episodes.jsonl")
+        quota = diversity_quota(e.diversity_scenes, plan.obstacle_counts)
+        for k in plan.obstacle_counts:
+            seeds = {s for r in range(plan.runs) for s in plan.seeds(k, r)}
+            keys = frozenset(key for key in done[plan.name] if key[1] in seeds)
+            bar.update(len([key for key in keys if key[0] in plan.rows]))
+            units.append(
+                EvalUnit(
+                    plan,
+                    k,
+                    keys,
+                    quota[k] if plan.name == "test" and "hcg" in plan.rows else 0,
+                    plan is picture_set and k == plan.obstacle_counts[0],
+                )
+            )
+    logs = {plan.name: open(out / plan.name / "episodes.jsonl", "a") for plan in plans}
+    unit_results: dict[tuple[str, int], dict] = {}
     per_set = {}
+
+    def on_episode(unit: EvalUnit, ep: dict) -> None:
+        logs[unit.plan.name].write(json.dumps(ep) + "\n")
+        logs[unit.plan.name].flush()
+        done[unit.plan.name][(ep["mode"], ep["seed"])] = ep
+        bar.update(1)
+
+    def on_unit(unit: EvalUnit, result: dict) -> None:
+        plan = unit.plan
+        unit_results[(plan.name, unit.obstacles)] = result
+        if result.get("picture") is not None:
+            draw_latent_plans(result["picture"], out)
+        if all((plan.name, k) in unit_results for k in plan.obstacle_counts):
+            per_set[plan.name] = finish_set(plan, done[plan.name], unit_results, out)
+
+    make_runner = runner or (lambda *a: local_runner(address, *a))
     try:
-        for plan in plans:
-            started = time.perf_counter()
-            set_out = out / plan.name
-            set_out.mkdir(parents=True, exist_ok=True)
-            done = read_episodes(set_out / "episodes.jsonl")
-            spread: list[dict] = []
-            quota = diversity_quota(e.diversity_scenes, plan.obstacle_counts)
-            with open(set_out / "episodes.jsonl", "a") as log:
-                for k in plan.obstacle_counts:
-                    env = eval_env(address, config, plan, k)
-                    try:
-                        for mode in plan.rows:
-                            wanted = [(s, r) for r in range(plan.runs) for s in plan.seeds(k, r)]
-                            todo = [(s, r) for s, r in wanted if (mode, s) not in done]
-                            bar.update(len(wanted) - len(todo))
-                            if not todo:
-                                continue
-                            agent = make_agent(
-                                mode, nets, untrained, config, env, device, plan.seed + k
-                            )
-                            record = episode_logger(
-                                log, done, bar, mode, plan.name, k, dict(todo), agent
-                            )
-                            run_episodes(env, agent, [s for s, _ in todo], on_episode=record)
-                            log.flush()
-                        if plan is picture_set and k == plan.obstacle_counts[0]:
-                            draw_latent_plans(env, nets, config, device, out, plan, k)
-                        if plan.name == "test" and "hcg" in plan.rows and quota[k] > 0:
-                            spread += scene_spreads(env, nets, config, device, plan, k, quota[k])
-                    finally:
-                        env.close()
-            results = summarise_set(plan, done)
-            if spread:
-                summary = latent_spread_summary(spread)
-                for row in results["rows"]:
-                    if row["key"] == "hcg":
-                        row["latent_spread"] = summary
-            results["wall_s"] = time.perf_counter() - started
-            write_set(results, set_out)
-            per_set[plan.name] = results
+        make_runner(config, nets, untrained, device)(units, on_episode, on_unit)
     finally:
         bar.close()
+        for log in logs.values():
+            log.close()
+    per_set = {plan.name: per_set[plan.name] for plan in plans}
     combined = {
         "title": "HCG evaluation: " + ", ".join(per_set),
         "preset": config.preset,
@@ -519,8 +601,24 @@ def evaluate(
     return combined
 
 
-def episode_logger(log, done, bar, mode: str, set_name: str, k: int, run_of: dict, agent: Agent):
-    """A ``run_episodes`` callback: labels each episode, appends it to ``log`` and ``done``."""
+def finish_set(plan: SetPlan, done: dict, unit_results: dict, out: Path) -> dict:
+    """A set's summary once all its units are in: the rows, the plan spread (the units' scenes
+    in obstacle-count order), the seconds its units took; written to ``out/<set>/``."""
+    results = summarise_set(plan, done)
+    spread = [s for k in plan.obstacle_counts for s in unit_results[(plan.name, k)]["spread"]]
+    if spread:
+        summary = latent_spread_summary(spread)
+        for row in results["rows"]:
+            if row["key"] == "hcg":
+                row["latent_spread"] = summary
+    results["wall_s"] = sum(unit_results[(plan.name, k)]["wall_s"] for k in plan.obstacle_counts)
+    write_set(results, out / plan.name)
+    return results
+
+
+def episode_labeller(on_episode, mode: str, set_name: str, k: int, run_of: dict, agent: Agent):
+    """A ``run_episodes`` callback: labels each episode (row, set, obstacles, run, network
+    time) and hands it to ``on_episode``."""
 
     def record(ep: dict) -> None:
         calls = agent.network_calls
@@ -531,9 +629,7 @@ def episode_logger(log, done, bar, mode: str, set_name: str, k: int, run_of: dic
             run=run_of[ep["seed"]],
             network_ms=1000 * agent.network_s / calls if calls else None,
         )
-        log.write(json.dumps(ep) + "\n")
-        done[(mode, ep["seed"])] = ep
-        bar.update(1)
+        on_episode(ep)
 
     return record
 
@@ -829,11 +925,9 @@ def markdown(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def draw_latent_plans(env, nets: Networks, config, device, out: Path, plan: SetPlan, k: int):
-    """Sampled latent plans of the set's first scene with ``k`` obstacles, drawn over its
-    cloud in the world frame, into ``out/latent_plans.png``."""
-    from hcg.train.plots import latent_plans
-
+def latent_plan_data(env, nets: Networks, config, device, plan: SetPlan, k: int) -> dict:
+    """The sampled latent plans of the set's first scene with ``k`` obstacles and its cloud in
+    the world frame (numpy arrays), for ``draw_latent_plans``."""
     seed = plan.seeds(k, 0)[0]
     obs, info = reset_some(env, [seed])
     agent = Agent(nets, "hcg", config, env.num_envs, device, seed=config.eval.seed)
@@ -841,14 +935,28 @@ def draw_latent_plans(env, nets: Networks, config, device, out: Path, plan: SetP
     paths, goals, q, chosen = imagine_latent_plans(agent, obs, world_from_ee, 0)
     pts = obs["points"][0]
     xyz = pts[:, :3] @ world_from_ee[:3, :3].T + world_from_ee[:3, 3]
-    cloud = np.concatenate([xyz, pts[:, 3:]], axis=1)
+    return {
+        "cloud": np.concatenate([xyz, pts[:, 3:]], axis=1),
+        "world_from_ee": np.array(world_from_ee),
+        "paths": paths,
+        "goals": goals,
+        "q": q,
+        "chosen": chosen,
+        "title": f"{plan.name} scene seed {seed} ({k} obstacles)",
+    }
+
+
+def draw_latent_plans(data: dict, out: Path) -> None:
+    """``latent_plan_data``'s plans drawn over the scene's cloud into ``out/latent_plans.png``."""
+    from hcg.train.plots import latent_plans
+
     latent_plans(
-        cloud,
-        world_from_ee,
-        paths,
-        goals,
-        q,
-        chosen,
+        data["cloud"],
+        data["world_from_ee"],
+        data["paths"],
+        data["goals"],
+        data["q"],
+        data["chosen"],
         out / "latent_plans.png",
-        title=f"{plan.name} scene seed {seed} ({k} obstacles)",
+        title=data["title"],
     )
