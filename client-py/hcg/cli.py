@@ -1,7 +1,9 @@
 """``python -m hcg``: the command line. ``info ADDRESS`` describes a server; ``render ADDRESS``
 writes pictures of a few seeded scenes; ``collect ADDRESS --out DIR`` writes expert episodes
 to a dataset (resumable); ``train offline|online``, ``eval`` and ``story`` train and evaluate
-the HCG hierarchy (``hcg.train``, needs the train extra)."""
+the HCG hierarchy (``hcg.train``, needs the train extra); ``node start|stop`` makes a Ray
+cluster node with its own server, and ``collect --ray`` / ``eval --ray`` spread the work over
+such a cluster (``hcg.distributed``, needs the ray extra)."""
 
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ from hcg.client import Client, HcgError
 from hcg.v1 import sim_pb2 as pb
 
 TRAIN_EXTRA = ("torch", "matplotlib", "tensorboard")
+RAY_EXTRA = ("ray",)
 
 
 def cmd_info(args: argparse.Namespace) -> None:
@@ -82,21 +85,49 @@ def cmd_collect(args: argparse.Namespace) -> None:
         "noise_seed": args.noise_seed,
         "time_budget_s": args.budget,
     }
-    writer = collect(
-        args.address,
-        args.out,
-        scenes=args.scenes,
-        seed=args.seed,
-        options=options,
-        rollout=rollout,
-        envs=args.envs,
-        chunk=args.chunk,
-        timeout_s=args.timeout,
-    )
+    common = dict(scenes=args.scenes, seed=args.seed, options=options, rollout=rollout)
+    if args.ray:
+        from hcg.distributed.collect import collect_on_ray
+
+        writer = collect_on_ray(
+            args.ray,
+            args.out,
+            **common,
+            envs=args.envs,
+            chunk=args.chunk,
+            seeds_per_call=args.seeds_per_call,
+            actors=args.actors,
+        )
+        s = writer.stats
+        print(
+            f"ray: {s.items} calls on {s.actors_started} actors in {s.wall_s:.1f} s; "
+            f"{s.actors_lost} actors lost, {s.reissued} calls re-issued"
+        )
+    else:
+        writer = collect(
+            args.address,
+            args.out,
+            **common,
+            envs=args.envs,
+            chunk=args.chunk,
+            timeout_s=args.timeout,
+        )
     total = len(writer.index)
     steps = sum(e["steps"] for e in writer.index)
     ran = writer.this_run or "nothing to do"
     print(f"{args.out}: {total} episodes ({steps} steps); this run: {ran}")
+
+
+def add_ray_args(p: argparse.ArgumentParser, what: str) -> None:
+    """``--ray ADDRESS`` (spread the work over a Ray cluster's hcg nodes; ADDRESS positional
+    is then unused) and ``--actors``."""
+    p.add_argument(
+        "--ray",
+        metavar="HEAD:PORT",
+        help=f"spread the {what} over the Ray cluster at HEAD:PORT (nodes from "
+        "`python -m hcg node start`; needs the ray extra)",
+    )
+    p.add_argument("--actors", type=int, help="with --ray: actors (default: the hcg_slots)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -131,10 +162,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--budget", type=float, default=1.0, help="seconds per plan")
     p.add_argument("--chunk", type=int, default=16, help="episodes per chunk file")
     p.add_argument("--timeout", type=float, default=5.0)
+    add_ray_args(p, "seeds")
+    p.add_argument("--seeds-per-call", type=int, default=8, help="with --ray: seeds per call")
     p.set_defaults(func=cmd_collect)
+    from hcg.distributed.node import add_commands as add_node_commands
     from hcg.train.commands import add_commands
 
     add_commands(sub)
+    add_node_commands(sub)
     args = parser.parse_args(argv)
     try:
         args.func(args)
@@ -142,6 +177,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     except ModuleNotFoundError as e:
+        if e.name in RAY_EXTRA:
+            print(
+                f"error: ray is not installed; `{args.command} --ray` needs the ray extra: "
+                "pip install -e 'client-py[ray]' (scripts/setup.sh installs it)",
+                file=sys.stderr,
+            )
+            return 1
         if e.name not in TRAIN_EXTRA:
             raise
         print(

@@ -20,6 +20,10 @@ class HcgError(RuntimeError):
         self.message = message
         self.method = method
 
+    def __reduce__(self):
+        # Pickled by its fields (Ray carries it from an actor to the driver), not by args.
+        return (type(self), (self.code, self.message, self.method))
+
     @classmethod
     def from_rpc(cls, err: grpc.RpcError, method: str) -> HcgError:
         code = err.code() if hasattr(err, "code") else grpc.StatusCode.UNKNOWN

@@ -44,6 +44,9 @@ def add_commands(sub) -> None:
         "default: the config's eval.sets",
     )
     p.add_argument("--out", help="output folder (default RUN/eval)")
+    from hcg.cli import add_ray_args
+
+    add_ray_args(p, "evaluation units (set x obstacle count)")
     p.set_defaults(func=cmd_eval)
     p = sub.add_parser("story", help="collect, train offline and online, evaluate: one folder")
     p.add_argument("address", nargs="?", default="127.0.0.1:50051")
@@ -135,8 +138,13 @@ def cmd_eval(args: argparse.Namespace) -> None:
     sets = getattr(args, "sets", None)  # --sets validation,test (default: the config's)
     sets = [s.strip() for s in sets.split(",") if s.strip()] if sets else None
     out = Path(args.out) if args.out else Path(args.run) / "eval"
+    runner, stats = None, []
+    if args.ray:
+        from hcg.distributed.evaluate import ray_runner
+
+        runner = ray_runner(args.ray, args.actors, None if args.quiet else print, stats)
     results = evaluate(
-        args.address,
+        None if args.ray else args.address,
         args.run,
         config,
         device,
@@ -144,6 +152,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
         out_dir=out,
         progress=not args.quiet,
         sets=sets,
+        runner=runner,
     )
     print((out / "results.md").read_text())
     latent = ", latent_plans.png" if (out / "latent_plans.png").exists() else ""
@@ -153,6 +162,11 @@ def cmd_eval(args: argparse.Namespace) -> None:
         + ", ".join(f"{out}/{name}/" for name in results["sets"])
         + " (results.md, results.json, episodes.jsonl, eval_bars.png)"
     )
+    for s in stats:
+        print(
+            f"ray: {s.items} units on {s.actors_started} actors in {s.wall_s:.1f} s; "
+            f"{s.actors_lost} actors lost, {s.reissued} units re-issued"
+        )
 
 
 def cmd_story(args: argparse.Namespace) -> None:
