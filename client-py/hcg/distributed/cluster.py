@@ -88,6 +88,7 @@ class RunStats:
     actors_started: int = 0
     actors_lost: int = 0
     reissued: int = 0
+    by_node: Counter = field(default_factory=Counter)  # items finished per Ray node id
     events: list[tuple[float, str]] = field(default_factory=list)
     wall_s: float = 0.0
 
@@ -129,6 +130,7 @@ def run_on_actors(
     running: dict[Any, tuple[Any, Hashable]] = {}  # call ref -> (actor, item)
     recovering: dict[Any, Any] = {}  # serving() ref -> actor whose server failed a call
     lost: set = set()
+    node_of: dict[Any, str] = {}
     every: list[Any] = []
 
     def event(text: str) -> None:
@@ -207,6 +209,7 @@ def run_on_actors(
                         start_actor()
                         continue
                     free[actor] = inflight
+                    node_of[actor] = where["node_id"]
                     event(f"actor ready on {where['address']} (node {where['node_id'][:8]})")
                     continue
                 actor, item = running.pop(ref)
@@ -222,6 +225,7 @@ def run_on_actors(
                     requeue(item, e)
                     continue
                 on_result(item, value)
+                stats.by_node[node_of.get(actor, "?")] += 1
                 if actor in free:
                     free[actor] += 1
             if running:
