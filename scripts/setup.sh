@@ -79,7 +79,8 @@ unpack "$DEPS/household.stamp" "$house" "$DEPS/assets/household" "${prefixes[@]}
 
 # The Python client: a venv with uv (which caches wheels, unlike pip here), the `hcg` package
 # editable with its pinned dependencies, torch included (the `train` extra: a 3 GB download
-# the first time). Redone when the package's metadata or the proto change.
+# the first time) and Ray Core (the `ray` extra, for hcg.distributed and its tests).
+# Redone when the package's metadata or the proto change.
 PY_STAMP="$ROOT/.venv/.hcg-stamp"
 py_inputs=$(cat "$ROOT/client-py/pyproject.toml" "$ROOT/client-py/setup.py" "$ROOT"/proto/hcg/v1/*.proto \
   | sha256sum | cut -d' ' -f1)
@@ -91,7 +92,7 @@ if [ "$(cat "$PY_STAMP" 2>/dev/null)" != "$py_inputs-$UV_VERSION" ] \
   # --compile-bytecode: torch's files are otherwise recompiled on every import where
   # PYTHONDONTWRITEBYTECODE is set (about 10 s).
   VIRTUAL_ENV="$ROOT/.venv" "$ROOT/.venv/bin/uv" pip install --quiet --compile-bytecode \
-    -e "$ROOT/client-py[test,train]"
+    -e "$ROOT/client-py[test,train,ray]"
   echo "$py_inputs-$UV_VERSION" > "$PY_STAMP"
 fi
 

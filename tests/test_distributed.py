@@ -288,6 +288,46 @@ def test_distributed_evaluation_is_the_local_one(cluster, server, tmp_path):
         assert (run / "ray" / name).is_file(), name
 
 
+def test_online_training_with_actors_on_both_nodes(cluster, tmp_path):
+    torch = pytest.importorskip("torch")
+    from hcg.distributed.online import train_online_on_ray
+    from hcg.train.config import load
+    from hcg.train.networks import save_networks, seeded_networks
+
+    config = load(
+        "cpu-small",
+        [
+            "online.envs=2",
+            "online.env_steps=96",
+            "online.warmup_steps=16",
+            "online.updates_per_step=0.25",
+            "online.log_every=32",
+            "online.checkpoint_every=48",
+            "online.steps_per_call=8",
+        ],
+    )
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    before = seeded_networks(config.model_config(), 7)
+    save_networks(before, run / "models.pt", {"policy": True})
+    stats = []
+    train_online_on_ray(
+        cluster.address, run, config, torch.device("cpu"), progress=False, stats_out=stats
+    )
+    saved = torch.load(run / "models.pt", weights_only=False)
+    assert saved["trained"] == {"policy": True, "critic": True, "classifier": True}
+    old = before.state_dict()
+    new = saved["state"]
+    assert not all(torch.equal(old[k], new[k]) for k in old if k.startswith("critic."))
+    assert all(torch.equal(old[k], new[k]) for k in old if k.startswith(("policy.", "sampler.")))
+    assert len(stats[0].by_node) == 2  # actors acted on both nodes
+    records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert records and max(r["step"] for r in records) >= 96
+    assert any("critic_loss" in r for r in records)
+    ckpt = torch.load(run / "checkpoints" / "online.pt", weights_only=False)
+    assert ckpt["env_steps"] >= 48 and ckpt["updates"] > 0
+
+
 def test_a_node_killed_mid_collection_costs_only_its_chunks(cluster, tmp_path):
     from hcg.distributed.collect import collect_on_ray
 

@@ -80,6 +80,9 @@ def actor_class(cls: type, max_concurrency: int = 1):
     )(cls)
 
 
+_END = object()
+
+
 @dataclass
 class RunStats:
     """What the work loop saw: ``events`` are (seconds since start, what happened)."""
@@ -117,13 +120,16 @@ def run_on_actors(
 ) -> RunStats:
     """Runs ``call(actor, item)`` (returning an ObjectRef) for every item on up to ``actors``
     actors made by ``spawn()``, ``inflight`` calls per actor, and passes each result to
-    ``on_result(item, value)`` exactly once. Lost items are re-issued (at most
-    ``max_attempts`` tries each); raises if no actor is ready for ``wait_s`` while work is
-    left, or on an error that is not ``retryable``. Every actor is killed at the end."""
+    ``on_result(item, value)`` exactly once. ``items`` is read lazily, one item each time an
+    actor is free (a generator can stop once the results so far are enough). Lost items are
+    re-issued (at most ``max_attempts`` tries each); raises if no actor is ready for
+    ``wait_s`` while work is left, or on an error that is not ``retryable``. Every actor is
+    killed at the end."""
     started = time.monotonic()
     stats = RunStats()
-    queue = deque(items)
-    stats.items = len(queue)
+    source = iter(items)  # read as actors free up: a generator may decide when to stop
+    exhausted = False
+    queue: deque = deque()  # items to run again, before new ones
     attempts: Counter = Counter()
     starting: dict[Any, Any] = {}  # ready() ref -> actor not yet placed or initialised
     free: dict[Any, int] = {}  # ready actor -> calls it may take
@@ -172,10 +178,19 @@ def run_on_actors(
         start_actor()
     idle_since = time.monotonic()
     try:
-        while queue or running:
+        while not (exhausted and not queue and not running):
             for actor in list(free):
-                while free.get(actor, 0) > 0 and queue:
-                    item = queue.popleft()
+                while free.get(actor, 0) > 0:
+                    if queue:
+                        item = queue.popleft()
+                    elif not exhausted:
+                        item = next(source, _END)
+                        if item is _END:
+                            exhausted = True
+                            break
+                        stats.items += 1
+                    else:
+                        break
                     running[call(actor, item)] = (actor, item)
                     free[actor] -= 1
             if not running and time.monotonic() - idle_since > wait_s:

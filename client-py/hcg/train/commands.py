@@ -33,6 +33,9 @@ def add_commands(sub) -> None:
     q = stage.add_parser("online", help="critic + option classifier against the server")
     q.add_argument("address", nargs="?", default="127.0.0.1:50051")
     add_run_args(q)
+    from hcg.cli import add_ray_args
+
+    add_ray_args(q, "acting (online.actors actors; the learner stays here)")
     q.set_defaults(func=cmd_train_online)
     p = sub.add_parser("eval", help="evaluate a run on the fixed test scenes")
     p.add_argument("address", nargs="?", default="127.0.0.1:50051")
@@ -125,7 +128,21 @@ def cmd_train_online(args: argparse.Namespace) -> None:
     from hcg.train.online import train_online
 
     config, device = run_config(args)
-    train_online(args.address, args.run, config, device, progress=not args.quiet)
+    if args.ray:
+        from hcg.distributed.online import train_online_on_ray
+
+        if args.actors:
+            config.online.actors = args.actors
+        stats = []
+        events = None if args.quiet else print
+        train_online_on_ray(args.ray, args.run, config, device, not args.quiet, events, stats)
+        for s in stats:
+            print(
+                f"ray: {s.items} calls on {s.actors_started} actors in {s.wall_s:.1f} s; "
+                f"{s.actors_lost} actors lost, {s.reissued} calls re-issued"
+            )
+    else:
+        train_online(args.address, args.run, config, device, progress=not args.quiet)
     draw_curves(Path(args.run))
     print(f"online training done: {Path(args.run) / 'models.pt'}")
 

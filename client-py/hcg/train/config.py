@@ -101,6 +101,11 @@ class OnlineConfig:
     log_every: int = 200  # env steps
     checkpoint_every: int = 1000  # env steps
     threads: int = 1  # torch threads while the server simulates beside it (0: unchanged)
+    # On a Ray cluster (`train online --ray`): acting actors, each with its own `envs` envs on
+    # its node's server (0: one per hcg_slot), and vector steps per actor call (each call
+    # returns its finished episodes; the learner updates, then sends new weights).
+    actors: int = 0
+    steps_per_call: int = 16
 
 
 @dataclass

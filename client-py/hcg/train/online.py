@@ -122,133 +122,195 @@ def train_online(
         return _train_online(address, run_dir, config, device, progress)
 
 
-def _train_online(address, run_dir, config: TrainConfig, device, progress) -> Networks:
-    run_dir = Path(run_dir)
-    models_path = run_dir / "models.pt"
-    if not models_path.exists():
-        raise ValueError(f"{models_path} not found: run `train offline` first")
-    model_config = config.model_config()
-    nets, trained = load_networks(model_config, models_path, device)
-    if trained.get("critic") and trained.get("classifier"):
-        return nets
-    o = config.online
-    learner = Learner(nets, config, device)
-    replay = Replay(o.replay_size, config.collect.num_points, model_config.z_dim)
-    rng = np.random.default_rng(config.seed + 11)
-    ckpt_path = run_dir / "checkpoints" / "online.pt"
-    env_steps, updates, episodes, credit = 0, 0, 0, 0.0
-    if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        nets.critic.load_state_dict(ckpt["critic"])
-        nets.critic_target.load_state_dict(ckpt["critic_target"])
-        nets.classifier.load_state_dict(ckpt["classifier"])
-        learner.load_state_dict(ckpt["learner"])
-        replay.load_state_dict(ckpt["replay"])
-        rng = ckpt["rng"]
-        env_steps, updates, episodes = ckpt["env_steps"], ckpt["updates"], ckpt["episodes"]
-        print(
-            f"{TAG}: resuming at env step {env_steps} of {o.env_steps}", file=sys.stderr, flush=True
+class OnlineLearning:
+    """The learner's side of online training: the networks, the replay buffer, the updates,
+    the log and the checkpoints, fed finished episodes by whoever acts (one local vector env
+    here, or actors on a cluster: ``hcg.distributed.online``). Resumes from the checkpoint."""
+
+    def __init__(self, run_dir, config: TrainConfig, device, progress: bool):
+        self.run_dir = run_dir = Path(run_dir)
+        models_path = run_dir / "models.pt"
+        if not models_path.exists():
+            raise ValueError(f"{models_path} not found: run `train offline` first")
+        self.config, self.device = config, device
+        model_config = config.model_config()
+        self.nets, self.trained = load_networks(model_config, models_path, device)
+        self.complete = bool(self.trained.get("critic") and self.trained.get("classifier"))
+        if self.complete:
+            return
+        o = config.online
+        self.learner = Learner(self.nets, config, device)
+        self.replay = Replay(o.replay_size, config.collect.num_points, model_config.z_dim)
+        self.rng = np.random.default_rng(config.seed + 11)
+        self.ckpt_path = run_dir / "checkpoints" / "online.pt"
+        self.env_steps, self.updates, self.episodes, self.credit = 0, 0, 0, 0.0
+        if self.ckpt_path.exists():
+            ckpt = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
+            nets = self.nets
+            nets.critic.load_state_dict(ckpt["critic"])
+            nets.critic_target.load_state_dict(ckpt["critic_target"])
+            nets.classifier.load_state_dict(ckpt["classifier"])
+            self.learner.load_state_dict(ckpt["learner"])
+            self.replay.load_state_dict(ckpt["replay"])
+            self.rng = ckpt["rng"]
+            self.env_steps, self.updates = ckpt["env_steps"], ckpt["updates"]
+            self.episodes = ckpt["episodes"]
+            print(
+                f"{TAG}: resuming at env step {self.env_steps} of {o.env_steps}",
+                file=sys.stderr,
+                flush=True,
+            )
+        self.log = RunLog(run_dir)
+        self.log.truncate(TAG, self.env_steps)
+        self.recent = deque(maxlen=50)
+        self.stats: dict[str, list[float]] = {}
+        self.bar = progress_bar(
+            progress, total=o.env_steps, initial=self.env_steps, desc=TAG, unit="step"
         )
-    log = RunLog(run_dir)
-    log.truncate(TAG, env_steps)
-    # Scenes continue where the last checkpoint stopped, so a resumed run meets new ones.
-    env = hcg.make_vec(address, o.envs, seed=config.seed + 1 + env_steps, **env_options(config))
-    agent = Agent(
-        nets,
-        "hcg",
-        config,
-        env.num_envs,
-        device,
-        seed=config.seed + episodes,
-        explore=True,
-        switch_prob=SWITCH_PROB,
-    )
-    recent = deque(maxlen=50)
-    pending: list[list[dict]] = [[] for _ in range(env.num_envs)]
-    bar = progress_bar(progress, total=o.env_steps, initial=env_steps, desc=TAG, unit="step")
-    stats: dict[str, list[float]] = {}
-    try:
-        obs, info = env.reset()
+
+    @property
+    def finished(self) -> bool:
+        return self.env_steps >= self.config.online.env_steps
+
+    def add_episode(self, rows: dict[str, np.ndarray], success: bool, collision: bool) -> None:
+        """One finished episode (``finish_episode``'s rows) into the replay buffer."""
+        self.replay.add_episode(rows)
+        self.recent.append((bool(success), bool(collision)))
+        self.episodes += 1
+
+    def advance(self, n: int) -> None:
+        """``n`` more env steps acted: the updates they earn, then logs and checkpoints at
+        their boundaries."""
+        o = self.config.online
+        self.env_steps += n
+        self.bar.update(n)
+        self.credit += n * o.updates_per_step
+        while self.credit >= 1.0:
+            self.credit -= 1.0
+            if self.replay.size < o.warmup_steps:
+                continue
+            for k, v in self.learner.update(self.replay, self.rng).items():
+                self.stats.setdefault(k, []).append(v)
+            self.updates += 1
+        env_steps = self.env_steps
+        boundary = env_steps // o.log_every != (env_steps - n) // o.log_every
+        if (boundary or self.finished) and (self.stats or self.recent):
+            # Rates only once an episode has ended: long first episodes leave none yet.
+            record = {k: float(np.mean(v)) for k, v in self.stats.items()}
+            if self.recent:
+                record.update(
+                    success_rate=float(np.mean([s for s, _ in self.recent])),
+                    collision_rate=float(np.mean([c for _, c in self.recent])),
+                )
+            self.log.log(TAG, env_steps, **record)
+            self.bar.set_postfix(
+                success=f"{record.get('success_rate', float('nan')):.2f}",
+                episodes=self.episodes,
+                updates=self.updates,
+            )
+            self.stats = {}
+        if env_steps // o.checkpoint_every != (env_steps - n) // o.checkpoint_every:
+            nets = self.nets
+            save_atomic(
+                {
+                    "critic": nets.critic.state_dict(),
+                    "critic_target": nets.critic_target.state_dict(),
+                    "classifier": nets.classifier.state_dict(),
+                    "learner": self.learner.state_dict(),
+                    "replay": self.replay.state_dict(),
+                    "rng": self.rng,
+                    "env_steps": env_steps,
+                    "updates": self.updates,
+                    "episodes": self.episodes,
+                },
+                self.ckpt_path,
+            )
+
+    def close(self) -> None:
+        self.bar.close()
+        self.log.close()
+
+    def save(self) -> Networks:
+        """Marks the critic and the classifier trained in ``models.pt``."""
+        self.trained.update(critic=True, classifier=True)
+        save_networks(self.nets, self.run_dir / "models.pt", self.trained)
+        return self.nets
+
+
+class Acting:
+    """One vector env acted by the exploring hierarchy, its steps kept per env until their
+    episode ends (the local loop and each actor of ``hcg.distributed.online``)."""
+
+    def __init__(self, env, agent: Agent, gamma: float):
+        self.env, self.agent, self.gamma = env, agent, gamma
+        self.pending: list[list[dict]] = [[] for _ in range(env.num_envs)]
+        self.obs, self.info = env.reset()
         agent.begin(np.ones(env.num_envs, bool))
-        while env_steps < o.env_steps:
-            actions, grasp = agent.act(obs, info, env)
-            z = agent.z.cpu().numpy().copy()
-            switched = agent.switched.copy()
-            next_obs, reward, term, trunc, next_info = env.step(actions, grasp=grasp)
-            done = term | trunc
-            acted = ~next_info["was_reset"]
-            for i in np.flatnonzero(acted):
-                pending[i].append(
-                    {
-                        "points": obs["points"][i],
-                        "joints": obs["joints"][i],
-                        "remaining": int(obs["remaining"][i]),
-                        "z": z[i],
-                        "reward": float(reward[i]),
-                        "done": float(done[i]),
-                        "next_points": next_obs["points"][i],
-                        "next_joints": next_obs["joints"][i],
-                        "next_remaining": int(next_obs["remaining"][i]),
-                        "switched": bool(switched[i]),
-                    }
-                )
-                if done[i]:
-                    success = bool(next_info["success"][i])
-                    replay.add_episode(finish_episode(pending[i], success, o.gamma))
-                    pending[i] = []
-                    recent.append((success, bool(next_info["collision"][i])))
-                    episodes += 1
-            n = int(acted.sum())
-            env_steps += n
-            bar.update(n)
-            agent.begin(next_info["was_reset"])
-            obs, info = next_obs, next_info
-            credit += n * o.updates_per_step
-            while credit >= 1.0:
-                credit -= 1.0
-                if replay.size < o.warmup_steps:
-                    continue
-                for k, v in learner.update(replay, rng).items():
-                    stats.setdefault(k, []).append(v)
-                updates += 1
-            boundary = env_steps // o.log_every != (env_steps - n) // o.log_every
-            if (boundary or env_steps >= o.env_steps) and (stats or recent):
-                # Rates only once an episode has ended: long first episodes leave none yet.
-                record = {k: float(np.mean(v)) for k, v in stats.items()}
-                if recent:
-                    record.update(
-                        success_rate=float(np.mean([s for s, _ in recent])),
-                        collision_rate=float(np.mean([c for _, c in recent])),
-                    )
-                log.log(TAG, env_steps, **record)
-                bar.set_postfix(
-                    success=f"{record.get('success_rate', float('nan')):.2f}",
-                    episodes=episodes,
-                    updates=updates,
-                )
-                stats = {}
-            if env_steps // o.checkpoint_every != (env_steps - n) // o.checkpoint_every:
-                save_atomic(
-                    {
-                        "critic": nets.critic.state_dict(),
-                        "critic_target": nets.critic_target.state_dict(),
-                        "classifier": nets.classifier.state_dict(),
-                        "learner": learner.state_dict(),
-                        "replay": replay.state_dict(),
-                        "rng": rng,
-                        "env_steps": env_steps,
-                        "updates": updates,
-                        "episodes": episodes,
-                    },
-                    ckpt_path,
-                )
+
+    def step(self) -> tuple[int, list[tuple[dict, bool, bool]]]:
+        """One step of every env: (env steps acted, finished episodes as (rows, success,
+        collision))."""
+        env, agent, obs = self.env, self.agent, self.obs
+        actions, grasp = agent.act(obs, self.info, env)
+        z = agent.z.cpu().numpy().copy()
+        switched = agent.switched.copy()
+        next_obs, reward, term, trunc, next_info = env.step(actions, grasp=grasp)
+        done = term | trunc
+        acted = ~next_info["was_reset"]
+        finished = []
+        for i in np.flatnonzero(acted):
+            self.pending[i].append(
+                {
+                    "points": obs["points"][i],
+                    "joints": obs["joints"][i],
+                    "remaining": int(obs["remaining"][i]),
+                    "z": z[i],
+                    "reward": float(reward[i]),
+                    "done": float(done[i]),
+                    "next_points": next_obs["points"][i],
+                    "next_joints": next_obs["joints"][i],
+                    "next_remaining": int(next_obs["remaining"][i]),
+                    "switched": bool(switched[i]),
+                }
+            )
+            if done[i]:
+                success = bool(next_info["success"][i])
+                rows = finish_episode(self.pending[i], success, self.gamma)
+                finished.append((rows, success, bool(next_info["collision"][i])))
+                self.pending[i] = []
+        agent.begin(next_info["was_reset"])
+        self.obs, self.info = next_obs, next_info
+        return int(acted.sum()), finished
+
+
+def exploring_agent(nets, config: TrainConfig, num_envs: int, device, seed: int) -> Agent:
+    return Agent(
+        nets, "hcg", config, num_envs, device, seed=seed, explore=True, switch_prob=SWITCH_PROB
+    )
+
+
+def _train_online(address, run_dir, config: TrainConfig, device, progress) -> Networks:
+    learning = OnlineLearning(run_dir, config, device, progress)
+    if learning.complete:
+        return learning.nets
+    o = config.online
+    # Scenes continue where the last checkpoint stopped, so a resumed run meets new ones.
+    seed = config.seed + 1 + learning.env_steps
+    env = hcg.make_vec(address, o.envs, seed=seed, **env_options(config))
+    try:
+        agent = exploring_agent(
+            learning.nets, config, env.num_envs, device, config.seed + learning.episodes
+        )
+        acting = Acting(env, agent, o.gamma)
+        while not learning.finished:
+            n, finished = acting.step()
+            for rows, success, collision in finished:
+                learning.add_episode(rows, success, collision)
+            learning.advance(n)
     finally:
-        bar.close()
-        log.close()
+        learning.close()
         env.close()
-    trained.update(critic=True, classifier=True)
-    save_networks(nets, models_path, trained)
-    return nets
+    return learning.save()
 
 
 def finish_episode(steps: list[dict], success: bool, gamma: float) -> dict[str, np.ndarray]:
