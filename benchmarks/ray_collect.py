@@ -2,12 +2,14 @@
 half-way. Starts its own nodes with ``python -m hcg node start`` (each its own hcg-server and
 Ray temp dir, on this machine) and prints a table:
 
-    .venv/bin/python benchmarks/ray_collect.py --scenes 64 --envs 4
+    .venv/bin/python benchmarks/ray_collect.py --scenes 128 --envs 4
 
-Rows: ``local`` (``hcg.data.collect.collect`` against one server), ``ray, 1 node``, ``ray, 2
-nodes``, ``ray, 2 nodes, one killed`` (the whole second node, supervisor, raylet and server, at
-``--kill-after`` s). All nodes of one machine share its cores: the 2-node row measures what the
-distribution costs, not what a second machine would add."""
+Rows: ``local`` (``hcg.data.collect.collect`` against one server: one rollout of ``--envs``
+envs); ``ray, 1 node, 1 call in flight`` (the same concurrency through Ray); ``ray, 1 node``
+(two calls in flight per actor, the default); ``ray, 2 nodes``; ``ray, 2 nodes, one killed``
+(the whole second node, supervisor, raylet and server, ``--kill-after`` s after the start).
+All nodes of one machine share its cores: the 2-node rows measure what the distribution costs,
+not what a second machine would add."""
 
 from __future__ import annotations
 
@@ -95,6 +97,8 @@ def main() -> None:
         started = time.perf_counter()
         collect(first["server_address"], root / "local", progress=False, **kw)
         rows.append(("local (one server)", time.perf_counter() - started, None))
+        w = collect_on_ray(address, root / "ray1a", **ray_kw, inflight=1)
+        rows.append(("ray, 1 node, 1 call in flight", w.stats.wall_s, w.stats))
         w = collect_on_ray(address, root / "ray1", **ray_kw)
         rows.append(("ray, 1 node", w.stats.wall_s, w.stats))
         node(1)
@@ -144,7 +148,7 @@ def main() -> None:
         f"\nkill at {kill_t:.2f} s into the run: first re-issue "
         f"{(reissue[0] - kill_t) if reissue else float('nan'):.2f} s after it, actor declared "
         f"lost {(lost[0] - kill_t) if lost else float('nan'):.2f} s after it; the run took "
-        f"{rows[3][1] - rows[2][1]:+.1f} s more than without the kill"
+        f"{rows[-1][1] - rows[-2][1]:+.1f} s more than without the kill"
     )
 
 

@@ -192,7 +192,17 @@ def test_health_of_the_launchers_servers(cluster):
         assert check(s["server_address"]) == "SERVING"
         assert check(s["server_address"], "hcg.v1.Simulator") == "SERVING"
         assert check(s["server_address"], "no.such.Service") == "SERVICE_UNKNOWN"
-    assert check(f"127.0.0.1:{free_port()}", timeout_s=0.5) == "UNAVAILABLE"
+    nobody = f"127.0.0.1:{free_port()}"
+    assert check(nobody, timeout_s=0.5) == "UNAVAILABLE"
+    # The command line for probes and scripts: exit 0 only when SERVING.
+    for address, code, text in ((s["server_address"], 0, "SERVING"), (nobody, 1, "UNAVAILABLE")):
+        done = subprocess.run(
+            [sys.executable, "-m", "hcg", "health", address, "--timeout", "1"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert (done.returncode, done.stdout.strip()) == (code, text)
 
 
 def test_collect_across_two_nodes_is_the_local_collect(cluster, server, tmp_path):

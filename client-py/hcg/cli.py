@@ -1,9 +1,10 @@
-"""``python -m hcg``: the command line. ``info ADDRESS`` describes a server; ``render ADDRESS``
-writes pictures of a few seeded scenes; ``collect ADDRESS --out DIR`` writes expert episodes
-to a dataset (resumable); ``train offline|online``, ``eval`` and ``story`` train and evaluate
-the HCG hierarchy (``hcg.train``, needs the train extra); ``node start|stop`` makes a Ray
-cluster node with its own server, and ``collect --ray`` / ``eval --ray`` spread the work over
-such a cluster (``hcg.distributed``, needs the ray extra)."""
+"""``python -m hcg``: the command line. ``info ADDRESS`` describes a server; ``health ADDRESS``
+asks its grpc.health.v1 status; ``render ADDRESS`` writes pictures of a few seeded scenes;
+``collect ADDRESS --out DIR`` writes expert episodes to a dataset (resumable); ``train
+offline|online``, ``eval`` and ``story`` train and evaluate the HCG hierarchy (``hcg.train``,
+needs the train extra); ``node start|stop`` makes a Ray cluster node with its own server, and
+``collect --ray``, ``train online --ray`` and ``eval --ray`` spread the work over such a
+cluster (``hcg.distributed``, needs the ray extra)."""
 
 from __future__ import annotations
 
@@ -41,6 +42,16 @@ def cmd_info(args: argparse.Namespace) -> None:
     print(f"HCG server at {args.address}")
     for k, v in rows:
         print(f"  {k:<{width}}  {v}")
+
+
+def cmd_health(args: argparse.Namespace) -> None:
+    """grpc.health.v1: prints the status; exits 1 unless SERVING (for probes and scripts)."""
+    from hcg.client.health import check
+
+    status = check(args.address, args.service, timeout_s=args.timeout)
+    print(status)
+    if status != "SERVING":
+        sys.exit(1)
 
 
 def cmd_render(args: argparse.Namespace) -> None:
@@ -137,6 +148,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("address", nargs="?", default="127.0.0.1:50051")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the server")
     p.set_defaults(func=cmd_info)
+    p = sub.add_parser("health", help="the server's grpc.health.v1 status (exit 1 unless SERVING)")
+    p.add_argument("address", nargs="?", default="127.0.0.1:50051")
+    p.add_argument("--service", default="", help='"" (the server) or hcg.v1.Simulator')
+    p.add_argument("--timeout", type=float, default=2.0)
+    p.set_defaults(func=cmd_health)
     p = sub.add_parser("render", help="write RGB, depth, label and overview PNGs of seeded scenes")
     p.add_argument("address", nargs="?", default="127.0.0.1:50051")
     p.add_argument("--envs", type=int, default=2)
