@@ -137,6 +137,7 @@ def run_on_actors(
     recovering: dict[Any, Any] = {}  # serving() ref -> actor whose server failed a call
     lost: set = set()
     node_of: dict[Any, str] = {}
+    respawn_at: list[float] = []  # when to ask again for actors that failed to start
     every: list[Any] = []
 
     def event(text: str) -> None:
@@ -179,6 +180,9 @@ def run_on_actors(
     idle_since = time.monotonic()
     try:
         while not (exhausted and not queue and not running):
+            while respawn_at and respawn_at[0] <= time.monotonic():
+                respawn_at.pop(0)
+                start_actor()
             for actor in list(free):
                 while free.get(actor, 0) > 0:
                     if queue:
@@ -199,6 +203,9 @@ def run_on_actors(
                     "(python -m hcg node start) and healthy servers?"
                 )
             waiting = list(running) + list(starting) + list(recovering)
+            if not waiting:  # only actors to ask for again, later
+                time.sleep(0.2)
+                continue
             ready, _ = ray.wait(waiting, num_returns=1, timeout=1.0)
             for ref in ready:
                 if ref in recovering:
@@ -220,8 +227,7 @@ def run_on_actors(
                     except Exception as e:  # it never came up: its node is gone or unhealthy
                         event(f"an actor failed to start ({type(e).__name__}); retrying in 2 s")
                         ray.kill(actor, no_restart=True)
-                        time.sleep(2.0)
-                        start_actor()
+                        respawn_at.append(time.monotonic() + 2.0)
                         continue
                     free[actor] = inflight
                     node_of[actor] = where["node_id"]

@@ -61,6 +61,7 @@ def collect_on_ray(
     inflight: int = 2,
     progress: bool = True,
     desc: str = "collect",
+    wait_s: float = 120.0,
 ) -> ExpertDatasetWriter:
     """``hcg.data.collect.collect`` on the cluster at ``ray_address``: seeds ``seed .. seed +
     scenes - 1`` into ``out``, skipping those already there. ``actors`` defaults to the
@@ -72,7 +73,9 @@ def collect_on_ray(
     Actor = actor_class(RolloutActor, max_concurrency=inflight)
     probe = Actor.remote()
     try:
-        info = ray.get(probe.info.remote())
+        info = ray.get(probe.info.remote(), timeout=wait_s)
+    except ray.exceptions.GetTimeoutError:
+        raise ValueError(f"no rollout actor started in {wait_s:g} s on {ray_address}") from None
     finally:
         ray.kill(probe, no_restart=True)
     meta = {
@@ -121,6 +124,7 @@ def collect_on_ray(
                 on_result,
                 actors=n_actors,
                 inflight=inflight,
+                wait_s=wait_s,
                 on_event=(lambda text: bar.write(f"[ray] {text}")) if progress else None,
             )
     finally:
