@@ -1,8 +1,11 @@
-"""``python -m hcg``: the command line. ``info ADDRESS`` describes a server; ``render ADDRESS``
-writes pictures of a few seeded scenes; ``collect ADDRESS --out DIR`` writes expert episodes
-to a dataset (resumable); ``export DATASET --out FILE.hdf5`` writes one as HDF5 in robomimic's
-layout (needs the export extra); ``train offline|online``, ``eval`` and ``story`` train and
-evaluate the HCG hierarchy (``hcg.train``, needs the train extra)."""
+"""``python -m hcg``: the command line. ``info ADDRESS`` describes a server; ``health ADDRESS``
+asks its grpc.health.v1 status; ``render ADDRESS`` writes pictures of a few seeded scenes;
+``collect ADDRESS --out DIR`` writes expert episodes to a dataset (resumable); ``export
+DATASET --out FILE.hdf5`` writes one as HDF5 in robomimic's layout (needs the export extra);
+``train offline|online``, ``eval`` and ``story`` train and evaluate the HCG hierarchy
+(``hcg.train``, needs the train extra); ``node start|stop`` makes a Ray cluster node with its
+own server, and ``collect --ray``, ``train online --ray`` and ``eval --ray`` spread the work
+over such a cluster (``hcg.distributed``, needs the ray extra)."""
 
 from __future__ import annotations
 
@@ -15,7 +18,7 @@ from hcg.v1 import sim_pb2 as pb
 
 TRAIN_EXTRA = ("torch", "matplotlib", "tensorboard", "imageio", "imageio_ffmpeg", "PIL")
 # A missing module -> the extra that installs it.
-EXTRAS = {**{name: "train" for name in TRAIN_EXTRA}, "h5py": "export"}
+EXTRAS = {**{name: "train" for name in TRAIN_EXTRA}, "h5py": "export", "ray": "ray"}
 
 
 def cmd_info(args: argparse.Namespace) -> None:
@@ -46,6 +49,16 @@ def cmd_info(args: argparse.Namespace) -> None:
     print(f"HCG server at {args.address}")
     for k, v in rows:
         print(f"  {k:<{width}}  {v}")
+
+
+def cmd_health(args: argparse.Namespace) -> None:
+    """grpc.health.v1: prints the status; exits 1 unless SERVING (for probes and scripts)."""
+    from hcg.client.health import check
+
+    status = check(args.address, args.service, timeout_s=args.timeout)
+    print(status)
+    if status != "SERVING":
+        sys.exit(1)
 
 
 def cmd_render(args: argparse.Namespace) -> None:
@@ -90,17 +103,33 @@ def cmd_collect(args: argparse.Namespace) -> None:
         "noise_seed": args.noise_seed,
         "time_budget_s": args.budget,
     }
-    writer = collect(
-        args.address,
-        args.out,
-        scenes=args.scenes,
-        seed=args.seed,
-        options=options,
-        rollout=rollout,
-        envs=args.envs,
-        chunk=args.chunk,
-        timeout_s=args.timeout,
-    )
+    common = dict(scenes=args.scenes, seed=args.seed, options=options, rollout=rollout)
+    if args.ray:
+        from hcg.distributed.collect import collect_on_ray
+
+        writer = collect_on_ray(
+            args.ray,
+            args.out,
+            **common,
+            envs=args.envs,
+            chunk=args.chunk,
+            seeds_per_call=args.seeds_per_call,
+            actors=args.actors,
+        )
+        s = writer.stats
+        print(
+            f"ray: {s.items} calls on {s.actors_started} actors in {s.wall_s:.1f} s; "
+            f"{s.actors_lost} actors lost, {s.reissued} calls re-issued"
+        )
+    else:
+        writer = collect(
+            args.address,
+            args.out,
+            **common,
+            envs=args.envs,
+            chunk=args.chunk,
+            timeout_s=args.timeout,
+        )
     total = len(writer.index)
     steps = sum(e["steps"] for e in writer.index)
     ran = writer.this_run or "nothing to do"
@@ -117,6 +146,18 @@ def cmd_export(args: argparse.Namespace) -> None:
     )
 
 
+def add_ray_args(p: argparse.ArgumentParser, what: str) -> None:
+    """``--ray ADDRESS`` (spread the work over a Ray cluster's hcg nodes; ADDRESS positional
+    is then unused) and ``--actors``."""
+    p.add_argument(
+        "--ray",
+        metavar="HEAD:PORT",
+        help=f"spread the {what} over the Ray cluster at HEAD:PORT (nodes from "
+        "`python -m hcg node start`; needs the ray extra)",
+    )
+    p.add_argument("--actors", type=int, help="with --ray: actors (default: the hcg_slots)")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hcg", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -124,6 +165,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("address", nargs="?", default="127.0.0.1:50051")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the server")
     p.set_defaults(func=cmd_info)
+    p = sub.add_parser("health", help="the server's grpc.health.v1 status (exit 1 unless SERVING)")
+    p.add_argument("address", nargs="?", default="127.0.0.1:50051")
+    p.add_argument("--service", default="", help='"" (the server) or hcg.v1.Simulator')
+    p.add_argument("--timeout", type=float, default=2.0)
+    p.set_defaults(func=cmd_health)
     p = sub.add_parser("render", help="write RGB, depth, label and overview PNGs of seeded scenes")
     p.add_argument("address", nargs="?", default="127.0.0.1:50051")
     p.add_argument("--envs", type=int, default=2)
@@ -149,15 +195,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--budget", type=float, default=1.0, help="seconds per plan")
     p.add_argument("--chunk", type=int, default=16, help="episodes per chunk file")
     p.add_argument("--timeout", type=float, default=5.0)
+    add_ray_args(p, "seeds")
+    p.add_argument("--seeds-per-call", type=int, default=8, help="with --ray: seeds per call")
     p.set_defaults(func=cmd_collect)
     p = sub.add_parser("export", help="write a dataset folder as one HDF5 file (robomimic layout)")
     p.add_argument("dataset", help="dataset folder written by collect")
     p.add_argument("--out", required=True, help="HDF5 file to write, e.g. data/expert.hdf5")
     p.add_argument("--compression", default="none", choices=["none", "gzip", "lzf"])
     p.set_defaults(func=cmd_export)
+    from hcg.distributed.node import add_commands as add_node_commands
     from hcg.train.commands import add_commands
 
     add_commands(sub)
+    add_node_commands(sub)
     args = parser.parse_args(argv)
     try:
         args.func(args)

@@ -23,6 +23,10 @@ class HcgError(RuntimeError):
         self.message = message
         self.method = method
 
+    def __reduce__(self):
+        # Pickled by its fields (Ray carries it from an actor to the driver), not by args.
+        return (type(self), (self.code, self.message, self.method))
+
     @classmethod
     def from_rpc(
         cls,

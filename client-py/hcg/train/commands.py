@@ -33,6 +33,9 @@ def add_commands(sub) -> None:
     q = stage.add_parser("online", help="critic + option classifier against the server")
     q.add_argument("address", nargs="?", default="127.0.0.1:50051")
     add_run_args(q)
+    from hcg.cli import add_ray_args
+
+    add_ray_args(q, "acting (online.actors actors; the learner stays here)")
     q.set_defaults(func=cmd_train_online)
     p = sub.add_parser("eval", help="evaluate a run on the fixed test scenes")
     p.add_argument("address", nargs="?", default="127.0.0.1:50051")
@@ -44,6 +47,9 @@ def add_commands(sub) -> None:
         "default: the config's eval.sets",
     )
     p.add_argument("--out", help="output folder (default RUN/eval)")
+    from hcg.cli import add_ray_args
+
+    add_ray_args(p, "evaluation units (set x obstacle count)")
     p.set_defaults(func=cmd_eval)
     p = sub.add_parser("story", help="collect, train offline and online, evaluate: one folder")
     p.add_argument("address", nargs="?", default="127.0.0.1:50051")
@@ -127,7 +133,21 @@ def cmd_train_online(args: argparse.Namespace) -> None:
     from hcg.train.online import train_online
 
     config, device = run_config(args)
-    train_online(args.address, args.run, config, device, progress=not args.quiet)
+    if args.ray:
+        from hcg.distributed.online import train_online_on_ray
+
+        if args.actors:
+            config.online.actors = args.actors
+        stats = []
+        events = None if args.quiet else print
+        train_online_on_ray(args.ray, args.run, config, device, not args.quiet, events, stats)
+        for s in stats:
+            print(
+                f"ray: {s.items} calls on {s.actors_started} actors in {s.wall_s:.1f} s; "
+                f"{s.actors_lost} actors lost, {s.reissued} calls re-issued"
+            )
+    else:
+        train_online(args.address, args.run, config, device, progress=not args.quiet)
     draw_curves(Path(args.run))
     print(f"online training done: {Path(args.run) / 'models.pt'}")
 
@@ -140,8 +160,13 @@ def cmd_eval(args: argparse.Namespace) -> None:
     sets = getattr(args, "sets", None)  # --sets validation,test (default: the config's)
     sets = [s.strip() for s in sets.split(",") if s.strip()] if sets else None
     out = Path(args.out) if args.out else Path(args.run) / "eval"
+    runner, stats = None, []
+    if args.ray:
+        from hcg.distributed.evaluate import ray_runner
+
+        runner = ray_runner(args.ray, args.actors, None if args.quiet else print, stats)
     results = evaluate(
-        args.address,
+        None if args.ray else args.address,
         args.run,
         config,
         device,
@@ -149,6 +174,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
         out_dir=out,
         progress=not args.quiet,
         sets=sets,
+        runner=runner,
     )
     print((out / "results.md").read_text())
     latent = ", latent_plans.png" if (out / "latent_plans.png").exists() else ""
@@ -158,6 +184,11 @@ def cmd_eval(args: argparse.Namespace) -> None:
         + ", ".join(f"{out}/{name}/" for name in results["sets"])
         + " (results.md, results.json, episodes.jsonl, eval_bars.png)"
     )
+    for s in stats:
+        print(
+            f"ray: {s.items} units on {s.actors_started} actors in {s.wall_s:.1f} s; "
+            f"{s.actors_lost} actors lost, {s.reissued} units re-issued"
+        )
 
 
 def cmd_story(args: argparse.Namespace) -> None:

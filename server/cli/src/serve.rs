@@ -1,6 +1,7 @@
 //! `hcg-server serve`: its flags, the gRPC service bound behind the accept loop (and TLS and the
-//! token check when asked for), the housekeeping that frees the pools of closed connections and
-//! idle pools, and a shutdown on SIGINT or SIGTERM that waits for every pool to be freed.
+//! token check when asked for), grpc.health.v1 (open to probes without the token), the
+//! housekeeping that frees the pools of closed connections and idle pools, and a shutdown on
+//! SIGINT or SIGTERM that waits for every pool to be freed.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -13,6 +14,7 @@ use tokio::net::TcpListener;
 use tokio::sync::mpsc;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Identity, ServerTlsConfig};
+use tonic_health::ServingStatus;
 
 use crate::service::accept::{self, ConnectionLimits, KEEPALIVE_ANSWER};
 use crate::service::auth::{self, Token};
@@ -339,7 +341,15 @@ async fn serve(service: Arc<SimulatorService>, args: &ServeArgs) -> Result<()> {
     let simulator = SimulatorServer::new(service.clone())
         .max_decoding_message_size(args.max_request_bytes as usize)
         .max_encoding_message_size(encode_limit);
+    // grpc.health.v1 for launchers, Ray actors and Kubernetes probes: "" and hcg.v1.Simulator
+    // answer SERVING while the service is up, NOT_SERVING once shutting down. It tells nothing
+    // about pools, so it needs no token.
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_serving::<SimulatorServer<Arc<SimulatorService>>>()
+        .await;
     let server = builder
+        .add_service(health_service)
         .add_service(OversizeAsExhausted(InterceptedService::new(
             simulator,
             move |req| auth::check(token.as_ref(), req),
@@ -348,6 +358,12 @@ async fn serve(service: Arc<SimulatorService>, args: &ServeArgs) -> Result<()> {
             accept::incoming(listener, closed_tx, args.connections.clone()),
             async move {
                 shutdown.await;
+                health
+                    .set_service_status("", ServingStatus::NotServing)
+                    .await;
+                health
+                    .set_not_serving::<SimulatorServer<Arc<SimulatorService>>>()
+                    .await;
                 let _ = stop_tx.send(true);
             },
         );
