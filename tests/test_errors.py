@@ -73,6 +73,9 @@ def test_non_finite_actions_name_env_and_index(client, pool, bad, transport):
                 stream.close()
     assert e.value.code == INVALID
     assert "env 1" in e.value.message and "action[4]" in e.value.message
+    # The google.rpc.BadRequest detail names the request field, over the stream as well.
+    assert e.value.field == "actions"
+    assert e.value.field_violations == (("actions", e.value.message),)
     assert_untouched_and_serving(client, pool, 0)
 
 
@@ -93,18 +96,23 @@ def test_unknown_pool_is_not_found(client):
         with pytest.raises(hcg.HcgError) as e:
             call()
         assert e.value.code == grpc.StatusCode.NOT_FOUND and "pool-0-nope" in e.value.message
+        # Only INVALID_ARGUMENT carries a BadRequest.
+        assert e.value.field is None and e.value.field_violations == ()
 
 
 def test_unknown_env_ids_and_seed_counts(client, pool):
     with pytest.raises(hcg.HcgError) as e:
         client.reset(pool, env_ids=[0, 5])
     assert e.value.code == INVALID and "env id 5" in e.value.message
+    assert e.value.field == "env_ids"
     with pytest.raises(hcg.HcgError) as e:
         client.render(pool, env_ids=[2])
     assert e.value.code == INVALID and "env_ids" in e.value.message
+    assert e.value.field == "env_ids"
     with pytest.raises(hcg.HcgError) as e:
         client.reset(pool, env_ids=[1], seeds=[1, 2])
     assert e.value.code == INVALID and "seeds" in e.value.message
+    assert e.value.field == "seeds"
     assert_untouched_and_serving(client, pool, 0)
 
 
@@ -124,6 +132,7 @@ def test_options_out_of_range(client, options, field):
     with pytest.raises(hcg.HcgError) as e:
         client.create_pool(2, **options)
     assert e.value.code == INVALID and f"options.{field}" in e.value.message
+    assert e.value.field == f"options.{field}"
     # The refused pool was never made; a good one still is, and counts.
     assert client.info().pools_open == before
     created = client.create_pool(1, max_obstacles=1)
@@ -138,10 +147,13 @@ def test_zero_envs_and_unknown_enum_values(client):
     with pytest.raises(hcg.HcgError) as e:
         client.create_pool(0)
     assert e.value.code == INVALID and "num_envs" in e.value.message
+    assert e.value.field == "num_envs"
     req = pb.CreatePoolRequest(num_envs=1, options=pb.PoolOptions(object_set=42))
     with pytest.raises(grpc.RpcError) as e:
         client.stub.CreatePool(req)
     assert e.value.code() == INVALID and "object_set" in e.value.details()
+    # Read straight off the trailer, as any gRPC client would.
+    assert hcg.client.errors.field_violations(e.value)[0][0] == "options.object_set"
 
 
 def test_client_side_option_checks():

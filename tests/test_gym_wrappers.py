@@ -201,7 +201,7 @@ def test_gymnasium_make_passes_the_env_checker(server):
 def test_unstable_is_a_truncation_and_the_task_outcomes_terminate():
     codes = np.array(
         [
-            pb.TERMINATION_NONE,
+            pb.TERMINATION_UNSPECIFIED,
             pb.TERMINATION_SUCCESS,
             pb.TERMINATION_COLLISION,
             pb.TERMINATION_DROPPED,
@@ -211,7 +211,7 @@ def test_unstable_is_a_truncation_and_the_task_outcomes_terminate():
         ],
         np.uint8,
     )
-    done = codes != pb.TERMINATION_NONE
+    done = codes != pb.TERMINATION_UNSPECIFIED
     batch = Batch(
         points=np.zeros((7, 1, 4), np.float32),
         joints=np.zeros((7, 9), np.float32),

@@ -1,6 +1,6 @@
 """A pool belongs to the connection that created it: nobody else can step, reset, render, plan
 or close it, or learn that it exists; ids cannot be predicted from other ids; logs and
-ServerInfo give no ids away."""
+GetServerInfo give no ids away."""
 
 from __future__ import annotations
 
@@ -76,7 +76,7 @@ def test_pool_ids_are_unpredictable_and_never_logged_in_full(start_server):
     bits = np.unpackbits(np.frombuffer(bytes.fromhex("".join(i[5:] for i in ids)), np.uint8))
     assert abs(bits.mean() - 0.5) < 0.01
     assert ranked != [i[5:] for i in ids]
-    # ServerInfo has totals only: no string of it names a pool.
+    # GetServerInfoResponse has totals only: no string of it names a pool.
     assert info.pools_open == 0 and "pool-" not in str(info)
     # The short prefix is enough to follow a pool (the log is read by another thread: wait
     # for the last pool's lines).
@@ -109,4 +109,4 @@ def test_a_huge_pool_id_gets_a_short_error(client):
     e = refusal(client.reset, huge)
     assert e.code == grpc.StatusCode.NOT_FOUND
     assert len(e.message) < 400 and "(1048576 bytes)" in e.message, e.message[:200]
-    assert isinstance(client.info(), pb.ServerInfo)
+    assert isinstance(client.info(), pb.GetServerInfoResponse)

@@ -9,7 +9,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let proto_root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../proto");
     let proto = proto_root.join("hcg/v1/sim.proto");
     println!("cargo::rerun-if-changed={}", proto.display());
+    // The encoded descriptors of the proto, for gRPC server reflection (grpcurl and the like).
+    let descriptors = std::path::PathBuf::from(std::env::var("OUT_DIR")?).join("hcg_v1_descriptor.bin");
     tonic_prost_build::configure()
+        .file_descriptor_set_path(descriptors)
         .build_client(true)
         .build_server(true)
         .compile_protos(&[proto], &[proto_root])?;

@@ -68,7 +68,7 @@ IMAGE_KINDS = {
 }
 IMAGE_NAMES = {v: k for k, v in IMAGE_KINDS.items()}
 TERMINATIONS = {
-    pb.TERMINATION_NONE: "",
+    pb.TERMINATION_UNSPECIFIED: "",
     pb.TERMINATION_SUCCESS: "success",
     pb.TERMINATION_COLLISION: "collision",
     pb.TERMINATION_DROPPED: "dropped",
@@ -220,7 +220,7 @@ class Client:
                 options.append(("grpc.ssl_target_name_override", tls_server_name))
             credentials = grpc.ssl_channel_credentials(root_certificates=tls_root_cert)
             self.channel = grpc.secure_channel(address, credentials, options=options)
-        self.stub = pb_grpc.SimulatorStub(self.channel)
+        self.stub = pb_grpc.SimulatorServiceStub(self.channel)
         try:
             grpc.channel_ready_future(self.channel).result(timeout=timeout_s)
         except grpc.FutureTimeoutError:
@@ -243,7 +243,7 @@ class Client:
         except grpc.RpcError as e:
             raise HcgError.from_rpc(e, method, self.address, deadline) from None
 
-    def info(self) -> pb.ServerInfo:
+    def info(self) -> pb.GetServerInfoResponse:
         return self._call("GetServerInfo", pb.GetServerInfoRequest())
 
     def create_pool(self, num_envs: int, seed: int = 0, **options: Any) -> pb.CreatePoolResponse:
@@ -331,7 +331,7 @@ class Client:
         **options: Any,
     ) -> Iterator[dict[str, Any]]:
         """Expert episodes on the seeded scenes, as they finish (not in seed order): dicts of
-        per-step arrays (see ``RolloutEpisode`` in the proto) plus ``scene_seed``,
+        per-step arrays (see ``RolloutResponse`` in the proto) plus ``scene_seed``,
         ``termination`` (a name), ``failure``, ``replans``, ``planning_time_s``."""
         req = pb.RolloutRequest(
             scene_seeds=[int(s) for s in scene_seeds],
@@ -378,7 +378,7 @@ EPISODE_ARRAYS = (
 )
 
 
-def episode_dict(ep: pb.RolloutEpisode) -> dict[str, Any]:
+def episode_dict(ep: pb.RolloutResponse) -> dict[str, Any]:
     d: dict[str, Any] = {
         "scene_seed": ep.scene_seed,
         "failure": ep.failure,
@@ -407,7 +407,7 @@ class StepStream:
     replies in order. ``step`` is send + recv. A refused step raises ``HcgError`` from ``recv``
     and ends the stream (the pool stays usable; open a new stream)."""
 
-    def __init__(self, stub: pb_grpc.SimulatorStub, metadata=(), address: str | None = None):
+    def __init__(self, stub: pb_grpc.SimulatorServiceStub, metadata=(), address: str | None = None):
         self._requests: queue.Queue = queue.Queue()
         self._address = address
         self._replies: Iterator[pb.StepResponse] = stub.StepStream(

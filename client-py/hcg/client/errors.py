@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import grpc
+from google.protobuf.message import DecodeError
+from google.rpc import error_details_pb2, status_pb2
+
+# The trailer in which gRPC servers send a google.rpc.Status with its details.
+_DETAILS_KEY = "grpc-status-details-bin"
 
 
 class HcgError(RuntimeError):
@@ -15,13 +20,26 @@ class HcgError(RuntimeError):
     server answers or it stopped answering keepalive pings; DEADLINE_EXCEEDED past a call's
     deadline). ``message`` is the server's explanation, which names the field, or for the last
     two the client's, which names the server's address.
+
+    For INVALID_ARGUMENT the server also sends a ``google.rpc.BadRequest`` detail:
+    ``field_violations`` lists its ``(field, description)`` pairs, ``field`` is the first
+    field (a path into the request, e.g. ``"options.max_obstacles"``, ``"actions"`` or
+    ``"env_ids"``), None without one.
     """
 
-    def __init__(self, code: grpc.StatusCode, message: str, method: str):
+    def __init__(
+        self,
+        code: grpc.StatusCode,
+        message: str,
+        method: str,
+        field_violations: tuple[tuple[str, str], ...] = (),
+    ):
         super().__init__(f"{method}: {code.name}: {message}")
         self.code = code
         self.message = message
         self.method = method
+        self.field_violations = field_violations
+        self.field = field_violations[0][0] if field_violations else None
 
     @classmethod
     def from_rpc(
@@ -46,4 +64,24 @@ class HcgError(RuntimeError):
                 f"unanswered), exited, or the network failed ({details}); once it answers "
                 "again, rerun: collecting, training and evaluating resume where they stopped"
             )
-        return cls(code, details, method)
+        return cls(code, details, method, field_violations(err))
+
+
+def field_violations(err: grpc.RpcError) -> tuple[tuple[str, str], ...]:
+    """The ``(field, description)`` pairs of the BadRequest details in an error's
+    ``grpc-status-details-bin`` trailer; empty when it has none (or cannot be read)."""
+    trailers = err.trailing_metadata() if hasattr(err, "trailing_metadata") else None
+    raw = next((v for k, v in trailers or () if k == _DETAILS_KEY), None)
+    if not isinstance(raw, bytes):
+        return ()
+    status = status_pb2.Status()
+    try:
+        status.ParseFromString(raw)
+    except DecodeError:  # a malformed trailer must not hide the error itself
+        return ()
+    found: list[tuple[str, str]] = []
+    for any_detail in status.details:
+        bad = error_details_pb2.BadRequest()
+        if any_detail.Unpack(bad):
+            found.extend((v.field, v.description) for v in bad.field_violations)
+    return tuple(found)

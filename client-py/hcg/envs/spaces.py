@@ -46,7 +46,7 @@ def observation_space(options: pb.PoolOptions) -> gym.spaces.Dict:
     return gym.spaces.Dict(spaces)
 
 
-def action_space(info: pb.ServerInfo) -> gym.spaces.Box:
+def action_space(info: pb.GetServerInfoResponse) -> gym.spaces.Box:
     """``[dx, dy, dz, rx, ry, rz]`` in the current ``ee`` frame, within the server's clip
     bounds (translation m, rotation vector rad)."""
     t, r = info.max_translation_m, info.max_rotation_rad

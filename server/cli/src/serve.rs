@@ -20,7 +20,7 @@ use crate::service::budget::{ByteLimits, MAX_REPLY_CEILING_MB, MB, mb};
 use crate::service::connection::Deadlines;
 use crate::service::options::Limits;
 use crate::service::oversize::OversizeAsExhausted;
-use crate::service::proto::simulator_server::SimulatorServer;
+use crate::service::proto::simulator_service_server::SimulatorServiceServer;
 use crate::service::registry::Registry;
 use crate::service::simulator::SimulatorService;
 use crate::service::teardown::{self, LivePools};
@@ -336,14 +336,31 @@ async fn serve(service: Arc<SimulatorService>, args: &ServeArgs) -> Result<()> {
     // a backstop above it.
     let encode_limit = (limits.bytes.max_reply_bytes + 64 * MB).min((2 << 30) - 1) as usize;
     let token = args.token.clone();
-    let simulator = SimulatorServer::new(service.clone())
+    let simulator = SimulatorServiceServer::new(service.clone())
         .max_decoding_message_size(args.max_request_bytes as usize)
         .max_encoding_message_size(encode_limit);
+    // gRPC server reflection (v1 and v1alpha, which older grpcurl and grpcio clients ask for),
+    // so grpcurl and the like list and call the service without the .proto; behind the same
+    // token check as the service.
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(crate::service::proto::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 = reflection().build_v1().context("gRPC reflection")?;
+    let reflection_v1alpha = reflection().build_v1alpha().context("gRPC reflection")?;
+    let reflection_token = token.clone();
+    let reflection_alpha_token = token.clone();
     let server = builder
         .add_service(OversizeAsExhausted(InterceptedService::new(
             simulator,
             move |req| auth::check(token.as_ref(), req),
         )))
+        .add_service(InterceptedService::new(reflection_v1, move |req| {
+            auth::check(reflection_token.as_ref(), req)
+        }))
+        .add_service(InterceptedService::new(reflection_v1alpha, move |req| {
+            auth::check(reflection_alpha_token.as_ref(), req)
+        }))
         .serve_with_incoming_shutdown(
             accept::incoming(listener, closed_tx, args.connections.clone()),
             async move {

@@ -1,13 +1,26 @@
 //! The service's errors and the one place they become gRPC statuses. Every message names the
-//! field, pool or env it is about, so a person can act on it.
+//! field, pool or env it is about, so a person can act on it; INVALID_ARGUMENT statuses also
+//! carry a `google.rpc.BadRequest` detail whose field violation names the request field
+//! (`actions`, `env_ids`, `options.max_obstacles`, ...), for programs.
+
+use std::borrow::Cow;
 
 use hcg_core::CoreError;
 use tonic::{Code, Status};
+use tonic_types::{ErrorDetails, StatusExt};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
     #[error("{field}: {reason}")]
     InvalidArgument { field: &'static str, reason: String },
+    /// A pool option out of range (the core's `EnvConfig::validate`); `field` is the option's
+    /// name in `PoolOptions`.
+    #[error("options.{field} = {value}: {reason}")]
+    InvalidOption {
+        field: &'static str,
+        value: String,
+        reason: String,
+    },
     /// Also for pools of other connections: ids must not tell which exist.
     #[error(
         "no pool {pool:?} on this connection (closed, timed out after being idle, never \
@@ -53,10 +66,31 @@ pub fn echo(value: &str) -> String {
     }
 }
 
+impl ServiceError {
+    /// The request field an INVALID_ARGUMENT error is about, as a BadRequest field violation
+    /// names it (a path into the request message); None for other errors.
+    pub fn bad_field(&self) -> Option<Cow<'static, str>> {
+        match self {
+            Self::InvalidArgument { field, .. } => Some(Cow::Borrowed(*field)),
+            Self::InvalidOption { field, .. }
+            | Self::Core(CoreError::Config { field, .. }) => {
+                Some(Cow::Owned(format!("options.{field}")))
+            }
+            Self::Core(CoreError::NonFiniteAction { .. } | CoreError::ActionCount { .. }) => {
+                Some(Cow::Borrowed("actions"))
+            }
+            Self::Core(CoreError::UnknownEnv { .. }) => Some(Cow::Borrowed("env_ids")),
+            _ => None,
+        }
+    }
+}
+
 impl From<ServiceError> for Status {
     fn from(e: ServiceError) -> Self {
         let code = match &e {
-            ServiceError::InvalidArgument { .. } => Code::InvalidArgument,
+            ServiceError::InvalidArgument { .. } | ServiceError::InvalidOption { .. } => {
+                Code::InvalidArgument
+            }
             ServiceError::UnknownPool { .. } => Code::NotFound,
             ServiceError::Exhausted(_) => Code::ResourceExhausted,
             ServiceError::Precondition(_) => Code::FailedPrecondition,
@@ -77,7 +111,14 @@ impl From<ServiceError> for Status {
                 | CoreError::ThreadPool(_) => Code::Internal,
             },
         };
-        Status::new(code, e.to_string())
+        let message = e.to_string();
+        match e.bad_field() {
+            Some(field) => {
+                let details = ErrorDetails::with_bad_request_violation(field, message.clone());
+                Status::with_error_details(code, message, details)
+            }
+            None => Status::new(code, message),
+        }
     }
 }
 
@@ -99,6 +140,44 @@ mod tests {
         assert_eq!(s.code(), Code::NotFound);
         let s: Status = ServiceError::Core(CoreError::EpisodeOver { env: 0 }).into();
         assert_eq!(s.code(), Code::FailedPrecondition);
+    }
+
+    /// The field a BadRequest violation names, or None without one.
+    fn violated_field(s: &Status) -> Option<String> {
+        let details = s.get_error_details();
+        let bad = details.bad_request()?;
+        assert_eq!(bad.field_violations.len(), 1);
+        assert_eq!(bad.field_violations[0].description, s.message());
+        Some(bad.field_violations[0].field.clone())
+    }
+
+    #[test]
+    fn invalid_arguments_name_their_field_in_a_bad_request_detail() {
+        let s: Status = ServiceError::invalid("actions", "missing".into()).into();
+        assert_eq!(violated_field(&s).as_deref(), Some("actions"));
+        let s: Status = ServiceError::InvalidOption {
+            field: "max_obstacles",
+            value: "12".into(),
+            reason: "at most 10".into(),
+        }
+        .into();
+        assert_eq!(s.code(), Code::InvalidArgument);
+        assert_eq!(s.message(), "options.max_obstacles = 12: at most 10");
+        assert_eq!(violated_field(&s).as_deref(), Some("options.max_obstacles"));
+        let s: Status = ServiceError::Core(CoreError::UnknownEnv { env: 9, size: 2 }).into();
+        assert_eq!(violated_field(&s).as_deref(), Some("env_ids"));
+        let s: Status = ServiceError::Core(CoreError::NonFiniteAction {
+            env: 0,
+            index: 1,
+            value: f32::INFINITY,
+        })
+        .into();
+        assert_eq!(violated_field(&s).as_deref(), Some("actions"));
+        // Other codes carry no BadRequest.
+        let s: Status = ServiceError::unknown_pool("p").into();
+        assert_eq!(violated_field(&s), None);
+        let s: Status = ServiceError::Exhausted("too many".into()).into();
+        assert_eq!(violated_field(&s), None);
     }
 
     #[test]

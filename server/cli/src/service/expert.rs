@@ -99,7 +99,7 @@ pub fn rollout_episode(
     e: RolloutEpisode,
     num_points: usize,
     options: &proto::PoolOptions,
-) -> proto::RolloutEpisode {
+) -> proto::RolloutResponse {
     let t = e.steps.len();
     let k = e
         .steps
@@ -138,7 +138,7 @@ pub fn rollout_episode(
         .iter()
         .map(|s| s.ee_from_plan.len() as u32)
         .collect();
-    proto::RolloutEpisode {
+    proto::RolloutResponse {
         scene_seed: e.scene_seed,
         failure: e.failure.unwrap_or_default(),
         termination: super::reply::termination_code(e.termination) as i32,

@@ -20,6 +20,9 @@ pub mod tensor;
 
 pub mod proto {
     tonic::include_proto!("hcg.v1");
+
+    /// The encoded `FileDescriptorSet` of `hcg.v1`, served by gRPC reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("hcg_v1_descriptor");
 }
 
 /// MuJoCo's version string, e.g. "3.17.0".

@@ -107,9 +107,10 @@ pub fn pool_config(
             field,
             value,
             reason,
-        } => ServiceError::InvalidArgument {
+        } => ServiceError::InvalidOption {
             field,
-            reason: format!("options.{field} = {value}: {reason}"),
+            value,
+            reason,
         },
         other => other.into(),
     })?;
@@ -233,7 +234,7 @@ mod tests {
         assert!(
             matches!(
                 e,
-                ServiceError::InvalidArgument {
+                ServiceError::InvalidOption {
                     field: "max_obstacles",
                     ..
                 }

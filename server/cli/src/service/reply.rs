@@ -86,7 +86,7 @@ pub fn batch_response(
 
 pub fn termination_code(t: Option<Termination>) -> proto::Termination {
     match t {
-        None => proto::Termination::None,
+        None => proto::Termination::Unspecified,
         Some(Termination::Success) => proto::Termination::Success,
         Some(Termination::Collision) => proto::Termination::Collision,
         Some(Termination::Dropped) => proto::Termination::Dropped,

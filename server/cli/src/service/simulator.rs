@@ -20,7 +20,8 @@ use super::error::{ServiceError, echo};
 use super::expert;
 use super::jobs::{JobError, on_rayon, panic_message};
 use super::options::{image_kinds, pool_config, pool_options, step_images};
-use super::proto::{self, simulator_server::Simulator};
+// The generated trait is named after the proto service, as this struct is.
+use super::proto::{self, simulator_service_server::SimulatorService as SimulatorRpc};
 use super::registry::{PoolEntry, Registry, log_prefix};
 use super::reply::{batch_response, env_ids, render_images, require_scenes};
 use super::teardown::{LivePool, LivePools};
@@ -139,18 +140,18 @@ impl SimulatorService {
 type StepStream = Pin<Box<dyn Stream<Item = Result<proto::StepResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
-impl Simulator for Arc<SimulatorService> {
+impl SimulatorRpc for Arc<SimulatorService> {
     async fn get_server_info(
         &self,
         _req: Request<proto::GetServerInfoRequest>,
-    ) -> Result<Response<proto::ServerInfo>, Status> {
+    ) -> Result<Response<proto::GetServerInfoResponse>, Status> {
         let usage = self.registry.usage();
         let limits = &self.registry.limits;
         let defaults = hcg_core::PoolConfig {
             env: self.defaults.clone(),
             ..Default::default()
         };
-        Ok(Response::new(proto::ServerInfo {
+        Ok(Response::new(proto::GetServerInfoResponse {
             server_version: env!("CARGO_PKG_VERSION").into(),
             api_version: "hcg.v1".into(),
             mujoco_version: super::mujoco_version(),
@@ -357,7 +358,7 @@ impl Simulator for Arc<SimulatorService> {
         Ok(Response::new(proto::PlanResponse { plans }))
     }
 
-    type RolloutStream = Pin<Box<dyn Stream<Item = Result<proto::RolloutEpisode, Status>> + Send>>;
+    type RolloutStream = Pin<Box<dyn Stream<Item = Result<proto::RolloutResponse, Status>> + Send>>;
 
     async fn rollout(
         &self,
