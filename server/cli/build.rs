@@ -10,7 +10,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let proto = proto_root.join("hcg/v1/sim.proto");
     println!("cargo::rerun-if-changed={}", proto.display());
     // The encoded descriptors of the proto, for gRPC server reflection (grpcurl and the like).
-    let descriptors = std::path::PathBuf::from(std::env::var("OUT_DIR")?).join("hcg_v1_descriptor.bin");
+    let descriptors =
+        std::path::PathBuf::from(std::env::var("OUT_DIR")?).join("hcg_v1_descriptor.bin");
     tonic_prost_build::configure()
         .file_descriptor_set_path(descriptors)
         .build_client(true)

@@ -72,8 +72,7 @@ impl ServiceError {
     pub fn bad_field(&self) -> Option<Cow<'static, str>> {
         match self {
             Self::InvalidArgument { field, .. } => Some(Cow::Borrowed(*field)),
-            Self::InvalidOption { field, .. }
-            | Self::Core(CoreError::Config { field, .. }) => {
+            Self::InvalidOption { field, .. } | Self::Core(CoreError::Config { field, .. }) => {
                 Some(Cow::Owned(format!("options.{field}")))
             }
             Self::Core(CoreError::NonFiniteAction { .. } | CoreError::ActionCount { .. }) => {
