@@ -190,7 +190,7 @@ def test_health_of_the_launchers_servers(cluster):
         s = cluster.state(i)
         assert s["status"] == "running"
         assert check(s["server_address"]) == "SERVING"
-        assert check(s["server_address"], "hcg.v1.Simulator") == "SERVING"
+        assert check(s["server_address"], "hcg.v1.SimulatorService") == "SERVING"
         assert check(s["server_address"], "no.such.Service") == "SERVICE_UNKNOWN"
     nobody = f"127.0.0.1:{free_port()}"
     assert check(nobody, timeout_s=0.5) == "UNAVAILABLE"

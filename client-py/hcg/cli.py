@@ -167,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=cmd_info)
     p = sub.add_parser("health", help="the server's grpc.health.v1 status (exit 1 unless SERVING)")
     p.add_argument("address", nargs="?", default="127.0.0.1:50051")
-    p.add_argument("--service", default="", help='"" (the server) or hcg.v1.Simulator')
+    p.add_argument("--service", default="", help='"" (the server) or hcg.v1.SimulatorService')
     p.add_argument("--timeout", type=float, default=2.0)
     p.set_defaults(func=cmd_health)
     p = sub.add_parser("render", help="write RGB, depth, label and overview PNGs of seeded scenes")

@@ -14,7 +14,7 @@ import grpc
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 # The service names the server reports: "" (the whole server) and the simulator itself.
-SIMULATOR_SERVICE = "hcg.v1.Simulator"
+SIMULATOR_SERVICE = "hcg.v1.SimulatorService"
 _METHOD = "/grpc.health.v1.Health/Check"
 STATUS_NAMES = ("UNKNOWN", "SERVING", "NOT_SERVING", "SERVICE_UNKNOWN")
 
