@@ -346,7 +346,7 @@ async fn serve(service: Arc<SimulatorService>, args: &ServeArgs) -> Result<()> {
     // about pools, so it needs no token.
     let (health, health_service) = tonic_health::server::health_reporter();
     health
-        .set_serving::<SimulatorServer<Arc<SimulatorService>>>()
+        .set_serving::<SimulatorServiceServer<Arc<SimulatorService>>>()
         .await;
     // gRPC server reflection (v1 and v1alpha, which older grpcurl and grpcio clients ask for),
     // so grpcurl and the like list and call the service without the .proto; behind the same
@@ -379,7 +379,7 @@ async fn serve(service: Arc<SimulatorService>, args: &ServeArgs) -> Result<()> {
                     .set_service_status("", ServingStatus::NotServing)
                     .await;
                 health
-                    .set_not_serving::<SimulatorServer<Arc<SimulatorService>>>()
+                    .set_not_serving::<SimulatorServiceServer<Arc<SimulatorService>>>()
                     .await;
                 let _ = stop_tx.send(true);
             },
