@@ -6,7 +6,7 @@
 //! Depth and labels are drawn with the robot's collision geoms only (group 2), which are far
 //! lighter for llvmpipe than the visual meshes and all a mask needs.
 
-use mujoco_rs::mujoco_c::{mjtFramebuffer, mjtObj, mjtRndFlag};
+use mujoco_rs::mujoco_c::{mjtFramebuffer, mjtGeom, mjtObj, mjtRndFlag, mjvScene};
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::traits::ModelType;
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
@@ -109,6 +109,24 @@ impl Frame {
     }
 }
 
+/// Makes llvmpipe rasterize on the thread that renders (`LP_NUM_THREADS=0`) unless the user
+/// has chosen a value. By default llvmpipe hands every frame to rasterizer threads of its own,
+/// one per core, which sit beside the pool's rayon threads on the same cores: on this project's
+/// 2-core machines a 224x224 depth + labels frame then took about 30% more wall time than
+/// rasterizing in place, for the same pixels (tiles are rasterized by the same code either
+/// way; `tests/frames.rs` passes under both). Mesa reads the variable once, when the first
+/// OSMesa context is made.
+///
+/// # Safety
+/// Sets a process environment variable: call it before any other thread exists (first thing
+/// in `main`), as `std::env::set_var` requires.
+pub unsafe fn prefer_rasterizing_in_place() {
+    if std::env::var_os("LP_NUM_THREADS").is_none() {
+        // SAFETY: the caller guarantees that no other thread reads or writes the environment.
+        unsafe { std::env::set_var("LP_NUM_THREADS", "0") };
+    }
+}
+
 struct GlState {
     context: MjrContext,
     scene: MjvScene,
@@ -124,6 +142,8 @@ pub struct Renderer {
     rgb_scratch: Vec<u8>,
     depth_scratch: Vec<f32>,
     scene_labels: Vec<u8>,
+    /// Model geom id -> radius of its bounding sphere (metres), for culling.
+    geom_rbound: Vec<f32>,
 }
 
 // SAFETY: the GL objects inside are only touched between `osmesa.make_current()` and
@@ -142,6 +162,7 @@ impl Renderer {
             rgb_scratch: vec![0; 3 * n],
             depth_scratch: vec![0.0; n],
             scene_labels: Vec::new(),
+            geom_rbound: Vec::new(),
         })
     }
 
@@ -161,6 +182,7 @@ impl Renderer {
             s.flags[mjtRndFlag::mjRND_SKYBOX as usize] = 0;
         }
         self.gl = Some(GlState { context, scene });
+        self.geom_rbound = model.geom_rbound().iter().map(|&r| r as f32).collect();
         self.osmesa.release();
         Ok(())
     }
@@ -176,46 +198,37 @@ impl Renderer {
     ) -> Result<(), CoreError> {
         let size = self.size as usize;
         let (near, far) = (self.near_m as f32, self.far_m as f32);
-        self.draw(data, cam_id, DrawMode::Segmentation)?;
-        // Scene geom index -> label, from the objid of each drawn geom.
-        let gl = self.gl.as_ref().expect("bound");
-        let scene = gl.scene.ffi();
-        self.scene_labels.clear();
-        for i in 0..scene.ngeom as usize {
-            // SAFETY: i < ngeom <= maxgeom, geoms points to maxgeom entries.
-            let g = unsafe { &*scene.geoms.add(i) };
-            let label = if g.objtype == mjtObj::mjOBJ_GEOM as i32
-                && (g.objid as usize) < geom_labels.len()
-            {
-                geom_labels[g.objid as usize]
-            } else {
-                Label::Background as u8
-            };
-            self.scene_labels.push(label);
-        }
-        for row in 0..size {
+        self.draw(data, cam_id, DrawMode::Segmentation { geom_labels })?;
+        // The same f32 arithmetic as ever (the frame test pins every pixel), in row slices the
+        // compiler can vectorise: depth first, then labels through the scene's label table.
+        let k = 1.0 - near / far;
+        let labels = &self.scene_labels;
+        let label_of = |id: usize| match id {
+            0 => Label::Background as u8,
+            _ => labels
+                .get(id - 1)
+                .copied()
+                .unwrap_or(Label::Background as u8),
+        };
+        let rows = self
+            .depth_scratch
+            .chunks_exact(size)
+            .zip(self.rgb_scratch.chunks_exact(3 * size));
+        for (row, (depth, rgb)) in rows.enumerate() {
             let v = size - 1 - row; // GL rows are bottom-up
-            for u in 0..size {
-                let src = row * size + u;
-                let dst = v * size + u;
-                let d = self.depth_scratch[src];
-                let z = near / (1.0 - d * (1.0 - near / far));
-                let rgb = &self.rgb_scratch[3 * src..3 * src + 3];
-                let id = rgb[0] as usize | (rgb[1] as usize) << 8 | (rgb[2] as usize) << 16;
-                let mut label = if id == 0 {
+            let out_depth = &mut frame.depth_m[v * size..(v + 1) * size];
+            for (z, &d) in out_depth.iter_mut().zip(depth) {
+                let metric = near / (1.0 - d * k);
+                *z = if d >= 1.0 { 0.0 } else { metric };
+            }
+            let out_labels = &mut frame.labels[v * size..(v + 1) * size];
+            for ((l, &d), px) in out_labels.iter_mut().zip(depth).zip(rgb.chunks_exact(3)) {
+                let id = px[0] as usize | (px[1] as usize) << 8 | (px[2] as usize) << 16;
+                *l = if d >= 1.0 {
                     Label::Background as u8
                 } else {
-                    self.scene_labels
-                        .get(id - 1)
-                        .copied()
-                        .unwrap_or(Label::Background as u8)
+                    label_of(id)
                 };
-                let background = d >= 1.0;
-                if background {
-                    label = Label::Background as u8;
-                }
-                frame.depth_m[dst] = if background { 0.0 } else { z };
-                frame.labels[dst] = label;
             }
         }
         Ok(())
@@ -273,7 +286,7 @@ impl Renderer {
             sitegroup: [0; 6],
             ..Default::default()
         };
-        let segment = matches!(mode, DrawMode::Segmentation);
+        let segment = matches!(mode, DrawMode::Segmentation { .. });
         match mode {
             DrawMode::Color {
                 visual_meshes: true,
@@ -288,6 +301,12 @@ impl Renderer {
             let s = unsafe { gl.scene.ffi_mut() };
             s.flags[mjtRndFlag::mjRND_SEGMENT as usize] = segment as u8;
             s.flags[mjtRndFlag::mjRND_IDCOLOR as usize] = segment as u8;
+        }
+        if let DrawMode::Segmentation { geom_labels } = mode {
+            // SAFETY: the scene was just updated; its geoms are ours until the next update.
+            let scene = unsafe { gl.scene.ffi_mut() };
+            label_scene(scene, geom_labels, &mut self.scene_labels);
+            cull_outside_frustum(scene, &self.geom_rbound);
         }
         gl.context.set_buffer(mjtFramebuffer::mjFB_OFFSCREEN);
         let viewport = MjrRectangle::new(0, 0, self.size as i32, self.size as i32);
@@ -312,9 +331,107 @@ impl Drop for Renderer {
 }
 
 #[derive(Clone, Copy)]
-enum DrawMode {
-    Segmentation,
+enum DrawMode<'a> {
+    Segmentation { geom_labels: &'a [u8] },
     Color { visual_meshes: bool },
+}
+
+/// Segmentation id - 1 (the geom's `segid`, its index in the scene before any culling) ->
+/// label, from the objid of each geom in the scene.
+fn label_scene(scene: &mjvScene, geom_labels: &[u8], out: &mut Vec<u8>) {
+    out.clear();
+    for i in 0..scene.ngeom as usize {
+        // SAFETY: i < ngeom <= maxgeom, geoms points to maxgeom entries.
+        let g = unsafe { &*scene.geoms.add(i) };
+        let label =
+            if g.objtype == mjtObj::mjOBJ_GEOM as i32 && (g.objid as usize) < geom_labels.len() {
+                geom_labels[g.objid as usize]
+            } else {
+                Label::Background as u8
+            };
+        let seg = g.segid.max(0) as usize;
+        if out.len() <= seg {
+            out.resize(seg + 1, Label::Background as u8);
+        }
+        out[seg] = label;
+    }
+}
+
+/// Removes from the scene every model geom whose bounding sphere lies wholly outside the
+/// camera's view frustum (behind a side, the near or the far plane, with a margin), keeping the
+/// order of the rest. GL would clip all of such a geom's triangles anyway, so no pixel changes;
+/// what is saved is the vertex work, clipping and binning of the arm links behind the camera
+/// and of objects out of view. Planes (infinite) and decor are kept.
+fn cull_outside_frustum(scene: &mut mjvScene, geom_rbound: &[f32]) {
+    let cam = &scene.camera[0];
+    if cam.orthographic != 0 {
+        return;
+    }
+    let f = cam.forward;
+    let up = cam.up;
+    let right = [
+        f[1] * up[2] - f[2] * up[1],
+        f[2] * up[0] - f[0] * up[2],
+        f[0] * up[1] - f[1] * up[0],
+    ];
+    let dot = |a: [f32; 3], b: [f32; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let near = cam.frustum_near;
+    if near <= 0.0 {
+        return;
+    }
+    // Half extents on the near plane; mjr_render takes the width from the viewport's aspect
+    // when the camera leaves it 0, so bound it by the largest of all (square views here).
+    let half = cam
+        .frustum_width
+        .abs()
+        .max(cam.frustum_bottom.abs())
+        .max(cam.frustum_top.abs());
+    let (xl, xr) = (cam.frustum_center - half, cam.frustum_center + half);
+    let (yb, yt) = (cam.frustum_bottom.min(-half), cam.frustum_top.max(half));
+    // Inward side planes through the eye, (x, y, z) in (right, up, forward) coordinates.
+    let planes = [
+        normalize([-near, 0.0, xr]),
+        normalize([near, 0.0, -xl]),
+        normalize([0.0, -near, yt]),
+        normalize([0.0, near, -yb]),
+    ];
+    let mut kept = 0usize;
+    for i in 0..scene.ngeom as usize {
+        // SAFETY: i < ngeom <= maxgeom.
+        let g = unsafe { &*scene.geoms.add(i) };
+        let rbound = (g.objtype == mjtObj::mjOBJ_GEOM as i32
+            && g.type_ != mjtGeom::mjGEOM_PLANE as i32)
+            .then(|| geom_rbound.get(g.objid as usize).copied())
+            .flatten()
+            .filter(|r| r.is_finite() && *r > 0.0);
+        let visible = rbound.is_none_or(|r| {
+            let r = 1.05 * r + 0.01;
+            let v = [
+                g.pos[0] - cam.pos[0],
+                g.pos[1] - cam.pos[1],
+                g.pos[2] - cam.pos[2],
+            ];
+            let p = [dot(v, right), dot(v, up), dot(v, f)];
+            p[2] + r >= near
+                && p[2] - r <= cam.frustum_far
+                && planes.iter().all(|n| dot(*n, p) >= -r)
+        });
+        if visible {
+            if kept != i {
+                // SAFETY: kept < i < ngeom, distinct entries of the geoms array.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(scene.geoms.add(i), scene.geoms.add(kept), 1)
+                };
+            }
+            kept += 1;
+        }
+    }
+    scene.ngeom = kept as i32;
+}
+
+fn normalize(v: [f32; 3]) -> [f32; 3] {
+    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    [v[0] / n, v[1] / n, v[2] / n]
 }
 
 #[cfg(test)]
