@@ -1,6 +1,12 @@
 //! Point clouds from the wrist camera: back-projection of labelled depth, farthest-point
 //! sampling per frame, aggregation over the episode in the world frame, and the fixed-size
 //! observation in the current `ee` frame. Owns no rendering and no physics.
+//!
+//! Memory is bounded: each class keeps at most `CloudConfig::reservoir()` points, a uniform
+//! random subset of every point the episode has added (reservoir sampling, Vitter's algorithm
+//! R). The observation draws its rows uniformly from what memory holds, so it is distributed
+//! exactly as a uniform draw from all points seen, as it was when memory kept them all; while a
+//! class has not overflowed its reservoir nothing changes at all (no random number is drawn).
 
 use nalgebra::{Isometry3, Point3};
 
@@ -16,24 +22,59 @@ pub struct CloudConfig {
     pub frame_points: usize,
 }
 
-/// Target and obstacle points seen so far this episode, world frame.
+/// The least number of points memory keeps per class (when `num_points` is smaller): about 28
+/// frames of target points at the default budgets before the reservoir starts replacing.
+pub const MIN_RESERVOIR_POINTS: usize = 8192;
+
+impl CloudConfig {
+    /// Points memory keeps per class: at least `num_points`, so an observation never has to
+    /// repeat a point while more distinct ones were seen.
+    pub fn reservoir(&self) -> usize {
+        self.num_points.max(MIN_RESERVOIR_POINTS)
+    }
+}
+
+/// Target and obstacle points seen so far this episode, world frame: all of them while a class
+/// has fewer than `CloudConfig::reservoir()`, a uniform random subset of that size after.
 #[derive(Default)]
 pub struct CloudMemory {
     pub target_world: Vec<[f32; 3]>,
     pub obstacle_world: Vec<[f32; 3]>,
+    /// Points added to each class this episode (memory holds min(seen, reservoir) of them).
+    target_seen: usize,
+    obstacle_seen: usize,
+    reservoir_cap: usize,
     frames: usize,
-    pixel_scratch: Vec<u32>,
+    target_pixels: Vec<u32>,
+    obstacle_pixels: Vec<u32>,
     index_scratch: Vec<u32>,
-    chosen: Vec<u32>,
     candidates: Vec<[f32; 3]>,
-    distances: Vec<f32>,
+    fps: FpsScratch,
 }
 
 impl CloudMemory {
     pub fn clear(&mut self) {
         self.target_world.clear();
         self.obstacle_world.clear();
+        self.target_seen = 0;
+        self.obstacle_seen = 0;
         self.frames = 0;
+    }
+
+    /// Target points added this episode (memory may hold a uniform subset of them).
+    pub fn target_seen(&self) -> usize {
+        self.target_seen
+    }
+
+    /// Pixels of the last frame added that show the target (every target pixel has a depth, so
+    /// this is `frame.count(Label::Target)` without another pass over the frame).
+    pub fn last_target_pixels(&self) -> usize {
+        self.target_pixels.len()
+    }
+
+    /// Obstacle points added this episode.
+    pub fn obstacle_seen(&self) -> usize {
+        self.obstacle_seen
     }
 
     /// Adds one frame's target and obstacle points; returns the number of target points added.
@@ -51,6 +92,23 @@ impl CloudMemory {
             cfg.frame_points
         };
         self.frames += 1;
+        self.reservoir_cap = cfg.reservoir();
+        // One pass over the frame for both classes' pixels, in row-major order (branch-free:
+        // every pixel is written to both lists, and each list's end only moves past a match).
+        let n = frame.labels.len();
+        self.target_pixels.resize(n + 1, 0);
+        self.obstacle_pixels.resize(n + 1, 0);
+        let (mut nt, mut no) = (0usize, 0usize);
+        let (tp, op) = (&mut self.target_pixels[..], &mut self.obstacle_pixels[..]);
+        for (i, (&l, &d)) in frame.labels.iter().zip(&frame.depth_m).enumerate() {
+            let valid = d > 0.0;
+            tp[nt] = i as u32;
+            op[no] = i as u32;
+            nt += (valid && l == Label::Target as u8) as usize;
+            no += (valid && l == Label::Obstacle as u8) as usize;
+        }
+        self.target_pixels.truncate(nt);
+        self.obstacle_pixels.truncate(no);
         let target_added = self.add_class(
             frame,
             k,
@@ -83,34 +141,27 @@ impl CloudMemory {
         rng: &mut Rng,
         target: bool,
     ) -> usize {
-        self.pixel_scratch.clear();
-        self.pixel_scratch.extend(
-            frame
-                .labels
-                .iter()
-                .zip(&frame.depth_m)
-                .enumerate()
-                .filter(|(_, (l, d))| **l == label as u8 && **d > 0.0)
-                .map(|(i, _)| i as u32),
-        );
-        if self.pixel_scratch.is_empty() || budget == 0 {
+        let pixels = if target {
+            &mut self.target_pixels
+        } else {
+            &mut self.obstacle_pixels
+        };
+        debug_assert!(label == Label::Target || !target);
+        if pixels.is_empty() || budget == 0 {
             return 0;
         }
-        // FPS is quadratic: first thin to a few times the budget at random.
+        // FPS is quadratic: first thin to a few times the budget at random (a partial
+        // Fisher-Yates shuffle in place: the same draws and picks as shuffling indices).
         let cap = 4 * budget;
-        let pixels: &[u32] = if self.pixel_scratch.len() > cap {
-            rng.choose_distinct(
-                self.pixel_scratch.len(),
-                cap,
-                &mut self.index_scratch,
-                &mut self.chosen,
-            );
-            for c in &mut self.chosen {
-                *c = self.pixel_scratch[*c as usize];
+        let pixels: &[u32] = if pixels.len() > cap {
+            let n = pixels.len();
+            for i in 0..cap {
+                let j = i + rng.below(n - i);
+                pixels.swap(i, j);
             }
-            &self.chosen
+            &pixels[..cap]
         } else {
-            &self.pixel_scratch
+            pixels
         };
         self.candidates.clear();
         let size = frame.size as usize;
@@ -122,14 +173,32 @@ impl CloudMemory {
         }
         let keep = budget.min(self.candidates.len());
         let start = rng.below(self.candidates.len());
-        let out = if target {
-            &mut self.target_world
+        let reservoir = self.reservoir_cap;
+        let (out, seen) = if target {
+            (&mut self.target_world, &mut self.target_seen)
         } else {
-            &mut self.obstacle_world
+            (&mut self.obstacle_world, &mut self.obstacle_seen)
         };
-        farthest_point_sample(&self.candidates, keep, start, &mut self.distances, |p| {
-            out.push(p)
+        // Draws for the reservoir come after FPS's: FPS itself draws nothing.
+        let mut picked = std::mem::take(&mut self.index_scratch);
+        picked.clear();
+        farthest_point_sample(&self.candidates, keep, start, &mut self.fps, |i| {
+            picked.push(i as u32)
         });
+        for &i in &picked {
+            let p = self.candidates[i as usize];
+            if out.len() < reservoir {
+                out.push(p);
+            } else {
+                // Algorithm R: the n-th point seen replaces a random slot with chance cap/n.
+                let j = rng.below(*seen + 1);
+                if j < reservoir {
+                    out[j] = p;
+                }
+            }
+            *seen += 1;
+        }
+        self.index_scratch = picked;
         keep
     }
 
@@ -225,36 +294,195 @@ fn sample_indices(
     }
 }
 
-/// Greedy farthest-point sampling of `k` points from `points`, starting at `start`.
+/// Reused buffers of `farthest_point_sample`: the points by coordinate and each point's
+/// squared distance to the nearest point picked so far.
+#[derive(Default)]
+pub struct FpsScratch {
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    zs: Vec<f32>,
+    distances: Vec<f32>,
+}
+
+/// Greedy farthest-point sampling of `k` points from `points`, starting at `start`: calls
+/// `emit` with the index of each pick in order. Each next pick is the first point (lowest
+/// index) at the largest squared distance, in f32, to the picks so far.
 pub fn farthest_point_sample(
     points: &[[f32; 3]],
     k: usize,
     start: usize,
-    distances: &mut Vec<f32>,
-    mut emit: impl FnMut([f32; 3]),
+    scratch: &mut FpsScratch,
+    mut emit: impl FnMut(usize),
 ) {
     if points.is_empty() || k == 0 {
         return;
     }
+    let FpsScratch {
+        xs,
+        ys,
+        zs,
+        distances,
+    } = scratch;
+    xs.clear();
+    ys.clear();
+    zs.clear();
+    xs.extend(points.iter().map(|p| p[0]));
+    ys.extend(points.iter().map(|p| p[1]));
+    zs.extend(points.iter().map(|p| p[2]));
     distances.clear();
     distances.resize(points.len(), f32::INFINITY);
     let mut current = start.min(points.len() - 1);
     for _ in 0..k.min(points.len()) {
-        let c = points[current];
-        emit(c);
-        let mut best = (0usize, -1.0f32);
-        for (i, p) in points.iter().enumerate() {
-            let d = (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2);
-            let di = &mut distances[i];
-            if d < *di {
-                *di = d;
-            }
-            if *di > best.1 {
-                best = (i, *di);
-            }
-        }
-        current = best.0;
+        emit(current);
+        current = update_distances(xs, ys, zs, distances, points[current]);
     }
+}
+
+/// Lowers each point's distance to its squared distance from `c` where that is smaller and
+/// returns the first index (lowest) of the largest distance. Vectorised: AVX2 where the CPU has it, the same arithmetic
+/// (sub, mul, add, min in f32, never fused) either way, so results are bit-identical.
+fn update_distances(xs: &[f32], ys: &[f32], zs: &[f32], d: &mut [f32], c: [f32; 3]) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            return unsafe { update_distances_avx2(xs, ys, zs, d, c) };
+        }
+    }
+    update_distances_portable(xs, ys, zs, d, c)
+}
+
+/// `update_distances_portable` in AVX2, 8 lanes: the same f32 operations in the same order
+/// (`min_ps(e, d)` is `if e < d { e } else { d }`), ties to the lowest index.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn update_distances_avx2(
+    xs: &[f32],
+    ys: &[f32],
+    zs: &[f32],
+    d: &mut [f32],
+    c: [f32; 3],
+) -> usize {
+    use std::arch::x86_64::*;
+    let n = d.len();
+    assert!(xs.len() >= n && ys.len() >= n && zs.len() >= n);
+    let body = n / 8 * 8;
+    let (cx, cy, cz) = (
+        _mm256_set1_ps(c[0]),
+        _mm256_set1_ps(c[1]),
+        _mm256_set1_ps(c[2]),
+    );
+    let mut best = _mm256_set1_ps(f32::NEG_INFINITY);
+    let mut best_at = _mm256_setzero_si256();
+    let mut at = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let eight = _mm256_set1_epi32(8);
+    let mut i = 0;
+    while i < body {
+        // SAFETY: i + 8 <= body <= n <= each slice's length.
+        let (x, y, z, old) = unsafe {
+            (
+                _mm256_loadu_ps(xs.as_ptr().add(i)),
+                _mm256_loadu_ps(ys.as_ptr().add(i)),
+                _mm256_loadu_ps(zs.as_ptr().add(i)),
+                _mm256_loadu_ps(d.as_ptr().add(i)),
+            )
+        };
+        let (dx, dy, dz) = (
+            _mm256_sub_ps(x, cx),
+            _mm256_sub_ps(y, cy),
+            _mm256_sub_ps(z, cz),
+        );
+        let e = _mm256_add_ps(
+            _mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)),
+            _mm256_mul_ps(dz, dz),
+        );
+        let m = _mm256_min_ps(e, old);
+        // SAFETY: as for the loads.
+        unsafe { _mm256_storeu_ps(d.as_mut_ptr().add(i), m) };
+        let better = _mm256_cmp_ps::<_CMP_GT_OQ>(m, best);
+        best = _mm256_blendv_ps(best, m, better);
+        best_at = _mm256_blendv_epi8(best_at, at, _mm256_castps_si256(better));
+        at = _mm256_add_epi32(at, eight);
+        i += 8;
+    }
+    let mut lane_best = [0f32; 8];
+    let mut lane_at = [0u32; 8];
+    // SAFETY: 8 floats and 8 u32s, unaligned stores.
+    unsafe {
+        _mm256_storeu_ps(lane_best.as_mut_ptr(), best);
+        _mm256_storeu_si256(lane_at.as_mut_ptr().cast(), best_at);
+    }
+    finish_argmax(xs, ys, zs, d, c, body, &lane_best, &lane_at)
+}
+
+/// Reduces per-lane maxima (each lane's first occurrence) to the first global one, then
+/// updates and considers the tail `body..` (later than every lane's index).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn finish_argmax(
+    xs: &[f32],
+    ys: &[f32],
+    zs: &[f32],
+    d: &mut [f32],
+    c: [f32; 3],
+    body: usize,
+    lane_best: &[f32],
+    lane_at: &[u32],
+) -> usize {
+    let (mut max, mut max_at) = (f32::NEG_INFINITY, usize::MAX);
+    for (&b, &i) in lane_best.iter().zip(lane_at) {
+        let i = i as usize;
+        if body > 0 && (b > max || (b == max && i < max_at)) {
+            (max, max_at) = (b, i);
+        }
+    }
+    for i in body..d.len() {
+        let (dx, dy, dz) = (xs[i] - c[0], ys[i] - c[1], zs[i] - c[2]);
+        let e = dx * dx + dy * dy + dz * dz;
+        if e < d[i] {
+            d[i] = e;
+        }
+        if d[i] > max || max_at == usize::MAX {
+            (max, max_at) = (d[i], i);
+        }
+    }
+    if max_at == usize::MAX { 0 } else { max_at }
+}
+
+#[inline(always)]
+fn update_distances_portable(
+    xs: &[f32],
+    ys: &[f32],
+    zs: &[f32],
+    d: &mut [f32],
+    c: [f32; 3],
+) -> usize {
+    const LANES: usize = 16;
+    let n = d.len();
+    let (xs, ys, zs) = (&xs[..n], &ys[..n], &zs[..n]);
+    // Per lane: the largest distance so far and the first index holding it.
+    let mut best = [f32::NEG_INFINITY; LANES];
+    let mut best_at = [0u32; LANES];
+    let mut at: [u32; LANES] = std::array::from_fn(|l| l as u32);
+    let body = n / LANES * LANES;
+    for (((x, y), z), dd) in xs[..body]
+        .chunks_exact(LANES)
+        .zip(ys[..body].chunks_exact(LANES))
+        .zip(zs[..body].chunks_exact(LANES))
+        .zip(d[..body].chunks_exact_mut(LANES))
+    {
+        for l in 0..LANES {
+            let (dx, dy, dz) = (x[l] - c[0], y[l] - c[1], z[l] - c[2]);
+            let e = dx * dx + dy * dy + dz * dz;
+            let m = if e < dd[l] { e } else { dd[l] };
+            dd[l] = m;
+            let better = m > best[l];
+            best[l] = if better { m } else { best[l] };
+            best_at[l] = if better { at[l] } else { best_at[l] };
+            at[l] += LANES as u32;
+        }
+    }
+    finish_argmax(xs, ys, zs, d, c, body, &best, &best_at)
 }
 
 #[cfg(test)]
@@ -267,8 +495,85 @@ mod tests {
         let mut pts = vec![[0.0, 0.0, 0.0]; 50];
         pts.extend(vec![[1.0, 0.0, 0.0]; 50]);
         let mut got = Vec::new();
-        farthest_point_sample(&pts, 2, 0, &mut Vec::new(), |p| got.push(p));
+        farthest_point_sample(&pts, 2, 0, &mut FpsScratch::default(), |i| got.push(pts[i]));
         assert_eq!(got, vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]);
+    }
+
+    /// The straightforward FPS this module had, for the vectorised one to match bit for bit.
+    fn reference_fps(points: &[[f32; 3]], k: usize, start: usize) -> Vec<usize> {
+        let mut distances = vec![f32::INFINITY; points.len()];
+        let mut current = start.min(points.len() - 1);
+        let mut out = Vec::new();
+        for _ in 0..k.min(points.len()) {
+            out.push(current);
+            let c = points[current];
+            let mut best = (0usize, -1.0f32);
+            for (i, p) in points.iter().enumerate() {
+                let d = (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2);
+                if d < distances[i] {
+                    distances[i] = d;
+                }
+                if distances[i] > best.1 {
+                    best = (i, distances[i]);
+                }
+            }
+            current = best.0;
+        }
+        out
+    }
+
+    #[test]
+    fn fps_matches_the_reference_bit_for_bit() {
+        let mut rng = Rng::new(11);
+        let mut scratch = FpsScratch::default();
+        for n in [1usize, 7, 16, 17, 100, 1000, 2051] {
+            // Coarse coordinates make equal distances (ties) common.
+            let pts: Vec<[f32; 3]> = (0..n)
+                .map(|_| std::array::from_fn(|_| (rng.below(9) as f32) * 0.01 + 0.3))
+                .collect();
+            for k in [1, 5, n / 3 + 1, n] {
+                let start = rng.below(n);
+                let mut got = Vec::new();
+                farthest_point_sample(&pts, k, start, &mut scratch, |i| got.push(i));
+                assert_eq!(got, reference_fps(&pts, k, start), "n {n} k {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn memory_is_bounded_and_uniform() {
+        let cfg = CloudConfig {
+            num_points: 64,
+            max_target_points: 16,
+            first_frame_points: 8,
+            frame_points: 8,
+        };
+        let size = 32u32;
+        let mut frame = Frame::new(size);
+        let k = Intrinsics::from_fov(size, 90.0);
+        let mut mem = CloudMemory::default();
+        let mut rng = Rng::new(5);
+        let cap = cfg.reservoir();
+        // Every frame shows the whole image as target at a new depth: points of frame f
+        // have z = f + 1 in the world, so memory tells which frames it kept.
+        let frames = 3 * cap / 4;
+        for f in 0..frames {
+            frame.labels.fill(Label::Target as u8);
+            frame.depth_m.fill(1.0 + f as f32);
+            mem.add_frame(&cfg, &frame, &k, &Isometry3::identity(), &mut rng);
+            assert!(mem.target_world.len() <= cap);
+        }
+        assert_eq!(mem.target_world.len(), cap);
+        let seen = mem.target_seen();
+        assert_eq!(seen, 4 + (frames - 1) * 4);
+        // Uniform over frames: the kept share of the first and the last half are near 1/2.
+        let early = mem
+            .target_world
+            .iter()
+            .filter(|p| p[2] <= frames as f32 / 2.0)
+            .count() as f64
+            / cap as f64;
+        assert!((early - 0.5).abs() < 0.05, "early share {early}");
     }
 
     #[test]

@@ -500,6 +500,10 @@ impl Env {
         let Some(sim) = self.sim.as_ref() else {
             return false;
         };
+        let kept = self.cloud.target_world.len();
+        if kept == 0 {
+            return false;
+        }
         let ee_from_world = body_pose(&sim.data, sim.ids.hand_body).inverse();
         let between = self
             .cloud
@@ -513,7 +517,10 @@ impl Env {
                     && (BETWEEN_FINGERS_Z_M.0..=BETWEEN_FINGERS_Z_M.1).contains(&z)
             })
             .count();
-        between >= self.cfg.grasp_trigger_points
+        // Memory holds every target point seen until its reservoir fills, a uniform subset of
+        // them after: the count scales by seen / kept (exact before, unbiased after).
+        between as u128 * self.cloud.target_seen() as u128
+            >= self.cfg.grasp_trigger_points as u128 * kept as u128
     }
 
     fn observe(&mut self) -> Result<(), CoreError> {
@@ -535,7 +542,6 @@ impl Env {
         )?;
         let t_cloud = std::time::Instant::now();
         let world_from_cam = world_from_camera(&sim.data, sim.ids.camera);
-        info.target_pixels = self.frame.count(Label::Target) as u32;
         info.fresh_target_points = self.cloud.add_frame(
             &self.cloud_cfg,
             &self.frame,
@@ -543,6 +549,8 @@ impl Env {
             &world_from_cam,
             &mut self.obs_rng,
         ) as u32;
+        info.target_pixels = self.cloud.last_target_pixels() as u32;
+        debug_assert_eq!(info.target_pixels as usize, self.frame.count(Label::Target));
         let world_from_ee = body_pose(&sim.data, sim.ids.hand_body);
         self.cloud.observe(
             &self.cloud_cfg,
