@@ -47,6 +47,11 @@ pub fn run(
     write_png_rgb(&out.join("depth.png"), size, &depth_to_rgb(env.frame()))?;
     write_png_rgb(&out.join("labels.png"), size, &labels_to_rgb(env.frame()))?;
     write_ply(&out.join("cloud.ply"), &env.points)?;
+    // The scene as compiled and its state now, for rebuilding it elsewhere (the MuJoCo-Python
+    // peer benchmark loads these).
+    std::fs::write(out.join("scene.xml"), env.scene_xml().expect("scene"))?;
+    let qpos: Vec<f64> = env.sim_data_mut().expect("scene").qpos().to_vec();
+    std::fs::write(out.join("qpos.json"), serde_json::to_string(&qpos)?)?;
     let mut plan_json = serde_json::Value::Null;
     if draw_plan {
         let cache = hcg_core::expert::planner::ExpertCache::default();

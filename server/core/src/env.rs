@@ -77,6 +77,8 @@ struct Sim {
     layout: Vec<PlacedObject>,
     object_bodies: Vec<usize>,
     target_rest_z_m: f64,
+    /// The MJCF text the model was compiled from (for tools that rebuild the scene elsewhere).
+    xml: String,
 }
 
 /// An object of the current scene where it is now.
@@ -347,6 +349,7 @@ impl Env {
             body_class,
             layout,
             object_bodies,
+            xml,
         };
         self.renderer.bind(&model)?;
         let target = Vector3::from(sim.data.xpos()[sim.object_bodies[0]]);
@@ -697,6 +700,11 @@ impl Env {
     /// Direct access to the simulation, for tests and tools (not for policies).
     pub fn sim_data_mut(&mut self) -> Option<&mut MjData<Arc<MjModel>>> {
         self.sim.as_mut().map(|s| &mut s.data)
+    }
+
+    /// The MJCF text of the current scene (compiled as is by `reset`); `None` before it.
+    pub fn scene_xml(&self) -> Option<&str> {
+        self.sim.as_ref().map(|s| s.xml.as_str())
     }
 
     /// Joint angles of the arm now.
