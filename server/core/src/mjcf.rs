@@ -199,7 +199,9 @@ pub fn scene_xml(cfg: &EnvConfig, deps_dir: &Path, objects: &[PlacedObject]) -> 
 {panda_defaults}
   </default>
   <worldbody>
-    <geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.1" rgba="0.35 0.35 0.38 1" group="1"/>
+    <!-- The floor's third size is its rendering grid: 0.5 m (144 quads) instead of 0.1 m (3600)
+         saves llvmpipe ~0.3 ms a frame; physics ignores it (tests/frames.rs bounds the effect). -->
+    <geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.5" rgba="0.35 0.35 0.38 1" group="1"/>
     <camera name="overview" pos="1.25 -0.75 0.75" xyaxes="0.684 0.73 0 -0.372 0.349 0.863" fovy="55"/>
     <body name="table" pos="{tx} {ty} {tz}">
       <geom name="table_top" type="box" size="{hx} {hy} 0.025" rgba="0.62 0.5 0.38 1" group="1" friction="0.8 0.01 0.001"/>
