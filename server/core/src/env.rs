@@ -77,6 +77,8 @@ struct Sim {
     layout: Vec<PlacedObject>,
     object_bodies: Vec<usize>,
     target_rest_z_m: f64,
+    /// The MJCF text the model was compiled from (for tools that rebuild the scene elsewhere).
+    xml: String,
 }
 
 /// An object of the current scene where it is now.
@@ -347,6 +349,7 @@ impl Env {
             body_class,
             layout,
             object_bodies,
+            xml,
         };
         self.renderer.bind(&model)?;
         let target = Vector3::from(sim.data.xpos()[sim.object_bodies[0]]);
@@ -500,6 +503,10 @@ impl Env {
         let Some(sim) = self.sim.as_ref() else {
             return false;
         };
+        let kept = self.cloud.target_world.len();
+        if kept == 0 {
+            return false;
+        }
         let ee_from_world = body_pose(&sim.data, sim.ids.hand_body).inverse();
         let between = self
             .cloud
@@ -513,7 +520,10 @@ impl Env {
                     && (BETWEEN_FINGERS_Z_M.0..=BETWEEN_FINGERS_Z_M.1).contains(&z)
             })
             .count();
-        between >= self.cfg.grasp_trigger_points
+        // Memory holds every target point seen until its reservoir fills, a uniform subset of
+        // them after: the count scales by seen / kept (exact before, unbiased after).
+        between as u128 * self.cloud.target_seen() as u128
+            >= self.cfg.grasp_trigger_points as u128 * kept as u128
     }
 
     fn observe(&mut self) -> Result<(), CoreError> {
@@ -535,7 +545,6 @@ impl Env {
         )?;
         let t_cloud = std::time::Instant::now();
         let world_from_cam = world_from_camera(&sim.data, sim.ids.camera);
-        info.target_pixels = self.frame.count(Label::Target) as u32;
         info.fresh_target_points = self.cloud.add_frame(
             &self.cloud_cfg,
             &self.frame,
@@ -543,6 +552,8 @@ impl Env {
             &world_from_cam,
             &mut self.obs_rng,
         ) as u32;
+        info.target_pixels = self.cloud.last_target_pixels() as u32;
+        debug_assert_eq!(info.target_pixels as usize, self.frame.count(Label::Target));
         let world_from_ee = body_pose(&sim.data, sim.ids.hand_body);
         self.cloud.observe(
             &self.cloud_cfg,
@@ -689,6 +700,11 @@ impl Env {
     /// Direct access to the simulation, for tests and tools (not for policies).
     pub fn sim_data_mut(&mut self) -> Option<&mut MjData<Arc<MjModel>>> {
         self.sim.as_mut().map(|s| &mut s.data)
+    }
+
+    /// The MJCF text of the current scene (compiled as is by `reset`); `None` before it.
+    pub fn scene_xml(&self) -> Option<&str> {
+        self.sim.as_ref().map(|s| s.xml.as_str())
     }
 
     /// Joint angles of the arm now.
