@@ -29,6 +29,10 @@ def test_imitation_beats_the_untrained_policy_closed_loop(server, tmp_path):
         [
             "collect.obstacles=[3,5]",
             "offline.policy_steps=1500",
+            # This small run's own rates: cpu-small's 1e-3 / 3e-3 were chosen for its 800
+            # demonstrations and 3000 steps, and overshoot with 200 and 1500.
+            "offline.lr=0.0003",
+            "offline.encoder_lr=0.001",
             "offline.log_every=250",
             "offline.checkpoint_every=1500",
             f"eval.validation_scenes_per_count={SCENES_PER_COUNT}",

@@ -43,6 +43,7 @@ TINY = [
     "eval.runs=1",
     "eval.envs=2",
     'eval.rows=["hcg","zero_latent","open_loop_expert"]',
+    "eval.household_rows=[]",  # household runs the test rows
     "eval.validation_scenes_per_count=1",
     "eval.validation_runs=1",
     "eval.household_scenes_per_count=1",
