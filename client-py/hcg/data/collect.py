@@ -12,6 +12,38 @@ from hcg.client import Client
 from hcg.data.dataset import FORMAT, ExpertDatasetWriter
 
 
+def server_versions(info) -> dict[str, str]:
+    """What a dataset records of the server that made it (from ``Client.info()``)."""
+    return {
+        "server_version": info.server_version,
+        "api_version": info.api_version,
+        "mujoco_version": info.mujoco_version,
+    }
+
+
+def open_dataset(
+    out, versions: dict, options: dict, rollout: dict, seed: int, scenes: int, chunk: int
+) -> tuple[ExpertDatasetWriter, list[int]]:
+    """The dataset at ``out`` for seeds ``seed .. seed + scenes - 1``, made or resumed (the
+    writer refuses a folder made with other settings), and the seeds it still lacks."""
+    meta = {
+        "format": FORMAT,
+        "hcg_version": hcg.__version__,
+        **versions,
+        "options": options,
+        "rollout": rollout,
+        "requested_seeds": {"first": seed, "count": scenes},
+    }
+    writer = ExpertDatasetWriter(out, meta, chunk_episodes=chunk)
+    done = writer.done_seeds()
+    return writer, [s for s in range(seed, seed + scenes) if s not in done]
+
+
+def ending(episode: dict) -> str:
+    """How a rollout episode ended, for progress counts: its termination, or "no plan"."""
+    return episode["termination"] if not episode["failure"] else "no plan"
+
+
 def collect(
     address: str,
     out: str | Path,
@@ -30,21 +62,10 @@ def collect(
     already there. ``options`` are pool options, ``rollout`` the Rollout settings
     (perturb_probability, noise_seed, time_budget_s). Returns the writer (its ``index``)."""
     with Client(address, timeout_s=timeout_s) as client:
-        info = client.info()
-        meta = {
-            "format": FORMAT,
-            "hcg_version": hcg.__version__,
-            "server_version": info.server_version,
-            "api_version": info.api_version,
-            "mujoco_version": info.mujoco_version,
-            "options": options,
-            "rollout": rollout,
-            "requested_seeds": {"first": seed, "count": scenes},
-        }
-        writer = ExpertDatasetWriter(out, meta, chunk_episodes=chunk)
+        writer, todo = open_dataset(
+            out, server_versions(client.info()), options, rollout, seed, scenes, chunk
+        )
         wanted = range(seed, seed + scenes)
-        done = writer.done_seeds()
-        todo = [s for s in wanted if s not in done]
         bar = tqdm(
             total=len(wanted),
             initial=len(wanted) - len(todo),
@@ -57,7 +78,7 @@ def collect(
             if todo:
                 for ep in client.rollout(todo, num_envs=envs, **rollout, **options):
                     writer.add(ep)
-                    key = ep["termination"] if not ep["failure"] else "no plan"
+                    key = ending(ep)
                     ends[key] = ends.get(key, 0) + 1
                     bar.update(1)
                     bar.set_postfix(ends)

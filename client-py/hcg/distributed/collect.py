@@ -15,9 +15,9 @@ from pathlib import Path
 import ray
 from tqdm import tqdm
 
-import hcg
 from hcg.client import Client
-from hcg.data.dataset import FORMAT, ExpertDatasetWriter
+from hcg.data.collect import ending, open_dataset, server_versions
+from hcg.data.dataset import ExpertDatasetWriter
 from hcg.distributed.cluster import (
     RunStats,
     ServerActor,
@@ -33,12 +33,7 @@ class RolloutActor(ServerActor):
 
     def info(self) -> dict:
         with Client(self.serving()) as client:
-            i = client.info()
-        return {
-            "server_version": i.server_version,
-            "api_version": i.api_version,
-            "mujoco_version": i.mujoco_version,
-        }
+            return server_versions(client.info())
 
     def rollout(self, seeds: list[int], envs: int, rollout: dict, options: dict) -> list[dict]:
         # A channel per call: a pool of a call the driver gave up on closes with its connection.
@@ -78,18 +73,9 @@ def collect_on_ray(
         raise ValueError(f"no rollout actor started in {wait_s:g} s on {ray_address}") from None
     finally:
         ray.kill(probe, no_restart=True)
-    meta = {
-        "format": FORMAT,
-        "hcg_version": hcg.__version__,
-        **info,
-        "options": options,
-        "rollout": rollout,
-        "requested_seeds": {"first": seed, "count": scenes},
-    }
-    writer = ExpertDatasetWriter(out, meta, chunk_episodes=chunk)
+    writer, todo = open_dataset(out, info, options, rollout, seed, scenes, chunk)
     wanted = range(seed, seed + scenes)
     recorded = writer.done_seeds()
-    todo = [s for s in wanted if s not in recorded]
     calls = [tuple(todo[i : i + seeds_per_call]) for i in range(0, len(todo), seeds_per_call)]
     bar = tqdm(
         total=len(wanted),
@@ -109,7 +95,7 @@ def collect_on_ray(
                 continue  # never twice, whatever came back
             writer.add(ep)
             recorded.add(int(ep["scene_seed"]))
-            key = ep["termination"] if not ep["failure"] else "no plan"
+            key = ending(ep)
             ends[key] = ends.get(key, 0) + 1
             bar.update(1)
         bar.set_postfix(ends)
