@@ -30,12 +30,15 @@ from hcg.models import (  # noqa: E402
     discounted_final_reward,
     farthest_point_sample,
     option_loss,
+    pack_groups,
     panda_gripper_points,
     points_in_plan_frames,
     pose6_to_matrix,
     pose_loss,
     rotvec_to_matrix,
+    sample_groups,
     target_only_points,
+    unpack_groups,
     vae_loss,
 )
 from hcg.poses import rotation_vector  # noqa: E402
@@ -139,6 +142,43 @@ def test_ball_query_respects_the_radius():
                 assert len(got) == nsample
         # An empty ball falls back to the nearest point.
         assert set(idx[b, 20].tolist()) == {int(d[20].argmin())}
+
+
+@pytest.mark.parametrize("preset", ["cpu_small", "paper"])
+def test_sampled_groups_round_trip_and_are_what_the_encoder_samples(preset):
+    config = getattr(PointNet2Config, preset)()
+    cloud = make_batch(seed=4, p=1024)["points"][..., :3]
+    groups = sample_groups(config, cloud)
+    assert [tuple(c.shape) for c, _ in groups] == [
+        (B, min(level.npoint, n)) for level, n in zip(config.levels, (1024, 512, 256), strict=False)
+    ]
+    # Level 1 picks among the cloud's points, each later level among the previous centres.
+    assert int(groups[0][1].max()) < 1024 and int(groups[1][1].max()) < groups[0][0].shape[1]
+    unpacked = unpack_groups(config, pack_groups(groups), 1024)
+    for (c0, b0), (c1, b1) in zip(groups, unpacked, strict=True):
+        assert torch.equal(c0, c1) and torch.equal(b0, b1)
+    with pytest.raises(ValueError, match="expected"):
+        unpack_groups(config, pack_groups(groups)[:, :-1], 1024)
+
+
+def test_networks_given_their_groups_compute_exactly_what_they_compute_alone(config):
+    torch.manual_seed(0)
+    batch = make_batch(seed=5)
+    obs = (batch["points"], batch["joints"], batch["remaining"])
+    z = torch.randn(B, config.z_dim)
+    policy, critic, single = (
+        PlanConditionedPolicy(config),
+        PlanCritic(config),
+        SingleObjectPolicy(config),
+    )
+    groups = policy.encoder.groups(batch["points"])
+    with torch.no_grad():
+        assert torch.equal(policy(*obs, z).action, policy(*obs, z, groups).action)
+        assert torch.equal(critic(*obs, z)[0], critic(*obs, z, groups)[0])
+        target_groups = single.encoder.groups(target_only_points(batch["points"]))
+        assert torch.equal(single(*obs).action, single(*obs, target_groups).action)
+        # Someone else's sampling changes the answer: the groups are really used.
+        assert not torch.equal(single(*obs).action, single(*obs, groups).action)
 
 
 # --- networks ------------------------------------------------------------------------------

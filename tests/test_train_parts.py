@@ -259,3 +259,48 @@ def test_eval_may_change_eval_settings_of_a_finished_run_but_nothing_trained(tmp
     assert set_plan(config, "household").rows == tuple(config.eval.household_rows)
     config.eval.household_rows = ()
     assert set_plan(config, "household").rows == set_plan(config, "test").rows
+
+
+def test_training_batches_carry_the_groups_of_their_own_steps():
+    from hcg.models import HCGConfig, unpack_groups
+    from hcg.models.hcg import target_only_points
+    from hcg.train.data import with_groups
+
+    config = HCGConfig.cpu_small().encoder
+    gen = torch.Generator().manual_seed(0)
+    n = 24
+    points = torch.rand(n, 128, 4, generator=gen) * 0.2
+    points[..., 3] = (torch.rand(n, 128, generator=gen) < 0.6).float()
+    steps = ExpertSteps(
+        points=points,
+        joints=torch.zeros(n, 9),
+        remaining=torch.zeros(n, dtype=torch.int64),
+        action=torch.zeros(n, 6),
+        goal=torch.zeros(n, 6),
+        grasp=torch.zeros(n),
+        steps_to_go=torch.zeros(n),
+        ee_from_plan=torch.eye(4).expand(n, 3, 4, 4).clone(),
+        plan_length=torch.ones(n, dtype=torch.int64),
+        episode=torch.arange(n) // 6,
+        step=torch.arange(n) % 6,
+    )
+    for target_only in (False, True):
+        cached = with_groups(steps, config, target_only=target_only, chunk=5)
+        idx, src = torch.tensor([3, 7, 20]), torch.tensor([1, 6, 19])
+        b = cached.subset(torch.arange(n)).batch(idx, torch.device("cpu"), src)
+        for key, rows in (("groups", idx), ("plan_groups", src)):
+            cloud = points[rows]
+            expected = sample_groups_of(config, target_only_points(cloud) if target_only else cloud)
+            got = unpack_groups(config, b[key], 128)
+            assert all(
+                torch.equal(x, y)
+                for e, g in zip(expected, got, strict=True)
+                for x, y in zip(e, g, strict=True)
+            )
+    assert "groups" not in steps.batch(idx, torch.device("cpu"))
+
+
+def sample_groups_of(config, cloud):
+    from hcg.models import sample_groups
+
+    return sample_groups(config, cloud[..., :3])

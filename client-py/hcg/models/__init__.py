@@ -35,6 +35,9 @@ from hcg.models.pointnet2 import (
     SetAbstractionConfig,
     ball_query,
     farthest_point_sample,
+    pack_groups,
+    sample_groups,
+    unpack_groups,
 )
 
 __all__ = [
@@ -56,11 +59,14 @@ __all__ = [
     "discounted_final_reward",
     "farthest_point_sample",
     "option_loss",
+    "pack_groups",
     "panda_gripper_points",
     "pose6_to_matrix",
     "points_in_plan_frames",
     "pose_loss",
     "rotvec_to_matrix",
+    "sample_groups",
     "target_only_points",
+    "unpack_groups",
     "vae_loss",
 ]

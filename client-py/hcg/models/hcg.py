@@ -8,7 +8,9 @@ and a mask channel (0 target, 1 obstacle); ``joints`` (B, 9), 7 arm + 2 finger; 
 (B,) steps left in the episode (any numeric dtype), fed as remaining / horizon to the critic and
 the option classifier, and to the acting networks only when ``HCGConfig.policy_time`` is set.
 Poses (actions, goals) are (B, 6): translation (m) and rotation vector (rad) in the current
-``ee`` frame.
+``ee`` frame. Every network that encodes a state takes optional ``groups``: what its PointNet++
+samples from the cloud (``StateEncoder.groups``), computed once per cloud and shared (every state
+encoder of a preset samples alike; the single-object policy samples its target-only cloud).
 """
 
 from __future__ import annotations
@@ -19,7 +21,14 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from hcg.models.pointnet2 import PointNet2Config, PointNet2Encoder, PointwiseMLP, gather_points
+from hcg.models.pointnet2 import (
+    Groups,
+    PointNet2Config,
+    PointNet2Encoder,
+    PointwiseMLP,
+    gather_points,
+    sample_groups,
+)
 
 POSE_DIM = 6
 
@@ -145,14 +154,22 @@ class StateEncoder(nn.Module):
         t = normalised_time(remaining, self.config.horizon, dtype)
         return t if self.use_time else torch.zeros_like(t)
 
+    def groups(self, points: torch.Tensor) -> Groups:
+        """What this encoder samples from clouds ``points`` (B, P, 4)."""
+        return sample_groups(self.config.encoder, points[..., :3])
+
     def forward(
-        self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor
+        self,
+        points: torch.Tensor,
+        joints: torch.Tensor,
+        remaining: torch.Tensor,
+        groups: Groups | None = None,
     ) -> torch.Tensor:
         b, p, _ = points.shape
         t = self.time(remaining, points.dtype)
         per_cloud = torch.cat([joints.to(points.dtype), t], dim=-1)
         features = torch.cat([points[..., 3:4], per_cloud.unsqueeze(1).expand(b, p, -1)], dim=-1)
-        return self.pointnet(points[..., :3], features)
+        return self.pointnet(points[..., :3], features, groups)
 
 
 class PlanEncoder(nn.Module):
@@ -243,9 +260,14 @@ class PlanConditionedPolicy(nn.Module):
         )
 
     def forward(
-        self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor, z: torch.Tensor
+        self,
+        points: torch.Tensor,
+        joints: torch.Tensor,
+        remaining: torch.Tensor,
+        z: torch.Tensor,
+        groups: Groups | None = None,
     ) -> PolicyOutput:
-        return self.act(self.encoder(points, joints, remaining), remaining, z)
+        return self.act(self.encoder(points, joints, remaining, groups), remaining, z)
 
     def act(self, state: torch.Tensor, remaining: torch.Tensor, z: torch.Tensor) -> PolicyOutput:
         """The head alone, on an encoded state (B, F): several latents per state reuse one
@@ -267,9 +289,13 @@ class PlanSampler(nn.Module):
         self.decoder = mlp(f + config.latent_dim, config.sampler_hidden, config.z_dim)
 
     def encode_state(
-        self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor
+        self,
+        points: torch.Tensor,
+        joints: torch.Tensor,
+        remaining: torch.Tensor,
+        groups: Groups | None = None,
     ) -> torch.Tensor:
-        return self.encoder(points, joints, remaining)
+        return self.encoder(points, joints, remaining, groups)
 
     def posterior_params(
         self, state: torch.Tensor, z: torch.Tensor
@@ -283,10 +309,15 @@ class PlanSampler(nn.Module):
         return self.decoder(torch.cat([broadcast_feature(state, c), c], dim=-1))
 
     def forward(
-        self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor, z: torch.Tensor
+        self,
+        points: torch.Tensor,
+        joints: torch.Tensor,
+        remaining: torch.Tensor,
+        z: torch.Tensor,
+        groups: Groups | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Reconstructs z through a reparameterised c: (recon_z, mu, logvar)."""
-        s = self.encode_state(points, joints, remaining)
+        s = self.encode_state(points, joints, remaining, groups)
         mu, logvar = self.posterior_params(s, z)
         c = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
         return self.decode(s, c), mu, logvar
@@ -324,9 +355,14 @@ class PlanCritic(nn.Module):
         self.q2 = mlp(in_dim, config.critic_hidden, 1)
 
     def forward(
-        self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor, z: torch.Tensor
+        self,
+        points: torch.Tensor,
+        joints: torch.Tensor,
+        remaining: torch.Tensor,
+        z: torch.Tensor,
+        groups: Groups | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        s = self.encoder(points, joints, remaining)
+        s = self.encoder(points, joints, remaining, groups)
         t = normalised_time(remaining, self.config.horizon, s.dtype)
         x = torch.cat([broadcast_feature(torch.cat([s, t], dim=-1), z), z], dim=-1)
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
@@ -342,9 +378,13 @@ class OptionClassifier(nn.Module):
         self.head = mlp(self.encoder.feature_dim, config.classifier_hidden, 1)
 
     def forward(
-        self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor
+        self,
+        points: torch.Tensor,
+        joints: torch.Tensor,
+        remaining: torch.Tensor,
+        groups: Groups | None = None,
     ) -> torch.Tensor:
-        return self.head(self.encoder(points, joints, remaining)).squeeze(-1)
+        return self.head(self.encoder(points, joints, remaining, groups)).squeeze(-1)
 
 
 class SingleObjectPolicy(nn.Module):
@@ -359,8 +399,13 @@ class SingleObjectPolicy(nn.Module):
         self.head = mlp(self.encoder.feature_dim + 1, config.policy_hidden, POLICY_OUT)
 
     def forward(
-        self, points: torch.Tensor, joints: torch.Tensor, remaining: torch.Tensor
+        self,
+        points: torch.Tensor,
+        joints: torch.Tensor,
+        remaining: torch.Tensor,
+        groups: Groups | None = None,
     ) -> PolicyOutput:
-        s = self.encoder(target_only_points(points), joints, remaining)
+        """``groups``: sampled from ``target_only_points(points)``, the cloud it encodes."""
+        s = self.encoder(target_only_points(points), joints, remaining, groups)
         t = self.encoder.time(remaining, s.dtype)
         return policy_output(self.head(torch.cat([s, t], dim=-1)))

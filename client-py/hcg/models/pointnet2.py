@@ -2,7 +2,10 @@
 layers with GroupNorm, and the encoder that stacks them into one global feature per cloud.
 
 Clouds are channels-last: ``xyz`` (B, N, 3) in metres, per-point features (B, N, C). Sampling and
-neighbour search carry no gradient (they return indices); the shared MLPs do.
+neighbour search carry no gradient (they return indices); the shared MLPs do. They depend on the
+cloud's xyz alone, so ``sample_groups`` can compute them once per cloud (before training, or once
+for every network that reads the same observation) and the encoders take them as ``groups``:
+in a small CPU encoder they are most of its forward pass.
 """
 
 from __future__ import annotations
@@ -119,6 +122,48 @@ def gather_points(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(points, 1, flat).reshape(*idx.shape, c)
 
 
+# Per set-abstraction level, the indices its forward pass would pick: centres (B, S) into that
+# level's input points and each centre's ball (B, S, K) into the same points.
+Groups = tuple[tuple[torch.Tensor, torch.Tensor], ...]
+
+
+@torch.no_grad()
+def sample_groups(config: PointNet2Config, xyz: torch.Tensor) -> Groups:
+    """What the encoder of ``config`` samples from clouds ``xyz`` (B, N, 3), level by level
+    (each level on the previous level's centres)."""
+    groups = []
+    for level in config.levels:
+        centre_idx = farthest_point_sample(xyz, min(level.npoint, xyz.shape[1]))
+        centres = gather_points(xyz, centre_idx)
+        groups.append((centre_idx, ball_query(level.radius_m, level.nsample, xyz, centres)))
+        xyz = centres
+    return tuple(groups)
+
+
+def pack_groups(groups: Groups) -> torch.Tensor:
+    """Groups as one int16 row per cloud (B, G), for storing beside a dataset's clouds."""
+    flat = [idx.reshape(idx.shape[0], -1) for level in groups for idx in level]
+    return torch.cat(flat, dim=1).to(torch.int16)
+
+
+def unpack_groups(config: PointNet2Config, packed: torch.Tensor, num_points: int) -> Groups:
+    """The inverse of ``pack_groups`` for clouds of ``num_points`` points."""
+    sizes, n = [], num_points
+    for level in config.levels:
+        n = min(level.npoint, n)
+        sizes.append((n, level.nsample))
+    expected = sum(s * (1 + k) for s, k in sizes)
+    if packed.shape[1] != expected:
+        raise ValueError(f"packed groups hold {packed.shape[1]} indices, expected {expected}")
+    groups, at, packed = [], 0, packed.long()
+    for s, k in sizes:
+        groups.append(
+            (packed[:, at : at + s], packed[:, at + s : at + s * (1 + k)].reshape(-1, s, k))
+        )
+        at += s * (1 + k)
+    return tuple(groups)
+
+
 def group_norm(channels: int, groups: int) -> nn.GroupNorm:
     """GroupNorm with the largest group count <= ``groups`` that divides ``channels``."""
     return nn.GroupNorm(math.gcd(channels, groups), channels)
@@ -156,13 +201,21 @@ class SetAbstraction(nn.Module):
         self.out_features = self.mlp.out_channels
 
     def forward(
-        self, xyz: torch.Tensor, features: torch.Tensor | None
+        self,
+        xyz: torch.Tensor,
+        features: torch.Tensor | None,
+        group: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, N, 3), (B, N, C) or None -> centres (B, S, 3), their features (B, S, C_out)."""
+        """(B, N, 3), (B, N, C) or None -> centres (B, S, 3), their features (B, S, C_out).
+        ``group``: this level's (centre, ball) indices from ``sample_groups``, else sampled."""
         cfg = self.config
-        centre_idx = farthest_point_sample(xyz, min(cfg.npoint, xyz.shape[1]))
-        centres = gather_points(xyz, centre_idx)
-        ball_idx = ball_query(cfg.radius_m, cfg.nsample, xyz, centres)
+        if group is None:
+            centre_idx = farthest_point_sample(xyz, min(cfg.npoint, xyz.shape[1]))
+            centres = gather_points(xyz, centre_idx)
+            ball_idx = ball_query(cfg.radius_m, cfg.nsample, xyz, centres)
+        else:
+            centre_idx, ball_idx = group
+            centres = gather_points(xyz, centre_idx)
         grouped = gather_points(xyz, ball_idx) - centres.unsqueeze(2)  # (B, S, K, 3)
         if features is not None:
             grouped = torch.cat([grouped, gather_points(features, ball_idx)], dim=-1)
@@ -209,9 +262,17 @@ class PointNet2Encoder(nn.Module):
         )
         self.feature_dim = config.feature_dim
 
-    def forward(self, xyz: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        xyz: torch.Tensor,
+        features: torch.Tensor | None = None,
+        groups: Groups | None = None,
+    ) -> torch.Tensor:
+        """``groups``: ``sample_groups(self.config, xyz)``, when the caller has it already."""
         if features is not None and features.shape[-1] != self.in_features:
             raise ValueError(f"expected {self.in_features} features, got {features.shape[-1]}")
-        for level in self.levels:
-            xyz, features = level(xyz, features)
+        if groups is not None and len(groups) != len(self.levels):
+            raise ValueError(f"expected groups for {len(self.levels)} levels, got {len(groups)}")
+        for i, level in enumerate(self.levels):
+            xyz, features = level(xyz, features, None if groups is None else groups[i])
         return self.fc(self.global_level(xyz, features))

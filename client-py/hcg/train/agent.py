@@ -170,9 +170,10 @@ class Agent:
         (chosen z (R, z_dim), all z (R, n, z_dim), min-Q (R, n), chosen index (R,))."""
         nets = self.nets
         points, joints, remaining = observation_tensors(obs, self.device, rows)
-        state = nets.sampler.encode_state(points, joints, remaining)
+        groups = nets.sampler.encoder.groups(points)  # the sampler and critic sample alike
+        state = nets.sampler.encode_state(points, joints, remaining, groups)
         zs = nets.sampler.sample_from_state(state, self.online.num_latents, self.generator)
-        q1, q2 = nets.critic(points, joints, remaining, zs)
+        q1, q2 = nets.critic(points, joints, remaining, zs, groups)
         q = torch.minimum(q1, q2)
         pick = q.argmax(dim=1)
         if self.explore:
@@ -222,10 +223,11 @@ class Agent:
         z = self.z[torch.as_tensor(rows, device=self.device)]
         if self.mode == "zero_latent":
             z = torch.zeros_like(z)
-        out = nets.policy(points, joints, remaining, z)
+        groups = nets.policy.encoder.groups(points)  # shared with the option classifier
+        out = nets.policy(points, joints, remaining, z, groups)
         action, logit = out.action, out.grasp_logit
         if self.mode in SWITCHING:
-            self._update_switch(rows, points, joints, remaining, out.steps_to_go)
+            self._update_switch(rows, points, joints, remaining, out.steps_to_go, groups)
             sw = torch.as_tensor(self.switched[rows], device=self.device)
             if sw.any():
                 single = nets.single(points[sw], joints[sw], remaining[sw])
@@ -237,13 +239,14 @@ class Agent:
         grasp = torch.sigmoid(grasp_logit) > self.online.grasp_threshold
         return action.cpu().numpy(), grasp.cpu().numpy()
 
-    def _update_switch(self, rows, points, joints, remaining, steps_to_go) -> None:
+    def _update_switch(self, rows, points, joints, remaining, steps_to_go, groups) -> None:
         """The option may fire only inside its window: the last ``option_window`` plan steps."""
         to_go = steps_to_go.cpu().numpy()
         in_window = to_go <= self.online.option_window
         forced = (self.switch_at[rows] >= 0) & (to_go <= self.switch_at[rows])
         if self.online.option_threshold <= 1.0 and in_window.any():
-            g = torch.sigmoid(self.nets.classifier(points, joints, remaining)).cpu().numpy()
+            g = self.nets.classifier(points, joints, remaining, groups)
+            g = torch.sigmoid(g).cpu().numpy()
             forced |= in_window & (g > self.online.option_threshold)
         self.switched[rows] |= forced
 

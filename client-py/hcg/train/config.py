@@ -54,6 +54,10 @@ class OfflineConfig:
     steps_weight: float = 0.02  # weight of the plan-steps-to-go error
     plan_steps: int = 12  # plan poses fed to the plan encoder (evenly spaced, the grasp kept)
     val_fraction: float = 0.1  # episodes held out for the validation loss
+    # Sample each stored cloud's PointNet++ centres and balls once, before training, instead of
+    # in every batch: about a quarter of a cpu-small policy step. It holds (centres x balls)
+    # int16 indices per step: 2.7 kB at cpu-small's sizes, 116 kB at the paper's (off there).
+    cache_groups: bool = True
     log_every: int = 25
     checkpoint_every: int = 200
 

@@ -1,6 +1,7 @@
 """Expert steps in memory for training: every step of a dataset folder as torch tensors, plans
-resampled to a fixed number of poses, and train/validation splits by episode (steps of one
-episode never land on both sides; an episode's steps stay contiguous and in order)."""
+resampled to a fixed number of poses, what the state encoders sample from each cloud (computed
+once, ``with_groups``), and train/validation splits by episode (steps of one episode never land
+on both sides; an episode's steps stay contiguous and in order)."""
 
 from __future__ import annotations
 
@@ -11,10 +12,17 @@ import numpy as np
 import torch
 
 from hcg.data import ExpertDataset
+from hcg.models.hcg import target_only_points
+from hcg.models.pointnet2 import PointNet2Config, pack_groups, sample_groups
 
 PLAN_FIELDS = ("ee_from_plan", "plan_length")  # gathered from a batch's plan steps
 # The replanning step's state, for the sampler (it proposes latents where the agent replans).
-PLAN_STATE = {"plan_points": "points", "plan_joints": "joints", "plan_remaining": "remaining"}
+PLAN_STATE = {
+    "plan_points": "points",
+    "plan_joints": "joints",
+    "plan_remaining": "remaining",
+    "plan_groups": "groups",
+}
 
 
 @dataclass
@@ -33,12 +41,17 @@ class ExpertSteps:
     plan_length: torch.Tensor  # (N,) int64
     episode: torch.Tensor  # (N,) int64, index into the dataset's episodes
     step: torch.Tensor  # (N,) int64, the step's index within its episode
+    # (N, G) int16, packed ``sample_groups`` of each cloud (see ``with_groups``), or None.
+    groups: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self.points.shape[0]
 
+    def fields(self) -> list[str]:
+        return [k for k in self.__dataclass_fields__ if getattr(self, k) is not None]
+
     def subset(self, idx: torch.Tensor) -> ExpertSteps:
-        return ExpertSteps(**{k: getattr(self, k)[idx] for k in self.__dataclass_fields__})
+        return ExpertSteps(**{k: getattr(self, k)[idx] for k in self.fields()})
 
     def batch(
         self, idx: torch.Tensor, device: torch.device, plan_idx: torch.Tensor | None = None
@@ -48,11 +61,13 @@ class ExpertSteps:
         steps ``plan_idx`` (by default the same ones)."""
         src = idx if plan_idx is None else plan_idx
         out = {
-            k: getattr(self, k)[src if k in PLAN_FIELDS else idx].to(device)
-            for k in self.__dataclass_fields__
+            k: getattr(self, k)[src if k in PLAN_FIELDS else idx].to(device) for k in self.fields()
         }
         for key, name in PLAN_STATE.items():
-            out[key] = out[name] if plan_idx is None else getattr(self, name)[plan_idx].to(device)
+            if name in out:
+                out[key] = (
+                    out[name] if plan_idx is None else getattr(self, name)[plan_idx].to(device)
+                )
         return out
 
     def earlier(self, idx: torch.Tensor, max_lag: int, generator: torch.Generator) -> torch.Tensor:
@@ -77,7 +92,9 @@ def load_expert_steps(roots: str | Path | list, plan_steps: int) -> ExpertSteps:
     """Every stored step of the dataset(s) at ``roots`` (one folder or a list: expert data and
     DAgger rounds alike), episodes numbered across them. Raises ValueError on an empty one."""
     roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ExpertSteps.__dataclass_fields__}
+    parts: dict[str, list[np.ndarray]] = {
+        k: [] for k in ExpertSteps.__dataclass_fields__ if k != "groups"
+    }
     i = 0
     for root in roots:
         dataset = ExpertDataset(root)
@@ -108,6 +125,21 @@ def _append_episode(parts: dict, ep: dict, i: int, plan_steps: int) -> None:
     parts["plan_length"].append(lengths)
     parts["episode"].append(np.full(n, i, np.int64))
     parts["step"].append(np.arange(n, dtype=np.int64))
+
+
+def with_groups(
+    steps: ExpertSteps, encoder: PointNet2Config, target_only: bool = False, chunk: int = 256
+) -> ExpertSteps:
+    """``steps`` with ``groups``: what a state encoder of ``encoder`` samples from each stored
+    cloud (of its target points alone, for the single-object policy), so training reads it
+    instead of sampling every batch anew. The same indices the forward pass would pick."""
+    packed = []
+    for part in steps.points.split(chunk):
+        cloud = target_only_points(part) if target_only else part
+        packed.append(pack_groups(sample_groups(encoder, cloud[..., :3])))
+    return ExpertSteps(
+        **{**{k: getattr(steps, k) for k in steps.fields()}, "groups": torch.cat(packed)}
+    )
 
 
 def split_episodes(

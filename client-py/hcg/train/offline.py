@@ -38,8 +38,9 @@ from torch.nn import functional as F
 
 from hcg.models import PolicyOutput, pose_loss, vae_loss
 from hcg.models.hcg import STEPS_SCALE
+from hcg.models.pointnet2 import Groups, unpack_groups
 from hcg.train.config import TrainConfig
-from hcg.train.data import ExpertSteps, load_expert_steps, split_episodes
+from hcg.train.data import ExpertSteps, load_expert_steps, split_episodes, with_groups
 from hcg.train.networks import (
     Networks,
     load_checkpoint,
@@ -78,20 +79,33 @@ def trajectory_loss(out: PolicyOutput, b: dict, config: TrainConfig):
     return total, {"action_loss": la.item(), "goal_loss": lg.item(), "grasp_loss": lgr.item()}
 
 
-def imitation_loss(policy: nn.Module, z: torch.Tensor, b: dict, config: TrainConfig):
+def batch_groups(nets: Networks, b: dict, key: str = "groups") -> Groups | None:
+    """The batch's precomputed PointNet++ sampling (``with_groups``), if it has any."""
+    packed = b.get(key)
+    if packed is None:
+        return None
+    return unpack_groups(nets.config.encoder, packed, b["points"].shape[1])
+
+
+def imitation_loss(policy: nn.Module, z: torch.Tensor, b: dict, config: TrainConfig, groups=None):
     """L_traj of a plan-conditioned policy given latents ``z``."""
-    return trajectory_loss(policy(b["points"], b["joints"], b["remaining"], z), b, config)
+    out = policy(b["points"], b["joints"], b["remaining"], z, groups)
+    return trajectory_loss(out, b, config)
 
 
 def policy_loss(nets: Networks, b: dict, config: TrainConfig):
     """Algorithm 1's joint step: L_traj(z_theta, pi) + beta KL + ||z_theta - z_phi||^2 +
     L_traj(z_phi, pi)."""
     z_theta = nets.plan_encoder(b["plan_points"], b["ee_from_plan"], b["plan_length"])
-    state = nets.policy.encoder(b["points"], b["joints"], b["remaining"])
+    state = nets.policy.encoder(b["points"], b["joints"], b["remaining"], batch_groups(nets, b))
     l_theta, parts = trajectory_loss(nets.policy.act(state, b["remaining"], z_theta), b, config)
     # The sampler encodes the state where the latent was chosen, as the agent replans there.
     z_phi, mu, logvar = nets.sampler(
-        b["plan_points"], b["plan_joints"], b["plan_remaining"], z_theta
+        b["plan_points"],
+        b["plan_joints"],
+        b["plan_remaining"],
+        z_theta,
+        batch_groups(nets, b, "plan_groups"),
     )
     # The sampler reconstructs z_theta; z_theta itself learns from L_traj only, or the embedding
     # would shrink toward what the state alone predicts and leave the sampler nothing to encode.
@@ -106,13 +120,14 @@ def policy_loss(nets: Networks, b: dict, config: TrainConfig):
 
 
 def bc_loss(nets: Networks, b: dict, config: TrainConfig):
-    return imitation_loss(
-        nets.bc_policy, nets.zero_z(len(b["points"]), b["points"].device), b, config
-    )
+    zero = nets.zero_z(len(b["points"]), b["points"].device)
+    return imitation_loss(nets.bc_policy, zero, b, config, batch_groups(nets, b))
 
 
 def single_loss(nets: Networks, b: dict, config: TrainConfig):
-    return trajectory_loss(nets.single(b["points"], b["joints"], b["remaining"]), b, config)
+    # The single-object data's groups are of the target-only clouds (``with_groups``).
+    out = nets.single(b["points"], b["joints"], b["remaining"], batch_groups(nets, b))
+    return trajectory_loss(out, b, config)
 
 
 def make_phase(name: str, config: TrainConfig) -> Phase:
@@ -166,7 +181,10 @@ def validation_loss(nets: Networks, phase: Phase, val: ExpertSteps, config, devi
             parts = {"val_loss": loss.item(), **{f"val_{k}": v for k, v in parts.items()}}
             if phase.kind == "policy":
                 zero = nets.zero_z(len(chunk), device)
-                parts["val_loss_zero_z"] = imitation_loss(nets.policy, zero, b, config)[0].item()
+                groups = batch_groups(nets, b)
+                parts["val_loss_zero_z"] = imitation_loss(nets.policy, zero, b, config, groups)[
+                    0
+                ].item()
             for k, v in parts.items():
                 totals[k] = totals.get(k, 0.0) + v * len(chunk)
             count += len(chunk)
@@ -214,6 +232,10 @@ def train_offline(
                 if not roots[phase.data]:
                     raise ValueError(f"phase {phase.name} needs a {phase.data} dataset")
                 steps = load_expert_steps(roots[phase.data], config.offline.plan_steps)
+                if config.offline.cache_groups:
+                    steps = with_groups(
+                        steps, model_config.encoder, target_only=phase.data == "single"
+                    )
                 datasets[phase.data] = split_episodes(
                     steps, config.offline.val_fraction, config.seed
                 )
