@@ -1,7 +1,10 @@
 """Milliseconds per call of the HCG networks on this machine, per preset, side by side: acting
 (one batched forward of the plan-conditioned policy, and a replanning step: sampler + critic
-over the latents), and one training step of each offline phase and of the online critic.
-Prints a Markdown table. Inputs are synthetic clouds of the preset's size; nothing is trained.
+over the latents), one training step of each offline phase and of the online critic, and the
+offline policy phase's whole step (Algorithm 1: plan encoder, policy and sampler with their
+losses and Adam) with the PointNet++ sampling done in the step and read from a cache
+(``offline.cache_groups``). Prints a Markdown table. Inputs are synthetic clouds of the preset's
+size; nothing is trained.
 
     .venv/bin/python benchmarks/network_speed.py --presets cpu_small,paper --batch 8,32 --repeats 5
 """
@@ -14,8 +17,12 @@ import time
 
 import torch
 
-from hcg.models import HCGConfig, pose_loss, vae_loss
+from hcg.models import HCGConfig, pack_groups, pose_loss, vae_loss
+from hcg.train import config as train_config
 from hcg.train.networks import seeded_networks
+from hcg.train.offline import make_optimizer, policy_loss
+
+TRAIN_PRESETS = {"cpu_small": "cpu-small", "paper": "paper"}  # model preset -> run config
 
 
 def synthetic_batch(config: HCGConfig, b: int, k: int = 12) -> dict[str, torch.Tensor]:
@@ -82,7 +89,41 @@ def measure(preset: str, b: int, repeats: int, num_latents: int = 8) -> dict[str
     out["train policy"] = timed(policy_step, repeats)
     out["train sampler"] = timed(sampler_step, repeats)
     out["train critic"] = timed(critic_step, repeats)
+    out["Alg. 1 step"], out["Alg. 1 step, cached groups"] = algorithm1_steps(
+        preset, nets, x, repeats
+    )
     return out
+
+
+def algorithm1_steps(preset: str, nets, x: dict, repeats: int) -> tuple[float, float]:
+    """The offline policy phase's step, sampling in the step and from cached groups."""
+    config = train_config.load(TRAIN_PRESETS[preset])
+    b = len(x["points"])
+    batch = {
+        "points": x["points"],
+        "joints": x["joints"],
+        "remaining": x["remaining"],
+        "action": x["target"],
+        "goal": x["target"],
+        "grasp": torch.zeros(b),
+        "steps_to_go": torch.full((b,), 5.0),
+        "ee_from_plan": x["plan"],
+        "plan_length": x["length"],
+        "plan_points": x["points"],
+        "plan_joints": x["joints"],
+        "plan_remaining": x["remaining"],
+    }
+    optimizer = make_optimizer([nets.plan_encoder, nets.policy, nets.sampler], config)
+
+    def step(b: dict) -> None:
+        loss = policy_loss(nets, b, config)[0]
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    groups = pack_groups(nets.policy.encoder.groups(x["points"]))
+    cached = {**batch, "groups": groups, "plan_groups": groups}
+    return timed(lambda: step(batch), repeats), timed(lambda: step(cached), repeats)
 
 
 def main() -> None:
@@ -101,7 +142,15 @@ def main() -> None:
         f"torch {torch.__version__} on {args.device} ({where}), {torch.get_num_threads()} "
         f"threads; ms per call, mean of {args.repeats}\n"
     )
-    cols = ["act", "replan", "train policy", "train sampler", "train critic"]
+    cols = [
+        "act",
+        "replan",
+        "train policy",
+        "train sampler",
+        "train critic",
+        "Alg. 1 step",
+        "Alg. 1 step, cached groups",
+    ]
     print("| preset | points | B | " + " | ".join(cols) + " |")
     print("|---|---:|---:|" + "---:|" * len(cols))
     for preset in args.presets.split(","):
