@@ -55,7 +55,11 @@ pub fn run(
     let mut plan_json = serde_json::Value::Null;
     if draw_plan {
         let cache = hcg_core::expert::planner::ExpertCache::default();
-        match env.plan_expert(&cache, &hcg_core::expert::planner::PlannerParams::default()) {
+        match hcg_core::expert::plan_env(
+            &mut env,
+            &cache,
+            &hcg_core::expert::planner::PlannerParams::default(),
+        ) {
             Ok(plan) => {
                 let start = env.world_from_ee().expect("scene");
                 for (name, wrist) in [("plan_rgb.png", true), ("plan_overview.png", false)] {

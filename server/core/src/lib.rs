@@ -11,6 +11,7 @@
 pub mod camera;
 pub mod cloud;
 pub mod config;
+pub mod contact;
 pub mod env;
 pub mod episode;
 pub mod error;

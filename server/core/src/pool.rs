@@ -12,7 +12,6 @@ use crate::config::EnvConfig;
 use crate::env::{Env, JOINT_DIMS, check_action};
 use crate::episode::StepInfo;
 use crate::error::CoreError;
-use crate::expert::planner::{ExpertCache, Plan, PlanFailure, PlannerParams};
 use crate::objects::catalogue;
 use crate::rng::mix_seed;
 
@@ -59,7 +58,6 @@ pub struct EnvPool {
     episodes: Vec<u64>,
     threads: Arc<rayon::ThreadPool>,
     cfg: PoolConfig,
-    expert: Arc<ExpertCache>,
     pub batch: Batch,
 }
 
@@ -113,7 +111,6 @@ impl EnvPool {
             episodes: vec![0; b],
             threads,
             cfg,
-            expert: Arc::new(ExpertCache::default()),
             batch,
         })
     }
@@ -286,32 +283,14 @@ impl EnvPool {
         Ok(ids.iter().map(|&i| self.batch.infos[i]).collect())
     }
 
-    /// The expert's plans for the envs in `ids` from their current states, computed in
-    /// parallel; grasp sets are cached across the pool's scenes.
-    pub fn plan_expert(
+    /// Runs `work` on each env of `ids` in parallel on the pool's threads; the results come
+    /// back in `ids` order. For work that reads or renders envs (the expert's plans, pictures);
+    /// steps go through `step` and `step_some`, which keep the batch.
+    pub fn map_envs<R: Send>(
         &mut self,
         ids: &[usize],
-        params: &PlannerParams,
-    ) -> Result<Vec<Result<Plan, PlanFailure>>, CoreError> {
-        let selected = self.selection(ids)?;
-        let cache = self.expert.clone();
-        let envs = &mut self.envs;
-        let mut plans: Vec<(usize, Result<Plan, PlanFailure>)> = self.threads.install(|| {
-            envs.par_iter_mut()
-                .enumerate()
-                .filter(|(i, _)| selected[*i])
-                .map(|(i, env)| (i, env.plan_expert(&cache, params)))
-                .collect()
-        });
-        let order: std::collections::HashMap<usize, usize> =
-            ids.iter().enumerate().map(|(k, &i)| (i, k)).collect();
-        plans.sort_by_key(|(i, _)| order[i]);
-        Ok(plans.into_iter().map(|(_, p)| p).collect())
-    }
-
-    /// RGB pictures (rows top-down, 3 bytes a pixel) of the envs in `ids`, rendered in parallel
-    /// and concatenated in `ids` order: the wrist camera, or the overview camera if `overview`.
-    pub fn render_rgb(&mut self, ids: &[usize], overview: bool) -> Result<Vec<u8>, CoreError> {
+        work: impl Fn(&mut Env) -> R + Sync,
+    ) -> Result<Vec<R>, CoreError> {
         let mut slot = vec![usize::MAX; self.envs.len()];
         for (k, &i) in ids.iter().enumerate() {
             if i >= self.envs.len() {
@@ -323,24 +302,31 @@ impl EnvPool {
             slot[i] = k;
         }
         let envs = &mut self.envs;
-        let mut pictures: Vec<(usize, Result<Vec<u8>, CoreError>)> = self.threads.install(|| {
+        let mut out: Vec<(usize, R)> = self.threads.install(|| {
             envs.par_iter_mut()
                 .enumerate()
                 .filter(|(i, _)| slot[*i] != usize::MAX)
-                .map(|(i, env)| {
-                    let mut rgb = Vec::new();
-                    let drawn = if overview {
-                        env.render_overview(&mut rgb)
-                    } else {
-                        env.render_rgb(&mut rgb)
-                    };
-                    (slot[i], drawn.map(|_| rgb))
-                })
+                .map(|(i, env)| (slot[i], work(env)))
                 .collect()
         });
-        pictures.sort_by_key(|(k, _)| *k);
+        out.sort_by_key(|(k, _)| *k);
+        Ok(out.into_iter().map(|(_, r)| r).collect())
+    }
+
+    /// RGB pictures (rows top-down, 3 bytes a pixel) of the envs in `ids`, rendered in parallel
+    /// and concatenated in `ids` order: the wrist camera, or the overview camera if `overview`.
+    pub fn render_rgb(&mut self, ids: &[usize], overview: bool) -> Result<Vec<u8>, CoreError> {
+        let pictures = self.map_envs(ids, |env| {
+            let mut rgb = Vec::new();
+            let drawn = if overview {
+                env.render_overview(&mut rgb)
+            } else {
+                env.render_rgb(&mut rgb)
+            };
+            drawn.map(|_| rgb)
+        })?;
         let mut out = Vec::new();
-        for (_, rgb) in pictures {
+        for rgb in pictures {
             out.extend_from_slice(&rgb?);
         }
         Ok(out)

@@ -110,6 +110,23 @@ impl RobotIds {
     }
 }
 
+/// Poses the scratch data at arm configuration `q` (fingers open) and runs forward kinematics.
+pub fn pose_arm<M: ModelType>(scratch: &mut MjData<M>, ids: &RobotIds, q: &[f64; ARM_JOINTS]) {
+    for j in 0..ARM_JOINTS {
+        scratch.qpos_mut()[ids.arm_qpos[j]] = q[j];
+    }
+    for &a in &ids.finger_qpos {
+        scratch.qpos_mut()[a] = FINGER_OPEN_M;
+    }
+    // SAFETY: model and data belong together.
+    unsafe {
+        let m = scratch.model().ffi() as *const _;
+        let d = scratch.ffi_mut() as *mut _;
+        mj_kinematics(m, d);
+        mj_comPos(m, d);
+    }
+}
+
 /// World pose of a body.
 pub fn body_pose<M: ModelType>(data: &MjData<M>, body: usize) -> Isometry3<f64> {
     let p = data.xpos()[body];

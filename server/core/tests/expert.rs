@@ -2,6 +2,7 @@
 //! chosen grasp, are the same for the same seed, go on (not back) from the approach, and
 //! executing one closed-loop grasps.
 
+use hcg_core::expert::plan_env;
 use hcg_core::expert::planner::{ExpertCache, Plan, PlannerParams, densify};
 use hcg_core::expert::rollout::{RolloutParams, run_rollouts};
 use hcg_core::pool::{EnvPool, PoolConfig};
@@ -28,7 +29,7 @@ fn plans_are_collision_free_and_end_at_the_grasp() {
     let mut planned = 0;
     for seed in 0..8 {
         env.reset(700 + seed).unwrap();
-        let Ok(plan) = env.plan_expert(&cache, &params) else {
+        let Ok(plan) = plan_env(&mut env, &cache, &params) else {
             continue;
         };
         planned += 1;
@@ -61,9 +62,9 @@ fn the_same_seed_gives_the_same_plan() {
     let mut env = env_with_obstacles(3);
     let params = PlannerParams::default();
     env.reset(42).unwrap();
-    let a = env.plan_expert(&ExpertCache::default(), &params).unwrap();
+    let a = plan_env(&mut env, &ExpertCache::default(), &params).unwrap();
     env.reset(42).unwrap();
-    let b = env.plan_expert(&ExpertCache::default(), &params).unwrap();
+    let b = plan_env(&mut env, &ExpertCache::default(), &params).unwrap();
     assert_eq!(a.joint_path, b.joint_path);
     assert_eq!(a.actions, b.actions);
 }
@@ -75,7 +76,7 @@ fn executing_a_plan_closed_loop_reaches_the_grasp_and_lifts() {
     let mut successes = 0;
     for seed in 0..4 {
         env.reset(900 + seed).unwrap();
-        let plan = env.plan_expert(&cache, &PlannerParams::default()).unwrap();
+        let plan = plan_env(&mut env, &cache, &PlannerParams::default()).unwrap();
         let mut info = None;
         for target in &plan.world_from_hand {
             let now = env.world_from_ee().unwrap();
@@ -201,7 +202,7 @@ fn replans_on_the_approach_go_on_and_at_the_grasp_grasp_now() {
     let mut checked = 0;
     for seed in 0..6 {
         env.reset(900 + seed).unwrap();
-        let plan = env.plan_expert(&cache, &params).unwrap();
+        let plan = plan_env(&mut env, &cache, &params).unwrap();
         let g = plan.world_from_grasp;
         let standoff = g.translation.vector - g.rotation * Vector3::z() * params.standoff_m;
         let k = plan
@@ -214,7 +215,7 @@ fn replans_on_the_approach_go_on_and_at_the_grasp_grasp_now() {
         if !follow(&mut env, &plan, 0, k + 1) {
             continue;
         }
-        let at_standoff = env.plan_expert(&cache, &params).unwrap();
+        let at_standoff = plan_env(&mut env, &cache, &params).unwrap();
         assert_goes_on(
             &mut env,
             &at_standoff,
@@ -225,7 +226,7 @@ fn replans_on_the_approach_go_on_and_at_the_grasp_grasp_now() {
         if !follow(&mut env, &at_standoff, 0, 2) {
             continue;
         }
-        let part_way = env.plan_expert(&cache, &params).unwrap();
+        let part_way = plan_env(&mut env, &cache, &params).unwrap();
         let left = at_standoff.world_from_hand.len() - 2;
         assert_goes_on(&mut env, &part_way, left, &format!("seed {seed}, part-way"));
         // Put the arm at the grasp configuration (the closed loop might trigger the grasp on
@@ -235,7 +236,7 @@ fn replans_on_the_approach_go_on_and_at_the_grasp_grasp_now() {
         let ids = RobotIds::find(data.model()).unwrap();
         ids.set_configuration(data, &q, FINGER_OPEN_M);
         data.forward();
-        let now = env.plan_expert(&cache, &params).unwrap();
+        let now = plan_env(&mut env, &cache, &params).unwrap();
         assert!(
             now.world_from_hand.is_empty() && now.actions.is_empty(),
             "seed {seed}: {} poses from the grasp pose",

@@ -150,6 +150,17 @@ pub fn kind_names(kinds: &[ImageKind]) -> String {
     format!("[{}]", names.join(", "))
 }
 
+/// "a pool of 8 envs at image_size = 224 and num_points = 1024 with options.images [DEPTH]",
+/// for messages.
+pub fn describe_pool(num_envs: usize, env: &EnvConfig, images: &[ImageKind]) -> String {
+    format!(
+        "a pool of {num_envs} envs at image_size = {} and num_points = {} with options.images {}",
+        env.image_size,
+        env.num_points,
+        kind_names(images)
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

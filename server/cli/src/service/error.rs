@@ -31,8 +31,9 @@ pub enum ServiceError {
     Exhausted(String),
     #[error("{0}")]
     Precondition(String),
-    #[error("the simulation of pool {pool} panicked: {message}; the pool was closed")]
-    Panicked { pool: String, message: String },
+    /// Work panicked (caught in `jobs`, the one place that catches panics).
+    #[error("{site} panicked: {message}{}", .site.consequence())]
+    Panicked { site: PanicSite, message: String },
     #[error("the server is shutting down")]
     ShuttingDown,
     #[error(
@@ -44,6 +45,35 @@ pub enum ServiceError {
     Internal(String),
     #[error(transparent)]
     Core(#[from] CoreError),
+}
+
+/// Where a panic was caught, for its message.
+#[derive(Clone, Debug)]
+pub enum PanicSite {
+    /// A job on a client's pool (the pool is then closed).
+    Pool(String),
+    BuildPool,
+    Rollout,
+}
+
+impl std::fmt::Display for PanicSite {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Pool(id) => write!(f, "the simulation of pool {id}"),
+            Self::BuildPool => f.write_str("building the pool"),
+            Self::Rollout => f.write_str("the rollout"),
+        }
+    }
+}
+
+impl PanicSite {
+    /// What the server did about it, as the message's tail.
+    fn consequence(&self) -> &'static str {
+        match self {
+            Self::Pool(_) => "; the pool was closed",
+            Self::BuildPool | Self::Rollout => "",
+        }
+    }
 }
 
 impl ServiceError {

@@ -1,6 +1,8 @@
 //! The expert through the API: plans for envs of a pool, and streamed batch rollouts. Request
 //! checks and conversions only; the planner and the rollout loop live in the core.
 
+use std::collections::HashSet;
+
 use hcg_core::expert::planner::{Plan, PlanFailure, PlannerParams};
 use hcg_core::expert::rollout::{RolloutEpisode, RolloutParams};
 use nalgebra::Isometry3;
@@ -22,6 +24,24 @@ pub fn planner_params(time_budget_s: Option<f64>) -> Result<PlannerParams, Servi
         p.time_budget_s = t;
     }
     Ok(p)
+}
+
+/// The scenes a Rollout request asks for: 1 to 1000000 seeds, none listed twice.
+pub fn rollout_seeds(req: &proto::RolloutRequest) -> Result<(), ServiceError> {
+    if req.scene_seeds.is_empty() || req.scene_seeds.len() > 1_000_000 {
+        return Err(ServiceError::invalid(
+            "scene_seeds",
+            format!("{} seeds: give 1 to 1000000", req.scene_seeds.len()),
+        ));
+    }
+    let mut seen = HashSet::with_capacity(req.scene_seeds.len());
+    if let Some(seed) = req.scene_seeds.iter().find(|&&s| !seen.insert(s)) {
+        return Err(ServiceError::invalid(
+            "scene_seeds",
+            format!("seed {seed} is listed twice: each scene is rolled out once"),
+        ));
+    }
+    Ok(())
 }
 
 /// Rollout settings from a request, checked against the action bounds.

@@ -1,7 +1,8 @@
 //! The gRPC service over the simulation core: the generated `hcg.v1` code, tensors on the wire,
 //! the pool registry (owners, limits in envs and bytes), byte budgets, the token check, the
-//! accept loop and connection tracking, pool teardown, and the handlers. Only handlers touch
-//! tonic request types and only `error` maps errors to statuses.
+//! accept loop and connection tracking, pools at work and their teardown, the StepStream loop,
+//! the rollout thread, and the handlers. Only handlers touch tonic request types; only `jobs`
+//! catches panics and only `error` maps errors to statuses.
 
 pub mod accept;
 pub mod auth;
@@ -12,9 +13,12 @@ pub mod expert;
 pub mod jobs;
 pub mod options;
 pub mod oversize;
+pub mod pools;
 pub mod registry;
 pub mod reply;
+pub mod rollout;
 pub mod simulator;
+pub mod stream;
 pub mod teardown;
 pub mod tensor;
 

@@ -7,6 +7,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
+use hcg_core::expert::planner::ExpertCache;
+
 use super::budget::mb;
 use super::connection::{ConnectionId, ConnectionInfo, Hold};
 use super::error::ServiceError;
@@ -51,6 +53,8 @@ pub struct PoolEntry {
     /// Images sent with every Reset and Step reply of this pool.
     pub step_images: Vec<ImageKind>,
     pub pool: Arc<tokio::sync::Mutex<LivePool>>,
+    /// The expert's grasp sets and shapes, kept across this pool's Plan calls.
+    pub expert: Arc<ExpertCache>,
     last_used: Mutex<Instant>,
     in_flight: AtomicUsize,
 }
@@ -204,6 +208,7 @@ impl Registry {
             _owner_hold: owner.map(|c| c.activity.hold()),
             step_images,
             pool: Arc::new(tokio::sync::Mutex::new(pool)),
+            expert: Arc::new(ExpertCache::default()),
             last_used: Mutex::new(Instant::now()),
             in_flight: AtomicUsize::new(0),
         });

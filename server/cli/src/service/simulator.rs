@@ -1,30 +1,31 @@
 //! The gRPC handlers. Each one finds the caller's pool, checks the request (its reply's size and
-//! its memory included) before any work, runs the work on the shared rayon pool (never on
-//! tokio's threads), and converts the result; the rules live in the core.
+//! its memory included) before any work, calls the core on the shared rayon pool (never on
+//! tokio's threads; `pools`), and converts the result (`reply`, `expert`). Errors of every
+//! kind, panics included (`jobs`), become statuses in one place (`error`). The rules live in the
+//! core; the StepStream loop in `stream`, the rollout's thread in `rollout`.
 
-use std::collections::HashSet;
-use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::PathBuf;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
 
-use hcg_core::{EnvConfig, EnvPool};
+use hcg_core::EnvConfig;
+use hcg_core::expert::plan_pool;
 use tokio::sync::mpsc;
-use tokio_stream::{Stream, StreamExt, wrappers::ReceiverStream};
+use tokio_stream::{Stream, wrappers::ReceiverStream};
 use tonic::{Request, Response, Status, Streaming};
 
-use super::budget::{self, mb};
-use super::connection::{ConnectionId, ConnectionInfo, connection_of};
-use super::error::{ServiceError, echo};
+use super::budget::{self, describe_pool, mb};
+use super::connection::{ConnectionId, connection_of};
+use super::error::ServiceError;
 use super::expert;
-use super::jobs::{JobError, on_rayon, panic_message};
 use super::options::{image_kinds, pool_config, pool_options, step_images};
 // The generated trait is named after the proto service, as this struct is.
 use super::proto::{self, simulator_service_server::SimulatorService as SimulatorRpc};
-use super::registry::{PoolEntry, Registry, log_prefix};
+use super::registry::Registry;
 use super::reply::{batch_response, env_ids, render_images, require_scenes};
-use super::teardown::{LivePool, LivePools};
+use super::rollout::{RolloutJob, spawn_rollout};
+use super::teardown::LivePools;
 use super::tensor;
 
 pub struct SimulatorService {
@@ -41,49 +42,9 @@ fn caller<T>(req: &Request<T>) -> Option<ConnectionId> {
     connection_of(req).map(|c| c.id)
 }
 
-/// "a pool of 8 envs at image_size = 224 with options.images [DEPTH]", for messages.
-fn describe_pool(num_envs: usize, env: &EnvConfig, images: &[proto::ImageKind]) -> String {
-    format!(
-        "a pool of {num_envs} envs at image_size = {} and num_points = {} with options.images {}",
-        env.image_size,
-        env.num_points,
-        budget::kind_names(images)
-    )
-}
-
 impl SimulatorService {
-    /// Runs `work` on the pool with exclusive access to it; a panic closes that pool only.
-    /// `work` also gets the images the pool's replies carry.
-    async fn with_pool<R: Send + 'static>(
-        &self,
-        entry: Arc<PoolEntry>,
-        work: impl FnOnce(&mut LivePool, &[proto::ImageKind]) -> Result<R, ServiceError>
-        + Send
-        + 'static,
-    ) -> Result<R, ServiceError> {
-        let in_use = entry.begin_use();
-        let mut pool = entry.pool.clone().lock_owned().await;
-        let images = entry.step_images.clone();
-        let id = entry.id.clone();
-        // The job holds the entry, so that when the pool was closed meanwhile, the pool is
-        // freed on the rayon thread, not on an async one.
-        let result = on_rayon(&self.threads, move || {
-            let _held = (entry, in_use);
-            work(&mut pool, &images)
-        })
-        .await;
-        match result {
-            Ok(r) => Ok(r),
-            Err(JobError::Refused(e)) => Err(e),
-            Err(JobError::Panicked(message)) => {
-                tracing::error!(pool = log_prefix(&id), %message, "simulation panicked; closing the pool");
-                self.registry.discard(&id);
-                Err(ServiceError::Panicked { pool: id, message })
-            }
-        }
-    }
-
-    async fn step(
+    /// One Step of a pool, for Step and StepStream.
+    pub(super) async fn step_pool(
         &self,
         req: proto::StepRequest,
         caller: Option<ConnectionId>,
@@ -97,43 +58,6 @@ impl SimulatorService {
             batch_response(pool, images, started)
         })
         .await
-    }
-
-    fn close(&self, entry: Arc<PoolEntry>, why: &str) {
-        tracing::info!(
-            pool = entry.log_id(),
-            envs = entry.num_envs,
-            reason = why,
-            "pool closed"
-        );
-        // Freeing MuJoCo models and GL contexts takes a while; keep it off the async threads.
-        // `live` counts the pool until it is freed, wherever that happens.
-        self.threads.spawn(move || drop(entry));
-    }
-
-    /// Frees the pools a closed connection created.
-    pub fn connection_closed(&self, conn: &ConnectionInfo) {
-        tracing::debug!(connection = conn.id.0, peer = ?conn.peer, "connection closed");
-        for entry in self.registry.remove_owned_by(conn.id) {
-            self.close(entry, "client disconnected");
-        }
-    }
-
-    /// Frees pools left idle past the timeout.
-    pub fn reap_idle(&self) {
-        for entry in self.registry.remove_idle(Instant::now()) {
-            self.close(entry, "idle timeout");
-        }
-    }
-
-    /// Frees every pool (shutdown); `live` then says when they are gone.
-    pub fn close_all(&self) -> usize {
-        let pools = self.registry.remove_all();
-        let n = pools.len();
-        for entry in pools {
-            self.close(entry, "server stopping");
-        }
-        n
     }
 }
 
@@ -193,25 +117,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
         let reservation =
             self.registry
                 .reserve(cfg.num_envs, budget::pool_bytes(&cfg, &images), &what)?;
-        let (threads, deps, live) = (
-            self.threads.clone(),
-            self.deps_dir.clone(),
-            self.live.clone(),
-        );
-        let built = on_rayon(&self.threads, move || {
-            Ok(live.track(EnvPool::with_thread_pool(cfg, &deps, threads)?))
-        })
-        .await;
-        let pool = match built {
-            Ok(pool) => pool,
-            Err(JobError::Refused(e)) => return Err(e.into()),
-            Err(JobError::Panicked(message)) => {
-                return Err(ServiceError::Internal(format!(
-                    "building the pool panicked: {message}"
-                ))
-                .into());
-            }
-        };
+        let pool = self.build_pool(cfg).await?;
         let intrinsics = *pool.env(0).expect("pools have envs").intrinsics();
         let options = pool_options(pool.config(), &images);
         let entry = self
@@ -242,7 +148,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
     ) -> Result<Response<proto::ClosePoolResponse>, Status> {
         let caller = caller(&req);
         let entry = self.registry.remove(&req.into_inner().pool_id, caller)?;
-        self.close(entry, "closed by client");
+        self.close_by_client(entry);
         Ok(Response::new(proto::ClosePoolResponse {}))
     }
 
@@ -289,7 +195,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
     ) -> Result<Response<proto::StepResponse>, Status> {
         let caller = caller(&req);
         Ok(Response::new(
-            SimulatorService::step(self, req.into_inner(), caller).await?,
+            self.step_pool(req.into_inner(), caller).await?,
         ))
     }
 
@@ -300,39 +206,8 @@ impl SimulatorRpc for Arc<SimulatorService> {
         req: Request<Streaming<proto::StepRequest>>,
     ) -> Result<Response<StepStream>, Status> {
         let caller = caller(&req);
-        let mut inbound = req.into_inner();
-        // Two replies in flight let the client keep a request queued while one is stepped.
-        let (tx, rx) = mpsc::channel(2);
-        let service = self.clone();
-        tokio::spawn(async move {
-            loop {
-                let req = match inbound.next().await {
-                    Some(Ok(req)) => req,
-                    // A request tonic could not read (too large, say): the client hears why.
-                    Some(Err(status)) => {
-                        let _ = tx.send(Err(status)).await;
-                        break;
-                    }
-                    // The client finished the stream, or went away.
-                    None => break,
-                };
-                // Errors quote the id as `echo` writes it; logs show only its start.
-                let quoted = echo(&req.pool_id);
-                let pool = log_prefix(&quoted).to_string();
-                let reply = SimulatorService::step(&service, req, caller)
-                    .await
-                    .map_err(|e| {
-                        let error = e.to_string().replace(&quoted, &pool);
-                        tracing::warn!(%pool, %error, "stream step refused");
-                        Status::from(e)
-                    });
-                let failed = reply.is_err();
-                if tx.send(reply).await.is_err() || failed {
-                    break;
-                }
-            }
-        });
-        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+        let stream = super::stream::step_stream(self.clone(), req.into_inner(), caller);
+        Ok(Response::new(Box::pin(stream)))
     }
 
     async fn plan(
@@ -343,11 +218,12 @@ impl SimulatorRpc for Arc<SimulatorService> {
         let req = req.into_inner();
         let params = expert::planner_params(req.time_budget_s)?;
         let entry = self.registry.get(&req.pool_id, caller)?;
+        let cache = entry.expert.clone();
         let plans = self
             .with_pool(entry, move |pool, _| {
                 let ids = env_ids(&req.env_ids, pool.len())?;
                 require_scenes(pool, &ids)?;
-                let plans = pool.plan_expert(&ids, &params)?;
+                let plans = plan_pool(pool, &ids, &cache, &params)?;
                 Ok(ids
                     .iter()
                     .zip(plans)
@@ -367,21 +243,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
         // A running rollout is activity: its connection must not idle out meanwhile.
         let hold = connection_of(&req).map(|c| c.activity.hold());
         let req = req.into_inner();
-        if req.scene_seeds.is_empty() || req.scene_seeds.len() > 1_000_000 {
-            return Err(ServiceError::invalid(
-                "scene_seeds",
-                format!("{} seeds: give 1 to 1000000", req.scene_seeds.len()),
-            )
-            .into());
-        }
-        let mut seen = HashSet::with_capacity(req.scene_seeds.len());
-        if let Some(seed) = req.scene_seeds.iter().find(|&&s| !seen.insert(s)) {
-            return Err(ServiceError::invalid(
-                "scene_seeds",
-                format!("seed {seed} is listed twice: each scene is rolled out once"),
-            )
-            .into());
-        }
+        expert::rollout_seeds(&req)?;
         let create = proto::CreatePoolRequest {
             num_envs: if req.num_envs == 0 { 4 } else { req.num_envs },
             seed: 0,
@@ -408,47 +270,23 @@ impl SimulatorRpc for Arc<SimulatorService> {
             self.registry
                 .reserve(cfg.num_envs, budget::rollout_bytes(&cfg), &what)?;
         let options = pool_options(&cfg, &[]);
-        let (tx, rx) = mpsc::channel(4);
-        let (threads, deps, live) = (
-            self.threads.clone(),
-            self.deps_dir.clone(),
-            self.live.clone(),
-        );
-        let seeds = req.scene_seeds;
         tracing::info!(
             envs = cfg.num_envs,
-            scenes = seeds.len(),
+            scenes = req.scene_seeds.len(),
             perturb = params.perturb_probability,
             "rollout started"
         );
-        // A thread of its own coordinates the rollout; the envs step on the shared rayon pool.
-        std::thread::Builder::new()
-            .name("hcg-rollout".into())
-            .spawn(move || {
-                let _held = (reservation, hold);
-                let num_points = cfg.env.num_points;
-                let outcome = catch_unwind(AssertUnwindSafe(|| {
-                    let mut pool = live.track(EnvPool::with_thread_pool(cfg, &deps, threads)?);
-                    hcg_core::expert::rollout::run_rollouts(&mut pool, &seeds, &params, |episode| {
-                        tx.blocking_send(Ok(expert::rollout_episode(episode, num_points, &options)))
-                            .is_ok()
-                    })
-                }));
-                let error = match outcome {
-                    Ok(Ok(())) => None,
-                    Ok(Err(e)) => Some(Status::from(ServiceError::Core(e))),
-                    Err(panic) => Some(Status::from(ServiceError::Internal(format!(
-                        "the rollout panicked: {}",
-                        panic_message(&panic)
-                    )))),
-                };
-                if let Some(status) = error {
-                    tracing::warn!(error = %status.message(), "rollout failed");
-                    let _ = tx.blocking_send(Err(status));
-                }
-                tracing::info!("rollout finished");
-            })
-            .map_err(|e| ServiceError::Internal(format!("starting the rollout thread: {e}")))?;
+        let job = RolloutJob {
+            cfg,
+            seeds: req.scene_seeds,
+            params,
+            options,
+            threads: self.threads.clone(),
+            deps_dir: self.deps_dir.clone(),
+            live: self.live.clone(),
+        };
+        let (tx, rx) = mpsc::channel(4);
+        spawn_rollout(job, tx, (reservation, hold))?;
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 

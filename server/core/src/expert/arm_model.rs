@@ -3,12 +3,12 @@
 //! position Jacobians at a joint configuration, computed by MuJoCo's own kinematics on a
 //! scratch `MjData`.
 
-use mujoco_rs::mujoco_c::{_mjtGeomBase as GeomType, mj_comPos, mj_jac, mj_kinematics};
+use mujoco_rs::mujoco_c::{_mjtGeomBase as GeomType, mj_jac};
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::traits::ModelType;
 use nalgebra::{Matrix3, SMatrix, UnitQuaternion, Vector3};
 
-use crate::robot::{ARM_JOINTS, FINGER_OPEN_M, RobotIds};
+use crate::robot::{ARM_JOINTS, RobotIds, pose_arm};
 
 /// A sphere fixed to a robot body.
 #[derive(Clone, Copy, Debug)]
@@ -138,23 +138,6 @@ fn fit_spheres(points: &[Vector3<f64>]) -> Vec<(Vector3<f64>, f64)> {
 pub struct SpheresAt {
     pub centres: Vec<Vector3<f64>>,
     pub jacobians: Vec<SMatrix<f64, 3, ARM_JOINTS>>,
-}
-
-/// Poses the scratch data at arm configuration `q` (fingers open) and runs forward kinematics.
-pub fn pose_arm<M: ModelType>(scratch: &mut MjData<M>, ids: &RobotIds, q: &[f64; ARM_JOINTS]) {
-    for j in 0..ARM_JOINTS {
-        scratch.qpos_mut()[ids.arm_qpos[j]] = q[j];
-    }
-    for &a in &ids.finger_qpos {
-        scratch.qpos_mut()[a] = FINGER_OPEN_M;
-    }
-    // SAFETY: model and data belong together.
-    unsafe {
-        let m = scratch.model().ffi() as *const _;
-        let d = scratch.ffi_mut() as *mut _;
-        mj_kinematics(m, d);
-        mj_comPos(m, d);
-    }
 }
 
 /// Sphere centres at `q`, with Jacobians when `jacobians` is set.

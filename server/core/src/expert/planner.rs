@@ -7,31 +7,26 @@
 //! goes straight on to it, so states near the target (a perturbed approach, a learned policy's
 //! visit) are labelled forward, not back to the standoff.
 
-use std::collections::HashMap;
-use std::sync::{Arc, Mutex, OnceLock};
+//!
+//! This file holds the search; the parts live beside it: `cache` (what plans share across
+//! scenes), `goal_set` (grasps placed in the scene, the hand near one), `waypoints` (joint
+//! paths to env steps), `scene_cost` (the obstacle cost CHOMP minimises).
+
 use std::time::{Duration, Instant};
 
-use mujoco_rs::mujoco_c::mj_collision;
-use mujoco_rs::prelude::*;
-use nalgebra::{Isometry3, Translation3, Vector3};
+use nalgebra::Isometry3;
 
-use super::arm_model::{ArmSphere, SpheresAt, arm_spheres, pose_arm, spheres_at};
-use super::chomp::{ChompParams, Q, WaypointCost, hinge, optimise};
-use super::geometry::{
-    ObjectShape, PlacedShape, SceneGeometry, gripper_hits, gripper_lowest_z, signed_distance,
-    to_pose,
-};
-use super::grasps::{Grasp, GraspCache, GraspParams, antipodal_along, grasp_centre};
-use crate::env::ObjectState;
-use crate::episode::BodyClass;
-use crate::error::CoreError;
-use crate::objects::ObjectModel;
-use crate::robot::{ARM_JOINTS, IkParams, RobotIds, body_pose, delta_between, solve_ik};
+use super::arm_model::{ArmSphere, SpheresAt};
+use super::chomp::{ChompParams, Q, optimise};
+use super::goal_set::{Goal, Rejected, at_grasp, on_approach, scene_grasp};
+use super::scene_cost::SceneCost;
+use super::waypoints::{actions_along, approach_path, env_steps, straight_on};
+use crate::contact::first_contact;
+use crate::env::SceneState;
+use crate::robot::{IkParams, body_pose, pose_arm, solve_ik};
 
-/// Height above the table the open gripper must keep at the grasp.
-const TABLE_CLEARANCE_M: f64 = 0.004;
-/// How much higher than the grasp sampler chose a top-down grasp may hold a low object.
-const MAX_SHALLOWER_M: f64 = 0.015;
+pub use super::cache::ExpertCache;
+pub use super::waypoints::densify;
 
 #[derive(Clone, Debug)]
 pub struct PlannerParams {
@@ -135,90 +130,27 @@ pub enum PlanFailure {
     Geometry(String),
 }
 
-/// What plans need that does not change between scenes: grasp sets and shapes per object,
-/// and the arm's spheres. Shared by all envs of a pool.
-#[derive(Default)]
-pub struct ExpertCache {
-    pub grasps: GraspCache,
-    shapes: Mutex<HashMap<String, ObjectShape>>,
-    spheres: OnceLock<Vec<ArmSphere>>,
-}
-
-impl ExpertCache {
-    pub fn new(grasp_params: GraspParams) -> Self {
-        Self {
-            grasps: GraspCache::new(grasp_params),
-            ..Default::default()
-        }
-    }
-
-    pub fn shape(&self, model: &ObjectModel) -> Result<ObjectShape, CoreError> {
-        if let Some(s) = self.shapes.lock().unwrap().get(&model.name) {
-            return Ok(s.clone());
-        }
-        let s = ObjectShape::new(model)?;
-        self.shapes
-            .lock()
-            .unwrap()
-            .insert(model.name.clone(), s.clone());
-        Ok(s)
-    }
-
-    pub fn geometry(&self, objects: &[ObjectState]) -> Result<SceneGeometry, CoreError> {
-        let objects = objects
-            .iter()
-            .map(|o| {
-                let s = self.shape(&o.model)?;
-                Ok(PlacedShape {
-                    name: o.name.clone(),
-                    is_target: o.is_target,
-                    shape: s.shape,
-                    pose: to_pose(&(o.world_from_object * s.body_from_shape)),
-                    world_from_object: o.world_from_object,
-                })
-            })
-            .collect::<Result<Vec<_>, CoreError>>()?;
-        Ok(SceneGeometry { objects })
-    }
-}
-
-/// The state a plan starts from. `scratch` is a second MjData of the scene's model; the planner
-/// copies `qpos` (the simulation's current state) into it and may change it freely.
-pub struct PlanInput<'a> {
-    pub scratch: &'a mut MjData<Arc<MjModel>>,
-    pub qpos: &'a [f64],
-    pub ids: &'a RobotIds,
-    pub body_class: &'a [BodyClass],
-    pub objects: &'a [ObjectState],
-    pub target_model: &'a ObjectModel,
-}
-
-struct Goal {
-    grasp: Isometry3<f64>,
-    standoff: Isometry3<f64>,
-    q_standoff: Q,
-    q_grasp: Q,
-}
-
+/// A plan from the scene's current state to a grasp of its target. Works on the scene's
+/// scratch data only: the simulation itself is not touched.
 pub fn plan(
-    input: PlanInput<'_>,
+    scene: SceneState<'_>,
     cache: &ExpertCache,
     params: &PlannerParams,
 ) -> Result<Plan, PlanFailure> {
     let started = Instant::now();
     let deadline = started + Duration::from_secs_f64(params.time_budget_s);
-    let PlanInput {
+    let SceneState {
         scratch,
         qpos,
         ids,
         body_class,
         objects,
-        target_model,
-    } = input;
+    } = scene;
+    let target_model = &objects.first().ok_or(PlanFailure::NoScene)?.model;
     scratch.qpos_mut().copy_from_slice(qpos);
     let q_now: Q = ids.arm_q(scratch);
     let geometry = cache
-        .geometry(objects)
+        .geometry(&objects)
         .map_err(|e| PlanFailure::Geometry(e.to_string()))?;
     let grasps = cache
         .grasps
@@ -319,9 +251,7 @@ pub fn plan(
         });
     }
 
-    let spheres: &[ArmSphere] = cache
-        .spheres
-        .get_or_init(|| arm_spheres(scratch.model(), ids));
+    let spheres: &[ArmSphere] = cache.spheres(scratch.model(), ids);
     let mut tried = 0;
     for goal in &goals {
         if Instant::now() > deadline {
@@ -387,389 +317,4 @@ pub fn plan(
         goals: goals.len(),
         tried,
     })
-}
-
-/// Why a grasp is no goal in this scene.
-enum Rejected {
-    /// Its gripper, standoff or approach meets another object or the table.
-    Blocked,
-    /// The object is too low to hold without the fingertips in the table.
-    TooLow,
-}
-
-/// A grasp placed in the scene: (preference, grasp pose, standoff pose), or why not.
-fn scene_grasp(
-    g: &Grasp,
-    target: &PlacedShape,
-    geometry: &SceneGeometry,
-    hand_now: &Isometry3<f64>,
-    cache: &ExpertCache,
-    params: &PlannerParams,
-) -> Result<(f64, Isometry3<f64>, Isometry3<f64>), Rejected> {
-    let mut grasp = target.world_from_object * g.object_from_hand;
-    let approach = grasp.rotation * Vector3::z();
-    // Low objects: hold them higher up rather than put the fingertips into the table.
-    let low = TABLE_CLEARANCE_M - gripper_lowest_z(&grasp, 0.0);
-    if low > 0.0 && approach.z < -0.3 {
-        let back = low / -approach.z;
-        if back > MAX_SHALLOWER_M {
-            return Err(Rejected::TooLow);
-        }
-        grasp.translation.vector -= approach * back;
-        // Higher up, a curved side may no longer hold: the contacts must stay antipodal.
-        if !still_antipodal(target, &grasp, &cache.grasps.params) {
-            return Err(Rejected::TooLow);
-        }
-    }
-    let standoff = Isometry3::from_parts(
-        Translation3::from(grasp.translation.vector - approach * params.standoff_m),
-        grasp.rotation,
-    );
-    let free = |pose: &Isometry3<f64>, with_target: bool| {
-        gripper_lowest_z(pose, 0.0) > TABLE_CLEARANCE_M - 1e-9
-            && geometry
-                .objects
-                .iter()
-                .filter(|o| with_target || !o.is_target)
-                .all(|o| !gripper_hits(pose, o, 0.004))
-    };
-    if !free(&grasp, false) {
-        return Err(Rejected::Blocked);
-    }
-    if !free(&standoff, true) {
-        return Err(Rejected::Blocked);
-    }
-    // The straight approach must stay clear of the obstacles too.
-    for s in [0.33, 0.66] {
-        let mid = Isometry3::from_parts(
-            Translation3::from(grasp.translation.vector - approach * params.standoff_m * s),
-            grasp.rotation,
-        );
-        if !free(&mid, false) {
-            return Err(Rejected::Blocked);
-        }
-    }
-    let down = -approach.z;
-    let turn = hand_now.rotation.angle_to(&grasp.rotation) / std::f64::consts::PI;
-    Ok((down + 0.5 * g.quality - 0.5 * turn, grasp, standoff))
-}
-
-/// Are the contacts where the closed fingers would meet `target` from the grasp centre of
-/// `world_from_hand` still antipodal? The pads' friction (1.0 against the objects' 1.0) holds
-/// up to 45 degrees; the sampler asks 20, a raised grasp gets 30.
-fn still_antipodal(
-    target: &PlacedShape,
-    world_from_hand: &Isometry3<f64>,
-    params: &GraspParams,
-) -> bool {
-    let centre = grasp_centre(world_from_hand).coords;
-    let axis = world_from_hand.rotation * Vector3::y();
-    antipodal_along(&target.shape, &target.pose, &centre, &axis, 0.2).is_some_and(
-        |(width, quality)| {
-            width <= params.max_width_m && quality >= (params.max_normal_angle_rad + 0.17).cos()
-        },
-    )
-}
-
-/// The env actions that take the hand from `hand_now` through `poses`, one per pose.
-fn actions_along(hand_now: &Isometry3<f64>, poses: &[Isometry3<f64>]) -> Vec<[f64; 6]> {
-    let mut from = *hand_now;
-    poses
-        .iter()
-        .map(|to| {
-            let a = delta_between(&from, to);
-            from = *to;
-            a
-        })
-        .collect()
-}
-
-/// Is the hand within `grasp_now_m` / `grasp_now_rad` of the grasp pose?
-fn at_grasp(hand: &Isometry3<f64>, grasp: &Isometry3<f64>, params: &PlannerParams) -> bool {
-    (hand.translation.vector - grasp.translation.vector).norm() <= params.grasp_now_m
-        && hand.rotation.angle_to(&grasp.rotation) <= params.grasp_now_rad
-}
-
-/// Is the hand on the grasp's approach corridor: turned little from it, close to its approach
-/// axis, and between the standoff and the grasp along it?
-fn on_approach(hand: &Isometry3<f64>, grasp: &Isometry3<f64>, params: &PlannerParams) -> bool {
-    let axis = grasp.rotation * Vector3::z();
-    let offset = hand.translation.vector - grasp.translation.vector;
-    let along = offset.dot(&axis);
-    let lateral = (offset - axis * along).norm();
-    let slack = params.approach_along_m;
-    hand.rotation.angle_to(&grasp.rotation) <= params.approach_rad
-        && lateral <= params.approach_lateral_m
-        && (-params.standoff_m - slack..=slack).contains(&along)
-}
-
-/// The rest of the grasp's approach from a hand on its corridor: poses on the approach axis in
-/// the grasp's orientation, from one step ahead of the hand's depth along it to the grasp, at
-/// most `approach_step_m` apart (the first step also takes the hand back onto the axis, so it
-/// arrives as a full approach would); the joint path by IK at every pose from `q_now`, and the
-/// poses. None when the IK loses the line.
-fn straight_on(
-    scratch: &mut MjData<Arc<MjModel>>,
-    ids: &RobotIds,
-    q_now: &Q,
-    hand_now: &Isometry3<f64>,
-    grasp: &Isometry3<f64>,
-    ik: &IkParams,
-    params: &PlannerParams,
-) -> Option<(Vec<Q>, Vec<Isometry3<f64>>)> {
-    let axis = grasp.rotation * Vector3::z();
-    let behind = (grasp.translation.vector - hand_now.translation.vector)
-        .dot(&axis)
-        .max(0.0);
-    let steps = ((behind / params.approach_step_m).ceil() as usize).max(1);
-    let mut path = vec![*q_now];
-    let mut poses = Vec::with_capacity(steps);
-    let mut q = *q_now;
-    for k in 1..=steps {
-        let left = behind * (steps - k) as f64 / steps as f64;
-        let pose = Isometry3::from_parts(
-            Translation3::from(grasp.translation.vector - axis * left),
-            grasp.rotation,
-        );
-        let sol = solve_ik(scratch, ids, &q, &pose, ik);
-        if !sol.converged(ik) {
-            return None;
-        }
-        q = sol.q;
-        path.push(q);
-        poses.push(pose);
-    }
-    Some((path, poses))
-}
-
-/// The straight approach from the standoff to the grasp, by IK at a few points along it.
-fn approach_path(
-    scratch: &mut MjData<Arc<MjModel>>,
-    ids: &RobotIds,
-    goal: &Goal,
-    ik: &IkParams,
-) -> Option<Vec<Q>> {
-    let mut path = vec![goal.q_standoff];
-    let mut q = goal.q_standoff;
-    for k in 1..=4 {
-        let s = k as f64 / 4.0;
-        let pose = Isometry3::from_parts(
-            Translation3::from(
-                goal.standoff
-                    .translation
-                    .vector
-                    .lerp(&goal.grasp.translation.vector, s),
-            ),
-            goal.grasp.rotation,
-        );
-        let sol = solve_ik(scratch, ids, &q, &pose, ik);
-        if !sol.converged(ik) {
-            return None;
-        }
-        q = sol.q;
-        path.push(q);
-    }
-    let last = path.last_mut().expect("four points");
-    *last = goal.q_grasp;
-    Some(path)
-}
-
-/// Joint waypoints no further apart than `max_rad` in any joint.
-pub fn densify(path: &[Q], max_rad: f64) -> Vec<Q> {
-    let mut out = vec![path[0]];
-    for pair in path.windows(2) {
-        let gap = (0..ARM_JOINTS)
-            .map(|j| (pair[1][j] - pair[0][j]).abs())
-            .fold(0.0, f64::max);
-        let k = ((gap / max_rad).ceil() as usize).max(1);
-        for i in 1..=k {
-            let s = i as f64 / k as f64;
-            out.push(std::array::from_fn(|j| {
-                pair[0][j] + s * (pair[1][j] - pair[0][j])
-            }));
-        }
-    }
-    out
-}
-
-/// The first configuration of `path` (fingers open) at which a robot link touches an obstacle
-/// or the table under MuJoCo's own collision detection; the target too unless `allow_target`.
-/// The scratch data must hold the scene's current object poses.
-pub fn first_contact(
-    scratch: &mut MjData<Arc<MjModel>>,
-    ids: &RobotIds,
-    body_class: &[BodyClass],
-    path: &[Q],
-    allow_target: bool,
-) -> Option<usize> {
-    for (k, q) in path.iter().enumerate() {
-        pose_arm(scratch, ids, q);
-        // SAFETY: model and data belong together; pose_arm ran the kinematics.
-        unsafe {
-            let m = scratch.model().ffi() as *const _;
-            let d = scratch.ffi_mut() as *mut _;
-            mj_collision(m, d);
-        }
-        let geom_body = scratch.model().geom_bodyid();
-        let hit = scratch.contact().iter().any(|c| {
-            if c.geom1 < 0 || c.geom2 < 0 || c.dist > 0.0 {
-                return false;
-            }
-            let a = body_class[geom_body[c.geom1 as usize] as usize];
-            let b = body_class[geom_body[c.geom2 as usize] as usize];
-            let robot_and = |x: BodyClass, y: BodyClass| {
-                x == BodyClass::Robot
-                    && match y {
-                        BodyClass::Obstacle | BodyClass::Static => true,
-                        BodyClass::Target => !allow_target,
-                        BodyClass::Robot => false,
-                    }
-            };
-            robot_and(a, b) || robot_and(b, a)
-        });
-        if hit {
-            return Some(k);
-        }
-    }
-    None
-}
-
-/// Hand poses for the env's steps: along `to_standoff` at most `step_m` / `step_rad` apart,
-/// the standoff itself, then along `approach` at most `approach_step_m` apart; the last is the
-/// grasp.
-fn env_steps(
-    scratch: &mut MjData<Arc<MjModel>>,
-    ids: &RobotIds,
-    to_standoff: &[Q],
-    approach: &[Q],
-    hand_now: &Isometry3<f64>,
-    goal: &Goal,
-    params: &PlannerParams,
-) -> Vec<Isometry3<f64>> {
-    let mut hand_poses = |path: &[Q]| -> Vec<Isometry3<f64>> {
-        densify(path, 0.01)
-            .iter()
-            .map(|q| {
-                pose_arm(scratch, ids, q);
-                body_pose(scratch, ids.hand_body)
-            })
-            .collect()
-    };
-    let main = hand_poses(to_standoff);
-    let last_leg = hand_poses(approach);
-    let mut out = Vec::new();
-    let mut last = *hand_now;
-    spaced(&main, &mut last, params.step_m, params.step_rad, &mut out);
-    if let Some(end) = out.last_mut() {
-        *end = goal.standoff;
-    } else {
-        out.push(goal.standoff);
-    }
-    last = goal.standoff;
-    spaced(
-        &last_leg,
-        &mut last,
-        params.approach_step_m,
-        params.step_rad,
-        &mut out,
-    );
-    match out.last_mut() {
-        Some(end) if (end.translation.vector - goal.standoff.translation.vector).norm() > 1e-6 => {
-            *end = goal.grasp
-        }
-        _ => out.push(goal.grasp),
-    }
-    out
-}
-
-/// Appends poses of `dense` so that consecutive ones are at most `step_m` / `step_rad` apart
-/// (the last of `dense` always included).
-fn spaced(
-    dense: &[Isometry3<f64>],
-    last: &mut Isometry3<f64>,
-    step_m: f64,
-    step_rad: f64,
-    out: &mut Vec<Isometry3<f64>>,
-) {
-    let far = |a: &Isometry3<f64>, b: &Isometry3<f64>| {
-        (a.translation.vector - b.translation.vector).norm() > step_m
-            || a.rotation.angle_to(&b.rotation) > step_rad
-    };
-    for (i, pose) in dense.iter().enumerate() {
-        let is_last = i + 1 == dense.len();
-        let next_too_far = dense.get(i + 1).is_none_or(|n| far(last, n));
-        let moved = (pose.translation.vector - last.translation.vector).norm() > 1e-4
-            || last.rotation.angle_to(&pose.rotation) > 1e-3;
-        if moved && (next_too_far || is_last) {
-            out.push(*pose);
-            *last = *pose;
-        }
-    }
-}
-
-/// The obstacle cost of a waypoint: CHOMP hinges on every arm sphere's clearance to its
-/// nearest object and to the table.
-struct SceneCost<'a> {
-    scratch: &'a mut MjData<Arc<MjModel>>,
-    ids: &'a RobotIds,
-    spheres: &'a [ArmSphere],
-    geometry: &'a SceneGeometry,
-    params: &'a PlannerParams,
-    buffer: SpheresAt,
-}
-
-impl WaypointCost for SceneCost<'_> {
-    fn cost(&mut self, q: &Q, gradient: Option<&mut Q>) -> f64 {
-        let want_grad = gradient.is_some();
-        spheres_at(
-            self.scratch,
-            self.ids,
-            self.spheres,
-            q,
-            want_grad,
-            &mut self.buffer,
-        );
-        let mut total = 0.0;
-        let mut grad = [0.0; ARM_JOINTS];
-        for (k, s) in self.spheres.iter().enumerate() {
-            let c = self.buffer.centres[k];
-            let mut terms: Vec<(f64, f64, Vector3<f64>)> = Vec::with_capacity(2);
-            // Table: the plane z = 0.
-            terms.push((c.z - s.radius_m, self.params.margin_table_m, Vector3::z()));
-            // The nearest object that counts for this sphere.
-            let mut nearest: Option<(f64, f64, Vector3<f64>)> = None;
-            for o in &self.geometry.objects {
-                if o.is_target && s.on_gripper {
-                    continue;
-                }
-                let (d, n) = signed_distance(o, &c);
-                let d = d - s.radius_m;
-                let eps = if o.is_target {
-                    self.params.margin_target_m
-                } else {
-                    self.params.margin_obstacle_m
-                };
-                if nearest.is_none_or(|(best, _, _)| d < best) {
-                    nearest = Some((d, eps, n));
-                }
-            }
-            terms.extend(nearest);
-            for (d, eps, n) in terms {
-                let (cost, slope) = hinge(d, eps);
-                total += cost;
-                if want_grad && slope != 0.0 {
-                    let g = self.buffer.jacobians[k].transpose() * (n * slope);
-                    for j in 0..ARM_JOINTS {
-                        grad[j] += g[j];
-                    }
-                }
-            }
-        }
-        if let Some(out) = gradient {
-            for j in 0..ARM_JOINTS {
-                out[j] += grad[j];
-            }
-        }
-        total
-    }
 }

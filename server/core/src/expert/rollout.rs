@@ -6,7 +6,8 @@
 
 use nalgebra::Isometry3;
 
-use super::planner::{Plan, PlannerParams};
+use super::envs::plan_pool;
+use super::planner::{ExpertCache, Plan, PlannerParams};
 use crate::episode::{StepInfo, Termination};
 use crate::error::CoreError;
 use crate::pool::EnvPool;
@@ -91,10 +92,12 @@ pub fn run_rollouts(
     mut emit: impl FnMut(RolloutEpisode) -> bool,
 ) -> Result<(), CoreError> {
     let b = pool.len();
+    // Grasp sets and shapes are computed once per object for the whole run.
+    let cache = ExpertCache::default();
     for wave in seeds.chunks(b) {
         let ids: Vec<usize> = (0..wave.len()).collect();
         pool.reset(&ids, Some(wave))?;
-        let plans = pool.plan_expert(&ids, &params.planner)?;
+        let plans = plan_pool(pool, &ids, &cache, &params.planner)?;
         let mut active: Vec<Option<Active>> = Vec::with_capacity(b);
         for (&seed, plan) in wave.iter().zip(plans) {
             match plan {
@@ -214,9 +217,10 @@ pub fn run_rollouts(
                 }
             }
             if !replan.is_empty() {
-                for (i, plan) in replan
-                    .iter()
-                    .zip(pool.plan_expert(&replan, &params.planner)?)
+                for (i, plan) in
+                    replan
+                        .iter()
+                        .zip(plan_pool(pool, &replan, &cache, &params.planner)?)
                 {
                     let a = active[*i].as_mut().expect("running");
                     match plan {

@@ -1,0 +1,51 @@
+//! The StepStream loop: each request on the stream is stepped like a Step call, in order, with
+//! two replies in flight so the client can keep a request queued while one is stepped. The
+//! first error ends the stream (after the client hears it).
+
+use std::sync::Arc;
+
+use tokio::sync::mpsc;
+use tokio_stream::StreamExt;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Status, Streaming};
+
+use super::connection::ConnectionId;
+use super::error::echo;
+use super::proto;
+use super::registry::log_prefix;
+use super::simulator::SimulatorService;
+
+pub fn step_stream(
+    service: Arc<SimulatorService>,
+    mut inbound: Streaming<proto::StepRequest>,
+    caller: Option<ConnectionId>,
+) -> ReceiverStream<Result<proto::StepResponse, Status>> {
+    let (tx, rx) = mpsc::channel(2);
+    tokio::spawn(async move {
+        loop {
+            let req = match inbound.next().await {
+                Some(Ok(req)) => req,
+                // A request tonic could not read (too large, say): the client hears why.
+                Some(Err(status)) => {
+                    let _ = tx.send(Err(status)).await;
+                    break;
+                }
+                // The client finished the stream, or went away.
+                None => break,
+            };
+            // Errors quote the id as `echo` writes it; logs show only its start.
+            let quoted = echo(&req.pool_id);
+            let pool = log_prefix(&quoted).to_string();
+            let reply = service.step_pool(req, caller).await.map_err(|e| {
+                let error = e.to_string().replace(&quoted, &pool);
+                tracing::warn!(%pool, %error, "stream step refused");
+                Status::from(e)
+            });
+            let failed = reply.is_err();
+            if tx.send(reply).await.is_err() || failed {
+                break;
+            }
+        }
+    });
+    ReceiverStream::new(rx)
+}

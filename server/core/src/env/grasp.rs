@@ -1,0 +1,87 @@
+//! The grasp: when the cloud says the target is between the fingers (the trigger), and what a
+//! grasp does (close, lift in small IK steps, judge the lift). Owns no observation.
+
+use nalgebra::Point3;
+
+use crate::episode::{StepInfo, Termination};
+use crate::robot::{IkParams, body_pose, solve_ik};
+
+use super::Env;
+use super::arm::{move_arm, physics_substep};
+
+const GRASP_CLOSE_S: f64 = 0.45;
+const LIFT_STEPS: usize = 5;
+const LIFT_STEP_M: f64 = 0.03;
+/// Region between the finger pads, hand frame: |x| <= half width, |y| <= opening, z range.
+const BETWEEN_FINGERS_HALF_X_M: f32 = 0.012;
+const BETWEEN_FINGERS_HALF_Y_M: f32 = 0.04;
+const BETWEEN_FINGERS_Z_M: (f32, f32) = (0.085, 0.100);
+
+impl Env {
+    /// Closes the fingers where the hand is, lifts, and ends the episode in `info`: success
+    /// if the target came up past the success height.
+    pub(super) fn execute_grasp(&mut self, info: &mut StepInfo) {
+        info.grasp_attempted = true;
+        let sim = self.sim.as_mut().expect("env has a scene");
+        let q_hold = sim.ids.arm_q(&sim.data);
+        sim.data.ctrl_mut()[sim.ids.finger_actuator] = 0.0;
+        sim.ids.set_arm_ctrl(&mut sim.data, &q_hold);
+        let mut unstable = false;
+        for _ in 0..(GRASP_CLOSE_S / self.cfg.timestep_s) as usize {
+            unstable |= physics_substep(sim);
+        }
+        for _ in 0..LIFT_STEPS {
+            let q_now = sim.ids.arm_q(&sim.data);
+            let mut goal = body_pose(&sim.data, sim.ids.hand_body);
+            goal.translation.vector.z += LIFT_STEP_M;
+            let ik = solve_ik(
+                &mut sim.scratch,
+                &sim.ids,
+                &q_now,
+                &goal,
+                &IkParams::default(),
+            );
+            unstable |= move_arm(sim, &self.cfg, &q_now, &ik.q, false).unstable;
+        }
+        let lifted = sim.target_lift();
+        if unstable {
+            info.end(Termination::Unstable);
+        } else if lifted > self.cfg.success_lift_m {
+            info.end(Termination::Success);
+        } else {
+            info.end(Termination::FailedGrasp);
+        }
+    }
+
+    /// Are enough of the cloud's target points between the finger pads to grasp now?
+    pub(super) fn grasp_triggered(&self) -> bool {
+        // 0 turns the trigger off: the env grasps only on request.
+        if self.cfg.grasp_trigger_points == 0 {
+            return false;
+        }
+        let Some(sim) = self.sim.as_ref() else {
+            return false;
+        };
+        let kept = self.cloud.target_world.len();
+        if kept == 0 {
+            return false;
+        }
+        let ee_from_world = body_pose(&sim.data, sim.ids.hand_body).inverse();
+        let between = self
+            .cloud
+            .target_world
+            .iter()
+            .filter(|p| {
+                let q = ee_from_world * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                let (x, y, z) = (q.x as f32, q.y as f32, q.z as f32);
+                x.abs() <= BETWEEN_FINGERS_HALF_X_M
+                    && y.abs() <= BETWEEN_FINGERS_HALF_Y_M
+                    && (BETWEEN_FINGERS_Z_M.0..=BETWEEN_FINGERS_Z_M.1).contains(&z)
+            })
+            .count();
+        // Memory holds every target point seen until its reservoir fills, a uniform subset of
+        // them after: the count scales by seen / kept (exact before, unbiased after).
+        between as u128 * self.cloud.target_seen() as u128
+            >= self.cfg.grasp_trigger_points as u128 * kept as u128
+    }
+}

@@ -1,0 +1,239 @@
+//! One grasping env: a seeded scene compiled in MuJoCo, the Panda driven by `ee`-frame
+//! actions, the wrist camera's aggregated cloud, and the episode rules.
+//!
+//! This file holds the env's state and its lifecycle (`new`, `reset`, `step`); each part of a
+//! step lives in a file of its own: `build` (scene building), `arm` (arm control), `grasp`
+//! (grasp trigger and execution), `observe` (render and cloud into the observation), `pictures`
+//! (RGB for people), `state` (what tools and the expert read). The env writes its observation
+//! into its own preallocated buffers (`points`, `joints`); the pool copies them into a batch.
+//! It knows nothing of threads, of any wire format, or of the expert that plans on it.
+
+mod arm;
+mod build;
+mod grasp;
+mod observe;
+mod pictures;
+mod sim;
+mod state;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use crate::camera::{Frame, Intrinsics, Renderer};
+use crate::cloud::{CloudConfig, CloudMemory};
+use crate::config::EnvConfig;
+use crate::episode::{StepInfo, Termination};
+use crate::error::CoreError;
+use crate::objects::{ObjectModel, catalogue};
+use crate::rng::{Rng, mix_seed};
+
+pub use state::{ObjectState, SceneState};
+
+use sim::Sim;
+
+/// Wall-clock seconds spent in each part of the steps so far (for benchmarks).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StepTimings {
+    pub steps: u64,
+    pub ik_s: f64,
+    pub physics_s: f64,
+    pub render_s: f64,
+    pub cloud_s: f64,
+    pub total_s: f64,
+}
+
+/// Refuses an action with a NaN or infinite component, naming env and index.
+pub fn check_action(env: usize, action: &[f32; 6]) -> Result<(), CoreError> {
+    match action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        Some((index, &value)) => Err(CoreError::NonFiniteAction { env, index, value }),
+        None => Ok(()),
+    }
+}
+
+/// Number of joint values in an observation: 7 arm + 2 fingers.
+pub const JOINT_DIMS: usize = 9;
+
+pub struct Env {
+    id: usize,
+    cfg: EnvConfig,
+    cloud_cfg: CloudConfig,
+    deps_dir: PathBuf,
+    catalogue: Arc<Vec<ObjectModel>>,
+    intrinsics: Intrinsics,
+    renderer: Renderer,
+    sim: Option<Sim>,
+    cloud: CloudMemory,
+    frame: Frame,
+    obs_rng: Rng,
+    episode: u64,
+    scene_seed: u64,
+    t: u32,
+    done: bool,
+    /// Last observation: `num_points` x (x, y, z, mask) in the `ee` frame.
+    pub points: Vec<f32>,
+    pub joints: [f32; JOINT_DIMS],
+    pub info: StepInfo,
+    pub timings: StepTimings,
+}
+
+/// Sends MuJoCo's messages to the `log`/`tracing` target `mujoco` instead of its default
+/// handler, which appends warnings to `MUJOCO_LOG.TXT` in the working directory (tests and
+/// tools would write it into the source tree). Done once, before the first env's model loads;
+/// `hcg-server serve` does it at start-up already.
+fn route_mujoco_logs() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    // SAFETY: the first env is made before any MuJoCo model exists in this process, so no
+    // thread uses MuJoCo while the handler is set; later calls return at once.
+    ONCE.call_once(|| unsafe { mujoco_rs::logging::install_logging_hook() });
+}
+
+impl Env {
+    /// A new env; call `reset` before stepping.
+    pub fn new(id: usize, cfg: EnvConfig, deps_dir: &Path) -> Result<Self, CoreError> {
+        cfg.validate()?;
+        let objects = catalogue(cfg.object_set, cfg.split, deps_dir)?;
+        if objects.is_empty() {
+            return Err(CoreError::Config {
+                field: "split",
+                value: format!("{:?}", cfg.split),
+                reason: "this object set has no objects in that split".into(),
+            });
+        }
+        Self::with_catalogue(id, cfg, deps_dir, Arc::new(objects))
+    }
+
+    /// Like `new`, sharing an already loaded catalogue.
+    pub fn with_catalogue(
+        id: usize,
+        cfg: EnvConfig,
+        deps_dir: &Path,
+        catalogue: Arc<Vec<ObjectModel>>,
+    ) -> Result<Self, CoreError> {
+        cfg.validate()?;
+        route_mujoco_logs();
+        let cloud_cfg = CloudConfig {
+            num_points: cfg.num_points,
+            max_target_points: cfg.max_target_points,
+            first_frame_points: cfg.first_frame_points,
+            frame_points: cfg.frame_points,
+        };
+        Ok(Self {
+            id,
+            intrinsics: Intrinsics::from_fov(cfg.image_size, cfg.fov_deg),
+            renderer: Renderer::new(cfg.image_size, cfg.near_m, cfg.far_m)?,
+            frame: Frame::new(cfg.image_size),
+            points: vec![0.0; 4 * cfg.num_points],
+            cloud_cfg,
+            deps_dir: deps_dir.to_path_buf(),
+            catalogue,
+            sim: None,
+            cloud: CloudMemory::default(),
+            obs_rng: Rng::new(0),
+            episode: 0,
+            scene_seed: 0,
+            t: 0,
+            done: true,
+            joints: [0.0; JOINT_DIMS],
+            info: StepInfo::default(),
+            timings: StepTimings::default(),
+            cfg,
+        })
+    }
+
+    pub fn id(&self) -> usize {
+        self.id
+    }
+    pub fn config(&self) -> &EnvConfig {
+        &self.cfg
+    }
+    pub fn intrinsics(&self) -> &Intrinsics {
+        &self.intrinsics
+    }
+    pub fn is_done(&self) -> bool {
+        self.done
+    }
+    pub fn steps_taken(&self) -> u32 {
+        self.t
+    }
+    pub fn remaining(&self) -> u32 {
+        self.cfg.horizon.saturating_sub(self.t)
+    }
+    pub fn scene_seed(&self) -> u64 {
+        self.scene_seed
+    }
+
+    /// Obstacles of the current scene (its layout less the target); 0 before the first reset.
+    pub fn num_obstacles(&self) -> u32 {
+        self.sim
+            .as_ref()
+            .map_or(0, |sim| sim.layout.len().saturating_sub(1) as u32)
+    }
+    /// The last rendered depth and labels.
+    pub fn frame(&self) -> &Frame {
+        &self.frame
+    }
+    pub fn cloud(&self) -> &CloudMemory {
+        &self.cloud
+    }
+
+    /// Starts a new episode on the scene drawn from `scene_seed`.
+    pub fn reset(&mut self, scene_seed: u64) -> Result<(), CoreError> {
+        self.sim = None;
+        self.done = true;
+        self.sim = Some(self.build_scene(scene_seed)?);
+        self.episode += 1;
+        self.scene_seed = scene_seed;
+        self.t = 0;
+        self.done = false;
+        self.cloud.clear();
+        self.obs_rng = Rng::new(mix_seed(&[scene_seed, 0x6f6273]));
+        self.info = StepInfo {
+            episode: self.episode,
+            scene_seed,
+            num_obstacles: self.num_obstacles(),
+            ..Default::default()
+        };
+        self.observe()
+    }
+
+    /// Advances one control step with an action `[dx, dy, dz, rx, ry, rz]` in the current `ee`
+    /// frame, clipped to the configured bounds. `grasp` asks for the grasp now.
+    pub fn step(&mut self, action: &[f32; 6], grasp: bool) -> Result<&StepInfo, CoreError> {
+        check_action(self.id, action)?;
+        if self.done || self.sim.is_none() {
+            return Err(CoreError::EpisodeOver { env: self.id });
+        }
+        let (tmax, rmax) = (self.cfg.max_translation_m, self.cfg.max_rotation_rad);
+        let delta: [f64; 6] = std::array::from_fn(|i| {
+            let bound = if i < 3 { tmax } else { rmax };
+            (action[i] as f64).clamp(-bound, bound)
+        });
+        let started = std::time::Instant::now();
+        self.t += 1;
+        let mut info = StepInfo {
+            step: self.t,
+            episode: self.episode,
+            scene_seed: self.scene_seed,
+            num_obstacles: self.num_obstacles(),
+            ..Default::default()
+        };
+        if grasp {
+            self.execute_grasp(&mut info);
+        } else {
+            self.step_arm(&delta, &mut info);
+        }
+        self.observe_into(&mut info)?;
+        if !info.done && self.grasp_triggered() {
+            self.execute_grasp(&mut info);
+            self.observe_into(&mut info)?;
+        }
+        if !info.done && self.t >= self.cfg.horizon {
+            info.end(Termination::Timeout);
+        }
+        self.done = info.done;
+        self.info = info;
+        self.timings.steps += 1;
+        self.timings.total_s += started.elapsed().as_secs_f64();
+        Ok(&self.info)
+    }
+}

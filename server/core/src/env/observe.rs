@@ -1,0 +1,62 @@
+//! The policy's observation: render the wrist camera's depth and labels, add the frame to the
+//! aggregated cloud, and write points (`ee` frame) and joints into the env's buffers. The only
+//! place a step renders.
+
+use crate::camera::{Label, world_from_camera};
+use crate::episode::StepInfo;
+use crate::error::CoreError;
+use crate::robot::{ARM_JOINTS, body_pose};
+
+use super::Env;
+
+impl Env {
+    /// `observe_into` on the env's own info.
+    pub(super) fn observe(&mut self) -> Result<(), CoreError> {
+        let mut info = self.info;
+        self.observe_into(&mut info)?;
+        self.info = info;
+        Ok(())
+    }
+
+    /// Renders the wrist camera, adds the frame to the cloud, writes the observation buffers
+    /// and the observation's part of `info` (target pixels, fresh points, lift).
+    pub(super) fn observe_into(&mut self, info: &mut StepInfo) -> Result<(), CoreError> {
+        let sim = self.sim.as_mut().expect("env has a scene");
+        let t_render = std::time::Instant::now();
+        self.renderer.depth_and_labels(
+            &mut sim.data,
+            sim.ids.camera,
+            &sim.geom_labels,
+            &mut self.frame,
+        )?;
+        let t_cloud = std::time::Instant::now();
+        let world_from_cam = world_from_camera(&sim.data, sim.ids.camera);
+        info.fresh_target_points = self.cloud.add_frame(
+            &self.cloud_cfg,
+            &self.frame,
+            &self.intrinsics,
+            &world_from_cam,
+            &mut self.obs_rng,
+        ) as u32;
+        info.target_pixels = self.cloud.last_target_pixels() as u32;
+        debug_assert_eq!(info.target_pixels as usize, self.frame.count(Label::Target));
+        let world_from_ee = body_pose(&sim.data, sim.ids.hand_body);
+        self.cloud.observe(
+            &self.cloud_cfg,
+            &world_from_ee,
+            &mut self.obs_rng,
+            &mut self.points,
+        );
+        self.timings.render_s += (t_cloud - t_render).as_secs_f64();
+        self.timings.cloud_s += t_cloud.elapsed().as_secs_f64();
+        let q = sim.ids.arm_q(&sim.data);
+        let f = sim.ids.finger_q(&sim.data);
+        for j in 0..ARM_JOINTS {
+            self.joints[j] = q[j] as f32;
+        }
+        self.joints[7] = f[0] as f32;
+        self.joints[8] = f[1] as f32;
+        info.lifted_m = sim.target_lift() as f32;
+        Ok(())
+    }
+}

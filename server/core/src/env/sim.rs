@@ -1,0 +1,51 @@
+//! The compiled scene of one episode: MuJoCo's model and data, where the robot and the objects
+//! live in them, and the few facts of the scene the episode rules read (target height, robot
+//! contacts). Built by `build`; stepped by `arm` and `grasp`.
+
+use std::sync::Arc;
+
+use mujoco_rs::prelude::*;
+use nalgebra::{Point3, Vector3};
+
+use crate::contact::robot_touches;
+use crate::episode::BodyClass;
+use crate::mjcf::{PlacedObject, TABLE_TOP_Z_M};
+use crate::robot::{RobotIds, TCP_IN_HAND_M, body_pose};
+
+pub(super) struct Sim {
+    pub data: MjData<Arc<MjModel>>,
+    /// A second MjData of the same model for IK, so planning never disturbs the state.
+    pub scratch: MjData<Arc<MjModel>>,
+    pub ids: RobotIds,
+    /// Model geom id -> camera label.
+    pub geom_labels: Vec<u8>,
+    /// Model body id -> contact class.
+    pub body_class: Vec<BodyClass>,
+    pub layout: Vec<PlacedObject>,
+    pub object_bodies: Vec<usize>,
+    pub target_rest_z_m: f64,
+    /// The MJCF text the model was compiled from (for tools that rebuild the scene elsewhere).
+    pub xml: String,
+}
+
+impl Sim {
+    /// Does a robot link touch an obstacle or the table now (the target does not count)?
+    pub fn robot_in_contact(&self) -> bool {
+        robot_touches(&self.data, &self.body_class, false)
+    }
+
+    /// The grasp point between the finger pads, world frame.
+    pub fn tcp_position(&self) -> Vector3<f64> {
+        let hand = body_pose(&self.data, self.ids.hand_body);
+        (hand * Point3::from(TCP_IN_HAND_M)).coords
+    }
+
+    /// Height the target rose above where it rested at the start of the episode.
+    pub fn target_lift(&self) -> f64 {
+        self.data.xpos()[self.object_bodies[0]][2] - self.target_rest_z_m
+    }
+
+    pub fn target_dropped(&self) -> bool {
+        self.data.xpos()[self.object_bodies[0]][2] < TABLE_TOP_Z_M - 0.02
+    }
+}
