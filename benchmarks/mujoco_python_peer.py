@@ -1,6 +1,6 @@
 """HCG's env step written with MuJoCo's official Python bindings, beside `hcg-server bench`.
 
-What one env step does here, as HCG's does it (server/core/src/env.rs):
+What one env step does here, as HCG's does it (server/core/src/env/: arm.rs, observe.rs):
   IK: damped least squares on a scratch MjData toward the hand moved by a small action;
   physics: the arm's position targets ramped over `substeps` MuJoCo steps (5 ms each), with a
     contact check after every substep;
