@@ -14,6 +14,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         std::path::PathBuf::from(std::env::var("OUT_DIR")?).join("hcg_v1_descriptor.bin");
     tonic_prost_build::configure()
         .file_descriptor_set_path(descriptors)
+        // Tensor bytes as `bytes::Bytes`: a reply shares the pool's batch buffers instead of
+        // copying them (service/tensor.rs).
+        .bytes(".hcg.v1.Tensor.data")
         .build_client(true)
         .build_server(true)
         .compile_protos(&[proto], &[proto_root])?;

@@ -46,7 +46,7 @@ pub fn run(
     write_png_rgb(&out.join("overview.png"), size, &rgb)?;
     write_png_rgb(&out.join("depth.png"), size, &depth_to_rgb(env.frame()))?;
     write_png_rgb(&out.join("labels.png"), size, &labels_to_rgb(env.frame()))?;
-    write_ply(&out.join("cloud.ply"), &env.points)?;
+    write_ply(&out.join("cloud.ply"), env.points())?;
     // The scene as compiled and its state now, for rebuilding it elsewhere (the MuJoCo-Python
     // peer benchmark loads these).
     std::fs::write(out.join("scene.xml"), env.scene_xml().expect("scene"))?;
@@ -120,8 +120,8 @@ pub fn run(
             "world_from_camera": env.world_from_camera().map(|p| pose_json(&p)),
         },
         "world_from_ee": env.world_from_ee().map(|p| pose_json(&p)),
-        "joints": env.joints,
-        "cloud": {"file": "cloud.ply", "frame": "ee", "points": env.points.len() / 4},
+        "joints": env.joints(),
+        "cloud": {"file": "cloud.ply", "frame": "ee", "points": env.points().len() / 4},
         "info": env.info,
         "expert_plan": plan_json,
         "config": cfg,

@@ -1,5 +1,6 @@
-//! A batch of envs stepped in parallel on a rayon pool of its own, writing every env's
-//! observation into one contiguous batch. Env `i`'s k-th scene is drawn from
+//! A batch of envs stepped in parallel on a rayon pool of its own, every env writing its
+//! observation straight into its slot of one contiguous batch (no gather, no per-step
+//! allocation). Env `i`'s k-th scene is drawn from
 //! `mix_seed(seed, i, k)`, so results do not depend on the number of threads.
 
 use std::path::Path;
@@ -9,7 +10,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::EnvConfig;
-use crate::env::{Env, JOINT_DIMS, check_action};
+use crate::env::{Env, JOINT_DIMS, ObsSlot, check_action};
 use crate::episode::StepInfo;
 use crate::error::CoreError;
 use crate::objects::catalogue;
@@ -39,18 +40,36 @@ impl Default for PoolConfig {
     }
 }
 
-/// Observations and infos of the whole pool, one contiguous buffer per field.
+/// Observations and infos of the whole pool, one contiguous buffer per field. Each env writes
+/// its observation straight into its slot of `points` and `joints`; those two are shared
+/// (`Arc`) with whoever encodes them (a reply still being sent), so a step writes in place when
+/// nobody else holds them and into a fresh copy otherwise (`Arc::make_mut`).
 #[derive(Clone, Debug, Default)]
 pub struct Batch {
     /// (B, P, 4) float32: x, y, z in the env's `ee` frame, mask (0 target, 1 obstacle).
-    pub points: Vec<f32>,
+    pub points: Arc<Vec<f32>>,
     /// (B, 9) float32: 7 arm joints and 2 finger positions.
-    pub joints: Vec<f32>,
+    pub joints: Arc<Vec<f32>>,
     /// (B,) steps left in each episode.
     pub remaining: Vec<u32>,
     pub infos: Vec<StepInfo>,
     /// (B,) env i was reset by the last call (for `step`: auto-reset, its action ignored).
     pub was_reset: Vec<bool>,
+}
+
+impl Batch {
+    /// Env `i`'s points, (P, 4).
+    pub fn points_of(&self, i: usize) -> &[f32] {
+        let p = self.points.len() / self.infos.len();
+        &self.points[i * p..(i + 1) * p]
+    }
+
+    /// Env `i`'s joints, (9,).
+    pub fn joints_of(&self, i: usize) -> &[f32; JOINT_DIMS] {
+        self.joints[i * JOINT_DIMS..(i + 1) * JOINT_DIMS]
+            .try_into()
+            .expect("JOINT_DIMS values an env")
+    }
 }
 
 pub struct EnvPool {
@@ -59,6 +78,10 @@ pub struct EnvPool {
     threads: Arc<rayon::ThreadPool>,
     cfg: PoolConfig,
     pub batch: Batch,
+    /// Per call, per env: the scene seed it is reset to, if any (kept to not allocate a step).
+    seeds: Vec<Option<u64>>,
+    /// Per call, per env: the error it ended with, if any.
+    errors: Vec<Option<CoreError>>,
 }
 
 impl EnvPool {
@@ -100,8 +123,8 @@ impl EnvPool {
             .collect::<Result<Vec<_>, _>>()?;
         let b = cfg.num_envs;
         let batch = Batch {
-            points: vec![0.0; b * 4 * cfg.env.num_points],
-            joints: vec![0.0; b * JOINT_DIMS],
+            points: Arc::new(vec![0.0; b * 4 * cfg.env.num_points]),
+            joints: Arc::new(vec![0.0; b * JOINT_DIMS]),
             remaining: vec![0; b],
             infos: vec![StepInfo::default(); b],
             was_reset: vec![false; b],
@@ -112,6 +135,8 @@ impl EnvPool {
             threads,
             cfg,
             batch,
+            seeds: vec![None; b],
+            errors: (0..b).map(|_| None).collect(),
         })
     }
 
@@ -163,25 +188,24 @@ impl EnvPool {
                 reason: format!("need one seed per env reset ({})", all.len()),
             });
         }
-        let mut plan: Vec<Option<u64>> = vec![None; self.envs.len()];
+        self.seeds.fill(None);
         for (k, &i) in all.iter().enumerate() {
             let seed = match seeds {
                 Some(s) => s[k],
                 None => self.scene_seed(i, self.episodes[i]),
             };
             self.episodes[i] += 1;
-            plan[i] = Some(seed);
+            self.seeds[i] = Some(seed);
         }
-        let envs = &mut self.envs;
-        let results: Vec<Result<(), CoreError>> = self.threads.install(|| {
-            envs.par_iter_mut()
-                .zip(plan.par_iter())
-                .map(|(env, seed)| seed.map_or(Ok(()), |s| env.reset(s)))
-                .collect()
-        });
-        results.into_iter().collect::<Result<(), _>>()?;
-        self.gather();
-        for (flag, seed) in self.batch.was_reset.iter_mut().zip(&plan) {
+        let plan = &self.seeds;
+        run_envs(
+            &self.threads,
+            &mut self.envs,
+            &mut self.batch,
+            &mut self.errors,
+            |i, env, out| plan[i].map(|s| env.reset_into(s, out)),
+        )?;
+        for (flag, seed) in self.batch.was_reset.iter_mut().zip(&self.seeds) {
             *flag = seed.is_some();
         }
         Ok(&self.batch)
@@ -216,33 +240,31 @@ impl EnvPool {
         {
             return Err(CoreError::EpisodeOver { env });
         }
-        let seeds: Vec<Option<u64>> = (0..self.envs.len())
-            .map(|i| {
-                self.envs[i]
-                    .is_done()
-                    .then(|| self.scene_seed(i, self.episodes[i]))
-            })
-            .collect();
-        for (i, s) in seeds.iter().enumerate() {
-            if s.is_some() {
+        for i in 0..self.envs.len() {
+            let seed = self.envs[i]
+                .is_done()
+                .then(|| self.scene_seed(i, self.episodes[i]));
+            if seed.is_some() {
                 self.episodes[i] += 1;
             }
+            self.seeds[i] = seed;
         }
-        let envs = &mut self.envs;
-        let results: Vec<Result<(), CoreError>> = self.threads.install(|| {
-            envs.par_iter_mut()
-                .zip(actions.par_iter())
-                .zip(seeds.par_iter())
-                .enumerate()
-                .map(|(i, ((env, a), seed))| match seed {
-                    Some(s) => env.reset(*s),
-                    None => env.step(a, grasp.is_some_and(|g| g[i])).map(|_| ()),
+        let seeds = &self.seeds;
+        run_envs(
+            &self.threads,
+            &mut self.envs,
+            &mut self.batch,
+            &mut self.errors,
+            |i, env, out| {
+                Some(match seeds[i] {
+                    Some(s) => env.reset_into(s, out),
+                    None => env
+                        .step_into(&actions[i], grasp.is_some_and(|g| g[i]), out)
+                        .map(|_| ()),
                 })
-                .collect()
-        });
-        results.into_iter().collect::<Result<(), _>>()?;
-        self.gather();
-        for (flag, seed) in self.batch.was_reset.iter_mut().zip(&seeds) {
+            },
+        )?;
+        for (flag, seed) in self.batch.was_reset.iter_mut().zip(&self.seeds) {
             *flag = seed.is_some();
         }
         Ok(&self.batch)
@@ -269,16 +291,15 @@ impl EnvPool {
                 return Err(CoreError::EpisodeOver { env: i });
             }
         }
-        let envs = &mut self.envs;
-        let results: Vec<Result<(), CoreError>> = self.threads.install(|| {
-            envs.par_iter_mut()
-                .enumerate()
-                .filter(|(i, _)| selected[*i])
-                .map(|(i, env)| env.step(&actions[i], grasp[i]).map(|_| ()))
-                .collect()
-        });
-        results.into_iter().collect::<Result<(), _>>()?;
-        self.gather();
+        run_envs(
+            &self.threads,
+            &mut self.envs,
+            &mut self.batch,
+            &mut self.errors,
+            |i, env, out| {
+                selected[i].then(|| env.step_into(&actions[i], grasp[i], out).map(|_| ()))
+            },
+        )?;
         self.batch.was_reset.fill(false);
         Ok(ids.iter().map(|&i| self.batch.infos[i]).collect())
     }
@@ -346,15 +367,47 @@ impl EnvPool {
         }
         Ok(selected)
     }
+}
 
-    /// Copies each env's observation into the batch buffers.
-    fn gather(&mut self) {
-        let p = 4 * self.cfg.env.num_points;
-        for (i, env) in self.envs.iter().enumerate() {
-            self.batch.points[i * p..(i + 1) * p].copy_from_slice(&env.points);
-            self.batch.joints[i * JOINT_DIMS..(i + 1) * JOINT_DIMS].copy_from_slice(&env.joints);
-            self.batch.remaining[i] = env.remaining();
-            self.batch.infos[i] = env.info;
+/// Runs `work(i, env, slot)` for every env in parallel, each writing its observation straight
+/// into its slot of the batch, then its info and steps left; `work` returns `None` for an env
+/// it leaves alone (its slot keeps what it held). The first env's error (by id) is returned,
+/// after every env has run.
+fn run_envs(
+    threads: &rayon::ThreadPool,
+    envs: &mut [Env],
+    batch: &mut Batch,
+    errors: &mut [Option<CoreError>],
+    work: impl Fn(usize, &mut Env, ObsSlot<'_>) -> Option<Result<(), CoreError>> + Sync,
+) -> Result<(), CoreError> {
+    let p = batch.points.len() / envs.len();
+    let points = Arc::make_mut(&mut batch.points);
+    let joints = Arc::make_mut(&mut batch.joints);
+    threads.install(|| {
+        envs.par_iter_mut()
+            .zip(points.par_chunks_mut(p))
+            .zip(joints.par_chunks_mut(JOINT_DIMS))
+            .zip(batch.infos.par_iter_mut())
+            .zip(batch.remaining.par_iter_mut())
+            .zip(errors.par_iter_mut())
+            .enumerate()
+            .for_each(
+                |(i, (((((env, points), joints), info), remaining), error))| {
+                    let slot = ObsSlot { points, joints };
+                    *error = match work(i, env, slot) {
+                        None => return,
+                        Some(done) => done.err(),
+                    };
+                    *info = env.info;
+                    *remaining = env.remaining();
+                },
+            )
+    });
+    match errors.iter_mut().find_map(Option::take) {
+        Some(e) => {
+            errors.iter_mut().for_each(|e| *e = None);
+            Err(e)
         }
+        None => Ok(()),
     }
 }

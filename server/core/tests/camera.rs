@@ -65,7 +65,7 @@ fn target_points_in_the_ee_cloud_lie_on_the_target() {
         let tol = 0.004;
         let mut n = 0;
         for p in env
-            .points
+            .points()
             .chunks(4)
             .filter(|p| p[3] == Label::Target as u8 as f32)
         {
@@ -84,7 +84,7 @@ fn target_points_in_the_ee_cloud_lie_on_the_target() {
         let centre_ee =
             world_from_ee.inverse() * Point3::from(target.world_from_object.translation.vector);
         let mean: Vector3<f64> = env
-            .points
+            .points()
             .chunks(4)
             .filter(|p| p[3] == 0.0)
             .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
@@ -106,11 +106,11 @@ fn observation_has_the_documented_shape_and_masks() {
     };
     let mut env = env_with(cfg);
     env.reset(4).unwrap();
-    assert_eq!(env.points.len(), 4 * 1024);
-    let targets = env.points.chunks(4).filter(|p| p[3] == 0.0).count();
+    assert_eq!(env.points().len(), 4 * 1024);
+    let targets = env.points().chunks(4).filter(|p| p[3] == 0.0).count();
     assert!(targets > 0 && targets <= 256, "{targets} target rows");
-    assert!(env.points.chunks(4).all(|p| p[3] == 0.0 || p[3] == 1.0));
-    assert!(env.points.iter().all(|v| v.is_finite()));
+    assert!(env.points().chunks(4).all(|p| p[3] == 0.0 || p[3] == 1.0));
+    assert!(env.points().iter().all(|v| v.is_finite()));
     assert_eq!(env.remaining(), 50);
     assert!(env.info.fresh_target_points > 0 && env.info.target_pixels >= 40);
 }

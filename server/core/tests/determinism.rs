@@ -1,10 +1,15 @@
 //! Same seed, same actions: bit-identical scenes and observations, whatever the thread count.
 
+use std::sync::Arc;
+
 use hcg_core::EnvConfig;
 use hcg_core::pool::{EnvPool, PoolConfig};
 use hcg_core::scripted::TopDownGrasp;
 
-fn rollout(threads: usize) -> (Vec<Vec<f32>>, Vec<Vec<f32>>, Vec<String>) {
+/// A rollout's observations and infos. With `hold`, every step's batch buffers stay shared
+/// (as with a reply still being sent), so the pool must write each step into a copy; without,
+/// it writes in place.
+fn rollout(threads: usize, hold: bool) -> (Vec<Vec<f32>>, Vec<Vec<f32>>, Vec<String>) {
     let cfg = PoolConfig {
         num_envs: 3,
         threads,
@@ -20,10 +25,11 @@ fn rollout(threads: usize) -> (Vec<Vec<f32>>, Vec<Vec<f32>>, Vec<String>) {
     pool.reset(&[], None).unwrap();
     let mut policies: Vec<TopDownGrasp> = (0..3).map(|_| TopDownGrasp::new(0)).collect();
     let (mut points, mut joints, mut infos) = (
-        vec![pool.batch.points.clone()],
-        vec![pool.batch.joints.clone()],
+        vec![pool.batch.points.to_vec()],
+        vec![pool.batch.joints.to_vec()],
         Vec::new(),
     );
+    let mut held: Vec<Arc<Vec<f32>>> = Vec::new();
     for _ in 0..14 {
         let mut actions = vec![[0.0f32; 6]; 3];
         let mut grasp = vec![false; 3];
@@ -34,17 +40,28 @@ fn rollout(threads: usize) -> (Vec<Vec<f32>>, Vec<Vec<f32>>, Vec<String>) {
             (actions[i], grasp[i]) = policies[i].act(pool.env(i).unwrap());
         }
         let batch = pool.step(&actions, Some(&grasp)).unwrap();
-        points.push(batch.points.clone());
-        joints.push(batch.joints.clone());
+        points.push(batch.points.to_vec());
+        joints.push(batch.joints.to_vec());
         infos.push(format!("{:?}", batch.infos));
+        if hold {
+            held.push(batch.points.clone());
+            held.push(batch.joints.clone());
+        }
+    }
+    if hold {
+        // What was held was never written over.
+        for (k, a) in held.chunks(2).enumerate() {
+            assert_eq!(*a[0], points[k + 1], "held points of step {k} changed");
+            assert_eq!(*a[1], joints[k + 1], "held joints of step {k} changed");
+        }
     }
     (points, joints, infos)
 }
 
 #[test]
 fn one_and_two_threads_give_bit_identical_rollouts() {
-    let a = rollout(1);
-    let b = rollout(2);
+    let a = rollout(1, false);
+    let b = rollout(2, true);
     assert_eq!(a.2, b.2, "infos differ");
     for (t, (x, y)) in a.0.iter().zip(&b.0).enumerate() {
         assert!(
@@ -76,9 +93,9 @@ fn scenes_are_a_function_of_the_seed() {
     }
     assert_eq!(a.arm_q(), b.arm_q());
     assert!(
-        a.points
+        a.points()
             .iter()
-            .zip(&b.points)
+            .zip(b.points())
             .all(|(p, q)| p.to_bits() == q.to_bits())
     );
 }

@@ -3,8 +3,9 @@
 
 use std::time::Instant;
 
-use hcg_core::EnvPool;
+use hcg_core::env::JOINT_DIMS;
 use hcg_core::episode::Termination;
+use hcg_core::{EnvPool, StepInfo};
 
 use super::error::ServiceError;
 use super::proto;
@@ -29,31 +30,25 @@ pub fn batch_response(
         .collect::<Result<Vec<_>, ServiceError>>()?;
     let b = pool.len();
     let p = pool.config().env.num_points;
-    let world_from_ee: Vec<f64> = (0..b)
-        .flat_map(|i| {
-            let pose = pool
-                .env(i)
-                .and_then(|e| e.world_from_ee())
-                .unwrap_or_else(nalgebra::Isometry3::identity);
-            tensor::matrix(&pose)
-        })
-        .collect();
+    let world_from_ee = (0..b).map(|i| {
+        let pose = pool
+            .env(i)
+            .and_then(|e| e.world_from_ee())
+            .unwrap_or_else(nalgebra::Isometry3::identity);
+        tensor::matrix(&pose)
+    });
     let batch = &pool.batch;
     let infos = &batch.infos;
-    let f32_of = |f: fn(&hcg_core::StepInfo) -> f32| {
-        tensor::f32s(&infos.iter().map(f).collect::<Vec<_>>(), &[b])
-    };
-    let u32_of = |f: fn(&hcg_core::StepInfo) -> u32| {
-        tensor::u32s(&infos.iter().map(f).collect::<Vec<_>>(), &[b])
-    };
-    let u64_of = |f: fn(&hcg_core::StepInfo) -> u64| {
-        tensor::u64s(&infos.iter().map(f).collect::<Vec<_>>(), &[b])
-    };
-    let bool_of = |f: fn(&hcg_core::StepInfo) -> bool| tensor::bools(infos.iter().map(f), &[b]);
+    // Each info field packed once, straight from the infos into its tensor's bytes.
+    let f32_of = |f: fn(&StepInfo) -> f32| tensor::f32s_of(infos.iter().map(f), &[b]);
+    let u32_of = |f: fn(&StepInfo) -> u32| tensor::u32s_of(infos.iter().map(f), &[b]);
+    let u64_of = |f: fn(&StepInfo) -> u64| tensor::u64s_of(infos.iter().map(f), &[b]);
+    let bool_of = |f: fn(&StepInfo) -> bool| tensor::bools(infos.iter().map(f), &[b]);
     Ok(proto::StepResponse {
         observation: Some(proto::Observation {
-            points: Some(tensor::f32s(&batch.points, &[b, p, 4])),
-            joints: Some(tensor::f32s(&batch.joints, &[b, hcg_core::env::JOINT_DIMS])),
+            // The batch the envs wrote, shared with the reply: no copy.
+            points: Some(tensor::shared_f32s(&batch.points, &[b, p, 4])),
+            joints: Some(tensor::shared_f32s(&batch.joints, &[b, JOINT_DIMS])),
             remaining: Some(tensor::u32s(&batch.remaining, &[b])),
         }),
         info: Some(proto::EpisodeInfo {
@@ -77,7 +72,7 @@ pub fn batch_response(
             fresh_target_points: Some(u32_of(|i| i.fresh_target_points)),
             grasp_attempted: Some(bool_of(|i| i.grasp_attempted)),
             was_reset: Some(tensor::bools(batch.was_reset.iter().copied(), &[b])),
-            world_from_ee: Some(tensor::f64s(&world_from_ee, &[b, 4, 4])),
+            world_from_ee: Some(tensor::matrices_of(world_from_ee, &[b, 4, 4])),
         }),
         server_time_s: started.elapsed().as_secs_f64(),
         images,

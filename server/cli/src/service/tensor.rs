@@ -1,7 +1,12 @@
 //! Typed tensors on the wire: raw little-endian bytes with a dtype and a shape, one buffer per
-//! field for the whole batch. Encoding copies each buffer once; decoding checks the dtype and
-//! the shape before it reads a byte.
+//! field for the whole batch. A pool's batch buffers go into a reply without a copy
+//! (`shared_f32s`: the reply holds a share of the buffer until it is encoded); small fields are
+//! packed once, straight from their values into the reply's bytes. Decoding checks the dtype
+//! and the shape before it reads a byte.
 
+use std::sync::Arc;
+
+use bytes::Bytes;
 use nalgebra::Isometry3;
 
 use super::error::ServiceError;
@@ -17,28 +22,85 @@ pub fn matrix(iso: &Isometry3<f64>) -> [f64; 16] {
 #[cfg(target_endian = "big")]
 compile_error!("hcg-server packs tensors by casting native buffers: little-endian hosts only");
 
-fn tensor(dtype: Dtype, shape: &[usize], data: Vec<u8>) -> Tensor {
+fn tensor(dtype: Dtype, shape: &[usize], data: impl Into<Bytes>) -> Tensor {
     Tensor {
         dtype: dtype as i32,
         shape: shape.iter().map(|&d| d as u32).collect(),
-        data,
+        data: data.into(),
     }
 }
 
+/// A share of a pool's float buffer, seen as its little-endian bytes.
+struct SharedF32(Arc<Vec<f32>>);
+
+impl AsRef<[u8]> for SharedF32 {
+    fn as_ref(&self) -> &[u8] {
+        bytemuck::cast_slice(&self.0)
+    }
+}
+
+/// A float32 tensor over a shared buffer, without copying it: the pool writes its next step
+/// in place once the reply is encoded and dropped (into a copy if it is still held).
+pub fn shared_f32s(values: &Arc<Vec<f32>>, shape: &[usize]) -> Tensor {
+    tensor(
+        Dtype::Float32,
+        shape,
+        Bytes::from_owner(SharedF32(values.clone())),
+    )
+}
+
+/// Packs values straight into a tensor's bytes, one pass, no buffer in between.
+fn packed<T: bytemuck::Pod>(
+    dtype: Dtype,
+    values: impl ExactSizeIterator<Item = T>,
+    shape: &[usize],
+) -> Tensor {
+    let mut data = Vec::with_capacity(values.len() * size_of::<T>());
+    for v in values {
+        data.extend_from_slice(bytemuck::bytes_of(&v));
+    }
+    tensor(dtype, shape, data)
+}
+
 pub fn f32s(values: &[f32], shape: &[usize]) -> Tensor {
-    tensor(Dtype::Float32, shape, bytemuck::cast_slice(values).to_vec())
+    tensor(
+        Dtype::Float32,
+        shape,
+        Bytes::copy_from_slice(bytemuck::cast_slice(values)),
+    )
 }
 
 pub fn f64s(values: &[f64], shape: &[usize]) -> Tensor {
-    tensor(Dtype::Float64, shape, bytemuck::cast_slice(values).to_vec())
+    tensor(
+        Dtype::Float64,
+        shape,
+        Bytes::copy_from_slice(bytemuck::cast_slice(values)),
+    )
 }
 
 pub fn u32s(values: &[u32], shape: &[usize]) -> Tensor {
-    tensor(Dtype::Uint32, shape, bytemuck::cast_slice(values).to_vec())
+    tensor(
+        Dtype::Uint32,
+        shape,
+        Bytes::copy_from_slice(bytemuck::cast_slice(values)),
+    )
 }
 
-pub fn u64s(values: &[u64], shape: &[usize]) -> Tensor {
-    tensor(Dtype::Uint64, shape, bytemuck::cast_slice(values).to_vec())
+pub fn f32s_of(values: impl ExactSizeIterator<Item = f32>, shape: &[usize]) -> Tensor {
+    packed(Dtype::Float32, values, shape)
+}
+
+/// Row-major 4 x 4 matrices (`matrix`) as one float64 tensor.
+pub fn matrices_of(values: impl ExactSizeIterator<Item = [f64; 16]>, shape: &[usize]) -> Tensor {
+    packed(Dtype::Float64, values, shape)
+}
+
+pub fn u32s_of(values: impl ExactSizeIterator<Item = u32>, shape: &[usize]) -> Tensor {
+    packed(Dtype::Uint32, values, shape)
+}
+
+pub fn u64s_of(values: impl ExactSizeIterator<Item = u64>, shape: &[usize]) -> Tensor {
+    packed(Dtype::Uint64, values, shape)
 }
 
 pub fn u8s(values: Vec<u8>, shape: &[usize]) -> Tensor {
@@ -46,7 +108,11 @@ pub fn u8s(values: Vec<u8>, shape: &[usize]) -> Tensor {
 }
 
 pub fn bools(values: impl Iterator<Item = bool>, shape: &[usize]) -> Tensor {
-    tensor(Dtype::Bool, shape, values.map(u8::from).collect())
+    tensor(
+        Dtype::Bool,
+        shape,
+        values.map(u8::from).collect::<Vec<u8>>(),
+    )
 }
 
 /// Checks `t` is a `dtype` tensor of exactly `shape`; `field` names it in the error.
@@ -138,12 +204,27 @@ mod tests {
     }
 
     #[test]
+    fn shared_and_packed_tensors_hold_the_same_bytes_as_copied_ones() {
+        let values = Arc::new(vec![0.5f32, -1.25, 3.0, f32::MAX]);
+        let shared = shared_f32s(&values, &[2, 2]);
+        assert_eq!(shared, f32s(&values, &[2, 2]));
+        // The reply's bytes are the buffer itself, not a copy of it.
+        assert_eq!(shared.data.as_ptr(), values.as_ptr() as *const u8);
+        assert_eq!(f32s_of(values.iter().copied(), &[2, 2]), shared);
+        let wide = [1u64 << 40, 7];
+        assert_eq!(
+            u64s_of(wide.iter().copied(), &[2]).data[..8],
+            (1u64 << 40).to_le_bytes()
+        );
+    }
+
+    #[test]
     fn wrong_shape_dtype_or_length_names_the_field() {
         let t = f32s(&[0.0; 12], &[2, 6]);
         let e = decode_actions(Some(&t), 3).unwrap_err().to_string();
         assert!(e.contains("actions") && e.contains("[3, 6]"), "{e}");
         let mut short = t.clone();
-        short.data.pop();
+        short.data.truncate(short.data.len() - 1);
         assert!(
             decode_actions(Some(&short), 2)
                 .unwrap_err()

@@ -5,8 +5,9 @@
 //! step lives in a file of its own: `build` (scene building), `arm` (arm control), `grasp`
 //! (grasp trigger and execution), `observe` (render and cloud into the observation), `pictures`
 //! (RGB for people), `state` (what tools and the expert read). The env writes its observation
-//! into its own preallocated buffers (`points`, `joints`); the pool copies them into a batch.
-//! It knows nothing of threads, of any wire format, or of the expert that plans on it.
+//! into the slot it is given (`reset_into`, `step_into`): an env of a pool writes straight into
+//! the pool's batch, a standalone env (`reset`, `step`) into buffers of its own. It knows
+//! nothing of threads, of any wire format, or of the expert that plans on it.
 
 mod arm;
 mod build;
@@ -53,6 +54,21 @@ pub fn check_action(env: usize, action: &[f32; 6]) -> Result<(), CoreError> {
 /// Number of joint values in an observation: 7 arm + 2 fingers.
 pub const JOINT_DIMS: usize = 9;
 
+/// Where an env writes its observation: `num_points` x (x, y, z, mask) points in the `ee`
+/// frame and `JOINT_DIMS` joint values. A pool hands out slices of its batch.
+pub struct ObsSlot<'a> {
+    pub points: &'a mut [f32],
+    pub joints: &'a mut [f32],
+}
+
+/// A standalone env's own observation, allocated on its first reset (an env of a pool never
+/// allocates one: it writes into the pool's batch).
+#[derive(Default)]
+struct OwnObservation {
+    points: Vec<f32>,
+    joints: [f32; JOINT_DIMS],
+}
+
 pub struct Env {
     id: usize,
     cfg: EnvConfig,
@@ -69,9 +85,7 @@ pub struct Env {
     scene_seed: u64,
     t: u32,
     done: bool,
-    /// Last observation: `num_points` x (x, y, z, mask) in the `ee` frame.
-    pub points: Vec<f32>,
-    pub joints: [f32; JOINT_DIMS],
+    own: OwnObservation,
     pub info: StepInfo,
     pub timings: StepTimings,
 }
@@ -122,7 +136,6 @@ impl Env {
             intrinsics: Intrinsics::from_fov(cfg.image_size, cfg.fov_deg),
             renderer: Renderer::new(cfg.image_size, cfg.near_m, cfg.far_m)?,
             frame: Frame::new(cfg.image_size),
-            points: vec![0.0; 4 * cfg.num_points],
             cloud_cfg,
             deps_dir: deps_dir.to_path_buf(),
             catalogue,
@@ -133,7 +146,7 @@ impl Env {
             scene_seed: 0,
             t: 0,
             done: true,
-            joints: [0.0; JOINT_DIMS],
+            own: OwnObservation::default(),
             info: StepInfo::default(),
             timings: StepTimings::default(),
             cfg,
@@ -168,6 +181,16 @@ impl Env {
             .as_ref()
             .map_or(0, |sim| sim.layout.len().saturating_sub(1) as u32)
     }
+    /// A standalone env's last observation: `num_points` x (x, y, z, mask) in the `ee` frame
+    /// (empty for an env of a pool: its observation is in the pool's batch).
+    pub fn points(&self) -> &[f32] {
+        &self.own.points
+    }
+    /// A standalone env's last joint observation (7 arm + 2 fingers; zeros for an env of a
+    /// pool).
+    pub fn joints(&self) -> &[f32; JOINT_DIMS] {
+        &self.own.joints
+    }
     /// The last rendered depth and labels.
     pub fn frame(&self) -> &Frame {
         &self.frame
@@ -176,8 +199,28 @@ impl Env {
         &self.cloud
     }
 
-    /// Starts a new episode on the scene drawn from `scene_seed`.
+    /// Starts a new episode on the scene drawn from `scene_seed`; the observation goes into the
+    /// env's own buffers (`points`, `joints`).
     pub fn reset(&mut self, scene_seed: u64) -> Result<(), CoreError> {
+        let mut own = std::mem::take(&mut self.own);
+        own.points.resize(4 * self.cfg.num_points, 0.0);
+        let done = self.reset_into(scene_seed, own.slot());
+        self.own = own;
+        done
+    }
+
+    /// `step` with the observation into the env's own buffers.
+    pub fn step(&mut self, action: &[f32; 6], grasp: bool) -> Result<&StepInfo, CoreError> {
+        let mut own = std::mem::take(&mut self.own);
+        own.points.resize(4 * self.cfg.num_points, 0.0);
+        let done = self.step_into(action, grasp, own.slot()).map(|_| ());
+        self.own = own;
+        done.map(|()| &self.info)
+    }
+
+    /// Starts a new episode on the scene drawn from `scene_seed`, writing the first
+    /// observation into `out`.
+    pub fn reset_into(&mut self, scene_seed: u64, mut out: ObsSlot<'_>) -> Result<(), CoreError> {
         self.sim = None;
         self.done = true;
         self.sim = Some(self.build_scene(scene_seed)?);
@@ -193,12 +236,18 @@ impl Env {
             num_obstacles: self.num_obstacles(),
             ..Default::default()
         };
-        self.observe()
+        self.observe(&mut out)
     }
 
     /// Advances one control step with an action `[dx, dy, dz, rx, ry, rz]` in the current `ee`
-    /// frame, clipped to the configured bounds. `grasp` asks for the grasp now.
-    pub fn step(&mut self, action: &[f32; 6], grasp: bool) -> Result<&StepInfo, CoreError> {
+    /// frame, clipped to the configured bounds, and writes the observation into `out`. `grasp`
+    /// asks for the grasp now.
+    pub fn step_into(
+        &mut self,
+        action: &[f32; 6],
+        grasp: bool,
+        mut out: ObsSlot<'_>,
+    ) -> Result<&StepInfo, CoreError> {
         check_action(self.id, action)?;
         if self.done || self.sim.is_none() {
             return Err(CoreError::EpisodeOver { env: self.id });
@@ -222,10 +271,10 @@ impl Env {
         } else {
             self.step_arm(&delta, &mut info);
         }
-        self.observe_into(&mut info)?;
+        self.observe_into(&mut info, &mut out)?;
         if !info.done && self.grasp_triggered() {
             self.execute_grasp(&mut info);
-            self.observe_into(&mut info)?;
+            self.observe_into(&mut info, &mut out)?;
         }
         if !info.done && self.t >= self.cfg.horizon {
             info.end(Termination::Timeout);
@@ -235,5 +284,14 @@ impl Env {
         self.timings.steps += 1;
         self.timings.total_s += started.elapsed().as_secs_f64();
         Ok(&self.info)
+    }
+}
+
+impl OwnObservation {
+    fn slot(&mut self) -> ObsSlot<'_> {
+        ObsSlot {
+            points: &mut self.points,
+            joints: &mut self.joints,
+        }
     }
 }

@@ -1,26 +1,30 @@
 //! The policy's observation: render the wrist camera's depth and labels, add the frame to the
-//! aggregated cloud, and write points (`ee` frame) and joints into the env's buffers. The only
-//! place a step renders.
+//! aggregated cloud, and write points (`ee` frame) and joints into the slot the env was given
+//! (a pool's batch, or a standalone env's own buffers). The only place a step renders.
 
 use crate::camera::{Label, world_from_camera};
 use crate::episode::StepInfo;
 use crate::error::CoreError;
 use crate::robot::{ARM_JOINTS, body_pose};
 
-use super::Env;
+use super::{Env, ObsSlot};
 
 impl Env {
     /// `observe_into` on the env's own info.
-    pub(super) fn observe(&mut self) -> Result<(), CoreError> {
+    pub(super) fn observe(&mut self, out: &mut ObsSlot<'_>) -> Result<(), CoreError> {
         let mut info = self.info;
-        self.observe_into(&mut info)?;
+        self.observe_into(&mut info, out)?;
         self.info = info;
         Ok(())
     }
 
     /// Renders the wrist camera, adds the frame to the cloud, writes the observation buffers
     /// and the observation's part of `info` (target pixels, fresh points, lift).
-    pub(super) fn observe_into(&mut self, info: &mut StepInfo) -> Result<(), CoreError> {
+    pub(super) fn observe_into(
+        &mut self,
+        info: &mut StepInfo,
+        out: &mut ObsSlot<'_>,
+    ) -> Result<(), CoreError> {
         let sim = self.sim.as_mut().expect("env has a scene");
         let t_render = std::time::Instant::now();
         self.renderer.depth_and_labels(
@@ -45,17 +49,17 @@ impl Env {
             &self.cloud_cfg,
             &world_from_ee,
             &mut self.obs_rng,
-            &mut self.points,
+            out.points,
         );
         self.timings.render_s += (t_cloud - t_render).as_secs_f64();
         self.timings.cloud_s += t_cloud.elapsed().as_secs_f64();
         let q = sim.ids.arm_q(&sim.data);
         let f = sim.ids.finger_q(&sim.data);
         for j in 0..ARM_JOINTS {
-            self.joints[j] = q[j] as f32;
+            out.joints[j] = q[j] as f32;
         }
-        self.joints[7] = f[0] as f32;
-        self.joints[8] = f[1] as f32;
+        out.joints[7] = f[0] as f32;
+        out.joints[8] = f[1] as f32;
         info.lifted_m = sim.target_lift() as f32;
         Ok(())
     }

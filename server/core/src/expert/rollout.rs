@@ -181,8 +181,8 @@ pub fn run_rollouts(
                 }
                 let ee_from_world = now.inverse();
                 a.episode.steps.push(RolloutStep {
-                    points: env.points.clone(),
-                    joints: env.joints,
+                    points: pool.batch.points_of(i).to_vec(),
+                    joints: *pool.batch.joints_of(i),
                     remaining: env.remaining(),
                     expert_action,
                     expert_goal: delta_between(&now, &a.plan.world_from_grasp),
