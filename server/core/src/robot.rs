@@ -177,6 +177,11 @@ impl IkSolution {
     }
 }
 
+/// Degrees of freedom whose Jacobians `solve_ik` keeps on the stack: the arm, the fingers and
+/// nine free objects (the target and at most 8 obstacles) need 63; a larger model falls back to
+/// the heap.
+const STACK_NV: usize = 128;
+
 /// Joint angles that bring the hand to `world_from_hand_target`, by damped least squares from
 /// `q_start`, within the joint limits. Uses `scratch` (a second MjData of the same model) for
 /// forward kinematics, so the simulated state is untouched.
@@ -188,8 +193,16 @@ pub fn solve_ik<M: ModelType>(
     params: &IkParams,
 ) -> IkSolution {
     let nv = scratch.model().ffi().nv as usize;
-    let mut jacp = vec![0.0; 3 * nv];
-    let mut jacr = vec![0.0; 3 * nv];
+    // The Jacobians on the stack when they fit (IK runs on every env step: no allocation).
+    let mut on_stack = [[0.0; 3 * STACK_NV]; 2];
+    let mut on_heap = Vec::new();
+    let (jacp, jacr) = if nv <= STACK_NV {
+        let [p, r] = &mut on_stack;
+        (&mut p[..3 * nv], &mut r[..3 * nv])
+    } else {
+        on_heap.resize(6 * nv, 0.0);
+        on_heap.split_at_mut(3 * nv)
+    };
     let mut q = *q_start;
     let mut solution = IkSolution {
         q,
