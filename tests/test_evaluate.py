@@ -236,6 +236,17 @@ def test_set_plans_and_their_seeds():
         ev.set_plan(clash, "validation")
 
 
+@pytest.mark.parametrize("preset", ["cpu-small", "paper"])
+def test_every_preset_plans_its_sets_on_scenes_its_training_never_sees(preset):
+    from hcg.train.config import preset_names
+
+    assert preset in preset_names()
+    config = load(preset)
+    plans = {name: ev.set_plan(config, name) for name in ev.EVAL_SETS}  # raises on a clash
+    assert plans["test"].episodes_per_row >= 300
+    assert plans["validation"].spec.split == "train" and plans["test"].spec.split == "test"
+
+
 class FakeEnv:
     """Episodes whose length is the seed mod 7 + 1 steps; success when the seed is even."""
 
