@@ -6,13 +6,15 @@
 //! Depth and labels are drawn with the robot's collision geoms only (group 2), which are far
 //! lighter for llvmpipe than the visual meshes and all a mask needs.
 
-use mujoco_rs::mujoco_c::{mjtFramebuffer, mjtGeom, mjtObj, mjtRndFlag, mjvScene};
+use mujoco_rs::mujoco_c::{mjtFramebuffer, mjtObj, mjtRndFlag, mjvScene};
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::traits::ModelType;
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
+use crate::cull;
 use crate::error::CoreError;
-use crate::osmesa::OsMesaContext;
+use crate::osmesa::{self, OsMesaContext};
+use crate::readback::{self, DepthConvention};
 
 /// Per-pixel class. The numeric values are the observation's mask convention for 0 and 1.
 #[repr(u8)]
@@ -139,9 +141,15 @@ pub struct Renderer {
     size: u32,
     near_m: f64,
     far_m: f64,
+    /// RGB pictures and the `mjr_readPixels` fallback (3 bytes a pixel), grown on first use.
     rgb_scratch: Vec<u8>,
+    /// Depth + labels frames as the framebuffer holds them (4 bytes a pixel).
+    rgba_scratch: Vec<u8>,
     depth_scratch: Vec<f32>,
-    scene_labels: Vec<u8>,
+    /// How our own depth read relates to MuJoCo's, proved on the first frame of each model.
+    depth_convention: DepthConvention,
+    /// Segmentation colour id (the scene geom's `segid` + 1; 0 is nothing drawn) -> label.
+    id_labels: Vec<u8>,
     /// Model geom id -> radius of its bounding sphere (metres), for culling.
     geom_rbound: Vec<f32>,
 }
@@ -159,9 +167,11 @@ impl Renderer {
             size,
             near_m,
             far_m,
-            rgb_scratch: vec![0; 3 * n],
+            rgb_scratch: Vec::new(),
+            rgba_scratch: vec![0; 4 * n],
             depth_scratch: vec![0.0; n],
-            scene_labels: Vec::new(),
+            depth_convention: DepthConvention::Unknown,
+            id_labels: Vec::new(),
             geom_rbound: Vec::new(),
         })
     }
@@ -182,13 +192,16 @@ impl Renderer {
             s.flags[mjtRndFlag::mjRND_SKYBOX as usize] = 0;
         }
         self.gl = Some(GlState { context, scene });
+        self.depth_convention = DepthConvention::Unknown;
         self.geom_rbound = model.geom_rbound().iter().map(|&r| r as f32).collect();
         self.osmesa.release();
         Ok(())
     }
 
     /// Renders depth (metres; 0 where nothing is within `far`) and labels of the wrist camera.
-    /// `geom_labels` maps each model geom id to its `Label`.
+    /// `geom_labels` maps each model geom id to its `Label`. Kept out of line so that profiles
+    /// (callgrind's `--toggle-collect`) can name the whole depth + labels pass.
+    #[inline(never)]
     pub fn depth_and_labels<M: ModelType>(
         &mut self,
         data: &mut MjData<M>,
@@ -199,37 +212,28 @@ impl Renderer {
         let size = self.size as usize;
         let (near, far) = (self.near_m as f32, self.far_m as f32);
         self.draw(data, cam_id, DrawMode::Segmentation { geom_labels })?;
-        // The same f32 arithmetic as ever (the frame test pins every pixel), in row slices the
-        // compiler can vectorise: depth first, then labels through the scene's label table.
-        let k = 1.0 - near / far;
-        let labels = &self.scene_labels;
-        let label_of = |id: usize| match id {
-            0 => Label::Background as u8,
-            _ => labels
-                .get(id - 1)
-                .copied()
-                .unwrap_or(Label::Background as u8),
-        };
-        let rows = self
-            .depth_scratch
-            .chunks_exact(size)
-            .zip(self.rgb_scratch.chunks_exact(3 * size));
-        for (row, (depth, rgb)) in rows.enumerate() {
-            let v = size - 1 - row; // GL rows are bottom-up
-            let out_depth = &mut frame.depth_m[v * size..(v + 1) * size];
-            for (z, &d) in out_depth.iter_mut().zip(depth) {
-                let metric = near / (1.0 - d * k);
-                *z = if d >= 1.0 { 0.0 } else { metric };
-            }
-            let out_labels = &mut frame.labels[v * size..(v + 1) * size];
-            for ((l, &d), px) in out_labels.iter_mut().zip(depth).zip(rgb.chunks_exact(3)) {
-                let id = px[0] as usize | (px[1] as usize) << 8 | (px[2] as usize) << 16;
-                *l = if d >= 1.0 {
-                    Label::Background as u8
-                } else {
-                    label_of(id)
-                };
-            }
+        let (depth, labels) = (&self.depth_scratch, &self.id_labels);
+        match self.depth_convention {
+            DepthConvention::Mujoco => readback::convert_frame::<3>(
+                size,
+                &self.rgb_scratch,
+                depth,
+                false,
+                near,
+                far,
+                labels,
+                frame,
+            ),
+            c => readback::convert_frame::<4>(
+                size,
+                &self.rgba_scratch,
+                depth,
+                c == DepthConvention::Reversed,
+                near,
+                far,
+                labels,
+                frame,
+            ),
         }
         Ok(())
     }
@@ -305,19 +309,45 @@ impl Renderer {
         if let DrawMode::Segmentation { geom_labels } = mode {
             // SAFETY: the scene was just updated; its geoms are ours until the next update.
             let scene = unsafe { gl.scene.ffi_mut() };
-            label_scene(scene, geom_labels, &mut self.scene_labels);
-            cull_outside_frustum(scene, &self.geom_rbound);
+            label_scene(scene, geom_labels, &mut self.id_labels);
+            cull::cull_outside_frustum(scene, &self.geom_rbound);
+            cull::cull_hidden_planes(scene);
+            cull::draw_planes_after_boxes_above(scene);
         }
         gl.context.set_buffer(mjtFramebuffer::mjFB_OFFSCREEN);
         let viewport = MjrRectangle::new(0, 0, self.size as i32, self.size as i32);
         gl.scene.render(&viewport, &gl.context);
-        gl.context
-            .read_pixels(
-                Some(&mut self.rgb_scratch),
-                Some(&mut self.depth_scratch),
-                &viewport,
-            )
-            .map_err(|e| CoreError::Render(e.to_string()))
+        let n = (self.size * self.size) as usize;
+        if !segment || self.depth_convention == DepthConvention::Mujoco {
+            self.rgb_scratch.resize(3 * n, 0);
+            return gl
+                .context
+                .read_pixels(
+                    Some(&mut self.rgb_scratch),
+                    Some(&mut self.depth_scratch),
+                    &viewport,
+                )
+                .map_err(|e| CoreError::Render(e.to_string()));
+        }
+        // Our own read: the framebuffer's RGBA and raw depth as stored (MuJoCo asks for RGB and
+        // converts depth, which made Mesa and MuJoCo touch every pixel once more).
+        osmesa::read_rgba_and_depth(self.size, &mut self.rgba_scratch, &mut self.depth_scratch);
+        if self.depth_convention == DepthConvention::Unknown {
+            // First frame of this model: prove the read against MuJoCo's on every pixel.
+            let (mut rgb, mut depth) = (vec![0u8; 3 * n], vec![0f32; n]);
+            gl.context
+                .read_pixels(Some(&mut rgb), Some(&mut depth), &viewport)
+                .map_err(|e| CoreError::Render(e.to_string()))?;
+            self.depth_convention = if gl.context.ffi().offSamples != 0 {
+                DepthConvention::Mujoco
+            } else {
+                DepthConvention::detect(&self.rgba_scratch, &self.depth_scratch, &rgb, &depth)
+            };
+            if self.depth_convention == DepthConvention::Mujoco {
+                (self.rgb_scratch, self.depth_scratch) = (rgb, depth);
+            }
+        }
+        Ok(())
     }
 }
 
@@ -336,10 +366,11 @@ enum DrawMode<'a> {
     Color { visual_meshes: bool },
 }
 
-/// Segmentation id - 1 (the geom's `segid`, its index in the scene before any culling) ->
-/// label, from the objid of each geom in the scene.
+/// Segmentation colour id (the geom's `segid` + 1, segid being its index in the scene before
+/// any culling; 0 where nothing was drawn) -> label, from the objid of each geom in the scene.
 fn label_scene(scene: &mjvScene, geom_labels: &[u8], out: &mut Vec<u8>) {
     out.clear();
+    out.push(Label::Background as u8);
     for i in 0..scene.ngeom as usize {
         // SAFETY: i < ngeom <= maxgeom, geoms points to maxgeom entries.
         let g = unsafe { &*scene.geoms.add(i) };
@@ -349,89 +380,12 @@ fn label_scene(scene: &mjvScene, geom_labels: &[u8], out: &mut Vec<u8>) {
             } else {
                 Label::Background as u8
             };
-        let seg = g.segid.max(0) as usize;
-        if out.len() <= seg {
-            out.resize(seg + 1, Label::Background as u8);
+        let id = g.segid.max(0) as usize + 1;
+        if out.len() <= id {
+            out.resize(id + 1, Label::Background as u8);
         }
-        out[seg] = label;
+        out[id] = label;
     }
-}
-
-/// Removes from the scene every model geom whose bounding sphere lies wholly outside the
-/// camera's view frustum (behind a side, the near or the far plane, with a margin), keeping the
-/// order of the rest. GL would clip all of such a geom's triangles anyway, so no pixel changes;
-/// what is saved is the vertex work, clipping and binning of the arm links behind the camera
-/// and of objects out of view. Planes (infinite) and decor are kept.
-fn cull_outside_frustum(scene: &mut mjvScene, geom_rbound: &[f32]) {
-    let cam = &scene.camera[0];
-    if cam.orthographic != 0 {
-        return;
-    }
-    let f = cam.forward;
-    let up = cam.up;
-    let right = [
-        f[1] * up[2] - f[2] * up[1],
-        f[2] * up[0] - f[0] * up[2],
-        f[0] * up[1] - f[1] * up[0],
-    ];
-    let dot = |a: [f32; 3], b: [f32; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
-    let near = cam.frustum_near;
-    if near <= 0.0 {
-        return;
-    }
-    // Half extents on the near plane; mjr_render takes the width from the viewport's aspect
-    // when the camera leaves it 0, so bound it by the largest of all (square views here).
-    let half = cam
-        .frustum_width
-        .abs()
-        .max(cam.frustum_bottom.abs())
-        .max(cam.frustum_top.abs());
-    let (xl, xr) = (cam.frustum_center - half, cam.frustum_center + half);
-    let (yb, yt) = (cam.frustum_bottom.min(-half), cam.frustum_top.max(half));
-    // Inward side planes through the eye, (x, y, z) in (right, up, forward) coordinates.
-    let planes = [
-        normalize([-near, 0.0, xr]),
-        normalize([near, 0.0, -xl]),
-        normalize([0.0, -near, yt]),
-        normalize([0.0, near, -yb]),
-    ];
-    let mut kept = 0usize;
-    for i in 0..scene.ngeom as usize {
-        // SAFETY: i < ngeom <= maxgeom.
-        let g = unsafe { &*scene.geoms.add(i) };
-        let rbound = (g.objtype == mjtObj::mjOBJ_GEOM as i32
-            && g.type_ != mjtGeom::mjGEOM_PLANE as i32)
-            .then(|| geom_rbound.get(g.objid as usize).copied())
-            .flatten()
-            .filter(|r| r.is_finite() && *r > 0.0);
-        let visible = rbound.is_none_or(|r| {
-            let r = 1.05 * r + 0.01;
-            let v = [
-                g.pos[0] - cam.pos[0],
-                g.pos[1] - cam.pos[1],
-                g.pos[2] - cam.pos[2],
-            ];
-            let p = [dot(v, right), dot(v, up), dot(v, f)];
-            p[2] + r >= near
-                && p[2] - r <= cam.frustum_far
-                && planes.iter().all(|n| dot(*n, p) >= -r)
-        });
-        if visible {
-            if kept != i {
-                // SAFETY: kept < i < ngeom, distinct entries of the geoms array.
-                unsafe {
-                    std::ptr::copy_nonoverlapping(scene.geoms.add(i), scene.geoms.add(kept), 1)
-                };
-            }
-            kept += 1;
-        }
-    }
-    scene.ngeom = kept as i32;
-}
-
-fn normalize(v: [f32; 3]) -> [f32; 3] {
-    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-    [v[0] / n, v[1] / n, v[2] / n]
 }
 
 #[cfg(test)]

@@ -23,6 +23,42 @@ unsafe extern "C" {
         height: i32,
     ) -> u8;
     fn OSMesaDestroyContext(ctx: *mut c_void);
+    fn glReadPixels(x: i32, y: i32, w: i32, h: i32, format: u32, kind: u32, data: *mut c_void);
+}
+
+const GL_DEPTH_COMPONENT: u32 = 0x1902;
+const GL_FLOAT: u32 = 0x1406;
+
+/// Reads the current read framebuffer's RGBA colour (4 bytes a pixel) and depth (f32) of the
+/// `size` x `size` square at the origin, rows bottom-up (4-byte pixels and f32 rows are aligned
+/// under any pack alignment). Needs a current GL context on this thread; without one GL's
+/// no-op dispatch reads nothing.
+pub fn read_rgba_and_depth(size: u32, rgba: &mut [u8], depth: &mut [f32]) {
+    let n = (size * size) as usize;
+    assert!(rgba.len() >= 4 * n && depth.len() >= n);
+    let s = size as i32;
+    // SAFETY: a GL context is current on this thread (the caller draws through it), and both
+    // buffers hold the whole square.
+    unsafe {
+        glReadPixels(
+            0,
+            0,
+            s,
+            s,
+            GL_RGBA,
+            GL_UNSIGNED_BYTE,
+            rgba.as_mut_ptr().cast(),
+        );
+        glReadPixels(
+            0,
+            0,
+            s,
+            s,
+            GL_DEPTH_COMPONENT,
+            GL_FLOAT,
+            depth.as_mut_ptr().cast(),
+        );
+    }
 }
 
 const GL_RGBA: u32 = 0x1908;

@@ -1,0 +1,242 @@
+//! Which geoms of an updated scene the depth + labels pass may leave out without changing a
+//! single pixel: geoms wholly outside the view frustum, and planes (the floor) that an opaque
+//! box top (the table) hides from every ray of the view. Works on MuJoCo's `mjvScene` between
+//! `mjv_updateScene` and `mjr_render`; knows nothing of labels or of the scene's layout.
+
+use mujoco_rs::mujoco_c::{mjtGeom, mjtObj, mjvGLCamera, mjvGeom, mjvScene};
+
+type V3 = [f32; 3];
+
+fn dot(a: V3, b: V3) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn sub(a: V3, b: V3) -> V3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+fn normalize(v: V3) -> V3 {
+    let n = dot(v, v).sqrt();
+    [v[0] / n, v[1] / n, v[2] / n]
+}
+
+/// The scene camera's orthonormal-ish basis (right, up, forward) and its frustum extents on the
+/// near plane, bounded by the largest half extent (mjr_render takes the width from the
+/// viewport's aspect when the camera leaves it 0; views are square here). None for an
+/// orthographic or degenerate camera, which the culls then leave alone.
+struct View {
+    pos: V3,
+    right: V3,
+    up: V3,
+    forward: V3,
+    near: f32,
+    far: f32,
+    x: [f32; 2],
+    y: [f32; 2],
+}
+
+impl View {
+    fn of(cam: &mjvGLCamera) -> Option<Self> {
+        if cam.orthographic != 0 || cam.frustum_near <= 0.0 {
+            return None;
+        }
+        let (f, up) = (cam.forward, cam.up);
+        let right = [
+            f[1] * up[2] - f[2] * up[1],
+            f[2] * up[0] - f[0] * up[2],
+            f[0] * up[1] - f[1] * up[0],
+        ];
+        let half = cam
+            .frustum_width
+            .abs()
+            .max(cam.frustum_bottom.abs())
+            .max(cam.frustum_top.abs());
+        Some(Self {
+            pos: cam.pos,
+            right,
+            up,
+            forward: f,
+            near: cam.frustum_near,
+            far: cam.frustum_far,
+            x: [cam.frustum_center - half, cam.frustum_center + half],
+            y: [cam.frustum_bottom.min(-half), cam.frustum_top.max(half)],
+        })
+    }
+
+    /// World directions of the four corner rays, through the near-plane rectangle grown by 2%
+    /// so that every pixel's ray lies strictly inside their cone.
+    fn corner_rays(&self) -> [V3; 4] {
+        let grow = 1.02;
+        let ray = |x: f32, y: f32| -> V3 {
+            std::array::from_fn(|k| {
+                self.near * self.forward[k] + grow * (x * self.right[k] + y * self.up[k])
+            })
+        };
+        [
+            ray(self.x[0], self.y[0]),
+            ray(self.x[1], self.y[0]),
+            ray(self.x[1], self.y[1]),
+            ray(self.x[0], self.y[1]),
+        ]
+    }
+}
+
+/// Keeps the scene geoms for which `keep` holds, in order.
+fn retain(scene: &mut mjvScene, mut keep: impl FnMut(&mjvGeom) -> bool) {
+    let mut kept = 0usize;
+    for i in 0..scene.ngeom as usize {
+        // SAFETY: i < ngeom <= maxgeom, geoms points to maxgeom entries.
+        let g = unsafe { &*scene.geoms.add(i) };
+        if keep(g) {
+            if kept != i {
+                // SAFETY: kept < i < ngeom, distinct entries of the geoms array.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(scene.geoms.add(i), scene.geoms.add(kept), 1)
+                };
+            }
+            kept += 1;
+        }
+    }
+    scene.ngeom = kept as i32;
+}
+
+/// Removes from the scene every model geom whose bounding sphere lies wholly outside the
+/// camera's view frustum (behind a side, the near or the far plane, with a margin), keeping the
+/// order of the rest. GL would clip all of such a geom's triangles anyway, so no pixel changes;
+/// what is saved is the vertex work, clipping and binning of the arm links behind the camera
+/// and of objects out of view. Planes (infinite) and decor are kept.
+pub fn cull_outside_frustum(scene: &mut mjvScene, geom_rbound: &[f32]) {
+    let Some(view) = View::of(&scene.camera[0]) else {
+        return;
+    };
+    let near = view.near;
+    // Inward side planes through the eye, (x, y, z) in (right, up, forward) coordinates.
+    let planes = [
+        normalize([-near, 0.0, view.x[1]]),
+        normalize([near, 0.0, -view.x[0]]),
+        normalize([0.0, -near, view.y[1]]),
+        normalize([0.0, near, -view.y[0]]),
+    ];
+    retain(scene, |g| {
+        let rbound = (g.objtype == mjtObj::mjOBJ_GEOM as i32
+            && g.type_ != mjtGeom::mjGEOM_PLANE as i32)
+            .then(|| geom_rbound.get(g.objid as usize).copied())
+            .flatten()
+            .filter(|r| r.is_finite() && *r > 0.0);
+        rbound.is_none_or(|r| {
+            let r = 1.05 * r + 0.01;
+            let v = sub(g.pos, view.pos);
+            let p = [dot(v, view.right), dot(v, view.up), dot(v, view.forward)];
+            p[2] + r >= near && p[2] - r <= view.far && planes.iter().all(|n| dot(*n, p) >= -r)
+        })
+    });
+}
+
+/// Removes every upward-facing plane (the floor) that lies below the top face of an opaque box
+/// in the scene (the table) which covers the whole view: each corner ray of the frustum goes
+/// down and meets the top face's plane inside the face (shrunk by a margin) and beyond the
+/// near plane. The rays of all pixels lie in the cone of the corner rays, and a cone's rays
+/// meet a plane in the convex hull of its corner rays' points (camera depth is affine on the
+/// plane, so its least value is at a corner too); so every pixel's ray reaches the box top,
+/// unclipped, before it could reach the plane below, and the plane's fragments would all fail
+/// the depth test: no pixel changes. The table hides the floor in most frames of an episode,
+/// and rasterizing the hidden floor cost about a sixth of the depth + labels frame.
+pub fn cull_hidden_planes(scene: &mut mjvScene) {
+    let Some(view) = View::of(&scene.camera[0]) else {
+        return;
+    };
+    let rays = view.corner_rays();
+    let covers_view = |b: &mjvGeom| -> Option<f32> {
+        // Box axes are the columns of its row-major rotation; the top face's normal must be
+        // world up.
+        let (ax, ay, az) = (
+            [b.mat[0], b.mat[3], b.mat[6]],
+            [b.mat[1], b.mat[4], b.mat[7]],
+            [b.mat[2], b.mat[5], b.mat[8]],
+        );
+        if b.type_ != mjtGeom::mjGEOM_BOX as i32 || b.segid < 0 || az[2] < 0.999_999 {
+            return None;
+        }
+        let top: V3 = std::array::from_fn(|k| b.pos[k] + b.size[2] * az[k]);
+        let height = view.pos[2] - top[2];
+        if height <= 0.0 {
+            return None;
+        }
+        let margin = 1e-3;
+        let inside = rays.iter().all(|d| {
+            if d[2] >= -1e-6 {
+                return false; // level or upward: may miss the face
+            }
+            // Where the ray meets the top face's plane (z only, the face is level).
+            let t = height / -d[2];
+            let hit: V3 = std::array::from_fn(|k| view.pos[k] + t * d[k]);
+            let r = sub(hit, top);
+            let depth = dot(sub(hit, view.pos), view.forward);
+            dot(r, ax).abs() <= b.size[0] - margin
+                && dot(r, ay).abs() <= b.size[1] - margin
+                && depth >= 1.01 * view.near
+        });
+        inside.then_some(top[2])
+    };
+    // The highest box top that covers the view, if any.
+    let mut cover_z: Option<f32> = None;
+    for i in 0..scene.ngeom as usize {
+        // SAFETY: i < ngeom <= maxgeom.
+        let g = unsafe { &*scene.geoms.add(i) };
+        if let Some(z) = covers_view(g) {
+            cover_z = Some(cover_z.map_or(z, |c| c.max(z)));
+        }
+    }
+    let Some(cover_z) = cover_z else {
+        return;
+    };
+    retain(scene, |g| {
+        let hidden = g.type_ == mjtGeom::mjGEOM_PLANE as i32
+            && g.mat[8] >= 0.999_999
+            && g.pos[2] < cover_z - 1e-3;
+        !hidden
+    });
+}
+
+/// Lowest world z of a box geom (its half sizes along the rows of its rotation).
+fn box_bottom_z(b: &mjvGeom) -> f32 {
+    let reach =
+        b.size[0] * b.mat[6].abs() + b.size[1] * b.mat[7].abs() + b.size[2] * b.mat[8].abs();
+    b.pos[2] - reach
+}
+
+/// Moves each upward-facing plane (the floor) past the run of boxes right after it in the
+/// scene that lie wholly above it (the table), more than 1 cm: GL then rasterizes the box
+/// first and the plane's fragments behind it fail the early depth test instead of being
+/// written and overwritten. Only the order of the plane and those boxes changes, and a plane
+/// and a box 1 cm above it never meet at a depth, so no depth test can resolve differently:
+/// no pixel changes. About 0.05 ms a frame where the floor is in view.
+pub fn draw_planes_after_boxes_above(scene: &mut mjvScene) {
+    let n = scene.ngeom as usize;
+    let mut i = 0;
+    while i < n {
+        // SAFETY: i < ngeom <= maxgeom.
+        let p = unsafe { &*scene.geoms.add(i) };
+        let is_floor = p.type_ == mjtGeom::mjGEOM_PLANE as i32 && p.mat[8] >= 0.999_999;
+        if !is_floor {
+            i += 1;
+            continue;
+        }
+        let z = p.pos[2];
+        let mut end = i + 1;
+        while end < n {
+            // SAFETY: end < ngeom.
+            let b = unsafe { &*scene.geoms.add(end) };
+            if b.type_ != mjtGeom::mjGEOM_BOX as i32 || box_bottom_z(b) <= z + 0.01 {
+                break;
+            }
+            end += 1;
+        }
+        if end > i + 1 {
+            // SAFETY: i < end <= ngeom: rotate the plane from i to end - 1 within the array.
+            let run = unsafe { std::slice::from_raw_parts_mut(scene.geoms.add(i), end - i) };
+            run.rotate_left(1);
+        }
+        i = end;
+    }
+}
