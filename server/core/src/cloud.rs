@@ -93,22 +93,12 @@ impl CloudMemory {
         };
         self.frames += 1;
         self.reservoir_cap = cfg.reservoir();
-        // One pass over the frame for both classes' pixels, in row-major order (branch-free:
-        // every pixel is written to both lists, and each list's end only moves past a match).
-        let n = frame.labels.len();
-        self.target_pixels.resize(n + 1, 0);
-        self.obstacle_pixels.resize(n + 1, 0);
-        let (mut nt, mut no) = (0usize, 0usize);
-        let (tp, op) = (&mut self.target_pixels[..], &mut self.obstacle_pixels[..]);
-        for (i, (&l, &d)) in frame.labels.iter().zip(&frame.depth_m).enumerate() {
-            let valid = d > 0.0;
-            tp[nt] = i as u32;
-            op[no] = i as u32;
-            nt += (valid && l == Label::Target as u8) as usize;
-            no += (valid && l == Label::Obstacle as u8) as usize;
-        }
-        self.target_pixels.truncate(nt);
-        self.obstacle_pixels.truncate(no);
+        classify_pixels(
+            &frame.labels,
+            &frame.depth_m,
+            &mut self.target_pixels,
+            &mut self.obstacle_pixels,
+        );
         let target_added = self.add_class(
             frame,
             k,
@@ -263,6 +253,53 @@ impl CloudMemory {
         }
         true
     }
+}
+
+/// Row-major indices of the pixels with a depth (> 0) labelled target and obstacle, into
+/// `target` and `obstacle` (cleared first; no allocation once they have grown). Most pixels
+/// are neither (robot, table, floor, nothing), so SSE2 tests 16 labels at a time and only
+/// the matches are looked at one by one, in ascending order: the same lists as a scalar pass.
+fn classify_pixels(labels: &[u8], depth: &[f32], target: &mut Vec<u32>, obstacle: &mut Vec<u32>) {
+    target.clear();
+    obstacle.clear();
+    let n = labels.len().min(depth.len());
+    let mut visit = |i: usize| {
+        if depth[i] > 0.0 {
+            match labels[i] {
+                l if l == Label::Target as u8 => target.push(i as u32),
+                l if l == Label::Obstacle as u8 => obstacle.push(i as u32),
+                _ => {}
+            }
+        }
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let body = 0;
+    #[cfg(target_arch = "x86_64")]
+    let body = {
+        use std::arch::x86_64::*;
+        let body = n / 16 * 16;
+        // SAFETY: SSE2 is part of the x86_64 baseline; each load reads labels[base..base + 16]
+        // with base + 16 <= body <= n.
+        unsafe {
+            let (t, o) = (
+                _mm_set1_epi8(Label::Target as i8),
+                _mm_set1_epi8(Label::Obstacle as i8),
+            );
+            let mut base = 0;
+            while base < body {
+                let v = _mm_loadu_si128(labels.as_ptr().add(base).cast());
+                let hit = _mm_or_si128(_mm_cmpeq_epi8(v, t), _mm_cmpeq_epi8(v, o));
+                let mut mask = _mm_movemask_epi8(hit) as u32;
+                while mask != 0 {
+                    visit(base + mask.trailing_zeros() as usize);
+                    mask &= mask - 1;
+                }
+                base += 16;
+            }
+        }
+        body
+    };
+    (body..n).for_each(visit);
 }
 
 /// Calls `f` with `k` indices of 0..n: distinct while k <= n, then every index once and random
@@ -537,6 +574,24 @@ mod tests {
                 farthest_point_sample(&pts, k, start, &mut scratch, |i| got.push(i));
                 assert_eq!(got, reference_fps(&pts, k, start), "n {n} k {k}");
             }
+        }
+    }
+
+    #[test]
+    fn classify_matches_a_scalar_pass() {
+        let mut rng = Rng::new(7);
+        for n in [0usize, 1, 15, 16, 17, 50_176, 50_177] {
+            let labels: Vec<u8> = (0..n).map(|_| rng.below(4) as u8).collect();
+            let depth: Vec<f32> = (0..n).map(|_| [0.0, 0.5, -1.0][rng.below(3)]).collect();
+            let (mut t, mut o) = (Vec::new(), Vec::new());
+            classify_pixels(&labels, &depth, &mut t, &mut o);
+            let want = |label: Label| -> Vec<u32> {
+                (0..n as u32)
+                    .filter(|&i| depth[i as usize] > 0.0 && labels[i as usize] == label as u8)
+                    .collect()
+            };
+            assert_eq!(t, want(Label::Target), "n {n}");
+            assert_eq!(o, want(Label::Obstacle), "n {n}");
         }
     }
 
