@@ -129,6 +129,9 @@ pub unsafe fn prefer_rasterizing_in_place() {
     }
 }
 
+/// Scene entries beyond the model's geoms (decor, if ever enabled).
+const SCENE_SPARE_GEOMS: usize = 64;
+
 struct GlState {
     context: MjrContext,
     scene: MjvScene,
@@ -163,7 +166,9 @@ impl Renderer {
         let n = (size * size) as usize;
         Ok(Self {
             gl: None,
-            osmesa: OsMesaContext::new(size)?,
+            // MuJoCo draws into its own offscreen framebuffer (the model's offwidth x
+            // offheight); the context's default framebuffer is only there to make it current.
+            osmesa: OsMesaContext::new(1)?,
             size,
             near_m,
             far_m,
@@ -183,7 +188,11 @@ impl Renderer {
         // SAFETY: our OSMesa context is current on this thread.
         let mut context = unsafe { MjrContext::new(model) };
         context.offscreen();
-        let mut scene = MjvScene::new(model, 2000);
+        // Room for every model geom and some decor: mjv_updateScene adds each geom at most once
+        // (no decor is enabled), so nothing is ever dropped, and the zeroed geom array is a
+        // few dozen entries instead of 2000 (about 1.4 MB an env).
+        let max_geoms = model.ffi().ngeom as usize + SCENE_SPARE_GEOMS;
+        let mut scene = MjvScene::new(model, max_geoms);
         {
             // SAFETY: plain flag bytes of the scene struct.
             let s = unsafe { scene.ffi_mut() };
