@@ -80,12 +80,14 @@ pub fn convert_frame<const BPP: usize>(
         let cells = out_labels.iter_mut().zip(out_depth.iter()).zip(pixels);
         if small {
             for ((l, &z), px) in cells {
-                let label = if px[1] | px[2] == 0 {
-                    table[px[0] as usize]
-                } else {
+                // The colour id without alpha; ids past 255 are background (see above).
+                let id = px[0] as u32 | (px[1] as u32) << 8 | (px[2] as u32) << 16;
+                let label = table[(id as u8) as usize];
+                *l = if z == 0.0 || id > 255 {
                     background
+                } else {
+                    label
                 };
-                *l = if z == 0.0 { background } else { label };
             }
         } else {
             for ((l, &z), px) in cells {
