@@ -240,3 +240,88 @@ pub fn draw_planes_after_boxes_above(scene: &mut mjvScene) {
         i = end;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A floor, a 1 m x 1.2 m table top at z = 0 and a camera at `cam_pos` looking straight
+    /// down (90 degree view, near 0.035 m).
+    fn scene_with(cam_pos: V3, geoms: &mut Vec<mjvGeom>) -> mjvScene {
+        // SAFETY: mjvScene and mjvGeom are plain C structs of numbers and pointers, for which
+        // all-zero bytes are valid values.
+        let mut floor: mjvGeom = unsafe { std::mem::zeroed() };
+        floor.type_ = mjtGeom::mjGEOM_PLANE as i32;
+        floor.pos = [0.0, 0.0, -0.75];
+        floor.mat = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+        floor.size = [3.0, 3.0, 0.5];
+        let mut table: mjvGeom = unsafe { std::mem::zeroed() };
+        table.type_ = mjtGeom::mjGEOM_BOX as i32;
+        table.pos = [0.5, 0.0, -0.025];
+        table.mat = floor.mat;
+        table.size = [0.5, 0.6, 0.025];
+        table.segid = 1;
+        *geoms = vec![floor, table];
+        let mut scene: mjvScene = unsafe { std::mem::zeroed() };
+        scene.geoms = geoms.as_mut_ptr();
+        scene.ngeom = 2;
+        scene.maxgeom = 2;
+        let cam = &mut scene.camera[0];
+        cam.pos = cam_pos;
+        cam.forward = [0.0, 0.0, -1.0];
+        cam.up = [1.0, 0.0, 0.0];
+        cam.frustum_near = 0.035;
+        cam.frustum_far = 2.0;
+        cam.frustum_bottom = -0.035;
+        cam.frustum_top = 0.035;
+        scene
+    }
+
+    fn types(scene: &mjvScene) -> Vec<i32> {
+        // SAFETY: ngeom entries of the test's own array.
+        (0..scene.ngeom as usize)
+            .map(|i| unsafe { (*scene.geoms.add(i)).type_ })
+            .collect()
+    }
+
+    #[test]
+    fn floor_is_culled_only_when_the_table_covers_the_view() {
+        let mut geoms = Vec::new();
+        // 0.3 m above the table centre: the view's footprint is 0.6 m wide, inside the top.
+        let mut scene = scene_with([0.5, 0.0, 0.3], &mut geoms);
+        cull_hidden_planes(&mut scene);
+        assert_eq!(types(&scene), vec![mjtGeom::mjGEOM_BOX as i32]);
+        // Near the table's edge the floor shows beyond it: kept.
+        let mut scene = scene_with([0.9, 0.0, 0.3], &mut geoms);
+        cull_hidden_planes(&mut scene);
+        assert_eq!(scene.ngeom, 2);
+        // Too high: the footprint passes the edges.
+        let mut scene = scene_with([0.5, 0.0, 0.7], &mut geoms);
+        cull_hidden_planes(&mut scene);
+        assert_eq!(scene.ngeom, 2);
+        // Closer to the top than the near plane (along the corner rays): kept.
+        let mut scene = scene_with([0.5, 0.0, 0.02], &mut geoms);
+        cull_hidden_planes(&mut scene);
+        assert_eq!(scene.ngeom, 2);
+    }
+
+    #[test]
+    fn floor_is_drawn_right_after_the_boxes_above_it() {
+        let mut geoms = Vec::new();
+        let mut scene = scene_with([0.9, 0.0, 0.3], &mut geoms);
+        draw_planes_after_boxes_above(&mut scene);
+        assert_eq!(
+            types(&scene),
+            vec![mjtGeom::mjGEOM_BOX as i32, mjtGeom::mjGEOM_PLANE as i32]
+        );
+        // A box reaching down to the floor could tie with it on depth: order kept.
+        let mut scene = scene_with([0.9, 0.0, 0.3], &mut geoms);
+        // SAFETY: entry 1 of the test's own array.
+        unsafe { (*scene.geoms.add(1)).size[2] = 0.75 };
+        draw_planes_after_boxes_above(&mut scene);
+        assert_eq!(
+            types(&scene),
+            vec![mjtGeom::mjGEOM_PLANE as i32, mjtGeom::mjGEOM_BOX as i32]
+        );
+    }
+}
