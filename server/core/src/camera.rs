@@ -4,7 +4,8 @@
 //! Each env owns one `Renderer` (an OSMesa context with MuJoCo's GL context for the env's
 //! current model), made current on whichever rayon thread steps the env and released after.
 //! Depth and labels are drawn with the robot's collision geoms only (group 2), which are far
-//! lighter for llvmpipe than the visual meshes and all a mask needs.
+//! lighter for llvmpipe than the visual meshes and all a mask needs; `cull` says which geoms
+//! that pass may leave out, `readback` reads the frame back and converts it.
 
 use mujoco_rs::mujoco_c::{mjtFramebuffer, mjtObj, mjtRndFlag, mjvScene};
 use mujoco_rs::prelude::*;
