@@ -181,10 +181,8 @@ def validation_loss(nets: Networks, phase: Phase, val: ExpertSteps, config, devi
             parts = {"val_loss": loss.item(), **{f"val_{k}": v for k, v in parts.items()}}
             if phase.kind == "policy":
                 zero = nets.zero_z(len(chunk), device)
-                groups = batch_groups(nets, b)
-                parts["val_loss_zero_z"] = imitation_loss(nets.policy, zero, b, config, groups)[
-                    0
-                ].item()
+                loss_zero, _ = imitation_loss(nets.policy, zero, b, config, batch_groups(nets, b))
+                parts["val_loss_zero_z"] = loss_zero.item()
             for k, v in parts.items():
                 totals[k] = totals.get(k, 0.0) + v * len(chunk)
             count += len(chunk)
