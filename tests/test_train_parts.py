@@ -35,14 +35,12 @@ def test_resample_plan_keeps_first_and_grasp():
     assert length == 0 and np.allclose(frames, np.eye(4))
 
 
-def test_held_latents_come_from_earlier_steps_of_the_same_episode():
-    # Episodes of 5, 30 and 12 steps; the policy's plan encoder reads a step up to 11 before.
-    lengths = [5, 30, 12]
-    n = sum(lengths)
-    episode = torch.cat([torch.full((k,), i) for i, k in enumerate(lengths)])
-    step = torch.cat([torch.arange(k) for k in lengths])
-    steps = ExpertSteps(
-        points=torch.arange(n, dtype=torch.float32)[:, None, None].expand(n, 8, 4).clone(),
+def blank_steps(points, episode, step, plan_length) -> ExpertSteps:
+    """Expert steps with these clouds and episode bookkeeping, every label zero (plans of 3
+    identity poses)."""
+    n = len(points)
+    return ExpertSteps(
+        points=points,
         joints=torch.zeros(n, 9),
         remaining=torch.zeros(n, dtype=torch.int64),
         action=torch.zeros(n, 6),
@@ -50,10 +48,20 @@ def test_held_latents_come_from_earlier_steps_of_the_same_episode():
         grasp=torch.zeros(n),
         steps_to_go=torch.zeros(n),
         ee_from_plan=torch.eye(4).expand(n, 3, 4, 4).clone(),
-        plan_length=torch.arange(n),
+        plan_length=plan_length,
         episode=episode,
         step=step,
     )
+
+
+def test_held_latents_come_from_earlier_steps_of_the_same_episode():
+    # Episodes of 5, 30 and 12 steps; the policy's plan encoder reads a step up to 11 before.
+    lengths = [5, 30, 12]
+    n = sum(lengths)
+    episode = torch.cat([torch.full((k,), i) for i, k in enumerate(lengths)])
+    step = torch.cat([torch.arange(k) for k in lengths])
+    points = torch.arange(n, dtype=torch.float32)[:, None, None].expand(n, 8, 4).clone()
+    steps = blank_steps(points, episode, step, plan_length=torch.arange(n))
     train, val = split_episodes(steps, 1 / 3, seed=0)
     g = torch.Generator().manual_seed(0)
     for part in (train, val):
@@ -262,7 +270,7 @@ def test_eval_may_change_eval_settings_of_a_finished_run_but_nothing_trained(tmp
 
 
 def test_training_batches_carry_the_groups_of_their_own_steps():
-    from hcg.models import HCGConfig, unpack_groups
+    from hcg.models import HCGConfig, sample_groups, unpack_groups
     from hcg.models.hcg import target_only_points
     from hcg.train.data import with_groups
 
@@ -271,18 +279,8 @@ def test_training_batches_carry_the_groups_of_their_own_steps():
     n = 24
     points = torch.rand(n, 128, 4, generator=gen) * 0.2
     points[..., 3] = (torch.rand(n, 128, generator=gen) < 0.6).float()
-    steps = ExpertSteps(
-        points=points,
-        joints=torch.zeros(n, 9),
-        remaining=torch.zeros(n, dtype=torch.int64),
-        action=torch.zeros(n, 6),
-        goal=torch.zeros(n, 6),
-        grasp=torch.zeros(n),
-        steps_to_go=torch.zeros(n),
-        ee_from_plan=torch.eye(4).expand(n, 3, 4, 4).clone(),
-        plan_length=torch.ones(n, dtype=torch.int64),
-        episode=torch.arange(n) // 6,
-        step=torch.arange(n) % 6,
+    steps = blank_steps(
+        points, torch.arange(n) // 6, torch.arange(n) % 6, torch.ones(n, dtype=torch.int64)
     )
     for target_only in (False, True):
         cached = with_groups(steps, config, target_only=target_only, chunk=5)
@@ -290,7 +288,8 @@ def test_training_batches_carry_the_groups_of_their_own_steps():
         b = cached.subset(torch.arange(n)).batch(idx, torch.device("cpu"), src)
         for key, rows in (("groups", idx), ("plan_groups", src)):
             cloud = points[rows]
-            expected = sample_groups_of(config, target_only_points(cloud) if target_only else cloud)
+            cloud = target_only_points(cloud) if target_only else cloud
+            expected = sample_groups(config, cloud[..., :3])
             got = unpack_groups(config, b[key], 128)
             assert all(
                 torch.equal(x, y)
@@ -298,9 +297,3 @@ def test_training_batches_carry_the_groups_of_their_own_steps():
                 for x, y in zip(e, g, strict=True)
             )
     assert "groups" not in steps.batch(idx, torch.device("cpu"))
-
-
-def sample_groups_of(config, cloud):
-    from hcg.models import sample_groups
-
-    return sample_groups(config, cloud[..., :3])
