@@ -4,7 +4,7 @@
 
 use crate::config::EnvConfig;
 use crate::episode::{StepInfo, Termination};
-use crate::robot::{ARM_JOINTS, IkParams, apply_delta, body_pose, solve_ik};
+use crate::robot::{ARM_JOINTS, apply_delta, body_pose};
 
 use super::Env;
 use super::sim::Sim;
@@ -23,16 +23,9 @@ impl Env {
     /// episode in `info` if the physics diverged, the arm collided or the target fell.
     pub(super) fn step_arm(&mut self, delta: &[f64; 6], info: &mut StepInfo) {
         let sim = self.sim.as_mut().expect("env has a scene");
-        let q_now = sim.ids.arm_q(&sim.data);
         let goal = apply_delta(&body_pose(&sim.data, sim.ids.hand_body), delta);
         let t_ik = std::time::Instant::now();
-        let ik = solve_ik(
-            &mut sim.scratch,
-            &sim.ids,
-            &q_now,
-            &goal,
-            &IkParams::default(),
-        );
+        let (q_now, ik) = sim.ik_from_here(&goal);
         let t_physics = std::time::Instant::now();
         let moved = move_arm(sim, &self.cfg, &q_now, &ik.q, true);
         self.timings.ik_s += (t_physics - t_ik).as_secs_f64();

@@ -4,7 +4,7 @@
 use nalgebra::Point3;
 
 use crate::episode::{StepInfo, Termination};
-use crate::robot::{IkParams, body_pose, solve_ik};
+use crate::robot::body_pose;
 
 use super::Env;
 use super::arm::{move_arm, physics_substep};
@@ -31,16 +31,9 @@ impl Env {
             unstable |= physics_substep(sim);
         }
         for _ in 0..LIFT_STEPS {
-            let q_now = sim.ids.arm_q(&sim.data);
             let mut goal = body_pose(&sim.data, sim.ids.hand_body);
             goal.translation.vector.z += LIFT_STEP_M;
-            let ik = solve_ik(
-                &mut sim.scratch,
-                &sim.ids,
-                &q_now,
-                &goal,
-                &IkParams::default(),
-            );
+            let (q_now, ik) = sim.ik_from_here(&goal);
             unstable |= move_arm(sim, &self.cfg, &q_now, &ik.q, false).unstable;
         }
         let lifted = sim.target_lift();

@@ -5,12 +5,14 @@
 use std::sync::Arc;
 
 use mujoco_rs::prelude::*;
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Isometry3, Point3, Vector3};
 
 use crate::contact::robot_touches;
 use crate::episode::BodyClass;
 use crate::mjcf::{PlacedObject, TABLE_TOP_Z_M};
-use crate::robot::{RobotIds, TCP_IN_HAND_M, body_pose};
+use crate::robot::{
+    ARM_JOINTS, IkParams, IkSolution, RobotIds, TCP_IN_HAND_M, body_pose, solve_ik,
+};
 
 pub(super) struct Sim {
     pub data: MjData<Arc<MjModel>>,
@@ -29,6 +31,20 @@ pub(super) struct Sim {
 }
 
 impl Sim {
+    /// IK (on the scratch data, default parameters) from the arm's current configuration to
+    /// the hand pose `goal`: the current configuration and the solution.
+    pub fn ik_from_here(&mut self, goal: &Isometry3<f64>) -> ([f64; ARM_JOINTS], IkSolution) {
+        let q_now = self.ids.arm_q(&self.data);
+        let ik = solve_ik(
+            &mut self.scratch,
+            &self.ids,
+            &q_now,
+            goal,
+            &IkParams::default(),
+        );
+        (q_now, ik)
+    }
+
     /// Does a robot link touch an obstacle or the table now (the target does not count)?
     pub fn robot_in_contact(&self) -> bool {
         robot_touches(&self.data, &self.body_class, false)
