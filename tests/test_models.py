@@ -35,6 +35,7 @@ from hcg.models import (  # noqa: E402
     points_in_plan_frames,
     pose6_to_matrix,
     pose_loss,
+    rotation_loss,
     rotvec_to_matrix,
     sample_groups,
     target_only_points,
@@ -463,6 +464,24 @@ def test_pose_loss_grows_with_translation_and_rotation_error():
     base = torch.tensor([[0.05, -0.02, 0.3, 0.4, -0.2, 0.1]])
     errs = [pose_loss(base + torch.tensor([[0, 0, 0, t, 0, 0]]), base) for t in (0.0, 0.1, 0.3)]
     assert errs[0] == 0.0 and errs[1] < errs[2]
+
+
+def test_rotation_loss_reads_the_turn_alone_and_weighs_every_axis_alike():
+    target = torch.tensor([[0.01, 0.02, 0.03, 0.1, -0.2, 0.05]])
+    assert rotation_loss(target, target.clone()).item() == 0.0
+    moved = target + torch.tensor([[0.04, -0.03, 0.02, 0.0, 0.0, 0.0]])
+    assert rotation_loss(moved, target).item() == 0.0  # translation is the point loss's
+    for axis in range(3):
+        turned = target.clone()
+        turned[0, 3 + axis] += 0.2
+        torch.testing.assert_close(rotation_loss(turned, target), torch.tensor(0.2))
+    # The point loss it complements: a turn about the approach axis (z) costs far less there
+    # than the same turn about x, the weakness this term is for.
+    about = [
+        pose_loss(torch.tensor([[0, 0, 0, *v]]), torch.zeros(1, 6))
+        for v in ([0.2, 0, 0], [0, 0, 0.2])
+    ]
+    assert about[1] < 0.5 * about[0]
 
 
 def test_pose_loss_has_gradients():

@@ -26,6 +26,7 @@ from hcg.models.losses import (
     panda_gripper_points,
     pose6_to_matrix,
     pose_loss,
+    rotation_loss,
     rotvec_to_matrix,
     vae_loss,
 )
@@ -64,6 +65,7 @@ __all__ = [
     "pose6_to_matrix",
     "points_in_plan_frames",
     "pose_loss",
+    "rotation_loss",
     "rotvec_to_matrix",
     "sample_groups",
     "target_only_points",

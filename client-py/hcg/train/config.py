@@ -52,6 +52,9 @@ class OfflineConfig:
     goal_weight: float = 0.5  # weight of the auxiliary goal-pose loss
     grasp_weight: float = 0.05  # weight of the grasp decision's cross-entropy
     steps_weight: float = 0.02  # weight of the plan-steps-to-go error
+    # Weight (metres per radian) of the action's rotation-vector L1 beside the point matching,
+    # which alone under-weighs turns about the approach axis (``rotation_loss``).
+    rotation_weight: float = 0.0
     plan_steps: int = 12  # plan poses fed to the plan encoder (evenly spaced, the grasp kept)
     val_fraction: float = 0.1  # episodes held out for the validation loss
     # Sample each stored cloud's PointNet++ centres and balls once, before training, instead of

@@ -36,7 +36,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from hcg.models import PolicyOutput, pose_loss, vae_loss
+from hcg.models import PolicyOutput, pose_loss, rotation_loss, vae_loss
 from hcg.models.hcg import STEPS_SCALE
 from hcg.models.pointnet2 import Groups, unpack_groups
 from hcg.train.config import TrainConfig
@@ -70,13 +70,17 @@ class Phase:
 
 
 def trajectory_loss(out: PolicyOutput, b: dict, config: TrainConfig):
-    """L_traj of one prediction: pose loss of action and goal, grasp BCE, steps-to-go error."""
+    """L_traj of one prediction: pose loss of action and goal, the action's rotation error,
+    grasp BCE, steps-to-go error."""
     o = config.offline
     la, lg = pose_loss(out.action, b["action"]), pose_loss(out.goal, b["goal"])
+    lr = rotation_loss(out.action, b["action"])
     lgr = F.binary_cross_entropy_with_logits(out.grasp_logit, b["grasp"])
     ls = F.smooth_l1_loss(out.steps_to_go / STEPS_SCALE, b["steps_to_go"] / STEPS_SCALE)
-    total = la + o.goal_weight * lg + o.grasp_weight * lgr + o.steps_weight * ls
-    return total, {"action_loss": la.item(), "goal_loss": lg.item(), "grasp_loss": lgr.item()}
+    total = la + o.rotation_weight * lr + o.goal_weight * lg + o.grasp_weight * lgr
+    total = total + o.steps_weight * ls
+    parts = {"action_loss": la.item(), "rotation_loss": lr.item(), "goal_loss": lg.item()}
+    return total, {**parts, "grasp_loss": lgr.item()}
 
 
 def batch_groups(nets: Networks, b: dict, key: str = "groups") -> Groups | None:
