@@ -2,7 +2,7 @@
 //! table, high enough to hold, ranked by preference), and where the hand is relative to one
 //! (at the grasp, or on its approach corridor).
 
-use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Translation3, Vector3};
 
 use super::cache::ExpertCache;
 use super::chomp::Q;
@@ -14,10 +14,6 @@ use super::planner::PlannerParams;
 const TABLE_CLEARANCE_M: f64 = 0.004;
 /// How much higher than the grasp sampler chose a top-down grasp may hold a low object.
 const MAX_SHALLOWER_M: f64 = 0.015;
-
-/// Preference lost per half turn of the hand from where it is, beside up to 1 for a top-down
-/// approach and 0.5 for a perfect antipodal grasp.
-const TURN_WEIGHT: f64 = 1.5;
 
 /// A grasp of the goal set with its standoff and IK solutions for both.
 pub(super) struct Goal {
@@ -35,19 +31,16 @@ pub(super) enum Rejected {
     TooLow,
 }
 
-/// A grasp (or, with `twin`, its half-turned twin) placed in the scene: (preference, grasp pose,
-/// standoff pose), or why not.
+/// A grasp placed in the scene: (preference, grasp pose, standoff pose), or why not.
 pub(super) fn scene_grasp(
     g: &Grasp,
-    twin: bool,
     target: &PlacedShape,
     geometry: &SceneGeometry,
     hand_now: &Isometry3<f64>,
     cache: &ExpertCache,
     params: &PlannerParams,
 ) -> Result<(f64, Isometry3<f64>, Isometry3<f64>), Rejected> {
-    let placed = target.world_from_object * g.object_from_hand;
-    let mut grasp = if twin { half_turned(placed) } else { placed };
+    let mut grasp = target.world_from_object * g.object_from_hand;
     let approach = grasp.rotation * Vector3::z();
     // Low objects: hold them higher up rather than put the fingertips into the table.
     let low = TABLE_CLEARANCE_M - gripper_lowest_z(&grasp, 0.0);
@@ -92,15 +85,7 @@ pub(super) fn scene_grasp(
     }
     let down = -approach.z;
     let turn = hand_now.rotation.angle_to(&grasp.rotation) / std::f64::consts::PI;
-    Ok((down + 0.5 * g.quality - TURN_WEIGHT * turn, grasp, standoff))
-}
-
-/// A grasp's twin: the hand turned half a turn about its approach axis. The fingers are mirror
-/// images, so the twin closes on the same contacts with the grasp centre where it was (on the
-/// axis). The sampler keeps one of each pair; without the twins the expert turned the hand up
-/// to 180 degrees where a few would do, turns the learned policy then failed to copy.
-fn half_turned(grasp: Isometry3<f64>) -> Isometry3<f64> {
-    grasp * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI)
+    Ok((down + 0.5 * g.quality - 0.5 * turn, grasp, standoff))
 }
 
 /// Are the contacts where the closed fingers would meet `target` from the grasp centre of
@@ -145,38 +130,4 @@ pub(super) fn on_approach(
     hand.rotation.angle_to(&grasp.rotation) <= params.approach_rad
         && lateral <= params.approach_lateral_m
         && (-params.standoff_m - slack..=slack).contains(&along)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::expert::geometry::gripper_boxes;
-    use crate::expert::grasps::grasp_centre;
-
-    #[test]
-    fn a_grasps_half_turned_twin_closes_on_the_same_contacts() {
-        let down = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
-        for yaw_deg in [0.0_f64, 30.0, 100.0, 179.0] {
-            let yaw = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_deg.to_radians());
-            let grasp = Isometry3::from_parts(Translation3::new(0.5, 0.1, 0.1), down * yaw);
-            let twin = half_turned(grasp);
-            let turn = grasp.rotation.angle_to(&twin.rotation).to_degrees();
-            assert!((turn - 180.0).abs() < 1e-6, "{yaw_deg}: {turn}");
-            // The same centre and approach axis; the closing line reversed.
-            assert!((grasp_centre(&twin) - grasp_centre(&grasp)).norm() < 1e-12);
-            let (z0, z1) = (grasp.rotation * Vector3::z(), twin.rotation * Vector3::z());
-            assert!((z0 - z1).norm() < 1e-12);
-            let (y0, y1) = (grasp.rotation * Vector3::y(), twin.rotation * Vector3::y());
-            assert!((y0 + y1).norm() < 1e-12);
-            // The open gripper's boxes are symmetric under the half turn: the twin is as free.
-            for (b, hand_from_box) in gripper_boxes(0.0) {
-                let mirrored = half_turned(hand_from_box);
-                let matches = gripper_boxes(0.0).iter().any(|(c, other)| {
-                    c.half_extents == b.half_extents
-                        && (other.translation.vector - mirrored.translation.vector).norm() < 1e-12
-                });
-                assert!(matches);
-            }
-        }
-    }
 }

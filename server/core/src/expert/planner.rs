@@ -111,9 +111,8 @@ pub enum PlanFailure {
     #[error("the target has no grasps")]
     NoGrasps,
     #[error(
-        "none of the target's {grasps} grasps (twins included) is collision-free and reachable \
-         here ({blocked} blocked by objects or the table, {too_low} too low to hold, \
-         {unreachable} out of reach or touching)"
+        "none of the target's {grasps} grasps is collision-free and reachable here ({blocked} blocked \
+         by objects or the table, {too_low} too low to hold, {unreachable} out of reach or touching)"
     )]
     NoGoal {
         grasps: usize,
@@ -168,14 +167,11 @@ pub fn plan(
     // Rejections are counted so that a failure can say why.
     let (mut blocked, mut too_low) = (0, 0);
     let mut candidates: Vec<(f64, Isometry3<f64>, Isometry3<f64>)> = Vec::new();
-    // Every grasp and its half-turned twin: the one nearer the hand's turn ranks higher.
     for g in grasps.iter() {
-        for twin in [false, true] {
-            match scene_grasp(g, twin, &target, &geometry, &hand_now, cache, params) {
-                Ok(c) => candidates.push(c),
-                Err(Rejected::Blocked) => blocked += 1,
-                Err(Rejected::TooLow) => too_low += 1,
-            }
+        match scene_grasp(g, &target, &geometry, &hand_now, cache, params) {
+            Ok(c) => candidates.push(c),
+            Err(Rejected::Blocked) => blocked += 1,
+            Err(Rejected::TooLow) => too_low += 1,
         }
     }
     candidates.sort_by(|a, b| b.0.total_cmp(&a.0));
@@ -248,7 +244,7 @@ pub fn plan(
     }
     if goals.is_empty() {
         return Err(PlanFailure::NoGoal {
-            grasps: 2 * grasps.len(),
+            grasps: grasps.len(),
             blocked,
             too_low,
             unreachable,
