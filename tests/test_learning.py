@@ -33,6 +33,10 @@ def test_imitation_beats_the_untrained_policy_closed_loop(server, tmp_path):
             # demonstrations and 3000 steps, and overshoot with 200 and 1500.
             "offline.lr=0.0003",
             "offline.encoder_lr=0.001",
+            # And its own loss: with cpu-small's rotation term this run's policy solved 2 of
+            # the 50 scenes (the untrained 0); the term paid at cpu-small's 800 demonstrations
+            # and 3000 steps (README), not at a quarter of the data and half the steps.
+            "offline.rotation_weight=0",
             "offline.log_every=250",
             "offline.checkpoint_every=1500",
             f"eval.validation_scenes_per_count={SCENES_PER_COUNT}",
