@@ -80,8 +80,9 @@ def pose_loss(
 def rotation_loss(pred6: torch.Tensor, target6: torch.Tensor) -> torch.Tensor:
     """L1 distance of the rotation vectors (radians, summed over the axes, mean over samples).
     The point-matching loss weighs a turn by its lever arm: the control points lie in the hand's
-    y-z plane, at most 4 cm off the approach axis, so a turn about it costs a fifth of what a
-    translation of the fingertips does, and a policy under that loss learns to barely turn."""
+    y-z plane, at most 4 cm off the approach axis, so a small turn about that axis costs 0.037
+    per radian there, a third of one about x (0.109), and a policy under that loss alone learns
+    to barely turn."""
     return (pred6[..., 3:] - target6[..., 3:]).abs().sum(-1).mean()
 
 

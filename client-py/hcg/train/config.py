@@ -53,7 +53,8 @@ class OfflineConfig:
     grasp_weight: float = 0.05  # weight of the grasp decision's cross-entropy
     steps_weight: float = 0.02  # weight of the plan-steps-to-go error
     # Weight (metres per radian) of the action's rotation-vector L1 beside the point matching,
-    # which alone under-weighs turns about the approach axis (``rotation_loss``).
+    # which alone under-weighs turns about the approach axis (``rotation_loss``); 0.1 makes a
+    # turn about it cost about what one about x costs there.
     rotation_weight: float = 0.0
     plan_steps: int = 12  # plan poses fed to the plan encoder (evenly spaced, the grasp kept)
     val_fraction: float = 0.1  # episodes held out for the validation loss
