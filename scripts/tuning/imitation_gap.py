@@ -4,7 +4,7 @@ at every step the server's expert plans from the state the policy reached. Print
 
 - the policy's action beside the expert's label from the same state, translation and rotation
   apart, by how many plan steps the expert still has to go: median sizes, their ratio and the
-  cosine between them (a policy that turns a fifth as much as its expert shows up here);
+  cosine between them (a policy that turns a quarter as much as its expert shows up here);
 - where the hand was when the grasp closed (the pose commanded on that step), against the
   grasp the expert planned from the step before: distance of the grasp centres and the turn
   between the hands, median per ending;
@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from hcg.models import pose6_to_matrix
+from hcg.poses import rotation_vector
 from hcg.train import config as cfg
 from hcg.train.agent import TCP_IN_HAND_M, Agent
 from hcg.train.evaluate import eval_env, set_plan
@@ -37,8 +38,7 @@ BINS = ((0, 3), (3, 6), (6, 10**6))  # plan steps the expert still had to go
 
 def turn_deg(a: np.ndarray, b: np.ndarray) -> float:
     """The angle (degrees) of the rotation between two poses' orientations."""
-    c = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    return float(np.degrees(np.linalg.norm(rotation_vector(a[:3, :3].T @ b[:3, :3]))))
 
 
 def centre_m(a: np.ndarray, b: np.ndarray) -> float:
