@@ -60,3 +60,31 @@ def test_write_refuses_odd_sides(tmp_path):
     with pytest.raises(ValueError, match="even"):
         write_mp4(tmp_path / "x.mp4", [np.zeros((5, 8, 3), np.uint8)], RENDER_FPS)
     assert not (tmp_path / "x.mp4").exists()
+
+
+def test_videos_written_beside_an_open_stream_leave_it_working(server, tmp_path):
+    """``eval`` writes each row's MP4 (ffmpeg, a subprocess) while that row's vector env still
+    streams. With grpcio's fork handlers on, its default, the stream's epoll descriptor and
+    ffmpeg's pipe broke within a few dozen such writes (EBADF, then a broken pipe);
+    ``import hcg`` turns the handlers off, as gRPC advises for fork + exec."""
+    env = hcg.make_vec(
+        server.address,
+        2,
+        seed=0,
+        max_obstacles=3,
+        num_points=256,
+        image_size=64,
+        render_kinds=("rgb", "overview"),
+    )
+    still = [np.zeros((16, 16, 3), np.uint8)] * 4
+    try:
+        env.reset(seed=[12, 13])
+        for k in range(40):
+            env.render()
+            assert write_mp4(tmp_path / f"clip{k % 2}.mp4", still, RENDER_FPS) == 4
+            obs, reward, term, trunc, info = env.step(np.zeros((2, 6), np.float32))
+            assert np.isfinite(obs["points"]).all()
+            if (term | trunc).any():
+                env.reset(seed=[12, 13])
+    finally:
+        env.close()

@@ -6,6 +6,15 @@
 This part of the package needs no torch.
 """
 
+import os
+
+# grpcio's fork handlers, on by default, break this process's open channels when it starts a
+# subprocess (an open grpcio bug since 1.81: epoll EBADF after subprocess.Popen; here ffmpeg's
+# pipe broke while `eval` wrote its videos beside an open stream). HCG only ever forks to exec
+# (ffmpeg, the server, Ray), the case for which gRPC documents turning the handlers off. It
+# must be set before grpc is first imported; a user's own setting wins.
+os.environ.setdefault("GRPC_ENABLE_FORK_SUPPORT", "false")
+
 from hcg.client import Batch, Client, HcgError
 from hcg.envs import ENV_ID, HcgEnv, HcgVectorEnv, make_vec
 

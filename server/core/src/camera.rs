@@ -17,6 +17,12 @@ use crate::error::CoreError;
 use crate::osmesa::{self, OsMesaContext};
 use crate::readback::{self, DepthConvention};
 
+/// How many private OSMesa copies serve render slots past 0 (see `osmesa`): 0 until an env
+/// of slot 1 or later exists, or when the copies could not be loaded.
+pub fn loaded_render_copies() -> usize {
+    osmesa::loaded_copies()
+}
+
 /// Per-pixel class. The numeric values are the observation's mask convention for 0 and 1.
 #[repr(u8)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -163,13 +169,15 @@ pub struct Renderer {
 unsafe impl Send for Renderer {}
 
 impl Renderer {
-    pub fn new(size: u32, near_m: f64, far_m: f64) -> Result<Self, CoreError> {
+    /// `slot` picks the OSMesa copy the context lives in (`osmesa`'s render slots): envs that
+    /// different threads step at the same time should get different slots.
+    pub fn new(size: u32, near_m: f64, far_m: f64, slot: usize) -> Result<Self, CoreError> {
         let n = (size * size) as usize;
         Ok(Self {
             gl: None,
             // MuJoCo draws into its own offscreen framebuffer (the model's offwidth x
             // offheight); the context's default framebuffer is only there to make it current.
-            osmesa: OsMesaContext::new(1)?,
+            osmesa: OsMesaContext::new(1, slot)?,
             size,
             near_m,
             far_m,

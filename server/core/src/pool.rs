@@ -118,8 +118,15 @@ impl EnvPool {
                 reason: "no objects in that split".into(),
             });
         }
-        let envs = (0..cfg.num_envs)
-            .map(|i| Env::with_catalogue(i, cfg.env.clone(), deps_dir, objects.clone()))
+        // Rayon splits the envs into contiguous runs, one per thread, so giving each run its
+        // own render slot lets the threads rasterize without waiting for one another.
+        let slots = threads.current_num_threads().max(1);
+        let n = cfg.num_envs;
+        let envs = (0..n)
+            .map(|i| {
+                let slot = i * slots / n;
+                Env::with_catalogue(i, cfg.env.clone(), deps_dir, objects.clone(), slot)
+            })
             .collect::<Result<Vec<_>, _>>()?;
         let b = cfg.num_envs;
         let batch = Batch {

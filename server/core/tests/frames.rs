@@ -23,9 +23,10 @@ mod common;
 use std::fmt::Write as _;
 
 use common::env_with;
-use hcg_core::EnvConfig;
-use hcg_core::camera::{Frame, Label};
+use hcg_core::camera::{Frame, Label, loaded_render_copies};
+use hcg_core::objects::catalogue;
 use hcg_core::scripted::TopDownGrasp;
+use hcg_core::{Env, EnvConfig};
 
 const FIXTURE: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
@@ -142,4 +143,53 @@ fn frames_match_the_stored_digests() {
         w.len(),
         g.len()
     );
+}
+
+/// An env in render slot 1 draws through a private copy of libOSMesa (its own llvmpipe screen,
+/// so threads need not wait for each other's frames): every pixel's depth bits and label equal
+/// those of the same scene drawn in slot 0, the linked library, on each frame of a few
+/// scripted episodes.
+#[test]
+fn a_second_render_slot_draws_the_same_frames() {
+    let cfg = EnvConfig {
+        grasp_trigger_points: 0,
+        ..Default::default()
+    };
+    let deps = hcg_core::deps_dir();
+    let objects = std::sync::Arc::new(catalogue(cfg.object_set, cfg.split, &deps).unwrap());
+    let mut envs: Vec<Env> = (0..2)
+        .map(|slot| Env::with_catalogue(0, cfg.clone(), &deps, objects.clone(), slot).unwrap())
+        .collect();
+    assert!(
+        loaded_render_copies() >= 1,
+        "slot 1 fell back to the linked library (see the server's log for why)"
+    );
+    let same = |a: &Frame, b: &Frame| {
+        a.labels == b.labels
+            && a.depth_m
+                .iter()
+                .zip(&b.depth_m)
+                .all(|(x, y)| x.to_bits() == y.to_bits())
+    };
+    for seed in 0..6 {
+        let mut policies = [TopDownGrasp::new(0), TopDownGrasp::new(0)];
+        for env in envs.iter_mut() {
+            env.reset(2000 + seed).unwrap();
+        }
+        assert!(same(envs[0].frame(), envs[1].frame()), "seed {seed}, reset");
+        for step in 1..=STEPS {
+            let mut done = false;
+            for (env, policy) in envs.iter_mut().zip(&mut policies) {
+                let (a, g) = policy.act(env);
+                done |= env.step(&a, g).unwrap().done;
+            }
+            assert!(
+                same(envs[0].frame(), envs[1].frame()),
+                "seed {seed}, step {step}"
+            );
+            if done {
+                break;
+            }
+        }
+    }
 }

@@ -19,7 +19,7 @@ fn check_set(set: ObjectSet) {
     };
     for obj in objects {
         let mut env =
-            Env::with_catalogue(0, cfg.clone(), &deps, Arc::new(vec![obj.clone()])).unwrap();
+            Env::with_catalogue(0, cfg.clone(), &deps, Arc::new(vec![obj.clone()]), 0).unwrap();
         env.reset(17)
             .unwrap_or_else(|e| panic!("{}: {e}", obj.name));
         let rest = env.objects()[0].world_from_object;

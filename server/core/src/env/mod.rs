@@ -113,15 +113,17 @@ impl Env {
                 reason: "this object set has no objects in that split".into(),
             });
         }
-        Self::with_catalogue(id, cfg, deps_dir, Arc::new(objects))
+        Self::with_catalogue(id, cfg, deps_dir, Arc::new(objects), 0)
     }
 
-    /// Like `new`, sharing an already loaded catalogue.
+    /// Like `new`, sharing an already loaded catalogue, rendering in OSMesa render slot
+    /// `render_slot` (`camera::Renderer::new`).
     pub fn with_catalogue(
         id: usize,
         cfg: EnvConfig,
         deps_dir: &Path,
         catalogue: Arc<Vec<ObjectModel>>,
+        render_slot: usize,
     ) -> Result<Self, CoreError> {
         cfg.validate()?;
         route_mujoco_logs();
@@ -134,7 +136,7 @@ impl Env {
         Ok(Self {
             id,
             intrinsics: Intrinsics::from_fov(cfg.image_size, cfg.fov_deg),
-            renderer: Renderer::new(cfg.image_size, cfg.near_m, cfg.far_m)?,
+            renderer: Renderer::new(cfg.image_size, cfg.near_m, cfg.far_m, render_slot)?,
             frame: Frame::new(cfg.image_size),
             cloud_cfg,
             deps_dir: deps_dir.to_path_buf(),
