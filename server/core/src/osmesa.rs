@@ -110,13 +110,14 @@ fn linked_path() -> Result<CString, String> {
 
 /// Loads one more private copy of the linked libOSMesa. The copy is an anonymous memory file
 /// (a new inode, so the loader maps it anew instead of returning the loaded library), kept
-/// open for the life of the process so that its `/proc/self/fd` name stays unique.
+/// open for the life of the process (closed on exec) so that its `/proc/self/fd` name stays
+/// unique.
 fn load_copy() -> Result<Library, String> {
     let path = linked_path()?;
     let bytes = std::fs::read(path.to_string_lossy().as_ref())
         .map_err(|e| format!("reading {}: {e}", path.to_string_lossy()))?;
     // SAFETY: a plain system call with a NUL-terminated name.
-    let fd = unsafe { libc::memfd_create(c"hcg-osmesa-copy".as_ptr(), 0) };
+    let fd = unsafe { libc::memfd_create(c"hcg-osmesa-copy".as_ptr(), libc::MFD_CLOEXEC) };
     if fd < 0 {
         return Err(format!("memfd_create: {}", std::io::Error::last_os_error()));
     }
