@@ -72,6 +72,9 @@ impl Batch {
     }
 }
 
+/// Pools made in this process so far (where the next one's render slots start).
+static POOLS_MADE: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
 pub struct EnvPool {
     envs: Vec<Env>,
     episodes: Vec<u64>,
@@ -119,12 +122,15 @@ impl EnvPool {
             });
         }
         // Rayon splits the envs into contiguous runs, one per thread, so giving each run its
-        // own render slot lets the threads rasterize without waiting for one another.
+        // own render slot lets the threads rasterize without waiting for one another; each
+        // new pool starts one slot further, so small pools stepped side by side (a server's
+        // clients) do not all land in slot 0.
         let slots = threads.current_num_threads().max(1);
+        let first = POOLS_MADE.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let n = cfg.num_envs;
         let envs = (0..n)
             .map(|i| {
-                let slot = i * slots / n;
+                let slot = (first + i * slots / n) % slots;
                 Env::with_catalogue(i, cfg.env.clone(), deps_dir, objects.clone(), slot)
             })
             .collect::<Result<Vec<_>, _>>()?;
