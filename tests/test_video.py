@@ -15,8 +15,9 @@ from hcg.video import BANNER_PX, episode_frames, read_frames, record_episodes, w
 FORWARD = np.array([0, 0, 0.1, 0, 0, 0], np.float32)
 
 
-def test_recorded_episodes_decode_to_their_frames(server, tmp_path):
-    env = hcg.make_vec(
+def small_env(server):
+    """Two small envs (3 obstacles at most, 64 px) with wrist and overview pictures."""
+    return hcg.make_vec(
         server.address,
         2,
         seed=0,
@@ -25,6 +26,10 @@ def test_recorded_episodes_decode_to_their_frames(server, tmp_path):
         image_size=64,
         render_kinds=("rgb", "overview"),
     )
+
+
+def test_recorded_episodes_decode_to_their_frames(server, tmp_path):
+    env = small_env(server)
     try:
         episodes = record_episodes(
             env, lambda obs, info, active: (np.tile(FORWARD, (2, 1)), None), [12, 13]
@@ -67,15 +72,7 @@ def test_videos_written_beside_an_open_stream_leave_it_working(server, tmp_path)
     streams. With grpcio's fork handlers on, its default, the stream's epoll descriptor and
     ffmpeg's pipe broke within a few dozen such writes (EBADF, then a broken pipe);
     ``import hcg`` turns the handlers off, as gRPC advises for fork + exec."""
-    env = hcg.make_vec(
-        server.address,
-        2,
-        seed=0,
-        max_obstacles=3,
-        num_points=256,
-        image_size=64,
-        render_kinds=("rgb", "overview"),
-    )
+    env = small_env(server)
     still = [np.zeros((16, 16, 3), np.uint8)] * 4
     try:
         env.reset(seed=[12, 13])

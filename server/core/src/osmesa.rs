@@ -70,8 +70,11 @@ fn library(slot: usize) -> &'static Library {
         return &LINKED;
     }
     let mut copies = COPIES.lock().unwrap_or_else(|e| e.into_inner());
+    // The library's bytes, read once for all the copies this call loads.
+    let mut bytes: Option<Result<Vec<u8>, String>> = None;
     while copies.len() < slot {
-        let loaded = match load_copy() {
+        let image = bytes.get_or_insert_with(read_linked);
+        let loaded = match image.as_deref().map_err(Clone::clone).and_then(load_copy) {
             Ok(lib) => Some(&*Box::leak(Box::new(lib))),
             Err(e) => {
                 warn_once(&e);
@@ -108,14 +111,18 @@ fn linked_path() -> Result<CString, String> {
     Ok(unsafe { CStr::from_ptr(info.dli_fname) }.to_owned())
 }
 
+/// The linked libOSMesa's file, as bytes.
+fn read_linked() -> Result<Vec<u8>, String> {
+    let path = linked_path()?;
+    std::fs::read(path.to_string_lossy().as_ref())
+        .map_err(|e| format!("reading {}: {e}", path.to_string_lossy()))
+}
+
 /// Loads one more private copy of the linked libOSMesa. The copy is an anonymous memory file
 /// (a new inode, so the loader maps it anew instead of returning the loaded library), kept
 /// open for the life of the process (closed on exec) so that its `/proc/self/fd` name stays
 /// unique.
-fn load_copy() -> Result<Library, String> {
-    let path = linked_path()?;
-    let bytes = std::fs::read(path.to_string_lossy().as_ref())
-        .map_err(|e| format!("reading {}: {e}", path.to_string_lossy()))?;
+fn load_copy(bytes: &[u8]) -> Result<Library, String> {
     // SAFETY: a plain system call with a NUL-terminated name.
     let fd = unsafe { libc::memfd_create(c"hcg-osmesa-copy".as_ptr(), libc::MFD_CLOEXEC) };
     if fd < 0 {
