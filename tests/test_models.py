@@ -32,6 +32,7 @@ from hcg.models import (  # noqa: E402
     option_loss,
     pack_groups,
     panda_gripper_points,
+    plan_pose_features,
     points_in_plan_frames,
     pose6_to_matrix,
     pose_loss,
@@ -270,9 +271,10 @@ def test_acting_networks_ignore_time_unless_asked(config):
     assert not torch.allclose(a.action, b.action)
 
 
-def test_plan_encoder_ignores_padded_steps(config):
+@pytest.mark.parametrize("plan_poses", [False, True])
+def test_plan_encoder_ignores_padded_steps(config, plan_poses):
     torch.manual_seed(0)
-    encoder = PlanEncoder(config)
+    encoder = PlanEncoder(dataclasses.replace(config, plan_poses=plan_poses))
     x = make_batch(seed=4)
     with torch.no_grad():
         z = encoder(x["points"], x["ee_from_plan"], x["plan_length"])
@@ -290,6 +292,54 @@ def test_plan_encoder_ignores_padded_steps(config):
         torch.testing.assert_close(encoder(x["points"], junk, length_u32), z, rtol=0, atol=1e-6)
         empty = encoder(x["points"], x["ee_from_plan"], torch.zeros(B, dtype=torch.long))
         assert torch.equal(empty, torch.zeros_like(empty))
+
+
+def test_plan_pose_features_name_each_pose_its_time_and_the_grasp():
+    x = make_batch(seed=6)
+    f = plan_pose_features(x["ee_from_plan"], x["plan_length"], 50)
+    assert f.shape == (B, K, 11)
+    plan = x["ee_from_plan"]
+    torch.testing.assert_close(f[..., 0:3], plan[..., :3, 0])  # the rotation's first column
+    torch.testing.assert_close(f[..., 3:6], plan[..., :3, 1])  # and its second
+    torch.testing.assert_close(f[..., 6:9], plan[..., :3, 3] / 0.1)
+    torch.testing.assert_close(f[0, :, 9], torch.arange(K) / 50.0)
+    last = f[..., 10]
+    assert last[0].tolist() == [0, 0, 0, 0, 1] and last[1].tolist() == [0, 1, 0, 0, 0]
+
+
+def test_the_plan_encoder_reads_the_plan_poses_only_with_plan_poses(config, monkeypatch):
+    import hcg.models.hcg as hcg_models
+
+    x = make_batch(seed=8)
+    real = hcg_models.plan_pose_features
+    for flag in (False, True):
+        torch.manual_seed(0)
+        encoder = PlanEncoder(dataclasses.replace(config, plan_poses=flag))
+        with torch.no_grad():
+            z = encoder(x["points"], x["ee_from_plan"], x["plan_length"])
+            monkeypatch.setattr(
+                hcg_models, "plan_pose_features", lambda *a: torch.zeros_like(real(*a))
+            )
+            z_blind = encoder(x["points"], x["ee_from_plan"], x["plan_length"])
+            monkeypatch.setattr(hcg_models, "plan_pose_features", real)
+        assert torch.equal(z, z_blind) != flag
+
+
+def test_the_policy_reads_the_hand_motion_only_with_policy_odometry(config):
+    x = make_batch(seed=9)
+    z = torch.randn(B, config.z_dim)
+    moved = pose6_to_matrix(torch.tensor([[0.03, 0.0, 0.02, 0.0, 0.0, 0.2]] * B))
+    for flag in (False, True):
+        torch.manual_seed(0)
+        policy = PlanConditionedPolicy(dataclasses.replace(config, policy_odometry=flag))
+        with torch.no_grad():
+            still = policy(x["points"], x["joints"], x["remaining"], z)
+            same = policy(
+                x["points"], x["joints"], x["remaining"], z, None, torch.eye(4).expand(B, 4, 4)
+            )
+            after = policy(x["points"], x["joints"], x["remaining"], z, None, moved)
+        torch.testing.assert_close(same.action, still.action)
+        assert torch.allclose(after.action, still.action) != flag
 
 
 def test_points_in_plan_frames_applies_the_inverse_plan_poses():

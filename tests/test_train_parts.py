@@ -11,6 +11,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from hcg.models import pose6_to_matrix  # noqa: E402
 from hcg.train.agent import Agent, imagine_latent_plans  # noqa: E402
 from hcg.train.config import load  # noqa: E402
 from hcg.train.data import ExpertSteps, resample_plan, split_episodes  # noqa: E402
@@ -44,6 +45,7 @@ def blank_steps(points, episode, step, plan_length) -> ExpertSteps:
         joints=torch.zeros(n, 9),
         remaining=torch.zeros(n, dtype=torch.int64),
         action=torch.zeros(n, 6),
+        executed=torch.zeros(n, 6),
         goal=torch.zeros(n, 6),
         grasp=torch.zeros(n),
         steps_to_go=torch.zeros(n),
@@ -79,6 +81,70 @@ def test_held_latents_come_from_earlier_steps_of_the_same_episode():
         assert torch.equal(b["plan_joints"], part.joints[src])
         assert torch.equal(b["plan_remaining"], part.remaining[src])
         assert (lag > 0).any() and (lag <= part.step[idx]).all()
+
+
+def test_a_held_latent_comes_with_the_hand_motion_since_it_was_chosen():
+    # One episode of 6 steps, each commanding 1 cm along x and a tenth of a radian about z.
+    n = 6
+    steps = blank_steps(
+        torch.zeros(n, 8, 4), torch.zeros(n, dtype=torch.int64), torch.arange(n), torch.ones(n)
+    )
+    steps.executed[:, 0], steps.executed[:, 5] = 0.01, 0.1
+    idx, start = torch.tensor([4, 4, 2, 5]), torch.tensor([4, 1, 0, 0])
+    motion = steps.hand_motion(start, idx)
+    want = np.eye(4)
+    for lag, got in zip((idx - start).tolist(), motion.numpy(), strict=True):
+        pose = np.eye(4)
+        for _ in range(lag):  # each step moves in the frame the previous one reached
+            c, s = np.cos(0.1), np.sin(0.1)
+            step = np.array([[c, -s, 0, 0.01], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+            pose = pose @ step
+        np.testing.assert_allclose(got, pose, atol=1e-6)
+    assert torch.equal(motion[0], torch.eye(4)) and not np.allclose(motion[1].numpy(), want)
+    # A batch carries it: identity without a held latent, the composition with one.
+    b = steps.batch(idx, torch.device("cpu"), start)
+    torch.testing.assert_close(b["latent_from_ee"], motion)
+    assert torch.equal(
+        steps.batch(idx, torch.device("cpu"))["latent_from_ee"], torch.eye(4).expand(4, 4, 4)
+    )
+
+
+def test_the_agent_composes_its_actions_since_each_latent(monkeypatch):
+    config = load("cpu-small", ["online.replan_every=3", "online.option_threshold=2.0"])
+    nets = seeded_networks(config.model_config(), 0).eval()
+    agent = Agent(nets, "hcg", config, 2, torch.device("cpu"), seed=1)
+    agent.begin(np.ones(2, bool))
+    motion = np.eye(4)
+    for t in range(4):
+        actions, _ = agent.act(synthetic_obs(2, seed=t), {}, env=None)
+        if t % 3 == 0:
+            motion = np.eye(4)  # a new latent on this step: the hand has not moved since
+        motion = motion @ pose6_to_matrix(torch.as_tensor(actions[0], dtype=torch.float64)).numpy()
+        np.testing.assert_allclose(agent.latent_from_ee[0], motion, atol=1e-5)
+    agent.begin(np.array([True, False]))
+    assert np.array_equal(agent.latent_from_ee[0], np.eye(4))
+    assert not np.allclose(agent.latent_from_ee[1], np.eye(4))
+
+
+def test_networks_of_an_older_layout_are_refused_with_what_to_do(tmp_path):
+    import dataclasses
+
+    from hcg.train.networks import load_networks, save_networks
+
+    config = load("cpu-small").model_config()
+    flags = {"plan_poses": not config.plan_poses, "policy_odometry": not config.policy_odometry}
+    older = dataclasses.replace(config, **flags)
+    save_networks(seeded_networks(older, 0), tmp_path / "models.pt", {"policy": True})
+    with pytest.raises(ValueError, match="another layout than this hcg's cpu_small preset"):
+        load_networks(config, tmp_path / "models.pt", torch.device("cpu"))
+    # The run's model_options (what the message says to add to its config.json) give that
+    # layout back.
+    again = load("cpu-small", [f"model_options={json.dumps(flags)}"]).model_config()
+    assert again == older
+    nets, trained = load_networks(again, tmp_path / "models.pt", torch.device("cpu"))
+    assert trained == {"policy": True}
+    with pytest.raises(ValueError, match="unknown model option 'plan_pose'"):
+        load("cpu-small", ['model_options={"plan_pose": false}']).model_config()
 
 
 def test_episode_targets_by_hand():

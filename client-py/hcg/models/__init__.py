@@ -15,6 +15,7 @@ from hcg.models.hcg import (
     PolicyOutput,
     SingleObjectPolicy,
     StateEncoder,
+    plan_pose_features,
     points_in_plan_frames,
     target_only_points,
 )
@@ -63,6 +64,7 @@ __all__ = [
     "pack_groups",
     "panda_gripper_points",
     "pose6_to_matrix",
+    "plan_pose_features",
     "points_in_plan_frames",
     "pose_loss",
     "rotation_loss",

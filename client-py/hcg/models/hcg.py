@@ -59,6 +59,16 @@ class HCGConfig:
     # would feed them a time they never saw. The critic and option classifier always see it (the
     # value of a state depends on the time left).
     policy_time: bool = False
+    # Does the plan encoder's head also read each plan pose itself (``plan_pose_features``)?
+    # Without them the poses reach z only through the moved clouds, each max-pooled, and at
+    # cpu_small's 64 plan points a trained policy's turn toward the grasp came out nearly
+    # unrelated to its expert's (README, "Plan poses").
+    plan_poses: bool = False
+    # Does the plan-conditioned policy read how the hand moved since its latent was chosen
+    # (``hand_motion_features``)? The latent is held up to ``replan_every`` - 1 steps and
+    # describes the plan in the hand frame of the step it was chosen at; without this the
+    # policy has to infer from the cloud alone how far along that plan it already is.
+    policy_odometry: bool = False
 
     @classmethod
     def paper(cls) -> HCGConfig:
@@ -172,13 +182,43 @@ class StateEncoder(nn.Module):
         return self.pointnet(points[..., :3], features, groups)
 
 
+PLAN_POSE_FEATURES = 11  # per plan step: two rotation columns, translation, time, last flag
+PLAN_TRANSLATION_SCALE_M = 0.1  # plan translations are fed in units of 10 cm
+
+
+def plan_pose_features(ee_from_plan: torch.Tensor, plan_length: torch.Tensor, horizon: int):
+    """Each plan pose (B, K, 4, 4), ``ee`` frame, as numbers a network reads well -> (B, K, 11):
+    the first two columns of its rotation (a continuous 6-d rotation code), its translation in
+    units of 10 cm, the step's time k / horizon and a flag on the plan's last pose (the grasp)."""
+    b, k = ee_from_plan.shape[:2]
+    rotation = ee_from_plan[..., :3, :2].transpose(-1, -2).reshape(b, k, 6)
+    translation = ee_from_plan[..., :3, 3] / PLAN_TRANSLATION_SCALE_M
+    step = torch.arange(k, device=ee_from_plan.device)
+    time = (step.to(ee_from_plan.dtype) / float(horizon)).expand(b, k)
+    last = plan_length.to(device=ee_from_plan.device, dtype=torch.long).reshape(b, 1) - 1
+    is_last = (step.reshape(1, k) == last).to(ee_from_plan.dtype)
+    return torch.cat([rotation, translation, time[..., None], is_last[..., None]], dim=-1)
+
+
+HAND_MOTION_FEATURES = 9  # two rotation columns and the translation
+
+
+def hand_motion_features(latent_from_ee: torch.Tensor) -> torch.Tensor:
+    """The hand's pose (B, 4, 4) in the hand frame of the step its latent was chosen at, as
+    (B, 9): the first two rotation columns and the translation in units of 10 cm."""
+    b = latent_from_ee.shape[0]
+    rotation = latent_from_ee[:, :3, :2].transpose(-1, -2).reshape(b, 6)
+    return torch.cat([rotation, latent_from_ee[:, :3, 3] / PLAN_TRANSLATION_SCALE_M], dim=-1)
+
+
 class PlanEncoder(nn.Module):
     """Embeds an expert plan into z (B, z_dim). The current cloud is moved into each plan
     waypoint's frame (inverse of ``ee_from_plan[k]`` applied to xyz), giving a cloud trajectory.
     A local PointNet encodes each step; a global PointNet (with a time channel k / horizon)
     max-pools over every point of every valid step. Per step, [local, global] goes through an
     MLP to z_dim, then z is the max over the valid steps. GroupNorm statistics are per step
-    cloud, so padded steps (index >= plan_length) cannot change z. An empty plan gives z = 0."""
+    cloud, so padded steps (index >= plan_length) cannot change z. An empty plan gives z = 0.
+    With ``config.plan_poses`` the head also reads each step's pose (``plan_pose_features``)."""
 
     def __init__(self, config: HCGConfig):
         super().__init__()
@@ -186,8 +226,11 @@ class PlanEncoder(nn.Module):
         groups = config.encoder.norm_groups
         self.local = PointwiseMLP(4, config.plan_local_widths, groups)
         self.global_ = PointwiseMLP(5, config.plan_global_widths, groups)
+        poses = PLAN_POSE_FEATURES if config.plan_poses else 0
         self.head = mlp(
-            self.local.out_channels + self.global_.out_channels, config.plan_hidden, config.z_dim
+            self.local.out_channels + self.global_.out_channels + poses,
+            config.plan_hidden,
+            config.z_dim,
         )
 
     def forward(
@@ -214,7 +257,11 @@ class PlanEncoder(nn.Module):
         local = per_step(self.local, torch.cat([xyz, mask], dim=-1))
         global_steps = per_step(self.global_, torch.cat([xyz, mask, time], dim=-1))
         global_ = masked_max(global_steps, valid)  # max over every point of every valid step
-        fused = torch.cat([local, global_.unsqueeze(1).expand(b, k, -1)], dim=-1)
+        fused = [local, global_.unsqueeze(1).expand(b, k, -1)]
+        if self.config.plan_poses:
+            plan = ee_from_plan.to(points.dtype)
+            fused.append(plan_pose_features(plan, plan_length, self.config.horizon))
+        fused = torch.cat(fused, dim=-1)
         return masked_max(self.head(fused), valid)
 
 
@@ -248,15 +295,18 @@ def policy_output(out: torch.Tensor) -> PolicyOutput:
 
 
 class PlanConditionedPolicy(nn.Module):
-    """The low-level policy: (state feature, remaining time if ``policy_time``, z) ->
-    ``PolicyOutput`` (action, goal pose, grasp logit, plan steps to go)."""
+    """The low-level policy: (state feature, remaining time if ``policy_time``, z, the hand's
+    motion since z was chosen if ``policy_odometry``) -> ``PolicyOutput`` (action, goal pose,
+    grasp logit, plan steps to go). ``latent_from_ee`` (B, 4, 4) is that motion; None means
+    none (z chosen on this step)."""
 
     def __init__(self, config: HCGConfig):
         super().__init__()
         self.config = config
         self.encoder = StateEncoder(config, use_time=config.policy_time)
+        motion = HAND_MOTION_FEATURES if config.policy_odometry else 0
         self.head = mlp(
-            self.encoder.feature_dim + 1 + config.z_dim, config.policy_hidden, POLICY_OUT
+            self.encoder.feature_dim + 1 + config.z_dim + motion, config.policy_hidden, POLICY_OUT
         )
 
     def forward(
@@ -266,14 +316,27 @@ class PlanConditionedPolicy(nn.Module):
         remaining: torch.Tensor,
         z: torch.Tensor,
         groups: Groups | None = None,
+        latent_from_ee: torch.Tensor | None = None,
     ) -> PolicyOutput:
-        return self.act(self.encoder(points, joints, remaining, groups), remaining, z)
+        state = self.encoder(points, joints, remaining, groups)
+        return self.act(state, remaining, z, latent_from_ee)
 
-    def act(self, state: torch.Tensor, remaining: torch.Tensor, z: torch.Tensor) -> PolicyOutput:
+    def act(
+        self,
+        state: torch.Tensor,
+        remaining: torch.Tensor,
+        z: torch.Tensor,
+        latent_from_ee: torch.Tensor | None = None,
+    ) -> PolicyOutput:
         """The head alone, on an encoded state (B, F): several latents per state reuse one
         encoder pass."""
-        t = self.encoder.time(remaining, state.dtype)
-        return policy_output(self.head(torch.cat([state, t, z], dim=-1)))
+        inputs = [state, self.encoder.time(remaining, state.dtype), z]
+        if self.config.policy_odometry:
+            if latent_from_ee is None:
+                latent_from_ee = torch.eye(4, dtype=state.dtype, device=state.device)
+                latent_from_ee = latent_from_ee.expand(state.shape[0], 4, 4)
+            inputs.append(hand_motion_features(latent_from_ee.to(state.dtype)))
+        return policy_output(self.head(torch.cat(inputs, dim=-1)))
 
 
 class PlanSampler(nn.Module):

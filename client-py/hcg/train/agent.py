@@ -98,6 +98,9 @@ class Agent:
         self.num_envs = num_envs
         z_dim = nets.config.z_dim if nets is not None else 1
         self.z = torch.zeros(num_envs, z_dim, device=device)
+        # The hand's pose in the hand frame of the step each env's latent was chosen at: its
+        # commanded actions since then composed (what ``policy_odometry`` reads).
+        self.latent_from_ee = np.tile(np.eye(4, dtype=np.float32), (num_envs, 1, 1))
         self.t = np.zeros(num_envs, np.int64)  # steps acted in the current episode
         self.switched = np.zeros(num_envs, bool)
         # Online exploration: an episode may switch at a random point of the option window,
@@ -113,6 +116,7 @@ class Agent:
         self.t[mask] = 0
         self.switched[mask] = False
         self.z[torch.as_tensor(mask.copy(), device=self.device)] = 0.0
+        self.latent_from_ee[mask] = np.eye(4, dtype=np.float32)
         for i in np.flatnonzero(mask):
             self.plans[i] = None
             window = self.online.option_window
@@ -141,6 +145,10 @@ class Agent:
             actions[rows], grasp[rows] = self._policy_actions(rows, obs)
             self.network_s += time.perf_counter() - started
             self.network_calls += 1
+            moves = pose6_to_matrix(torch.as_tensor(actions[rows], dtype=torch.float64))
+            self.latent_from_ee[rows] = (self.latent_from_ee[rows] @ moves.numpy()).astype(
+                np.float32
+            )
         self.t[rows] += 1
         return actions, grasp
 
@@ -163,6 +171,7 @@ class Agent:
             return
         started = time.perf_counter()
         self.z[torch.as_tensor(need, device=self.device)] = self.choose_latents(obs, need)[0]
+        self.latent_from_ee[need] = np.eye(4, dtype=np.float32)
         self.network_s += time.perf_counter() - started
 
     def choose_latents(self, obs: dict, rows: np.ndarray):
@@ -207,6 +216,7 @@ class Agent:
             torch.as_tensor(lengths, device=self.device),
         )
         self.z[torch.as_tensor(idx, device=self.device)] = z
+        self.latent_from_ee[idx] = np.eye(4, dtype=np.float32)
         self.network_s += time.perf_counter() - started
 
     # -- actions -------------------------------------------------------------------------------
@@ -224,7 +234,8 @@ class Agent:
         if self.mode == "zero_latent":
             z = torch.zeros_like(z)
         groups = nets.policy.encoder.groups(points)  # shared with the option classifier
-        out = nets.policy(points, joints, remaining, z, groups)
+        motion = torch.as_tensor(self.latent_from_ee[rows], device=self.device)
+        out = nets.policy(points, joints, remaining, z, groups, motion)
         action, logit = out.action, out.grasp_logit
         if self.mode in SWITCHING:
             self._update_switch(rows, points, joints, remaining, out.steps_to_go, groups)
@@ -289,7 +300,8 @@ def imagine_latent_plans(
     paths = [(pose @ tcp)[:, :3]]
     goals = None
     for _ in range(steps):
-        action, goal = nets.policy(points, joints, remaining, z)[:2]
+        motion = torch.linalg.solve(world_from_ee0, pose)  # latent_from_ee: the plan's start
+        action, goal = nets.policy(points, joints, remaining, z, None, motion)[:2]
         if goals is None:
             goals = pose @ pose6_to_matrix(goal)
         step = pose6_to_matrix(action)  # ee_from_next

@@ -169,6 +169,9 @@ class EvalConfig:
 class TrainConfig:
     preset: str = "cpu-small"
     model: str = "cpu_small"  # an HCGConfig preset
+    # HCGConfig fields laid over that preset, e.g. {"plan_poses": false} for the layout before
+    # the plan encoder read its poses (an ablation; a run keeps them in its config.json).
+    model_options: dict = field(default_factory=dict)
     device: str = "auto"  # "auto": cuda when available, else cpu
     seed: int = 0
     threads: int = 0  # torch CPU threads; 0 leaves torch's default
@@ -187,7 +190,15 @@ class TrainConfig:
     def model_config(self):
         from hcg.models import HCGConfig
 
-        return HCGConfig.preset(self.model)
+        base = HCGConfig.preset(self.model)
+        known = {f.name: f for f in dataclasses.fields(HCGConfig) if f.name != "encoder"}
+        options = {}
+        for key, value in self.model_options.items():
+            if key not in known:
+                raise ValueError(f"unknown model option {key!r}; known: {sorted(known)}")
+            default = getattr(base, key)
+            options[key] = tuple(value) if isinstance(default, tuple) else value
+        return dataclasses.replace(base, **options)
 
 
 SECTIONS = {

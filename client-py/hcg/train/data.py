@@ -13,6 +13,7 @@ import torch
 
 from hcg.data import ExpertDataset
 from hcg.models.hcg import target_only_points
+from hcg.models.losses import pose6_to_matrix
 from hcg.models.pointnet2 import PointNet2Config, pack_groups, sample_groups
 
 PLAN_FIELDS = ("ee_from_plan", "plan_length")  # gathered from a batch's plan steps
@@ -34,6 +35,7 @@ class ExpertSteps:
     joints: torch.Tensor  # (N, 9)
     remaining: torch.Tensor  # (N,) int64
     action: torch.Tensor  # (N, 6) the expert's action
+    executed: torch.Tensor  # (N, 6) the action the hand was commanded on this step
     goal: torch.Tensor  # (N, 6) the expert's grasp pose from the current hand
     grasp: torch.Tensor  # (N,) float32, 1 where the expert grasps on this step
     steps_to_go: torch.Tensor  # (N,) float32, the expert's plan steps left before the grasp
@@ -68,6 +70,19 @@ class ExpertSteps:
                 out[key] = (
                     out[name] if plan_idx is None else getattr(self, name)[plan_idx].to(device)
                 )
+        out["latent_from_ee"] = self.hand_motion(src, idx).to(device)
+        return out
+
+    def hand_motion(self, start: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """The hand's pose at steps ``idx`` in the hand frame of the same episode's steps
+        ``start`` (<= idx): the commanded actions of steps start .. idx - 1 composed, as the
+        agent composes its own between replans -> (B, 4, 4)."""
+        out = torch.eye(4).expand(len(idx), 4, 4).clone()
+        lag = idx - start
+        for j in range(int(lag.max()) if len(idx) else 0):
+            moving = j < lag
+            step = pose6_to_matrix(self.executed[torch.minimum(start + j, idx)])
+            out = torch.where(moving[:, None, None], out @ step, out)
         return out
 
     def earlier(self, idx: torch.Tensor, max_lag: int, generator: torch.Generator) -> torch.Tensor:
@@ -118,6 +133,7 @@ def _append_episode(parts: dict, ep: dict, i: int, plan_steps: int) -> None:
     parts["joints"].append(ep["joints"].astype(np.float32))
     parts["remaining"].append(ep["remaining"].astype(np.int64))
     parts["action"].append(ep["expert_action"].astype(np.float32))
+    parts["executed"].append(ep["executed_action"].astype(np.float32))
     parts["goal"].append(ep["expert_goal"].astype(np.float32))
     parts["grasp"].append(ep["expert_grasp"].astype(np.float32))
     parts["steps_to_go"].append(ep["plan_length"].astype(np.float32))

@@ -81,5 +81,21 @@ def load_networks(
 ) -> tuple[Networks, dict[str, bool]]:
     nets = Networks(config)
     data = load_checkpoint(path)
-    nets.load_state_dict(data["state"])
+    try:
+        nets.load_state_dict(data["state"])
+    except RuntimeError as e:
+        raise ValueError(
+            f"{path} holds networks of another layout than this hcg's {config_name(config)} "
+            "preset. Runs trained before the plan encoder read its plan poses and the policy "
+            "its hand motion have the older layout: add "
+            '"model_options": {"plan_poses": false, "policy_odometry": false} to the run\'s '
+            f"config.json, or train it again. {e}"
+        ) from None
     return nets.to(device), data["trained"]
+
+
+def config_name(config: HCGConfig) -> str:
+    for name in ("cpu_small", "paper"):
+        if config == HCGConfig.preset(name):
+            return name
+    return "custom"

@@ -93,7 +93,7 @@ def batch_groups(nets: Networks, b: dict, key: str = "groups") -> Groups | None:
 
 def imitation_loss(policy: nn.Module, z: torch.Tensor, b: dict, config: TrainConfig, groups=None):
     """L_traj of a plan-conditioned policy given latents ``z``."""
-    out = policy(b["points"], b["joints"], b["remaining"], z, groups)
+    out = policy(b["points"], b["joints"], b["remaining"], z, groups, b.get("latent_from_ee"))
     return trajectory_loss(out, b, config)
 
 
@@ -102,7 +102,10 @@ def policy_loss(nets: Networks, b: dict, config: TrainConfig):
     L_traj(z_phi, pi)."""
     z_theta = nets.plan_encoder(b["plan_points"], b["ee_from_plan"], b["plan_length"])
     state = nets.policy.encoder(b["points"], b["joints"], b["remaining"], batch_groups(nets, b))
-    l_theta, parts = trajectory_loss(nets.policy.act(state, b["remaining"], z_theta), b, config)
+    motion = b.get("latent_from_ee")
+    l_theta, parts = trajectory_loss(
+        nets.policy.act(state, b["remaining"], z_theta, motion), b, config
+    )
     # The sampler encodes the state where the latent was chosen, as the agent replans there.
     z_phi, mu, logvar = nets.sampler(
         b["plan_points"],
@@ -116,7 +119,9 @@ def policy_loss(nets: Networks, b: dict, config: TrainConfig):
     elbo, vae_parts = vae_loss(
         z_phi, z_theta.detach(), mu, logvar, config.offline.kl_weight, config.offline.kl_free_nats
     )
-    l_phi, phi_parts = trajectory_loss(nets.policy.act(state, b["remaining"], z_phi), b, config)
+    l_phi, phi_parts = trajectory_loss(
+        nets.policy.act(state, b["remaining"], z_phi, motion), b, config
+    )
     total = l_theta + elbo + l_phi
     parts.update({k: v.item() for k, v in vae_parts.items()})
     parts["sampled_action_loss"] = phi_parts["action_loss"]
