@@ -308,11 +308,14 @@ def test_online_training_with_actors_on_both_nodes(cluster, tmp_path):
         "cpu-small",
         [
             "online.envs=2",
-            "online.env_steps=96",
+            # Untrained networks may act to the 50-step horizon: 256 steps over 4 envs let the
+            # first episodes end, fill the replay past its warm-up and earn updates before the
+            # last checkpoint.
+            "online.env_steps=256",
             "online.warmup_steps=16",
             "online.updates_per_step=0.25",
-            "online.log_every=32",
-            "online.checkpoint_every=48",
+            "online.log_every=64",
+            "online.checkpoint_every=128",
             "online.steps_per_call=8",
         ],
     )
@@ -332,10 +335,10 @@ def test_online_training_with_actors_on_both_nodes(cluster, tmp_path):
     assert all(torch.equal(old[k], new[k]) for k in old if k.startswith(("policy.", "sampler.")))
     assert len(stats[0].by_node) == 2  # actors acted on both nodes
     records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
-    assert records and max(r["step"] for r in records) >= 96
+    assert records and max(r["step"] for r in records) >= 256
     assert any("critic_loss" in r for r in records)
     ckpt = torch.load(run / "checkpoints" / "online.pt", weights_only=False)
-    assert ckpt["env_steps"] >= 48 and ckpt["updates"] > 0
+    assert ckpt["env_steps"] >= 256 and ckpt["updates"] > 0
 
 
 def test_a_node_killed_mid_collection_costs_only_its_chunks(cluster, tmp_path):

@@ -29,14 +29,10 @@ def test_imitation_beats_the_untrained_policy_closed_loop(server, tmp_path):
         [
             "collect.obstacles=[3,5]",
             "offline.policy_steps=1500",
-            # This small run's own rates: cpu-small's 1e-3 / 3e-3 were chosen for its 800
-            # demonstrations and 3000 steps, and overshoot with 200 and 1500.
-            "offline.lr=0.0003",
-            "offline.encoder_lr=0.001",
-            # And its own loss: with cpu-small's rotation term this run's policy solved 2 of
-            # the 50 scenes (the untrained 0); the term paid at cpu-small's 800 demonstrations
-            # and 3000 steps (README), not at a quarter of the data and half the steps.
-            "offline.rotation_weight=0",
+            # cpu-small's own rates and loss. Before the plan encoder read its plan poses and
+            # the policy its hand motion, this small run needed slower rates (3e-4 / 1e-3) and
+            # no rotation term; with the new inputs those gave 5 of 50 scenes against the
+            # untrained 0 (p = 0.06), and the preset's own settings pass.
             "offline.log_every=250",
             "offline.checkpoint_every=1500",
             f"eval.validation_scenes_per_count={SCENES_PER_COUNT}",
@@ -79,6 +75,7 @@ def test_imitation_beats_the_untrained_policy_closed_loop(server, tmp_path):
     only_trained = len(won["expert_plan"] - won["untrained"])
     only_untrained = len(won["untrained"] - won["expert_plan"])
     p = mcnemar_exact(only_trained, only_untrained)
+    print(f"policy + expert plan {trained['count']} / 50, untrained {untrained['count']}, p = {p}")
     assert only_trained > only_untrained and p < 0.05, (trained, untrained, p)
 
     # The jointly trained sampler decodes different latents into different plans: 8 latents

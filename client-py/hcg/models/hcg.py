@@ -80,7 +80,8 @@ class HCGConfig:
 
     @classmethod
     def cpu_small(cls) -> HCGConfig:
-        """Narrow networks for 512-point clouds, fast enough for CPU tests and smoke runs."""
+        """Narrow networks for 512-point clouds, fast enough for CPU tests and smoke runs; the
+        plan encoder reads its plan poses and the policy its hand motion (README)."""
         return cls(
             encoder=PointNet2Config.cpu_small(),
             num_points=512,
@@ -92,6 +93,8 @@ class HCGConfig:
             sampler_hidden=(64,),
             critic_hidden=(64, 64),
             classifier_hidden=(64,),
+            plan_poses=True,
+            policy_odometry=True,
         )
 
     @classmethod
