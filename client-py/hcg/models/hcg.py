@@ -62,7 +62,7 @@ class HCGConfig:
     # Does the plan encoder's head also read each plan pose itself (``plan_pose_features``)?
     # Without them the poses reach z only through the moved clouds, each max-pooled, and at
     # cpu_small's 64 plan points a trained policy's turn toward the grasp came out nearly
-    # unrelated to its expert's (README, "Plan poses").
+    # unrelated to its expert's (README, "What the plan latent failed to carry").
     plan_poses: bool = False
     # Does the plan-conditioned policy read how the hand moved since its latent was chosen
     # (``hand_motion_features``)? The latent is held up to ``replan_every`` - 1 steps and
