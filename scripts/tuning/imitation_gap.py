@@ -108,6 +108,12 @@ def action_table(pairs) -> list[dict]:
     policy = np.array([p[0] for p in pairs])
     expert = np.array([p[1] for p in pairs])
     to_go = np.array([p[2] for p in pairs])
+    return agreement_rows(policy, expert, to_go)
+
+
+def agreement_rows(policy: np.ndarray, expert: np.ndarray, to_go: np.ndarray) -> list[dict]:
+    """Poses (N, 6) of the policy against the expert's, translation and rotation apart, by
+    ``BINS`` of plan steps left: median sizes, their ratio and the cosine between them."""
     rows = []
     for part, cols in (("translation (m)", slice(0, 3)), ("rotation (rad)", slice(3, 6))):
         a, e = policy[:, cols], expert[:, cols]

@@ -18,12 +18,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from imitation_gap import agreement_rows  # this folder's: the same table, closed loop
 
 from hcg.train import config as cfg
 from hcg.train.data import load_expert_steps
 from hcg.train.networks import load_networks
-
-BINS = ((0, 3), (3, 6), (6, 10**6))  # plan steps the expert still had to go
 
 
 def predictions(nets, steps, idx: torch.Tensor, lag: int, generator) -> dict[str, np.ndarray]:
@@ -50,27 +49,8 @@ def predictions(nets, steps, idx: torch.Tensor, lag: int, generator) -> dict[str
 def fit_table(p: dict[str, np.ndarray]) -> list[dict]:
     rows = []
     for output in ("action", "goal"):
-        pred, label = p[output], p[f"label_{output}"]
-        for part, cols in (("translation (m)", slice(0, 3)), ("rotation (rad)", slice(3, 6))):
-            a, e = pred[:, cols], label[:, cols]
-            na, ne = np.linalg.norm(a, axis=1), np.linalg.norm(e, axis=1)
-            for lo, hi in BINS:
-                m = (p["steps_to_go"] > lo) & (p["steps_to_go"] <= hi) & (ne > 1e-4)
-                if not m.any():
-                    continue
-                cos = (a[m] * e[m]).sum(1) / np.maximum(na[m] * ne[m], 1e-12)
-                rows.append(
-                    {
-                        "output": output,
-                        "part": part,
-                        "steps_to_go": f"{lo + 1}-{hi}" if hi < 10**6 else f"> {lo}",
-                        "n": int(m.sum()),
-                        "label": float(np.median(ne[m])),
-                        "predicted": float(np.median(na[m])),
-                        "ratio": float(np.median(na[m] / ne[m])),
-                        "cos": float(np.median(cos)),
-                    }
-                )
+        pairs = agreement_rows(p[output], p[f"label_{output}"], p["steps_to_go"])
+        rows += [{"output": output, **r} for r in pairs]
     return rows
 
 
@@ -110,7 +90,7 @@ def main() -> None:
     for r in rows:
         print(
             f"{r['output']:<7} {r['part']:<16} {r['steps_to_go']:>15} {r['n']:>6} "
-            f"{r['label']:>7.3f} {r['predicted']:>7.3f} {r['ratio']:>6.2f} {r['cos']:>5.2f}"
+            f"{r['expert']:>7.3f} {r['policy']:>7.3f} {r['ratio']:>6.2f} {r['cos']:>5.2f}"
         )
 
 
