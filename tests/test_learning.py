@@ -79,8 +79,10 @@ def test_imitation_beats_the_untrained_policy_closed_loop(server, tmp_path):
     assert only_trained > only_untrained and p < 0.05, (trained, untrained, p)
 
     # The jointly trained sampler decodes different latents into different plans: 8 latents
-    # rolled 12 steps through the policy end measurably apart.
+    # from its unit prior (not the narrower draws HCG acts with), rolled 12 steps through the
+    # policy, end measurably apart.
     nets, _ = load_networks(config.model_config(), run / "models.pt", device)
+    config.online.latent_scale = 1.0
     env = hcg.make_vec(server.address, 4, seed=0, **env_options(config))
     try:
         obs, info = env.reset(seed=[700_000 + i for i in range(4)])

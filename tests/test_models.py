@@ -225,6 +225,16 @@ def test_network_output_shapes(config):
             sampler.encode_state(*obs), 4, generator=torch.Generator().manual_seed(0)
         )
         torch.testing.assert_close(drawn, again)
+        # online.latent_scale: scale 0 decodes the prior's mean for every draw; a smaller
+        # scale moves each draw toward it (the same noise, scaled).
+        state = sampler.encode_state(*obs)
+        mean = sampler.decode(state, torch.zeros(B, 1, config.latent_dim))
+        at_mean = sampler.sample_from_state(state, 4, torch.Generator().manual_seed(0), 0.0)
+        torch.testing.assert_close(at_mean, mean.expand(B, 4, z_dim))
+        half = sampler.sample_from_state(state, 4, torch.Generator().manual_seed(0), 0.5)
+        c = torch.randn((B, 4, config.latent_dim), generator=torch.Generator().manual_seed(0))
+        torch.testing.assert_close(half, sampler.decode(state, 0.5 * c))
+        assert not torch.allclose(half, drawn) and not torch.allclose(half, at_mean)
         critic = PlanCritic(config)
         q1, q2 = critic(*obs, z)
         assert q1.shape == q2.shape == (B,)

@@ -90,6 +90,16 @@ def test_config_presets_and_errors(tmp_path):
         cfg.load("gpu-huge")
     small.save(tmp_path / "c.json")
     assert cfg.load(tmp_path / "c.json").to_dict() == small.to_dict()
+    # A latent scale that is not a finite number >= 0 is refused when an agent is made.
+    from hcg.train.agent import Agent
+
+    nets = seeded_networks(small.model_config(), 0)
+    for bad in ("-0.5", "NaN", '"big"'):
+        config = cfg.load("cpu-small", [f"online.latent_scale={bad}"])
+        with pytest.raises(ValueError, match="online.latent_scale"):
+            Agent(nets, "hcg", config, 2, torch.device("cpu"))
+    zero = cfg.load("cpu-small", ["online.latent_scale=0"])
+    assert Agent(nets, "hcg", zero, 2, torch.device("cpu")).online.latent_scale == 0
     # Online training before offline training is a clear error, not a traceback.
     result = subprocess.run(
         hcg_cli("train", "online", "127.0.0.1:1", "--run", str(tmp_path / "empty"), "--quiet"),

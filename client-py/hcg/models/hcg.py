@@ -395,17 +395,25 @@ class PlanSampler(nn.Module):
         remaining: torch.Tensor,
         n: int,
         generator: torch.Generator | None = None,
+        scale: float = 1.0,
     ) -> torch.Tensor:
         """``n`` plan latents per state from the prior: (B, n, z_dim)."""
-        return self.sample_from_state(self.encode_state(points, joints, remaining), n, generator)
+        state = self.encode_state(points, joints, remaining)
+        return self.sample_from_state(state, n, generator, scale)
 
     def sample_from_state(
-        self, state: torch.Tensor, n: int, generator: torch.Generator | None = None
+        self,
+        state: torch.Tensor,
+        n: int,
+        generator: torch.Generator | None = None,
+        scale: float = 1.0,
     ) -> torch.Tensor:
-        """``n`` plan latents per encoded state (B, F), c ~ N(0, I): (B, n, z_dim)."""
+        """``n`` plan latents per encoded state (B, F), c ~ N(0, scale^2 I): (B, n, z_dim).
+        ``scale`` 1 is the prior the sampler was trained against; below 1 the draws stay
+        nearer its mean, where the encoder put the expert's plans (``online.latent_scale``)."""
         shape = (state.shape[0], n, self.config.latent_dim)
         c = torch.randn(shape, generator=generator, dtype=state.dtype, device=state.device)
-        return self.decode(state, c)
+        return self.decode(state, c * scale)
 
 
 class PlanCritic(nn.Module):

@@ -88,6 +88,9 @@ class Agent:
             raise ValueError(f"unknown mode {mode!r}; choose from {MODES}")
         if nets is None and mode != "open_loop_expert":
             raise ValueError(f"mode {mode!r} needs networks")
+        scale = config.online.latent_scale
+        if not (isinstance(scale, int | float) and 0.0 <= scale < float("inf")):
+            raise ValueError(f"online.latent_scale must be a finite number >= 0, got {scale!r}")
         self.nets, self.mode, self.device = nets, mode, device
         self.online = config.online
         self.plan_steps = config.offline.plan_steps
@@ -181,7 +184,10 @@ class Agent:
         points, joints, remaining = observation_tensors(obs, self.device, rows)
         groups = nets.sampler.encoder.groups(points)  # the sampler and critic sample alike
         state = nets.sampler.encode_state(points, joints, remaining, groups)
-        zs = nets.sampler.sample_from_state(state, self.online.num_latents, self.generator)
+        online = self.online
+        zs = nets.sampler.sample_from_state(
+            state, online.num_latents, self.generator, online.latent_scale
+        )
         q1, q2 = nets.critic(points, joints, remaining, zs, groups)
         q = torch.minimum(q1, q2)
         pick = q.argmax(dim=1)

@@ -286,6 +286,7 @@ def latent_spread(
                 "travel_m": float(np.linalg.norm(paths[:, -1] - paths[:, 0], axis=-1).mean()),
                 "q_span": float(np.max(q) - np.min(q)),
                 "latents": len(q),
+                "latent_scale": float(agent.online.latent_scale),
             }
         )
     return latent_spread_summary(per_scene, steps)
@@ -296,6 +297,7 @@ def latent_spread_summary(per_scene: Sequence[dict], steps: int = 12) -> dict:
     per_scene = list(per_scene)
     out: dict = {"scenes": len(per_scene), "steps": steps, "per_scene": per_scene}
     out["latents"] = per_scene[0]["latents"] if per_scene else None
+    out["latent_scale"] = per_scene[0].get("latent_scale", 1.0) if per_scene else None
     for key in ("end_spread_m", "goal_spread_m", "travel_m", "q_span"):
         values = [s[key] for s in per_scene]
         out[key] = float(np.mean(values)) if values else None
@@ -791,7 +793,8 @@ def _counts_phrase(counts: Sequence[int]) -> str:
 def spread_line(s: dict) -> str:
     return (
         f"Latent plan diversity (HCG): on {s['scenes']} test scenes, {s['latents']} sampled "
-        f"latents each rolled {s['steps']} steps through the policy end "
+        f"latents (c ~ N(0, {s.get('latent_scale') or 1.0:g}^2 I), as HCG draws them) each "
+        f"rolled {s['steps']} steps through the policy end "
         f"{100 * s['end_spread_m']:.2f} cm apart (mean pairwise distance of the final "
         f"grasp-centre positions; their predicted goals {100 * s['goal_spread_m']:.2f} cm) while "
         f"the grasp centre travels {100 * s['travel_m']:.1f} cm; the critic's values across "

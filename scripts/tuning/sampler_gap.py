@@ -1,0 +1,196 @@
+"""Where the hierarchy loses to its own policy given the expert's plan: the trained policy acts on
+*validation* scenes with its latent plan from different sources, none with the option switch,
+so rows differ only in where the latent came from:
+
+- ``expert``: the expert's plan, embedded (the "policy + expert plan" row);
+- ``recon``: that embedding passed through the sampler, D(s, mu(s, z)): what the sampler's
+  decoder can express of the expert's plan from the replanning state;
+- ``critic_N``: N latents from the sampler's prior, the critic's pick (``critic_8`` is the
+  "HCG, no option switch" row);
+- ``prior_1``: one latent from the prior, no critic;
+- ``prior_mean``: the decoder at c = 0;
+- ``critic_mean_N``: as ``critic_N``, with the prior's mean (c = 0) as one of the N;
+- ``critic_worst_N``: the critic's *last* pick of N (does the critic order the latents at all?);
+- a suffix ``@S`` draws the prior's latents at scale S, c ~ N(0, S^2 I) (``critic_8@0.5``).
+
+Besides each row's successes, the ``recon`` row records at every replan how the sampler's 8
+prior latents sit against the expert's embedding: the nearest one's distance (relative to the
+embedding's norm) beside the reconstruction's, and the critic's rank of the expert's embedding
+among those 8 (0: the critic would have picked it first).
+
+Rows are paired (same scenes), so a printed McNemar p compares each row with ``critic_8``. The
+test sets are never touched. About 20 s per row of 120 episodes on 2 cores.
+
+    .venv/bin/python scripts/tuning/sampler_gap.py ADDR --run RUN [--rows expert,recon,critic_8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hcg.train import config as cfg
+from hcg.train.agent import Agent, observation_tensors
+from hcg.train.evaluate import eval_env, mcnemar_exact, run_episodes, set_plan, wilson_interval
+from hcg.train.networks import load_networks
+
+ROWS = ("expert", "recon", "critic_8", "critic_32", "prior_1", "prior_mean", "critic_worst_8")
+
+
+def parse_source(source: str) -> tuple[str, int, float]:
+    """``kind_N@S`` -> (kind, N, S): N prior latents at scale S (c ~ N(0, S^2 I))."""
+    name, _, scale = source.partition("@")
+    if name in ("expert", "recon", "prior_mean"):
+        return name, 1, 0.0
+    kind, _, n = name.rpartition("_")
+    kinds = ("critic", "critic_mean", "critic_worst", "prior")
+    if kind not in kinds or not n.isdigit() or int(n) < 1:
+        raise ValueError(f"unknown row {source!r}")
+    return kind, int(n), float(scale) if scale else 1.0
+
+
+class LatentSourceAgent(Agent):
+    """An agent whose latent plans come from ``source`` (a row name, see the module doc)."""
+
+    def __init__(self, nets, config, num_envs, device, seed, source: str):
+        self.kind, self.n, self.scale = parse_source(source)
+        mode = "expert_plan" if self.kind in ("expert", "recon") else "no_option"
+        super().__init__(nets, mode, config, num_envs, device, seed)
+        self.replans: list[dict] = []
+
+    def choose_latents(self, obs, rows):
+        nets = self.nets
+        points, joints, remaining = observation_tensors(obs, self.device, rows)
+        state = nets.sampler.encode_state(points, joints, remaining)
+        shape = (len(rows), self.n, nets.config.latent_dim)
+        c = torch.randn(shape, generator=self.generator, dtype=state.dtype) * self.scale
+        if self.kind == "critic_mean":
+            c[:, 0] = 0.0  # the prior's mean is always a candidate
+        zs = nets.sampler.decode(state, c)
+        q = torch.minimum(*nets.critic(points, joints, remaining, zs))
+        pick = q.argmin(dim=1) if self.kind == "critic_worst" else q.argmax(dim=1)
+        if self.kind == "prior":
+            pick = torch.zeros_like(pick)
+        return zs[torch.arange(len(rows)), pick], zs, q, pick
+
+    def _expert_latents(self, need, obs, info, env, known=None) -> None:
+        super()._expert_latents(need, obs, info, env, known)
+        if self.kind != "recon":
+            return
+        nets = self.nets
+        idx = torch.as_tensor(need, device=self.device)
+        z_expert = self.z[idx].clone()
+        points, joints, remaining = observation_tensors(obs, self.device, need)
+        state = nets.sampler.encode_state(points, joints, remaining)
+        mu, _ = nets.sampler.posterior_params(state, z_expert)
+        recon = nets.sampler.decode(state, mu)
+        self.z[idx] = recon
+        zs = nets.sampler.sample_from_state(state, 8, self.generator)
+        q = torch.minimum(
+            *nets.critic(points, joints, remaining, torch.cat([zs, z_expert[:, None]], 1))
+        )
+        norm = z_expert.norm(dim=-1).clamp_min(1e-6)
+        nearest = (zs - z_expert[:, None]).norm(dim=-1).min(dim=1).values / norm
+        recon_off = (recon - z_expert).norm(dim=-1) / norm
+        rank = (q[:, :8] > q[:, 8:]).sum(dim=1)
+        for j in range(len(need)):
+            self.replans.append(
+                {
+                    "nearest_prior_rel": float(nearest[j]),
+                    "recon_rel": float(recon_off[j]),
+                    "critic_rank_of_expert": int(rank[j]),
+                    "mu_norm": float(mu[j].norm()),
+                }
+            )
+
+
+def run_row(address, config, nets, plan, source) -> tuple[list[dict], list[dict]]:
+    episodes, replans = [], []
+    for k in plan.obstacle_counts:
+        env = eval_env(address, config, plan, k)
+        try:
+            agent = LatentSourceAgent(
+                nets, config, env.num_envs, torch.device("cpu"), config.seed, source
+            )
+            seeds = [s for r in range(plan.runs) for s in plan.seeds(k, r)]
+            episodes += run_episodes(env, agent, seeds)
+            replans += agent.replans
+        finally:
+            env.close()
+    return episodes, replans
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("address")
+    p.add_argument("--run", required=True, help="a trained run folder (models.pt, config.json)")
+    p.add_argument("--rows", default=",".join(ROWS), help="comma-separated (module doc)")
+    p.add_argument("--out", help="JSON with every episode (default RUN/sampler_gap.json)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="config overrides, e.g. eval.validation_runs=5 for 300 episodes per row",
+    )
+    args = p.parse_args()
+    rows = [r for r in args.rows.split(",") if r]
+    try:
+        [parse_source(r) for r in rows]
+    except ValueError as e:
+        kinds = "expert, recon, prior_mean, critic[_mean|_worst]_N, prior_N (each may end @S)"
+        raise SystemExit(f"{e}; rows are {kinds}") from None
+    run = Path(args.run)
+    config = cfg.load(run / "config.json", args.set)
+    torch.set_num_threads(max(1, config.threads))
+    nets, trained = load_networks(config.model_config(), run / "models.pt", torch.device("cpu"))
+    if not trained.get("critic"):
+        raise SystemExit(f"{run}: the critic is not trained yet")
+    nets.eval()
+    plan = set_plan(config, "validation")
+    results = {}
+    with torch.no_grad():
+        for source in rows:
+            episodes, replans = run_row(args.address, config, nets, plan, source)
+            results[source] = {"episodes": episodes, "replans": replans}
+            wins = sum(e["success"] > 0.5 for e in episodes)
+            print(f"{source}: {wins}/{len(episodes)}", flush=True)
+
+    reference = results.get("critic_8", {}).get("episodes", [])
+    ref = {e["seed"]: e["success"] > 0.5 for e in reference}
+    print(f"\n{plan.episodes_per_row} validation episodes per row")
+    head = ("latent from", "success", "95% CI", "coll", "vs critic_8 (+/-, p)")
+    print("{:<16} {:>8} {:>15} {:>5} {:>22}".format(*head))
+    for source, r in results.items():
+        eps = r["episodes"]
+        wins = sum(e["success"] > 0.5 for e in eps)
+        lo, hi = wilson_interval(wins, len(eps))
+        coll = np.mean([e["collision"] for e in eps])
+        cmp = ""
+        if ref and source != "critic_8":
+            mine = {e["seed"]: e["success"] > 0.5 for e in eps}
+            plus = sum(mine[s] and not ref[s] for s in ref)
+            minus = sum(ref[s] and not mine[s] for s in ref)
+            cmp = f"{plus}/{minus}, p={mcnemar_exact(plus, minus):.3g}"
+        print(f"{source:<16} {wins / len(eps):>8.3f} [{lo:.3f}, {hi:.3f}] {coll:>5.2f} {cmp:>22}")
+    reps = results.get("recon", {}).get("replans", [])
+    if reps:
+        med = {k: float(np.median([x[k] for x in reps])) for k in reps[0]}
+        first = np.mean([x["critic_rank_of_expert"] == 0 for x in reps])
+        print(
+            f"\nrecon, {len(reps)} replans (medians): reconstruction off the expert's z by "
+            f"{med['recon_rel']:.2f} of its norm, nearest of 8 prior latents "
+            f"{med['nearest_prior_rel']:.2f}; |mu| {med['mu_norm']:.2f}; the critic ranks the "
+            f"expert's z {med['critic_rank_of_expert']:.0f} of 8 (first in {first:.2f})"
+        )
+    out = Path(args.out) if args.out else run / "sampler_gap.json"
+    out.write_text(json.dumps(results, indent=1) + "\n")
+    print(f"everything is in {out}")
+
+
+if __name__ == "__main__":
+    main()
