@@ -2,8 +2,8 @@
 resets the critic (with its target) and the option classifier to fresh weights, and trains them
 online again under ``--set`` overrides (``online.*``), everything else frozen as in the story.
 The new folder is a run that ``scripts/tuning/sampler_gap.py`` and ``hcg eval --sets
-validation`` can score. About 2 minutes per 1000 updates on 2 cores; the test sets are never
-touched.
+validation`` can score. Updates cost most: about 4 minutes per 1000 on 2 cores (cpu-small's
+325 take under 2 minutes with the acting); the test sets are never touched.
 
     .venv/bin/python scripts/tuning/critic_bench.py ADDR --run RUN --out /tmp/critic/u2 \
         --set online.updates_per_step=2
