@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -98,8 +99,21 @@ def test_config_presets_and_errors(tmp_path):
         config = cfg.load("cpu-small", [f"online.latent_scale={bad}"])
         with pytest.raises(ValueError, match="online.latent_scale"):
             Agent(nets, "hcg", config, 2, torch.device("cpu"))
+    # Acting greedily draws at the scale (0: the prior's mean, 8 equal latents); exploring, as
+    # the online phase does, draws from the whole prior.
     zero = cfg.load("cpu-small", ["online.latent_scale=0"])
-    assert Agent(nets, "hcg", zero, 2, torch.device("cpu")).online.latent_scale == 0
+    rng = np.random.default_rng(0)
+    obs = {
+        "points": rng.normal(0, 0.2, (2, 512, 4)).astype(np.float32),
+        "joints": rng.normal(0, 0.5, (2, 9)).astype(np.float32),
+        "remaining": np.array([50, 30]),
+    }
+    obs["points"][..., 3] = (rng.random((2, 512)) < 0.3).astype(np.float32)
+    device = torch.device("cpu")
+    greedy = Agent(nets.eval(), "hcg", zero, 2, device).choose_latents(obs, np.arange(2))[1]
+    torch.testing.assert_close(greedy, greedy[:, :1].expand_as(greedy))
+    exploring = Agent(nets, "hcg", zero, 2, device, explore=True).choose_latents(obs, np.arange(2))
+    assert (exploring[1] - exploring[1][:, :1]).abs().amax() > 1e-4
     # Online training before offline training is a clear error, not a traceback.
     result = subprocess.run(
         hcg_cli("train", "online", "127.0.0.1:1", "--run", str(tmp_path / "empty"), "--quiet"),

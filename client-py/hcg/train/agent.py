@@ -184,10 +184,10 @@ class Agent:
         points, joints, remaining = observation_tensors(obs, self.device, rows)
         groups = nets.sampler.encoder.groups(points)  # the sampler and critic sample alike
         state = nets.sampler.encode_state(points, joints, remaining, groups)
-        online = self.online
-        zs = nets.sampler.sample_from_state(
-            state, online.num_latents, self.generator, online.latent_scale
-        )
+        # Exploring (the online phase) draws from the sampler's whole prior, so the critic
+        # learns about everything it proposes; acting greedily draws nearer its mean.
+        scale = 1.0 if self.explore else self.online.latent_scale
+        zs = nets.sampler.sample_from_state(state, self.online.num_latents, self.generator, scale)
         q1, q2 = nets.critic(points, joints, remaining, zs, groups)
         q = torch.minimum(q1, q2)
         pick = q.argmax(dim=1)

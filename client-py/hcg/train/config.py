@@ -100,8 +100,10 @@ class OnlineConfig:
     tau: float = 0.01  # Polyak rate of the target critic
     replan_every: int = 12
     num_latents: int = 8
-    # The prior's latents are drawn as c ~ N(0, latent_scale^2 I), when acting and in the
-    # critic's target (1.0: the paper's unit Gaussian; README, "Where HCG loses to its plan").
+    # HCG acting greedily (evaluation) draws its latents as c ~ N(0, latent_scale^2 I); the
+    # online phase's exploring actors and the critic's target keep the prior's unit Gaussian,
+    # so the critic learns about all the sampler proposes (1.0: the paper's; README, "Where
+    # HCG loses to its plan").
     latent_scale: float = 1.0
     random_latent_prob: float = 0.1
     option_threshold: float = 0.7

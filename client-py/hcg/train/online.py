@@ -75,11 +75,7 @@ class Learner:
         if keep.any():
             with torch.no_grad():
                 zs = nets.sampler.sample(
-                    b["next_points"],
-                    b["next_joints"],
-                    b["next_remaining"],
-                    o.num_latents,
-                    scale=o.latent_scale,
+                    b["next_points"], b["next_joints"], b["next_remaining"], o.num_latents
                 )
                 q1, q2 = nets.critic_target(
                     b["next_points"], b["next_joints"], b["next_remaining"], zs
