@@ -198,6 +198,10 @@ def test_markdown_and_pictures_of_several_sets(tmp_path):
     assert "| HCG (full) | 8 (0.50) | 4 (0.25) | 4 (0.25) | 0 (0.00) |" in text
     assert "counts are as asked" in text
     assert "Latent plan diversity (HCG): on 2 test scenes, 8 sampled latents" in text
+    # The line names the scale HCG drew at: 1 where the spreads carry none, 0 as 0.
+    assert "latents (c ~ N(0, 1^2 I), as HCG draws them)" in text
+    at_mean = ev.latent_spread_summary([dict(spread["per_scene"][0], latent_scale=0.0)])
+    assert "(c ~ N(0, 0^2 I)," in ev.spread_line(at_mean)
     assert "2.00 cm apart" in text and "span 0.0020" in text
     assert "plans once, on the first step, from the simulator's privileged state" in text
     assert "p: two-sided exact McNemar" in text

@@ -791,9 +791,11 @@ def _counts_phrase(counts: Sequence[int]) -> str:
 
 
 def spread_line(s: dict) -> str:
+    scale = s.get("latent_scale")
+    scale = 1.0 if scale is None else scale  # summaries written before the scale existed
     return (
         f"Latent plan diversity (HCG): on {s['scenes']} test scenes, {s['latents']} sampled "
-        f"latents (c ~ N(0, {s.get('latent_scale') or 1.0:g}^2 I), as HCG draws them) each "
+        f"latents (c ~ N(0, {scale:g}^2 I), as HCG draws them) each "
         f"rolled {s['steps']} steps through the policy end "
         f"{100 * s['end_spread_m']:.2f} cm apart (mean pairwise distance of the final "
         f"grasp-centre positions; their predicted goals {100 * s['goal_spread_m']:.2f} cm) while "
