@@ -15,8 +15,8 @@ so rows differ only in where the latent came from:
 
 Besides each row's successes, the ``recon`` row records at every replan how the sampler's 8
 prior latents sit against the expert's embedding: the nearest one's distance (relative to the
-embedding's norm) beside the reconstruction's, and the critic's rank of the expert's embedding
-among those 8 (0: the critic would have picked it first).
+embedding's norm) beside the reconstruction's, and how many of those 8 the critic scores above
+the expert's embedding (0: it would have picked the expert's first).
 
 Rows are paired (same scenes), so a printed McNemar p compares each row with ``critic_8``. The
 test sets are never touched. About 20 s per row of 120 episodes on 2 cores.
@@ -184,8 +184,9 @@ def main() -> None:
         print(
             f"\nrecon, {len(reps)} replans (medians): reconstruction off the expert's z by "
             f"{med['recon_rel']:.2f} of its norm, nearest of 8 prior latents "
-            f"{med['nearest_prior_rel']:.2f}; |mu| {med['mu_norm']:.2f}; the critic ranks the "
-            f"expert's z {med['critic_rank_of_expert']:.0f} of 8 (first in {first:.2f})"
+            f"{med['nearest_prior_rel']:.2f}; |mu| {med['mu_norm']:.2f}; the critic scores "
+            f"{med['critic_rank_of_expert']:.0f} of the 8 above the expert's z (none in "
+            f"{first:.2f} of replans)"
         )
     out = Path(args.out) if args.out else run / "sampler_gap.json"
     out.write_text(json.dumps(results, indent=1) + "\n")
