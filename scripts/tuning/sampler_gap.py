@@ -66,11 +66,9 @@ class LatentSourceAgent(Agent):
         nets = self.nets
         points, joints, remaining = observation_tensors(obs, self.device, rows)
         state = nets.sampler.encode_state(points, joints, remaining)
-        shape = (len(rows), self.n, nets.config.latent_dim)
-        c = torch.randn(shape, generator=self.generator, dtype=state.dtype) * self.scale
-        if self.kind == "critic_mean":
-            c[:, 0] = 0.0  # the prior's mean is always a candidate
-        zs = nets.sampler.decode(state, c)
+        zs = nets.sampler.sample_from_state(state, self.n, self.generator, self.scale)
+        if self.kind == "critic_mean":  # the prior's mean is always a candidate
+            zs[:, 0] = nets.sampler.decode(state, torch.zeros(len(rows), nets.config.latent_dim))
         q = torch.minimum(*nets.critic(points, joints, remaining, zs))
         pick = q.argmin(dim=1) if self.kind == "critic_worst" else q.argmax(dim=1)
         if self.kind == "prior":

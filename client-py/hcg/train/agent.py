@@ -177,6 +177,13 @@ class Agent:
         self.latent_from_ee[need] = np.eye(4, dtype=np.float32)
         self.network_s += time.perf_counter() - started
 
+    @property
+    def latent_scale(self) -> float:
+        """The scale of the prior draws this agent picks among. Exploring (the online phase)
+        draws from the sampler's whole prior, so the critic learns about everything it
+        proposes; acting greedily draws nearer its mean (``online.latent_scale``)."""
+        return 1.0 if self.explore else float(self.online.latent_scale)
+
     def choose_latents(self, obs: dict, rows: np.ndarray):
         """Samples latent plans for ``rows`` and picks one each by the critic:
         (chosen z (R, z_dim), all z (R, n, z_dim), min-Q (R, n), chosen index (R,))."""
@@ -184,10 +191,9 @@ class Agent:
         points, joints, remaining = observation_tensors(obs, self.device, rows)
         groups = nets.sampler.encoder.groups(points)  # the sampler and critic sample alike
         state = nets.sampler.encode_state(points, joints, remaining, groups)
-        # Exploring (the online phase) draws from the sampler's whole prior, so the critic
-        # learns about everything it proposes; acting greedily draws nearer its mean.
-        scale = 1.0 if self.explore else self.online.latent_scale
-        zs = nets.sampler.sample_from_state(state, self.online.num_latents, self.generator, scale)
+        zs = nets.sampler.sample_from_state(
+            state, self.online.num_latents, self.generator, self.latent_scale
+        )
         q1, q2 = nets.critic(points, joints, remaining, zs, groups)
         q = torch.minimum(q1, q2)
         pick = q.argmax(dim=1)

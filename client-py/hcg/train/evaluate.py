@@ -286,7 +286,7 @@ def latent_spread(
                 "travel_m": float(np.linalg.norm(paths[:, -1] - paths[:, 0], axis=-1).mean()),
                 "q_span": float(np.max(q) - np.min(q)),
                 "latents": len(q),
-                "latent_scale": float(agent.online.latent_scale),
+                "latent_scale": agent.latent_scale,
             }
         )
     return latent_spread_summary(per_scene, steps)
