@@ -15,7 +15,7 @@ torch = pytest.importorskip("torch")
 import hcg  # noqa: E402
 from hcg.data import ExpertDataset  # noqa: E402
 from hcg.train import config as cfg  # noqa: E402
-from hcg.train.dagger import dagger_round, expert_label, scene_options  # noqa: E402
+from hcg.train.dagger import acting_modes, dagger_round, expert_label, scene_options  # noqa: E402
 from hcg.train.networks import save_networks, seeded_networks  # noqa: E402
 
 
@@ -107,3 +107,34 @@ def test_single_object_round_has_no_obstacles(server, tiny_run):
     assert len(data) >= 1
     ep = data.episode(0)
     assert (ep["points"][..., 3] < 0.5).all()  # every point is on the target
+
+
+def test_sampled_episodes_are_spread_over_the_round_and_labelled_alike(server, tiny_run):
+    run, config = tiny_run
+    seeds = list(range(128))
+    quarter = cfg.load("cpu-small", ["dagger.sampled_fraction=0.25"])
+    quarter = acting_modes(quarter, "clutter", seeds)
+    picked = [s for s in seeds if quarter[s] == "sampled"]
+    assert len(picked) == 32 and picked[:3] == [3, 7, 11]  # every fourth, not the first 32
+    assert set(acting_modes(config, "clutter", seeds).values()) == {"expert_plan"}
+    half = cfg.load("cpu-small", ["dagger.sampled_fraction=0.5"])
+    assert set(acting_modes(half, "single", seeds).values()) == {"single"}
+    for bad in ("1.5", "-0.1", "NaN"):
+        with pytest.raises(ValueError, match="sampled_fraction"):
+            acting_modes(cfg.load("cpu-small", [f"dagger.sampled_fraction={bad}"]), "clutter", [0])
+    # A round with the sampler acting on the second of its 3 episodes: each episode's mode is in
+    # the index, and the sampled one's labels are still the expert's plans from its states.
+    config.dagger.sampled_fraction = 0.5
+    out = dagger_round(server.address, run, config, torch.device("cpu"), "clutter", 2, False)
+    index = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert {e["scene_seed"]: e["acting"] for e in index} == {
+        2_200_000: "expert_plan",
+        2_200_001: "sampled",
+        2_200_002: "expert_plan",
+    }
+    assert json.loads((out / "meta.json").read_text())["rollout"]["sampled_fraction"] == 0.5
+    data = ExpertDataset(out)
+    sampled = [i for i in range(len(data)) if data.episode(i)["scene_seed"] == 2_200_001]
+    assert sampled, "the sampled episode stored no labelled state"
+    ep = data.episode(sampled[0])
+    assert replay_and_compare(server.address, config, "clutter", ep) >= 1

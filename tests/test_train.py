@@ -114,6 +114,12 @@ def test_config_presets_and_errors(tmp_path):
     torch.testing.assert_close(greedy, greedy[:, :1].expand_as(greedy))
     exploring = Agent(nets, "hcg", zero, 2, device, explore=True).choose_latents(obs, np.arange(2))
     assert (exploring[1] - exploring[1][:, :1]).abs().amax() > 1e-4
+    # The ``sampled`` mode (DAgger's second acting mode) holds one draw at the scale: at 0 the
+    # critic's 8 candidates all equal it; at the unit scale it is a fresh draw per env.
+    sampled = Agent(nets, "sampled", zero, 2, device).draw_latents(obs, np.arange(2))
+    torch.testing.assert_close(sampled, greedy[:, 0])
+    unit = Agent(nets, "sampled", small, 2, device, seed=3)
+    assert (unit.draw_latents(obs, np.arange(2)) - sampled).abs().amax() > 1e-4
     # Online training before offline training is a clear error, not a traceback.
     result = subprocess.run(
         hcg_cli("train", "online", "127.0.0.1:1", "--run", str(tmp_path / "empty"), "--quiet"),

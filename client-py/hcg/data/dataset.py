@@ -7,7 +7,7 @@ Layout of a dataset folder::
                          rollout settings (perturbation, noise seed), the seeds asked for
     episodes.jsonl       one line per finished episode, in the order written:
                          {"scene_seed", "chunk", "start", "steps", "termination", "failure",
-                          "replans", "planning_time_s"}
+                          "replans", "planning_time_s"[, "acting": DAgger's acting mode]}
     chunks/chunk_000000.npz ...
 
 Each chunk holds the steps of its episodes back to back (episode e's steps are rows
@@ -104,6 +104,8 @@ class ExpertDatasetWriter:
                 "replans": int(e["replans"]),
                 "planning_time_s": float(e["planning_time_s"]),
             }
+            if "acting" in e:
+                entry["acting"] = str(e["acting"])
             if e["steps"] > 0:
                 start += int(e["steps"])
             lines.append(json.dumps(entry))

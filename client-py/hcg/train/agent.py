@@ -14,6 +14,10 @@ compares:
 - ``no_option``: ``hcg`` without the option switch (the plan-conditioned policy to the end).
 - ``single``: the single-object policy alone from the first step (DAgger on single-object
   scenes acts with it).
+- ``sampled``: the plan-conditioned policy with one draw of the plan sampler (at
+  ``online.latent_scale``) every ``replan_every`` steps: no critic, no option switch. DAgger
+  acts with it on a share of its episodes (``dagger.sampled_fraction``), so the expert labels
+  the states the hierarchy's own latents lead to, before any critic is trained.
 - ``open_loop_expert``: the expert plans once from the first step's state, then its poses are
   tracked (each step aims at the next plan pose from where the hand is) and it grasps at the
   end; no later observation changes the plan.
@@ -48,6 +52,7 @@ MODES = (
     "open_loop_expert",
     "untrained",
     "single",
+    "sampled",
 )
 SWITCHING = ("hcg", "no_replan", "untrained")  # modes with the option to the single policy
 MODE_NAMES = {
@@ -60,6 +65,7 @@ MODE_NAMES = {
     "open_loop_expert": "expert, planned once from the true state",
     "untrained": "untrained HCG",
     "single": "single-object policy alone",
+    "sampled": "policy + sampled latent",
 }
 TCP_IN_HAND_M = (0.0, 0.0, 0.1034)  # the grasp centre between the pads, hand frame
 
@@ -173,7 +179,11 @@ class Agent:
             self._expert_latents(need, obs, info, env, plans)
             return
         started = time.perf_counter()
-        self.z[torch.as_tensor(need, device=self.device)] = self.choose_latents(obs, need)[0]
+        if self.mode == "sampled":
+            z = self.draw_latents(obs, need)
+        else:
+            z = self.choose_latents(obs, need)[0]
+        self.z[torch.as_tensor(need, device=self.device)] = z
         self.latent_from_ee[need] = np.eye(4, dtype=np.float32)
         self.network_s += time.perf_counter() - started
 
@@ -203,6 +213,13 @@ class Agent:
             pick = torch.where(rand.to(self.device), other.to(self.device), pick)
         chosen = zs[torch.arange(len(rows), device=self.device), pick]
         return chosen, zs, q, pick
+
+    def draw_latents(self, obs: dict, rows: np.ndarray) -> torch.Tensor:
+        """One latent plan per row drawn from the sampler at ``latent_scale``: (R, z_dim)."""
+        points, joints, remaining = observation_tensors(obs, self.device, rows)
+        state = self.nets.sampler.encode_state(points, joints, remaining)
+        z = self.nets.sampler.sample_from_state(state, 1, self.generator, self.latent_scale)
+        return z[:, 0]
 
     def _expert_latents(self, need, obs, info, env, known=None) -> None:
         if known is not None and all(int(i) in known for i in need):

@@ -72,8 +72,10 @@ class DaggerConfig:
     scenes, asks the expert for its plan from every state the policy visits, stores those
     labelled states as a dataset and fine-tunes on the expert data plus every round so far.
     The plan-conditioned policy acts with the expert's own plan as its latent (re-embedded
-    every ``online.replan_every`` steps); the single-object policy acts alone on scenes
-    without obstacles. Seeds: 2_000_000 + 100_000 * round (clutter), + 50_000 (single)."""
+    every ``online.replan_every`` steps), or on ``sampled_fraction`` of a round's episodes
+    with the plan sampler's draws (the ``sampled`` acting mode: the states the hierarchy's
+    own latents lead to); the single-object policy acts alone on scenes without obstacles.
+    Seeds: 2_000_000 + 100_000 * round (clutter), + 50_000 (single)."""
 
     rounds: int = 1
     episodes: int = 64  # cluttered-scene episodes per round
@@ -83,6 +85,7 @@ class DaggerConfig:
     finetune_steps: int = 600  # policy steps after each round
     single_finetune_steps: int = 300
     expert_action_prob: float = 0.0  # chance per step of executing the expert's action instead
+    sampled_fraction: float = 0.0  # share of a round's clutter episodes acted with sampled latents
     threads: int = 1  # torch threads while the server simulates and plans beside it
 
 

@@ -11,8 +11,11 @@ which networks file), and are resumable like ``collect``: a rerun skips the seed
 stored. Steps where the expert finds no plan are executed but not labelled.
 
 The plan-conditioned policy acts as in the ``expert_plan`` evaluation row (the expert's plan
-embedded every ``replan_every`` steps as its latent); the single-object policy acts alone on
-scenes without obstacles.
+embedded every ``replan_every`` steps as its latent), or, on ``dagger.sampled_fraction`` of a
+round's episodes, with the plan sampler's draws (the ``sampled`` mode): the expert's plan tells
+the policy where to go, the sampler's latent where the hierarchy itself would have gone, and
+only the latter visits the states the hierarchy meets when it acts. The single-object policy
+acts alone on scenes without obstacles. Each episode's acting mode is in ``episodes.jsonl``.
 """
 
 from __future__ import annotations
@@ -42,6 +45,19 @@ def round_seeds(config: TrainConfig, kind: str, round_index: int) -> list[int]:
     count = d.episodes if kind == "clutter" else d.single_episodes
     first = 2_000_000 + 100_000 * round_index + (50_000 if kind == "single" else 0)
     return list(range(first, first + count))
+
+
+def acting_modes(config: TrainConfig, kind: str, seeds: list[int]) -> dict[int, str]:
+    """The acting mode of each seed of a round: for clutter, ``sampled`` on an evenly spread
+    ``dagger.sampled_fraction`` of them (fixed per seed, so a resumed round acts alike)."""
+    f = config.dagger.sampled_fraction
+    if not (isinstance(f, int | float) and 0.0 <= f <= 1.0):
+        raise ValueError(f"dagger.sampled_fraction must be a number in [0, 1], got {f!r}")
+    if kind != "clutter":
+        return {s: KINDS[kind] for s in seeds}
+    return {
+        s: "sampled" if int((i + 1) * f) > int(i * f) else KINDS[kind] for i, s in enumerate(seeds)
+    }
 
 
 def scene_options(config: TrainConfig, kind: str) -> dict:
@@ -126,6 +142,7 @@ def dagger_round(
     options = scene_options(config, kind)
     d = config.dagger
     seeds = round_seeds(config, kind, round_index)
+    modes = acting_modes(config, kind, seeds)
     with torch_threads(d.threads):
         nets, trained = load_networks(config.model_config(), models, device)
         nets.eval()
@@ -137,7 +154,8 @@ def dagger_round(
             "rollout": {
                 "kind": kind,
                 "round": round_index,
-                "acting": KINDS[kind],
+                "acting": KINDS[kind],  # the rest: "sampled" (each episode's in the index)
+                "sampled_fraction": d.sampled_fraction if kind == "clutter" else 0.0,
                 "expert_action_prob": d.expert_action_prob,
                 "noise_seed": config.seed,
             },
@@ -149,6 +167,13 @@ def dagger_round(
         todo = [s for s in seeds if s not in done]
         if not todo:
             return out
+        # One acting mode per wave: the seeds of each mode in turn, in seed order.
+        waves = [
+            (mode, group[start : start + d.envs])
+            for mode in sorted(set(modes.values()))
+            for group in [[s for s in todo if modes[s] == mode]]
+            for start in range(0, len(group), d.envs)
+        ]
         # The networks file it started from (a resumed round may meet newer weights: say so).
         with open(writer.root / "policy_digest.txt", "a") as f:
             f.write(file_digest(models) + "\n")
@@ -163,13 +188,11 @@ def dagger_round(
         rng = np.random.default_rng([config.seed, round_index, 0 if kind == "clutter" else 1])
         ends: dict[str, int] = {}
         try:
-            for start in range(0, len(todo), env.num_envs):
-                wave = todo[start : start + env.num_envs]
-                agent = Agent(
-                    nets, KINDS[kind], config, env.num_envs, device, seed=config.seed + round_index
-                )
+            for mode, wave in waves:
+                seed = config.seed + round_index
+                agent = Agent(nets, mode, config, env.num_envs, device, seed=seed)
                 for ep in run_labelled(env, agent, wave, d.expert_action_prob, rng):
-                    writer.add(ep)
+                    writer.add({**ep, "acting": mode})
                     ends[ep["termination"]] = ends.get(ep["termination"], 0) + 1
                     bar.update(1)
                     bar.set_postfix(ends)
