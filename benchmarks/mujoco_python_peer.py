@@ -258,15 +258,28 @@ def run_peer(envs: int, steps: int) -> dict[str, float]:
 
 
 def run_ours(envs: int, steps: int) -> dict[str, float]:
+    """Our one-thread row of `hcg-server bench`, by its column names. The bench's scripted policy
+    grasps once an episode; the peer never grasps, so the grasp's close and lift (its own
+    column) is left out of our whole step here: both sides then do the same work per step."""
     out = subprocess.run(
         [server_bin(), "bench", "--envs", str(envs), "--steps", str(steps), "--threads", "1"],
         check=True,
         capture_output=True,
         text=True,
     ).stdout
-    row = next(line for line in out.splitlines() if re.match(r"\| 1 \| [0-9.]+ \|", line))
-    v = [float(x) for x in row.strip("|").split("|")[1:6]]
-    return dict(zip(["physics", "ik", "render", "cloud", "total"], v, strict=True))
+    lines = out.splitlines()
+    header = next(line for line in lines if line.startswith("| threads | physics |"))
+    names = [c.strip() for c in header.strip("|").split("|")]
+    row = next(line for line in lines if re.match(r"\| 1 \| [0-9.]+ \|", line))
+    cells = dict(zip(names, (c.strip() for c in row.strip("|").split("|")), strict=True))
+    v = {k: float(cells[c]) for k, c in COLUMNS.items()}
+    v["grasp"] = float(cells["grasp"])
+    v["total"] = float(cells["whole step"]) - v["grasp"]
+    return v
+
+
+# Our bench's column for each part both sides time.
+COLUMNS = {"physics": "physics", "ik": "IK", "render": "render", "cloud": "cloud"}
 
 
 def main() -> None:
@@ -295,8 +308,10 @@ def main() -> None:
             + " |"
         )
     print(
-        f"\nHCG is {med(peer, 'total') / med(ours, 'total'):.1f}x faster per env step on one core."
+        f"\nHCG's whole step leaves out its grasps (close and lift, {med(ours, 'grasp'):.2f} ms "
+        "per step averaged over the bench's episodes): the peer never grasps."
     )
+    print(f"HCG is {med(peer, 'total') / med(ours, 'total'):.1f}x faster per env step on one core.")
 
 
 if __name__ == "__main__":

@@ -16,8 +16,8 @@ BUF="${HCG_BUF_DIR:-$ROOT/.deps/buf}/node_modules/.bin/buf"
 "$BUF" breaking --against releases/proto/v0.1.0 || status=1
 cargo fmt --all --check || status=1
 cargo clippy --workspace --all-targets --quiet -- -D warnings || status=1
-.venv/bin/ruff check --quiet client-py tests benchmarks || status=1
-.venv/bin/ruff format --check --quiet client-py tests benchmarks || status=1
+.venv/bin/ruff check --quiet client-py tests benchmarks scripts || status=1
+.venv/bin/ruff format --check --quiet client-py tests benchmarks scripts || status=1
 cargo test --workspace --no-fail-fast "$@" || status=1
 cargo build --release -p hcg-server
 # pytest's exit code 5 means it collected no test: a broken suite, not a pass.

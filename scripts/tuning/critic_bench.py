@@ -19,9 +19,9 @@ import time
 from pathlib import Path
 
 import torch
+from trained_run import load_trained_run  # this folder's
 
-from hcg.train import config as cfg
-from hcg.train.networks import load_networks, save_networks, seeded_networks
+from hcg.train.networks import save_networks, seeded_networks
 from hcg.train.online import train_online
 
 RESET = ("critic", "critic_target", "classifier")
@@ -37,10 +37,7 @@ def main() -> None:
     run, out = Path(args.run), Path(args.out)
     if (out / "models.pt").exists():
         raise SystemExit(f"{out} already holds networks; pick a new folder")
-    config = cfg.load(run / "config.json", args.set)
-    nets, trained = load_networks(config.model_config(), run / "models.pt", torch.device("cpu"))
-    if not trained.get("policy"):
-        raise SystemExit(f"{run}: the policy is not trained yet")
+    config, nets, trained = load_trained_run(run, "policy", args.set)
     fresh = seeded_networks(config.model_config(), config.seed)
     for name in RESET:
         getattr(nets, name).load_state_dict(getattr(fresh, name).state_dict())

@@ -24,13 +24,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from trained_run import load_trained_run  # this folder's
 
 from hcg.models import pose6_to_matrix
 from hcg.poses import rotation_vector
-from hcg.train import config as cfg
 from hcg.train.agent import TCP_IN_HAND_M, Agent
 from hcg.train.evaluate import eval_env, set_plan
-from hcg.train.networks import load_networks
 
 TCP = np.array([*TCP_IN_HAND_M, 1.0])
 BINS = ((0, 3), (3, 6), (6, 10**6))  # plan steps the expert still had to go
@@ -145,11 +144,7 @@ def main() -> None:
     p.add_argument("--scenes", type=int, default=12, help="validation scenes per obstacle count")
     args = p.parse_args()
     run = Path(args.run)
-    config = cfg.load(run / "config.json")
-    torch.set_num_threads(max(1, config.threads))
-    nets, trained = load_networks(config.model_config(), run / "models.pt", torch.device("cpu"))
-    if not trained.get("policy"):
-        raise SystemExit(f"{run}: the policy is not trained yet")
+    config, nets, _ = load_trained_run(run, "policy")
     nets.eval()
     plan = set_plan(config, "validation")
     seeds = {

@@ -19,10 +19,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from imitation_gap import agreement_rows  # this folder's: the same table, closed loop
+from trained_run import load_trained_run  # this folder's
 
-from hcg.train import config as cfg
 from hcg.train.data import load_expert_steps
-from hcg.train.networks import load_networks
 
 
 def predictions(nets, steps, idx: torch.Tensor, lag: int, generator) -> dict[str, np.ndarray]:
@@ -74,11 +73,7 @@ def main() -> None:
     )
     if not names:
         raise SystemExit(f"{root}: no dataset folders (name them with --data)")
-    config = cfg.load(run / "config.json")
-    torch.set_num_threads(max(1, config.threads))
-    nets, trained = load_networks(config.model_config(), run / "models.pt", torch.device("cpu"))
-    if not trained.get("policy"):
-        raise SystemExit(f"{run}: the policy is not trained yet")
+    config, nets, _ = load_trained_run(run, "policy")
     nets.eval()
     steps = load_expert_steps([root / n for n in names], config.offline.plan_steps)
     generator = torch.Generator().manual_seed(0)

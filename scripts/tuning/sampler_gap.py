@@ -32,11 +32,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from trained_run import load_trained_run  # this folder's
 
-from hcg.train import config as cfg
 from hcg.train.agent import Agent, observation_tensors
 from hcg.train.evaluate import eval_env, mcnemar_exact, run_episodes, set_plan, wilson_interval
-from hcg.train.networks import load_networks
 
 ROWS = ("expert", "recon", "critic_8", "critic_32", "prior_1", "prior_mean", "critic_worst_8")
 
@@ -143,11 +142,7 @@ def main() -> None:
         kinds = "expert, recon, prior_mean, critic[_mean|_worst]_N, prior_N (each may end @S)"
         raise SystemExit(f"{e}; rows are {kinds}") from None
     run = Path(args.run)
-    config = cfg.load(run / "config.json", args.set)
-    torch.set_num_threads(max(1, config.threads))
-    nets, trained = load_networks(config.model_config(), run / "models.pt", torch.device("cpu"))
-    if not trained.get("critic"):
-        raise SystemExit(f"{run}: the critic is not trained yet")
+    config, nets, _ = load_trained_run(run, "critic", args.set)
     nets.eval()
     plan = set_plan(config, "validation")
     results = {}

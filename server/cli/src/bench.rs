@@ -60,6 +60,7 @@ fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
         timings.steps += t.steps;
         timings.ik_s += t.ik_s;
         timings.physics_s += t.physics_s;
+        timings.grasp_s += t.grasp_s;
         timings.render_s += t.render_s;
         timings.cloud_s += t.cloud_s;
         timings.total_s += t.total_s;
@@ -89,19 +90,27 @@ pub fn run(cfg: PoolConfig, thread_counts: &[usize], steps: usize) -> Result<()>
         .iter()
         .map(|&t| run_pool(&cfg, t, steps))
         .collect::<Result<_>>()?;
-    println!("\nPer env step, one core's work (ms, mean over all steps of the run):");
-    println!("| threads | physics | IK | render | cloud | whole step | reset (per episode) |");
-    println!("|---:|---:|---:|---:|---:|---:|---:|");
+    println!("\nPer env step, one core's work (ms, mean over all steps of the run; physics and IK are");
+    println!("the arm's control step, grasp an episode's close and lift spread over its steps, other");
+    println!("the rest of the step: the trigger's check, bookkeeping):");
+    println!(
+        "| threads | physics | IK | grasp | render | cloud | other | whole step | reset (per episode) |"
+    );
+    println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for r in &runs {
         let n = r.timings.steps.max(1) as f64;
+        let t = &r.timings;
+        let other = t.total_s - t.physics_s - t.ik_s - t.grasp_s - t.render_s - t.cloud_s;
         println!(
-            "| {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1} |",
+            "| {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1} |",
             r.threads,
-            1e3 * r.timings.physics_s / n,
-            1e3 * r.timings.ik_s / n,
-            1e3 * r.timings.render_s / n,
-            1e3 * r.timings.cloud_s / n,
-            1e3 * r.timings.total_s / n,
+            1e3 * t.physics_s / n,
+            1e3 * t.ik_s / n,
+            1e3 * t.grasp_s / n,
+            1e3 * t.render_s / n,
+            1e3 * t.cloud_s / n,
+            1e3 * other / n,
+            1e3 * t.total_s / n,
             1e3 * r.reset_s / r.resets.max(1) as f64 * r.threads as f64,
         );
     }

@@ -36,6 +36,12 @@ fn scripted_top_down_grasp_lifts_an_isolated_object() {
             "seed {seed}: target not under the hand"
         );
     }
+    // The benchmark's accounting: five grasps timed as grasps, the resets' first frames left
+    // out, so the parts are within the whole step (the timers nest inside it).
+    let t = env.timings;
+    assert!(t.grasp_s > 0.0 && t.physics_s > 0.0 && t.render_s > 0.0);
+    let parts = t.physics_s + t.ik_s + t.grasp_s + t.render_s + t.cloud_s;
+    assert!(parts <= t.total_s, "{t:?}");
 }
 
 #[test]

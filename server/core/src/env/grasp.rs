@@ -21,6 +21,7 @@ impl Env {
     /// Closes the fingers where the hand is, lifts, and ends the episode in `info`: success
     /// if the target came up past the success height.
     pub(super) fn execute_grasp(&mut self, info: &mut StepInfo) {
+        let started = std::time::Instant::now();
         info.grasp_attempted = true;
         let sim = self.sim.as_mut().expect("env has a scene");
         let q_hold = sim.ids.arm_q(&sim.data);
@@ -37,6 +38,7 @@ impl Env {
             unstable |= move_arm(sim, &self.cfg, &q_now, &ik.q, false).unstable;
         }
         let lifted = sim.target_lift();
+        self.timings.grasp_s += started.elapsed().as_secs_f64();
         if unstable {
             info.end(Termination::Unstable);
         } else if lifted > self.cfg.success_lift_m {

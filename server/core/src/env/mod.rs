@@ -32,12 +32,15 @@ pub use state::{ObjectState, SceneState};
 
 use sim::Sim;
 
-/// Wall-clock seconds spent in each part of the steps so far (for benchmarks).
+/// Wall-clock seconds spent in each part of the steps so far (for benchmarks). `physics_s` and
+/// `ik_s` are the arm's control steps; `grasp_s` a grasp's close and lift (its own physics and
+/// IK, several control steps' worth, once an episode).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct StepTimings {
     pub steps: u64,
     pub ik_s: f64,
     pub physics_s: f64,
+    pub grasp_s: f64,
     pub render_s: f64,
     pub cloud_s: f64,
     pub total_s: f64,
@@ -238,7 +241,12 @@ impl Env {
             num_obstacles: self.num_obstacles(),
             ..Default::default()
         };
-        self.observe(&mut out)
+        // The first frame is part of the reset's cost (benchmarks time resets apart), so the
+        // step timings leave it out and their parts add up to the whole step.
+        let steps_only = self.timings;
+        let observed = self.observe(&mut out);
+        self.timings = steps_only;
+        observed
     }
 
     /// Advances one control step with an action `[dx, dy, dz, rx, ry, rz]` in the current `ee`
