@@ -1,6 +1,6 @@
 """Where the hierarchy loses to its own policy given the expert's plan: the trained policy acts on
-*validation* scenes with its latent plan from different sources, none with the option switch,
-so rows differ only in where the latent came from:
+*validation* scenes with its latent plan from different sources, none with the option switch
+(but ``hcg``), so rows differ only in where the latent came from:
 
 - ``expert``: the expert's plan, embedded (the "policy + expert plan" row);
 - ``recon``: that embedding passed through the sampler, D(s, mu(s, z)): what the sampler's
@@ -11,6 +11,8 @@ so rows differ only in where the latent came from:
 - ``prior_mean``: the decoder at c = 0;
 - ``critic_mean_N``: as ``critic_N``, with the prior's mean (c = 0) as one of the N;
 - ``critic_worst_N``: the critic's *last* pick of N (does the critic order the latents at all?);
+- ``hcg``: the full hierarchy as the evaluation's HCG row runs it, the option switch included
+  (for screening the option's settings on validation, e.g. ``--set online.option_window=2``);
 - a suffix ``@S`` draws the prior's latents at scale S, c ~ N(0, S^2 I) (``critic_8@0.5``).
 
 Besides each row's successes, the ``recon`` row records at every replan how the sampler's 8
@@ -45,6 +47,8 @@ def parse_source(source: str) -> tuple[str, int, float]:
     name, _, scale = source.partition("@")
     if name in ("expert", "recon", "prior_mean"):
         return name, 1, 0.0
+    if name == "hcg":
+        return name, 0, float(scale) if scale else -1.0  # -1: online.latent_scale
     kind, _, n = name.rpartition("_")
     kinds = ("critic", "critic_mean", "critic_worst", "prior")
     if kind not in kinds or not n.isdigit() or int(n) < 1:
@@ -57,11 +61,17 @@ class LatentSourceAgent(Agent):
 
     def __init__(self, nets, config, num_envs, device, seed, source: str):
         self.kind, self.n, self.scale = parse_source(source)
-        mode = "expert_plan" if self.kind in ("expert", "recon") else "no_option"
-        super().__init__(nets, mode, config, num_envs, device, seed)
+        modes = {"expert": "expert_plan", "recon": "expert_plan", "hcg": "hcg"}
+        super().__init__(nets, modes.get(self.kind, "no_option"), config, num_envs, device, seed)
         self.replans: list[dict] = []
 
+    @property
+    def latent_scale(self) -> float:
+        return super().latent_scale if self.scale < 0 else self.scale
+
     def choose_latents(self, obs, rows):
+        if self.kind == "hcg":
+            return super().choose_latents(obs, rows)
         nets = self.nets
         points, joints, remaining = observation_tensors(obs, self.device, rows)
         state = nets.sampler.encode_state(points, joints, remaining)
@@ -139,7 +149,7 @@ def main() -> None:
     try:
         [parse_source(r) for r in rows]
     except ValueError as e:
-        kinds = "expert, recon, prior_mean, critic[_mean|_worst]_N, prior_N (each may end @S)"
+        kinds = "hcg, expert, recon, prior_mean, critic[_mean|_worst]_N, prior_N (each may end @S)"
         raise SystemExit(f"{e}; rows are {kinds}") from None
     run = Path(args.run)
     config, nets, _ = load_trained_run(run, "critic", args.set)
