@@ -90,8 +90,12 @@ pub fn run(cfg: PoolConfig, thread_counts: &[usize], steps: usize) -> Result<()>
         .iter()
         .map(|&t| run_pool(&cfg, t, steps))
         .collect::<Result<_>>()?;
-    println!("\nPer env step, one core's work (ms, mean over all steps of the run; physics and IK are");
-    println!("the arm's control step, grasp an episode's close and lift spread over its steps, other");
+    println!(
+        "\nPer env step, one core's work (ms, mean over all steps of the run; physics and IK are"
+    );
+    println!(
+        "the arm's control step, grasp an episode's close and lift spread over its steps, other"
+    );
     println!("the rest of the step: the trigger's check, bookkeeping):");
     println!(
         "| threads | physics | IK | grasp | render | cloud | other | whole step | reset (per episode) |"
