@@ -20,7 +20,7 @@ from hcg.train.networks import load_networks  # noqa: E402
 from hcg.train.offline import train_offline  # noqa: E402
 from hcg.train.online import env_options  # noqa: E402
 
-SCENES_PER_COUNT = 10  # x obstacle counts 3-7: 50 episodes per row
+SCENES_PER_COUNT = 20  # x obstacle counts 3-7: 100 episodes per row
 
 
 def test_imitation_beats_the_untrained_policy_closed_loop(server, tmp_path):
@@ -28,11 +28,10 @@ def test_imitation_beats_the_untrained_policy_closed_loop(server, tmp_path):
         "cpu-small",
         [
             "collect.obstacles=[3,5]",
-            "offline.policy_steps=1500",
-            # cpu-small's own rates and loss. Before the plan encoder read its plan poses and
-            # the policy its hand motion, this small run needed slower rates (3e-4 / 1e-3) and
-            # no rotation term; with the new inputs those gave 5 of 50 scenes against the
-            # untrained 0 (p = 0.06), and the preset's own settings pass.
+            # cpu-small's own rates, loss and policy steps (3000). With 1500 steps and 50
+            # scenes the test sat on its edge: it passed on one machine and gave 5 of 50 against
+            # the untrained 0 (p = 0.06) on another (a different CPU, whose float kernels
+            # differ). More steps and twice the scenes give its claim the power it needs.
             "offline.log_every=250",
             "offline.checkpoint_every=1500",
             f"eval.validation_scenes_per_count={SCENES_PER_COUNT}",
@@ -75,7 +74,8 @@ def test_imitation_beats_the_untrained_policy_closed_loop(server, tmp_path):
     only_trained = len(won["expert_plan"] - won["untrained"])
     only_untrained = len(won["untrained"] - won["expert_plan"])
     p = mcnemar_exact(only_trained, only_untrained)
-    print(f"policy + expert plan {trained['count']} / 50, untrained {untrained['count']}, p = {p}")
+    n = 5 * SCENES_PER_COUNT
+    print(f"policy + expert plan {trained['count']} / {n}, untrained {untrained['count']}, p = {p}")
     assert only_trained > only_untrained and p < 0.05, (trained, untrained, p)
 
     # The jointly trained sampler decodes different latents into different plans: 8 latents
