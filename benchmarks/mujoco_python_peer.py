@@ -257,6 +257,10 @@ def run_peer(envs: int, steps: int) -> dict[str, float]:
     return {k: 1e3 * sum(p.t[k] for p in peers) / n for k in peers[0].t}
 
 
+# Our bench's column for each part both sides time.
+COLUMNS = {"physics": "physics", "ik": "IK", "render": "render", "cloud": "cloud"}
+
+
 def run_ours(envs: int, steps: int) -> dict[str, float]:
     """Our one-thread row of `hcg-server bench`, by its column names. The bench's scripted policy
     grasps once an episode; the peer never grasps, so the grasp's close and lift (its own
@@ -276,10 +280,6 @@ def run_ours(envs: int, steps: int) -> dict[str, float]:
     v["grasp"] = float(cells["grasp"])
     v["total"] = float(cells["whole step"]) - v["grasp"]
     return v
-
-
-# Our bench's column for each part both sides time.
-COLUMNS = {"physics": "physics", "ik": "IK", "render": "render", "cloud": "cloud"}
 
 
 def main() -> None:

@@ -168,12 +168,10 @@ def dagger_round(
         if not todo:
             return out
         # One acting mode per wave: the seeds of each mode in turn, in seed order.
-        waves = [
-            (mode, group[start : start + d.envs])
-            for mode in sorted(set(modes.values()))
-            for group in [[s for s in todo if modes[s] == mode]]
-            for start in range(0, len(group), d.envs)
-        ]
+        waves = []
+        for mode in sorted(set(modes.values())):
+            group = [s for s in todo if modes[s] == mode]
+            waves += [(mode, group[i : i + d.envs]) for i in range(0, len(group), d.envs)]
         # The networks file it started from (a resumed round may meet newer weights: say so).
         with open(writer.root / "policy_digest.txt", "a") as f:
             f.write(file_digest(models) + "\n")
@@ -188,8 +186,8 @@ def dagger_round(
         rng = np.random.default_rng([config.seed, round_index, 0 if kind == "clutter" else 1])
         ends: dict[str, int] = {}
         try:
+            seed = config.seed + round_index
             for mode, wave in waves:
-                seed = config.seed + round_index
                 agent = Agent(nets, mode, config, env.num_envs, device, seed=seed)
                 for ep in run_labelled(env, agent, wave, d.expert_action_prob, rng):
                     writer.add({**ep, "acting": mode})
