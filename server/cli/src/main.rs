@@ -119,7 +119,7 @@ enum Command {
         #[arg(long)]
         verbose: bool,
     },
-    /// Print the cost of physics, rendering, clouds and whole steps, and pool scaling.
+    /// Print the cost of physics, IK, grasps, rendering, clouds and whole steps, and pool scaling.
     Bench {
         #[arg(long, default_value_t = 4)]
         envs: usize,
