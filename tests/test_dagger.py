@@ -39,9 +39,10 @@ def tiny_run(tmp_path):
     return run, config
 
 
-def replay_and_compare(address, config, kind, episode) -> int:
+def replay_and_compare(address, config, kind, episode, **corridor) -> int:
     """Replays ``episode``'s executed actions on its scene; at each stored step the expert's
-    plan from the replayed state must give the stored labels. Returns the steps compared."""
+    plan from the replayed state (with the approach ``corridor``) must give the stored labels.
+    Returns the steps compared."""
     env = hcg.make_vec(address, 1, seed=0, **scene_options(config, kind))
     try:
         obs, info = env.reset(seed=[int(episode["scene_seed"])])
@@ -50,7 +51,7 @@ def replay_and_compare(address, config, kind, episode) -> int:
             if int(obs["remaining"][0]) != int(episode["remaining"][t]):
                 break  # a step without a plan was executed but not stored: stop here
             np.testing.assert_array_equal(obs["points"][0], episode["points"][t])
-            plan = env.expert_plan()[0]
+            plan = env.expert_plan(**corridor)[0]
             assert plan["found"]
             label = expert_label(np.asarray(info["world_from_ee"][0]), plan)
             np.testing.assert_allclose(
@@ -78,6 +79,7 @@ def test_dagger_round_labels_are_the_experts_plans(server, tiny_run):
     meta = json.loads((out / "meta.json").read_text())
     assert meta["source"] == "dagger" and meta["rollout"]["round"] == 1
     assert meta["rollout"]["acting"] == "expert_plan"
+    assert meta["rollout"]["corridor"] == {}  # the server's own
     assert meta["policy"]["phases_trained"] == ["policy"]
     data = ExpertDataset(out)
     index = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
@@ -95,6 +97,20 @@ def test_dagger_round_labels_are_the_experts_plans(server, tiny_run):
     lines = (out / "episodes.jsonl").read_text()
     dagger_round(server.address, run, config, torch.device("cpu"), "clutter", 1, False)
     assert (out / "episodes.jsonl").read_text() == lines
+
+
+def test_widened_corridor_labels_are_the_widened_experts_plans(server, tiny_run):
+    run, _ = tiny_run
+    corridor = {"approach_rad": 0.6, "approach_lateral_m": 0.04}
+    config = cfg.load(run / "config.json", [f"dagger.{k}={v}" for k, v in corridor.items()])
+    out = dagger_round(server.address, run, config, torch.device("cpu"), "clutter", 1, False)
+    assert json.loads((out / "meta.json").read_text())["rollout"]["corridor"] == corridor
+    data = ExpertDataset(out)
+    compared = sum(
+        replay_and_compare(server.address, config, "clutter", data.episode(i), **corridor)
+        for i in range(len(data))
+    )
+    assert compared >= 3
 
 
 def test_single_object_round_has_no_obstacles(server, tiny_run):

@@ -67,6 +67,50 @@ def test_plans_follow_to_a_grasp(server):
         env.close()
 
 
+def turned(world_from_hand: np.ndarray, axis: int, rad: float) -> np.ndarray:
+    """The pose turned by ``rad`` about its own x, y or z axis (0, 1, 2)."""
+    c, s = np.cos(rad), np.sin(rad)
+    i, j = [k for k in range(3) if k != axis]
+    turn = np.eye(4)
+    turn[[i, i, j, j], [i, j, i, j]] = [c, -s, s, c]
+    return world_from_hand @ turn
+
+
+def test_plan_corridor_decides_straight_on_or_back(server):
+    """A hand on the approach, two steps before the grasp, tilted 0.4 rad about its y axis
+    (outside the default 0.25 rad corridor, inside a 0.6 rad one): the default expert backs
+    off to the standoff, the widened one goes straight on to the grasp."""
+    env = hcg.make_vec(server.address, 1, seed=5, min_obstacles=1, max_obstacles=2)
+    try:
+        _, info = env.reset(seed=[41])
+        plan = env.expert_plan(time_budget_s=5.0)[0]
+        assert plan["found"], plan["failure"]
+        poses, grasp = plan["world_from_hand"], plan["world_from_grasp"][:3, 3]
+        assert len(poses) >= 4
+        # Along the plan to two approach steps before the grasp, then tilted.
+        for target in [*poses[:-2], turned(poses[-3], 1, 0.2), turned(poses[-3], 1, 0.4)]:
+            _, _, term, trunc, info = env.step(
+                delta_between(info["world_from_ee"][0], target)[None]
+            )
+            assert not (term | trunc).any()
+        hand = info["world_from_ee"][0][:3, 3]
+        back = env.expert_plan(time_budget_s=5.0)[0]
+        on = env.expert_plan(time_budget_s=5.0, approach_rad=0.6)[0]
+        assert back["found"] and on["found"]
+        for p in (back, on):  # the same grasp: only the way there differs
+            np.testing.assert_allclose(p["world_from_grasp"][:3, 3], grasp, atol=1e-3)
+        # Back off: out to the standoff first (about 8 cm behind the grasp).
+        out = [np.linalg.norm(p[:3, 3] - grasp) for p in back["world_from_hand"]]
+        assert out[0] > np.linalg.norm(hand - grasp) and max(out) > 0.07
+        # Straight on: every pose nearer the grasp than the one before, a few steps in all.
+        on_way = [np.linalg.norm(hand - grasp)] + [
+            np.linalg.norm(p[:3, 3] - grasp) for p in on["world_from_hand"]
+        ]
+        assert np.all(np.diff(on_way) < 0) and len(on_way) - 1 <= 4
+    finally:
+        env.close()
+
+
 def test_plan_errors(client):
     with pytest.raises(hcg.HcgError) as e:
         client.plan("pool-0-nope")
@@ -82,6 +126,14 @@ def test_plan_errors(client):
         assert (
             e.value.code == grpc.StatusCode.INVALID_ARGUMENT and "time_budget_s" in e.value.message
         )
+        for kwargs, field in [
+            ({"approach_rad": -0.1}, "approach_rad"),
+            ({"approach_rad": float("nan")}, "approach_rad"),
+            ({"approach_lateral_m": 0.5}, "approach_lateral_m"),
+        ]:
+            with pytest.raises(hcg.HcgError) as e:
+                client.plan(pool, **kwargs)
+            assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT and field in e.value.message
         with pytest.raises(hcg.HcgError) as e:
             client.plan(pool, env_ids=[3])
         assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT

@@ -288,6 +288,23 @@ def test_agent_replans_every_k_steps_and_switches():
     always = load("cpu-small", ["online.grasp_threshold=-1.0"])
     _, grasp = Agent(nets, "bc", always, 2, torch.device("cpu")).act(obs, {}, env=None)
     assert grasp.all()
+    # The goal rule grasps exactly where the predicted grasp pose is within grasp_goal_m of the
+    # hand, whatever the logit says.
+    with torch.no_grad():
+        bc = nets.bc_policy(
+            pts,
+            torch.as_tensor(obs["joints"]),
+            torch.full((2,), 50),
+            nets.zero_z(2, torch.device("cpu")),
+        )
+    reach = bc.goal[:, :3].norm(dim=1)
+    cut = float(reach.mean())
+    by_goal = load("cpu-small", ["online.grasp_threshold=2.0", f"online.grasp_goal_m={cut}"])
+    _, grasp = Agent(nets, "bc", by_goal, 2, torch.device("cpu")).act(obs, {}, env=None)
+    assert grasp.tolist() == (reach <= cut).tolist() and 0 < grasp.sum() < 2
+    for bad in ("-0.01", "NaN", "near"):
+        with pytest.raises(ValueError, match="online.grasp_goal_m"):
+            Agent(nets, "bc", load("cpu-small", [f"online.grasp_goal_m={bad}"]), 2, "cpu")
     # Zero latent and BC never sample plans; envs outside `active` get zeros.
     agent = Agent(nets, "zero_latent", config, 2, torch.device("cpu"))
     agent.begin(np.ones(2, bool))

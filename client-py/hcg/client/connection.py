@@ -294,16 +294,24 @@ class Client:
         pool_id: str,
         env_ids: Sequence[int] | None = None,
         time_budget_s: float | None = None,
+        approach_rad: float | None = None,
+        approach_lateral_m: float | None = None,
     ) -> list[dict[str, Any]]:
         """The expert's plans from the envs' current states, one dict per env: ``found``,
         ``failure``, ``world_from_hand`` (K, 4, 4), ``joint_path`` (M, 7), ``actions`` (K, 6),
-        ``world_from_grasp`` (4, 4), ``planning_time_s``, ``goals``."""
+        ``world_from_grasp`` (4, 4), ``planning_time_s``, ``goals``. ``approach_rad`` and
+        ``approach_lateral_m`` widen (or narrow) the corridor around a grasp's approach from
+        which the expert goes straight on to that grasp (None: the server's 0.25 rad, 2.5 cm)."""
         req = pb.PlanRequest(
             pool_id=pool_id,
             env_ids=[] if env_ids is None else [int(i) for i in env_ids],
         )
         if time_budget_s is not None:
             req.time_budget_s = time_budget_s
+        if approach_rad is not None:
+            req.approach_rad = approach_rad
+        if approach_lateral_m is not None:
+            req.approach_lateral_m = approach_lateral_m
         reply = self._call("Plan", req)
         out = []
         for p in reply.plans:

@@ -157,11 +157,16 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         """Pictures for people: ``{kind: array}`` over ``env_ids`` (default all)."""
         return self.client.render(self.pool_id, kinds=kinds, env_ids=env_ids)
 
-    def expert_plan(self, env_ids=None, time_budget_s: float | None = None) -> list[dict]:
+    def expert_plan(
+        self, env_ids=None, time_budget_s: float | None = None, **corridor
+    ) -> list[dict]:
         """The expert's plan for each env (default all) from its current state: numpy arrays
         ``world_from_hand`` (K, 4, 4), ``actions`` (K, 6), ``joint_path``, ``world_from_grasp``,
-        with ``found``/``failure``. Following ``actions`` then grasping reaches the grasp."""
-        return self.client.plan(self.pool_id, env_ids=env_ids, time_budget_s=time_budget_s)
+        with ``found``/``failure``. Following ``actions`` then grasping reaches the grasp.
+        ``corridor``: ``approach_rad``, ``approach_lateral_m`` (``HCGClient.plan``)."""
+        return self.client.plan(
+            self.pool_id, env_ids=env_ids, time_budget_s=time_budget_s, **corridor
+        )
 
     def close_extras(self, **kwargs) -> None:
         if self._stream is not None:

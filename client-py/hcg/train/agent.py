@@ -24,7 +24,8 @@ compares:
 - ``untrained``: ``hcg`` with freshly initialised networks (same seed), the floor to beat.
 
 Every learned mode decides the grasp itself (its grasp logit past ``grasp_threshold``, the rule
-its expert's labels teach); the env's automatic trigger stays on for every row alike.
+its expert's labels teach, or its predicted grasp pose within ``grasp_goal_m`` of the hand);
+the env's automatic trigger stays on for every row alike.
 
 Network time (forward passes only, not env or planner calls) accumulates in ``network_s``.
 """
@@ -36,7 +37,7 @@ import time
 import numpy as np
 import torch
 
-from hcg.models import pose6_to_matrix
+from hcg.models import PolicyOutput, pose6_to_matrix
 from hcg.poses import delta_between
 from hcg.train.config import TrainConfig
 from hcg.train.data import resample_plan
@@ -94,9 +95,10 @@ class Agent:
             raise ValueError(f"unknown mode {mode!r}; choose from {MODES}")
         if nets is None and mode != "open_loop_expert":
             raise ValueError(f"mode {mode!r} needs networks")
-        scale = config.online.latent_scale
-        if not (isinstance(scale, int | float) and 0.0 <= scale < float("inf")):
-            raise ValueError(f"online.latent_scale must be a finite number >= 0, got {scale!r}")
+        for key in ("latent_scale", "grasp_goal_m", "goal_reach_m"):
+            value = getattr(config.online, key)
+            if not (isinstance(value, int | float) and 0.0 <= value < float("inf")):
+                raise ValueError(f"online.{key} must be a finite number >= 0, got {value!r}")
         self.nets, self.mode, self.device = nets, mode, device
         self.online = config.online
         self.plan_steps = config.offline.plan_steps
@@ -255,28 +257,36 @@ class Agent:
         points, joints, remaining = observation_tensors(obs, self.device, rows)
         if self.mode == "bc":
             out = nets.bc_policy(points, joints, remaining, nets.zero_z(len(rows), self.device))
-            return self._decide(out.action, out.grasp_logit)
+            return self._decide(out)
         if self.mode == "single":
-            out = nets.single(points, joints, remaining)
-            return self._decide(out.action, out.grasp_logit)
+            return self._decide(nets.single(points, joints, remaining))
         z = self.z[torch.as_tensor(rows, device=self.device)]
         if self.mode == "zero_latent":
             z = torch.zeros_like(z)
         groups = nets.policy.encoder.groups(points)  # shared with the option classifier
         motion = torch.as_tensor(self.latent_from_ee[rows], device=self.device)
         out = nets.policy(points, joints, remaining, z, groups, motion)
-        action, logit = out.action, out.grasp_logit
         if self.mode in SWITCHING:
             self._update_switch(rows, points, joints, remaining, out.steps_to_go, groups)
             sw = torch.as_tensor(self.switched[rows], device=self.device)
             if sw.any():
                 single = nets.single(points[sw], joints[sw], remaining[sw])
-                action, logit = action.clone(), logit.clone()
-                action[sw], logit[sw] = single.action, single.grasp_logit
-        return self._decide(action, logit)
+                out = out._replace(**{k: getattr(out, k).clone() for k in out._fields})
+                for k in out._fields:
+                    getattr(out, k)[sw] = getattr(single, k)
+        return self._decide(out)
 
-    def _decide(self, action: torch.Tensor, grasp_logit: torch.Tensor):
-        grasp = torch.sigmoid(grasp_logit) > self.online.grasp_threshold
+    def _decide(self, out: PolicyOutput) -> tuple[np.ndarray, np.ndarray]:
+        """The policy's action, or (within ``goal_reach_m`` of its predicted grasp pose) the
+        move onto that pose; and its grasp request: its grasp logit past ``grasp_threshold``,
+        or its predicted grasp pose within ``grasp_goal_m`` of the hand."""
+        o, reach = self.online, out.goal[:, :3].norm(dim=1)
+        action = out.action
+        if o.goal_reach_m > 0:
+            action = torch.where((reach <= o.goal_reach_m)[:, None], out.goal, action)
+        grasp = torch.sigmoid(out.grasp_logit) > o.grasp_threshold
+        if o.grasp_goal_m > 0:
+            grasp |= reach <= o.grasp_goal_m
         return action.cpu().numpy(), grasp.cpu().numpy()
 
     def _update_switch(self, rows, points, joints, remaining, steps_to_go, groups) -> None:

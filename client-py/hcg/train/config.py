@@ -86,6 +86,12 @@ class DaggerConfig:
     single_finetune_steps: int = 300
     expert_action_prob: float = 0.0  # chance per step of executing the expert's action instead
     sampled_fraction: float = 0.0  # share of a round's clutter episodes acted with sampled latents
+    # The labelling expert's approach corridor (None: the server's 0.25 rad, 0.025 m): from a
+    # hand inside it the expert goes straight on to the grasp, from outside back to the
+    # standoff. The learned policy's near-target states sit mostly outside the default one,
+    # so their labels say "back off" where the demonstrations say "on" (README, run P).
+    approach_rad: float | None = None
+    approach_lateral_m: float | None = None
     threads: int = 1  # torch threads while the server simulates and plans beside it
 
 
@@ -114,6 +120,13 @@ class OnlineConfig:
     # predicted plan steps to go), and G(s) learns from the steps after a switch.
     option_window: int = 4
     grasp_threshold: float = 0.5  # the learned policies grasp when sigmoid(grasp logit) > this
+    # ... or when their predicted grasp pose (the goal head, trained on every labelled step) is
+    # within this many metres of the hand: the expert's own rule, closing at its grasp pose
+    # (0: off; the grasp logit learns from one label per demonstration and rarely fires).
+    grasp_goal_m: float = 0.0
+    # Within this many metres of its predicted grasp pose the policy moves straight onto it
+    # (the goal as the action) instead of its action head's step (0: off).
+    goal_reach_m: float = 0.0
     log_every: int = 200  # env steps
     checkpoint_every: int = 1000  # env steps
     threads: int = 1  # torch threads while the server simulates beside it (0: unchanged)

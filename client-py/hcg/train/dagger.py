@@ -157,6 +157,7 @@ def dagger_round(
                 "acting": KINDS[kind],  # the rest: "sampled" (each episode's in the index)
                 "sampled_fraction": d.sampled_fraction if kind == "clutter" else 0.0,
                 "expert_action_prob": d.expert_action_prob,
+                "corridor": labeller_corridor(config),
                 "noise_seed": config.seed,
             },
             "policy": {"networks": str(models), "phases_trained": sorted(trained)},
@@ -189,7 +190,10 @@ def dagger_round(
             seed = config.seed + round_index
             for mode, wave in waves:
                 agent = Agent(nets, mode, config, env.num_envs, device, seed=seed)
-                for ep in run_labelled(env, agent, wave, d.expert_action_prob, rng):
+                labelled = run_labelled(
+                    env, agent, wave, d.expert_action_prob, rng, labeller_corridor(config)
+                )
+                for ep in labelled:
                     writer.add({**ep, "acting": mode})
                     ends[ep["termination"]] = ends.get(ep["termination"], 0) + 1
                     bar.update(1)
@@ -201,8 +205,19 @@ def dagger_round(
     return out
 
 
-def run_labelled(env, agent: Agent, seeds: list[int], expert_prob: float, rng) -> list[dict]:
-    """One episode per seed, acted by ``agent`` and labelled by the expert at every step."""
+def labeller_corridor(config: TrainConfig) -> dict[str, float]:
+    """The approach corridor the labelling expert plans with (``HCGClient.plan``); empty for
+    the server's own."""
+    d = config.dagger
+    corridor = {"approach_rad": d.approach_rad, "approach_lateral_m": d.approach_lateral_m}
+    return {k: v for k, v in corridor.items() if v is not None}
+
+
+def run_labelled(
+    env, agent: Agent, seeds: list[int], expert_prob: float, rng, corridor: dict | None = None
+) -> list[dict]:
+    """One episode per seed, acted by ``agent`` and labelled by the expert at every step
+    (planning with the approach ``corridor``, ``labeller_corridor``)."""
     b = env.num_envs
     padded = list(seeds) + [seeds[-1] + 10_000 + i for i in range(b - len(seeds))]
     obs, info = env.reset(seed=padded)
@@ -216,7 +231,7 @@ def run_labelled(env, agent: Agent, seeds: list[int], expert_prob: float, rng) -
         rows = [int(i) for i in np.flatnonzero(active)]
         if not rows:
             break
-        plans = dict(zip(rows, env.expert_plan(env_ids=rows), strict=True))
+        plans = dict(zip(rows, env.expert_plan(env_ids=rows, **(corridor or {})), strict=True))
         actions, grasp = agent.act(obs, info, env, active, plans=plans)
         labels: dict[int, dict] = {}
         for i in rows:

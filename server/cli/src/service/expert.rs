@@ -26,6 +26,30 @@ pub fn planner_params(time_budget_s: Option<f64>) -> Result<PlannerParams, Servi
     Ok(p)
 }
 
+/// A Plan request's settings: its time budget and approach corridor.
+pub fn plan_params(req: &proto::PlanRequest) -> Result<PlannerParams, ServiceError> {
+    let mut p = planner_params(req.time_budget_s)?;
+    if let Some(rad) = req.approach_rad {
+        if !(rad.is_finite() && (0.0..=std::f64::consts::PI).contains(&rad)) {
+            return Err(ServiceError::invalid(
+                "approach_rad",
+                format!("{rad} is not in [0, pi] radians"),
+            ));
+        }
+        p.approach_rad = rad;
+    }
+    if let Some(m) = req.approach_lateral_m {
+        if !(m.is_finite() && (0.0..=p.standoff_m).contains(&m)) {
+            return Err(ServiceError::invalid(
+                "approach_lateral_m",
+                format!("{m} is not in [0, {}] metres (the standoff)", p.standoff_m),
+            ));
+        }
+        p.approach_lateral_m = m;
+    }
+    Ok(p)
+}
+
 /// The scenes a Rollout request asks for: 1 to 1000000 seeds, none listed twice.
 pub fn rollout_seeds(req: &proto::RolloutRequest) -> Result<(), ServiceError> {
     if req.scene_seeds.is_empty() || req.scene_seeds.len() > 1_000_000 {

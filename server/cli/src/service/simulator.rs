@@ -216,7 +216,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
     ) -> Result<Response<proto::PlanResponse>, Status> {
         let caller = caller(&req);
         let req = req.into_inner();
-        let params = expert::planner_params(req.time_budget_s)?;
+        let params = expert::plan_params(&req)?;
         let entry = self.registry.get(&req.pool_id, caller)?;
         let cache = entry.expert.clone();
         let plans = self
