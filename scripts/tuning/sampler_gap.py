@@ -12,7 +12,10 @@
 - ``critic_mean_N``: as ``critic_N``, with the prior's mean (c = 0) as one of the N;
 - ``critic_worst_N``: the critic's *last* pick of N (does the critic order the latents at all?);
 - ``hcg``: the full hierarchy as the evaluation's HCG row runs it, the option switch included
-  (for screening the option's settings on validation, e.g. ``--set online.option_window=2``);
+  (for screening the option's settings on validation, e.g. ``--set online.option_window=2``),
+  but every row here draws its latents from the run's ``seed`` where the evaluation seeds each
+  obstacle count's agent apart, so its successes differ from the story's HCG row by the draws
+  (O0: 74 against 82 of 120); compare it with rows of this script, not with the story's;
 - a suffix ``@S`` draws the prior's latents at scale S, c ~ N(0, S^2 I) (``critic_8@0.5``).
 
 Besides each row's successes, the ``recon`` row records at every replan how the sampler's 8
