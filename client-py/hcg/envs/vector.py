@@ -163,7 +163,7 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         """The expert's plan for each env (default all) from its current state: numpy arrays
         ``world_from_hand`` (K, 4, 4), ``actions`` (K, 6), ``joint_path``, ``world_from_grasp``,
         with ``found``/``failure``. Following ``actions`` then grasping reaches the grasp.
-        ``corridor``: ``approach_rad``, ``approach_lateral_m`` (``HCGClient.plan``)."""
+        ``corridor``: ``approach_rad``, ``approach_lateral_m`` (``Client.plan``)."""
         return self.client.plan(
             self.pool_id, env_ids=env_ids, time_budget_s=time_budget_s, **corridor
         )

@@ -24,8 +24,9 @@ compares:
 - ``untrained``: ``hcg`` with freshly initialised networks (same seed), the floor to beat.
 
 Every learned mode decides the grasp itself (its grasp logit past ``grasp_threshold``, the rule
-its expert's labels teach, or its predicted grasp pose within ``grasp_goal_m`` of the hand);
-the env's automatic trigger stays on for every row alike.
+its expert's labels teach, or its predicted grasp pose within ``grasp_goal_m`` of the hand;
+within ``goal_reach_m`` of that pose it moves straight onto it; both off by default); the env's
+automatic trigger stays on for every row alike.
 
 Network time (forward passes only, not env or planner calls) accumulates in ``network_s``.
 """

@@ -122,7 +122,7 @@ class OnlineConfig:
     grasp_threshold: float = 0.5  # the learned policies grasp when sigmoid(grasp logit) > this
     # ... or when their predicted grasp pose (the goal head, trained on every labelled step) is
     # within this many metres of the hand: the expert's own rule, closing at its grasp pose
-    # (0: off; the grasp logit learns from one label per demonstration and rarely fires).
+    # (0: off; the grasp logit has at most one label per demonstration and rarely fires).
     grasp_goal_m: float = 0.0
     # Within this many metres of its predicted grasp pose the policy moves straight onto it
     # (the goal as the action) instead of its action head's step (0: off).

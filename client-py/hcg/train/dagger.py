@@ -206,7 +206,7 @@ def dagger_round(
 
 
 def labeller_corridor(config: TrainConfig) -> dict[str, float]:
-    """The approach corridor the labelling expert plans with (``HCGClient.plan``); empty for
+    """The approach corridor the labelling expert plans with (``Client.plan``); empty for
     the server's own."""
     d = config.dagger
     corridor = {"approach_rad": d.approach_rad, "approach_lateral_m": d.approach_lateral_m}
