@@ -141,6 +141,7 @@ def dagger_round(
     models = run_dir / "models.pt"
     options = scene_options(config, kind)
     d = config.dagger
+    corridor = labeller_corridor(config)
     seeds = round_seeds(config, kind, round_index)
     modes = acting_modes(config, kind, seeds)
     with torch_threads(d.threads):
@@ -157,7 +158,7 @@ def dagger_round(
                 "acting": KINDS[kind],  # the rest: "sampled" (each episode's in the index)
                 "sampled_fraction": d.sampled_fraction if kind == "clutter" else 0.0,
                 "expert_action_prob": d.expert_action_prob,
-                "corridor": labeller_corridor(config),
+                "corridor": corridor,
                 "noise_seed": config.seed,
             },
             "policy": {"networks": str(models), "phases_trained": sorted(trained)},
@@ -190,10 +191,7 @@ def dagger_round(
             seed = config.seed + round_index
             for mode, wave in waves:
                 agent = Agent(nets, mode, config, env.num_envs, device, seed=seed)
-                labelled = run_labelled(
-                    env, agent, wave, d.expert_action_prob, rng, labeller_corridor(config)
-                )
-                for ep in labelled:
+                for ep in run_labelled(env, agent, wave, d.expert_action_prob, rng, corridor):
                     writer.add({**ep, "acting": mode})
                     ends[ep["termination"]] = ends.get(ep["termination"], 0) + 1
                     bar.update(1)

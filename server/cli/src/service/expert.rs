@@ -30,24 +30,25 @@ pub fn planner_params(time_budget_s: Option<f64>) -> Result<PlannerParams, Servi
 pub fn plan_params(req: &proto::PlanRequest) -> Result<PlannerParams, ServiceError> {
     let mut p = planner_params(req.time_budget_s)?;
     if let Some(rad) = req.approach_rad {
-        if !(rad.is_finite() && (0.0..=std::f64::consts::PI).contains(&rad)) {
-            return Err(ServiceError::invalid(
-                "approach_rad",
-                format!("{rad} is not in [0, pi] radians"),
-            ));
-        }
-        p.approach_rad = rad;
+        p.approach_rad = within("approach_rad", rad, std::f64::consts::PI, " radians")?;
     }
     if let Some(m) = req.approach_lateral_m {
-        if !(m.is_finite() && (0.0..=p.standoff_m).contains(&m)) {
-            return Err(ServiceError::invalid(
-                "approach_lateral_m",
-                format!("{m} is not in [0, {}] metres (the standoff)", p.standoff_m),
-            ));
-        }
-        p.approach_lateral_m = m;
+        p.approach_lateral_m = within("approach_lateral_m", m, p.standoff_m, " metres")?;
     }
     Ok(p)
+}
+
+/// `value` if it lies in [0, `max`] (NaN never does), else an invalid-argument error naming
+/// `field`.
+fn within(field: &'static str, value: f64, max: f64, unit: &str) -> Result<f64, ServiceError> {
+    if (0.0..=max).contains(&value) {
+        Ok(value)
+    } else {
+        Err(ServiceError::invalid(
+            field,
+            format!("{value} is not in [0, {max}]{unit}"),
+        ))
+    }
 }
 
 /// The scenes a Rollout request asks for: 1 to 1000000 seeds, none listed twice.
@@ -80,29 +81,12 @@ pub fn rollout_params(
         noise_seed: req.noise_seed,
         ..Default::default()
     };
-    if !(0.0..=1.0).contains(&p.perturb_probability) {
-        return Err(ServiceError::invalid(
-            "perturb_probability",
-            format!("{} is not in [0, 1]", req.perturb_probability),
-        ));
-    }
+    within("perturb_probability", p.perturb_probability, 1.0, "")?;
     if let Some(t) = req.perturb_translation_m {
-        if !(0.0..=max_translation_m).contains(&t) {
-            return Err(ServiceError::invalid(
-                "perturb_translation_m",
-                format!("{t} is not in [0, {max_translation_m}]"),
-            ));
-        }
-        p.perturb_translation_m = t;
+        p.perturb_translation_m = within("perturb_translation_m", t, max_translation_m, "")?;
     }
     if let Some(r) = req.perturb_rotation_rad {
-        if !(0.0..=max_rotation_rad).contains(&r) {
-            return Err(ServiceError::invalid(
-                "perturb_rotation_rad",
-                format!("{r} is not in [0, {max_rotation_rad}]"),
-            ));
-        }
-        p.perturb_rotation_rad = r;
+        p.perturb_rotation_rad = within("perturb_rotation_rad", r, max_rotation_rad, "")?;
     }
     Ok(p)
 }
