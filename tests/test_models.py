@@ -561,6 +561,57 @@ def test_vae_loss_parts():
     torch.testing.assert_close(total, torch.tensor(8.5))
 
 
+def test_vae_loss_with_a_learned_prior_fits_the_prior_to_the_posterior():
+    z = torch.randn(4, 8)
+    mu = torch.full((4, 2), 1.0, requires_grad=True)
+    logvar = torch.zeros(4, 2, requires_grad=True)
+    # The prior where the posterior is: no KL, nothing to fit.
+    total, parts = vae_loss(z.clone(), z, mu, logvar, prior=(torch.ones(4, 2), torch.zeros(4, 2)))
+    assert parts["kl"].item() == 0.0 and parts["prior_fit"].item() == 0.0
+    # A prior at 0 with variance e: KL per dim 0.5 * (1 + (1 + 1) / e - 1) = 1 / e.
+    p_mean = torch.zeros(4, 2, requires_grad=True)
+    p_logvar = torch.ones(4, 2, requires_grad=True)
+    total, parts = vae_loss(z, z, mu, logvar, kl_weight=0.5, prior=(p_mean, p_logvar))
+    torch.testing.assert_close(parts["kl"], torch.tensor(2.0 / math.e))
+    torch.testing.assert_close(parts["prior_fit"], torch.tensor(2.0 / math.e))
+    torch.testing.assert_close(total, torch.tensor(0.5 * 2.0 / math.e + 2.0 / math.e))
+    # The posterior feels only the weighted KL against the prior held fixed; the prior feels
+    # the whole KL against the posterior held fixed, and moves toward it.
+    total.backward()
+    torch.testing.assert_close(mu.grad, torch.full((4, 2), 0.5 * (1 / math.e) / 4))
+    torch.testing.assert_close(p_mean.grad, torch.full((4, 2), -(1 / math.e) / 4))
+    assert (p_logvar.grad != 0).all()
+
+
+def test_a_learned_prior_centres_the_draws_and_leaves_the_standard_sampler_as_it_was(config):
+    torch.manual_seed(0)
+    x = make_batch()
+    obs = (x["points"], x["joints"], x["remaining"])
+    standard = PlanSampler(config)
+    assert standard.prior is None
+    assert not any(k.startswith("prior") for k in standard.state_dict())
+    learned = PlanSampler(dataclasses.replace(config, sampler_learned_prior=True))
+    assert any(k.startswith("prior.") for k in learned.state_dict())
+    with torch.no_grad():
+        state = learned.encode_state(*obs)
+        mean, logvar = learned.prior_params(state)
+        assert mean.shape == logvar.shape == (B, config.latent_dim)
+        assert mean.abs().sum() > 0  # the head's own mean, not 0
+        at_mean = learned.sample_from_state(state, 3, torch.Generator().manual_seed(0), 0.0)
+        torch.testing.assert_close(
+            at_mean, learned.decode_prior_mean(state)[:, None].expand_as(at_mean)
+        )
+        eps = torch.randn((B, 3, config.latent_dim), generator=torch.Generator().manual_seed(0))
+        c = mean[:, None] + 0.5 * eps * (0.5 * logvar).exp()[:, None]
+        half = learned.sample_from_state(state, 3, torch.Generator().manual_seed(0), 0.5)
+        torch.testing.assert_close(half, learned.decode(state, c))
+        recon, mu, post_logvar, p_mean, p_logvar = learned.reconstruct(
+            *obs, torch.randn(B, config.z_dim)
+        )
+        torch.testing.assert_close(p_mean, mean)
+        assert recon.shape == (B, config.z_dim)
+
+
 def test_critic_target_matches_a_hand_computed_case():
     gamma = 0.9
     reward = torch.tensor([0.0, 1.0, 0.0])

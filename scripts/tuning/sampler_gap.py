@@ -8,8 +8,8 @@
 - ``critic_N``: N latents from the sampler's prior, the critic's pick (``critic_8`` is the
   "HCG, no option switch" row);
 - ``prior_1``: one latent from the prior, no critic;
-- ``prior_mean``: the decoder at c = 0;
-- ``critic_mean_N``: as ``critic_N``, with the prior's mean (c = 0) as one of the N;
+- ``prior_mean``: the decoder at the prior's mean (c = 0, or a learned prior's m(s));
+- ``critic_mean_N``: as ``critic_N``, with the prior's mean as one of the N;
 - ``critic_worst_N``: the critic's *last* pick of N (does the critic order the latents at all?);
 - ``hcg``: the full hierarchy as the evaluation's HCG row runs it, the option switch included
   (for screening the option's settings on validation, e.g. ``--set online.option_window=2``),
@@ -80,7 +80,7 @@ class LatentSourceAgent(Agent):
         state = nets.sampler.encode_state(points, joints, remaining)
         zs = nets.sampler.sample_from_state(state, self.n, self.generator, self.scale)
         if self.kind == "critic_mean":  # the prior's mean is always a candidate
-            zs[:, 0] = nets.sampler.decode(state, torch.zeros(len(rows), nets.config.latent_dim))
+            zs[:, 0] = nets.sampler.decode_prior_mean(state)
         q = torch.minimum(*nets.critic(points, joints, remaining, zs))
         pick = q.argmin(dim=1) if self.kind == "critic_worst" else q.argmax(dim=1)
         if self.kind == "prior":

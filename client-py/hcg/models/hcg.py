@@ -69,6 +69,10 @@ class HCGConfig:
     # describes the plan in the hand frame of the step it was chosen at; without this the
     # policy has to infer from the cloud alone how far along that plan it already is.
     policy_odometry: bool = False
+    # Does the sampler learn its prior p(c | s) = N(m(s), diag s(s)^2) instead of N(0, I) for
+    # every state? The KL then pulls the prior toward where the expert plans' encodings lie
+    # for that state, and draws centre there (a departure from the paper's sampler).
+    sampler_learned_prior: bool = False
 
     @classmethod
     def paper(cls) -> HCGConfig:
@@ -344,7 +348,8 @@ class PlanConditionedPolicy(nn.Module):
 
 class PlanSampler(nn.Module):
     """Conditional VAE over latent plans: posterior q(c | s, z) with a ``latent_dim``-d c, and
-    decoder z = D(s, c). ``sample`` draws c ~ N(0, I) to propose plans for a state."""
+    decoder z = D(s, c). ``sample`` draws c from the prior to propose plans for a state: N(0, I),
+    or with ``sampler_learned_prior`` a Gaussian p(c | s) of its own head."""
 
     def __init__(self, config: HCGConfig):
         super().__init__()
@@ -353,6 +358,11 @@ class PlanSampler(nn.Module):
         f = self.encoder.feature_dim
         self.posterior = mlp(f + config.z_dim, config.sampler_hidden, 2 * config.latent_dim)
         self.decoder = mlp(f + config.latent_dim, config.sampler_hidden, config.z_dim)
+        self.prior = (
+            mlp(f, config.sampler_hidden, 2 * config.latent_dim)
+            if config.sampler_learned_prior
+            else None
+        )
 
     def encode_state(
         self,
@@ -370,6 +380,15 @@ class PlanSampler(nn.Module):
         mu, logvar = self.posterior(torch.cat([state, z], dim=-1)).chunk(2, dim=-1)
         return mu, logvar.clamp(-10.0, 10.0)
 
+    def prior_params(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, logvar) of the prior p(c | s), each (B, latent_dim): zeros for N(0, I), else
+        the prior head's, logvar clamped to [-10, 10]."""
+        if self.prior is None:
+            zero = state.new_zeros(state.shape[0], self.config.latent_dim)
+            return zero, zero
+        mean, logvar = self.prior(state).chunk(2, dim=-1)
+        return mean, logvar.clamp(-10.0, 10.0)
+
     def decode(self, state: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """State features (B, F) and latents (B, ..., latent_dim) -> z (B, ..., z_dim)."""
         return self.decoder(torch.cat([broadcast_feature(state, c), c], dim=-1))
@@ -383,10 +402,24 @@ class PlanSampler(nn.Module):
         groups: Groups | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Reconstructs z through a reparameterised c: (recon_z, mu, logvar)."""
+        return self.reconstruct(points, joints, remaining, z, groups)[:3]
+
+    def reconstruct(
+        self,
+        points: torch.Tensor,
+        joints: torch.Tensor,
+        remaining: torch.Tensor,
+        z: torch.Tensor,
+        groups: Groups | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``forward`` with the prior beside it, what the KL needs: (recon_z, mu, logvar,
+        prior_mean, prior_logvar)."""
         s = self.encode_state(points, joints, remaining, groups)
         mu, logvar = self.posterior_params(s, z)
         c = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
-        return self.decode(s, c), mu, logvar
+        # The prior head reads the state features without moving them: it only follows the
+        # posterior (``vae_loss``), and the encoder learns from the ELBO and L_traj as before.
+        return (self.decode(s, c), mu, logvar, *self.prior_params(s.detach()))
 
     def sample(
         self,
@@ -408,12 +441,20 @@ class PlanSampler(nn.Module):
         generator: torch.Generator | None = None,
         scale: float = 1.0,
     ) -> torch.Tensor:
-        """``n`` plan latents per encoded state (B, F), c ~ N(0, scale^2 I): (B, n, z_dim).
-        ``scale`` 1 is the prior the sampler was trained against; below 1 the draws stay
-        nearer its mean, where the encoder put the expert's plans (``online.latent_scale``)."""
+        """``n`` plan latents per encoded state (B, F), c = m + scale * s * eps with the prior's
+        mean m and deviation s (0 and 1 for N(0, I)): (B, n, z_dim). ``scale`` 1 is the prior
+        the sampler was trained against; below 1 the draws stay nearer its mean, where the
+        encoder put the expert's plans (``online.latent_scale``)."""
         shape = (state.shape[0], n, self.config.latent_dim)
-        c = torch.randn(shape, generator=generator, dtype=state.dtype, device=state.device)
-        return self.decode(state, c * scale)
+        eps = torch.randn(shape, generator=generator, dtype=state.dtype, device=state.device)
+        if self.prior is None:
+            return self.decode(state, eps * scale)
+        mean, logvar = self.prior_params(state)
+        return self.decode(state, mean[:, None] + eps * (0.5 * logvar).exp()[:, None] * scale)
+
+    def decode_prior_mean(self, state: torch.Tensor) -> torch.Tensor:
+        """The plan at the prior's mean for each encoded state: (B, z_dim)."""
+        return self.decode(state, self.prior_params(state)[0])
 
 
 class PlanCritic(nn.Module):

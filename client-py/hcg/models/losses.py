@@ -93,17 +93,38 @@ def vae_loss(
     logvar: torch.Tensor,
     kl_weight: float = 0.02,
     free_nats: float = 0.0,
+    prior: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Negative ELBO of the plan sampler: squared reconstruction error of z plus ``kl_weight``
-    times KL(N(mu, exp(logvar)) || N(0, I)), each summed over its dimensions and averaged over
+    times KL(N(mu, exp(logvar)) || prior), each summed over its dimensions and averaged over
     the batch. With ``free_nats`` > 0 each latent dimension's batch-mean KL is penalised only
     above that many nats ("free bits"), which keeps the posterior from collapsing onto the
-    prior before the decoder has learnt to use it. Returns (total, {"recon": ..., "kl": ...})
-    with the unclamped KL."""
+    prior before the decoder has learnt to use it. The prior is N(0, I), or with ``prior`` =
+    (mean, logvar) a learned p(c | s) per sample: then the posterior's KL is taken against the
+    prior held fixed, and the prior is fitted to the posterior held fixed by the whole KL (no
+    free nats, no weight), so it keeps following the plans' encodings however little the
+    posterior is pulled toward it. Returns (total, {"recon": ..., "kl": ...}) with the
+    unclamped KL, and "prior_fit" with a learned prior."""
     recon = ((recon_z - z) ** 2).sum(-1).mean()
-    kl_per_dim = (-0.5 * (1.0 + logvar - mu * mu - logvar.exp())).mean(0)
+    parts = {"recon": recon}
+    if prior is None:
+        kl_per_dim = (-0.5 * (1.0 + logvar - mu * mu - logvar.exp())).mean(0)
+        fit = None
+    else:
+        p_mean, p_logvar = prior
+        kl_per_dim = gaussian_kl(mu, logvar, p_mean.detach(), p_logvar.detach()).mean(0)
+        fit = gaussian_kl(mu.detach(), logvar.detach(), p_mean, p_logvar).sum(-1).mean()
+        parts["prior_fit"] = fit
     penalised = kl_per_dim.clamp_min(free_nats).sum() if free_nats > 0 else kl_per_dim.sum()
-    return recon + kl_weight * penalised, {"recon": recon, "kl": kl_per_dim.sum()}
+    total = recon + kl_weight * penalised
+    parts["kl"] = kl_per_dim.sum()
+    return (total if fit is None else total + fit), parts
+
+
+def gaussian_kl(mu, logvar, p_mean, p_logvar) -> torch.Tensor:
+    """KL(N(mu, exp(logvar)) || N(p_mean, exp(p_logvar))) per dimension, elementwise."""
+    ratio = (logvar.exp() + (mu - p_mean) ** 2) / p_logvar.exp()
+    return 0.5 * (p_logvar - logvar + ratio - 1.0)
 
 
 def discounted_final_reward(
