@@ -561,24 +561,29 @@ def test_vae_loss_parts():
     torch.testing.assert_close(total, torch.tensor(8.5))
 
 
-def test_vae_loss_with_a_learned_prior_fits_the_prior_to_the_posterior():
+def test_vae_loss_with_a_learned_prior_fits_the_prior_and_leaves_the_elbo_alone():
     z = torch.randn(4, 8)
     mu = torch.full((4, 2), 1.0, requires_grad=True)
     logvar = torch.zeros(4, 2, requires_grad=True)
-    # The prior where the posterior is: no KL, nothing to fit.
-    total, parts = vae_loss(z.clone(), z, mu, logvar, prior=(torch.ones(4, 2), torch.zeros(4, 2)))
-    assert parts["kl"].item() == 0.0 and parts["prior_fit"].item() == 0.0
-    # A prior at 0 with variance e: KL per dim 0.5 * (1 + (1 + 1) / e - 1) = 1 / e.
+    elbo, plain = vae_loss(z + 1.0, z, mu, logvar, kl_weight=0.5)
+    # The prior where the posterior is: nothing to fit, and the ELBO as without a prior.
+    total, parts = vae_loss(
+        z + 1.0, z, mu, logvar, kl_weight=0.5, prior=(torch.ones(4, 2), torch.zeros(4, 2))
+    )
+    assert parts["prior_fit"].item() == 0.0
+    torch.testing.assert_close(total, elbo)
+    torch.testing.assert_close(parts["kl"], plain["kl"])
+    # A prior at 0 with variance e: KL(q || p) per dim 0.5 * (1 + (1 + 1) / e - 1) = 1 / e.
     p_mean = torch.zeros(4, 2, requires_grad=True)
     p_logvar = torch.ones(4, 2, requires_grad=True)
     total, parts = vae_loss(z, z, mu, logvar, kl_weight=0.5, prior=(p_mean, p_logvar))
-    torch.testing.assert_close(parts["kl"], torch.tensor(2.0 / math.e))
     torch.testing.assert_close(parts["prior_fit"], torch.tensor(2.0 / math.e))
-    torch.testing.assert_close(total, torch.tensor(0.5 * 2.0 / math.e + 2.0 / math.e))
-    # The posterior feels only the weighted KL against the prior held fixed; the prior feels
-    # the whole KL against the posterior held fixed, and moves toward it.
+    torch.testing.assert_close(parts["kl"], torch.tensor(1.0))  # against N(0, I), as before
+    torch.testing.assert_close(total, torch.tensor(0.5 * 1.0 + 2.0 / math.e))
+    # The posterior feels only the ELBO's KL toward N(0, I); the prior moves toward the
+    # posterior.
     total.backward()
-    torch.testing.assert_close(mu.grad, torch.full((4, 2), 0.5 * (1 / math.e) / 4))
+    torch.testing.assert_close(mu.grad, torch.full((4, 2), 0.5 * 1.0 / 4))
     torch.testing.assert_close(p_mean.grad, torch.full((4, 2), -(1 / math.e) / 4))
     assert (p_logvar.grad != 0).all()
 

@@ -69,9 +69,10 @@ class HCGConfig:
     # describes the plan in the hand frame of the step it was chosen at; without this the
     # policy has to infer from the cloud alone how far along that plan it already is.
     policy_odometry: bool = False
-    # Does the sampler learn its prior p(c | s) = N(m(s), diag s(s)^2) instead of N(0, I) for
-    # every state? The KL then pulls the prior toward where the expert plans' encodings lie
-    # for that state, and draws centre there (a departure from the paper's sampler).
+    # Does the sampler draw from a learned prior p(c | s) = N(m(s), diag s(s)^2) instead of
+    # N(0, I) for every state? A head on the (detached) state features is fitted to where the
+    # posterior puts the expert plans' encodings for that state; the ELBO is unchanged (a
+    # departure from the paper's sampler, for drawing only).
     sampler_learned_prior: bool = False
 
     @classmethod

@@ -99,26 +99,24 @@ def vae_loss(
     times KL(N(mu, exp(logvar)) || prior), each summed over its dimensions and averaged over
     the batch. With ``free_nats`` > 0 each latent dimension's batch-mean KL is penalised only
     above that many nats ("free bits"), which keeps the posterior from collapsing onto the
-    prior before the decoder has learnt to use it. The prior is N(0, I), or with ``prior`` =
-    (mean, logvar) a learned p(c | s) per sample: then the posterior's KL is taken against the
-    prior held fixed, and the prior is fitted to the posterior held fixed by the whole KL (no
-    free nats, no weight), so it keeps following the plans' encodings however little the
-    posterior is pulled toward it. Returns (total, {"recon": ..., "kl": ...}) with the
-    unclamped KL, and "prior_fit" with a learned prior."""
+    prior before the decoder has learnt to use it. With ``prior`` = (mean, logvar), a learned
+    p(c | s) per sample, that prior is fitted to the posterior held fixed, KL(q || p) in full
+    (no free nats, no weight), beside the ELBO, which is unchanged: the posterior stays pulled
+    toward N(0, I), which keeps c bounded (pulled toward a prior that followed it, the
+    posterior drifted and the reconstruction diverged), and the learned prior is where draws
+    are taken. Returns (total, {"recon": ..., "kl": ...}) with the unclamped KL, and
+    "prior_fit" with a learned prior."""
     recon = ((recon_z - z) ** 2).sum(-1).mean()
-    parts = {"recon": recon}
-    if prior is None:
-        kl_per_dim = (-0.5 * (1.0 + logvar - mu * mu - logvar.exp())).mean(0)
-        fit = None
-    else:
-        p_mean, p_logvar = prior
-        kl_per_dim = gaussian_kl(mu, logvar, p_mean.detach(), p_logvar.detach()).mean(0)
-        fit = gaussian_kl(mu.detach(), logvar.detach(), p_mean, p_logvar).sum(-1).mean()
-        parts["prior_fit"] = fit
+    kl_per_dim = (-0.5 * (1.0 + logvar - mu * mu - logvar.exp())).mean(0)
     penalised = kl_per_dim.clamp_min(free_nats).sum() if free_nats > 0 else kl_per_dim.sum()
     total = recon + kl_weight * penalised
-    parts["kl"] = kl_per_dim.sum()
-    return (total if fit is None else total + fit), parts
+    parts = {"recon": recon, "kl": kl_per_dim.sum()}
+    if prior is None:
+        return total, parts
+    p_mean, p_logvar = prior
+    fit = gaussian_kl(mu.detach(), logvar.detach(), p_mean, p_logvar).sum(-1).mean()
+    parts["prior_fit"] = fit
+    return total + fit, parts
 
 
 def gaussian_kl(mu, logvar, p_mean, p_logvar) -> torch.Tensor:
