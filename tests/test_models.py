@@ -610,11 +610,11 @@ def test_a_learned_prior_centres_the_draws_and_leaves_the_standard_sampler_as_it
         c = mean[:, None] + 0.5 * eps * (0.5 * logvar).exp()[:, None]
         half = learned.sample_from_state(state, 3, torch.Generator().manual_seed(0), 0.5)
         torch.testing.assert_close(half, learned.decode(state, c))
-        recon, mu, post_logvar, p_mean, p_logvar = learned.reconstruct(
-            *obs, torch.randn(B, config.z_dim)
-        )
-        torch.testing.assert_close(p_mean, mean)
+        recon, mu, post_logvar, prior = learned.reconstruct(*obs, torch.randn(B, config.z_dim))
+        torch.testing.assert_close(prior[0], mean)
+        torch.testing.assert_close(prior[1], logvar)
         assert recon.shape == (B, config.z_dim)
+        assert standard.reconstruct(*obs, torch.randn(B, config.z_dim))[3] is None
 
 
 def test_critic_target_matches_a_hand_computed_case():

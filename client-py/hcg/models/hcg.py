@@ -412,15 +412,16 @@ class PlanSampler(nn.Module):
         remaining: torch.Tensor,
         z: torch.Tensor,
         groups: Groups | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``forward`` with the prior beside it, what the KL needs: (recon_z, mu, logvar,
-        prior_mean, prior_logvar)."""
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
+        """``forward`` with the learned prior beside it, what ``vae_loss`` takes: (recon_z, mu,
+        logvar, (prior_mean, prior_logvar)), the last None for N(0, I)."""
         s = self.encode_state(points, joints, remaining, groups)
         mu, logvar = self.posterior_params(s, z)
         c = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
         # The prior head reads the state features without moving them: it only follows the
         # posterior (``vae_loss``), and the encoder learns from the ELBO and L_traj as before.
-        return (self.decode(s, c), mu, logvar, *self.prior_params(s.detach()))
+        prior = None if self.prior is None else self.prior_params(s.detach())
+        return self.decode(s, c), mu, logvar, prior
 
     def sample(
         self,

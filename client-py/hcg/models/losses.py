@@ -96,7 +96,7 @@ def vae_loss(
     prior: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Negative ELBO of the plan sampler: squared reconstruction error of z plus ``kl_weight``
-    times KL(N(mu, exp(logvar)) || prior), each summed over its dimensions and averaged over
+    times KL(N(mu, exp(logvar)) || N(0, I)), each summed over its dimensions and averaged over
     the batch. With ``free_nats`` > 0 each latent dimension's batch-mean KL is penalised only
     above that many nats ("free bits"), which keeps the posterior from collapsing onto the
     prior before the decoder has learnt to use it. With ``prior`` = (mean, logvar), a learned
@@ -107,6 +107,8 @@ def vae_loss(
     are taken. Returns (total, {"recon": ..., "kl": ...}) with the unclamped KL, and
     "prior_fit" with a learned prior."""
     recon = ((recon_z - z) ** 2).sum(-1).mean()
+    # ``gaussian_kl`` against N(0, I), written as before it existed: the same float operations,
+    # so runs without a learned prior train bit for bit as they did.
     kl_per_dim = (-0.5 * (1.0 + logvar - mu * mu - logvar.exp())).mean(0)
     penalised = kl_per_dim.clamp_min(free_nats).sum() if free_nats > 0 else kl_per_dim.sum()
     total = recon + kl_weight * penalised

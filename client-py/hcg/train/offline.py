@@ -107,7 +107,7 @@ def policy_loss(nets: Networks, b: dict, config: TrainConfig):
         nets.policy.act(state, b["remaining"], z_theta, motion), b, config
     )
     # The sampler encodes the state where the latent was chosen, as the agent replans there.
-    z_phi, mu, logvar, prior_mean, prior_logvar = nets.sampler.reconstruct(
+    z_phi, mu, logvar, prior = nets.sampler.reconstruct(
         b["plan_points"],
         b["plan_joints"],
         b["plan_remaining"],
@@ -116,7 +116,6 @@ def policy_loss(nets: Networks, b: dict, config: TrainConfig):
     )
     # The sampler reconstructs z_theta; z_theta itself learns from L_traj only, or the embedding
     # would shrink toward what the state alone predicts and leave the sampler nothing to encode.
-    learned = nets.sampler.prior is not None
     elbo, vae_parts = vae_loss(
         z_phi,
         z_theta.detach(),
@@ -124,7 +123,7 @@ def policy_loss(nets: Networks, b: dict, config: TrainConfig):
         logvar,
         config.offline.kl_weight,
         config.offline.kl_free_nats,
-        (prior_mean, prior_logvar) if learned else None,
+        prior,
     )
     l_phi, phi_parts = trajectory_loss(
         nets.policy.act(state, b["remaining"], z_phi, motion), b, config
