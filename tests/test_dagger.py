@@ -28,6 +28,9 @@ def tiny_run(tmp_path):
             "dagger.single_episodes=2",
             "dagger.envs=2",
             "collect.obstacles=[3,4]",
+            # The server's own approach corridor (the preset widens it; the test below does).
+            "dagger.approach_rad=null",
+            "dagger.approach_lateral_m=null",
             # No learned grasp requests: a replay then needs only the stored actions.
             "online.grasp_threshold=2.0",
         ],
@@ -51,7 +54,9 @@ def replay_and_compare(address, config, kind, episode, **corridor) -> int:
             if int(obs["remaining"][0]) != int(episode["remaining"][t]):
                 break  # a step without a plan was executed but not stored: stop here
             np.testing.assert_array_equal(obs["points"][0], episode["points"][t])
-            plan = env.expert_plan(**corridor)[0]
+            # A generous budget: the plan is the same however long the search may take, and
+            # a loaded machine must not make the replay miss the plan the round found.
+            plan = env.expert_plan(time_budget_s=5.0, **corridor)[0]
             assert plan["found"]
             label = expert_label(np.asarray(info["world_from_ee"][0]), plan)
             np.testing.assert_allclose(

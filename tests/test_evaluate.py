@@ -202,6 +202,8 @@ def test_markdown_and_pictures_of_several_sets(tmp_path):
     assert "latents (c ~ N(0, 1^2 I), as HCG draws them)" in text
     at_mean = ev.latent_spread_summary([dict(spread["per_scene"][0], latent_scale=0.0)])
     assert "(c ~ N(0, 0^2 I)," in ev.spread_line(at_mean)
+    learned = ev.latent_spread_summary([dict(spread["per_scene"][0], learned_prior=True)])
+    assert "(c = m(s) + 1 s(s) eps from the learned prior p(c | s)," in ev.spread_line(learned)
     assert "2.00 cm apart" in text and "span 0.0020" in text
     assert "plans once, on the first step, from the simulator's privileged state" in text
     assert "p: two-sided exact McNemar" in text

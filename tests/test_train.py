@@ -89,6 +89,11 @@ def test_config_presets_and_errors(tmp_path):
         cfg.load("cpu-small", ["offline.polcy_steps=7"])
     with pytest.raises(ValueError, match="unknown preset"):
         cfg.load("gpu-huge")
+    # One model option is laid over the preset's others; a whole dict replaces them.
+    one = cfg.load("cpu-small", ["model_options.plan_poses=false"]).model_options
+    assert one == {**small.model_options, "plan_poses": False}
+    whole = cfg.load("cpu-small", ['model_options={"plan_poses": false}']).model_options
+    assert whole == {"plan_poses": False}
     small.save(tmp_path / "c.json")
     assert cfg.load(tmp_path / "c.json").to_dict() == small.to_dict()
     # A latent scale that is not a finite number >= 0 is refused when an agent is made.

@@ -109,10 +109,11 @@ class OnlineConfig:
     tau: float = 0.01  # Polyak rate of the target critic
     replan_every: int = 12
     num_latents: int = 8
-    # HCG acting greedily (evaluation) draws its latents as c ~ N(0, latent_scale^2 I); the
-    # online phase's exploring actors and the critic's target keep the prior's unit Gaussian,
-    # so the critic learns about all the sampler proposes (1.0: the paper's; README, "Where
-    # HCG loses to its plan").
+    # HCG acting greedily (evaluation) draws its latents at this scale about the prior's mean:
+    # c ~ N(0, latent_scale^2 I), or m(s) + latent_scale s(s) eps with a learned prior (the
+    # model option ``sampler_learned_prior``, on in cpu-small); the online phase's exploring
+    # actors and the critic's target keep the prior's unit scale, so the critic learns about
+    # all the sampler proposes (1.0: the paper's; README, "Where HCG loses to its plan").
     latent_scale: float = 1.0
     random_latent_prob: float = 0.1
     option_threshold: float = 0.7
@@ -276,6 +277,10 @@ def load(name_or_path: str | Path, overrides: list[str] | None = None) -> TrainC
         except json.JSONDecodeError:
             value = raw
         section, _, name = key.partition(".")
+        if section == "model_options" and name:
+            # One option laid over the preset's others (``model_options={...}`` replaces them).
+            value = {**config.model_options, name: value}
+            name = ""
         from_dict({section: {name: value}} if name else {section: value}, config)
     return config
 

@@ -287,6 +287,7 @@ def latent_spread(
                 "q_span": float(np.max(q) - np.min(q)),
                 "latents": len(q),
                 "latent_scale": agent.latent_scale,
+                "learned_prior": agent.nets.sampler.prior is not None,
             }
         )
     return latent_spread_summary(per_scene, steps)
@@ -298,6 +299,7 @@ def latent_spread_summary(per_scene: Sequence[dict], steps: int = 12) -> dict:
     out: dict = {"scenes": len(per_scene), "steps": steps, "per_scene": per_scene}
     out["latents"] = per_scene[0]["latents"] if per_scene else None
     out["latent_scale"] = per_scene[0].get("latent_scale", 1.0) if per_scene else None
+    out["learned_prior"] = bool(per_scene and per_scene[0].get("learned_prior", False))
     for key in ("end_spread_m", "goal_spread_m", "travel_m", "q_span"):
         values = [s[key] for s in per_scene]
         out[key] = float(np.mean(values)) if values else None
@@ -793,9 +795,13 @@ def _counts_phrase(counts: Sequence[int]) -> str:
 def spread_line(s: dict) -> str:
     scale = s.get("latent_scale")
     scale = 1.0 if scale is None else scale  # summaries written before the scale existed
+    if s.get("learned_prior"):
+        draws = f"c = m(s) + {scale:g} s(s) eps from the learned prior p(c | s), as HCG draws them"
+    else:
+        draws = f"c ~ N(0, {scale:g}^2 I), as HCG draws them"
     return (
         f"Latent plan diversity (HCG): on {s['scenes']} test scenes, {s['latents']} sampled "
-        f"latents (c ~ N(0, {scale:g}^2 I), as HCG draws them) each "
+        f"latents ({draws}) each "
         f"rolled {s['steps']} steps through the policy end "
         f"{100 * s['end_spread_m']:.2f} cm apart (mean pairwise distance of the final "
         f"grasp-centre positions; their predicted goals {100 * s['goal_spread_m']:.2f} cm) while "
