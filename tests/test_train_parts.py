@@ -135,16 +135,24 @@ def test_networks_of_an_older_layout_are_refused_with_what_to_do(tmp_path):
     flags = {"plan_poses": not config.plan_poses, "policy_odometry": not config.policy_odometry}
     older = dataclasses.replace(config, **flags)
     save_networks(seeded_networks(older, 0), tmp_path / "models.pt", {"policy": True})
-    with pytest.raises(ValueError, match="another layout than this hcg's cpu_small preset"):
+    # The message names the layout asked for: the preset and its model options.
+    wanted = "another layout than this hcg's cpu_small preset with sampler_learned_prior=True"
+    with pytest.raises(ValueError, match=wanted):
         load_networks(config, tmp_path / "models.pt", torch.device("cpu"))
     # The run's model_options (what the message says to add to its config.json) give that
     # layout back.
-    again = load("cpu-small", [f"model_options={json.dumps(flags)}"]).model_config()
+    again = load("cpu-small", [f"model_options.{k}={json.dumps(v)}" for k, v in flags.items()])
+    again = again.model_config()
     assert again == older
     nets, trained = load_networks(again, tmp_path / "models.pt", torch.device("cpu"))
     assert trained == {"policy": True}
     with pytest.raises(ValueError, match="unknown model option 'plan_pose'"):
         load("cpu-small", ['model_options={"plan_pose": false}']).model_config()
+    # Networks with the learned prior, asked for without it: the message says which option.
+    standard = dataclasses.replace(config, sampler_learned_prior=False)
+    save_networks(seeded_networks(config, 0), tmp_path / "prior.pt", {"policy": True})
+    with pytest.raises(ValueError, match='"sampler_learned_prior": true or false'):
+        load_networks(standard, tmp_path / "prior.pt", torch.device("cpu"))
 
 
 def test_episode_targets_by_hand():

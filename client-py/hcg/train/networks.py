@@ -8,6 +8,7 @@ no pickled code runs on load (``load_checkpoint``)."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import os
 import pickle
 from pathlib import Path
@@ -85,17 +86,27 @@ def load_networks(
         nets.load_state_dict(data["state"])
     except RuntimeError as e:
         raise ValueError(
-            f"{path} holds networks of another layout than this hcg's {config_name(config)} "
-            "preset. Runs trained before the plan encoder read its plan poses and the policy "
-            "its hand motion have the older layout: add "
-            '"model_options": {"plan_poses": false, "policy_odometry": false} to the run\'s '
-            f"config.json, or train it again. {e}"
+            f"{path} holds networks of another layout than {config_name(config)}. Runs "
+            "trained before the plan encoder read its plan poses and the policy its hand "
+            'motion have the older layout: add "model_options": {"plan_poses": false, '
+            '"policy_odometry": false} to the run\'s config.json (for a sampler with or without '
+            'the learned prior, "sampler_learned_prior": true or false), or train it again. '
+            f"{e}"
         ) from None
     return nets.to(device), data["trained"]
 
 
 def config_name(config: HCGConfig) -> str:
+    """The layout in words: ``this hcg's cpu_small preset``, with the model options that
+    differ from it (``model_options``) named."""
     for name in ("cpu_small", "paper"):
-        if config == HCGConfig.preset(name):
-            return name
-    return "custom"
+        base = HCGConfig.preset(name)
+        if config.encoder != base.encoder:
+            continue
+        options = [
+            f"{f.name}={getattr(config, f.name)}"
+            for f in dataclasses.fields(HCGConfig)
+            if getattr(config, f.name) != getattr(base, f.name)
+        ]
+        return f"this hcg's {name} preset" + (f" with {', '.join(options)}" if options else "")
+    return "these custom networks"
