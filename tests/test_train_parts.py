@@ -212,14 +212,16 @@ def test_online_checkpoint_loads_with_weights_only(tmp_path):
     replay.add_episode(episode(6, 1.0))
     rng = np.random.default_rng(3)
     rng.random(5)
-    save_atomic({"replay": replay.state_dict(), "rng": rng.bit_generator.state}, tmp_path / "c.pt")
-    ckpt = torch.load(tmp_path / "c.pt", weights_only=True)
+    # Into a folder not made yet (a run's checkpoints/ before its first phase wrote one).
+    path = tmp_path / "checkpoints" / "c.pt"
+    save_atomic({"replay": replay.state_dict(), "rng": rng.bit_generator.state}, path)
+    ckpt = torch.load(path, weights_only=True)
     copy = Replay(capacity=10, num_points=8, z_dim=4)
     copy.load_state_dict(ckpt["replay"])
     for k in replay.data:
         assert np.array_equal(copy.data[k], replay.data[k]), k
     resumed = np.random.default_rng()
-    resumed.bit_generator.state = load_checkpoint(tmp_path / "c.pt")["rng"]
+    resumed.bit_generator.state = load_checkpoint(path)["rng"]
     assert resumed.random() == rng.random()
     # A file with numpy objects in it is refused with a message, not run.
     torch.save({"rng": rng}, tmp_path / "old.pt")

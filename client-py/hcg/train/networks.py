@@ -68,6 +68,7 @@ def load_checkpoint(path: str | Path) -> dict:
 def save_atomic(obj, path: str | Path) -> None:
     """torch.save to a temporary name, then rename: a killed run never leaves half a file."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)  # e.g. a run's checkpoints/, not made yet
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
