@@ -16,7 +16,8 @@
   but every row here draws its latents from the run's ``seed`` where the evaluation seeds each
   obstacle count's agent apart, so its successes differ from the story's HCG row by the draws
   (O0: 74 against 82 of 120); compare it with rows of this script, not with the story's;
-- a suffix ``@S`` draws the prior's latents at scale S, c ~ N(0, S^2 I) (``critic_8@0.5``).
+- a suffix ``@S`` draws the prior's latents at scale S about its mean, c ~ N(0, S^2 I) or,
+  with a learned prior, m(s) + S s(s) eps (``critic_8@0.5``).
 
 Besides each row's successes, the ``recon`` row records at every replan how the sampler's 8
 prior latents sit against the expert's embedding: the nearest one's distance (relative to the
@@ -46,7 +47,7 @@ ROWS = ("expert", "recon", "critic_8", "critic_32", "prior_1", "prior_mean", "cr
 
 
 def parse_source(source: str) -> tuple[str, int, float]:
-    """``kind_N@S`` -> (kind, N, S): N prior latents at scale S (c ~ N(0, S^2 I))."""
+    """``kind_N@S`` -> (kind, N, S): N prior latents at scale S about the prior's mean."""
     name, _, scale = source.partition("@")
     if name in ("expert", "recon", "prior_mean"):
         return name, 1, 0.0
