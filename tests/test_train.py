@@ -84,6 +84,13 @@ def test_config_presets_and_errors(tmp_path):
     small, paper = cfg.load("cpu-small"), cfg.load("paper")
     assert small.model == "cpu_small" and paper.model == "paper"
     assert paper.collect.num_points == 4096 and small.collect.num_points == 512
+    # cpu-long is cpu-small's recipe with more data and training, evaluated on the same scenes.
+    long = cfg.load("cpu-long")
+    assert long.model == small.model and long.model_options == small.model_options
+    assert long.eval == small.eval and long.collect.num_points == small.collect.num_points
+    assert long.collect.clutter_scenes == 2 * small.collect.clutter_scenes
+    assert long.dagger.rounds > small.dagger.rounds
+    assert long.offline.policy_steps == 2 * small.offline.policy_steps
     assert cfg.load("cpu-small", ["offline.policy_steps=7"]).offline.policy_steps == 7
     with pytest.raises(ValueError, match="offline.polcy_steps"):
         cfg.load("cpu-small", ["offline.polcy_steps=7"])

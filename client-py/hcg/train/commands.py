@@ -61,8 +61,8 @@ def add_run_args(p, run_flag: str = "--run") -> None:
     p.add_argument(run_flag, dest="run", required=True, help="run folder (created or resumed)")
     p.add_argument(
         "--config",
-        help=f"preset name (cpu-small, paper) or JSON file; default: the run's config.json, "
-        f"else {DEFAULT_CONFIG}",
+        help="preset name (cpu-small, cpu-long, paper) or JSON file; default: the run's "
+        f"config.json, else {DEFAULT_CONFIG}",
     )
     p.add_argument(
         "--set",

@@ -1,6 +1,7 @@
-"""Training configuration: one JSON file per run, made from a preset (``cpu-small`` or ``paper``)
-with optional overrides. Every run folder keeps the exact ``config.json`` it was trained with,
-so a resumed run or an evaluation reads the same settings back.
+"""Training configuration: one JSON file per run, made from a preset (``cpu-small``,
+``cpu-long`` or ``paper``) with optional overrides. Every run folder keeps the exact
+``config.json`` it was trained with, so a resumed run or an evaluation reads the same settings
+back.
 
 Sections: ``collect`` (the expert datasets), ``offline`` (plan encoder + policy, BC, sampler,
 single-object policy), ``online`` (critic and option classifier against live actors) and
@@ -258,8 +259,8 @@ def from_dict(data: dict[str, Any], base: TrainConfig | None = None) -> TrainCon
 
 
 def load(name_or_path: str | Path, overrides: list[str] | None = None) -> TrainConfig:
-    """A preset name (``cpu-small``, ``paper``) or a JSON file, then ``section.key=value``
-    overrides (values parsed as JSON, else taken as strings)."""
+    """A preset name (``cpu-small``, ``cpu-long``, ``paper``) or a JSON file, then
+    ``section.key=value`` overrides (values parsed as JSON, else taken as strings)."""
     path = Path(name_or_path)
     if not path.suffix:
         path = PRESET_DIR / f"{name_or_path}.json"
