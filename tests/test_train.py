@@ -91,6 +91,10 @@ def test_config_presets_and_errors(tmp_path):
     assert long.collect.clutter_scenes == 2 * small.collect.clutter_scenes
     assert long.dagger.rounds > small.dagger.rounds
     assert long.offline.policy_steps == 2 * small.offline.policy_steps
+    # A file laid over a preset ("base") holds only what differs from it.
+    (tmp_path / "short.json").write_text('{"base": "cpu-small", "offline": {"policy_steps": 7}}')
+    short = cfg.load(tmp_path / "short.json").to_dict()
+    assert short == cfg.load("cpu-small", ["offline.policy_steps=7"]).to_dict()
     assert cfg.load("cpu-small", ["offline.policy_steps=7"]).offline.policy_steps == 7
     with pytest.raises(ValueError, match="offline.polcy_steps"):
         cfg.load("cpu-small", ["offline.polcy_steps=7"])

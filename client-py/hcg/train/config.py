@@ -260,7 +260,8 @@ def from_dict(data: dict[str, Any], base: TrainConfig | None = None) -> TrainCon
 
 def load(name_or_path: str | Path, overrides: list[str] | None = None) -> TrainConfig:
     """A preset name (``cpu-small``, ``cpu-long``, ``paper``) or a JSON file, then
-    ``section.key=value`` overrides (values parsed as JSON, else taken as strings)."""
+    ``section.key=value`` overrides (values parsed as JSON, else taken as strings). A file's
+    ``"base"`` names a preset (or file) it is laid over, so it holds only what differs."""
     path = Path(name_or_path)
     if not path.suffix:
         path = PRESET_DIR / f"{name_or_path}.json"
@@ -268,7 +269,9 @@ def load(name_or_path: str | Path, overrides: list[str] | None = None) -> TrainC
             raise ValueError(f"unknown preset {name_or_path!r}; choose from {preset_names()}")
     if not path.exists():
         raise ValueError(f"no config file {path}")
-    config = from_dict(json.loads(path.read_text()))
+    data = json.loads(path.read_text())
+    base = data.pop("base", None)
+    config = from_dict(data, load(base) if base else None)
     for item in overrides or []:
         key, sep, raw = item.partition("=")
         if not sep:
