@@ -43,6 +43,7 @@ from hcg.models import (  # noqa: E402
     unpack_groups,
     vae_loss,
 )
+from hcg.models.losses import gaussian_kl  # noqa: E402
 from hcg.poses import rotation_vector  # noqa: E402
 
 B, P, K = 2, 256, 5
@@ -615,6 +616,25 @@ def test_a_learned_prior_centres_the_draws_and_leaves_the_standard_sampler_as_it
         torch.testing.assert_close(prior[1], logvar)
         assert recon.shape == (B, config.z_dim)
         assert standard.reconstruct(*obs, torch.randn(B, config.z_dim))[3] is None
+
+
+def test_the_prior_fit_trains_the_state_encoder_only_with_sampler_prior_grad(config):
+    x = make_batch()
+    obs = (x["points"], x["joints"], x["remaining"])
+    z = torch.randn(B, config.z_dim)
+    grads = {}
+    for flag in (False, True):
+        torch.manual_seed(0)
+        sampler = PlanSampler(
+            dataclasses.replace(config, sampler_learned_prior=True, sampler_prior_grad=flag)
+        )
+        _, mu, logvar, (p_mean, p_logvar) = sampler.reconstruct(*obs, z)
+        fit = gaussian_kl(mu.detach(), logvar.detach(), p_mean, p_logvar).sum()
+        fit.backward()
+        grads[flag] = [p.grad for p in sampler.encoder.parameters()]
+        assert all(p.grad is not None for p in sampler.prior.parameters())
+    assert all(g is None for g in grads[False])  # detached: the fit leaves the features be
+    assert any(g is not None and g.abs().sum() > 0 for g in grads[True])
 
 
 def test_critic_target_matches_a_hand_computed_case():

@@ -11,6 +11,11 @@
 - ``prior_mean``: the decoder at the prior's mean (c = 0, or a learned prior's m(s));
 - ``critic_mean_N``: as ``critic_N``, with the prior's mean as one of the N;
 - ``critic_worst_N``: the critic's *last* pick of N (does the critic order the latents at all?);
+- ``oracle_N``: N latents from the prior, the one nearest the expert's embedding picked (the
+  expert plans at every replan, as for ``expert``): what a perfect pick among the prior's own
+  draws would reach, so whether the proposals or the pick hold HCG back;
+- ``picker_N``: N latents from the prior, the pick of the head ``plan_picker.py`` trained
+  offline to tell which draw is the expert's (``--picker``, default RUN/plan_picker.pt);
 - ``hcg``: the full hierarchy as the evaluation's HCG row runs it, the option switch included
   (for screening the option's settings on validation, e.g. ``--set online.option_window=2``),
   but every row here draws its latents from the run's ``seed`` where the evaluation seeds each
@@ -38,7 +43,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from trained_run import load_trained_run  # this folder's
+from plan_picker import PlanPicker, draws  # this folder's
+from trained_run import load_trained_run
 
 from hcg.train.agent import Agent, observation_tensors
 from hcg.train.evaluate import eval_env, mcnemar_exact, run_episodes, set_plan, wilson_interval
@@ -54,7 +60,7 @@ def parse_source(source: str) -> tuple[str, int, float]:
     if name == "hcg":
         return name, 0, float(scale) if scale else -1.0  # -1: online.latent_scale
     kind, _, n = name.rpartition("_")
-    kinds = ("critic", "critic_mean", "critic_worst", "prior")
+    kinds = ("critic", "critic_mean", "critic_worst", "prior", "oracle", "picker")
     if kind not in kinds or not n.isdigit() or int(n) < 1:
         raise ValueError(f"unknown row {source!r}")
     return kind, int(n), float(scale) if scale else 1.0
@@ -63,9 +69,11 @@ def parse_source(source: str) -> tuple[str, int, float]:
 class LatentSourceAgent(Agent):
     """An agent whose latent plans come from ``source`` (a row name, see the module doc)."""
 
-    def __init__(self, nets, config, num_envs, device, seed, source: str):
+    def __init__(self, nets, config, num_envs, device, seed, source: str, picker=None):
         self.kind, self.n, self.scale = parse_source(source)
-        modes = {"expert": "expert_plan", "recon": "expert_plan", "hcg": "hcg"}
+        self.picker = picker
+        modes = {"expert": "expert_plan", "recon": "expert_plan", "oracle": "expert_plan"}
+        modes["hcg"] = "hcg"
         super().__init__(nets, modes.get(self.kind, "no_option"), config, num_envs, device, seed)
         self.replans: list[dict] = []
 
@@ -82,6 +90,11 @@ class LatentSourceAgent(Agent):
         zs = nets.sampler.sample_from_state(state, self.n, self.generator, self.scale)
         if self.kind == "critic_mean":  # the prior's mean is always a candidate
             zs[:, 0] = nets.sampler.decode_prior_mean(state)
+        if self.kind == "picker":
+            mean, logvar = nets.sampler.prior_params(state)
+            c, zs = draws(nets.sampler, state, mean, logvar, self.n, self.generator, self.scale)
+            pick = self.picker(state, c, zs).argmax(dim=1)
+            return zs[torch.arange(len(rows)), pick], zs, None, pick
         q = torch.minimum(*nets.critic(points, joints, remaining, zs))
         pick = q.argmin(dim=1) if self.kind == "critic_worst" else q.argmax(dim=1)
         if self.kind == "prior":
@@ -89,14 +102,23 @@ class LatentSourceAgent(Agent):
         return zs[torch.arange(len(rows)), pick], zs, q, pick
 
     def _expert_latents(self, need, obs, info, env, known=None) -> None:
+        before = self.z.clone()
         super()._expert_latents(need, obs, info, env, known)
-        if self.kind != "recon":
+        if self.kind not in ("recon", "oracle"):
             return
         nets = self.nets
         idx = torch.as_tensor(need, device=self.device)
         z_expert = self.z[idx].clone()
         points, joints, remaining = observation_tensors(obs, self.device, need)
         state = nets.sampler.encode_state(points, joints, remaining)
+        if self.kind == "oracle":
+            # Rows where the expert found no plan keep their latent, as in the ``expert`` row.
+            found = (self.z[idx] != before[idx]).any(dim=1)
+            zs = nets.sampler.sample_from_state(state, self.n, self.generator, self.scale)
+            nearest = (zs - z_expert[:, None]).norm(dim=-1).argmin(dim=1)
+            picked = zs[torch.arange(len(need)), nearest]
+            self.z[idx] = torch.where(found[:, None], picked, self.z[idx])
+            return
         mu, _ = nets.sampler.posterior_params(state, z_expert)
         recon = nets.sampler.decode(state, mu)
         self.z[idx] = recon
@@ -119,13 +141,23 @@ class LatentSourceAgent(Agent):
             )
 
 
-def run_row(address, config, nets, plan, source) -> tuple[list[dict], list[dict]]:
+def load_picker(path: Path, config) -> PlanPicker:
+    if not path.exists():
+        raise SystemExit(f"{path}: no plan picker (train one: plan_picker.py --run RUN)")
+    saved = torch.load(path, map_location="cpu", weights_only=True)
+    mc = config.model_config()
+    picker = PlanPicker(mc.encoder.feature_dim, mc.latent_dim, mc.z_dim)
+    picker.load_state_dict(saved["state_dict"])
+    return picker.eval()
+
+
+def run_row(address, config, nets, plan, source, picker=None) -> tuple[list[dict], list[dict]]:
     episodes, replans = [], []
     for k in plan.obstacle_counts:
         env = eval_env(address, config, plan, k)
         try:
             agent = LatentSourceAgent(
-                nets, config, env.num_envs, torch.device("cpu"), config.seed, source
+                nets, config, env.num_envs, torch.device("cpu"), config.seed, source, picker
             )
             seeds = [s for r in range(plan.runs) for s in plan.seeds(k, r)]
             episodes += run_episodes(env, agent, seeds)
@@ -140,6 +172,7 @@ def main() -> None:
     p.add_argument("address")
     p.add_argument("--run", required=True, help="a trained run folder (models.pt, config.json)")
     p.add_argument("--rows", default=",".join(ROWS), help="comma-separated (module doc)")
+    p.add_argument("--picker", help="plan_picker.py's head (default RUN/plan_picker.pt)")
     p.add_argument("--out", help="JSON with every episode (default RUN/sampler_gap.json)")
     p.add_argument(
         "--set",
@@ -153,16 +186,20 @@ def main() -> None:
     try:
         [parse_source(r) for r in rows]
     except ValueError as e:
-        kinds = "hcg, expert, recon, prior_mean, critic[_mean|_worst]_N, prior_N (each may end @S)"
+        kinds = "hcg, expert, recon, prior_mean, critic[_mean|_worst]_N, prior_N, oracle_N,"
+        kinds += " picker_N (each may end @S)"
         raise SystemExit(f"{e}; rows are {kinds}") from None
     run = Path(args.run)
     config, nets, _ = load_trained_run(run, "critic", args.set)
     nets.eval()
     plan = set_plan(config, "validation")
+    picker = None
+    if any(parse_source(r)[0] == "picker" for r in rows):
+        picker = load_picker(Path(args.picker) if args.picker else run / "plan_picker.pt", config)
     results = {}
     with torch.no_grad():
         for source in rows:
-            episodes, replans = run_row(args.address, config, nets, plan, source)
+            episodes, replans = run_row(args.address, config, nets, plan, source, picker)
             results[source] = {"episodes": episodes, "replans": replans}
             wins = sum(e["success"] > 0.5 for e in episodes)
             print(f"{source}: {wins}/{len(episodes)}", flush=True)

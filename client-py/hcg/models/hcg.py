@@ -74,6 +74,12 @@ class HCGConfig:
     # posterior puts the expert plans' encodings for that state; the ELBO is unchanged (a
     # departure from the paper's sampler, for drawing only).
     sampler_learned_prior: bool = False
+    # With a learned prior, does its fit to the posterior also train the sampler's state
+    # encoder? Off, the prior head reads detached features and learns only where the features
+    # the ELBO and L_traj shaped put the plans; on, the features also learn to tell from the
+    # state where the expert's plan lies (the encoder is shared as in a conditional VAE; the
+    # posterior itself stays held fixed in the fit).
+    sampler_prior_grad: bool = False
 
     @classmethod
     def paper(cls) -> HCGConfig:
@@ -418,9 +424,11 @@ class PlanSampler(nn.Module):
         s = self.encode_state(points, joints, remaining, groups)
         mu, logvar = self.posterior_params(s, z)
         c = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
-        # The prior head reads the state features without moving them: it only follows the
-        # posterior (``vae_loss``), and the encoder learns from the ELBO and L_traj as before.
-        prior = None if self.prior is None else self.prior_params(s.detach())
+        # By default the prior head reads the state features without moving them: it only
+        # follows the posterior (``vae_loss``), and the encoder learns from the ELBO and L_traj
+        # as before; ``sampler_prior_grad`` lets the fit train the encoder too.
+        features = s if self.config.sampler_prior_grad else s.detach()
+        prior = None if self.prior is None else self.prior_params(features)
         return self.decode(s, c), mu, logvar, prior
 
     def sample(
