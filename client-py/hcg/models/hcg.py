@@ -78,7 +78,8 @@ class HCGConfig:
     # encoder? Off, the prior head reads detached features and learns only where the features
     # the ELBO and L_traj shaped put the plans; on, the features also learn to tell from the
     # state where the expert's plan lies (the encoder is shared as in a conditional VAE; the
-    # posterior itself stays held fixed in the fit).
+    # posterior itself stays held fixed in the fit). Tried as run X (README): it cost both the
+    # hierarchy and the plan-conditioned policy on validation, so it stays off.
     sampler_prior_grad: bool = False
 
     @classmethod
