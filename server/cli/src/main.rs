@@ -131,6 +131,10 @@ enum Command {
         threads: Vec<usize>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Draw every pixel of each frame, as a pool that streams depth or labels images does
+        /// (by default the frames only feed the cloud, as for every other pool).
+        #[arg(long)]
+        full_frames: bool,
     },
 }
 
@@ -266,13 +270,14 @@ fn main() -> Result<()> {
             steps,
             ref threads,
             seed,
+            full_frames,
         } => bench::run(
             PoolConfig {
                 num_envs: envs,
                 threads: 1,
                 seed,
                 auto_reset: false,
-                env,
+                env: EnvConfig { full_frames, ..env },
             },
             threads,
             steps,

@@ -162,6 +162,11 @@ pub struct Renderer {
     id_labels: Vec<u8>,
     /// Model geom id -> radius of its bounding sphere (metres), for culling.
     geom_rbound: Vec<f32>,
+    /// Depth + labels frames for the cloud alone: background pixels carry no meaning, so the
+    /// table and floor are left out and the foreground pixels they hide relabelled.
+    cloud_only: bool,
+    dropped: Vec<cull::Dropped>,
+    frame_camera: Option<cull::FrameCamera>,
 }
 
 // SAFETY: the GL objects inside are only touched between `osmesa.make_current()` and
@@ -187,6 +192,9 @@ impl Renderer {
             depth_convention: DepthConvention::Unknown,
             id_labels: Vec::new(),
             geom_rbound: Vec::new(),
+            cloud_only: false,
+            dropped: Vec::new(),
+            frame_camera: None,
         })
     }
 
@@ -253,7 +261,20 @@ impl Renderer {
                 frame,
             ),
         }
+        if let Some(cam) = self.frame_camera.take() {
+            // The pixel rays from the camera's pose in the data, as the cloud back-projects.
+            let cam = cam.posed(&world_from_camera(data, cam_id));
+            let background = Label::Background as u8;
+            let (labels, depth) = (&mut frame.labels, &mut frame.depth_m);
+            cull::relabel_hidden(&cam, &self.dropped, size, background, labels, depth);
+        }
         Ok(())
+    }
+
+    /// Leaves the table and floor out of depth + labels frames (`cloud_only`): for envs whose
+    /// frames only feed the cloud. Every target, obstacle and robot pixel stays as drawn whole.
+    pub fn set_cloud_only(&mut self, on: bool) {
+        self.cloud_only = on;
     }
 
     /// Renders an RGB picture (rows top-down, 3 bytes a pixel) of the wrist camera.
@@ -329,6 +350,16 @@ impl Renderer {
             let scene = unsafe { gl.scene.ffi_mut() };
             label_scene(scene, geom_labels, &mut self.id_labels);
             cull::cull_outside_frustum(scene, &self.geom_rbound);
+            self.frame_camera = if self.cloud_only {
+                cull::drop_background(
+                    scene,
+                    geom_labels,
+                    Label::Background as u8,
+                    &mut self.dropped,
+                )
+            } else {
+                None
+            };
             cull::cull_hidden_planes(scene);
             cull::draw_planes_after_boxes_above(scene);
         }

@@ -53,6 +53,11 @@ pub struct EnvConfig {
     /// Smallest number of target pixels in the first view for a scene to be kept, for a
     /// 224 x 224 image; other sizes scale it with the image area (`min_target_pixels_scaled`).
     pub min_target_pixels: usize,
+    /// Depth + labels frames hold every pixel as drawn (true), or only the pixels the cloud
+    /// reads exact (false: the table and floor are left out of the pass, about a quarter of
+    /// its cost, and their pixels carry no depth). For pools that stream no depth or labels
+    /// images.
+    pub full_frames: bool,
 }
 
 impl Default for EnvConfig {
@@ -79,6 +84,7 @@ impl Default for EnvConfig {
             max_rotation_rad: std::f64::consts::FRAC_PI_6,
             visual_meshes: false,
             min_target_pixels: 40,
+            full_frames: true,
         }
     }
 }

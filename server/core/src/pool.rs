@@ -9,6 +9,7 @@ use std::sync::Arc;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::camera::Frame;
 use crate::config::EnvConfig;
 use crate::env::{Env, JOINT_DIMS, ObsSlot, check_action};
 use crate::episode::StepInfo;
@@ -364,6 +365,13 @@ impl EnvPool {
             out.extend_from_slice(&rgb?);
         }
         Ok(out)
+    }
+
+    /// The depth + labels frames of envs `ids` with every pixel as drawn (`Env::full_frame`).
+    pub fn full_frames(&mut self, ids: &[usize]) -> Result<Vec<Frame>, CoreError> {
+        self.map_envs(ids, |env| env.full_frame())?
+            .into_iter()
+            .collect()
     }
 
     /// Which envs `ids` names, checked against the pool size.

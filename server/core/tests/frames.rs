@@ -145,6 +145,50 @@ fn frames_match_the_stored_digests() {
     );
 }
 
+/// With `full_frames` off the table and floor are left out of the pass and the foreground
+/// pixels they would hide relabelled: every target, obstacle and robot pixel (its depth bits
+/// and label) and every label equal the stored digests of whole frames; only the background's
+/// depths (the last two fields) are no longer kept.
+#[test]
+fn cloud_only_frames_keep_every_foreground_pixel() {
+    let mut got = String::new();
+    let cloud_only = |cfg: EnvConfig| EnvConfig {
+        full_frames: false,
+        ..cfg
+    };
+    table("default", cloud_only(EnvConfig::default()), &mut got);
+    table(
+        "crowded96",
+        cloud_only(EnvConfig {
+            image_size: 96,
+            fov_deg: 70.0,
+            min_obstacles: 8,
+            max_obstacles: 8,
+            ..Default::default()
+        }),
+        &mut got,
+    );
+    let want = std::fs::read_to_string(FIXTURE).expect("fixture (see the module docs)");
+    let want: Vec<&str> = want.lines().filter(|l| !l.starts_with('#')).collect();
+    let got: Vec<&str> = got.lines().collect();
+    let mut diff = String::new();
+    for (a, b) in want.iter().zip(&got) {
+        let (a7, b7): (Vec<&str>, Vec<&str>) = (
+            a.split(' ').take(7).collect(),
+            b.split(' ').take(7).collect(),
+        );
+        if a7 != b7 {
+            let _ = writeln!(diff, "want {a}\n got {b}");
+        }
+    }
+    assert!(
+        diff.is_empty() && want.len() == got.len(),
+        "cloud-only frames differ on the foreground ({} vs {} lines):\n{diff}",
+        want.len(),
+        got.len()
+    );
+}
+
 /// An env in render slot 1 draws through a private copy of libOSMesa (its own llvmpipe screen,
 /// so threads need not wait for each other's frames): every pixel's depth bits and label equal
 /// those of the same scene drawn in slot 0, the linked library, on each frame of a few

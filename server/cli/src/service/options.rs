@@ -114,6 +114,12 @@ pub fn pool_config(
         },
         other => other.into(),
     })?;
+    // Depth and labels streamed with every step need whole frames; otherwise the frames only
+    // feed the cloud, and the table and floor stay out of them (`EnvConfig::full_frames`).
+    env.full_frames = o
+        .images
+        .iter()
+        .any(|&k| k == proto::ImageKind::Depth as i32 || k == proto::ImageKind::Labels as i32);
     Ok(PoolConfig {
         num_envs: n,
         threads: 0,

@@ -143,6 +143,23 @@ pub fn render_images(
             let out = pool.render_rgb(ids, kind == proto::ImageKind::Overview)?;
             tensor::u8s(out, &[n, size, size, 3])
         }
+        proto::ImageKind::Depth | proto::ImageKind::Labels if !pool.config().env.full_frames => {
+            // The observations' frames left the table and floor out: draw these whole.
+            let frames = pool.full_frames(ids)?;
+            if kind == proto::ImageKind::Depth {
+                let out: Vec<f32> = frames
+                    .iter()
+                    .flat_map(|f| f.depth_m.iter().copied())
+                    .collect();
+                tensor::f32s(&out, &[n, size, size])
+            } else {
+                let out: Vec<u8> = frames
+                    .iter()
+                    .flat_map(|f| f.labels.iter().copied())
+                    .collect();
+                tensor::u8s(out, &[n, size, size])
+            }
+        }
         proto::ImageKind::Depth => {
             let mut out = Vec::with_capacity(n * size * size);
             for &i in ids {

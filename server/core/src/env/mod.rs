@@ -139,7 +139,11 @@ impl Env {
         Ok(Self {
             id,
             intrinsics: Intrinsics::from_fov(cfg.image_size, cfg.fov_deg),
-            renderer: Renderer::new(cfg.image_size, cfg.near_m, cfg.far_m, render_slot)?,
+            renderer: {
+                let mut r = Renderer::new(cfg.image_size, cfg.near_m, cfg.far_m, render_slot)?;
+                r.set_cloud_only(!cfg.full_frames);
+                r
+            },
             frame: Frame::new(cfg.image_size),
             cloud_cfg,
             deps_dir: deps_dir.to_path_buf(),

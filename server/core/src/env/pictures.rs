@@ -4,7 +4,7 @@
 use mujoco_rs::prelude::*;
 use nalgebra::Isometry3;
 
-use crate::camera::{Intrinsics, world_from_camera};
+use crate::camera::{Frame, Intrinsics, world_from_camera};
 use crate::error::CoreError;
 
 use super::Env;
@@ -18,6 +18,29 @@ impl Env {
             .ok_or(CoreError::EpisodeOver { env: self.id })?;
         self.renderer
             .rgb(&mut sim.data, sim.ids.camera, self.cfg.visual_meshes, out)
+    }
+
+    /// The wrist camera's depth + labels with every pixel as drawn: the observation's own frame
+    /// when the env keeps full frames, else the current state drawn again whole (a frame that
+    /// only fed the cloud left the table and floor out).
+    pub fn full_frame(&mut self) -> Result<Frame, CoreError> {
+        if self.cfg.full_frames {
+            return Ok(self.frame.clone());
+        }
+        let sim = self
+            .sim
+            .as_mut()
+            .ok_or(CoreError::EpisodeOver { env: self.id })?;
+        let mut frame = Frame::new(self.cfg.image_size);
+        self.renderer.set_cloud_only(false);
+        let drawn = self.renderer.depth_and_labels(
+            &mut sim.data,
+            sim.ids.camera,
+            &sim.geom_labels,
+            &mut frame,
+        );
+        self.renderer.set_cloud_only(true);
+        drawn.map(|_| frame)
     }
 
     /// An RGB picture from the fixed overview camera that looks at the table from the side.
