@@ -264,6 +264,30 @@ def test_images_with_every_observation(server):
         env.close()
 
 
+def test_render_draws_whole_frames_for_a_pool_that_streams_no_images(server):
+    """A pool without depth or labels images leaves the table and floor out of its frames
+    (they only feed the cloud); ``render`` still gives whole frames: the same depth bits and
+    labels a pool streaming them observes on the same scenes, table included, and the same
+    clouds."""
+    kw = dict(seed=3, max_obstacles=2, image_size=64)
+    streaming = hcg.make_vec(server.address, 2, images=("depth", "labels"), **kw)
+    plain = hcg.make_vec(server.address, 2, **kw)
+    try:
+        for env in (streaming, plain):
+            env.reset()
+        action = np.full((2, 6), 0.01, np.float32)
+        want, *_ = streaming.step(action)
+        obs, *_ = plain.step(action)
+        got = plain.render_images(("depth", "labels"))
+        assert got["depth"].tobytes() == want["depth"].tobytes()
+        assert got["labels"].tobytes() == want["labels"].tobytes()
+        assert (got["labels"] == 3).any() and (got["depth"][got["labels"] == 3] > 0).any()
+        assert obs["points"].tobytes() == want["points"].tobytes()
+    finally:
+        streaming.close()
+        plain.close()
+
+
 def test_env_client_needs_no_extra(server):
     """The light install path: `import hcg`, the vector env, the single env and gymnasium's
     registry with torch, h5py and imageio unimportable (as in a venv without the extras)."""

@@ -12,6 +12,10 @@
 //! (measured over this table's frames). The check: the count of background pixels with a depth
 //! within 16 of the table's, their depth sum within 10 um a pixel plus 2 m a flipped pixel.
 //!
+//! Frames that only feed the cloud (`EnvConfig::full_frames` false: the table and floor left out
+//! and the foreground pixels they hide relabelled) are held to the same table on every field
+//! but those two background ones.
+//!
 //! Regenerate the table only for a deliberate change of what the camera sees:
 //! `HCG_WRITE_FRAME_DIGESTS=1 cargo test -p hcg-core --release --test frames`.
 //!
