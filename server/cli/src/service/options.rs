@@ -212,8 +212,21 @@ mod tests {
             &Limits::default(),
         )
         .unwrap();
-        assert_eq!(cfg.env, defaults);
+        // A pool that streams no depth or labels images keeps cloud-only frames.
+        let cloud_only = EnvConfig {
+            full_frames: false,
+            ..defaults.clone()
+        };
+        assert_eq!(cfg.env, cloud_only);
         assert!(cfg.auto_reset);
+        for kind in [proto::ImageKind::Depth, proto::ImageKind::Labels] {
+            let o = proto::PoolOptions {
+                images: vec![kind as i32],
+                ..Default::default()
+            };
+            let cfg = pool_config(&request(3, o), &defaults, &Limits::default()).unwrap();
+            assert_eq!(cfg.env, defaults, "{kind:?} images need whole frames");
+        }
         let o = proto::PoolOptions {
             split: proto::Split::Test as i32,
             num_points: Some(512),
