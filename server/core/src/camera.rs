@@ -266,7 +266,16 @@ impl Renderer {
             let cam = cam.posed(&world_from_camera(data, cam_id));
             let background = Label::Background as u8;
             let (labels, depth) = (&mut frame.labels, &mut frame.depth_m);
-            cull::relabel_hidden(&cam, &self.dropped, size, background, labels, depth);
+            let relabelled =
+                cull::relabel_hidden(&cam, &self.dropped, size, background, labels, depth);
+            if relabelled.is_none() {
+                // A pixel ties in depth with the table: only GL's own depth test knows which
+                // of the two the whole frame shows, so this frame is drawn whole.
+                self.cloud_only = false;
+                let drawn = self.depth_and_labels(data, cam_id, geom_labels, frame);
+                self.cloud_only = true;
+                return drawn;
+            }
         }
         Ok(())
     }

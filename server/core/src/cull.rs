@@ -3,7 +3,7 @@
 //! box top (the table) hides from every ray of the view. Works on MuJoCo's `mjvScene` between
 //! `mjv_updateScene` and `mjr_render`; knows nothing of labels or of the scene's layout.
 
-use mujoco_rs::mujoco_c::{mjtGeom, mjtObj, mjvGLCamera, mjvGeom, mjvScene};
+use mujoco_rs::mujoco_c::{mjtGeom, mjtObj, mjv_averageCamera, mjvGLCamera, mjvGeom, mjvScene};
 
 type V3 = [f32; 3];
 
@@ -36,7 +36,16 @@ struct View {
 }
 
 impl View {
-    fn of(cam: &mjvGLCamera) -> Option<Self> {
+    /// The view `mjr_render` draws a mono frame from: the average of the scene's two eye
+    /// cameras, which `mjv_updateScene` sets half the camera's interpupillary distance (3.4 cm
+    /// by default) left and right of the camera itself.
+    fn of(scene: &mjvScene) -> Option<Self> {
+        // SAFETY: both point to initialized cameras of the scene; the call only reads them.
+        let cam = unsafe { mjv_averageCamera(&scene.camera[0], &scene.camera[1]) };
+        Self::of_camera(&cam)
+    }
+
+    fn of_camera(cam: &mjvGLCamera) -> Option<Self> {
         if cam.orthographic != 0 || cam.frustum_near <= 0.0 {
             return None;
         }
@@ -106,7 +115,7 @@ fn retain(scene: &mut mjvScene, mut keep: impl FnMut(&mjvGeom) -> bool) {
 /// what is saved is the vertex work, clipping and binning of the arm links behind the camera
 /// and of objects out of view. Planes (infinite) and decor are kept.
 pub fn cull_outside_frustum(scene: &mut mjvScene, geom_rbound: &[f32]) {
-    let Some(view) = View::of(&scene.camera[0]) else {
+    let Some(view) = View::of(scene) else {
         return;
     };
     let near = view.near;
@@ -142,7 +151,7 @@ pub fn cull_outside_frustum(scene: &mut mjvScene, geom_rbound: &[f32]) {
 /// the depth test: no pixel changes. The table hides the floor in most frames of an episode,
 /// and rasterizing the hidden floor cost about a sixth of the depth + labels frame.
 pub fn cull_hidden_planes(scene: &mut mjvScene) {
-    let Some(view) = View::of(&scene.camera[0]) else {
+    let Some(view) = View::of(scene) else {
         return;
     };
     let rays = view.corner_rays();
@@ -266,15 +275,48 @@ mod tests {
         scene.geoms = geoms.as_mut_ptr();
         scene.ngeom = 2;
         scene.maxgeom = 2;
-        let cam = &mut scene.camera[0];
-        cam.pos = cam_pos;
-        cam.forward = [0.0, 0.0, -1.0];
-        cam.up = [1.0, 0.0, 0.0];
-        cam.frustum_near = 0.035;
-        cam.frustum_far = 2.0;
-        cam.frustum_bottom = -0.035;
-        cam.frustum_top = 0.035;
+        // The two eyes, as mjv_updateScene sets them: 3.4 cm either side along the camera's
+        // right, which is -y here.
+        for (cam, side) in scene.camera.iter_mut().zip([-1.0f32, 1.0]) {
+            cam.pos = [cam_pos[0], cam_pos[1] - side * 0.034, cam_pos[2]];
+            cam.forward = [0.0, 0.0, -1.0];
+            cam.up = [1.0, 0.0, 0.0];
+            cam.frustum_near = 0.035;
+            cam.frustum_far = 2.0;
+            cam.frustum_bottom = -0.035;
+            cam.frustum_top = 0.035;
+        }
         scene
+    }
+
+    #[test]
+    fn frustum_is_the_mono_view_between_the_eyes() {
+        // A 1 cm sphere on the table 0.30 m to the side of a camera 0.30 m above it: at the
+        // edge of the 90 degree view from between the eyes, so drawn, and 2.4 cm beyond the
+        // margin of the left eye's view.
+        let mut geoms = Vec::new();
+        let mut scene = scene_with([0.5, 0.0, 0.3], &mut geoms);
+        // SAFETY: see scene_with.
+        let mut ball: mjvGeom = unsafe { std::mem::zeroed() };
+        ball.type_ = mjtGeom::mjGEOM_SPHERE as i32;
+        ball.objtype = mjtObj::mjOBJ_GEOM as i32;
+        ball.objid = 0;
+        ball.pos = [0.5, -0.30, 0.0];
+        ball.mat = geoms[0].mat;
+        geoms.push(ball.clone());
+        scene.geoms = geoms.as_mut_ptr();
+        scene.ngeom = 3;
+        scene.maxgeom = 3;
+        cull_outside_frustum(&mut scene, &[0.01]);
+        assert_eq!(scene.ngeom, 3, "a geom at the view's edge was culled");
+        // Twice as far out it is wholly outside: culled.
+        geoms.truncate(2);
+        geoms.push(ball);
+        geoms[2].pos[1] = -0.60;
+        scene.geoms = geoms.as_mut_ptr();
+        scene.ngeom = 3;
+        cull_outside_frustum(&mut scene, &[0.01]);
+        assert_eq!(scene.ngeom, 2);
     }
 
     fn types(scene: &mjvScene) -> Vec<i32> {
@@ -366,7 +408,7 @@ pub fn drop_background(
     dropped: &mut Vec<Dropped>,
 ) -> Option<FrameCamera> {
     dropped.clear();
-    let view = View::of(&scene.camera[0])?;
+    let view = View::of(scene)?;
     let f64s = |v: &[f32]| -> Vec<f64> { v.iter().map(|&x| x as f64).collect() };
     let is_background = |g: &mjvGeom| {
         g.objtype == mjtObj::mjOBJ_GEOM as i32
@@ -466,10 +508,19 @@ fn box_entry(
     (t0 < 1.0).then_some(t0)
 }
 
+/// Relative depth within which a left-out shape and a drawn pixel tie: GL's depth test on f32
+/// vertices and the depth buffer's rounding may have resolved such a pair either way (an
+/// object's pixels along the line where it rests on the table). GL's table depths against the
+/// exact ray's, on 28 million table pixels of 60 scripted episodes: 99.9% within 1.7e-6 of the
+/// depth, 4 beyond 1e-5 (at most 5.4e-5). About 5% of frames then hold a tie and are drawn whole.
+const DEPTH_TIE: f64 = 1e-5;
+
 /// Relabels as background every foreground pixel of `labels` / `depth_m` (rows top-down,
 /// `size` square, depth the camera-axis distance in metres) that a `dropped` shape would have
 /// hidden: the pixel centre's ray meets the shape beyond the near plane and before the pixel's
-/// own depth. Such a pixel gets the shape's depth along the ray. Returns how many changed.
+/// own depth. Such a pixel gets the shape's depth along the ray. Returns how many changed, or
+/// None when some pixel's depth ties with a shape's (within `DEPTH_TIE`): which of the two the
+/// whole frame would show is then not known, and the caller draws the frame whole.
 pub fn relabel_hidden(
     cam: &FrameCamera,
     dropped: &[Dropped],
@@ -477,7 +528,7 @@ pub fn relabel_hidden(
     background: u8,
     labels: &mut [u8],
     depth_m: &mut [f32],
-) -> usize {
+) -> Option<usize> {
     let mut changed = 0;
     // A point above every dropped shape's top (the camera is above them all, `drop_background`)
     // is seen along a segment that stays above them: most pixels end at this test.
@@ -499,36 +550,44 @@ pub fn relabel_hidden(
             if labels[i] == background || d <= 0.0 {
                 continue;
             }
+            // The ray is followed a tie's width past the pixel's depth.
+            let reach = d * (1.0 + DEPTH_TIE);
             let x = cam.centre + cam.half * (2.0 * (col as f64 + 0.5) / size as f64 - 1.0);
             let dir_z = cam.forward[2] + (x * cam.right[2] + y * cam.up[2]) / cam.near;
-            if cam.pos[2] + d * dir_z > top {
+            if cam.pos[2] + reach * dir_z > top {
                 continue;
             }
             // The ray through the pixel centre, scaled so its forward component is 1.
             let dir: [f64; 3] = std::array::from_fn(|k| {
                 cam.forward[k] + (x * cam.right[k] + y * cam.up[k]) / cam.near
             });
-            let point: [f64; 3] = std::array::from_fn(|k| cam.pos[k] + d * dir[k]);
+            let end: [f64; 3] = std::array::from_fn(|k| cam.pos[k] + reach * dir[k]);
+            // The camera-axis depth at which the ray enters each shape.
             let hit = dropped.iter().filter_map(|s| match *s {
-                Dropped::Box { pos, mat, size } => box_entry(cam.pos, point, pos, mat, size),
+                Dropped::Box { pos, mat, size } => {
+                    box_entry(cam.pos, end, pos, mat, size).map(|t| t * reach)
+                }
                 Dropped::Plane { pos, half } => {
-                    let (above, below) = (cam.pos[2] - pos[2], pos[2] - point[2]);
-                    if below <= 0.0 {
+                    if dir_z >= 0.0 {
                         return None;
                     }
-                    let t = above / (above + below);
-                    let at: [f64; 3] = std::array::from_fn(|k| cam.pos[k] + t * d * dir[k]);
+                    let h = (pos[2] - cam.pos[2]) / dir_z;
+                    let at: [f64; 3] = std::array::from_fn(|k| cam.pos[k] + h * dir[k]);
                     let inside =
                         (0..2).all(|k| half[k] <= 0.0 || (at[k] - pos[k]).abs() <= half[k]);
-                    inside.then_some(t)
+                    (inside && h < reach).then_some(h)
                 }
             });
-            if let Some(t) = hit.filter(|t| t * d >= cam.near).reduce(f64::min) {
-                labels[i] = background;
-                depth_m[i] = (t * d) as f32;
-                changed += 1;
+            let Some(h) = hit.filter(|h| *h >= cam.near).reduce(f64::min) else {
+                continue;
+            };
+            if h > d * (1.0 - DEPTH_TIE) {
+                return None;
             }
+            labels[i] = background;
+            depth_m[i] = h as f32;
+            changed += 1;
         }
     }
-    changed
+    Some(changed)
 }

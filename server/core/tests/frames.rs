@@ -241,3 +241,49 @@ fn a_second_render_slot_draws_the_same_frames() {
         }
     }
 }
+
+/// Cloud-only frames against whole frames of the same states, pixel by pixel, through whole
+/// scripted episodes on 200 scenes (about 2500 frames): every label, and the depth bits of
+/// every pixel not labelled background. Objects resting on the table tie with it in depth
+/// along their contact line; where the left-out table's exact depth is that close to a
+/// pixel's (`DEPTH_TIE` in `server/core/src/cull.rs`), the frame is drawn whole, since only GL's own depth test knows
+/// which of the two it shows (without that, 3 of 4940 frames of seeds 5000-5399 differed by
+/// one obstacle pixel).
+#[test]
+fn cloud_only_frames_equal_whole_frames_through_episodes() {
+    let cfg = EnvConfig {
+        grasp_trigger_points: 0,
+        ..Default::default()
+    };
+    let mut whole = env_with(cfg.clone());
+    let mut cloud_only = env_with(EnvConfig {
+        full_frames: false,
+        ..cfg
+    });
+    let background = Label::Background as u8;
+    let mut frames = 0;
+    for seed in 5000..5200 {
+        whole.reset(seed).unwrap();
+        cloud_only.reset(seed).unwrap();
+        let mut policy = TopDownGrasp::new(0);
+        for step in 0.. {
+            let (a, b) = (whole.frame(), cloud_only.frame());
+            let differ = (0..a.labels.len())
+                .filter(|&i| {
+                    a.labels[i] != b.labels[i]
+                        || (a.labels[i] != background
+                            && a.depth_m[i].to_bits() != b.depth_m[i].to_bits())
+                })
+                .count();
+            assert_eq!(differ, 0, "seed {seed}, step {step}: pixels differ");
+            frames += 1;
+            let (action, grasp) = policy.act(&whole);
+            let done = whole.step(&action, grasp).unwrap().done;
+            assert_eq!(cloud_only.step(&action, grasp).unwrap().done, done);
+            if done {
+                break;
+            }
+        }
+    }
+    assert!(frames > 2000, "{frames} frames");
+}
