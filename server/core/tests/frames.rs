@@ -110,43 +110,54 @@ fn table(name: &str, cfg: EnvConfig, out: &mut String) {
     }
 }
 
+/// The tables of both configurations (the default, and a crowded 96-pixel view), each passed
+/// through `mode` first.
+fn tables(mode: impl Fn(EnvConfig) -> EnvConfig) -> String {
+    let mut out = String::new();
+    table("default", mode(EnvConfig::default()), &mut out);
+    let crowded = EnvConfig {
+        image_size: 96,
+        fov_deg: 70.0,
+        min_obstacles: 8,
+        max_obstacles: 8,
+        ..Default::default()
+    };
+    table("crowded96", mode(crowded), &mut out);
+    out
+}
+
+/// Asserts that `got` holds as many lines as `want` and that each pair is `same`.
+fn assert_lines(want: &[&str], got: &[&str], same: impl Fn(&str, &str) -> bool, what: &str) {
+    let mut diff = String::new();
+    for (a, b) in want.iter().zip(got) {
+        if !same(a, b) {
+            let _ = writeln!(diff, "want {a}\n got {b}");
+        }
+    }
+    assert!(
+        diff.is_empty() && want.len() == got.len(),
+        "{what} ({} vs {} lines):\n{diff}",
+        want.len(),
+        got.len()
+    );
+}
+
 #[test]
 fn frames_match_the_stored_digests() {
-    let mut got = String::from(
+    let got = String::from(
         "# config seed step fnv1a64(depth bits off the background, labels) target_px obstacle_px \
          robot_px background_px_with_depth background_depth_sum_m\n",
-    );
-    table("default", EnvConfig::default(), &mut got);
-    table(
-        "crowded96",
-        EnvConfig {
-            image_size: 96,
-            fov_deg: 70.0,
-            min_obstacles: 8,
-            max_obstacles: 8,
-            ..Default::default()
-        },
-        &mut got,
-    );
+    ) + &tables(|cfg| cfg);
     if std::env::var_os("HCG_WRITE_FRAME_DIGESTS").is_some() {
         std::fs::create_dir_all(std::path::Path::new(FIXTURE).parent().unwrap()).unwrap();
         std::fs::write(FIXTURE, &got).unwrap();
         return;
     }
     let want = std::fs::read_to_string(FIXTURE).expect("fixture (see the module docs)");
-    let mut diff = String::new();
     let (w, g): (Vec<&str>, Vec<&str>) = (want.lines().collect(), got.lines().collect());
-    for (a, b) in w.iter().zip(&g) {
-        if a != b && !(a.starts_with('#') && b.starts_with('#')) && !matches(a, b) {
-            let _ = writeln!(diff, "want {a}\n got {b}");
-        }
-    }
-    assert!(
-        diff.is_empty() && w.len() == g.len(),
-        "frames differ from the stored digests ({} vs {} lines):\n{diff}",
-        w.len(),
-        g.len()
-    );
+    let same =
+        |a: &str, b: &str| a == b || (a.starts_with('#') && b.starts_with('#')) || matches(a, b);
+    assert_lines(&w, &g, same, "frames differ from the stored digests");
 }
 
 /// With `full_frames` off the table and floor are left out of the pass and the foreground
@@ -155,41 +166,19 @@ fn frames_match_the_stored_digests() {
 /// depths (the last two fields) are no longer kept.
 #[test]
 fn cloud_only_frames_keep_every_foreground_pixel() {
-    let mut got = String::new();
-    let cloud_only = |cfg: EnvConfig| EnvConfig {
+    let got = tables(|cfg| EnvConfig {
         full_frames: false,
         ..cfg
-    };
-    table("default", cloud_only(EnvConfig::default()), &mut got);
-    table(
-        "crowded96",
-        cloud_only(EnvConfig {
-            image_size: 96,
-            fov_deg: 70.0,
-            min_obstacles: 8,
-            max_obstacles: 8,
-            ..Default::default()
-        }),
-        &mut got,
-    );
+    });
     let want = std::fs::read_to_string(FIXTURE).expect("fixture (see the module docs)");
     let want: Vec<&str> = want.lines().filter(|l| !l.starts_with('#')).collect();
     let got: Vec<&str> = got.lines().collect();
-    let mut diff = String::new();
-    for (a, b) in want.iter().zip(&got) {
-        let (a7, b7): (Vec<&str>, Vec<&str>) = (
-            a.split(' ').take(7).collect(),
-            b.split(' ').take(7).collect(),
-        );
-        if a7 != b7 {
-            let _ = writeln!(diff, "want {a}\n got {b}");
-        }
-    }
-    assert!(
-        diff.is_empty() && want.len() == got.len(),
-        "cloud-only frames differ on the foreground ({} vs {} lines):\n{diff}",
-        want.len(),
-        got.len()
+    let same = |a: &str, b: &str| a.split(' ').take(7).eq(b.split(' ').take(7));
+    assert_lines(
+        &want,
+        &got,
+        same,
+        "cloud-only frames differ on the foreground",
     );
 }
 
