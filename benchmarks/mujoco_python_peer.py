@@ -236,6 +236,10 @@ def fps(points: np.ndarray, k: int, start: int) -> np.ndarray:
     return points[out]
 
 
+# Untimed steps before timing, as many as `hcg-server bench` takes.
+WARMUP_STEPS = 5
+
+
 def run_peer(envs: int, steps: int) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         peers = []
@@ -248,7 +252,12 @@ def run_peer(envs: int, steps: int) -> dict[str, float]:
             )
             peers.append(PeerEnv(out, i))
         rng = np.random.default_rng(0)
-        for _ in range(steps):
+        for step in range(WARMUP_STEPS + steps):
+            if step == WARMUP_STEPS:
+                # As `hcg-server bench` does: the first frames of a GL context are not timed.
+                for p in peers:
+                    p.t = dict.fromkeys(p.t, 0.0)
+                    p.steps = 0
             for p in peers:
                 p.step(rng.uniform(-0.01, 0.01, 6))
         for p in peers:

@@ -8,6 +8,10 @@ use hcg_core::env::StepTimings;
 use hcg_core::pool::{EnvPool, PoolConfig};
 use hcg_core::scripted::TopDownGrasp;
 
+/// Pool steps taken before timing starts: llvmpipe compiles its shaders on a context's first
+/// frames (each render slot its own), which would otherwise weigh on the first row.
+const WARMUP_STEPS: usize = 5;
+
 struct Run {
     threads: usize,
     env_steps: u64,
@@ -24,14 +28,16 @@ fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
         ..cfg.clone()
     };
     let mut pool = EnvPool::new(cfg, &hcg_core::deps_dir())?;
-    let t0 = Instant::now();
     pool.reset(&[], None)?;
-    let mut reset_s = t0.elapsed().as_secs_f64();
-    let mut resets = pool.len() as u64;
     let mut policies: Vec<TopDownGrasp> = (0..pool.len()).map(|_| TopDownGrasp::new(0)).collect();
-    let mut wall_s = 0.0;
-    let mut env_steps = 0u64;
-    for _ in 0..steps {
+    let (mut wall_s, mut reset_s) = (0.0, 0.0);
+    let (mut env_steps, mut resets) = (0u64, 0u64);
+    let mut untimed = StepTimings::default();
+    for step in 0..WARMUP_STEPS + steps {
+        let timed = step >= WARMUP_STEPS;
+        if step == WARMUP_STEPS {
+            untimed = pool_timings(&pool);
+        }
         let mut actions = vec![[0.0f32; 6]; pool.len()];
         let mut grasp = vec![false; pool.len()];
         for i in 0..pool.len() {
@@ -39,32 +45,35 @@ fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
         }
         let t = Instant::now();
         pool.step(&actions, Some(&grasp))?;
-        wall_s += t.elapsed().as_secs_f64();
-        env_steps += pool.len() as u64;
+        if timed {
+            wall_s += t.elapsed().as_secs_f64();
+            env_steps += pool.len() as u64;
+        }
         let done: Vec<usize> = (0..pool.len())
             .filter(|&i| pool.env(i).is_some_and(|e| e.is_done()))
             .collect();
         if !done.is_empty() {
             let t = Instant::now();
             pool.reset(&done, None)?;
-            reset_s += t.elapsed().as_secs_f64();
-            resets += done.len() as u64;
+            if timed {
+                reset_s += t.elapsed().as_secs_f64();
+                resets += done.len() as u64;
+            }
             for i in done {
                 policies[i] = TopDownGrasp::new(0);
             }
         }
     }
-    let mut timings = StepTimings::default();
-    for i in 0..pool.len() {
-        let t = pool.env(i).expect("env").timings;
-        timings.steps += t.steps;
-        timings.ik_s += t.ik_s;
-        timings.physics_s += t.physics_s;
-        timings.grasp_s += t.grasp_s;
-        timings.render_s += t.render_s;
-        timings.cloud_s += t.cloud_s;
-        timings.total_s += t.total_s;
-    }
+    let all = pool_timings(&pool);
+    let timings = StepTimings {
+        steps: all.steps - untimed.steps,
+        ik_s: all.ik_s - untimed.ik_s,
+        physics_s: all.physics_s - untimed.physics_s,
+        grasp_s: all.grasp_s - untimed.grasp_s,
+        render_s: all.render_s - untimed.render_s,
+        cloud_s: all.cloud_s - untimed.cloud_s,
+        total_s: all.total_s - untimed.total_s,
+    };
     Ok(Run {
         threads: pool.num_threads(),
         env_steps,
@@ -73,6 +82,22 @@ fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
         reset_s,
         timings,
     })
+}
+
+/// The pool's step timings so far, summed over its envs.
+fn pool_timings(pool: &EnvPool) -> StepTimings {
+    let mut sum = StepTimings::default();
+    for i in 0..pool.len() {
+        let t = pool.env(i).expect("env").timings;
+        sum.steps += t.steps;
+        sum.ik_s += t.ik_s;
+        sum.physics_s += t.physics_s;
+        sum.grasp_s += t.grasp_s;
+        sum.render_s += t.render_s;
+        sum.cloud_s += t.cloud_s;
+        sum.total_s += t.total_s;
+    }
+    sum
 }
 
 pub fn run(cfg: PoolConfig, thread_counts: &[usize], steps: usize) -> Result<()> {
@@ -105,8 +130,13 @@ pub fn run(cfg: PoolConfig, thread_counts: &[usize], steps: usize) -> Result<()>
         let n = r.timings.steps.max(1) as f64;
         let t = &r.timings;
         let other = t.total_s - t.physics_s - t.ik_s - t.grasp_s - t.render_s - t.cloud_s;
+        // Resets inside the timed steps only (none in a very short run).
+        let reset = match r.resets {
+            0 => "-".to_string(),
+            k => format!("{:.1}", 1e3 * r.reset_s / k as f64 * r.threads as f64),
+        };
         println!(
-            "| {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1} |",
+            "| {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {} |",
             r.threads,
             1e3 * t.physics_s / n,
             1e3 * t.ik_s / n,
@@ -115,7 +145,7 @@ pub fn run(cfg: PoolConfig, thread_counts: &[usize], steps: usize) -> Result<()>
             1e3 * t.cloud_s / n,
             1e3 * other / n,
             1e3 * t.total_s / n,
-            1e3 * r.reset_s / r.resets.max(1) as f64 * r.threads as f64,
+            reset,
         );
     }
     println!("\nPool throughput (env steps per second of stepping wall time; resets excluded):");
