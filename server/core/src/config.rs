@@ -54,8 +54,9 @@ pub struct EnvConfig {
     /// 224 x 224 image; other sizes scale it with the image area (`min_target_pixels_scaled`).
     pub min_target_pixels: usize,
     /// Depth + labels frames hold every pixel as drawn (true), or only the pixels the cloud
-    /// reads exact (false: the table and floor are left out of the pass, about a quarter of
-    /// its cost, and their pixels carry no depth). For pools that stream no depth or labels
+    /// reads exact (false: the table and floor are left out of the pass, 0.1-0.3 ms of a
+    /// frame's 1.4 ms here, and their pixels carry no depth; a frame where an object's pixel
+    /// ties in depth with the table is drawn whole). For pools that stream no depth or labels
     /// images.
     pub full_frames: bool,
 }
