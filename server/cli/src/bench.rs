@@ -19,6 +19,8 @@ struct Run {
     resets: u64,
     reset_s: f64,
     timings: StepTimings,
+    /// Cloud-only frames in the timed steps, and those drawn whole after a depth tie.
+    cloud_only: (u64, u64),
 }
 
 fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
@@ -33,10 +35,12 @@ fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
     let (mut wall_s, mut reset_s) = (0.0, 0.0);
     let (mut env_steps, mut resets) = (0u64, 0u64);
     let mut untimed = StepTimings::default();
+    let mut untimed_frames = (0, 0);
     for step in 0..WARMUP_STEPS + steps {
         let timed = step >= WARMUP_STEPS;
         if step == WARMUP_STEPS {
             untimed = pool_timings(&pool);
+            untimed_frames = cloud_only_frames(&pool);
         }
         let mut actions = vec![[0.0f32; 6]; pool.len()];
         let mut grasp = vec![false; pool.len()];
@@ -74,7 +78,9 @@ fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
         cloud_s: all.cloud_s - untimed.cloud_s,
         total_s: all.total_s - untimed.total_s,
     };
+    let frames = cloud_only_frames(&pool);
     Ok(Run {
+        cloud_only: (frames.0 - untimed_frames.0, frames.1 - untimed_frames.1),
         threads: pool.num_threads(),
         env_steps,
         wall_s,
@@ -82,6 +88,13 @@ fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
         reset_s,
         timings,
     })
+}
+
+/// Cloud-only frames so far, and those drawn whole after a tie, summed over the pool's envs.
+fn cloud_only_frames(pool: &EnvPool) -> (u64, u64) {
+    (0..pool.len())
+        .map(|i| pool.env(i).expect("env").cloud_only_counts())
+        .fold((0, 0), |(f, w), c| (f + c.frames, w + c.drawn_whole))
 }
 
 /// The pool's step timings so far, summed over its envs.
@@ -146,6 +159,15 @@ pub fn run(cfg: PoolConfig, thread_counts: &[usize], steps: usize) -> Result<()>
             1e3 * other / n,
             1e3 * t.total_s / n,
             reset,
+        );
+    }
+    let (frames, whole) = runs
+        .iter()
+        .fold((0, 0), |(f, w), r| (f + r.cloud_only.0, w + r.cloud_only.1));
+    if frames > 0 {
+        println!(
+            "\nCloud-only frames (no table or floor) drawn whole again after a depth tie: {whole} of {frames} ({:.1}%)",
+            100.0 * whole as f64 / frames as f64
         );
     }
     println!("\nPool throughput (env steps per second of stepping wall time; resets excluded):");

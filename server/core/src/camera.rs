@@ -144,6 +144,15 @@ struct GlState {
     scene: MjvScene,
 }
 
+/// How often a cloud-only frame had to be drawn whole (the bench prints it).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct CloudOnlyCounts {
+    /// Frames drawn without the table and floor.
+    pub frames: u64,
+    /// Of those, frames drawn again whole because a pixel tied in depth with the table.
+    pub drawn_whole: u64,
+}
+
 /// Renders one env's wrist camera.
 pub struct Renderer {
     gl: Option<GlState>,
@@ -165,6 +174,8 @@ pub struct Renderer {
     /// Depth + labels frames for the cloud alone: background pixels carry no meaning, so the
     /// table and floor are left out and the foreground pixels they hide relabelled.
     cloud_only: bool,
+    /// Cloud-only frames drawn, and how many of them were drawn whole after a depth tie.
+    pub cloud_only_counts: CloudOnlyCounts,
     dropped: Vec<cull::Dropped>,
     frame_camera: Option<cull::FrameCamera>,
 }
@@ -193,6 +204,7 @@ impl Renderer {
             id_labels: Vec::new(),
             geom_rbound: Vec::new(),
             cloud_only: false,
+            cloud_only_counts: CloudOnlyCounts::default(),
             dropped: Vec::new(),
             frame_camera: None,
         })
@@ -268,7 +280,9 @@ impl Renderer {
             let (labels, depth) = (&mut frame.labels, &mut frame.depth_m);
             let relabelled =
                 cull::relabel_hidden(&cam, &self.dropped, size, background, labels, depth);
+            self.cloud_only_counts.frames += 1;
             if relabelled.is_none() {
+                self.cloud_only_counts.drawn_whole += 1;
                 // A pixel ties in depth with the table: only GL's own depth test knows which
                 // of the two the whole frame shows, so this frame is drawn whole.
                 self.cloud_only = false;

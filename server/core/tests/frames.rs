@@ -275,4 +275,15 @@ fn cloud_only_frames_equal_whole_frames_through_episodes() {
         }
     }
     assert!(frames > 2000, "{frames} frames");
+    // The tie rule redraws a few frames, not most: else cloud-only frames would cost more.
+    let counts = cloud_only.cloud_only_counts();
+    assert_eq!(whole.cloud_only_counts().frames, 0);
+    assert!(
+        counts.frames >= frames,
+        "{counts:?} against {frames} frames"
+    );
+    assert!(
+        counts.drawn_whole > 0 && 10 * counts.drawn_whole < counts.frames,
+        "{counts:?}"
+    );
 }

@@ -20,7 +20,7 @@ mod state;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use crate::camera::{Frame, Intrinsics, Renderer};
+use crate::camera::{CloudOnlyCounts, Frame, Intrinsics, Renderer};
 use crate::cloud::{CloudConfig, CloudMemory};
 use crate::config::EnvConfig;
 use crate::episode::{StepInfo, Termination};
@@ -206,6 +206,10 @@ impl Env {
     }
     pub fn cloud(&self) -> &CloudMemory {
         &self.cloud
+    }
+    /// Cloud-only frames drawn so far, and how many of them were drawn whole after a tie.
+    pub fn cloud_only_counts(&self) -> CloudOnlyCounts {
+        self.renderer.cloud_only_counts
     }
 
     /// Starts a new episode on the scene drawn from `scene_seed`; the observation goes into the
