@@ -409,36 +409,35 @@ pub fn drop_background(
 ) -> Option<FrameCamera> {
     dropped.clear();
     let view = View::of(scene)?;
-    let f64s = |v: &[f32]| -> Vec<f64> { v.iter().map(|&x| x as f64).collect() };
     let is_background = |g: &mjvGeom| {
         g.objtype == mjtObj::mjOBJ_GEOM as i32
             && geom_labels.get(g.objid as usize) == Some(&background)
     };
     let clearance = 2.0 * view.near as f64;
-    let cam: Vec<f64> = f64s(&view.pos);
+    let cam = view.pos.map(f64::from);
     for i in 0..scene.ngeom as usize {
         // SAFETY: i < ngeom <= maxgeom.
         let g = unsafe { &*scene.geoms.add(i) };
         if !is_background(g) {
             continue;
         }
-        let (pos, mat, size) = (f64s(&g.pos), f64s(&g.mat), f64s(&g.size));
+        let (pos, mat, size) = (
+            g.pos.map(f64::from),
+            g.mat.map(f64::from),
+            g.size.map(f64::from),
+        );
         if g.type_ == mjtGeom::mjGEOM_BOX as i32 {
             // The box's top face must be level and the camera above it, clear of the near plane.
             if mat[8] < 0.999_999 || cam[2] - (pos[2] + size[2]) <= clearance {
                 return None;
             }
-            dropped.push(Dropped::Box {
-                pos: [pos[0], pos[1], pos[2]],
-                mat: std::array::from_fn(|k| mat[k]),
-                size: [size[0], size[1], size[2]],
-            });
+            dropped.push(Dropped::Box { pos, mat, size });
         } else if g.type_ == mjtGeom::mjGEOM_PLANE as i32 {
             if mat[8] < 0.999_999 || cam[2] - pos[2] <= clearance {
                 return None;
             }
             dropped.push(Dropped::Plane {
-                pos: [pos[0], pos[1], pos[2]],
+                pos,
                 half: [size[0], size[1]],
             });
         }
@@ -450,12 +449,11 @@ pub fn drop_background(
         !(is_background(g)
             && (g.type_ == mjtGeom::mjGEOM_BOX as i32 || g.type_ == mjtGeom::mjGEOM_PLANE as i32))
     });
-    let d = |v: V3| -> [f64; 3] { [v[0] as f64, v[1] as f64, v[2] as f64] };
     Some(FrameCamera {
-        pos: d(view.pos),
-        right: d(view.right),
-        up: d(view.up),
-        forward: d(view.forward),
+        pos: cam,
+        right: view.right.map(f64::from),
+        up: view.up.map(f64::from),
+        forward: view.forward.map(f64::from),
         near: view.near as f64,
         centre: (view.x[0] as f64 + view.x[1] as f64) / 2.0,
         half: (view.x[1] as f64 - view.x[0] as f64) / 2.0,

@@ -143,8 +143,9 @@ pub fn render_images(
             let out = pool.render_rgb(ids, kind == proto::ImageKind::Overview)?;
             tensor::u8s(out, &[n, size, size, 3])
         }
-        proto::ImageKind::Depth | proto::ImageKind::Labels if !pool.config().env.full_frames => {
-            // The observations' frames left the table and floor out: draw these whole.
+        proto::ImageKind::Depth | proto::ImageKind::Labels => {
+            // Every pixel as drawn: an env whose observations' frames left the table and floor
+            // out draws its frame again whole (`Env::full_frame`).
             let frames = pool.full_frames(ids)?;
             if kind == proto::ImageKind::Depth {
                 let out: Vec<f32> = frames
@@ -159,20 +160,6 @@ pub fn render_images(
                     .collect();
                 tensor::u8s(out, &[n, size, size])
             }
-        }
-        proto::ImageKind::Depth => {
-            let mut out = Vec::with_capacity(n * size * size);
-            for &i in ids {
-                out.extend_from_slice(&pool.env(i).expect("checked").frame().depth_m);
-            }
-            tensor::f32s(&out, &[n, size, size])
-        }
-        proto::ImageKind::Labels => {
-            let mut out = Vec::with_capacity(n * size * size);
-            for &i in ids {
-                out.extend_from_slice(&pool.env(i).expect("checked").frame().labels);
-            }
-            tensor::u8s(out, &[n, size, size])
         }
         proto::ImageKind::Unspecified => {
             return Err(ServiceError::invalid(
