@@ -123,7 +123,7 @@ enum Command {
     Bench {
         #[arg(long, default_value_t = 4)]
         envs: usize,
-        /// Pool steps per run.
+        /// Timed pool steps per run (after 5 untimed warm-up steps).
         #[arg(long, default_value_t = 60)]
         steps: usize,
         /// Thread counts to compare, e.g. 1,2.
