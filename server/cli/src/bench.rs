@@ -170,22 +170,30 @@ pub fn run(cfg: PoolConfig, thread_counts: &[usize], steps: usize) -> Result<()>
             100.0 * whole as f64 / frames as f64
         );
     }
-    println!("\nPool throughput (env steps per second of stepping wall time; resets excluded):");
-    println!("| threads | env steps | wall s | steps/s | speed-up |");
-    println!("|---:|---:|---:|---:|---:|");
+    println!(
+        "\nPool throughput (env steps per second of stepping wall time; resets excluded; busy: the"
+    );
+    println!(
+        "share of the threads' wall time inside env steps, the rest is waiting for a pool step's"
+    );
+    println!("slowest env, most often one that grasps):");
+    println!("| threads | env steps | wall s | steps/s | speed-up | busy |");
+    println!("|---:|---:|---:|---:|---:|---:|");
     let base = runs
         .first()
         .map(|r| r.env_steps as f64 / r.wall_s)
         .unwrap_or(1.0);
     for r in &runs {
         let sps = r.env_steps as f64 / r.wall_s;
+        let busy = r.timings.total_s / (r.threads as f64 * r.wall_s);
         println!(
-            "| {} | {} | {:.2} | {:.0} | {:.2}x |",
+            "| {} | {} | {:.2} | {:.0} | {:.2}x | {:.0}% |",
             r.threads,
             r.env_steps,
             r.wall_s,
             sps,
-            sps / base
+            sps / base,
+            100.0 * busy
         );
     }
     Ok(())
