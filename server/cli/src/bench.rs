@@ -34,12 +34,14 @@ fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
     let mut policies: Vec<TopDownGrasp> = (0..pool.len()).map(|_| TopDownGrasp::new(0)).collect();
     let (mut wall_s, mut reset_s) = (0.0, 0.0);
     let (mut env_steps, mut resets) = (0u64, 0u64);
-    let mut untimed = StepTimings::default();
     let mut untimed_frames = (0, 0);
     for step in 0..WARMUP_STEPS + steps {
         let timed = step >= WARMUP_STEPS;
         if step == WARMUP_STEPS {
-            untimed = pool_timings(&pool);
+            // The step timings restart here; the cloud-only counts live in the renderers.
+            for i in 0..pool.len() {
+                pool.env_mut(i).expect("env").timings = StepTimings::default();
+            }
             untimed_frames = cloud_only_frames(&pool);
         }
         let mut actions = vec![[0.0f32; 6]; pool.len()];
@@ -68,16 +70,7 @@ fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
             }
         }
     }
-    let all = pool_timings(&pool);
-    let timings = StepTimings {
-        steps: all.steps - untimed.steps,
-        ik_s: all.ik_s - untimed.ik_s,
-        physics_s: all.physics_s - untimed.physics_s,
-        grasp_s: all.grasp_s - untimed.grasp_s,
-        render_s: all.render_s - untimed.render_s,
-        cloud_s: all.cloud_s - untimed.cloud_s,
-        total_s: all.total_s - untimed.total_s,
-    };
+    let timings = pool_timings(&pool);
     let frames = cloud_only_frames(&pool);
     Ok(Run {
         cloud_only: (frames.0 - untimed_frames.0, frames.1 - untimed_frames.1),

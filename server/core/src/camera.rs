@@ -285,13 +285,24 @@ impl Renderer {
                 self.cloud_only_counts.drawn_whole += 1;
                 // A pixel ties in depth with the table: only GL's own depth test knows which
                 // of the two the whole frame shows, so this frame is drawn whole.
-                self.cloud_only = false;
-                let drawn = self.depth_and_labels(data, cam_id, geom_labels, frame);
-                self.cloud_only = true;
-                return drawn;
+                return self.whole_depth_and_labels(data, cam_id, geom_labels, frame);
             }
         }
         Ok(())
+    }
+
+    /// `depth_and_labels` with every pixel as drawn, whether or not the renderer is cloud-only.
+    pub fn whole_depth_and_labels<M: ModelType>(
+        &mut self,
+        data: &mut MjData<M>,
+        cam_id: usize,
+        geom_labels: &[u8],
+        frame: &mut Frame,
+    ) -> Result<(), CoreError> {
+        let cloud_only = std::mem::replace(&mut self.cloud_only, false);
+        let drawn = self.depth_and_labels(data, cam_id, geom_labels, frame);
+        self.cloud_only = cloud_only;
+        drawn
     }
 
     /// Leaves the table and floor out of depth + labels frames (`cloud_only`): for envs whose

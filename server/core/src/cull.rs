@@ -1,7 +1,10 @@
 //! Which geoms of an updated scene the depth + labels pass may leave out without changing a
 //! single pixel: geoms wholly outside the view frustum, and planes (the floor) that an opaque
-//! box top (the table) hides from every ray of the view. Works on MuJoCo's `mjvScene` between
-//! `mjv_updateScene` and `mjr_render`; knows nothing of labels or of the scene's layout.
+//! box top (the table) hides from every ray of the view; and, for frames that feed only the
+//! cloud, the background boxes and planes themselves (`drop_background`), with the foreground
+//! pixels they would have hidden relabelled afterwards (`relabel_hidden`). Works on MuJoCo's
+//! `mjvScene` between `mjv_updateScene` and `mjr_render`; knows which geoms are background
+//! only from the labels it is given, and nothing of the scene's layout.
 
 use mujoco_rs::mujoco_c::{mjtGeom, mjtObj, mjv_averageCamera, mjvGLCamera, mjvGeom, mjvScene};
 
@@ -250,124 +253,6 @@ pub fn draw_planes_after_boxes_above(scene: &mut mjvScene) {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// A floor, a 1 m x 1.2 m table top at z = 0 and a camera at `cam_pos` looking straight
-    /// down (90 degree view, near 0.035 m).
-    fn scene_with(cam_pos: V3, geoms: &mut Vec<mjvGeom>) -> mjvScene {
-        // SAFETY: mjvScene and mjvGeom are plain C structs of numbers and pointers, for which
-        // all-zero bytes are valid values.
-        let mut floor: mjvGeom = unsafe { std::mem::zeroed() };
-        floor.type_ = mjtGeom::mjGEOM_PLANE as i32;
-        floor.pos = [0.0, 0.0, -0.75];
-        floor.mat = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
-        floor.size = [3.0, 3.0, 0.5];
-        let mut table: mjvGeom = unsafe { std::mem::zeroed() };
-        table.type_ = mjtGeom::mjGEOM_BOX as i32;
-        table.pos = [0.5, 0.0, -0.025];
-        table.mat = floor.mat;
-        table.size = [0.5, 0.6, 0.025];
-        table.segid = 1;
-        *geoms = vec![floor, table];
-        let mut scene: mjvScene = unsafe { std::mem::zeroed() };
-        scene.geoms = geoms.as_mut_ptr();
-        scene.ngeom = 2;
-        scene.maxgeom = 2;
-        // The two eyes, as mjv_updateScene sets them: 3.4 cm either side along the camera's
-        // right, which is -y here.
-        for (cam, side) in scene.camera.iter_mut().zip([-1.0f32, 1.0]) {
-            cam.pos = [cam_pos[0], cam_pos[1] - side * 0.034, cam_pos[2]];
-            cam.forward = [0.0, 0.0, -1.0];
-            cam.up = [1.0, 0.0, 0.0];
-            cam.frustum_near = 0.035;
-            cam.frustum_far = 2.0;
-            cam.frustum_bottom = -0.035;
-            cam.frustum_top = 0.035;
-        }
-        scene
-    }
-
-    #[test]
-    fn frustum_is_the_mono_view_between_the_eyes() {
-        // A 1 cm sphere on the table 0.30 m to the side of a camera 0.30 m above it: at the
-        // edge of the 90 degree view from between the eyes, so drawn, and 2.4 cm beyond the
-        // margin of the left eye's view.
-        let mut geoms = Vec::new();
-        let mut scene = scene_with([0.5, 0.0, 0.3], &mut geoms);
-        // SAFETY: see scene_with.
-        let mut ball: mjvGeom = unsafe { std::mem::zeroed() };
-        ball.type_ = mjtGeom::mjGEOM_SPHERE as i32;
-        ball.objtype = mjtObj::mjOBJ_GEOM as i32;
-        ball.objid = 0;
-        ball.pos = [0.5, -0.30, 0.0];
-        ball.mat = geoms[0].mat;
-        geoms.push(ball.clone());
-        scene.geoms = geoms.as_mut_ptr();
-        scene.ngeom = 3;
-        scene.maxgeom = 3;
-        cull_outside_frustum(&mut scene, &[0.01]);
-        assert_eq!(scene.ngeom, 3, "a geom at the view's edge was culled");
-        // Twice as far out it is wholly outside: culled.
-        geoms.truncate(2);
-        geoms.push(ball);
-        geoms[2].pos[1] = -0.60;
-        scene.geoms = geoms.as_mut_ptr();
-        scene.ngeom = 3;
-        cull_outside_frustum(&mut scene, &[0.01]);
-        assert_eq!(scene.ngeom, 2);
-    }
-
-    fn types(scene: &mjvScene) -> Vec<i32> {
-        // SAFETY: ngeom entries of the test's own array.
-        (0..scene.ngeom as usize)
-            .map(|i| unsafe { (*scene.geoms.add(i)).type_ })
-            .collect()
-    }
-
-    #[test]
-    fn floor_is_culled_only_when_the_table_covers_the_view() {
-        let mut geoms = Vec::new();
-        // 0.3 m above the table centre: the view's footprint is 0.6 m wide, inside the top.
-        let mut scene = scene_with([0.5, 0.0, 0.3], &mut geoms);
-        cull_hidden_planes(&mut scene);
-        assert_eq!(types(&scene), vec![mjtGeom::mjGEOM_BOX as i32]);
-        // Near the table's edge the floor shows beyond it: kept.
-        let mut scene = scene_with([0.9, 0.0, 0.3], &mut geoms);
-        cull_hidden_planes(&mut scene);
-        assert_eq!(scene.ngeom, 2);
-        // Too high: the footprint passes the edges.
-        let mut scene = scene_with([0.5, 0.0, 0.7], &mut geoms);
-        cull_hidden_planes(&mut scene);
-        assert_eq!(scene.ngeom, 2);
-        // Closer to the top than the near plane (along the corner rays): kept.
-        let mut scene = scene_with([0.5, 0.0, 0.02], &mut geoms);
-        cull_hidden_planes(&mut scene);
-        assert_eq!(scene.ngeom, 2);
-    }
-
-    #[test]
-    fn floor_is_drawn_right_after_the_boxes_above_it() {
-        let mut geoms = Vec::new();
-        let mut scene = scene_with([0.9, 0.0, 0.3], &mut geoms);
-        draw_planes_after_boxes_above(&mut scene);
-        assert_eq!(
-            types(&scene),
-            vec![mjtGeom::mjGEOM_BOX as i32, mjtGeom::mjGEOM_PLANE as i32]
-        );
-        // A box reaching down to the floor could tie with it on depth: order kept.
-        let mut scene = scene_with([0.9, 0.0, 0.3], &mut geoms);
-        // SAFETY: entry 1 of the test's own array.
-        unsafe { (*scene.geoms.add(1)).size[2] = 0.75 };
-        draw_planes_after_boxes_above(&mut scene);
-        assert_eq!(
-            types(&scene),
-            vec![mjtGeom::mjGEOM_PLANE as i32, mjtGeom::mjGEOM_BOX as i32]
-        );
-    }
-}
-
 /// A background box or plane left out of a cloud-only frame, kept to relabel the foreground
 /// pixels it would have hidden (`relabel_hidden`).
 #[derive(Clone, Copy, Debug)]
@@ -378,7 +263,7 @@ pub enum Dropped {
         mat: [f64; 9],
         size: [f64; 3],
     },
-    /// An upward plane at height `z`; `half` its half extents in x and y (0: unbounded).
+    /// An upward plane through `pos`; `half` its half extents in x and y (0: unbounded).
     Plane { pos: [f64; 3], half: [f64; 2] },
 }
 
@@ -588,4 +473,122 @@ pub fn relabel_hidden(
         }
     }
     Some(changed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A floor, a 1 m x 1.2 m table top at z = 0 and a camera at `cam_pos` looking straight
+    /// down (90 degree view, near 0.035 m).
+    fn scene_with(cam_pos: V3, geoms: &mut Vec<mjvGeom>) -> mjvScene {
+        // SAFETY: mjvScene and mjvGeom are plain C structs of numbers and pointers, for which
+        // all-zero bytes are valid values.
+        let mut floor: mjvGeom = unsafe { std::mem::zeroed() };
+        floor.type_ = mjtGeom::mjGEOM_PLANE as i32;
+        floor.pos = [0.0, 0.0, -0.75];
+        floor.mat = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+        floor.size = [3.0, 3.0, 0.5];
+        let mut table: mjvGeom = unsafe { std::mem::zeroed() };
+        table.type_ = mjtGeom::mjGEOM_BOX as i32;
+        table.pos = [0.5, 0.0, -0.025];
+        table.mat = floor.mat;
+        table.size = [0.5, 0.6, 0.025];
+        table.segid = 1;
+        *geoms = vec![floor, table];
+        let mut scene: mjvScene = unsafe { std::mem::zeroed() };
+        scene.geoms = geoms.as_mut_ptr();
+        scene.ngeom = 2;
+        scene.maxgeom = 2;
+        // The two eyes, as mjv_updateScene sets them: 3.4 cm either side along the camera's
+        // right, which is -y here.
+        for (cam, side) in scene.camera.iter_mut().zip([-1.0f32, 1.0]) {
+            cam.pos = [cam_pos[0], cam_pos[1] - side * 0.034, cam_pos[2]];
+            cam.forward = [0.0, 0.0, -1.0];
+            cam.up = [1.0, 0.0, 0.0];
+            cam.frustum_near = 0.035;
+            cam.frustum_far = 2.0;
+            cam.frustum_bottom = -0.035;
+            cam.frustum_top = 0.035;
+        }
+        scene
+    }
+
+    #[test]
+    fn frustum_is_the_mono_view_between_the_eyes() {
+        // A 1 cm sphere on the table 0.30 m to the side of a camera 0.30 m above it: at the
+        // edge of the 90 degree view from between the eyes, so drawn, and 2.4 cm beyond the
+        // margin of the left eye's view.
+        let mut geoms = Vec::new();
+        let mut scene = scene_with([0.5, 0.0, 0.3], &mut geoms);
+        // SAFETY: see scene_with.
+        let mut ball: mjvGeom = unsafe { std::mem::zeroed() };
+        ball.type_ = mjtGeom::mjGEOM_SPHERE as i32;
+        ball.objtype = mjtObj::mjOBJ_GEOM as i32;
+        ball.objid = 0;
+        ball.pos = [0.5, -0.30, 0.0];
+        ball.mat = geoms[0].mat;
+        geoms.push(ball.clone());
+        scene.geoms = geoms.as_mut_ptr();
+        scene.ngeom = 3;
+        scene.maxgeom = 3;
+        cull_outside_frustum(&mut scene, &[0.01]);
+        assert_eq!(scene.ngeom, 3, "a geom at the view's edge was culled");
+        // Twice as far out it is wholly outside: culled.
+        geoms.truncate(2);
+        geoms.push(ball);
+        geoms[2].pos[1] = -0.60;
+        scene.geoms = geoms.as_mut_ptr();
+        scene.ngeom = 3;
+        cull_outside_frustum(&mut scene, &[0.01]);
+        assert_eq!(scene.ngeom, 2);
+    }
+
+    fn types(scene: &mjvScene) -> Vec<i32> {
+        // SAFETY: ngeom entries of the test's own array.
+        (0..scene.ngeom as usize)
+            .map(|i| unsafe { (*scene.geoms.add(i)).type_ })
+            .collect()
+    }
+
+    #[test]
+    fn floor_is_culled_only_when_the_table_covers_the_view() {
+        let mut geoms = Vec::new();
+        // 0.3 m above the table centre: the view's footprint is 0.6 m wide, inside the top.
+        let mut scene = scene_with([0.5, 0.0, 0.3], &mut geoms);
+        cull_hidden_planes(&mut scene);
+        assert_eq!(types(&scene), vec![mjtGeom::mjGEOM_BOX as i32]);
+        // Near the table's edge the floor shows beyond it: kept.
+        let mut scene = scene_with([0.9, 0.0, 0.3], &mut geoms);
+        cull_hidden_planes(&mut scene);
+        assert_eq!(scene.ngeom, 2);
+        // Too high: the footprint passes the edges.
+        let mut scene = scene_with([0.5, 0.0, 0.7], &mut geoms);
+        cull_hidden_planes(&mut scene);
+        assert_eq!(scene.ngeom, 2);
+        // Closer to the top than the near plane (along the corner rays): kept.
+        let mut scene = scene_with([0.5, 0.0, 0.02], &mut geoms);
+        cull_hidden_planes(&mut scene);
+        assert_eq!(scene.ngeom, 2);
+    }
+
+    #[test]
+    fn floor_is_drawn_right_after_the_boxes_above_it() {
+        let mut geoms = Vec::new();
+        let mut scene = scene_with([0.9, 0.0, 0.3], &mut geoms);
+        draw_planes_after_boxes_above(&mut scene);
+        assert_eq!(
+            types(&scene),
+            vec![mjtGeom::mjGEOM_BOX as i32, mjtGeom::mjGEOM_PLANE as i32]
+        );
+        // A box reaching down to the floor could tie with it on depth: order kept.
+        let mut scene = scene_with([0.9, 0.0, 0.3], &mut geoms);
+        // SAFETY: entry 1 of the test's own array.
+        unsafe { (*scene.geoms.add(1)).size[2] = 0.75 };
+        draw_planes_after_boxes_above(&mut scene);
+        assert_eq!(
+            types(&scene),
+            vec![mjtGeom::mjGEOM_PLANE as i32, mjtGeom::mjGEOM_BOX as i32]
+        );
+    }
 }

@@ -32,15 +32,9 @@ impl Env {
             .as_mut()
             .ok_or(CoreError::EpisodeOver { env: self.id })?;
         let mut frame = Frame::new(self.cfg.image_size);
-        self.renderer.set_cloud_only(false);
-        let drawn = self.renderer.depth_and_labels(
-            &mut sim.data,
-            sim.ids.camera,
-            &sim.geom_labels,
-            &mut frame,
-        );
-        self.renderer.set_cloud_only(true);
-        drawn.map(|_| frame)
+        self.renderer
+            .whole_depth_and_labels(&mut sim.data, sim.ids.camera, &sim.geom_labels, &mut frame)
+            .map(|_| frame)
     }
 
     /// An RGB picture from the fixed overview camera that looks at the table from the side.
