@@ -92,7 +92,8 @@ fi
 # The Python client: a venv with uv (which caches wheels, unlike pip here), the `hcg` package
 # editable with its pinned dependencies and every extra: `train` (torch's CUDA build with its
 # nvidia libraries: about 5.2 GB to download the first time), `video` (imageio, its ffmpeg,
-# moviepy), `export` (h5py), `ray` (Ray Core, for hcg.distributed and its tests), `test`.
+# moviepy), `export` (h5py), `ray` (Ray Core, for hcg.distributed and its tests), `test`,
+# `docs` (mkdocs, for the docs site).
 # Redone when the package's metadata or the proto change.
 PY_STAMP="$ROOT/.venv/.hcg-stamp"
 py_inputs=$(cat "$ROOT/client-py/pyproject.toml" "$ROOT/client-py/setup.py" "$ROOT"/proto/hcg/v1/*.proto \
@@ -105,7 +106,7 @@ if [ "$(cat "$PY_STAMP" 2>/dev/null)" != "$py_inputs-$UV_VERSION" ] \
   # --compile-bytecode: torch's files are otherwise recompiled on every import where
   # PYTHONDONTWRITEBYTECODE is set (about 10 s).
   VIRTUAL_ENV="$ROOT/.venv" "$ROOT/.venv/bin/uv" pip install --quiet --compile-bytecode \
-    -e "$ROOT/client-py[test,train,video,export,ray]"
+    -e "$ROOT/client-py[test,train,video,export,ray,docs]"
   echo "$py_inputs-$UV_VERSION" > "$PY_STAMP"
 fi
 
