@@ -21,5 +21,5 @@ cargo clippy --workspace --all-targets --quiet -- -D warnings || status=1
 cargo test --workspace --no-fail-fast "$@" || status=1
 cargo build --release -p hcg-server
 # pytest's exit code 5 means it collected no test: a broken suite, not a pass.
-.venv/bin/python -m pytest tests -q -ra || { rc=$?; [ "$rc" -eq 5 ] && echo "[test] pytest collected no tests" >&2; status=1; }
+.venv/bin/python -m pytest tests -q -ra --durations=15 || { rc=$?; [ "$rc" -eq 5 ] && echo "[test] pytest collected no tests" >&2; status=1; }
 exit "$status"

@@ -1,74 +1,36 @@
-"""End-to-end fixtures: start the real `hcg-server serve` on a free port, drive it from Python.
+"""End-to-end fixtures: start the real `hcg-server serve` on a free port (through
+`hcg.launcher`), drive it from Python, and check how it exits.
 
 The binary is `$HCG_SERVER_BIN`, else the checkout's `target/release/hcg-server` (built by
-scripts/test.sh)."""
+scripts/test.sh). Under CI (`$CI` set non-empty) a skipped test fails the run; see README.md."""
 
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
-import threading
-import time
 from pathlib import Path
 
 import pytest
 
+from hcg import launcher
+
 ROOT = Path(__file__).resolve().parents[1]
-BINARY = Path(os.environ.get("HCG_SERVER_BIN", ROOT / "target" / "release" / "hcg-server"))
+BINARY = Path(os.environ.get("HCG_SERVER_BIN", launcher.CHECKOUT_BINARY))
+UNDER_CI = bool(os.environ.get("CI"))
 
 
-class Server:
-    """A running server process; `address` is where it listens."""
+class Server(launcher.Server):
+    """A running server on a free port of this checkout's binary; `address` is where it
+    listens. `expected_exit` is the exit status the fixtures assert when they stop it."""
 
-    def __init__(self, *flags: str):
+    expected_exit = 0
+
+    def __init__(self, *flags: str, **options):
         if not BINARY.is_file():
             pytest.fail(f"{BINARY} not found: build it with `cargo build --release -p hcg-server`")
-        self.proc = subprocess.Popen(
-            [str(BINARY), "serve", "--address", "127.0.0.1:0", *flags],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        self.log: list[str] = []
-        line = self.proc.stdout.readline()
-        if not line.startswith("listening on "):
-            self.proc.kill()
-            err = self.proc.stderr.read()
-            pytest.fail(f"server did not start: {line!r}\n{err}")
-        self.address = line.split()[-1]
-        # Keep draining stderr so the server never blocks on a full pipe.
-        self._drain = threading.Thread(target=self._read_log, daemon=True)
-        self._drain.start()
-
-    def _read_log(self) -> None:
-        for line in self.proc.stderr:
-            self.log.append(line)
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self, timeout_s: float = 20.0) -> int:
-        """SIGTERM, then wait for the graceful exit; returns the exit code."""
-        if self.alive():
-            self.proc.send_signal(signal.SIGTERM)
         try:
-            code = self.proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            raise
-        self._drain.join(timeout=5)  # the last log lines
-        return code
-
-    def log_text(self) -> str:
-        return "".join(self.log)
-
-    def wait_for_log(self, text: str, timeout_s: float = 10.0) -> bool:
-        """Waits until the server has logged `text` (the log is read by another thread)."""
-        deadline = time.monotonic() + timeout_s
-        while text not in self.log_text() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        return text in self.log_text()
+            super().__init__(*flags, binary=BINARY, **options)
+        except launcher.ServerError as e:
+            pytest.fail(str(e))
 
 
 @pytest.fixture(scope="session")
@@ -82,17 +44,26 @@ def server():
 
 @pytest.fixture
 def start_server():
-    """Starts servers with given flags; stops them after the test."""
+    """Starts servers with given flags; stops them after the test and fails it unless each
+    exited with its `expected_exit` (0 unless the test says otherwise)."""
     started: list[Server] = []
 
-    def start(*flags: str) -> Server:
-        s = Server(*flags)
+    def start(*flags: str, **options) -> Server:
+        s = Server(*flags, **options)
         started.append(s)
         return s
 
     yield start
+    problems = []
     for s in started:
-        s.stop()
+        try:
+            code = s.stop()
+        except launcher.ServerError as e:
+            problems.append(str(e))
+            continue
+        if code != s.expected_exit:
+            problems.append(f"{s.address} exited {code}, not {s.expected_exit}:\n{s.log_text()}")
+    assert not problems, "\n\n".join(problems)
 
 
 @pytest.fixture
@@ -102,3 +73,33 @@ def client(server):
     c = hcg.Client(server.address)
     yield c
     c.close()
+
+
+# -- under CI a skip is a failure -------------------------------------------------------------
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Under CI, a skipped test (a skip mark, a `pytest.skip` or `importorskip` in a test or
+    fixture) is reported as failed, with the skip's reason: a suite must not go green by not
+    testing. `xfail` is left alone."""
+    outcome = yield
+    report = outcome.get_result()
+    if UNDER_CI and report.skipped and not hasattr(report, "wasxfail"):
+        fail_the_skip(report)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    """Under CI, a module skipped at collection (a module-level `importorskip`) fails too."""
+    outcome = yield
+    report = outcome.get_result()
+    if UNDER_CI and report.skipped:
+        fail_the_skip(report)
+
+
+def fail_the_skip(report) -> None:
+    # A skip's longrepr is (file, line, "Skipped: reason").
+    reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else report.longrepr
+    report.outcome = "failed"
+    report.longrepr = f"skipped under CI (CI={os.environ['CI']!r}), which fails: {reason}"
