@@ -340,7 +340,7 @@ def test_imagined_latent_plans_shapes():
 def test_eval_may_change_eval_settings_of_a_finished_run_but_nothing_trained(tmp_path):
     from argparse import Namespace
 
-    from hcg.train.commands import run_config
+    from hcg.cli.training import run_config
     from hcg.train.evaluate import set_plan
 
     run = tmp_path / "run"

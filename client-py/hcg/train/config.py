@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 PRESET_DIR = Path(__file__).with_name("configs")
+DEFAULT_PRESET = "cpu-small"
 
 
 @dataclass
@@ -210,6 +211,28 @@ class TrainConfig:
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
 
+    def scene_options(
+        self,
+        obstacles: tuple[int, int] | None = None,
+        object_set: str | None = None,
+        split: str | None = None,
+    ) -> dict[str, Any]:
+        """The pool options of this run's scenes (``hcg.make_vec`` and ``collect`` keywords):
+        the ``collect`` section's objects, split, obstacle range, points and grasp trigger.
+        ``obstacles`` (min, max), ``object_set`` and ``split`` replace the section's: (0, 0)
+        for single-object scenes, an evaluation set's own objects and a fixed count."""
+        c = self.collect
+        lo, hi = obstacles if obstacles is not None else c.obstacles
+        return {
+            "object_set": object_set or c.object_set,
+            "split": split or c.split,
+            "min_obstacles": lo,
+            "max_obstacles": hi,
+            "num_points": c.num_points,
+            "max_target_points": c.max_target_points,
+            "grasp_trigger_points": c.grasp_trigger_points,
+        }
+
     def model_config(self):
         from hcg.models import HCGConfig
 
@@ -289,9 +312,33 @@ def load(name_or_path: str | Path, overrides: list[str] | None = None) -> TrainC
     return config
 
 
-def pick_device(name: str):
-    import torch
-
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+def for_run(
+    run: str | Path,
+    preset: str | None = None,
+    overrides: list[str] | None = None,
+    free: tuple[str, ...] = (),
+) -> TrainConfig:
+    """The run folder's config: read back from ``RUN/config.json``, or made from ``preset``
+    (default ``DEFAULT_PRESET``) and ``overrides`` and saved there. Sections named in ``free``
+    may differ from the saved config (``eval`` for an evaluation, which changes nothing
+    trained); they apply to this command only and are not saved. A different config is
+    refused rather than mixed into the same checkpoints."""
+    run = Path(run)
+    saved = run / "config.json"
+    if not saved.exists():
+        config = load(preset or DEFAULT_PRESET, overrides)
+        run.mkdir(parents=True, exist_ok=True)
+        config.save(saved)
+        return config
+    stored = load(saved)
+    if not (preset or overrides):
+        return stored
+    wanted = load(preset or saved, overrides)
+    fixed = {k: v for k, v in wanted.to_dict().items() if k not in free}
+    if fixed != {k: v for k, v in stored.to_dict().items() if k not in free}:
+        also = f" (only {', '.join(free)} may change here)" if free else ""
+        raise ValueError(
+            f"{run} was made with another config ({saved}){also}; use another "
+            "folder, or drop --config/--set to continue this run"
+        )
+    return wanted

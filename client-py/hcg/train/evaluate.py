@@ -51,7 +51,7 @@ ENDINGS = ("success", "collision", "timeout", "failed_grasp", "dropped", "unstab
 # one; without it episodes carry the count asked for.
 REAL_OBSTACLES_KEYS = ("num_obstacles", "obstacles")
 SEED_RUN_STRIDE, SEED_COUNT_STRIDE, SET_SEED_SPAN = 1000, 100, 100_000
-# Seeds of the expert data (hcg.train.commands: clutter from 0, single objects from 1_000_000).
+# Seeds of the expert data (hcg.pipeline: clutter from 0, single objects from 1_000_000).
 CLUTTER_SEED, SINGLE_SEED = 0, 1_000_000
 
 

@@ -1,0 +1,91 @@
+"""``collect`` and ``export``: expert datasets."""
+
+from __future__ import annotations
+
+import argparse
+
+from hcg.cli.args import add_address, add_ray_args, parse_range, ray_summary
+from hcg.data.collect import collect
+from hcg.data.export import export_hdf5
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("collect", help="write expert episodes to a dataset folder (resumable)")
+    add_address(p)
+    p.add_argument("--out", required=True, help="dataset folder (created, or resumed)")
+    p.add_argument("--scenes", type=int, default=100, help="episodes: seeds SEED .. SEED+N-1")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--envs", type=int, default=4, help="envs the server steps in parallel")
+    p.add_argument("--obstacles", default="0-7", help="obstacle count or range, e.g. 3-7")
+    p.add_argument("--objects", default="procedural", choices=["procedural", "household"])
+    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p.add_argument("--num-points", type=int, default=4096)
+    p.add_argument(
+        "--max-target-points", type=int, default=0, help="default: a quarter of the points"
+    )
+    p.add_argument("--perturb", type=float, default=0.0, help="DART: chance per step of noise")
+    p.add_argument("--noise-seed", type=int, default=0)
+    p.add_argument("--budget", type=float, default=1.0, help="seconds per plan")
+    p.add_argument("--chunk", type=int, default=16, help="episodes per chunk file")
+    p.add_argument("--timeout", type=float, default=5.0)
+    add_ray_args(p, "seeds")
+    p.add_argument("--seeds-per-call", type=int, default=8, help="with --ray: seeds per call")
+    p.set_defaults(func=cmd_collect)
+    p = sub.add_parser("export", help="write a dataset folder as one HDF5 file (robomimic layout)")
+    p.add_argument("dataset", help="dataset folder written by collect")
+    p.add_argument("--out", required=True, help="HDF5 file to write, e.g. data/expert.hdf5")
+    p.add_argument("--compression", default="none", choices=["none", "gzip", "lzf"])
+    p.set_defaults(func=cmd_export)
+
+
+def cmd_collect(args: argparse.Namespace) -> None:
+    lo, hi = parse_range(args.obstacles)
+    options = {
+        "object_set": args.objects,
+        "split": args.split,
+        "min_obstacles": lo,
+        "max_obstacles": hi,
+        "num_points": args.num_points,
+        "max_target_points": args.max_target_points or min(1024, args.num_points // 4),
+    }
+    rollout = {
+        "perturb_probability": args.perturb,
+        "noise_seed": args.noise_seed,
+        "time_budget_s": args.budget,
+    }
+    common = dict(scenes=args.scenes, seed=args.seed, options=options, rollout=rollout)
+    if args.ray:
+        # The ray extra, imported only for --ray (see hcg/cli/__init__.py).
+        from hcg.distributed.collect import collect_on_ray
+
+        writer = collect_on_ray(
+            args.ray,
+            args.out,
+            **common,
+            envs=args.envs,
+            chunk=args.chunk,
+            seeds_per_call=args.seeds_per_call,
+            actors=args.actors,
+        )
+        print(*ray_summary([writer.stats], "calls"), sep="\n")
+    else:
+        writer = collect(
+            args.address,
+            args.out,
+            **common,
+            envs=args.envs,
+            chunk=args.chunk,
+            timeout_s=args.timeout,
+        )
+    total = len(writer.index)
+    steps = sum(e["steps"] for e in writer.index)
+    ran = writer.this_run or "nothing to do"
+    print(f"{args.out}: {total} episodes ({steps} steps); this run: {ran}")
+
+
+def cmd_export(args: argparse.Namespace) -> None:
+    done = export_hdf5(args.dataset, args.out, compression=args.compression)
+    mb = done["bytes"] / 1e6
+    print(
+        f"{args.out}: {done['demos']} demos, {done['steps']} steps, {mb:.1f} MB (robomimic layout)"
+    )

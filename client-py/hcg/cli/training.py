@@ -1,0 +1,96 @@
+"""``train offline|dagger|online``: training a run folder's networks (the train extra)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from hcg.cli.args import add_address, add_ray_args, add_run_args, ray_summary
+from hcg.train.config import TrainConfig, for_run
+
+# The train extra (torch) and the ray extra load inside the commands that need them (see
+# hcg/cli/__init__.py): every function-level ``hcg`` import below is one of those.
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("train", help="train the HCG networks (needs the train extra: torch)")
+    stage = p.add_subparsers(dest="stage", required=True)
+    q = stage.add_parser("offline", help="plan encoder + policy, BC, sampler, single-object policy")
+    add_run_args(q)
+    q.add_argument("--data", required=True, help="cluttered-scene expert dataset folder")
+    q.add_argument("--single-data", help="single-object expert dataset folder")
+    q.set_defaults(func=cmd_train_offline)
+    q = stage.add_parser(
+        "dagger",
+        help="offline training with DAgger rounds on the server's expert (policy, single, bc)",
+    )
+    add_address(q)
+    add_run_args(q)
+    q.add_argument("--data", required=True, help="cluttered-scene expert dataset folder")
+    q.add_argument("--single-data", required=True, help="single-object expert dataset folder")
+    q.set_defaults(func=cmd_train_dagger)
+    q = stage.add_parser("online", help="critic + option classifier against the server")
+    add_address(q)
+    add_run_args(q)
+    add_ray_args(q, "acting (online.actors actors; the learner stays here)")
+    q.set_defaults(func=cmd_train_online)
+
+
+def run_config(args: argparse.Namespace, free: tuple[str, ...] = ()):
+    """The run folder's config (``hcg.train.config.for_run``) with ``--device`` laid over it,
+    torch's threads set to its ``threads``, and its torch device."""
+    from hcg.runtime import pick_device, set_threads
+
+    config: TrainConfig = for_run(args.run, args.config, args.set, free)
+    if args.device:
+        config.device = args.device
+    set_threads(config.threads)
+    return config, pick_device(config.device)
+
+
+def draw_curves(run: Path) -> None:
+    """``RUN/learning_curves.png`` from the run's metrics, if it has any."""
+    from hcg.train.plots import learning_curves
+
+    if (run / "metrics.jsonl").exists():
+        learning_curves(run / "metrics.jsonl", run / "learning_curves.png")
+
+
+def cmd_train_offline(args: argparse.Namespace) -> None:
+    from hcg.train.offline import train_offline
+
+    config, device = run_config(args)
+    train_offline(args.run, config, args.data, args.single_data, device, progress=not args.quiet)
+    draw_curves(Path(args.run))
+    print(f"offline training done: {Path(args.run) / 'models.pt'}")
+
+
+def cmd_train_dagger(args: argparse.Namespace) -> None:
+    from hcg.train.dagger import train_with_dagger
+
+    config, device = run_config(args)
+    train_with_dagger(
+        args.address, args.run, config, args.data, args.single_data, device, not args.quiet
+    )
+    draw_curves(Path(args.run))
+    print(f"offline training with DAgger done: {Path(args.run) / 'models.pt'}")
+
+
+def cmd_train_online(args: argparse.Namespace) -> None:
+    config, device = run_config(args)
+    if args.ray:
+        from hcg.distributed.online import train_online_on_ray
+
+        if args.actors:
+            config.online.actors = args.actors
+        stats = []
+        events = None if args.quiet else print
+        train_online_on_ray(args.ray, args.run, config, device, not args.quiet, events, stats)
+        for line in ray_summary(stats, "calls"):
+            print(line)
+    else:
+        from hcg.train.online import train_online
+
+        train_online(args.address, args.run, config, device, progress=not args.quiet)
+    draw_curves(Path(args.run))
+    print(f"online training done: {Path(args.run) / 'models.pt'}")

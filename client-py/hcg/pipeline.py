@@ -1,0 +1,70 @@
+"""``python -m hcg story``'s pipeline: collect the expert datasets, train offline with DAgger,
+train online and evaluate, all on one server into one run folder, resumable stage by stage
+(each stage skips what the folder already holds); the seconds each stage took add up in
+``RUN/timings.json``. Needs the train extra (torch)."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from hcg.data.collect import collect
+from hcg.train.config import TrainConfig
+from hcg.train.dagger import train_with_dagger
+from hcg.train.evaluate import evaluate
+from hcg.train.online import train_online
+
+
+def run_story(
+    address: str, run: str | Path, config: TrainConfig, device: torch.device, progress: bool
+) -> dict[str, float]:
+    """Every stage of the pipeline in ``run``; returns the seconds per stage so far."""
+    run = Path(run)
+    timings_path = run / "timings.json"
+    timings = json.loads(timings_path.read_text()) if timings_path.exists() else {}
+    c = config.collect
+    rollout = {"perturb_probability": c.perturb, "noise_seed": config.seed, "time_budget_s": 1.0}
+
+    def stage(name: str, fn: Callable[[], object]) -> None:
+        started = time.perf_counter()
+        print(f"== {name}", flush=True)
+        fn()
+        timings[name] = timings.get(name, 0.0) + time.perf_counter() - started
+        timings_path.write_text(json.dumps(timings, indent=2) + "\n")
+
+    clutter, single = run / "data" / "clutter", run / "data" / "single"
+    stage(
+        "collect",
+        lambda: (
+            collect(
+                address,
+                clutter,
+                scenes=c.clutter_scenes,
+                seed=0,
+                options=config.scene_options(),
+                rollout=rollout,
+                envs=c.envs,
+                progress=progress,
+                desc="collect clutter",
+            ),
+            collect(
+                address,
+                single,
+                scenes=c.single_scenes,
+                seed=1_000_000,
+                options=config.scene_options(obstacles=(0, 0)),
+                rollout=rollout,
+                envs=c.envs,
+                progress=progress,
+                desc="collect single",
+            ),
+        ),
+    )
+    train_with_dagger(address, run, config, clutter, single, device, progress, stage)
+    stage("train online", lambda: train_online(address, run, config, device, progress))
+    stage("eval", lambda: evaluate(address, run, config, device, progress=progress))
+    return timings
