@@ -18,6 +18,8 @@ cargo fmt --all --check || status=1
 cargo clippy --workspace --all-targets --quiet -- -D warnings || status=1
 .venv/bin/ruff check --quiet client-py tests benchmarks scripts || status=1
 .venv/bin/ruff format --check --quiet client-py tests benchmarks scripts || status=1
+# The docs site, strictly: a broken link, a missing anchor or a page outside the nav fails.
+.venv/bin/mkdocs build --strict --quiet --site-dir "$ROOT/target/site" || status=1
 cargo test --workspace --no-fail-fast "$@" || status=1
 cargo build --release -p hcg-server
 # pytest's exit code 5 means it collected no test: a broken suite, not a pass.

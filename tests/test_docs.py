@@ -1,0 +1,123 @@
+"""The docs against the tree: the README stays short and its links resolve, and the
+architecture page's module table (between ``<!-- layout:begin -->`` and ``<!-- layout:end -->``
+in ``docs/architecture.md``) lists what exists and every part there is.
+
+Listed: every Python subpackage and top-level module of ``client-py/hcg`` (dunder modules
+aside), and every Rust module file and module folder under ``server/*/src``. Links inside
+``docs/`` are checked by the strict mkdocs build (``scripts/test.sh``); these need no server.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+LAYOUT_PAGE = ROOT / "docs" / "architecture.md"
+README_MAX_LINES = 200
+# A markdown link's target: [text](target), images included; not inside code spans.
+LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
+
+
+def layout_paths() -> list[str]:
+    """The paths of the architecture page's layout table, in order."""
+    text = LAYOUT_PAGE.read_text()
+    begin, end = "<!-- layout:begin -->", "<!-- layout:end -->"
+    assert text.count(begin) == 1 and text.count(end) == 1, (
+        f"{LAYOUT_PAGE}: one table between {begin} and {end}"
+    )
+    table = text.split(begin, 1)[1].split(end, 1)[0]
+    paths = []
+    for line in table.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) < 2 or not cells[0].startswith("`"):
+            continue  # the header, its rule, blank lines
+        match = re.fullmatch(r"`([^`]+)`", cells[0])
+        assert match, f"{LAYOUT_PAGE}: the path cell must be one code span: {line!r}"
+        paths.append(match.group(1))
+    assert paths, f"{LAYOUT_PAGE}: the layout table is empty"
+    return paths
+
+
+def normalise(path: str) -> str:
+    return path.rstrip("/")
+
+
+def expected_python() -> set[str]:
+    """client-py/hcg's subpackages and top-level modules, as repository paths."""
+    package = ROOT / "client-py" / "hcg"
+    parts = set()
+    for entry in package.iterdir():
+        if entry.is_dir() and (entry / "__init__.py").exists():
+            parts.add(entry.relative_to(ROOT).as_posix())
+        elif entry.suffix == ".py" and not entry.name.startswith("__"):
+            parts.add(entry.relative_to(ROOT).as_posix())
+    return parts
+
+
+def expected_rust() -> set[str]:
+    """Every .rs file and every folder holding one under server/*/src, as repository paths."""
+    parts = set()
+    for src in sorted((ROOT / "server").glob("*/src")):
+        for path in src.rglob("*.rs"):
+            parts.add(path.relative_to(ROOT).as_posix())
+            folder = path.parent
+            while folder != src:
+                parts.add(folder.relative_to(ROOT).as_posix())
+                folder = folder.parent
+    return parts
+
+
+def test_layout_table_paths_exist():
+    missing = [p for p in layout_paths() if not (ROOT / p).exists()]
+    assert not missing, f"docs/architecture.md lists paths that do not exist: {missing}"
+
+
+def test_layout_table_lists_every_module():
+    listed = {normalise(p) for p in layout_paths()}
+    python, rust = expected_python(), expected_rust()
+    assert python and rust, "found no Python package or Rust crate to check against"
+    unlisted = sorted((python | rust) - listed)
+    assert not unlisted, f"docs/architecture.md's layout table does not list: {unlisted}"
+
+
+def test_layout_table_has_no_duplicates():
+    paths = [normalise(p) for p in layout_paths()]
+    duplicates = sorted({p for p in paths if paths.count(p) > 1})
+    assert not duplicates, f"docs/architecture.md lists twice: {duplicates}"
+
+
+def test_readme_is_short():
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= README_MAX_LINES, (
+        f"README.md has {len(lines)} lines (at most {README_MAX_LINES})"
+    )
+
+
+def relative_links(path: Path) -> list[str]:
+    text = path.read_text()
+    text = re.sub(r"```.*?```", "", text, flags=re.S)  # fenced code
+    text = re.sub(r"`[^`\n]*`", "", text)  # code spans
+    targets = [m.group(1) for m in LINK.finditer(text)]
+    return [t for t in targets if not re.match(r"[a-z][a-z0-9+.-]*:", t) and not t.startswith("#")]
+
+
+def test_readme_and_changelog_links_resolve():
+    checked = 0
+    for doc in (ROOT / "README.md", ROOT / "CHANGELOG.md"):
+        for target in relative_links(doc):
+            file_part = target.split("#", 1)[0]
+            assert (doc.parent / file_part).exists(), (
+                f"{doc.name} links to {target}, which does not exist"
+            )
+            checked += 1
+    assert checked >= 10, f"only {checked} relative links found in README.md and CHANGELOG.md"
+
+
+def test_readme_links_reach_every_docs_guide():
+    linked = {t.split("#", 1)[0] for t in relative_links(ROOT / "README.md")}
+    guides = {
+        p.relative_to(ROOT).as_posix() for p in (ROOT / "docs").glob("*.md") if p.name != "index.md"
+    }
+    unlinked = sorted(guides - linked)
+    assert not unlinked, f"README.md's map of the docs leaves out: {unlinked}"
