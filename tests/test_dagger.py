@@ -15,7 +15,7 @@ torch = pytest.importorskip("torch")
 import hcg  # noqa: E402
 from hcg.data import ExpertDataset  # noqa: E402
 from hcg.train import config as cfg  # noqa: E402
-from hcg.train.dagger import acting_modes, dagger_round, expert_label, scene_options  # noqa: E402
+from hcg.train.dagger import acting_modes, dagger_round, expert_label  # noqa: E402
 from hcg.train.networks import save_networks, seeded_networks  # noqa: E402
 
 
@@ -46,7 +46,7 @@ def replay_and_compare(address, config, kind, episode, **corridor) -> int:
     """Replays ``episode``'s executed actions on its scene; at each stored step the expert's
     plan from the replayed state (with the approach ``corridor``) must give the stored labels.
     Returns the steps compared."""
-    env = hcg.make_vec(address, 1, seed=0, **scene_options(config, kind))
+    env = hcg.make_vec(address, 1, seed=0, **config.scene_options(single=kind == "single"))
     try:
         obs, info = env.reset(seed=[int(episode["scene_seed"])])
         compared = 0

@@ -18,7 +18,6 @@ from hcg.train.dagger import torch_threads  # noqa: E402
 from hcg.train.evaluate import evaluate, latent_spread, mcnemar_exact, read_episodes  # noqa: E402
 from hcg.train.networks import load_networks  # noqa: E402
 from hcg.train.offline import train_offline  # noqa: E402
-from hcg.train.online import env_options  # noqa: E402
 
 SCENES_PER_COUNT = 20  # x obstacle counts 3-7: 100 episodes per row
 
@@ -48,7 +47,7 @@ def test_imitation_beats_the_untrained_policy_closed_loop(server, tmp_path):
         run / "clutter",
         scenes=200,
         seed=0,
-        options=env_options(config),
+        options=config.scene_options(),
         rollout=rollout,
         envs=2,
         progress=False,
@@ -83,7 +82,7 @@ def test_imitation_beats_the_untrained_policy_closed_loop(server, tmp_path):
     # policy, end measurably apart.
     nets, _ = load_networks(config.model_config(), run / "models.pt", device)
     config.online.latent_scale = 1.0
-    env = hcg.make_vec(server.address, 4, seed=0, **env_options(config))
+    env = hcg.make_vec(server.address, 4, seed=0, **config.scene_options())
     try:
         obs, info = env.reset(seed=[700_000 + i for i in range(4)])
         agent = Agent(nets.eval(), "hcg", config, env.num_envs, device, seed=0)

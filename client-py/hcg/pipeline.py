@@ -12,10 +12,11 @@ from pathlib import Path
 
 import torch
 
+from hcg import seeds
 from hcg.data.collect import collect
+from hcg.eval.evaluate import evaluate
 from hcg.train.config import TrainConfig
 from hcg.train.dagger import train_with_dagger
-from hcg.train.evaluate import evaluate
 from hcg.train.online import train_online
 
 
@@ -44,7 +45,7 @@ def run_story(
                 address,
                 clutter,
                 scenes=c.clutter_scenes,
-                seed=0,
+                seed=seeds.CLUTTER_DATA,
                 options=config.scene_options(),
                 rollout=rollout,
                 envs=c.envs,
@@ -55,8 +56,8 @@ def run_story(
                 address,
                 single,
                 scenes=c.single_scenes,
-                seed=1_000_000,
-                options=config.scene_options(obstacles=(0, 0)),
+                seed=seeds.SINGLE_DATA,
+                options=config.scene_options(single=True),
                 rollout=rollout,
                 envs=c.envs,
                 progress=progress,

@@ -35,3 +35,9 @@ def pick_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
+
+
+def local_device(name: str) -> torch.device:
+    """The driver's device ``name`` where this process runs (a Ray actor): cpu when it names
+    another and this node has no GPU."""
+    return torch.device(name if name == "cpu" or torch.cuda.is_available() else "cpu")

@@ -1,10 +1,10 @@
 """Evaluation across a Ray cluster: ``python -m hcg eval --ray ADDRESS --run RUN ...``.
 
-The protocol's units (``hcg.train.evaluate.EvalUnit``: one set, one obstacle count, every row
+The protocol's units (``hcg.eval.units.EvalUnit``: one set, one obstacle count, every row
 in order on one pool) run whole on the actors, each through the same ``evaluate_unit`` as a
 local evaluation, with the driver's networks (sent once with ``ray.put``) and the driver's
 torch thread count, since closed-loop results depend on the batch and on the threads. The driver
-keeps the episode logs, the summaries and the pictures (``hcg.train.evaluate.evaluate``), so the
+keeps the episode logs, the summaries and the pictures (``hcg.eval.evaluate.evaluate``), so the
 tables are those of a one-machine evaluation of the same run: the same episodes, bit for bit
 (timings apart). A unit lost with its node runs again, from its start, on another actor."""
 
@@ -23,8 +23,9 @@ from hcg.distributed.cluster import (
     connect,
     run_on_actors,
 )
+from hcg.eval.units import EvalUnit, UnitRunner, evaluate_unit
+from hcg.runtime import local_device, set_threads
 from hcg.train.config import TrainConfig
-from hcg.train.evaluate import EvalUnit, UnitRunner, evaluate_unit
 from hcg.train.networks import Networks
 
 
@@ -37,11 +38,9 @@ class EvalActor(ServerActor):
 
     def __init__(self, config: TrainConfig, nets: dict, untrained: dict, threads: int, device):
         super().__init__()
-        torch.set_num_threads(threads)
+        set_threads(threads)
         self.config = config
-        self.device = torch.device(
-            device if device == "cpu" or torch.cuda.is_available() else "cpu"
-        )
+        self.device = local_device(device)
         self.nets = self._networks(nets)
         self.untrained = self._networks(untrained)
 
@@ -70,7 +69,7 @@ def ray_runner(
     on_event: Callable[[str], None] | None = None,
     stats_out: list | None = None,
 ) -> Callable[..., UnitRunner]:
-    """A ``runner`` for ``hcg.train.evaluate.evaluate``: the units on the cluster's actors
+    """A ``runner`` for ``hcg.eval.evaluate.evaluate``: the units on the cluster's actors
     (``actors``, default one per ``hcg_slot``). The work loop's ``RunStats`` are appended to
     ``stats_out``."""
 

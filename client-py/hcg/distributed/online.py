@@ -29,10 +29,10 @@ from hcg.distributed.cluster import (
     run_on_actors,
 )
 from hcg.distributed.evaluate import cpu_state
+from hcg.runtime import local_device, set_threads, torch_threads
 from hcg.train.config import TrainConfig
-from hcg.train.dagger import torch_threads
 from hcg.train.networks import Networks
-from hcg.train.online import Acting, OnlineLearning, env_options, exploring_agent
+from hcg.train.online import Acting, OnlineLearning, exploring_agent
 
 LEARNED = ("critic", "classifier")
 # Actor k's scenes and draws start from their own seeds, away from the local run's.
@@ -48,11 +48,9 @@ class ActingActor(ServerActor):
 
     def __init__(self, config: TrainConfig, nets: dict, seed: int, threads: int, device: str):
         super().__init__()
-        if threads > 0:
-            torch.set_num_threads(threads)
+        set_threads(threads)
         self.config, self.seed, self.restarts = config, seed, 0
-        usable = device == "cpu" or torch.cuda.is_available()
-        self.device = torch.device(device if usable else "cpu")
+        self.device = local_device(device)
         self.nets = Networks(config.model_config())
         self.nets.load_state_dict(nets)
         self.nets.to(self.device).eval()
@@ -62,7 +60,7 @@ class ActingActor(ServerActor):
     def _start(self) -> Acting:
         o = self.config.online
         seed = self.seed + 7919 * self.restarts  # new scenes after a server restart
-        env = hcg.make_vec(self.serving(), o.envs, seed=seed, **env_options(self.config))
+        env = hcg.make_vec(self.serving(), o.envs, seed=seed, **self.config.scene_options())
         agent = exploring_agent(self.nets, self.config, env.num_envs, self.device, seed)
         return Acting(env, agent, o.gamma)
 

@@ -143,7 +143,7 @@ class OnlineConfig:
 @dataclass
 class EvalConfig:
     """The evaluation protocol: named scene sets, each of seeded scenes per obstacle count,
-    every row of a set on exactly the same scenes (``hcg.train.evaluate.EVAL_SETS``):
+    every row of a set on exactly the same scenes (``hcg.eval.sets.EVAL_SETS``):
 
     - ``validation``: procedural objects of the train split, seeds ``seed + 200_000 + ...``
       (disjoint from the training data's 0.. and 1_000_000..); for every tuning decision,
@@ -183,7 +183,7 @@ class EvalConfig:
         "open_loop_expert",
         "untrained",
     )
-    # Videos (hcg.train.video): this many episodes per row of the set ``video_set`` (or the
+    # Videos (hcg.eval.videos): this many episodes per row of the set ``video_set`` (or the
     # first set evaluated), on its first scenes, in OUT/<set>/videos/<row>.mp4; 0: no videos.
     video_episodes: int = 2
     video_set: str = "test"
@@ -216,13 +216,16 @@ class TrainConfig:
         obstacles: tuple[int, int] | None = None,
         object_set: str | None = None,
         split: str | None = None,
+        *,
+        single: bool = False,
     ) -> dict[str, Any]:
         """The pool options of this run's scenes (``hcg.make_vec`` and ``collect`` keywords):
         the ``collect`` section's objects, split, obstacle range, points and grasp trigger.
-        ``obstacles`` (min, max), ``object_set`` and ``split`` replace the section's: (0, 0)
-        for single-object scenes, an evaluation set's own objects and a fixed count."""
+        ``obstacles`` (min, max), ``object_set`` and ``split`` replace the section's (an
+        evaluation set's own objects and a fixed count); ``single``: the single-object policy's
+        scenes, without obstacles."""
         c = self.collect
-        lo, hi = obstacles if obstacles is not None else c.obstacles
+        lo, hi = obstacles if obstacles is not None else (0, 0) if single else c.obstacles
         return {
             "object_set": object_set or c.object_set,
             "split": split or c.split,

@@ -21,18 +21,20 @@ acts alone on scenes without obstacles. Each episode's acting mode is in ``episo
 from __future__ import annotations
 
 import hashlib
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import torch
 
 import hcg
+from hcg import seeds as seed_map
+from hcg.agent.agent import Agent
 from hcg.data.dataset import FORMAT, ExpertDatasetWriter
 from hcg.poses import delta_between
-from hcg.train.agent import Agent
+from hcg.runtime import torch_threads
 from hcg.train.config import TrainConfig
 from hcg.train.networks import load_networks
+from hcg.train.offline import train_offline
 from hcg.train.progress import progress_bar
 
 KINDS = {"clutter": "expert_plan", "single": "single"}  # dataset kind -> acting mode
@@ -40,10 +42,10 @@ KINDS = {"clutter": "expert_plan", "single": "single"}  # dataset kind -> acting
 
 def round_seeds(config: TrainConfig, kind: str, round_index: int) -> list[int]:
     """Training-split scenes of round ``round_index`` (1-based), disjoint from the expert
-    data's seeds (0.. and 1_000_000..) and from every evaluation set."""
+    data's seeds and from every evaluation set (``hcg.seeds``)."""
     d = config.dagger
     count = d.episodes if kind == "clutter" else d.single_episodes
-    first = 2_000_000 + 100_000 * round_index + (50_000 if kind == "single" else 0)
+    first = seed_map.dagger_first(kind, round_index)
     return list(range(first, first + count))
 
 
@@ -58,28 +60,6 @@ def acting_modes(config: TrainConfig, kind: str, seeds: list[int]) -> dict[int, 
     return {
         s: "sampled" if int((i + 1) * f) > int(i * f) else KINDS[kind] for i, s in enumerate(seeds)
     }
-
-
-def scene_options(config: TrainConfig, kind: str) -> dict:
-    from hcg.train.online import env_options
-
-    options = env_options(config)
-    if kind == "single":
-        options.update(min_obstacles=0, max_obstacles=0)
-    return options
-
-
-@contextmanager
-def torch_threads(n: int):
-    """torch's CPU threads set to ``n`` inside (0: unchanged): the server simulates and plans
-    beside the learner on the same cores, and torch's spinning OpenMP threads would starve it."""
-    before = torch.get_num_threads()
-    if n > 0:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def expert_label(world_from_ee: np.ndarray, plan: dict) -> dict:
@@ -139,7 +119,7 @@ def dagger_round(
     run_dir = Path(run_dir)
     out = run_dir / "data" / f"dagger_{kind}_r{round_index}"
     models = run_dir / "models.pt"
-    options = scene_options(config, kind)
+    options = config.scene_options(single=kind == "single")
     d = config.dagger
     corridor = labeller_corridor(config)
     seeds = round_seeds(config, kind, round_index)
@@ -219,7 +199,7 @@ def run_labelled(
     b = env.num_envs
     padded = list(seeds) + [seeds[-1] + 10_000 + i for i in range(b - len(seeds))]
     obs, info = env.reset(seed=padded)
-    agent.begin(np.ones(b, bool))
+    agent.reset(np.ones(b, bool))
     active = np.arange(b) < len(seeds)
     steps: list[list[dict]] = [[] for _ in range(b)]
     episodes: list[dict | None] = [None] * b
@@ -289,8 +269,6 @@ def train_with_dagger(
     policy on expert data; then per round, label the current policy's states and fine-tune on
     the expert data plus every round so far; last, BC on the same data as the final policy.
     ``stage(name, fn)`` times each part (the story's timings); resumable throughout."""
-    from hcg.train.offline import train_offline
-
     stage = stage or (lambda name, fn: fn())
     run_dir = Path(run_dir)
     d = config.dagger

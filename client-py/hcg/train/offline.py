@@ -40,7 +40,7 @@ from hcg.models import PolicyOutput, pose_loss, rotation_loss, vae_loss
 from hcg.models.hcg import STEPS_SCALE
 from hcg.models.pointnet2 import Groups, unpack_groups
 from hcg.train.config import TrainConfig
-from hcg.train.data import ExpertSteps, load_expert_steps, split_episodes, with_groups
+from hcg.train.batches import ExpertSteps, load_expert_steps, split_episodes, with_groups
 from hcg.train.networks import (
     Networks,
     load_checkpoint,

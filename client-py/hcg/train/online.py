@@ -23,10 +23,10 @@ import torch
 import torch.nn.functional as F
 
 import hcg
+from hcg.agent.agent import Agent
 from hcg.models import critic_target, option_loss
-from hcg.train.agent import Agent
+from hcg.runtime import torch_threads
 from hcg.train.config import TrainConfig
-from hcg.train.dagger import torch_threads
 from hcg.train.networks import (
     Networks,
     load_checkpoint,
@@ -40,19 +40,6 @@ from hcg.train.runlog import RunLog
 
 SWITCH_PROB = 0.3
 TAG = "online"
-
-
-def env_options(config: TrainConfig) -> dict:
-    c = config.collect
-    return {
-        "object_set": c.object_set,
-        "split": c.split,
-        "min_obstacles": c.obstacles[0],
-        "max_obstacles": c.obstacles[1],
-        "num_points": c.num_points,
-        "max_target_points": c.max_target_points,
-        "grasp_trigger_points": c.grasp_trigger_points,
-    }
 
 
 class Learner:
@@ -251,7 +238,7 @@ class Acting:
         self.env, self.agent, self.gamma = env, agent, gamma
         self.pending: list[list[dict]] = [[] for _ in range(env.num_envs)]
         self.obs, self.info = env.reset()
-        agent.begin(np.ones(env.num_envs, bool))
+        agent.reset(np.ones(env.num_envs, bool))
 
     def step(self) -> tuple[int, list[tuple[dict, bool, bool]]]:
         """One step of every env: (env steps acted, finished episodes as (rows, success,
@@ -284,7 +271,7 @@ class Acting:
                 rows = finish_episode(self.pending[i], success, self.gamma)
                 finished.append((rows, success, bool(next_info["collision"][i])))
                 self.pending[i] = []
-        agent.begin(next_info["was_reset"])
+        agent.reset(next_info["was_reset"])
         self.obs, self.info = next_obs, next_info
         return int(acted.sum()), finished
 
@@ -302,7 +289,7 @@ def _train_online(address, run_dir, config: TrainConfig, device, progress) -> Ne
     o = config.online
     # Scenes continue where the last checkpoint stopped, so a resumed run meets new ones.
     seed = config.seed + 1 + learning.env_steps
-    env = hcg.make_vec(address, o.envs, seed=seed, **env_options(config))
+    env = hcg.make_vec(address, o.envs, seed=seed, **config.scene_options())
     try:
         agent = exploring_agent(
             learning.nets, config, env.num_envs, device, config.seed + learning.episodes
