@@ -251,7 +251,7 @@ def test_distributed_evaluation_is_the_local_one(cluster, server, tmp_path):
     from hcg.distributed.evaluate import ray_runner
     from hcg.train.config import load
     from hcg.train.dagger import torch_threads
-    from hcg.train.evaluate import evaluate
+    from hcg.eval.evaluate import evaluate
     from hcg.train.networks import save_networks, seeded_networks
 
     config = load(

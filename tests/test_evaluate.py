@@ -17,8 +17,10 @@ pytest.importorskip("matplotlib")
 
 from test_train_parts import synthetic_obs  # noqa: E402  (the same synthetic clouds)
 
-from hcg.train import evaluate as ev  # noqa: E402
-from hcg.train.agent import Agent, imagine_latent_plans  # noqa: E402
+from hcg.agent.agent import Agent  # noqa: E402
+from hcg.agent.imagine import imagine_latent_plans  # noqa: E402
+from hcg.eval import report, runner, sets, stats, summary  # noqa: E402
+from hcg.eval import spread as spreads  # noqa: E402
 from hcg.train.config import load  # noqa: E402
 from hcg.train.networks import seeded_networks  # noqa: E402
 
@@ -36,42 +38,42 @@ SMALL = [
 def test_wilson_interval_against_hand_computed_values():
     # 3 of 10, z = 1.96: p = 0.3, z^2/n = 0.38416, centre = 0.49208 / 1.38416 = 0.35551,
     # half = 1.96 / 1.38416 * sqrt(0.021 + 0.009604) = 0.24772.
-    lo, hi = ev.wilson_interval(3, 10, z=1.96)
+    lo, hi = stats.wilson_interval(3, 10, z=1.96)
     assert lo == pytest.approx(0.10779, abs=1e-4) and hi == pytest.approx(0.60323, abs=1e-4)
     # None of 10: lo = 0, hi = z^2 / (n + z^2) = 3.8416 / 13.8416.
-    assert ev.wilson_interval(0, 10, z=1.96) == (0.0, pytest.approx(0.27754, abs=1e-4))
-    lo, hi = ev.wilson_interval(10, 10, z=1.96)
+    assert stats.wilson_interval(0, 10, z=1.96) == (0.0, pytest.approx(0.27754, abs=1e-4))
+    lo, hi = stats.wilson_interval(10, 10, z=1.96)
     assert hi == 1.0 and lo == pytest.approx(1 - 0.27754, abs=1e-4)
     # The default z is the 95% quantile; more episodes, a narrower interval around the rate.
-    assert ev.wilson_interval(3, 10) == pytest.approx((0.10779, 0.60323), abs=1e-4)
-    lo1, hi1 = ev.wilson_interval(30, 100)
+    assert stats.wilson_interval(3, 10) == pytest.approx((0.10779, 0.60323), abs=1e-4)
+    lo1, hi1 = stats.wilson_interval(30, 100)
     assert lo1 < 0.3 < hi1 and hi1 - lo1 < 0.60323 - 0.10779
-    assert ev.wilson_interval(0, 0) == (0.0, 1.0)
+    assert stats.wilson_interval(0, 0) == (0.0, 1.0)
     with pytest.raises(ValueError):
-        ev.wilson_interval(11, 10)
+        stats.wilson_interval(11, 10)
 
 
 def test_mcnemar_exact():
-    assert ev.mcnemar_exact(0, 0) == 1.0
-    assert ev.mcnemar_exact(5, 0) == pytest.approx(2 / 32)  # five heads of five, two-sided
-    assert ev.mcnemar_exact(0, 5) == pytest.approx(2 / 32)
-    assert ev.mcnemar_exact(3, 3) == 1.0
+    assert stats.mcnemar_exact(0, 0) == 1.0
+    assert stats.mcnemar_exact(5, 0) == pytest.approx(2 / 32)  # five heads of five, two-sided
+    assert stats.mcnemar_exact(0, 5) == pytest.approx(2 / 32)
+    assert stats.mcnemar_exact(3, 3) == 1.0
     # 1 of 8 discordant the other way: 2 * (1 + 8) / 256.
-    assert ev.mcnemar_exact(7, 1) == pytest.approx(18 / 256)
+    assert stats.mcnemar_exact(7, 1) == pytest.approx(18 / 256)
 
 
 def test_endings_table_counts_and_fractions():
     names = ["success"] * 3 + ["collision"] * 2 + ["timeout", "failed_grasp", "weird"]
-    table = ev.endings_table([{"termination": t} for t in names])
-    assert list(table)[:6] == list(ev.ENDINGS) and list(table)[6:] == ["weird"]
+    table = summary.endings_table([{"termination": t} for t in names])
+    assert list(table)[:6] == list(summary.ENDINGS) and list(table)[6:] == ["weird"]
     assert table["success"] == {"count": 3, "fraction": 3 / 8}
     assert table["collision"]["count"] == 2 and table["timeout"]["count"] == 1
     assert table["dropped"] == {"count": 0, "fraction": 0.0}
     assert sum(v["count"] for v in table.values()) == len(names)
-    assert ev.endings_table([])["success"] == {"count": 0, "fraction": None}
+    assert summary.endings_table([])["success"] == {"count": 0, "fraction": None}
 
 
-def synthetic_done(plan: ev.SetPlan, outcome, real=None) -> dict:
+def synthetic_done(plan: sets.SetPlan, outcome, real=None) -> dict:
     """Every episode of `plan`: outcome(mode, k, run, i) -> termination name."""
     done = {}
     for mode in plan.rows:
@@ -108,16 +110,16 @@ def outcome(mode, k, run, i):
 
 def test_set_summary_rates_endings_counts_and_pairs():
     config = load("cpu-small", SMALL)
-    plan = ev.set_plan(config, "test")
+    plan = sets.set_plan(config, "test")
     assert plan.seed == 500_000 and plan.episodes_per_row == 16
     assert plan.seeds(5, 1) == [501_500, 501_501, 501_502, 501_503]
-    results = ev.summarise_set(plan, synthetic_done(plan, outcome))
+    results = summary.summarise_set(plan, synthetic_done(plan, outcome))
     rows = {r["key"]: r for r in results["rows"]}
     assert list(rows) == ["hcg", "bc", "open_loop_expert"]
     hcg = rows["hcg"]
     assert hcg["episodes"] == 16
     assert hcg["success"]["count"] == 8 and hcg["success"]["rate"] == 0.5
-    assert (hcg["success"]["lo"], hcg["success"]["hi"]) == ev.wilson_interval(8, 16)
+    assert (hcg["success"]["lo"], hcg["success"]["hi"]) == stats.wilson_interval(8, 16)
     assert hcg["collision"]["count"] == 4
     assert hcg["reward"]["mean"] == pytest.approx((8 - 4) / 16)
     assert hcg["reward"]["se"] == pytest.approx(np.std([1] * 8 + [-1] * 4 + [0] * 4, ddof=1) / 4)
@@ -141,21 +143,21 @@ def test_set_summary_rates_endings_counts_and_pairs():
     # Episodes outside the plan's seeds (an earlier, larger protocol) are not counted.
     done = synthetic_done(plan, outcome)
     done[("hcg", 999)] = dict(done[("hcg", plan.seeds(3, 0)[0])], seed=999)
-    assert ev.summarise_set(plan, done)["rows"][0]["episodes"] == 16
+    assert summary.summarise_set(plan, done)["rows"][0]["episodes"] == 16
 
 
 def test_rows_by_the_obstacles_a_scene_really_holds():
     config = load("cpu-small", SMALL)
-    plan = ev.set_plan(config, "test")
+    plan = sets.set_plan(config, "test")
     # Scene 3 of each count holds one obstacle fewer than asked.
     done = synthetic_done(plan, outcome, real=lambda k, i: k - 1 if i == 3 else k)
-    results = ev.summarise_set(plan, done)
+    results = summary.summarise_set(plan, done)
     assert results["protocol"]["obstacle_counts_from"] == "scene"
     assert results["protocol"]["episodes_with_other_count"] == 3 * 2 * 2
     by = results["rows"][0]["by_obstacles"]
     assert {k: v["episodes"] for k, v in by.items()} == {"2": 2, "3": 6, "4": 2, "5": 6}
     assert by["2"]["success"]["count"] == 0  # HCG's scene 3 collides
-    text = ev.markdown_set(results)
+    text = report.markdown_set(results)
     assert "counts are those the scenes really hold" in text and "| 2 | 3 | 4 | 5 |" in text
 
 
@@ -163,9 +165,9 @@ def test_markdown_and_pictures_of_several_sets(tmp_path):
     config = load("cpu-small", SMALL)
     per_set = {}
     for name in ("validation", "test", "household"):
-        plan = ev.set_plan(config, name)
-        per_set[name] = ev.summarise_set(plan, synthetic_done(plan, outcome))
-    spread = ev.latent_spread_summary(
+        plan = sets.set_plan(config, name)
+        per_set[name] = summary.summarise_set(plan, synthetic_done(plan, outcome))
+    spread = spreads.latent_spread_summary(
         [
             {"end_spread_m": 0.01, "goal_spread_m": 0.02, "travel_m": 0.1, "q_span": 0.003,
              "latents": 8},
@@ -183,7 +185,7 @@ def test_markdown_and_pictures_of_several_sets(tmp_path):
         "sets": per_set,
     }
     json.dumps(combined, allow_nan=False)  # strict JSON: no NaN anywhere
-    text = ev.markdown(combined)
+    text = report.markdown(combined)
     assert text.startswith("# HCG evaluation")
     assert "| policy | validation | test | household |" in text
     # Validation has no expert row: its cell says so.
@@ -200,16 +202,16 @@ def test_markdown_and_pictures_of_several_sets(tmp_path):
     assert "Latent plan diversity (HCG): on 2 test scenes, 8 sampled latents" in text
     # The line names the scale HCG drew at: 1 where the spreads carry none, 0 as 0.
     assert "latents (c ~ N(0, 1^2 I), as HCG draws them)" in text
-    at_mean = ev.latent_spread_summary([dict(spread["per_scene"][0], latent_scale=0.0)])
-    assert "(c ~ N(0, 0^2 I)," in ev.spread_line(at_mean)
-    learned = ev.latent_spread_summary([dict(spread["per_scene"][0], learned_prior=True)])
-    assert "(c = m(s) + 1 s(s) eps from the learned prior p(c | s)," in ev.spread_line(learned)
+    at_mean = spreads.latent_spread_summary([dict(spread["per_scene"][0], latent_scale=0.0)])
+    assert "(c ~ N(0, 0^2 I)," in report.spread_line(at_mean)
+    learned = spreads.latent_spread_summary([dict(spread["per_scene"][0], learned_prior=True)])
+    assert "(c = m(s) + 1 s(s) eps from the learned prior p(c | s)," in report.spread_line(learned)
     assert "2.00 cm apart" in text and "span 0.0020" in text
     assert "plans once, on the first step, from the simulator's privileged state" in text
     assert "p: two-sided exact McNemar" in text
     # One set on its own, as OUT/<set>/results.md.
-    assert ev.markdown_set(per_set["test"], level=1).startswith("# Evaluation set test:")
-    from hcg.train.plots import eval_bars
+    assert report.markdown_set(per_set["test"], level=1).startswith("# Evaluation set test:")
+    from hcg.eval.plots import eval_bars
 
     for name, res in (("combined", combined), ("test", per_set["test"])):
         out = eval_bars(res, tmp_path / f"{name}.png")
@@ -218,7 +220,7 @@ def test_markdown_and_pictures_of_several_sets(tmp_path):
 
 def test_set_plans_and_their_seeds():
     config = load("cpu-small", SMALL)
-    plans = {name: ev.set_plan(config, name) for name in ev.EVAL_SETS}
+    plans = {name: sets.set_plan(config, name) for name in sets.EVAL_SETS}
     assert plans["validation"].spec.split == "train" and plans["validation"].rows == ("hcg", "bc")
     assert plans["household"].spec.object_set == "household"
     assert plans["validation"].episodes_per_row == 4
@@ -229,17 +231,17 @@ def test_set_plans_and_their_seeds():
     assert not (seeds["validation"] & seeds["test"]) and not (seeds["test"] & seeds["household"])
     assert plans["validation"].seed == 700_000 and min(seeds["validation"]) == 700_300
     # Explicit rows replace every set's.
-    assert ev.set_plan(config, "validation", ["bc"]).rows == ("bc",)
+    assert sets.set_plan(config, "validation", ["bc"]).rows == ("bc",)
     with pytest.raises(ValueError, match="unknown eval set"):
-        ev.set_plan(config, "train")
+        sets.set_plan(config, "train")
     with pytest.raises(ValueError, match="unknown eval rows"):
-        ev.set_plan(config, "test", ["oracle"])
+        sets.set_plan(config, "test", ["oracle"])
     with pytest.raises(ValueError, match="scenes per count"):
-        ev.set_plan(load("cpu-small", ["eval.scenes_per_count=101"]), "test")
+        sets.set_plan(load("cpu-small", ["eval.scenes_per_count=101"]), "test")
     # Validation scenes must not be training scenes.
     clash = load("cpu-small", ["eval.seed=-199500"])  # validation from 500: clutter 0..799
     with pytest.raises(ValueError, match="clutter training seeds"):
-        ev.set_plan(clash, "validation")
+        sets.set_plan(clash, "validation")
 
 
 @pytest.mark.parametrize("preset", ["cpu-small", "paper"])
@@ -248,7 +250,7 @@ def test_every_preset_plans_its_sets_on_scenes_its_training_never_sees(preset):
 
     assert preset in preset_names()
     config = load(preset)
-    plans = {name: ev.set_plan(config, name) for name in ev.EVAL_SETS}  # raises on a clash
+    plans = {name: sets.set_plan(config, name) for name in sets.EVAL_SETS}  # raises on a clash
     assert plans["test"].episodes_per_row >= 300
     assert plans["validation"].spec.split == "train" and plans["test"].spec.split == "test"
 
@@ -299,7 +301,7 @@ class CountingAgent:
     def __init__(self):
         self.begun = []
 
-    def begin(self, mask):
+    def reset(self, mask):
         self.begun.append(np.asarray(mask).copy())
 
     def act(self, obs, info, env, active):
@@ -310,7 +312,7 @@ def test_run_episodes_refills_envs_as_episodes_end():
     env, agent = FakeEnv(3), CountingAgent()
     seeds = [10, 11, 12, 13, 14, 15, 16]
     seen = []
-    episodes = ev.run_episodes(env, agent, seeds, on_episode=lambda ep: seen.append(ep["seed"]))
+    episodes = runner.run_episodes(env, agent, seeds, on_episode=lambda ep: seen.append(ep["seed"]))
     assert [ep["seed"] for ep in episodes] == seeds  # in the order asked, each once
     assert sorted(seen) == seeds and seen != seeds  # reported as they end
     for ep in episodes:
@@ -323,14 +325,14 @@ def test_run_episodes_refills_envs_as_episodes_end():
     assert sorted(s for r in env.resets[1:] for s in r) == [13, 14, 15, 16]
     assert all(m.sum() == len(r) for m, r in zip(agent.begun[1:], env.resets[1:], strict=True))
     # Fewer seeds than envs: the spare envs are padded and not reported.
-    assert [ep["seed"] for ep in ev.run_episodes(FakeEnv(4), CountingAgent(), [20])] == [20]
-    assert ev.run_episodes(FakeEnv(2), CountingAgent(), []) == []
+    assert [ep["seed"] for ep in runner.run_episodes(FakeEnv(4), CountingAgent(), [20])] == [20]
+    assert runner.run_episodes(FakeEnv(2), CountingAgent(), []) == []
 
 
 def test_run_episodes_refuses_an_episode_that_never_ends():
     env = FakeEnv(1, horizon=2)  # seed 6 takes 7 steps, past horizon + 1
     with pytest.raises(RuntimeError, match="did not end"):
-        ev.run_episodes(env, CountingAgent(), [6])
+        runner.run_episodes(env, CountingAgent(), [6])
 
 
 def test_latent_spread_on_small_untrained_networks():
@@ -341,7 +343,7 @@ def test_latent_spread_on_small_untrained_networks():
     world = np.broadcast_to(np.eye(4), (2, 4, 4)).copy()
     world[:, :3, 3] = [(0.4, 0.0, 0.5), (0.3, 0.1, 0.45)]
     agent = Agent(nets, "hcg", config, 2, device, seed=3)
-    s = ev.latent_spread(agent, obs, world, steps=4)
+    s = spreads.latent_spread(agent, obs, world, steps=4)
     n = config.online.num_latents
     assert s["scenes"] == 2 and s["latents"] == n and s["steps"] == 4
     for scene in s["per_scene"]:
@@ -356,6 +358,6 @@ def test_latent_spread_on_small_untrained_networks():
     assert s["per_scene"][0]["q_span"] == pytest.approx(float(q.max() - q.min()), rel=1e-5)
     # One latent: no spread at all.
     one = load("cpu-small", ["online.num_latents=1"])
-    s1 = ev.latent_spread(Agent(nets, "hcg", one, 2, device), obs, world, env_ids=[1], steps=2)
+    s1 = spreads.latent_spread(Agent(nets, "hcg", one, 2, device), obs, world, env_ids=[1], steps=2)
     assert s1["per_scene"][0]["end_spread_m"] == 0.0 and s1["q_span"] == 0.0
     assert math.isfinite(s1["travel_m"])

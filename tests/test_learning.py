@@ -13,9 +13,12 @@ torch = pytest.importorskip("torch")
 import hcg  # noqa: E402
 from hcg.data.collect import collect  # noqa: E402
 from hcg.train import config as cfg  # noqa: E402
-from hcg.train.agent import Agent  # noqa: E402
+from hcg.agent.agent import Agent  # noqa: E402
 from hcg.train.dagger import torch_threads  # noqa: E402
-from hcg.train.evaluate import evaluate, latent_spread, mcnemar_exact, read_episodes  # noqa: E402
+from hcg.eval.evaluate import evaluate  # noqa: E402
+from hcg.eval.report import read_episodes  # noqa: E402
+from hcg.eval.spread import latent_spread  # noqa: E402
+from hcg.eval.stats import mcnemar_exact  # noqa: E402
 from hcg.train.networks import load_networks  # noqa: E402
 from hcg.train.offline import train_offline  # noqa: E402
 

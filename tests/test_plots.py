@@ -1,4 +1,4 @@
-"""Unit tests of hcg.train.plots: each picture is a readable PNG of a sensible size, from small
+"""Unit tests of hcg.eval.plots: each picture is a readable PNG of a sensible size, from small
 synthetic inputs, and bad inputs raise ValueError. Needs matplotlib, no server."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ pytest.importorskip("matplotlib")
 
 import matplotlib.image as mpimg  # noqa: E402
 
-from hcg.train import plots  # noqa: E402
+from hcg.eval import plots  # noqa: E402
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

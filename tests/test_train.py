@@ -18,7 +18,7 @@ pytest.importorskip("matplotlib")
 
 from hcg.train import config as cfg  # noqa: E402
 from hcg.train.data import load_expert_steps, split_episodes  # noqa: E402
-from hcg.train.evaluate import wilson_interval  # noqa: E402
+from hcg.eval.stats import wilson_interval  # noqa: E402
 from hcg.train.networks import load_networks, seeded_networks  # noqa: E402
 from hcg.train.offline import imitation_loss  # noqa: E402
 from hcg.video import read_frames  # noqa: E402
@@ -108,7 +108,7 @@ def test_config_presets_and_errors(tmp_path):
     small.save(tmp_path / "c.json")
     assert cfg.load(tmp_path / "c.json").to_dict() == small.to_dict()
     # A latent scale that is not a finite number >= 0 is refused when an agent is made.
-    from hcg.train.agent import Agent
+    from hcg.agent.agent import Agent
 
     nets = seeded_networks(small.model_config(), 0)
     for bad in ("-0.5", "NaN", '"big"'):

@@ -12,7 +12,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from hcg.models import pose6_to_matrix  # noqa: E402
-from hcg.train.agent import Agent, imagine_latent_plans  # noqa: E402
+from hcg.agent.agent import Agent  # noqa: E402
+from hcg.agent.imagine import imagine_latent_plans  # noqa: E402
 from hcg.train.config import load  # noqa: E402
 from hcg.train.data import ExpertSteps, resample_plan, split_episodes  # noqa: E402
 from hcg.train.networks import seeded_networks  # noqa: E402
@@ -113,7 +114,7 @@ def test_the_agent_composes_its_actions_since_each_latent(monkeypatch):
     config = load("cpu-small", ["online.replan_every=3", "online.option_threshold=2.0"])
     nets = seeded_networks(config.model_config(), 0).eval()
     agent = Agent(nets, "hcg", config, 2, torch.device("cpu"), seed=1)
-    agent.begin(np.ones(2, bool))
+    agent.reset(np.ones(2, bool))
     motion = np.eye(4)
     for t in range(4):
         actions, _ = agent.act(synthetic_obs(2, seed=t), {}, env=None)
@@ -121,7 +122,7 @@ def test_the_agent_composes_its_actions_since_each_latent(monkeypatch):
             motion = np.eye(4)  # a new latent on this step: the hand has not moved since
         motion = motion @ pose6_to_matrix(torch.as_tensor(actions[0], dtype=torch.float64)).numpy()
         np.testing.assert_allclose(agent.latent_from_ee[0], motion, atol=1e-5)
-    agent.begin(np.array([True, False]))
+    agent.reset(np.array([True, False]))
     assert np.array_equal(agent.latent_from_ee[0], np.eye(4))
     assert not np.allclose(agent.latent_from_ee[1], np.eye(4))
 
@@ -263,7 +264,7 @@ def test_agent_replans_every_k_steps_and_switches():
     )
     nets = seeded_networks(config.model_config(), 0).eval()
     agent = Agent(nets, "hcg", config, 2, torch.device("cpu"), seed=1)
-    agent.begin(np.ones(2, bool))
+    agent.reset(np.ones(2, bool))
     zs = []
     for t in range(7):
         actions, grasp = agent.act(synthetic_obs(2, seed=t), {}, env=None)
@@ -272,7 +273,7 @@ def test_agent_replans_every_k_steps_and_switches():
     changed = [not torch.equal(zs[t], zs[t - 1]) for t in range(1, 7)]
     assert changed == [False, False, True, False, False, True]  # new plans at t = 3 and 6
     # Only env 1 starts over: its step count restarts, env 0's goes on.
-    agent.begin(np.array([False, True]))
+    agent.reset(np.array([False, True]))
     assert agent.t.tolist() == [7, 0]
     # A threshold below any probability switches to the single-object policy at once, inside
     # the option window (here: every plan step); outside it, never.
@@ -282,12 +283,12 @@ def test_agent_replans_every_k_steps_and_switches():
             "cpu-small", ["online.option_threshold=-1.0", f"online.option_window={window}"]
         )
         agent = Agent(nets, "hcg", config, 2, torch.device("cpu"))
-        agent.begin(np.ones(2, bool))
+        agent.reset(np.ones(2, bool))
         actions, grasp = agent.act(obs, {}, env=None)
         assert agent.switched.all() == switches and agent.switched.any() == switches
     config = load("cpu-small", ["online.option_threshold=-1.0", "online.option_window=1000"])
     agent = Agent(nets, "hcg", config, 2, torch.device("cpu"))
-    agent.begin(np.ones(2, bool))
+    agent.reset(np.ones(2, bool))
     actions, grasp = agent.act(obs, {}, env=None)
     with torch.no_grad():
         pts = torch.as_tensor(obs["points"])
@@ -317,7 +318,7 @@ def test_agent_replans_every_k_steps_and_switches():
             Agent(nets, "bc", load("cpu-small", [f"online.grasp_goal_m={bad}"]), 2, "cpu")
     # Zero latent and BC never sample plans; envs outside `active` get zeros.
     agent = Agent(nets, "zero_latent", config, 2, torch.device("cpu"))
-    agent.begin(np.ones(2, bool))
+    agent.reset(np.ones(2, bool))
     actions, _ = agent.act(obs, {}, env=None, active=np.array([True, False]))
     assert torch.all(agent.z == 0) and np.all(actions[1] == 0) and np.any(actions[0] != 0)
     with pytest.raises(ValueError, match="unknown mode"):
@@ -341,7 +342,7 @@ def test_eval_may_change_eval_settings_of_a_finished_run_but_nothing_trained(tmp
     from argparse import Namespace
 
     from hcg.cli.training import run_config
-    from hcg.train.evaluate import set_plan
+    from hcg.eval.sets import set_plan
 
     run = tmp_path / "run"
     made, _ = run_config(Namespace(run=str(run), config="cpu-small", set=[], device="cpu"))

@@ -1,34 +1,22 @@
-"""Acting with trained networks, one batch of envs at a time, in every mode the evaluation
-compares:
-
-- ``hcg``: the full hierarchy. Every ``replan_every`` steps the plan sampler proposes
-  ``num_latents`` latent plans, the critic picks the one with the highest min(Q1, Q2) (with
-  ``random_latent_prob`` a random one while exploring), the plan-conditioned policy follows it;
-  when the option classifier's G(s) passes ``option_threshold`` the single-object policy takes
-  over for the rest of the episode.
-- ``expert_plan``: the plan-conditioned policy given the expert's plan (replanned by the server
-  every ``replan_every`` steps from the true state) through the plan encoder.
-- ``bc``: the latent-free policy. ``zero_latent``: the plan-conditioned policy with z = 0.
-- ``no_replan``: ``hcg`` with one latent plan, chosen by the critic on the first step, kept to
-  the end (the option switch as in ``hcg``).
-- ``no_option``: ``hcg`` without the option switch (the plan-conditioned policy to the end).
-- ``single``: the single-object policy alone from the first step (DAgger on single-object
-  scenes acts with it).
-- ``sampled``: the plan-conditioned policy with one draw of the plan sampler (at
-  ``online.latent_scale``) every ``replan_every`` steps: no critic, no option switch. DAgger
-  acts with it on a share of its episodes (``dagger.sampled_fraction``), so the expert labels
-  the states the hierarchy's own latents lead to, before any critic is trained.
-- ``open_loop_expert``: the expert plans once from the first step's state, then its poses are
-  tracked (each step aims at the next plan pose from where the hand is) and it grasps at the
-  end; no later observation changes the plan.
-- ``untrained``: ``hcg`` with freshly initialised networks (same seed), the floor to beat.
+"""The HCG agent: acts a batch of envs in any mode of the table ``hcg.agent.modes.MODES``
+(what each evaluation row and DAgger wave runs); the table says where each mode's latent comes
+from, when it replans, whether the option may switch and which network acts, and this class
+reads it. In the full hierarchy (``hcg``) every ``replan_every`` steps the plan sampler proposes
+``num_latents`` latent plans, the critic picks the one with the highest min(Q1, Q2) (with
+``random_latent_prob`` a random one while exploring), the plan-conditioned policy follows it;
+when the option classifier's G(s) passes ``option_threshold`` the single-object policy takes
+over for the rest of the episode. ``open_loop_expert`` plans once from the first step's state,
+then its poses are tracked (each step aims at the next plan pose from where the hand is) and it
+grasps at the end. ``untrained`` is ``hcg`` on freshly initialised networks (same seed).
 
 Every learned mode decides the grasp itself (its grasp logit past ``grasp_threshold``, the rule
 its expert's labels teach, or its predicted grasp pose within ``grasp_goal_m`` of the hand;
 within ``goal_reach_m`` of that pose it moves straight onto it; both off by default); the env's
 automatic trigger stays on for every row alike.
 
-Network time (forward passes only, not env or planner calls) accumulates in ``network_s``.
+The agent is a policy of ``hcg.eval.policy.Policy``: ``act(obs, info, env, active)`` for a
+batch, ``reset(mask)`` when episodes start. Network time (forward passes only, not env or
+planner calls) accumulates in ``network_s``.
 """
 
 from __future__ import annotations
@@ -38,37 +26,13 @@ import time
 import numpy as np
 import torch
 
+from hcg.agent.modes import mode
 from hcg.models import PolicyOutput, pose6_to_matrix
 from hcg.poses import delta_between
+from hcg.train.batches import resample_plan
 from hcg.train.config import TrainConfig
-from hcg.train.data import resample_plan
 from hcg.train.networks import Networks
 
-MODES = (
-    "hcg",
-    "expert_plan",
-    "bc",
-    "zero_latent",
-    "no_replan",
-    "no_option",
-    "open_loop_expert",
-    "untrained",
-    "single",
-    "sampled",
-)
-SWITCHING = ("hcg", "no_replan", "untrained")  # modes with the option to the single policy
-MODE_NAMES = {
-    "hcg": "HCG (full)",
-    "expert_plan": "policy + expert plan",
-    "bc": "BC (no latent)",
-    "zero_latent": "policy + zero latent",
-    "no_replan": "HCG, no replanning",
-    "no_option": "HCG, no option switch",
-    "open_loop_expert": "expert, planned once from the true state",
-    "untrained": "untrained HCG",
-    "single": "single-object policy alone",
-    "sampled": "policy + sampled latent",
-}
 TCP_IN_HAND_M = (0.0, 0.0, 0.1034)  # the grasp centre between the pads, hand frame
 
 
@@ -84,7 +48,7 @@ class Agent:
     def __init__(
         self,
         nets: Networks | None,
-        mode: str,
+        name: str,
         config: TrainConfig,
         num_envs: int,
         device: torch.device,
@@ -92,15 +56,14 @@ class Agent:
         explore: bool = False,
         switch_prob: float = 0.0,
     ):
-        if mode not in MODES:
-            raise ValueError(f"unknown mode {mode!r}; choose from {MODES}")
-        if nets is None and mode != "open_loop_expert":
-            raise ValueError(f"mode {mode!r} needs networks")
+        spec = mode(name)  # raises for unknown modes
+        if nets is None and spec.networks != "none":
+            raise ValueError(f"mode {name!r} needs networks")
         for key in ("latent_scale", "grasp_goal_m", "goal_reach_m"):
             value = getattr(config.online, key)
             if not (isinstance(value, int | float) and 0.0 <= value < float("inf")):
                 raise ValueError(f"online.{key} must be a finite number >= 0, got {value!r}")
-        self.nets, self.mode, self.device = nets, mode, device
+        self.nets, self.mode, self.spec, self.device = nets, name, spec, device
         self.online = config.online
         self.plan_steps = config.offline.plan_steps
         self.explore = explore
@@ -122,7 +85,7 @@ class Agent:
         self.network_s = 0.0
         self.network_calls = 0
 
-    def begin(self, mask: np.ndarray) -> None:
+    def reset(self, mask: np.ndarray) -> None:
         """Envs in ``mask`` start a new episode with their next observation."""
         mask = np.asarray(mask, bool)
         self.t[mask] = 0
@@ -149,7 +112,7 @@ class Agent:
         rows = np.flatnonzero(active)
         if len(rows) == 0:
             return actions, grasp
-        if self.mode == "open_loop_expert":
+        if self.spec.actor == "expert":
             self._open_loop(rows, info, env, actions, grasp)
         else:
             self._replan(rows, obs, info, env, plans)
@@ -167,23 +130,23 @@ class Agent:
     # -- latent plans --------------------------------------------------------------------------
 
     def _needs_plan(self, rows: np.ndarray) -> np.ndarray:
-        t = self.t[rows]
-        if self.mode in ("bc", "zero_latent", "single"):
-            return rows[:0]
-        if self.mode == "no_replan":
-            return rows[(t == 0) & ~self.switched[rows]]
-        return rows[(t % self.online.replan_every == 0) & ~self.switched[rows]]
+        every = self.online.replan_every
+        due = np.array([self.spec.replans_at(int(t), every) for t in self.t[rows]], bool)
+        return rows[due & ~self.switched[rows]]
 
     def _replan(self, rows, obs, info, env, plans=None) -> None:
         need = self._needs_plan(rows)
         if len(need) == 0:
             return
-        if self.mode == "expert_plan":
+        latent = self.spec.latent
+        if latent in ("expert", "oracle"):
             self._expert_latents(need, obs, info, env, plans)
             return
         started = time.perf_counter()
-        if self.mode == "sampled":
+        if latent == "sampled":
             z = self.draw_latents(obs, need)
+        elif latent == "prior_mean":
+            z = self.prior_mean_latents(obs, need)
         else:
             z = self.choose_latents(obs, need)[0]
         self.z[torch.as_tensor(need, device=self.device)] = z
@@ -224,6 +187,21 @@ class Agent:
         z = self.nets.sampler.sample_from_state(state, 1, self.generator, self.latent_scale)
         return z[:, 0]
 
+    def prior_mean_latents(self, obs: dict, rows: np.ndarray) -> torch.Tensor:
+        """The sampler's plan at its prior's mean m(s) for each row: (R, z_dim)."""
+        points, joints, remaining = observation_tensors(obs, self.device, rows)
+        state = self.nets.sampler.encode_state(points, joints, remaining)
+        return self.nets.sampler.decode_prior_mean(state)
+
+    def oracle_latents(self, obs: dict, rows: np.ndarray, z_expert: torch.Tensor) -> torch.Tensor:
+        """Of ``online.num_latents`` draws of the sampler at its prior's own spread (scale 1),
+        the one nearest the expert's embedding ``z_expert`` (R, z_dim), per row."""
+        points, joints, remaining = observation_tensors(obs, self.device, rows)
+        state = self.nets.sampler.encode_state(points, joints, remaining)
+        zs = self.nets.sampler.sample_from_state(state, self.online.num_latents, self.generator)
+        nearest = (zs - z_expert[:, None]).norm(dim=-1).argmin(dim=1)
+        return zs[torch.arange(len(rows), device=self.device), nearest]
+
     def _expert_latents(self, need, obs, info, env, known=None) -> None:
         if known is not None and all(int(i) in known for i in need):
             plans = [known[int(i)] for i in need]
@@ -247,6 +225,8 @@ class Agent:
             torch.as_tensor(np.stack(frames), device=self.device),
             torch.as_tensor(lengths, device=self.device),
         )
+        if self.spec.latent == "oracle":  # rows without an expert plan keep their latent
+            z = self.oracle_latents(obs, idx, z)
         self.z[torch.as_tensor(idx, device=self.device)] = z
         self.latent_from_ee[idx] = np.eye(4, dtype=np.float32)
         self.network_s += time.perf_counter() - started
@@ -256,18 +236,19 @@ class Agent:
     def _policy_actions(self, rows, obs) -> tuple[np.ndarray, np.ndarray]:
         nets = self.nets
         points, joints, remaining = observation_tensors(obs, self.device, rows)
-        if self.mode == "bc":
+        actor = self.spec.actor
+        if actor == "bc_policy":
             out = nets.bc_policy(points, joints, remaining, nets.zero_z(len(rows), self.device))
             return self._decide(out)
-        if self.mode == "single":
+        if actor == "single":
             return self._decide(nets.single(points, joints, remaining))
         z = self.z[torch.as_tensor(rows, device=self.device)]
-        if self.mode == "zero_latent":
+        if self.spec.latent == "zero":
             z = torch.zeros_like(z)
         groups = nets.policy.encoder.groups(points)  # shared with the option classifier
         motion = torch.as_tensor(self.latent_from_ee[rows], device=self.device)
         out = nets.policy(points, joints, remaining, z, groups, motion)
-        if self.mode in SWITCHING:
+        if self.spec.option:
             self._update_switch(rows, points, joints, remaining, out.steps_to_go, groups)
             sw = torch.as_tensor(self.switched[rows], device=self.device)
             if sw.any():
@@ -317,44 +298,12 @@ class Agent:
                 grasp[i] = True
 
 
-@torch.no_grad()
-def imagine_latent_plans(
-    agent: Agent, obs: dict, world_from_ee: np.ndarray, env_index: int, steps: int = 12
-):
-    """For one env: the sampled latent plans, each rolled forward ``steps`` times through the
-    policy with the cloud moved by each predicted action (joints held, no new observation),
-    as world-frame grasp-centre paths (n, steps + 1, 3), predicted goal poses (n, 4, 4), the
-    critic's min-Q (n,) and the index the critic picks."""
-    nets = agent.nets
-    rows = np.array([env_index])
-    _, zs, q, pick = agent.choose_latents(obs, rows)
-    n = zs.shape[1]
-    points, joints, remaining = observation_tensors(obs, agent.device, rows)
-    points, joints = points.expand(n, -1, -1).clone(), joints.expand(n, -1)
-    remaining = remaining.expand(n).clone()
-    z = zs[0]
-    # torch.tensor copies (the pose may be a read-only view of a response buffer).
-    world_from_ee0 = torch.tensor(world_from_ee, dtype=torch.float32, device=agent.device)
-    pose = world_from_ee0.expand(n, 4, 4).clone()
-    tcp = torch.tensor((*TCP_IN_HAND_M, 1.0), device=agent.device)
-    paths = [(pose @ tcp)[:, :3]]
-    goals = None
-    for _ in range(steps):
-        motion = torch.linalg.solve(world_from_ee0, pose)  # latent_from_ee: the plan's start
-        action, goal = nets.policy(points, joints, remaining, z, None, motion)[:2]
-        if goals is None:
-            goals = pose @ pose6_to_matrix(goal)
-        step = pose6_to_matrix(action)  # ee_from_next
-        pose = pose @ step
-        paths.append((pose @ tcp)[:, :3])
-        # The cloud in the next ee frame: next_from_ee applied to each point.
-        inv = torch.linalg.inv(step)
-        xyz = points[..., :3] @ inv[:, :3, :3].transpose(1, 2) + inv[:, None, :3, 3]
-        points = torch.cat([xyz, points[..., 3:]], dim=-1)
-        remaining = (remaining - 1).clamp_min(0)
-    return (
-        torch.stack(paths, dim=1).cpu().numpy(),
-        goals.cpu().numpy(),
-        q[0].cpu().numpy(),
-        int(pick[0]),
-    )
+def agent_rows(nets: Networks, untrained: Networks, config: TrainConfig, device: torch.device):
+    """A ``hcg.eval.policy.PolicyFactory`` for the table's modes: ``(row, num_envs, seed)`` ->
+    the row's agent, on the run's networks, the untrained ones or none, as its mode says."""
+    pick = {"trained": nets, "untrained": untrained, "none": None}
+
+    def make(row: str, num_envs: int, seed: int) -> Agent:
+        return Agent(pick[mode(row).networks], row, config, num_envs, device, seed)
+
+    return make

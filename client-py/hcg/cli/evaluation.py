@@ -27,7 +27,7 @@ def add_commands(sub) -> None:
 
 
 def cmd_eval(args: argparse.Namespace) -> None:
-    from hcg.train.evaluate import evaluate
+    from hcg.eval.evaluate import evaluate
 
     config, device = run_config(args, free=("eval", "threads"))
     rows = args.rows.split(",") if args.rows else None

@@ -50,7 +50,7 @@ def run_config(args: argparse.Namespace, free: tuple[str, ...] = ()):
 
 def draw_curves(run: Path) -> None:
     """``RUN/learning_curves.png`` from the run's metrics, if it has any."""
-    from hcg.train.plots import learning_curves
+    from hcg.eval.plots import learning_curves
 
     if (run / "metrics.jsonl").exists():
         learning_curves(run / "metrics.jsonl", run / "learning_curves.png")

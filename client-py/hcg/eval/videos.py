@@ -16,6 +16,7 @@ from pathlib import Path
 import hcg
 from hcg.client.connection import options_dict
 from hcg.envs.vector import RENDER_FPS
+from hcg.eval import policy as policies
 from hcg.video import episode_frames, record_episodes, write_mp4
 
 RENDER_KINDS = ("rgb", "overview")
@@ -26,12 +27,12 @@ def record_row_videos(
     eval_env,
     rows: Sequence[tuple[str, str]],
     seeds: Sequence[int],
-    agent_for: Callable[[str, object], object],
+    policy_for: Callable[[str, object], policies.Policy],
     out: Path,
     seed: int,
 ) -> list[dict]:
     """One video per (row key, row name) in ``rows``, of the scenes ``seeds``, on a pool like
-    ``eval_env``'s (same options). ``agent_for(row, env)`` makes the row's agent for an env.
+    ``eval_env``'s (same options). ``policy_for(row, env)`` makes the row's policy for an env.
     Returns the videos' summaries (also written beside them as JSON)."""
     if not seeds:
         return []
@@ -48,12 +49,12 @@ def record_row_videos(
             path = out / f"{key}.mp4"
             if path.exists():
                 continue
-            agent = agent_for(key, env)
+            policy = policy_for(key, env)
             episodes = record_episodes(
                 env,
-                lambda obs, info, active, agent=agent: agent.act(obs, info, env, active),
+                lambda obs, info, active, p=policy: policies.act(p, obs, info, env, active),
                 seeds,
-                begin=agent.begin,
+                begin=lambda mask, p=policy: policies.reset_policy(p, mask),
             )
             frames = [f for ep in episodes for f in episode_frames(ep, name, RENDER_FPS)]
             summary = {

@@ -1,0 +1,235 @@
+"""A set's summary as typed dataclasses: per row the pooled rates with Wilson intervals, mean ±
+std over runs, reward ± s.e., the episode endings, success by obstacle count, network time and
+(rows other than ``hcg``) the paired comparison with ``hcg`` on the same scenes.
+``SetSummary.to_dict()`` is the form ``results.json`` holds (its fields unchanged) and the one
+``hcg.eval.report`` and ``hcg.eval.plots`` read, so a summary read back from a file reads alike.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hcg.agent.modes import row_name
+from hcg.eval.sets import SEED_COUNT_STRIDE, SEED_RUN_STRIDE, SetPlan
+from hcg.eval.stats import mean_se, paired_with, rate
+
+METRICS = ("success", "collision", "reward")
+# Episode endings in table order (the env's termination names); others found are appended.
+ENDINGS = ("success", "collision", "timeout", "failed_grasp", "dropped", "unstable")
+
+
+@dataclass(frozen=True)
+class Rate:
+    """Episodes with a flag set of ``n``, and the 95% Wilson interval (None without any)."""
+
+    count: int
+    n: int
+    rate: float | None
+    lo: float | None
+    hi: float | None
+
+
+@dataclass(frozen=True)
+class MeanSe:
+    mean: float | None
+    std: float | None
+    se: float | None
+    n: int
+
+
+@dataclass(frozen=True)
+class Ending:
+    count: int
+    fraction: float | None
+
+
+@dataclass(frozen=True)
+class AtObstacles:
+    episodes: int
+    success: Rate
+    collision: Rate
+
+
+@dataclass(frozen=True)
+class Paired:
+    """Two rows on the scenes both ran: solved by both, only the reference, only this row,
+    neither; the exact McNemar p-value."""
+
+    scenes: int
+    both: int
+    only_reference: int
+    only_this: int
+    neither: int
+    p_mcnemar: float
+
+
+@dataclass
+class RowSummary:
+    key: str
+    name: str
+    episodes: int
+    success: Rate
+    collision: Rate
+    reward: MeanSe
+    per_run: dict[str, list[float | None]]
+    success_mean: float | None
+    success_std: float | None
+    collision_mean: float | None
+    collision_std: float | None
+    reward_mean: float | None
+    reward_std: float | None
+    endings: dict[str, Ending]
+    by_obstacles: dict[str, AtObstacles]
+    network_ms_per_step: float | None
+    paired_vs_hcg: Paired | None = None
+    latent_spread: dict | None = None  # hcg.eval.spread.latent_spread_summary's, hcg row
+
+    def to_dict(self) -> dict:
+        out = dataclasses.asdict(self)
+        for optional in ("paired_vs_hcg", "latent_spread"):
+            if out[optional] is None:
+                del out[optional]
+        return out
+
+
+@dataclass
+class SetProtocol:
+    set: str
+    object_set: str
+    split: str
+    obstacle_counts: list[int]
+    scenes_per_count: int
+    runs: int
+    seed: int
+    seeds: str
+    episodes_per_row: int
+    obstacle_counts_from: str  # "scene": the counts the env's info reports; "asked"
+    episodes_with_other_count: int | None
+
+
+@dataclass
+class SetSummary:
+    set: str
+    title: str
+    protocol: SetProtocol
+    rows: list[RowSummary] = field(default_factory=list)
+    wall_s: float | None = None  # seconds the set's units took in this call
+
+    def to_dict(self) -> dict:
+        out = {
+            "set": self.set,
+            "title": self.title,
+            "protocol": dataclasses.asdict(self.protocol),
+            "rows": [r.to_dict() for r in self.rows],
+        }
+        if self.wall_s is not None:
+            out["wall_s"] = self.wall_s
+        return out
+
+
+def endings_table(episodes: Sequence[dict]) -> dict[str, dict]:
+    """Per termination name (``ENDINGS`` first, then any other found, in order of first
+    appearance): ``{"count", "fraction"}`` of the episodes."""
+    return {k: dataclasses.asdict(v) for k, v in endings(episodes).items()}
+
+
+def endings(episodes: Sequence[dict]) -> dict[str, Ending]:
+    names = list(ENDINGS)
+    for ep in episodes:
+        t = str(ep.get("termination", ""))
+        if t not in names:
+            names.append(t)
+    n = len(episodes)
+    out = {}
+    for name in names:
+        count = sum(1 for ep in episodes if str(ep.get("termination", "")) == name)
+        out[name] = Ending(count, count / n if n else None)
+    return out
+
+
+def row_summary(mode: str, eps: list[dict], runs: int, count_key: str) -> RowSummary:
+    per_run: dict[str, list[float | None]] = {m: [] for m in METRICS}
+    for r in range(runs):
+        in_run = [ep for ep in eps if ep.get("run") == r]
+        for m in METRICS:
+            per_run[m].append(float(np.mean([ep[m] for ep in in_run])) if in_run else None)
+    spread = {}
+    for m, values in per_run.items():
+        v = [x for x in values if x is not None]
+        spread[f"{m}_mean"] = float(np.mean(v)) if v else None
+        spread[f"{m}_std"] = float(np.std(v)) if v else None
+    by_obstacles = {}
+    for k in sorted({int(ep[count_key]) for ep in eps}):
+        at_k = [ep for ep in eps if int(ep[count_key]) == k]
+        by_obstacles[str(k)] = AtObstacles(
+            len(at_k), Rate(**rate(at_k, "success")), Rate(**rate(at_k, "collision"))
+        )
+    ms = [ep["network_ms"] for ep in eps if ep.get("network_ms") is not None]
+    return RowSummary(
+        key=mode,
+        name=row_name(mode),
+        episodes=len(eps),
+        success=Rate(**rate(eps, "success")),
+        collision=Rate(**rate(eps, "collision")),
+        reward=MeanSe(**mean_se([ep["reward"] for ep in eps])),
+        per_run=per_run,
+        endings=endings(eps),
+        by_obstacles=by_obstacles,
+        network_ms_per_step=float(np.mean(ms)) if ms else None,
+        **spread,
+    )
+
+
+def summarise(plan: SetPlan, done: dict[tuple[str, int], dict]) -> SetSummary:
+    """The summary of ``plan``'s episodes found in ``done`` (``(mode, seed)`` -> episode)."""
+    episodes = {
+        mode: [
+            done[(mode, s)]
+            for k in plan.obstacle_counts
+            for r in range(plan.runs)
+            for s in plan.seeds(k, r)
+            if (mode, s) in done
+        ]
+        for mode in plan.rows
+    }
+    every = [ep for eps in episodes.values() for ep in eps]
+    real = bool(every) and all("obstacles_real" in ep for ep in every)
+    count_key = "obstacles_real" if real else "obstacles"
+    differing = sum(1 for ep in every if real and ep["obstacles_real"] != ep["obstacles"])
+    rows = []
+    for mode in plan.rows:
+        row = row_summary(mode, episodes[mode], plan.runs, count_key)
+        if mode != "hcg" and "hcg" in episodes:
+            row.paired_vs_hcg = Paired(**paired_with(episodes["hcg"], episodes[mode]))
+        rows.append(row)
+    p = plan
+    counts = list(p.obstacle_counts)
+    protocol = SetProtocol(
+        set=p.name,
+        object_set=p.spec.object_set,
+        split=p.spec.split,
+        obstacle_counts=counts,
+        scenes_per_count=p.scenes_per_count,
+        runs=p.runs,
+        seed=p.seed,
+        seeds=f"{p.seed} + {SEED_RUN_STRIDE} run + {SEED_COUNT_STRIDE} obstacles + i, "
+        f"i < {p.scenes_per_count}",
+        episodes_per_row=p.episodes_per_row,
+        obstacle_counts_from="scene" if real else "asked",
+        episodes_with_other_count=differing if real else None,
+    )
+    title = (
+        f"{p.name}: {p.spec.label}, obstacles {counts[0]}-{counts[-1]}"
+        if counts == list(range(counts[0], counts[-1] + 1))
+        else f"{p.name}: {p.spec.label}, obstacles {counts}"
+    )
+    return SetSummary(p.name, title, protocol, rows)
+
+
+def summarise_set(plan: SetPlan, done: dict[tuple[str, int], dict]) -> dict:
+    """``summarise``'s summary in the form ``results.json`` holds."""
+    return summarise(plan, done).to_dict()

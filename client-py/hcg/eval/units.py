@@ -1,0 +1,98 @@
+"""The units a evaluation is cut into and how they run. A unit is one set's scenes with one
+obstacle count, every row in order on one pool; it runs exactly so wherever it runs (here, or
+on a Ray actor: ``hcg.distributed.evaluate``), so a distributed evaluation matches a
+one-machine one bit for bit. A ``UnitRunner`` runs units and reports back; ``local_runner``
+runs them one after another against one server."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+
+from hcg.agent.agent import agent_rows
+from hcg.eval.runner import eval_env, run_rows
+from hcg.eval.sets import SetPlan
+from hcg.eval.spread import latent_plan_data, scene_spreads
+from hcg.train.config import TrainConfig
+from hcg.train.networks import Networks
+
+
+def diversity_quota(total: int, counts: Sequence[int]) -> dict[int, int]:
+    """``total`` scenes spread over the obstacle counts, the first counts taking the rest."""
+    n = len(counts)
+    return {k: total // n + (1 if j < total % n else 0) for j, k in enumerate(counts)}
+
+
+@dataclass(frozen=True)
+class EvalUnit:
+    """One unit of the protocol, run exactly so wherever it runs: set ``plan``'s scenes with
+    ``obstacles`` obstacles, every row in order on one pool of ``eval.envs`` envs, each row's
+    agent seeded with ``plan.seed + obstacles`` and fed the row's seeds in order; then (on the
+    same pool) the latent-plan picture's data and ``spread_scenes`` scenes of the plan spread.
+    ``done`` holds the ``(mode, seed)`` pairs already evaluated (skipped).
+
+    Closed-loop results depend on the batch (which scenes share it, in which order) and on
+    torch's thread count, so a distributed evaluation (``hcg.distributed.evaluate``) runs whole
+    units with the same thread count to match a one-machine evaluation bit for bit."""
+
+    plan: SetPlan
+    obstacles: int
+    done: frozenset = frozenset()
+    spread_scenes: int = 0
+    picture: bool = False
+
+
+def evaluate_unit(
+    address: str,
+    config: TrainConfig,
+    unit: EvalUnit,
+    nets: Networks,
+    untrained: Networks,
+    device: torch.device,
+    on_episode: Callable[[dict], None],
+) -> dict:
+    """Runs ``unit`` against the server at ``address``; ``on_episode`` sees each labelled
+    episode as it ends. Returns ``{"spread": [per-scene spreads], "picture": arrays or None,
+    "wall_s": seconds}``."""
+    plan, k = unit.plan, unit.obstacles
+    started = time.perf_counter()
+    out: dict = {"spread": [], "picture": None}
+    env = eval_env(address, config, plan, k)
+    try:
+        policies = agent_rows(nets, untrained, config, device)
+        run_rows(env, plan, k, plan.rows, policies, on_episode, unit.done)
+        if unit.picture:
+            out["picture"] = latent_plan_data(env, nets, config, device, plan, k)
+        if unit.spread_scenes > 0:
+            out["spread"] = scene_spreads(env, nets, config, device, plan, k, unit.spread_scenes)
+    finally:
+        env.close()
+    out["wall_s"] = time.perf_counter() - started
+    return out
+
+
+# A runner runs units and reports back: runner(units, on_episode(unit, ep), on_unit(unit,
+# result)). The local one runs them one after another against one server.
+UnitRunner = Callable[
+    [Sequence[EvalUnit], Callable[[EvalUnit, dict], None], Callable[[EvalUnit, dict], None]], None
+]
+
+
+def local_runner(address: str, config: TrainConfig, nets, untrained, device) -> UnitRunner:
+    def run(units, on_episode, on_unit) -> None:
+        for unit in units:
+            result = evaluate_unit(
+                address,
+                config,
+                unit,
+                nets,
+                untrained,
+                device,
+                lambda ep, unit=unit: on_episode(unit, ep),
+            )
+            on_unit(unit, result)
+
+    return run

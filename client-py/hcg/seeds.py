@@ -1,0 +1,58 @@
+"""The one seed map: which scene seeds each kind of episode plays, so that no two kinds meet.
+A scene is a pure function of its seed (layout, target, start pose), so these numbers *are*
+the datasets and the evaluation sets; changing one changes the scenes.
+
+- Expert data (``hcg collect`` in the story): cluttered scenes from ``CLUTTER_DATA``,
+  single-object scenes from ``SINGLE_DATA``, one seed per scene in order.
+- DAgger round r (1-based): clutter from ``DAGGER_FIRST + DAGGER_ROUND_STRIDE r``, single
+  objects ``DAGGER_SINGLE_OFFSET`` above that.
+- Evaluation sets: from ``eval.seed`` + the set's offset (``EVAL_SET_OFFSETS``); run r,
+  obstacle count k, scene i is ``base + EVAL_RUN_STRIDE r + EVAL_COUNT_STRIDE k + i``, so a set
+  spans ``EVAL_SET_SPAN`` seeds. ``eval.seed`` defaults to 500_000: every set lies between the
+  single-object data and the DAgger rounds.
+- Envs of a batch with no counted episode play ``last seed + PAD_OFFSET + j``.
+
+Online actors draw hashed 64-bit seeds (``hcg.envs``), not from this map."""
+
+from __future__ import annotations
+
+CLUTTER_DATA = 0
+SINGLE_DATA = 1_000_000
+DAGGER_FIRST = 2_000_000
+DAGGER_ROUND_STRIDE = 100_000
+DAGGER_SINGLE_OFFSET = 50_000
+EVAL_SET_OFFSETS = {"validation": 200_000, "test": 0, "household": 100_000}
+EVAL_RUN_STRIDE = 1000
+EVAL_COUNT_STRIDE = 100
+EVAL_SET_SPAN = 100_000
+PAD_OFFSET = 10_000
+DATA_FIRST = {"clutter": CLUTTER_DATA, "single": SINGLE_DATA}
+
+
+def data_seeds(kind: str, scenes: int) -> range:
+    """The expert dataset's scene seeds of ``kind`` ("clutter" or "single")."""
+    return range(DATA_FIRST[kind], DATA_FIRST[kind] + scenes)
+
+
+def dagger_first(kind: str, round_index: int) -> int:
+    """The first scene seed of DAgger round ``round_index`` (1-based) for ``kind``."""
+    if kind not in DATA_FIRST:
+        raise ValueError(f"unknown DAgger kind {kind!r}; choose from {list(DATA_FIRST)}")
+    single = DAGGER_SINGLE_OFFSET if kind == "single" else 0
+    return DAGGER_FIRST + DAGGER_ROUND_STRIDE * round_index + single
+
+
+def eval_base(seed: int, set_name: str) -> int:
+    """The first seed of evaluation set ``set_name`` for ``eval.seed = seed``."""
+    return seed + EVAL_SET_OFFSETS[set_name]
+
+
+def eval_scene(base: int, run: int, obstacles: int, index: int) -> int:
+    """Scene ``index`` of run ``run`` with ``obstacles`` obstacles of a set starting at
+    ``base``."""
+    return base + EVAL_RUN_STRIDE * run + EVAL_COUNT_STRIDE * obstacles + index
+
+
+def padding(last: int, count: int) -> list[int]:
+    """Seeds for ``count`` envs that play no counted episode after the seed ``last``."""
+    return [last + PAD_OFFSET + j for j in range(count)]
