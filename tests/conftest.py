@@ -7,6 +7,8 @@ scripts/test.sh). Under CI (`$CI` set non-empty) a skipped test fails the run; s
 from __future__ import annotations
 
 import os
+import queue
+import threading
 from pathlib import Path
 
 import pytest
@@ -64,6 +66,17 @@ def start_server():
         if code != s.expected_exit:
             problems.append(f"{s.address} exited {code}, not {s.expected_exit}:\n{s.log_text()}")
     assert not problems, "\n\n".join(problems)
+
+
+def readline(stream, timeout_s: float = 60.0) -> str:
+    """One line of a subprocess's pipe, failing the test if none comes within `timeout_s`
+    (a plain `readline()` would block forever on a child that hangs)."""
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=lambda: lines.put(stream.readline()), daemon=True).start()
+    try:
+        return lines.get(timeout=timeout_s)
+    except queue.Empty:
+        pytest.fail(f"no line within {timeout_s:g} s")
 
 
 @pytest.fixture

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import resource
 import select
-import shutil
 import socket
 import subprocess
 import time
@@ -22,14 +21,21 @@ import hcg
 TOKEN = "4f0c1e0e2b6a4c9d8e7f6a5b4c3d2e1f"
 
 
-@pytest.fixture(autouse=True)
-def enough_descriptors():
-    """This process opens over a thousand sockets."""
+@pytest.fixture
+def open_files():
+    """`open_files(n)` lets this process open `n` files: raises its soft limit (up to the hard
+    limit, which an unprivileged process may do) and restores it after the test. Skips the
+    test only if the hard limit is below `n` (a failure under CI). The server raises its own
+    soft limit to its hard limit at start (service/accept.rs)."""
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    if hard != resource.RLIM_INFINITY and hard < 1400:
-        pytest.skip(f"the open-file hard limit ({hard}) is below 1400")
-    resource.setrlimit(resource.RLIMIT_NOFILE, (max(soft, min(hard, 4096)), hard))
-    yield
+
+    def allow(n: int) -> None:
+        if hard != resource.RLIM_INFINITY and hard < n:
+            pytest.skip(f"the open-file hard limit ({hard}) is below the {n} this test opens")
+        if soft != resource.RLIM_INFINITY and soft < n:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (n, hard))
+
+    yield allow
     resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
 
 
@@ -69,31 +75,32 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / 100  # utime + stime, in clock ticks
 
 
-def test_1100_silent_sockets_do_not_lock_out_a_client(start_server):
-    server = start_server("--handshake-timeout-s", "8")
+def test_1100_silent_sockets_do_not_lock_out_a_client(start_server, open_files):
+    open_files(1400)  # 1100 sockets, the clients' and pytest's own
+    # A handshake deadline far beyond the client's own: the client can only get in because
+    # past the 512-connection cap the oldest silent connection makes room for each new one.
+    server = start_server("--handshake-timeout-s", "30")
     socks = silent_sockets(server.address, 1100)
     try:
-        # Past the 512-connection cap the oldest silent ones make room: a client gets in at
-        # once, without waiting for the handshake timeout.
-        started = time.monotonic()
-        with hcg.Client(server.address, timeout_s=10) as client:
+        with hcg.Client(server.address, timeout_s=15) as client:
             client.info()
-            joined_s = time.monotonic() - started
             pool = client.create_pool(1, max_obstacles=0, image_size=64).pool_id
             client.reset(pool)
             client.step(pool, np.zeros((1, 6), np.float32))
             client.close_pool(pool)
-        assert joined_s < 6, f"the client waited {joined_s:.1f} s, as for the handshake timeout"
         assert server.wait_for_log("connection limit reached"), server.log_text()
-        # Every silent socket is closed within the timeout (plus slack for a loaded machine).
-        assert wait_until(lambda: all(closed_by_peer(s) for s in socks), 30)
+        # The evicted ones are closed at once (at least those past the cap), every silent
+        # socket by its handshake deadline (plus slack for a loaded machine).
+        assert wait_until(lambda: sum(map(closed_by_peer, socks)) >= 1100 - 512, 20)
+        assert wait_until(lambda: all(closed_by_peer(s) for s in socks), 30 + 60)
     finally:
         for s in socks:
             s.close()
     assert server.alive()
 
 
-def test_out_of_descriptors_the_accept_loop_waits_instead_of_spinning(start_server):
+def test_out_of_descriptors_the_accept_loop_waits_instead_of_spinning(start_server, open_files):
+    open_files(600)  # 300 sockets and the rest
     server = start_server("--handshake-timeout-s", "3", "--max-connections", "1000")
     pid = server.proc.pid
     # Let the server have 200 descriptors, so 300 silent sockets run it out.
@@ -127,35 +134,23 @@ def test_idle_connections_are_closed_unless_they_hold_a_pool(start_server):
         busy.close_pool(pool)
 
 
-def serve(*flags: str, env: dict | None = None) -> subprocess.Popen:
-    return subprocess.Popen(
-        [str(BINARY), "serve", *flags],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-    )
-
-
-def test_a_non_loopback_address_needs_allow_remote_and_warns(tmp_path):
+def test_a_non_loopback_address_needs_allow_remote_and_warns(start_server, tmp_path):
     refused = subprocess.run(
-        [str(BINARY), "serve", "--address", "0.0.0.0:0"], capture_output=True, text=True
+        [str(BINARY), "serve", "--address", "0.0.0.0:0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert refused.returncode != 0
     assert "not a loopback address" in refused.stderr and "--allow-remote" in refused.stderr
     token_file = tmp_path / "token"
     token_file.write_text(TOKEN + "\n")
-    proc = serve("--address", "0.0.0.0:0", "--allow-remote", "--token-file", str(token_file))
-    try:
-        line = proc.stdout.readline()
-        assert line.startswith("listening on 0.0.0.0:"), line
-        port = line.split(":")[-1].strip()
-        with hcg.Client(f"127.0.0.1:{port}", token=TOKEN) as client:
-            assert client.info().pools_open == 0
-    finally:
-        proc.terminate()
-        _, err = proc.communicate(timeout=20)
-    assert proc.returncode == 0
+    server = start_server("--allow-remote", "--token-file", str(token_file), address="0.0.0.0:0")
+    assert server.address.startswith("0.0.0.0:"), server.address
+    with hcg.Client(f"127.0.0.1:{server.port}", token=TOKEN) as client:
+        assert client.info().pools_open == 0
+    assert server.stop() == 0, server.log_text()
+    err = server.log_text()
     assert "serving beyond this machine" in err and "add TLS" in err, err
 
 
@@ -179,7 +174,6 @@ def test_a_token_server_refuses_clients_without_the_token(start_server, tmp_path
     assert TOKEN not in server.log_text()
 
 
-@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command")
 def test_tls_serves_clients_that_trust_its_certificate(start_server, tmp_path):
     cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
     subprocess.run(
@@ -188,6 +182,7 @@ def test_tls_serves_clients_that_trust_its_certificate(start_server, tmp_path):
         + ["-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
         check=True,
         capture_output=True,
+        timeout=60,
     )
     server = start_server("--tls-cert", str(cert), "--tls-key", str(key))
     with hcg.Client(server.address, tls_root_cert=cert) as client:

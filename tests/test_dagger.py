@@ -9,8 +9,7 @@ import json
 
 import numpy as np
 import pytest
-
-torch = pytest.importorskip("torch")
+import torch
 
 import hcg  # noqa: E402
 from hcg.data import ExpertDataset  # noqa: E402

@@ -8,13 +8,12 @@ import json
 import subprocess
 import sys
 
+import h5py
 import numpy as np
 import pytest
 
 from hcg.data import ExpertDataset
 from hcg.data import dataset as dataset_module
-
-h5py = pytest.importorskip("h5py")
 
 
 def hcg_cli(*args: str) -> list[str]:
@@ -61,6 +60,7 @@ def test_export_round_trips_through_h5py(collected, tmp_path):
         hcg_cli("export", str(collected), "--out", str(out), "--compression", "gzip"),
         capture_output=True,
         text=True,
+        timeout=300,
     )
     assert done.returncode == 0, done.stderr
     dataset = ExpertDataset(collected)
@@ -98,6 +98,7 @@ def test_export_refuses_a_folder_without_episodes(tmp_path):
         hcg_cli("export", str(empty), "--out", str(tmp_path / "x.hdf5")),
         capture_output=True,
         text=True,
+        timeout=300,
     )
     assert done.returncode == 1 and "no stored episodes" in done.stderr
     assert not (tmp_path / "x.hdf5").exists()

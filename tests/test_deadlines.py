@@ -28,7 +28,9 @@ def frozen(server):
             os.kill(server.proc.pid, signal.SIGSTOP)
             # The signal is delivered asynchronously: wait until the process is stopped.
             stat = Path(f"/proc/{server.proc.pid}/stat")
+            deadline = time.monotonic() + 30
             while stat.read_text().rsplit(")", 1)[1].split()[0] != "T":
+                assert time.monotonic() < deadline, "SIGSTOP did not stop the server"
                 time.sleep(0.01)
             return self
 
@@ -43,13 +45,11 @@ def test_a_unary_call_to_a_frozen_server_fails_at_its_deadline(start_server):
     with hcg.Client(server.address, deadline_s=2, keepalive_s=120) as client:
         assert client.info().pools_open == 0
         with frozen(server):
-            started = time.monotonic()
             with pytest.raises(hcg.HcgError) as e:
                 client.info()
-            took = time.monotonic() - started
+        # The call's own 2 s deadline ended it (the keepalive would take 120 s).
         assert e.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
         assert server.address in e.value.message and "within 2 s" in e.value.message
-        assert took < 10, took
         # Thawed, the same client goes on.
         assert client.info().pools_open == 0
 
@@ -65,16 +65,16 @@ def test_collect_from_a_frozen_server_fails_clearly_and_a_rerun_resumes(start_se
     try:
         assert server.wait_for_log("rollout started", timeout_s=60), server.log_text()
         with frozen(server):
-            started = time.monotonic()
+            # Keepalive pings every 2 s, each answered within 2 s: the collect fails within
+            # seconds (the bound is slack for a busy machine; without a keepalive the
+            # rollout would wait forever and this times out).
             _, err = proc.communicate(timeout=60)
-            took = time.monotonic() - started
     finally:
         proc.kill()
+        proc.wait(timeout=30)
     assert proc.returncode == 1, err
     assert "Rollout: UNAVAILABLE" in err and server.address in err, err
     assert "stopped answering" in err and "rerun" in err, err
-    # Keepalive pings every 2 s, each answered within 2 s; the rest is slack for a busy machine.
-    assert took < 30, took
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert f"{out}: 10 episodes" in done.stdout, done.stdout

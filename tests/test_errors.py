@@ -27,7 +27,7 @@ def raw_step(client, pool_id, actions: pb.Tensor, grasp: pb.Tensor | None = None
     if grasp is not None:
         req.grasp.CopyFrom(grasp)
     try:
-        client.stub.Step(req)
+        client.stub.Step(req, timeout=30)
     except grpc.RpcError as e:
         return e.code(), e.details()
     pytest.fail("the bad step was accepted")
@@ -150,7 +150,7 @@ def test_zero_envs_and_unknown_enum_values(client):
     assert e.value.field == "num_envs"
     req = pb.CreatePoolRequest(num_envs=1, options=pb.PoolOptions(object_set=42))
     with pytest.raises(grpc.RpcError) as e:
-        client.stub.CreatePool(req)
+        client.stub.CreatePool(req, timeout=30)
     assert e.value.code() == INVALID and "object_set" in e.value.details()
     # Read straight off the trailer, as any gRPC client would.
     assert hcg.client.errors.field_violations(e.value)[0][0] == "options.object_set"
@@ -208,5 +208,5 @@ def test_unknown_or_repeated_step_images(client):
     for images in ([9], [pb.IMAGE_KIND_DEPTH, pb.IMAGE_KIND_DEPTH]):
         req = pb.CreatePoolRequest(num_envs=1, options=pb.PoolOptions(images=images))
         with pytest.raises(grpc.RpcError) as e:
-            client.stub.CreatePool(req)
+            client.stub.CreatePool(req, timeout=30)
         assert e.value.code() == INVALID and "options.images" in e.value.details()

@@ -9,12 +9,10 @@ import json
 import math
 from types import SimpleNamespace
 
+import matplotlib  # noqa: F401  (the train extra; setup.sh installs it)
 import numpy as np
 import pytest
-
-torch = pytest.importorskip("torch")
-pytest.importorskip("matplotlib")
-
+import torch
 from test_train_parts import synthetic_obs  # noqa: E402  (the same synthetic clouds)
 
 from hcg.agent.agent import Agent  # noqa: E402

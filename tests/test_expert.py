@@ -17,6 +17,10 @@ import hcg
 from hcg.data import ExpertDataset
 from hcg.poses import delta_between
 
+# A plan's budget far beyond what one takes: the planner stops at `max_goals` goals and its
+# iteration counts well before it, so what it finds does not depend on the machine's load.
+BUDGET_S = 30.0
+
 
 def test_plans_follow_to_a_grasp(server):
     env = hcg.make_vec(
@@ -24,7 +28,7 @@ def test_plans_follow_to_a_grasp(server):
     )
     try:
         _, info = env.reset()
-        plans = env.expert_plan()
+        plans = env.expert_plan(time_budget_s=BUDGET_S)
         # The open-loop actions are the relative moves between consecutive plan poses.
         for p in plans:
             np.testing.assert_allclose(
@@ -41,7 +45,10 @@ def test_plans_follow_to_a_grasp(server):
             assert p["world_from_hand"].shape == (k, 4, 4) and p["actions"].dtype == np.float32
             assert p["joint_path"].shape[1] == 7
             np.testing.assert_allclose(p["world_from_hand"][-1], p["world_from_grasp"])
-            assert 0 < p["planning_time_s"] < 2 and p["goals"] >= 1
+            # Wall time, so only its sign is certain (a found plan may overrun the budget by
+            # the goal it was working on).
+            assert np.isfinite(p["planning_time_s"]) and p["planning_time_s"] > 0
+            assert p["goals"] >= 1
         # Closed loop: aim each step at the plan's next pose from where the hand really is,
         # then a grasp step.
         k = max(p["actions"].shape[0] for p in plans)
@@ -137,7 +144,7 @@ def test_plan_errors(client):
         with pytest.raises(hcg.HcgError) as e:
             client.plan(pool, env_ids=[3])
         assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
-        assert client.plan(pool)[0]["found"]
+        assert client.plan(pool, time_budget_s=BUDGET_S)[0]["found"]
     finally:
         client.close_pool(pool)
 
@@ -205,7 +212,10 @@ def collect(address, out, scenes, *extra):
 def test_collect_writes_resumes_and_never_duplicates(server, tmp_path):
     out = tmp_path / "data"
     first = subprocess.run(
-        collect(server.address, out, 3, "--perturb", "0.2"), capture_output=True, text=True
+        collect(server.address, out, 3, "--perturb", "0.2"),
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert first.returncode == 0, first.stderr
     # Interrupt a longer collection after its first new chunk, then resume it.
@@ -217,9 +227,12 @@ def test_collect_writes_resumes_and_never_duplicates(server, tmp_path):
     while time.monotonic() < deadline and len(index.read_text().splitlines()) < 4:
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc.wait(timeout=30)
     resumed = subprocess.run(
-        collect(server.address, out, 8, "--perturb", "0.2"), capture_output=True, text=True
+        collect(server.address, out, 8, "--perturb", "0.2"),
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert resumed.returncode == 0, resumed.stderr
     seeds = [json.loads(line)["scene_seed"] for line in index.read_text().splitlines()]
@@ -233,7 +246,10 @@ def test_collect_writes_resumes_and_never_duplicates(server, tmp_path):
     assert ep["points"].shape[1:] == (256, 4) and ep["done"][-1]
     # Other settings in the same folder are refused, not mixed in.
     other = subprocess.run(
-        collect(server.address, out, 8, "--perturb", "0.5"), capture_output=True, text=True
+        collect(server.address, out, 8, "--perturb", "0.5"),
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert other.returncode == 1 and "other rollout" in other.stderr
 
@@ -254,7 +270,7 @@ def test_grasp_trigger_off_grasps_only_on_request(server):
         try:
             assert env.pool_options.grasp_trigger_points == (30 if trigger is None else 0)
             _, info = env.reset()
-            plans = env.expert_plan()
+            plans = env.expert_plan(time_budget_s=BUDGET_S)
             assert all(p["found"] for p in plans)
             k = max(p["actions"].shape[0] for p in plans)
             names = [""] * 2

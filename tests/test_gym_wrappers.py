@@ -8,7 +8,6 @@ import warnings
 
 import gymnasium as gym
 import numpy as np
-import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.wrappers import vector as wrappers
 
@@ -131,7 +130,6 @@ def test_normalize_observation_on_the_joints(server):
 
 
 def test_record_video_writes_a_frame_per_step(server, tmp_path):
-    pytest.importorskip("moviepy")  # what RecordVideo writes with (the video extra)
     from hcg.video import read_frames
 
     env = hcg.make_vec(

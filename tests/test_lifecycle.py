@@ -12,6 +12,7 @@ import time
 import grpc
 import numpy as np
 import pytest
+from conftest import readline
 
 import hcg
 
@@ -132,7 +133,7 @@ def test_a_killed_client_frees_its_pool(start_server):
         [sys.executable, "-c", script, server.address], stdout=subprocess.PIPE, text=True
     )
     try:
-        assert proc.stdout.readline().strip() == "ready"
+        assert readline(proc.stdout).strip() == "ready"
         with hcg.Client(server.address) as watcher:
             assert watcher.info().pools_open == 1
             proc.send_signal(signal.SIGKILL)
@@ -140,6 +141,7 @@ def test_a_killed_client_frees_its_pool(start_server):
             assert wait_until(lambda: watcher.info().pools_open == 0), server.log_text()
     finally:
         proc.kill()
+        proc.wait(timeout=10)
 
 
 def test_idle_pools_are_closed(start_server):
@@ -163,10 +165,12 @@ def test_sigterm_shuts_down_gracefully_with_a_stream_open(start_server):
     client.reset(pool)
     stream = client.stream()
     stream.step(pool, np.zeros((1, 6), np.float32))
-    started = time.monotonic()
+    # The open stream does not hold the server past --grace-s: it says so and stops anyway
+    # (stop's own bound only catches a hang).
     assert server.stop(timeout_s=15) == 0
-    assert time.monotonic() - started < 10
-    assert "SIGTERM" in server.log_text() and "stopped" in server.log_text()
+    log = server.log_text()
+    assert "SIGTERM" in log and "stopped" in log, log
+    assert "streams still open after the grace period; stopping anyway grace_s=2.0" in log, log
     client.close()
 
 

@@ -7,12 +7,9 @@ import json
 import math
 from pathlib import Path
 
+import matplotlib.image as mpimg  # noqa: E402
 import numpy as np
 import pytest
-
-pytest.importorskip("matplotlib")
-
-import matplotlib.image as mpimg  # noqa: E402
 
 from hcg.eval import plots  # noqa: E402
 

@@ -211,7 +211,10 @@ def test_grasp_on_request_and_info_fields(server):
 
 def test_cli_info(server):
     out = subprocess.run(
-        [sys.executable, "-m", "hcg", "info", server.address], capture_output=True, text=True
+        [sys.executable, "-m", "hcg", "info", server.address],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert out.returncode == 0, out.stderr
     assert "3.17.0" in out.stdout and "hcg.v1" in out.stdout
@@ -229,7 +232,7 @@ def test_cli_render_writes_pngs(server, tmp_path):
         "--out",
         str(tmp_path),
     ]
-    out = subprocess.run(cmd, capture_output=True, text=True)
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
     assert pngs == ["env0_depth.png", "env0_labels.png", "env0_overview.png", "env0_rgb.png"]
@@ -241,6 +244,7 @@ def test_cli_reports_an_absent_server():
         [sys.executable, "-m", "hcg", "info", "127.0.0.1:1", "--timeout", "1"],
         capture_output=True,
         text=True,
+        timeout=300,
     )
     assert out.returncode == 1 and "no HCG server answered" in out.stderr
 
@@ -308,5 +312,5 @@ one.reset(seed=3)
 one.close()
 print("ok")
 """
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

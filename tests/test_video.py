@@ -3,12 +3,11 @@ held at the end, an MP4 that decodes to exactly those frames and pictures."""
 
 from __future__ import annotations
 
+import imageio_ffmpeg  # noqa: F401  (the video extra; setup.sh installs it)
 import numpy as np
 import pytest
 
 import hcg
-
-pytest.importorskip("imageio_ffmpeg")
 from hcg.envs.vector import RENDER_FPS  # noqa: E402
 from hcg.video import BANNER_PX, episode_frames, read_frames, record_episodes, write_mp4  # noqa: E402
 
