@@ -17,7 +17,10 @@ import time
 
 import torch
 
-from hcg.models import HCGConfig, pack_groups, pose_loss, vae_loss
+from hcg.models.config import HCGConfig
+from hcg.models.losses import pose_loss, vae_loss
+from hcg.models.observation import Observation
+from hcg.models.pointnet2 import pack_groups
 from hcg.train import config as train_config
 from hcg.train.networks import seeded_networks
 from hcg.train.offline import make_optimizer, policy_loss
@@ -55,35 +58,36 @@ def measure(preset: str, b: int, repeats: int, num_latents: int = 8) -> dict[str
     config = HCGConfig.preset(preset)
     nets = seeded_networks(config, 0)
     x = synthetic_batch(config, b)
-    pts, joints, rem = x["points"], x["joints"], x["remaining"]
+    pts = x["points"]
+    obs = Observation.of(x)
     out = {}
     with torch.no_grad():
         z = nets.plan_encoder(pts, x["plan"], x["length"])
-        out["act"] = timed(lambda: nets.policy(pts, joints, rem, z), repeats)
+        out["act"] = timed(lambda: nets.policy(obs, z), repeats)
 
         def replan():
-            zs = nets.sampler.sample(pts, joints, rem, num_latents)
-            nets.critic(pts, joints, rem, zs)
+            zs = nets.sampler.sample(obs, num_latents)
+            nets.critic(obs, zs)
 
         out["replan"] = timed(replan, repeats)
 
     def policy_step():
         zz = nets.plan_encoder(pts, x["plan"], x["length"])
-        action, goal = nets.policy(pts, joints, rem, zz)[:2]
+        action, goal = nets.policy(obs, zz)[:2]
         (pose_loss(action, x["target"]) + pose_loss(goal, x["target"])).backward()
 
     def sampler_step():
         with torch.no_grad():
             zz = nets.plan_encoder(pts, x["plan"], x["length"])
-        recon, mu, logvar = nets.sampler(pts, joints, rem, zz)
+        recon, mu, logvar = nets.sampler(obs, zz)
         vae_loss(recon, zz, mu, logvar)[0].backward()
 
     def critic_step():
         with torch.no_grad():
-            zs = nets.sampler.sample(pts, joints, rem, num_latents)
-            q1, q2 = nets.critic_target(pts, joints, rem, zs)
+            zs = nets.sampler.sample(obs, num_latents)
+            q1, q2 = nets.critic_target(obs, zs)
             y = torch.minimum(q1, q2).amax(1)
-        q1, q2 = nets.critic(pts, joints, rem, z)
+        q1, q2 = nets.critic(obs, z)
         ((q1 - y) ** 2 + (q2 - y) ** 2).mean().backward()
 
     out["train policy"] = timed(policy_step, repeats)

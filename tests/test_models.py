@@ -10,40 +10,44 @@ import sys
 
 import numpy as np
 import pytest
-
-torch = pytest.importorskip("torch")
-
+import torch
 import torch.nn.functional as F  # noqa: E402
 
-from hcg.models import (  # noqa: E402
-    HCGConfig,
-    OptionClassifier,
-    PlanConditionedPolicy,
-    PlanCritic,
-    PlanEncoder,
-    PlanSampler,
-    PointNet2Config,
-    SingleObjectPolicy,
-    StateEncoder,
-    ball_query,
+from hcg.models.config import HCGConfig, PointNet2Config  # noqa: E402
+from hcg.models.critic import PlanCritic  # noqa: E402
+from hcg.models.encoder import StateEncoder  # noqa: E402
+from hcg.models.losses import (  # noqa: E402
     critic_target,
     discounted_final_reward,
-    farthest_point_sample,
+    gaussian_kl,
     option_loss,
-    pack_groups,
     panda_gripper_points,
-    plan_pose_features,
-    points_in_plan_frames,
     pose6_to_matrix,
     pose_loss,
     rotation_loss,
     rotvec_to_matrix,
-    sample_groups,
-    target_only_points,
-    unpack_groups,
     vae_loss,
 )
-from hcg.models.losses import gaussian_kl  # noqa: E402
+from hcg.models.observation import Observation  # noqa: E402
+from hcg.models.option import OptionClassifier  # noqa: E402
+from hcg.models.plan_encoder import (  # noqa: E402
+    PlanEncoder,
+    plan_pose_features,
+    points_in_plan_frames,
+)
+from hcg.models.pointnet2 import (  # noqa: E402
+    ball_query,
+    farthest_point_sample,
+    pack_groups,
+    sample_groups,
+    unpack_groups,
+)
+from hcg.models.policy import (  # noqa: E402
+    PlanConditionedPolicy,
+    SingleObjectPolicy,
+    target_only_points,
+)
+from hcg.models.sampler import PlanSampler  # noqa: E402
 from hcg.poses import rotation_vector  # noqa: E402
 
 B, P, K = 2, 256, 5
@@ -167,7 +171,7 @@ def test_sampled_groups_round_trip_and_are_what_the_encoder_samples(preset):
 def test_networks_given_their_groups_compute_exactly_what_they_compute_alone(config):
     torch.manual_seed(0)
     batch = make_batch(seed=5)
-    obs = (batch["points"], batch["joints"], batch["remaining"])
+    obs = Observation.of(batch)
     z = torch.randn(B, config.z_dim)
     policy, critic, single = (
         PlanConditionedPolicy(config),
@@ -176,12 +180,12 @@ def test_networks_given_their_groups_compute_exactly_what_they_compute_alone(con
     )
     groups = policy.encoder.groups(batch["points"])
     with torch.no_grad():
-        assert torch.equal(policy(*obs, z).action, policy(*obs, z, groups).action)
-        assert torch.equal(critic(*obs, z)[0], critic(*obs, z, groups)[0])
+        assert torch.equal(policy(obs, z).action, policy(obs.with_groups(groups), z).action)
+        assert torch.equal(critic(obs, z)[0], critic(obs.with_groups(groups), z)[0])
         target_groups = single.encoder.groups(target_only_points(batch["points"]))
-        assert torch.equal(single(*obs).action, single(*obs, target_groups).action)
+        assert torch.equal(single(obs).action, single(obs, target_groups).action)
         # Someone else's sampling changes the answer: the groups are really used.
-        assert not torch.equal(single(*obs).action, single(*obs, groups).action)
+        assert not torch.equal(single(obs).action, single(obs, groups).action)
 
 
 # --- networks ------------------------------------------------------------------------------
@@ -205,30 +209,30 @@ def test_presets_have_the_method_sizes():
 def test_network_output_shapes(config):
     torch.manual_seed(0)
     x = make_batch()
-    obs = (x["points"], x["joints"], x["remaining"])
+    obs = Observation.of(x)
     z_dim = config.z_dim
     with torch.no_grad():
-        s = StateEncoder(config)(*obs)
+        s = StateEncoder(config)(obs)
         assert s.shape == (B, config.encoder.feature_dim)
         z = PlanEncoder(config)(x["points"], x["ee_from_plan"], x["plan_length"])
         assert z.shape == (B, z_dim)
-        action, goal, grasp_logit, steps_to_go = PlanConditionedPolicy(config)(*obs, z)
+        action, goal, grasp_logit, steps_to_go = PlanConditionedPolicy(config)(obs, z)
         assert action.shape == (B, 6) and goal.shape == (B, 6)
         assert grasp_logit.shape == steps_to_go.shape == (B,)
         sampler = PlanSampler(config)
-        recon, mu, logvar = sampler(*obs, z)
+        recon, mu, logvar = sampler(obs, z)
         assert recon.shape == (B, z_dim)
         assert mu.shape == logvar.shape == (B, config.latent_dim)
-        assert sampler.sample(*obs, 3).shape == (B, 3, z_dim)
+        assert sampler.sample(obs, 3).shape == (B, 3, z_dim)
         gen = torch.Generator().manual_seed(0)
-        drawn = sampler.sample(*obs, 4, generator=gen)
+        drawn = sampler.sample(obs, 4, generator=gen)
         again = sampler.sample_from_state(
-            sampler.encode_state(*obs), 4, generator=torch.Generator().manual_seed(0)
+            sampler.encode_state(obs), 4, generator=torch.Generator().manual_seed(0)
         )
         torch.testing.assert_close(drawn, again)
         # online.latent_scale: scale 0 decodes the prior's mean for every draw; a smaller
         # scale moves each draw toward it (the same noise, scaled).
-        state = sampler.encode_state(*obs)
+        state = sampler.encode_state(obs)
         mean = sampler.decode(state, torch.zeros(B, 1, config.latent_dim))
         at_mean = sampler.sample_from_state(state, 4, torch.Generator().manual_seed(0), 0.0)
         torch.testing.assert_close(at_mean, mean.expand(B, 4, z_dim))
@@ -237,19 +241,19 @@ def test_network_output_shapes(config):
         torch.testing.assert_close(half, sampler.decode(state, 0.5 * c))
         assert not torch.allclose(half, drawn) and not torch.allclose(half, at_mean)
         critic = PlanCritic(config)
-        q1, q2 = critic(*obs, z)
+        q1, q2 = critic(obs, z)
         assert q1.shape == q2.shape == (B,)
-        q1n, q2n = critic(*obs, z[:, None].expand(B, 3, z_dim))
+        q1n, q2n = critic(obs, z[:, None].expand(B, 3, z_dim))
         assert q1n.shape == q2n.shape == (B, 3)
         torch.testing.assert_close(q1n[:, 0], q1)  # one encoding serves every sample
-        assert OptionClassifier(config)(*obs).shape == (B,)
-        single = SingleObjectPolicy(config)(*obs)
+        assert OptionClassifier(config)(obs).shape == (B,)
+        single = SingleObjectPolicy(config)(obs)
         assert single.action.shape == single.goal.shape == (B, 6)
         assert single.grasp_logit.shape == (B,)
     # Other dtypes of `remaining` (the env's uint32) and other cloud sizes work too.
     obs512 = make_batch(p=512)
     rem = torch.from_numpy(np.array([50, 3], dtype=np.uint32))
-    assert StateEncoder(config)(obs512["points"], obs512["joints"], rem).shape[0] == B
+    assert StateEncoder(config)(Observation(obs512["points"], obs512["joints"], rem)).shape[0] == B
 
 
 def test_acting_networks_ignore_time_unless_asked(config):
@@ -262,23 +266,23 @@ def test_acting_networks_ignore_time_unless_asked(config):
     policy, single = PlanConditionedPolicy(config), SingleObjectPolicy(config)
     critic = PlanCritic(config)
     with torch.no_grad():
-        a = policy(x["points"], x["joints"], x["remaining"], z)
-        b = policy(x["points"], x["joints"], late, z)
+        a = policy(Observation.of(x), z)
+        b = policy(Observation(x["points"], x["joints"], late), z)
         torch.testing.assert_close(a.action, b.action)
         torch.testing.assert_close(
-            single(x["points"], x["joints"], x["remaining"]).action,
-            single(x["points"], x["joints"], late).action,
+            single(Observation.of(x)).action,
+            single(Observation(x["points"], x["joints"], late)).action,
         )
         # The critic's value depends on the time left.
-        q_now, _ = critic(x["points"], x["joints"], x["remaining"], z)
-        q_late, _ = critic(x["points"], x["joints"], late, z)
+        q_now, _ = critic(Observation.of(x), z)
+        q_late, _ = critic(Observation(x["points"], x["joints"], late), z)
         assert not torch.allclose(q_now, q_late)
     timed = dataclasses.replace(config, policy_time=True)
     torch.manual_seed(0)
     policy = PlanConditionedPolicy(timed)
     with torch.no_grad():
-        a = policy(x["points"], x["joints"], x["remaining"], z)
-        b = policy(x["points"], x["joints"], late, z)
+        a = policy(Observation.of(x), z)
+        b = policy(Observation(x["points"], x["joints"], late), z)
     assert not torch.allclose(a.action, b.action)
 
 
@@ -319,7 +323,7 @@ def test_plan_pose_features_name_each_pose_its_time_and_the_grasp():
 
 
 def test_the_plan_encoder_reads_the_plan_poses_only_with_plan_poses(config, monkeypatch):
-    import hcg.models.hcg as hcg_models
+    import hcg.models.plan_encoder as hcg_models
 
     x = make_batch(seed=8)
     real = hcg_models.plan_pose_features
@@ -344,11 +348,9 @@ def test_the_policy_reads_the_hand_motion_only_with_policy_odometry(config):
         torch.manual_seed(0)
         policy = PlanConditionedPolicy(dataclasses.replace(config, policy_odometry=flag))
         with torch.no_grad():
-            still = policy(x["points"], x["joints"], x["remaining"], z)
-            same = policy(
-                x["points"], x["joints"], x["remaining"], z, None, torch.eye(4).expand(B, 4, 4)
-            )
-            after = policy(x["points"], x["joints"], x["remaining"], z, None, moved)
+            still = policy(Observation.of(x), z)
+            same = policy(Observation.of(x), z, torch.eye(4).expand(B, 4, 4))
+            after = policy(Observation.of(x), z, moved)
         torch.testing.assert_close(same.action, still.action)
         assert torch.allclose(after.action, still.action) != flag
 
@@ -386,11 +388,11 @@ def test_target_only_points_keeps_targets():
 
 def _policy_step(config, x):
     enc, policy = PlanEncoder(config), PlanConditionedPolicy(config)
-    obs = (x["points"], x["joints"], x["remaining"])
+    obs = Observation.of(x)
 
     def loss():
         z = enc(x["points"], x["ee_from_plan"], x["plan_length"])
-        action, goal = policy(*obs, z)[:2]
+        action, goal = policy(obs, z)[:2]
         return pose_loss(action, x["action"]) + pose_loss(goal, x["goal"])
 
     return [enc, policy], loss
@@ -401,7 +403,7 @@ def _sampler_step(config, x):
     z = torch.randn(B, config.z_dim, generator=torch.Generator().manual_seed(7))
 
     def loss():
-        recon, mu, logvar = sampler(x["points"], x["joints"], x["remaining"], z)
+        recon, mu, logvar = sampler(Observation.of(x), z)
         total, parts = vae_loss(recon, z, mu, logvar)
         assert set(parts) == {"recon", "kl"}
         return total
@@ -420,7 +422,7 @@ def _critic_step(config, x):
     )
 
     def loss():
-        q1, q2 = critic(x["points"], x["joints"], x["remaining"], z)
+        q1, q2 = critic(Observation.of(x), z)
         return F.mse_loss(q1, y) + F.mse_loss(q2, y)
 
     return [critic], loss
@@ -430,7 +432,7 @@ def _classifier_step(config, x):
     classifier = OptionClassifier(config)
 
     def loss():
-        logits = classifier(x["points"], x["joints"], x["remaining"])
+        logits = classifier(Observation.of(x))
         return option_loss(logits, torch.tensor([1.0, 0.0]), torch.tensor([True, True]))
 
     return [classifier], loss
@@ -440,7 +442,7 @@ def _single_object_step(config, x):
     policy = SingleObjectPolicy(config)
 
     def loss():
-        return pose_loss(policy(x["points"], x["joints"], x["remaining"]).action, x["action"])
+        return pose_loss(policy(Observation.of(x)).action, x["action"])
 
     return [policy], loss
 
@@ -592,14 +594,14 @@ def test_vae_loss_with_a_learned_prior_fits_the_prior_and_leaves_the_elbo_alone(
 def test_a_learned_prior_centres_the_draws_and_leaves_the_standard_sampler_as_it_was(config):
     torch.manual_seed(0)
     x = make_batch()
-    obs = (x["points"], x["joints"], x["remaining"])
+    obs = Observation.of(x)
     standard = PlanSampler(config)
     assert standard.prior is None
     assert not any(k.startswith("prior") for k in standard.state_dict())
     learned = PlanSampler(dataclasses.replace(config, sampler_learned_prior=True))
     assert any(k.startswith("prior.") for k in learned.state_dict())
     with torch.no_grad():
-        state = learned.encode_state(*obs)
+        state = learned.encode_state(obs)
         mean, logvar = learned.prior_params(state)
         assert mean.shape == logvar.shape == (B, config.latent_dim)
         assert mean.abs().sum() > 0  # the head's own mean, not 0
@@ -611,16 +613,16 @@ def test_a_learned_prior_centres_the_draws_and_leaves_the_standard_sampler_as_it
         c = mean[:, None] + 0.5 * eps * (0.5 * logvar).exp()[:, None]
         half = learned.sample_from_state(state, 3, torch.Generator().manual_seed(0), 0.5)
         torch.testing.assert_close(half, learned.decode(state, c))
-        recon, mu, post_logvar, prior = learned.reconstruct(*obs, torch.randn(B, config.z_dim))
+        recon, mu, post_logvar, prior = learned.reconstruct(obs, torch.randn(B, config.z_dim))
         torch.testing.assert_close(prior[0], mean)
         torch.testing.assert_close(prior[1], logvar)
         assert recon.shape == (B, config.z_dim)
-        assert standard.reconstruct(*obs, torch.randn(B, config.z_dim))[3] is None
+        assert standard.reconstruct(obs, torch.randn(B, config.z_dim))[3] is None
 
 
 def test_the_prior_fit_trains_the_state_encoder_only_with_sampler_prior_grad(config):
     x = make_batch()
-    obs = (x["points"], x["joints"], x["remaining"])
+    obs = Observation.of(x)
     z = torch.randn(B, config.z_dim)
     grads = {}
     for flag in (False, True):
@@ -628,7 +630,7 @@ def test_the_prior_fit_trains_the_state_encoder_only_with_sampler_prior_grad(con
         sampler = PlanSampler(
             dataclasses.replace(config, sampler_learned_prior=True, sampler_prior_grad=flag)
         )
-        _, mu, logvar, (p_mean, p_logvar) = sampler.reconstruct(*obs, z)
+        _, mu, logvar, (p_mean, p_logvar) = sampler.reconstruct(obs, z)
         fit = gaussian_kl(mu.detach(), logvar.detach(), p_mean, p_logvar).sum()
         fit.backward()
         grads[flag] = [p.grad for p in sampler.encoder.parameters()]

@@ -8,14 +8,14 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
-torch = pytest.importorskip("torch")
-
-from hcg.models import pose6_to_matrix  # noqa: E402
 from hcg.agent.agent import Agent  # noqa: E402
 from hcg.agent.imagine import imagine_latent_plans  # noqa: E402
+from hcg.models.losses import pose6_to_matrix  # noqa: E402
+from hcg.models.observation import Observation  # noqa: E402
+from hcg.train.batches import ExpertSteps, resample_plan, split_episodes  # noqa: E402
 from hcg.train.config import load  # noqa: E402
-from hcg.train.data import ExpertSteps, resample_plan, split_episodes  # noqa: E402
 from hcg.train.networks import seeded_networks  # noqa: E402
 from hcg.train.replay import Replay, episode_targets  # noqa: E402
 from hcg.train.runlog import RunLog  # noqa: E402
@@ -292,7 +292,8 @@ def test_agent_replans_every_k_steps_and_switches():
     actions, grasp = agent.act(obs, {}, env=None)
     with torch.no_grad():
         pts = torch.as_tensor(obs["points"])
-        expected = nets.single(pts, torch.as_tensor(obs["joints"]), torch.full((2,), 50))
+        seen = Observation(pts, torch.as_tensor(obs["joints"]), torch.full((2,), 50))
+        expected = nets.single(seen)
     np.testing.assert_allclose(actions, expected.action.numpy(), atol=1e-5)
     # The grasp request is the acting policy's own decision (sigmoid of its logit).
     assert np.array_equal(grasp, torch.sigmoid(expected.grasp_logit).numpy() > 0.5)
@@ -302,12 +303,7 @@ def test_agent_replans_every_k_steps_and_switches():
     # The goal rule grasps exactly where the predicted grasp pose is within grasp_goal_m of the
     # hand, whatever the logit says.
     with torch.no_grad():
-        bc = nets.bc_policy(
-            pts,
-            torch.as_tensor(obs["joints"]),
-            torch.full((2,), 50),
-            nets.zero_z(2, torch.device("cpu")),
-        )
+        bc = nets.bc_policy(seen, nets.zero_z(2, torch.device("cpu")))
     reach = bc.goal[:, :3].norm(dim=1)
     cut = float(reach.mean())
     by_goal = load("cpu-small", ["online.grasp_threshold=2.0", f"online.grasp_goal_m={cut}"])
@@ -364,9 +360,10 @@ def test_eval_may_change_eval_settings_of_a_finished_run_but_nothing_trained(tmp
 
 
 def test_training_batches_carry_the_groups_of_their_own_steps():
-    from hcg.models import HCGConfig, sample_groups, unpack_groups
-    from hcg.models.hcg import target_only_points
-    from hcg.train.data import with_groups
+    from hcg.models.config import HCGConfig
+    from hcg.models.pointnet2 import sample_groups, unpack_groups
+    from hcg.models.policy import target_only_points
+    from hcg.train.batches import with_groups
 
     config = HCGConfig.cpu_small().encoder
     gen = torch.Generator().manual_seed(0)

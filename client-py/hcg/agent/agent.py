@@ -27,7 +27,9 @@ import numpy as np
 import torch
 
 from hcg.agent.modes import mode
-from hcg.models import PolicyOutput, pose6_to_matrix
+from hcg.models.losses import pose6_to_matrix
+from hcg.models.observation import Observation
+from hcg.models.policy import PolicyOutput
 from hcg.poses import delta_between
 from hcg.train.batches import resample_plan
 from hcg.train.config import TrainConfig
@@ -164,13 +166,14 @@ class Agent:
         """Samples latent plans for ``rows`` and picks one each by the critic:
         (chosen z (R, z_dim), all z (R, n, z_dim), min-Q (R, n), chosen index (R,))."""
         nets = self.nets
-        points, joints, remaining = observation_tensors(obs, self.device, rows)
-        groups = nets.sampler.encoder.groups(points)  # the sampler and critic sample alike
-        state = nets.sampler.encode_state(points, joints, remaining, groups)
+        seen = Observation(*observation_tensors(obs, self.device, rows))
+        # The sampler and the critic sample alike.
+        seen = seen.with_groups(nets.sampler.encoder.groups(seen.points))
+        state = nets.sampler.encode_state(seen)
         zs = nets.sampler.sample_from_state(
             state, self.online.num_latents, self.generator, self.latent_scale
         )
-        q1, q2 = nets.critic(points, joints, remaining, zs, groups)
+        q1, q2 = nets.critic(seen, zs)
         q = torch.minimum(q1, q2)
         pick = q.argmax(dim=1)
         if self.explore:
@@ -182,22 +185,22 @@ class Agent:
 
     def draw_latents(self, obs: dict, rows: np.ndarray) -> torch.Tensor:
         """One latent plan per row drawn from the sampler at ``latent_scale``: (R, z_dim)."""
-        points, joints, remaining = observation_tensors(obs, self.device, rows)
-        state = self.nets.sampler.encode_state(points, joints, remaining)
+        seen = Observation(*observation_tensors(obs, self.device, rows))
+        state = self.nets.sampler.encode_state(seen)
         z = self.nets.sampler.sample_from_state(state, 1, self.generator, self.latent_scale)
         return z[:, 0]
 
     def prior_mean_latents(self, obs: dict, rows: np.ndarray) -> torch.Tensor:
         """The sampler's plan at its prior's mean m(s) for each row: (R, z_dim)."""
-        points, joints, remaining = observation_tensors(obs, self.device, rows)
-        state = self.nets.sampler.encode_state(points, joints, remaining)
+        seen = Observation(*observation_tensors(obs, self.device, rows))
+        state = self.nets.sampler.encode_state(seen)
         return self.nets.sampler.decode_prior_mean(state)
 
     def oracle_latents(self, obs: dict, rows: np.ndarray, z_expert: torch.Tensor) -> torch.Tensor:
         """Of ``online.num_latents`` draws of the sampler at its prior's own spread (scale 1),
         the one nearest the expert's embedding ``z_expert`` (R, z_dim), per row."""
-        points, joints, remaining = observation_tensors(obs, self.device, rows)
-        state = self.nets.sampler.encode_state(points, joints, remaining)
+        seen = Observation(*observation_tensors(obs, self.device, rows))
+        state = self.nets.sampler.encode_state(seen)
         zs = self.nets.sampler.sample_from_state(state, self.online.num_latents, self.generator)
         nearest = (zs - z_expert[:, None]).norm(dim=-1).argmin(dim=1)
         return zs[torch.arange(len(rows), device=self.device), nearest]
@@ -235,24 +238,25 @@ class Agent:
 
     def _policy_actions(self, rows, obs) -> tuple[np.ndarray, np.ndarray]:
         nets = self.nets
-        points, joints, remaining = observation_tensors(obs, self.device, rows)
+        seen = Observation(*observation_tensors(obs, self.device, rows))
         actor = self.spec.actor
         if actor == "bc_policy":
-            out = nets.bc_policy(points, joints, remaining, nets.zero_z(len(rows), self.device))
+            out = nets.bc_policy(seen, nets.zero_z(len(rows), self.device))
             return self._decide(out)
         if actor == "single":
-            return self._decide(nets.single(points, joints, remaining))
+            return self._decide(nets.single(seen))
         z = self.z[torch.as_tensor(rows, device=self.device)]
         if self.spec.latent == "zero":
             z = torch.zeros_like(z)
-        groups = nets.policy.encoder.groups(points)  # shared with the option classifier
+        # The policy's groups, shared with the option classifier.
+        seen = seen.with_groups(nets.policy.encoder.groups(seen.points))
         motion = torch.as_tensor(self.latent_from_ee[rows], device=self.device)
-        out = nets.policy(points, joints, remaining, z, groups, motion)
+        out = nets.policy(seen, z, motion)
         if self.spec.option:
-            self._update_switch(rows, points, joints, remaining, out.steps_to_go, groups)
+            self._update_switch(rows, seen, out.steps_to_go)
             sw = torch.as_tensor(self.switched[rows], device=self.device)
             if sw.any():
-                single = nets.single(points[sw], joints[sw], remaining[sw])
+                single = nets.single(seen[sw])  # its own groups: of the target's points
                 out = out._replace(**{k: getattr(out, k).clone() for k in out._fields})
                 for k in out._fields:
                     getattr(out, k)[sw] = getattr(single, k)
@@ -271,13 +275,13 @@ class Agent:
             grasp |= reach <= o.grasp_goal_m
         return action.cpu().numpy(), grasp.cpu().numpy()
 
-    def _update_switch(self, rows, points, joints, remaining, steps_to_go, groups) -> None:
+    def _update_switch(self, rows, seen: Observation, steps_to_go) -> None:
         """The option may fire only inside its window: the last ``option_window`` plan steps."""
         to_go = steps_to_go.cpu().numpy()
         in_window = to_go <= self.online.option_window
         forced = (self.switch_at[rows] >= 0) & (to_go <= self.switch_at[rows])
         if self.online.option_threshold <= 1.0 and in_window.any():
-            g = self.nets.classifier(points, joints, remaining, groups)
+            g = self.nets.classifier(seen)
             g = torch.sigmoid(g).cpu().numpy()
             forced |= in_window & (g > self.online.option_threshold)
         self.switched[rows] |= forced

@@ -7,7 +7,8 @@ import numpy as np
 import torch
 
 from hcg.agent.agent import TCP_IN_HAND_M, Agent, observation_tensors
-from hcg.models import pose6_to_matrix
+from hcg.models.losses import pose6_to_matrix
+from hcg.models.observation import Observation
 
 
 @torch.no_grad()
@@ -34,7 +35,7 @@ def imagine_latent_plans(
     goals = None
     for _ in range(steps):
         motion = torch.linalg.solve(world_from_ee0, pose)  # latent_from_ee: the plan's start
-        action, goal = nets.policy(points, joints, remaining, z, None, motion)[:2]
+        action, goal = nets.policy(Observation(points, joints, remaining), z, motion)[:2]
         if goals is None:
             goals = pose @ pose6_to_matrix(goal)
         step = pose6_to_matrix(action)  # ee_from_next

@@ -1,76 +1,18 @@
-"""Torch networks and losses of the HCG method (plain torch, CPU or GPU).
+"""Torch networks and losses of the HCG method (plain torch, CPU or GPU), one module per network:
 
-``hcg.models.pointnet2`` owns the PointNet++ building blocks, ``hcg.models.hcg`` the networks
-and their ``HCGConfig`` (presets ``cpu_small`` and ``paper``), ``hcg.models.losses`` the losses.
-This subpackage needs torch; the rest of ``hcg`` does not import it.
+- ``config``: their sizes (``HCGConfig``, ``PointNet2Config``; presets ``cpu_small`` and
+  ``paper``), plain dataclasses without torch;
+- ``observation``: ``Observation``, the batch of points, joints, remaining time and PointNet++
+  groups every network reads;
+- ``pointnet2``: the PointNet++ building blocks; ``encoder``: the ``StateEncoder`` each
+  network owns;
+- ``plan_encoder`` (plan -> z), ``policy`` (the plan-conditioned and single-object policies,
+  ``PolicyOutput``), ``sampler`` (the conditional VAE plan sampler), ``critic`` (twin Q(s, z)),
+  ``option`` (the option classifier G(s));
+- ``layers``: pieces they share; ``losses``: the losses and targets.
+
+Poses (actions, goals) are (B, 6): translation (m) and rotation vector (rad) in the current
+``ee`` frame. Import from the modules themselves; this package re-exports nothing, so that
+``hcg.models.config`` loads without torch. The rest of ``hcg`` outside ``models``, ``train``,
+``agent``, ``eval`` and ``diagnose`` does not import torch.
 """
-
-from hcg.models.hcg import (
-    HCGConfig,
-    OptionClassifier,
-    PlanConditionedPolicy,
-    PlanCritic,
-    PlanEncoder,
-    PlanSampler,
-    PolicyOutput,
-    SingleObjectPolicy,
-    StateEncoder,
-    plan_pose_features,
-    points_in_plan_frames,
-    target_only_points,
-)
-from hcg.models.losses import (
-    PANDA_GRIPPER_POINTS_M,
-    critic_target,
-    discounted_final_reward,
-    option_loss,
-    panda_gripper_points,
-    pose6_to_matrix,
-    pose_loss,
-    rotation_loss,
-    rotvec_to_matrix,
-    vae_loss,
-)
-from hcg.models.pointnet2 import (
-    PointNet2Config,
-    PointNet2Encoder,
-    SetAbstractionConfig,
-    ball_query,
-    farthest_point_sample,
-    pack_groups,
-    sample_groups,
-    unpack_groups,
-)
-
-__all__ = [
-    "PANDA_GRIPPER_POINTS_M",
-    "HCGConfig",
-    "OptionClassifier",
-    "PlanConditionedPolicy",
-    "PlanCritic",
-    "PlanEncoder",
-    "PlanSampler",
-    "PointNet2Config",
-    "PointNet2Encoder",
-    "PolicyOutput",
-    "SetAbstractionConfig",
-    "SingleObjectPolicy",
-    "StateEncoder",
-    "ball_query",
-    "critic_target",
-    "discounted_final_reward",
-    "farthest_point_sample",
-    "option_loss",
-    "pack_groups",
-    "panda_gripper_points",
-    "pose6_to_matrix",
-    "plan_pose_features",
-    "points_in_plan_frames",
-    "pose_loss",
-    "rotation_loss",
-    "rotvec_to_matrix",
-    "sample_groups",
-    "target_only_points",
-    "unpack_groups",
-    "vae_loss",
-]

@@ -11,61 +11,11 @@ in a small CPU encoder they are most of its forward pass.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-
-@dataclass(frozen=True)
-class SetAbstractionConfig:
-    """One set-abstraction level: ``npoint`` centres, neighbours within ``radius_m`` (at most
-    ``nsample``), and the widths of its shared MLP."""
-
-    npoint: int
-    radius_m: float
-    nsample: int
-    widths: tuple[int, ...]
-
-
-@dataclass(frozen=True)
-class PointNet2Config:
-    """A PointNet++ encoder: the set-abstraction levels, the global level's MLP widths (over all
-    remaining centres, then max-pooled), and the fully connected layer to ``feature_dim``."""
-
-    levels: tuple[SetAbstractionConfig, ...]
-    global_widths: tuple[int, ...]
-    feature_dim: int
-    norm_groups: int = 16
-
-    @classmethod
-    def paper(cls) -> PointNet2Config:
-        """The method's sizes: 512/256/128 centres, radii 0.1/0.2/0.4 m, 64 neighbours, global
-        layer to 512, then a 1024-d feature."""
-        return cls(
-            levels=(
-                SetAbstractionConfig(512, 0.1, 64, (32, 32, 64)),
-                SetAbstractionConfig(256, 0.2, 64, (64, 64, 128)),
-                SetAbstractionConfig(128, 0.4, 64, (128, 128, 256)),
-            ),
-            global_widths=(256, 512),
-            feature_dim=1024,
-            norm_groups=16,
-        )
-
-    @classmethod
-    def cpu_small(cls) -> PointNet2Config:
-        """Two narrow levels (64 then 16 centres, 16 neighbours) for 512-point clouds: about a
-        fifth of the three-level cost on a CPU, for tests and the 2-core pipeline."""
-        return cls(
-            levels=(
-                SetAbstractionConfig(64, 0.1, 16, (16, 32)),
-                SetAbstractionConfig(16, 0.25, 16, (32, 64)),
-            ),
-            global_widths=(128, 256),
-            feature_dim=256,
-            norm_groups=8,
-        )
+from hcg.models.config import PointNet2Config, SetAbstractionConfig
 
 
 def square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -12,9 +12,10 @@ import numpy as np
 import torch
 
 from hcg.data import ExpertDataset
-from hcg.models.hcg import target_only_points
+from hcg.models.config import PointNet2Config
 from hcg.models.losses import pose6_to_matrix
-from hcg.models.pointnet2 import PointNet2Config, pack_groups, sample_groups
+from hcg.models.pointnet2 import pack_groups, sample_groups
+from hcg.models.policy import target_only_points
 
 PLAN_FIELDS = ("ee_from_plan", "plan_length")  # gathered from a batch's plan steps
 # The replanning step's state, for the sampler (it proposes latents where the agent replans).

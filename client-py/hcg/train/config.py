@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hcg.models.config import HCGConfig
+
 PRESET_DIR = Path(__file__).with_name("configs")
 DEFAULT_PRESET = "cpu-small"
 
@@ -236,9 +238,8 @@ class TrainConfig:
             "grasp_trigger_points": c.grasp_trigger_points,
         }
 
-    def model_config(self):
-        from hcg.models import HCGConfig
-
+    def model_config(self) -> HCGConfig:
+        """The networks' sizes: the ``model`` preset with ``model_options`` laid over it."""
         base = HCGConfig.preset(self.model)
         known = {f.name: f for f in dataclasses.fields(HCGConfig) if f.name != "encoder"}
         options = {}

@@ -36,11 +36,12 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from hcg.models import PolicyOutput, pose_loss, rotation_loss, vae_loss
-from hcg.models.hcg import STEPS_SCALE
+from hcg.models.losses import pose_loss, rotation_loss, vae_loss
+from hcg.models.observation import Observation
 from hcg.models.pointnet2 import Groups, unpack_groups
-from hcg.train.config import TrainConfig
+from hcg.models.policy import STEPS_SCALE, PolicyOutput
 from hcg.train.batches import ExpertSteps, load_expert_steps, split_episodes, with_groups
+from hcg.train.config import TrainConfig
 from hcg.train.networks import (
     Networks,
     load_checkpoint,
@@ -93,7 +94,7 @@ def batch_groups(nets: Networks, b: dict, key: str = "groups") -> Groups | None:
 
 def imitation_loss(policy: nn.Module, z: torch.Tensor, b: dict, config: TrainConfig, groups=None):
     """L_traj of a plan-conditioned policy given latents ``z``."""
-    out = policy(b["points"], b["joints"], b["remaining"], z, groups, b.get("latent_from_ee"))
+    out = policy(Observation.of(b, groups), z, b.get("latent_from_ee"))
     return trajectory_loss(out, b, config)
 
 
@@ -101,19 +102,15 @@ def policy_loss(nets: Networks, b: dict, config: TrainConfig):
     """Algorithm 1's joint step: L_traj(z_theta, pi) + beta KL + ||z_theta - z_phi||^2 +
     L_traj(z_phi, pi)."""
     z_theta = nets.plan_encoder(b["plan_points"], b["ee_from_plan"], b["plan_length"])
-    state = nets.policy.encoder(b["points"], b["joints"], b["remaining"], batch_groups(nets, b))
+    state = nets.policy.encoder(Observation.of(b, batch_groups(nets, b)))
     motion = b.get("latent_from_ee")
     l_theta, parts = trajectory_loss(
         nets.policy.act(state, b["remaining"], z_theta, motion), b, config
     )
     # The sampler encodes the state where the latent was chosen, as the agent replans there.
-    z_phi, mu, logvar, prior = nets.sampler.reconstruct(
-        b["plan_points"],
-        b["plan_joints"],
-        b["plan_remaining"],
-        z_theta,
-        batch_groups(nets, b, "plan_groups"),
-    )
+    plan_groups = batch_groups(nets, b, "plan_groups")
+    at_plan = Observation(b["plan_points"], b["plan_joints"], b["plan_remaining"], plan_groups)
+    z_phi, mu, logvar, prior = nets.sampler.reconstruct(at_plan, z_theta)
     # The sampler reconstructs z_theta; z_theta itself learns from L_traj only, or the embedding
     # would shrink toward what the state alone predicts and leave the sampler nothing to encode.
     elbo, vae_parts = vae_loss(
@@ -141,7 +138,7 @@ def bc_loss(nets: Networks, b: dict, config: TrainConfig):
 
 def single_loss(nets: Networks, b: dict, config: TrainConfig):
     # The single-object data's groups are of the target-only clouds (``with_groups``).
-    out = nets.single(b["points"], b["joints"], b["remaining"], batch_groups(nets, b))
+    out = nets.single(Observation.of(b), batch_groups(nets, b))
     return trajectory_loss(out, b, config)
 
 

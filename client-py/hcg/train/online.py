@@ -24,7 +24,8 @@ import torch.nn.functional as F
 
 import hcg
 from hcg.agent.agent import Agent
-from hcg.models import critic_target, option_loss
+from hcg.models.losses import critic_target, option_loss
+from hcg.models.observation import Observation
 from hcg.runtime import torch_threads
 from hcg.train.config import TrainConfig
 from hcg.train.networks import (
@@ -61,15 +62,12 @@ class Learner:
         keep = ~b["switched"]
         if keep.any():
             with torch.no_grad():
-                zs = nets.sampler.sample(
-                    b["next_points"], b["next_joints"], b["next_remaining"], o.num_latents
-                )
-                q1, q2 = nets.critic_target(
-                    b["next_points"], b["next_joints"], b["next_remaining"], zs
-                )
+                after = Observation(b["next_points"], b["next_joints"], b["next_remaining"])
+                zs = nets.sampler.sample(after, o.num_latents)
+                q1, q2 = nets.critic_target(after, zs)
                 next_max = torch.minimum(q1, q2).amax(dim=1)
                 y = critic_target(b["reward"], b["done"], next_max, b["mc_return"], o.gamma)
-            q1, q2 = nets.critic(b["points"], b["joints"], b["remaining"], b["z"])
+            q1, q2 = nets.critic(Observation.of(b), b["z"])
             loss = (F.mse_loss(q1[keep], y[keep]) + F.mse_loss(q2[keep], y[keep])) / 2
             self.critic_opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -87,7 +85,7 @@ class Learner:
             )
         g = replay.sample(o.batch_size, rng, self.device, where="option_mask")
         if g is not None:
-            logits = nets.classifier(g["points"], g["joints"], g["remaining"])
+            logits = nets.classifier(Observation.of(g))
             loss = option_loss(logits, g["success"], g["option_mask"])
             self.classifier_opt.zero_grad(set_to_none=True)
             loss.backward()
