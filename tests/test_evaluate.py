@@ -359,3 +359,14 @@ def test_latent_spread_on_small_untrained_networks():
     s1 = spreads.latent_spread(Agent(nets, "hcg", one, 2, device), obs, world, env_ids=[1], steps=2)
     assert s1["per_scene"][0]["end_spread_m"] == 0.0 and s1["q_span"] == 0.0
     assert math.isfinite(s1["travel_m"])
+
+
+def test_eval_rows_are_checked_against_the_mode_table():
+    config = load("cpu-small")
+    rows = ("hcg", "prior_mean", "oracle_best_of_n")
+    assert sets.set_plan(config, "validation", list(rows)).rows == rows
+    with pytest.raises(ValueError, match=r"unknown eval rows \['oracle_8'\]; known modes: .*"):
+        sets.set_plan(config, "test", ["hcg", "oracle_8"])
+    bad = load("cpu-small", ['eval.rows=["hcg","best"]'])
+    with pytest.raises(ValueError, match="oracle_best_of_n"):
+        sets.set_plan(bad, "test")

@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hcg.cli import datasets, evaluation, nodes, server, story, training
+from hcg.cli import datasets, diagnose, evaluation, nodes, server, story, training
 from hcg.client import HcgError
 
 TRAIN_EXTRA = ("torch", "matplotlib", "tensorboard", "imageio", "imageio_ffmpeg", "PIL")
@@ -35,6 +35,7 @@ def parser() -> argparse.ArgumentParser:
     datasets.add_commands(sub)  # collect, export
     training.add_commands(sub)  # train offline|dagger|online
     evaluation.add_commands(sub)  # eval
+    diagnose.add_commands(sub)  # diagnose imitation-gap|label-fit|sampler-gap
     story.add_commands(sub)  # story
     nodes.add_commands(sub)  # node start|run|stop|status
     return top

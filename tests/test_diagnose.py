@@ -1,0 +1,140 @@
+"""Smoke tests of ``python -m hcg diagnose ...``: each diagnostic runs for real, through the
+command line, on a tiny run (freshly initialised networks marked trained, a few expert
+episodes) against the real server, and writes the numbers it prints as JSON; and the agent
+modes the diagnostics compare (``prior_mean``, ``oracle_best_of_n``) play whole episodes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from hcg.agent.modes import MODES
+from hcg.data.collect import collect
+from hcg.eval.sets import set_plan
+from hcg.train import config as cfg
+from hcg.train.networks import NAMES, save_networks, seeded_networks
+
+TINY = [
+    "eval.obstacle_counts=[3]",
+    "eval.validation_scenes_per_count=2",
+    "eval.validation_runs=1",
+    "eval.envs=2",
+    "collect.num_points=512",
+]
+PHASES = ("policy", "bc", "single", "critic", "classifier")
+
+
+def hcg_cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "hcg", *args]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(server, tmp_path_factory):
+    """A run folder: config.json, untrained networks saved as trained, 2 clutter episodes."""
+    run = tmp_path_factory.mktemp("diagnose-run")
+    config = cfg.load("cpu-small", TINY)
+    config.save(run / "config.json")
+    nets = seeded_networks(config.model_config(), config.seed)
+    save_networks(nets, run / "models.pt", {p: True for p in PHASES})
+    collect(
+        server.address,
+        run / "data" / "clutter",
+        scenes=2,
+        seed=0,
+        options=config.scene_options(obstacles=(3, 3)),
+        rollout={"perturb_probability": 0.0, "noise_seed": 0, "time_budget_s": 5.0},
+        envs=2,
+        progress=False,
+    )
+    return run
+
+
+def run_cli(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    done = subprocess.run(hcg_cli(*args), capture_output=True, text=True, timeout=timeout)
+    assert done.returncode == 0, done.stderr
+    return done
+
+
+def test_sampler_gap_runs_every_row_on_the_same_validation_scenes(server, tiny_run):
+    rows = "no_option,prior_mean,oracle_best_of_n,expert_plan"
+    out = tiny_run / "gap.json"
+    done = run_cli(
+        "diagnose",
+        "sampler-gap",
+        server.address,
+        "--run",
+        str(tiny_run),
+        "--rows",
+        rows,
+        "--out",
+        str(out),
+    )
+    summary = json.loads(out.read_text())
+    assert list(summary["rows"]) == rows.split(",") and summary["reference"] == "no_option"
+    config = cfg.load(tiny_run / "config.json")
+    plan = set_plan(config, "validation")
+    seeds = sorted(s for k in plan.obstacle_counts for s in plan.seeds(k, 0))
+    for row, r in summary["rows"].items():
+        assert sorted(e["seed"] for e in r["episodes"]) == seeds, row  # paired: same scenes
+        assert all(e["steps"] >= 1 for e in r["episodes"])
+        assert 0.0 <= r["lo"] <= r["hi"] <= 1.0
+        assert (r["vs_reference"] is None) == (row == "no_option")
+    assert "prior_mean" in done.stdout and "everything is in" in done.stdout
+
+
+def test_sampler_gap_refuses_unknown_rows_naming_the_known_modes(tiny_run):
+    done = subprocess.run(
+        hcg_cli("diagnose", "sampler-gap", "--run", str(tiny_run), "--rows", "oracle_8"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 1
+    assert "unknown rows ['oracle_8']" in done.stderr and "oracle_best_of_n" in done.stderr
+
+
+def test_imitation_gap_compares_the_policy_with_its_expert_step_by_step(server, tiny_run):
+    run_cli("diagnose", "imitation-gap", server.address, "--run", str(tiny_run), "--scenes", "2")
+    summary = json.loads((tiny_run / "imitation_gap.json").read_text())
+    assert len(summary["episodes"]) == 2 and sum(summary["endings"].values()) == 2
+    assert {r["part"] for r in summary["actions"]} <= {"translation (m)", "rotation (rad)"}
+    assert all(r["n"] >= 1 and r["expert"] > 0 for r in summary["actions"])
+    assert 0.0 <= summary["label_switch_rate"] <= 1.0
+
+
+def test_label_fit_scores_the_policy_on_its_own_datasets(tiny_run):
+    out = tiny_run / "fit.json"
+    done = run_cli(
+        "diagnose",
+        "label-fit",
+        "--run",
+        str(tiny_run),
+        "--data",
+        "clutter",
+        "--lag",
+        "2",
+        "--steps",
+        "50",
+        "--out",
+        str(out),
+    )
+    summary = json.loads(out.read_text())
+    assert 0 < summary["steps"] <= 50 and summary["lag"] == 2
+    assert {r["output"] for r in summary["rows"]} == {"action", "goal"}
+    assert "plans up to 2 steps earlier" in done.stdout
+    missing = subprocess.run(
+        hcg_cli("diagnose", "label-fit", "--run", str(tiny_run)),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert missing.returncode == 1 and "no dataset folders" in missing.stderr
+
+
+def test_every_mode_names_networks_the_run_holds():
+    for name, m in MODES.items():
+        assert set(m.needs) <= set(NAMES), name
+        assert (m.networks == "none") == (m.actor == "expert"), name
