@@ -1,6 +1,7 @@
 """The server against a hostile or careless local user: one row per defect of issue 11, each
 measured on the binary in $HCG_SERVER_BIN (default: this checkout's) and the `hcg` client that
-Python imports, so the same command gives the before and after figures:
+Python imports (it starts servers through `hcg.launcher`, so an older client-py needs that one
+file copied in), so the same command gives the before and after figures:
 
     HCG_SERVER_BIN=old/hcg-server PYTHONPATH=old/client-py .venv/bin/python benchmarks/hardening.py
     .venv/bin/python benchmarks/hardening.py
@@ -19,19 +20,23 @@ import os
 import resource
 import signal
 import socket
-import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+import hcg
+from hcg import launcher
 
-from conftest import Server  # noqa: E402  (the tests' real-server launcher)
+# $HCG_SERVER_BIN, else this checkout's build (not one on PATH: the figures are this code's).
+BINARY = os.environ.get("HCG_SERVER_BIN", str(launcher.CHECKOUT_BINARY))
 
-import hcg  # noqa: E402
+
+def start_server(*flags: str) -> launcher.Server:
+    """`hcg-server serve FLAGS` on a free loopback port (hcg.launcher)."""
+    return launcher.Server(*flags, binary=BINARY)
+
 
 ZERO = np.zeros((1, 6), np.float32)
 
@@ -57,7 +62,7 @@ def outcome(call) -> str:
 
 
 def hijack() -> str:
-    server = Server("--threads", "2")
+    server = start_server("--threads", "2")
     try:
         owner, other = hcg.Client(server.address), hcg.Client(server.address)
         pool = owner.create_pool(1, seed=1, max_obstacles=1, image_size=64).pool_id
@@ -70,7 +75,7 @@ def hijack() -> str:
 
 
 def render_peak(repeats: int) -> str:
-    server = Server("--threads", "2")
+    server = start_server("--threads", "2")
     try:
         with hcg.Client(server.address) as client:
             pool = client.create_pool(1, seed=1, max_obstacles=1, image_size=1024).pool_id
@@ -86,7 +91,7 @@ def render_peak(repeats: int) -> str:
 def sigterm_exits(trials: int) -> str:
     codes = []
     for trial in range(trials):
-        server = Server("--threads", "2")
+        server = start_server("--threads", "2")
         with hcg.Client(server.address) as client:
             pools = [client.create_pool(2, seed=trial, image_size=96).pool_id for _ in range(2)]
             for p in pools:
@@ -103,7 +108,7 @@ def silent_sockets(sockets: int) -> str:
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     # The server starts with the usual soft limit; this process needs more for its sockets.
     resource.setrlimit(resource.RLIMIT_NOFILE, (1024, hard))
-    server = Server("--threads", "2")
+    server = start_server("--threads", "2")
     resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, sockets + 512), hard))
     host, port = server.address.rsplit(":", 1)
     socks = []
@@ -130,7 +135,7 @@ def silent_sockets(sockets: int) -> str:
 
 
 def idle_memory(cycles: int) -> str:
-    server = Server("--threads", "2")
+    server = start_server("--threads", "2")
     pid = server.proc.pid
     try:
         fresh = status_mb(pid, "VmRSS")
@@ -154,7 +159,7 @@ def idle_memory(cycles: int) -> str:
 
 
 def frozen_wait(cap_s: float) -> str:
-    server = Server("--threads", "2")
+    server = start_server("--threads", "2")
     waits = {}
     try:
         client = hcg.Client(server.address)
@@ -202,8 +207,7 @@ def main() -> None:
         ("5 memory of closed pools", lambda: idle_memory(args.cycles)),
         ("5 frozen server (client)", lambda: frozen_wait(args.frozen_cap_s)),
     ]
-    binary = os.environ.get("HCG_SERVER_BIN", "target/release/hcg-server")
-    print(f"server {binary}, client {hcg.__file__}\n")
+    print(f"server {BINARY}, client {hcg.__file__}\n")
     print("| defect | measured |")
     print("|---|---|")
     for name, measure in rows:

@@ -14,17 +14,23 @@ Markdown table; the server's `--max-memory-mb` budget uses these numbers
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+import hcg
+from hcg import launcher
 
-from conftest import Server  # noqa: E402  (the tests' real-server launcher)
+# $HCG_SERVER_BIN, else this checkout's build (not one on PATH: the figures are this code's).
+BINARY = os.environ.get("HCG_SERVER_BIN", str(launcher.CHECKOUT_BINARY))
 
-import hcg  # noqa: E402
+
+def start_server(*flags: str) -> launcher.Server:
+    """`hcg-server serve FLAGS` on a free loopback port (hcg.launcher)."""
+    return launcher.Server(*flags, binary=BINARY)
+
 
 ALL_IMAGES = ("rgb", "depth", "labels", "overview")
 
@@ -40,7 +46,7 @@ def status_mb(pid: int) -> dict[str, float]:
 
 
 def measure(size: int, images: tuple[str, ...], envs: int, steps: int) -> dict[str, float]:
-    server = Server("--threads", "2", "--max-memory-mb", "16384", "--max-reply-mb", "1024")
+    server = start_server("--threads", "2", "--max-memory-mb", "16384", "--max-reply-mb", "1024")
     pid = server.proc.pid
     try:
         with hcg.Client(server.address) as client:

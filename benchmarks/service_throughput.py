@@ -16,20 +16,24 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+import hcg
+from hcg import launcher
 
-from conftest import BINARY, Server  # noqa: E402  (the tests' real-server launcher)
+# $HCG_SERVER_BIN, else this checkout's build (not one on PATH: the figures are this code's).
+BINARY = os.environ.get("HCG_SERVER_BIN", str(launcher.CHECKOUT_BINARY))
 
-import hcg  # noqa: E402
+
+def start_server(*flags: str) -> launcher.Server:
+    """`hcg-server serve FLAGS` on a free loopback port (hcg.launcher)."""
+    return launcher.Server(*flags, binary=BINARY)
 
 
 def pattern_actions(t: int, n: int) -> np.ndarray:
@@ -53,7 +57,7 @@ def in_process(b: int, args) -> float:
         str(args.threads),
     ]
     cmd += ["--seed", str(args.seed), "--json"]
-    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True, timeout=3600)
     return json.loads(out.stdout.strip().splitlines()[-1])["env_steps_per_s"]
 
 
@@ -107,7 +111,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
     sizes = [int(x) for x in args.envs.split(",")]
-    server = Server("--threads", str(args.threads), "--max-envs-per-pool", str(max(sizes)))
+    server = start_server("--threads", str(args.threads), "--max-envs-per-pool", str(max(sizes)))
     rows = []
     try:
         for b in sizes:
@@ -149,8 +153,6 @@ def main() -> None:
 
 
 def _cores() -> int:
-    import os
-
     return len(os.sched_getaffinity(0))
 
 
