@@ -24,10 +24,10 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
+from hcg import launcher
 from hcg.client.health import check, wait_until_serving
 
 SLOT = "hcg_slot"
@@ -103,21 +103,21 @@ class Node:
         return f"127.0.0.1:{self.port}"
 
     def start_server(self) -> None:
-        cmd = [self.binary, "serve", "--address", self.address]
+        flags = []
         if self.args.server_threads is not None:
-            cmd += ["--threads", str(self.args.server_threads)]
-        cmd += self.args.server_arg
-        log = open(self.dir / "server.log", "a")
-        self.server = subprocess.Popen(
-            cmd, stdout=subprocess.PIPE, stderr=log, text=True, start_new_session=True
+            flags += ["--threads", str(self.args.server_threads)]
+        flags += self.args.server_arg
+        # Waits (at most --wait-s) for "listening on ADDR"; its log goes to DIR/server.log.
+        launched = launcher.Server(
+            *flags,
+            binary=self.binary,
+            address=self.address,
+            wait_s=self.args.wait_s,
+            log_path=self.dir / "server.log",
+            new_session=True,
         )
-        log.close()
-        line = self.server.stdout.readline()  # "listening on ADDR", or "" if it exited
-        if not line.startswith("listening on "):
-            self.server.wait()
-            raise RuntimeError(f"hcg-server did not start (see {self.dir / 'server.log'})")
-        self.port = int(line.split()[-1].rsplit(":", 1)[1])  # port 0 asked: the one it bound
-        threading.Thread(target=self.server.stdout.read, daemon=True).start()
+        self.server = launched.proc
+        self.port = launched.port  # port 0 asked: the one it bound
         waited = wait_until_serving(
             self.address, self.args.wait_s, still_starting=lambda: self.server.poll() is None
         )
