@@ -21,18 +21,9 @@ cargo build --release --quiet -p hcg-server
 # The expert on 10 seeded scenes per obstacle count.
 ./target/release/hcg-server expert --scenes 10 --counts 0,3,5,7
 
-# The HCG story: a server on a free port for as long as this script runs.
-server_log="$(mktemp)"
-./target/release/hcg-server serve --address 127.0.0.1:0 >"$server_log" 2>&1 &
-server_pid=$!
-trap 'kill "$server_pid" 2>/dev/null; wait "$server_pid" 2>/dev/null; rm -f "$server_log"' EXIT
-address=""
-for _ in $(seq 100); do
-  address="$(sed -n 's/^listening on //p' "$server_log")"
-  [ -n "$address" ] && break
-  kill -0 "$server_pid" 2>/dev/null || { cat "$server_log" >&2; exit 1; }
-  sleep 0.1
-done
-[ -n "$address" ] || { echo "hcg-server did not start" >&2; cat "$server_log" >&2; exit 1; }
+# The HCG story against a server on a free port for as long as it runs (hcg.launcher: a bounded
+# wait for the server's address, its log in out/hcg-server.log, SIGTERM after the story and a
+# failure if the server then exits non-zero).
 # shellcheck disable=SC2086
-.venv/bin/python -m hcg story "$address" --out out/hcg --config cpu-small ${HCG_STORY_ARGS:-}
+.venv/bin/python -m hcg.launcher --binary target/release/hcg-server --log out/hcg-server.log -- \
+  .venv/bin/python -m hcg story "{address}" --out out/hcg --config cpu-small ${HCG_STORY_ARGS:-}
