@@ -4,9 +4,10 @@ objects, seeds no training data uses), beside the expert on the same scenes. One
 about two minutes on 2 cores, so learning rates and step counts can be compared before a
 whole story is spent on them. The test sets are never touched.
 
-    .venv/bin/python scripts/tuning/single_policy.py ADDR --data RUN/data/single \
+    .venv/bin/python experiments/single-policy-lr/run.py ADDR --data RUN/data/single \
         --out /tmp/tune/base --set offline.lr=0.0003 --set offline.encoder_lr=0.001
-    .venv/bin/python scripts/tuning/single_policy.py ADDR --data RUN/data/single --out /tmp/tune/lr
+    .venv/bin/python experiments/single-policy-lr/run.py ADDR --data RUN/data/single \
+        --out /tmp/tune/lr
 """
 
 from __future__ import annotations
@@ -18,8 +19,8 @@ from pathlib import Path
 
 import torch
 
-from hcg.train import config as cfg
-from hcg.train.evaluate import evaluate
+from hcg import config as cfg
+from hcg.eval.evaluate import evaluate
 from hcg.train.offline import train_offline
 
 

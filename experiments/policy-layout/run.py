@@ -2,18 +2,18 @@
 new folder and fine-tunes the policy (with its plan encoder and sampler) once more on the run's
 own clutter data and DAgger rounds, under ``--set`` overrides, for ``dagger.finetune_steps``
 steps, as one more DAgger round would but without new data. The new folder is a run that
-``scripts/tuning/imitation_gap.py`` and ``hcg eval --sets validation`` can score. About 5
+``python -m hcg diagnose imitation-gap`` and ``hcg eval --sets validation`` can score. About 5
 minutes on 2 cores; the test sets are never touched.
 
 With ``--scratch STEPS`` it trains fresh networks instead (the ``policy`` phase alone, STEPS
 steps, on the same data): the bench for changes to the networks' layout, which a copied
 ``models.pt`` cannot take. About 12 minutes for 4000 steps on an idle core.
 
-    .venv/bin/python scripts/tuning/policy_finetune.py --run RUN --out /tmp/tune/base
-    .venv/bin/python scripts/tuning/policy_finetune.py --run RUN --out /tmp/tune/rot \
+    .venv/bin/python experiments/policy-layout/run.py --run RUN --out /tmp/tune/base
+    .venv/bin/python experiments/policy-layout/run.py --run RUN --out /tmp/tune/rot \
         --set offline.rotation_weight=0.1
-    .venv/bin/python scripts/tuning/imitation_gap.py ADDR --run /tmp/tune/rot
-    .venv/bin/python scripts/tuning/policy_finetune.py --run RUN --out /tmp/tune/old \
+    .venv/bin/python -m hcg diagnose imitation-gap ADDR --run /tmp/tune/rot
+    .venv/bin/python experiments/policy-layout/run.py --run RUN --out /tmp/tune/old \
         --scratch 4000 \
         --set 'model_options={"plan_poses": false, "policy_odometry": false}'
     .venv/bin/python -m hcg eval ADDR --run /tmp/tune/old --sets validation --rows expert_plan
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import torch
 
-from hcg.train import config as cfg
+from hcg import config as cfg
 from hcg.train.offline import train_offline
 
 PHASE = "policy@bench"  # a fine-tune phase no story trains, so the copied flags leave it to do
