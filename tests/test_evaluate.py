@@ -17,10 +17,10 @@ from test_train_parts import synthetic_obs  # noqa: E402  (the same synthetic cl
 
 from hcg.agent.agent import Agent  # noqa: E402
 from hcg.agent.imagine import imagine_latent_plans  # noqa: E402
+from hcg.config import load  # noqa: E402
 from hcg.eval import report, runner, sets, stats, summary  # noqa: E402
 from hcg.eval import spread as spreads  # noqa: E402
-from hcg.train.config import load  # noqa: E402
-from hcg.train.networks import seeded_networks  # noqa: E402
+from hcg.models.networks import seeded_networks  # noqa: E402
 
 SMALL = [
     "eval.obstacle_counts=[3,5]",
@@ -244,7 +244,7 @@ def test_set_plans_and_their_seeds():
 
 @pytest.mark.parametrize("preset", ["cpu-small", "paper"])
 def test_every_preset_plans_its_sets_on_scenes_its_training_never_sees(preset):
-    from hcg.train.config import preset_names
+    from hcg.config import preset_names
 
     assert preset in preset_names()
     config = load(preset)
@@ -370,3 +370,21 @@ def test_eval_rows_are_checked_against_the_mode_table():
     bad = load("cpu-small", ['eval.rows=["hcg","best"]'])
     with pytest.raises(ValueError, match="oracle_best_of_n"):
         sets.set_plan(bad, "test")
+
+
+def test_the_seed_map_keeps_todays_scenes():
+    from hcg import seeds
+
+    assert list(seeds.data_seeds("clutter", 2)) == [0, 1]
+    assert list(seeds.data_seeds("single", 2)) == [1_000_000, 1_000_001]
+    assert seeds.dagger_first("clutter", 1) == 2_100_000
+    assert seeds.dagger_first("single", 2) == 2_250_000
+    assert [seeds.eval_base(500_000, s) for s in ("test", "household", "validation")] == [
+        500_000,
+        600_000,
+        700_000,
+    ]
+    assert seeds.eval_scene(500_000, run=1, obstacles=3, index=2) == 501_302
+    assert seeds.padding(41, 2) == [10_041, 10_042]
+    with pytest.raises(ValueError, match="unknown DAgger kind"):
+        seeds.dagger_first("household", 1)
