@@ -388,3 +388,22 @@ def test_the_seed_map_keeps_todays_scenes():
     assert seeds.padding(41, 2) == [10_041, 10_042]
     with pytest.raises(ValueError, match="unknown DAgger kind"):
         seeds.dagger_first("household", 1)
+
+
+def test_run_episodes_takes_any_policy_actions_alone_and_no_reset():
+    class Still:  # a user's policy: actions only, no grasp requests, no per-episode state
+        def act(self, obs, info, env, active):
+            return np.zeros((len(active), 6), np.float32)
+
+    from hcg.eval.policy import Policy
+
+    assert isinstance(Still(), Policy)
+    episodes = runner.run_episodes(FakeEnv(2), Still(), [3, 4, 5])
+    assert [ep["seed"] for ep in episodes] == [3, 4, 5]
+
+    class Wrong:
+        def act(self, obs, info, env, active):
+            return np.zeros((len(active), 3), np.float32)
+
+    with pytest.raises(ValueError, match=r"actions must be \(2, 6\)"):
+        runner.run_episodes(FakeEnv(2), Wrong(), [3])
