@@ -17,12 +17,12 @@ import time
 
 import torch
 
-from hcg.models.config import HCGConfig
+from hcg import config as train_config
 from hcg.models.losses import pose_loss, vae_loss
+from hcg.models.networks import seeded_networks
 from hcg.models.observation import Observation
 from hcg.models.pointnet2 import pack_groups
-from hcg.train import config as train_config
-from hcg.train.networks import seeded_networks
+from hcg.models.sizes import HCGConfig
 from hcg.train.offline import make_optimizer, policy_loss
 
 TRAIN_PRESETS = {"cpu_small": "cpu-small", "paper": "paper"}  # model preset -> run config

@@ -11,11 +11,11 @@ import sys
 
 import pytest
 
+from hcg import config as cfg
 from hcg.agent.modes import MODES
 from hcg.data.collect import collect
 from hcg.eval.sets import set_plan
-from hcg.train import config as cfg
-from hcg.train.networks import NAMES, save_networks, seeded_networks
+from hcg.models.networks import NAMES, save_networks, seeded_networks
 
 TINY = [
     "eval.obstacle_counts=[3]",

@@ -247,12 +247,15 @@ def test_launcher_restarts_a_dead_server(cluster):
 
 
 def test_distributed_evaluation_is_the_local_one(cluster, server, tmp_path):
-    torch = pytest.importorskip("torch")
+    import torch
+
+    from hcg.config import load
     from hcg.distributed.evaluate import ray_runner
     from hcg.train.config import load
     from hcg.train.dagger import torch_threads
     from hcg.eval.evaluate import evaluate
-    from hcg.train.networks import save_networks, seeded_networks
+    from hcg.models.networks import save_networks, seeded_networks
+    from hcg.runtime import torch_threads
 
     config = load(
         "cpu-small",
@@ -299,10 +302,11 @@ def test_distributed_evaluation_is_the_local_one(cluster, server, tmp_path):
 
 
 def test_online_training_with_actors_on_both_nodes(cluster, tmp_path):
-    torch = pytest.importorskip("torch")
+    import torch
+
+    from hcg.config import load
     from hcg.distributed.online import train_online_on_ray
-    from hcg.train.config import load
-    from hcg.train.networks import save_networks, seeded_networks
+    from hcg.models.networks import save_networks, seeded_networks
 
     config = load(
         "cpu-small",

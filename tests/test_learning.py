@@ -11,15 +11,15 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import hcg  # noqa: E402
-from hcg.data.collect import collect  # noqa: E402
-from hcg.train import config as cfg  # noqa: E402
+from hcg import config as cfg  # noqa: E402
 from hcg.agent.agent import Agent  # noqa: E402
 from hcg.train.dagger import torch_threads  # noqa: E402
 from hcg.eval.evaluate import evaluate  # noqa: E402
 from hcg.eval.report import read_episodes  # noqa: E402
 from hcg.eval.spread import latent_spread  # noqa: E402
 from hcg.eval.stats import mcnemar_exact  # noqa: E402
-from hcg.train.networks import load_networks  # noqa: E402
+from hcg.models.networks import load_networks  # noqa: E402
+from hcg.runtime import torch_threads  # noqa: E402
 from hcg.train.offline import train_offline  # noqa: E402
 
 SCENES_PER_COUNT = 20  # x obstacle counts 3-7: 100 episodes per row

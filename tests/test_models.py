@@ -13,7 +13,6 @@ import pytest
 import torch
 import torch.nn.functional as F  # noqa: E402
 
-from hcg.models.config import HCGConfig, PointNet2Config  # noqa: E402
 from hcg.models.critic import PlanCritic  # noqa: E402
 from hcg.models.encoder import StateEncoder  # noqa: E402
 from hcg.models.losses import (  # noqa: E402
@@ -48,6 +47,7 @@ from hcg.models.policy import (  # noqa: E402
     target_only_points,
 )
 from hcg.models.sampler import PlanSampler  # noqa: E402
+from hcg.models.sizes import HCGConfig, PointNet2Config  # noqa: E402
 from hcg.poses import rotation_vector  # noqa: E402
 
 B, P, K = 2, 256, 5

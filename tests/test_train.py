@@ -13,13 +13,10 @@ import time
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
-pytest.importorskip("matplotlib")
-
-from hcg.train import config as cfg  # noqa: E402
-from hcg.train.data import load_expert_steps, split_episodes  # noqa: E402
+from hcg import config as cfg  # noqa: E402
 from hcg.eval.stats import wilson_interval  # noqa: E402
-from hcg.train.networks import load_networks, seeded_networks  # noqa: E402
+from hcg.models.networks import load_networks, seeded_networks  # noqa: E402
+from hcg.train.batches import load_expert_steps, split_episodes  # noqa: E402
 from hcg.train.offline import imitation_loss  # noqa: E402
 from hcg.video import read_frames  # noqa: E402
 

@@ -12,11 +12,12 @@ import torch
 
 from hcg.agent.agent import Agent  # noqa: E402
 from hcg.agent.imagine import imagine_latent_plans  # noqa: E402
+from hcg.config import load  # noqa: E402
 from hcg.models.losses import pose6_to_matrix  # noqa: E402
+from hcg.models.networks import seeded_networks  # noqa: E402
 from hcg.models.observation import Observation  # noqa: E402
-from hcg.train.batches import ExpertSteps, resample_plan, split_episodes  # noqa: E402
-from hcg.train.config import load  # noqa: E402
-from hcg.train.networks import seeded_networks  # noqa: E402
+from hcg.models.plan_encoder import resample_plan  # noqa: E402
+from hcg.train.batches import ExpertSteps, split_episodes  # noqa: E402
 from hcg.train.replay import Replay, episode_targets  # noqa: E402
 from hcg.train.runlog import RunLog  # noqa: E402
 
@@ -130,7 +131,7 @@ def test_the_agent_composes_its_actions_since_each_latent(monkeypatch):
 def test_networks_of_an_older_layout_are_refused_with_what_to_do(tmp_path):
     import dataclasses
 
-    from hcg.train.networks import load_networks, save_networks
+    from hcg.models.networks import load_networks, save_networks
 
     config = load("cpu-small").model_config()
     flags = {"plan_poses": not config.plan_poses, "policy_odometry": not config.policy_odometry}
@@ -207,7 +208,7 @@ def test_replay_ring_and_filtered_sampling():
 def test_online_checkpoint_loads_with_weights_only(tmp_path):
     """What the online phase checkpoints (replay, the numpy RNG's state) loads with
     torch.load(weights_only=True), and the RNG carries on where it stopped."""
-    from hcg.train.networks import load_checkpoint, save_atomic
+    from hcg.models.networks import load_checkpoint, save_atomic
 
     replay = Replay(capacity=10, num_points=8, z_dim=4)
     replay.add_episode(episode(6, 1.0))
@@ -360,9 +361,9 @@ def test_eval_may_change_eval_settings_of_a_finished_run_but_nothing_trained(tmp
 
 
 def test_training_batches_carry_the_groups_of_their_own_steps():
-    from hcg.models.config import HCGConfig
     from hcg.models.pointnet2 import sample_groups, unpack_groups
     from hcg.models.policy import target_only_points
+    from hcg.models.sizes import HCGConfig
     from hcg.train.batches import with_groups
 
     config = HCGConfig.cpu_small().encoder

@@ -13,9 +13,9 @@ from pathlib import Path
 import torch
 
 from hcg import seeds
+from hcg.config import TrainConfig
 from hcg.data.collect import collect
 from hcg.eval.evaluate import evaluate
-from hcg.train.config import TrainConfig
 from hcg.train.dagger import train_with_dagger
 from hcg.train.online import train_online
 

@@ -27,13 +27,13 @@ import numpy as np
 import torch
 
 from hcg.agent.modes import mode
+from hcg.config import TrainConfig
 from hcg.models.losses import pose6_to_matrix
+from hcg.models.networks import Networks
 from hcg.models.observation import Observation
+from hcg.models.plan_encoder import resample_plan
 from hcg.models.policy import PolicyOutput
 from hcg.poses import delta_between
-from hcg.train.batches import resample_plan
-from hcg.train.config import TrainConfig
-from hcg.train.networks import Networks
 
 TCP_IN_HAND_M = (0.0, 0.0, 0.1034)  # the grasp centre between the pads, hand frame
 

@@ -41,7 +41,7 @@ class AgentMode:
     option: bool  # G(s) may hand the episode to the single-object policy
     actor: str  # which network acts (ACTORS; ``expert``: the expert's plan tracked, no network)
     networks: str = "trained"  # the run's networks, freshly initialised ones, or none
-    needs: tuple[str, ...] = ()  # the networks it runs (``hcg.train.networks.NAMES``)
+    needs: tuple[str, ...] = ()  # the networks it runs (``hcg.models.networks.NAMES``)
     plans: bool = False  # asks the server's expert for plans while acting
 
     def __post_init__(self) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from hcg.train.config import DEFAULT_PRESET
+from hcg.config import DEFAULT_PRESET
 
 
 def add_ray_args(p: argparse.ArgumentParser, what: str) -> None:

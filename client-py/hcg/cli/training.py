@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from hcg.cli.args import add_address, add_ray_args, add_run_args, ray_summary
-from hcg.train.config import TrainConfig, for_run
+from hcg.config import TrainConfig, for_run
 
 # The train extra (torch) and the ray extra load inside the commands that need them (see
 # hcg/cli/__init__.py): every function-level ``hcg`` import below is one of those.
@@ -37,7 +37,7 @@ def add_commands(sub) -> None:
 
 
 def run_config(args: argparse.Namespace, free: tuple[str, ...] = ()):
-    """The run folder's config (``hcg.train.config.for_run``) with ``--device`` laid over it,
+    """The run folder's config (``hcg.config.for_run``) with ``--device`` laid over it,
     torch's threads set to its ``threads``, and its torch device."""
     from hcg.runtime import pick_device, set_threads
 

@@ -21,13 +21,13 @@ import torch
 
 from hcg import seeds as seed_map
 from hcg.agent.agent import TCP_IN_HAND_M, Agent
+from hcg.config import TrainConfig
 from hcg.diagnose.agreement import agreement_rows, format_rows
 from hcg.eval.runner import eval_env
 from hcg.eval.sets import set_plan
 from hcg.models.losses import pose6_to_matrix
+from hcg.models.networks import Networks
 from hcg.poses import rotation_vector
-from hcg.train.config import TrainConfig
-from hcg.train.networks import Networks
 
 TCP = np.array([*TCP_IN_HAND_M, 1.0])
 

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hcg.config import TrainConfig
 from hcg.diagnose.agreement import agreement_rows, format_rows
+from hcg.models.networks import Networks
 from hcg.models.observation import Observation
 from hcg.train.batches import ExpertSteps, load_expert_steps
-from hcg.train.config import TrainConfig
-from hcg.train.networks import Networks
 
 
 def dataset_folders(run: Path, names: list[str] | None, root: Path | None = None) -> list[Path]:

@@ -28,11 +28,11 @@ import torch
 
 from hcg.agent.agent import agent_rows
 from hcg.agent.modes import check_rows
+from hcg.config import TrainConfig
 from hcg.eval.runner import eval_env, run_episodes
 from hcg.eval.sets import set_plan
 from hcg.eval.stats import mcnemar_exact, wilson_interval
-from hcg.train.config import TrainConfig
-from hcg.train.networks import Networks, seeded_networks
+from hcg.models.networks import Networks, seeded_networks
 
 ROWS = ("expert_plan", "no_option", "sampled", "prior_mean", "oracle_best_of_n")
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import torch
 
+from hcg import config as cfg
+from hcg.models.networks import Networks, load_networks
 from hcg.runtime import set_threads
-from hcg.train import config as cfg
-from hcg.train.networks import Networks, load_networks
 
 
 def load_trained_run(

@@ -15,6 +15,7 @@ from collections.abc import Callable
 import ray
 import torch
 
+from hcg.config import TrainConfig
 from hcg.distributed.cluster import (
     RunStats,
     ServerActor,
@@ -24,9 +25,8 @@ from hcg.distributed.cluster import (
     run_on_actors,
 )
 from hcg.eval.units import EvalUnit, UnitRunner, evaluate_unit
+from hcg.models.networks import Networks
 from hcg.runtime import local_device, set_threads
-from hcg.train.config import TrainConfig
-from hcg.train.networks import Networks
 
 
 def cpu_state(nets: Networks) -> dict:

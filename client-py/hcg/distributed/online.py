@@ -21,6 +21,7 @@ import torch
 
 import hcg
 from hcg.client.errors import HcgError
+from hcg.config import TrainConfig
 from hcg.distributed.cluster import (
     ServerActor,
     actor_class,
@@ -29,9 +30,8 @@ from hcg.distributed.cluster import (
     run_on_actors,
 )
 from hcg.distributed.evaluate import cpu_state
+from hcg.models.networks import Networks
 from hcg.runtime import local_device, set_threads, torch_threads
-from hcg.train.config import TrainConfig
-from hcg.train.networks import Networks
 from hcg.train.online import Acting, OnlineLearning, exploring_agent
 
 LEARNED = ("critic", "classifier")

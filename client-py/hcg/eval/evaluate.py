@@ -18,6 +18,7 @@ import torch
 
 from hcg.agent.agent import agent_rows
 from hcg.agent.modes import row_name
+from hcg.config import TrainConfig
 from hcg.eval.report import EpisodeLogs, read_episodes, write_results, write_set
 from hcg.eval.runner import eval_env
 from hcg.eval.sets import SetPlan, set_plan
@@ -25,9 +26,8 @@ from hcg.eval.spread import draw_latent_plans, latent_spread_summary
 from hcg.eval.summary import summarise_set
 from hcg.eval.units import EvalUnit, UnitRunner, diversity_quota, local_runner
 from hcg.eval.videos import record_row_videos
+from hcg.models.networks import load_networks, seeded_networks
 from hcg.runtime import torch_threads
-from hcg.train.config import TrainConfig
-from hcg.train.networks import load_networks, seeded_networks
 from hcg.train.progress import progress_bar
 
 

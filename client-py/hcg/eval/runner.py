@@ -13,10 +13,10 @@ import numpy as np
 
 import hcg
 from hcg import seeds as seed_map
+from hcg.config import TrainConfig
 from hcg.eval import policy as policies
 from hcg.eval.policy import Policy, PolicyFactory
 from hcg.eval.sets import SetPlan
-from hcg.train.config import TrainConfig
 
 # The env's info key for the number of obstacles a scene really holds, when the server reports
 # one; without it episodes carry the count asked for.

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 from hcg import seeds
 from hcg.agent.modes import check_rows
-from hcg.train.config import TrainConfig
+from hcg.config import TrainConfig
 
 SEED_RUN_STRIDE = seeds.EVAL_RUN_STRIDE
 SEED_COUNT_STRIDE = seeds.EVAL_COUNT_STRIDE

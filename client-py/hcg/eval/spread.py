@@ -15,7 +15,7 @@ from hcg.agent.imagine import imagine_latent_plans
 from hcg.eval.plots import latent_plans
 from hcg.eval.runner import reset_some
 from hcg.eval.sets import SetPlan
-from hcg.train.networks import Networks
+from hcg.models.networks import Networks
 
 
 def _mean_pairwise(x: np.ndarray) -> float:

@@ -13,11 +13,11 @@ from dataclasses import dataclass
 import torch
 
 from hcg.agent.agent import agent_rows
+from hcg.config import TrainConfig
 from hcg.eval.runner import eval_env, run_rows
 from hcg.eval.sets import SetPlan
 from hcg.eval.spread import latent_plan_data, scene_spreads
-from hcg.train.config import TrainConfig
-from hcg.train.networks import Networks
+from hcg.models.networks import Networks
 
 
 def diversity_quota(total: int, counts: Sequence[int]) -> dict[int, int]:

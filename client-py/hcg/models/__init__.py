@@ -1,7 +1,9 @@
 """Torch networks and losses of the HCG method (plain torch, CPU or GPU), one module per network:
 
-- ``config``: their sizes (``HCGConfig``, ``PointNet2Config``; presets ``cpu_small`` and
+- ``sizes``: their sizes (``HCGConfig``, ``PointNet2Config``; presets ``cpu_small`` and
   ``paper``), plain dataclasses without torch;
+- ``networks``: every network of a run in one object (``Networks``), its ``models.pt`` and
+  the training checkpoints;
 - ``observation``: ``Observation``, the batch of points, joints, remaining time and PointNet++
   groups every network reads;
 - ``pointnet2``: the PointNet++ building blocks; ``encoder``: the ``StateEncoder`` each
@@ -13,6 +15,7 @@
 
 Poses (actions, goals) are (B, 6): translation (m) and rotation vector (rad) in the current
 ``ee`` frame. Import from the modules themselves; this package re-exports nothing, so that
-``hcg.models.config`` loads without torch. The rest of ``hcg`` outside ``models``, ``train``,
-``agent``, ``eval`` and ``diagnose`` does not import torch.
+``hcg.models.sizes`` loads without torch (``hcg.config`` names its presets). The rest of
+``hcg`` outside ``models``, ``train``, ``agent``, ``eval`` and ``diagnose`` does not import
+torch.
 """

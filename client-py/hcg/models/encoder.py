@@ -6,10 +6,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from hcg.models.config import HCGConfig
 from hcg.models.layers import normalised_time
 from hcg.models.observation import Observation
 from hcg.models.pointnet2 import Groups, PointNet2Encoder, sample_groups
+from hcg.models.sizes import HCGConfig
 
 
 class StateEncoder(nn.Module):

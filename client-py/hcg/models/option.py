@@ -5,10 +5,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from hcg.models.config import HCGConfig
 from hcg.models.encoder import StateEncoder
 from hcg.models.layers import mlp
 from hcg.models.observation import Observation
+from hcg.models.sizes import HCGConfig
 
 
 class OptionClassifier(nn.Module):

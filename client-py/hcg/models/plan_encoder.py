@@ -4,12 +4,25 @@ as numbers)."""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
-from hcg.models.config import HCGConfig
 from hcg.models.layers import masked_max, mlp
 from hcg.models.pointnet2 import PointwiseMLP
+from hcg.models.sizes import HCGConfig
+
+
+def resample_plan(ee_from_plan: np.ndarray, length: int, k: int) -> tuple[np.ndarray, int]:
+    """The poses the plan encoder reads from a plan of ``length`` poses (one plan, numpy): at
+    most ``k`` of them, evenly spaced, first and last (the grasp) kept; identity-padded to
+    (k, 4, 4)."""
+    out = np.broadcast_to(np.eye(4, dtype=np.float32), (k, 4, 4)).copy()
+    if length == 0:
+        return out, 0
+    pick = np.unique(np.round(np.linspace(0, length - 1, min(length, k))).astype(int))
+    out[: len(pick)] = ee_from_plan[pick]
+    return out, len(pick)
 
 
 def points_in_plan_frames(xyz_ee: torch.Tensor, ee_from_plan: torch.Tensor) -> torch.Tensor:

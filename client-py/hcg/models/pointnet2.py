@@ -15,7 +15,7 @@ import math
 import torch
 from torch import nn
 
-from hcg.models.config import PointNet2Config, SetAbstractionConfig
+from hcg.models.sizes import PointNet2Config, SetAbstractionConfig
 
 
 def square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -9,12 +9,12 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from hcg.models.config import HCGConfig
 from hcg.models.encoder import StateEncoder
 from hcg.models.layers import mlp
 from hcg.models.observation import Observation
 from hcg.models.plan_encoder import PLAN_TRANSLATION_SCALE_M
 from hcg.models.pointnet2 import Groups, gather_points
+from hcg.models.sizes import HCGConfig
 
 POSE_DIM = 6
 

@@ -6,10 +6,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from hcg.models.config import HCGConfig
 from hcg.models.encoder import StateEncoder
 from hcg.models.layers import broadcast_feature, mlp
 from hcg.models.observation import Observation
+from hcg.models.sizes import HCGConfig
 
 
 class PlanSampler(nn.Module):

@@ -12,10 +12,11 @@ import numpy as np
 import torch
 
 from hcg.data import ExpertDataset
-from hcg.models.config import PointNet2Config
 from hcg.models.losses import pose6_to_matrix
+from hcg.models.plan_encoder import resample_plan
 from hcg.models.pointnet2 import pack_groups, sample_groups
 from hcg.models.policy import target_only_points
+from hcg.models.sizes import PointNet2Config
 
 PLAN_FIELDS = ("ee_from_plan", "plan_length")  # gathered from a batch's plan steps
 # The replanning step's state, for the sampler (it proposes latents where the agent replans).
@@ -91,17 +92,6 @@ class ExpertSteps:
         (uniformly, never before the episode's start)."""
         lag = torch.randint(max_lag + 1, idx.shape, generator=generator)
         return idx - torch.minimum(lag, self.step[idx])
-
-
-def resample_plan(ee_from_plan: np.ndarray, length: int, k: int) -> tuple[np.ndarray, int]:
-    """At most ``k`` of the first ``length`` poses, evenly spaced, first and last (the grasp)
-    kept; identity-padded to (k, 4, 4)."""
-    out = np.broadcast_to(np.eye(4, dtype=np.float32), (k, 4, 4)).copy()
-    if length == 0:
-        return out, 0
-    pick = np.unique(np.round(np.linspace(0, length - 1, min(length, k))).astype(int))
-    out[: len(pick)] = ee_from_plan[pick]
-    return out, len(pick)
 
 
 def load_expert_steps(roots: str | Path | list, plan_steps: int) -> ExpertSteps:

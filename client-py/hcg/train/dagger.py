@@ -29,11 +29,11 @@ import torch
 import hcg
 from hcg import seeds as seed_map
 from hcg.agent.agent import Agent
+from hcg.config import TrainConfig
 from hcg.data.dataset import FORMAT, ExpertDatasetWriter
+from hcg.models.networks import load_networks
 from hcg.poses import delta_between
 from hcg.runtime import torch_threads
-from hcg.train.config import TrainConfig
-from hcg.train.networks import load_networks
 from hcg.train.offline import train_offline
 from hcg.train.progress import progress_bar
 

@@ -36,19 +36,19 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from hcg.config import TrainConfig
 from hcg.models.losses import pose_loss, rotation_loss, vae_loss
-from hcg.models.observation import Observation
-from hcg.models.pointnet2 import Groups, unpack_groups
-from hcg.models.policy import STEPS_SCALE, PolicyOutput
-from hcg.train.batches import ExpertSteps, load_expert_steps, split_episodes, with_groups
-from hcg.train.config import TrainConfig
-from hcg.train.networks import (
+from hcg.models.networks import (
     Networks,
     load_checkpoint,
     load_networks,
     save_atomic,
     save_networks,
 )
+from hcg.models.observation import Observation
+from hcg.models.pointnet2 import Groups, unpack_groups
+from hcg.models.policy import STEPS_SCALE, PolicyOutput
+from hcg.train.batches import ExpertSteps, load_expert_steps, split_episodes, with_groups
 from hcg.train.progress import progress_bar
 from hcg.train.runlog import RunLog
 

@@ -24,17 +24,17 @@ import torch.nn.functional as F
 
 import hcg
 from hcg.agent.agent import Agent
+from hcg.config import TrainConfig
 from hcg.models.losses import critic_target, option_loss
-from hcg.models.observation import Observation
-from hcg.runtime import torch_threads
-from hcg.train.config import TrainConfig
-from hcg.train.networks import (
+from hcg.models.networks import (
     Networks,
     load_checkpoint,
     load_networks,
     save_atomic,
     save_networks,
 )
+from hcg.models.observation import Observation
+from hcg.runtime import torch_threads
 from hcg.train.progress import progress_bar
 from hcg.train.replay import Replay, episode_targets
 from hcg.train.runlog import RunLog

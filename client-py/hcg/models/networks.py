@@ -16,12 +16,12 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from hcg.models.config import HCGConfig
 from hcg.models.critic import PlanCritic
 from hcg.models.option import OptionClassifier
 from hcg.models.plan_encoder import PlanEncoder
 from hcg.models.policy import PlanConditionedPolicy, SingleObjectPolicy
 from hcg.models.sampler import PlanSampler
+from hcg.models.sizes import HCGConfig
 
 NAMES = ("plan_encoder", "policy", "bc_policy", "sampler", "critic", "classifier", "single")
 

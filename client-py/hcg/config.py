@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hcg.models.config import HCGConfig
+from hcg.models.sizes import HCGConfig
 
 PRESET_DIR = Path(__file__).with_name("configs")
 DEFAULT_PRESET = "cpu-small"
