@@ -41,7 +41,7 @@ from hcg.models.pointnet2 import (  # noqa: E402
     sample_groups,
     unpack_groups,
 )
-from hcg.models.policy import (  # noqa: E402
+from hcg.models.policies import (  # noqa: E402
     PlanConditionedPolicy,
     SingleObjectPolicy,
     target_only_points,

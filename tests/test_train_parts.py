@@ -362,7 +362,7 @@ def test_eval_may_change_eval_settings_of_a_finished_run_but_nothing_trained(tmp
 
 def test_training_batches_carry_the_groups_of_their_own_steps():
     from hcg.models.pointnet2 import sample_groups, unpack_groups
-    from hcg.models.policy import target_only_points
+    from hcg.models.policies import target_only_points
     from hcg.models.sizes import HCGConfig
     from hcg.train.batches import with_groups
 

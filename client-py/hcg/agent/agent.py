@@ -32,7 +32,7 @@ from hcg.models.losses import pose6_to_matrix
 from hcg.models.networks import Networks
 from hcg.models.observation import Observation
 from hcg.models.plan_encoder import resample_plan
-from hcg.models.policy import PolicyOutput
+from hcg.models.policies import PolicyOutput
 from hcg.poses import delta_between
 
 TCP_IN_HAND_M = (0.0, 0.0, 0.1034)  # the grasp centre between the pads, hand frame

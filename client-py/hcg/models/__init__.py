@@ -8,7 +8,7 @@
   groups every network reads;
 - ``pointnet2``: the PointNet++ building blocks; ``encoder``: the ``StateEncoder`` each
   network owns;
-- ``plan_encoder`` (plan -> z), ``policy`` (the plan-conditioned and single-object policies,
+- ``plan_encoder`` (plan -> z), ``policies`` (the plan-conditioned and single-object policies,
   ``PolicyOutput``), ``sampler`` (the conditional VAE plan sampler), ``critic`` (twin Q(s, z)),
   ``option`` (the option classifier G(s));
 - ``layers``: pieces they share; ``losses``: the losses and targets.

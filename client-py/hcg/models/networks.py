@@ -19,7 +19,7 @@ from torch import nn
 from hcg.models.critic import PlanCritic
 from hcg.models.option import OptionClassifier
 from hcg.models.plan_encoder import PlanEncoder
-from hcg.models.policy import PlanConditionedPolicy, SingleObjectPolicy
+from hcg.models.policies import PlanConditionedPolicy, SingleObjectPolicy
 from hcg.models.sampler import PlanSampler
 from hcg.models.sizes import HCGConfig
 

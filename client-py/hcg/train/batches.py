@@ -15,7 +15,7 @@ from hcg.data import ExpertDataset
 from hcg.models.losses import pose6_to_matrix
 from hcg.models.plan_encoder import resample_plan
 from hcg.models.pointnet2 import pack_groups, sample_groups
-from hcg.models.policy import target_only_points
+from hcg.models.policies import target_only_points
 from hcg.models.sizes import PointNet2Config
 
 PLAN_FIELDS = ("ee_from_plan", "plan_length")  # gathered from a batch's plan steps

@@ -47,7 +47,7 @@ from hcg.models.networks import (
 )
 from hcg.models.observation import Observation
 from hcg.models.pointnet2 import Groups, unpack_groups
-from hcg.models.policy import STEPS_SCALE, PolicyOutput
+from hcg.models.policies import STEPS_SCALE, PolicyOutput
 from hcg.train.batches import ExpertSteps, load_expert_steps, split_episodes, with_groups
 from hcg.train.progress import progress_bar
 from hcg.train.runlog import RunLog
