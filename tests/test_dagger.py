@@ -16,7 +16,6 @@ from hcg import config as cfg  # noqa: E402
 from hcg.data import ExpertDataset  # noqa: E402
 from hcg.models.networks import save_networks, seeded_networks  # noqa: E402
 from hcg.train.dagger import acting_modes, dagger_round, expert_label  # noqa: E402
-from hcg.train.networks import save_networks, seeded_networks  # noqa: E402
 
 
 @pytest.fixture
