@@ -251,8 +251,6 @@ def test_distributed_evaluation_is_the_local_one(cluster, server, tmp_path):
 
     from hcg.config import load
     from hcg.distributed.evaluate import ray_runner
-    from hcg.train.config import load
-    from hcg.train.dagger import torch_threads
     from hcg.eval.evaluate import evaluate
     from hcg.models.networks import save_networks, seeded_networks
     from hcg.runtime import torch_threads
