@@ -13,6 +13,7 @@ torch = pytest.importorskip("torch")
 import hcg  # noqa: E402
 from hcg import config as cfg  # noqa: E402
 from hcg.agent.agent import Agent  # noqa: E402
+from hcg.data.collect import collect  # noqa: E402
 from hcg.eval.evaluate import evaluate  # noqa: E402
 from hcg.eval.report import read_episodes  # noqa: E402
 from hcg.eval.spread import latent_spread  # noqa: E402
