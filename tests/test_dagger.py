@@ -1,21 +1,27 @@
 """DAgger against the real server: a round stores the states the learner visited, each labelled
-with exactly the plan the server's expert makes from that state (checked by replaying the
-stored actions on the same scene and asking the expert again), in the dataset format, with
-its provenance, and resumably."""
+with exactly the plan the server's expert makes from that state, in the dataset format, with
+its provenance, and resumably. The check replays every action the round sent (recorded at the
+env, unlabelled steps included) on the same scene, asks the server's Plan at every step, as
+the round does, and compares each stored label with that plan's own fields (the server's
+actions, poses and grasp), not with the round's labelling function; a step the round did not
+store must be one where the expert found no plan; every stored step is compared."""
 
 from __future__ import annotations
 
 import json
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 import hcg  # noqa: E402
 from hcg import config as cfg  # noqa: E402
 from hcg.data import ExpertDataset  # noqa: E402
+from hcg.envs.vector import HcgVectorEnv  # noqa: E402
 from hcg.models.networks import save_networks, seeded_networks  # noqa: E402
-from hcg.train.dagger import acting_modes, dagger_round, expert_label  # noqa: E402
+from hcg.train.dagger import acting_modes, dagger_round  # noqa: E402
 
 
 @pytest.fixture
@@ -41,45 +47,130 @@ def tiny_run(tmp_path):
     return run, config
 
 
-def replay_and_compare(address, config, kind, episode, **corridor) -> int:
-    """Replays ``episode``'s executed actions on its scene; at each stored step the expert's
-    plan from the replayed state (with the approach ``corridor``) must give the stored labels.
-    Returns the steps compared."""
+# A plan's budget far beyond what one takes (the planner stops at its goal and iteration counts
+# first): the round's labels and the replay's plans cannot depend on the machine's load.
+BUDGET_S = 30.0
+
+
+@contextmanager
+def recorded(monkeypatch):
+    """While a round runs: every (action, grasp) its envs are sent, per scene seed, up to the
+    end of that seed's episode (steps the round stored no label for included), and every plan
+    asked with BUDGET_S unless the caller gave a budget."""
+    executed: dict[int, list[tuple[np.ndarray, bool]]] = {}
+    rows: list[int | None] = []  # the seed each env row is running, None once it ended
+    reset, step, plan = HcgVectorEnv.reset, HcgVectorEnv.step, HcgVectorEnv.expert_plan
+
+    def on_reset(self, *, seed=None, options=None):
+        assert options is None and isinstance(seed, list), "the round resets every env by seed"
+        rows[:] = [int(s) for s in seed]
+        for s in rows:
+            executed[s] = []
+        return reset(self, seed=seed, options=options)
+
+    def on_step(self, actions, grasp=None):
+        sent = np.array(actions, np.float32)
+        asked = np.zeros(len(sent), bool) if grasp is None else np.array(grasp, bool)
+        out = step(self, actions, grasp=grasp)
+        ended = out[2] | out[3]
+        for i, s in enumerate(rows):
+            if s is not None:
+                executed[s].append((sent[i], bool(asked[i])))
+                if ended[i]:
+                    rows[i] = None
+        return out
+
+    def on_plan(self, env_ids=None, time_budget_s=None, **corridor):
+        budget = BUDGET_S if time_budget_s is None else time_budget_s
+        return plan(self, env_ids, time_budget_s=budget, **corridor)
+
+    with monkeypatch.context() as m:
+        m.setattr(HcgVectorEnv, "reset", on_reset)
+        m.setattr(HcgVectorEnv, "step", on_step)
+        m.setattr(HcgVectorEnv, "expert_plan", on_plan)
+        yield executed
+
+
+def assert_labels_are_the_plan(episode, t: int, world_from_ee: np.ndarray, plan: dict) -> None:
+    """Stored step ``t``'s labels against the plan's own fields, each taken into the hand's
+    frame here (numpy and scipy, not the round's labelling code): its poses, the move to the
+    first of them (none: grasp now) and its grasp pose."""
+    hands = np.asarray(plan["world_from_hand"], np.float64).reshape(-1, 4, 4)
+    k = len(hands)
+    assert int(episode["plan_length"][t]) == k, t
+    assert bool(episode["expert_grasp"][t]) == (k == 0), t
+    ee_from_world = np.linalg.inv(world_from_ee)
+    np.testing.assert_allclose(
+        episode["ee_from_plan"][t][:k], ee_from_world @ hands, atol=1e-5, err_msg=str(t)
+    )
+    action = np.asarray(episode["expert_action"][t], np.float64)
+    if k == 0:
+        np.testing.assert_array_equal(action, np.zeros(6))
+    else:
+        assert_move(action, ee_from_world @ hands[0], t)
+    assert_move(episode["expert_goal"][t], ee_from_world @ np.asarray(plan["world_from_grasp"]), t)
+
+
+def assert_move(move, ee_from_target: np.ndarray, t: int) -> None:
+    """``move`` (translation, rotation vector in the ``ee`` frame) reaches ``ee_from_target``."""
+    move = np.asarray(move, np.float64)
+    np.testing.assert_allclose(move[:3], ee_from_target[:3, 3], atol=1e-5, err_msg=str(t))
+    turn = Rotation.from_rotvec(move[3:]).as_matrix()
+    np.testing.assert_allclose(turn, ee_from_target[:3, :3], atol=1e-5, err_msg=str(t))
+
+
+def replay_and_compare(address, config, kind, episode, executed, **corridor) -> int:
+    """Replays the round's ``executed`` actions on ``episode``'s scene; at every step the
+    server's plan from the replayed state (with the approach ``corridor``) must be the stored
+    labels where the round stored a step, and must be "no plan" where it did not. Returns the
+    stored steps compared, which must be all of them."""
     env = hcg.make_vec(address, 1, seed=0, **config.scene_options(single=kind == "single"))
+    stored = len(episode["remaining"])
+    compared = 0
     try:
         obs, info = env.reset(seed=[int(episode["scene_seed"])])
-        compared = 0
-        for t in range(len(episode["remaining"])):
-            if int(obs["remaining"][0]) != int(episode["remaining"][t]):
-                break  # a step without a plan was executed but not stored: stop here
-            np.testing.assert_array_equal(obs["points"][0], episode["points"][t])
-            # A generous budget: the plan is the same however long the search may take, and
-            # a loaded machine must not make the replay miss the plan the round found.
-            plan = env.expert_plan(time_budget_s=5.0, **corridor)[0]
-            assert plan["found"]
-            label = expert_label(np.asarray(info["world_from_ee"][0]), plan)
-            np.testing.assert_allclose(
-                episode["expert_action"][t], label["expert_action"], atol=1e-6
-            )
-            np.testing.assert_allclose(episode["expert_goal"][t], label["expert_goal"], atol=1e-6)
-            assert bool(episode["expert_grasp"][t]) == label["expert_grasp"]
-            k = int(episode["plan_length"][t])
-            assert k == label["plan_length"]
-            np.testing.assert_allclose(
-                episode["ee_from_plan"][t][:k], label["ee_from_plan"], atol=1e-5
-            )
-            compared += 1
-            obs, _, term, trunc, info = env.step(episode["executed_action"][t][None])
-            if term[0] or trunc[0]:
-                break
-        return compared
+        for t, (action, grasp) in enumerate(executed):
+            plan = env.expert_plan(time_budget_s=BUDGET_S, **corridor)[0]
+            here = int(obs["remaining"][0])
+            if compared < stored and here == int(episode["remaining"][compared]):
+                np.testing.assert_array_equal(obs["points"][0], episode["points"][compared])
+                assert plan["found"], (t, plan["failure"])
+                assert_labels_are_the_plan(
+                    episode, compared, np.asarray(info["world_from_ee"][0], np.float64), plan
+                )
+                np.testing.assert_array_equal(episode["executed_action"][compared], action)
+                compared += 1
+            else:
+                assert not plan["found"], f"step {t}: the expert plans here, the round stored none"
+            obs, _, term, trunc, info = env.step(action[None], grasp=np.array([grasp]))
+        assert term[0] or trunc[0], "the replayed episode did not end where the round's did"
     finally:
         env.close()
+    assert compared == stored, (compared, stored)
+    return compared
 
 
-def test_dagger_round_labels_are_the_experts_plans(server, tiny_run):
+def compare_round(address, config, kind, data, executed, **corridor) -> int:
+    """Every stored step of every stored episode compared; returns how many."""
+    compared = sum(
+        replay_and_compare(
+            address,
+            config,
+            kind,
+            data.episode(i),
+            executed[int(data.episode(i)["scene_seed"])],
+            **corridor,
+        )
+        for i in range(len(data))
+    )
+    assert compared == sum(len(data.episode(i)["remaining"]) for i in range(len(data)))
+    return compared
+
+
+def test_dagger_round_labels_are_the_experts_plans(server, tiny_run, monkeypatch):
     run, config = tiny_run
-    out = dagger_round(server.address, run, config, torch.device("cpu"), "clutter", 1, False)
+    with recorded(monkeypatch) as executed:
+        out = dagger_round(server.address, run, config, torch.device("cpu"), "clutter", 1, False)
     meta = json.loads((out / "meta.json").read_text())
     assert meta["source"] == "dagger" and meta["rollout"]["round"] == 1
     assert meta["rollout"]["acting"] == "expert_plan"
@@ -89,11 +180,7 @@ def test_dagger_round_labels_are_the_experts_plans(server, tiny_run):
     index = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     assert sorted(e["scene_seed"] for e in index) == [2_100_000, 2_100_001, 2_100_002]
     assert len(data) >= 1
-    compared = sum(
-        replay_and_compare(server.address, config, "clutter", data.episode(i))
-        for i in range(len(data))
-    )
-    assert compared >= 3
+    assert compare_round(server.address, config, "clutter", data, executed) >= 3
     # The learner's own actions were executed, not the expert's.
     ep = data.episode(0)
     assert not np.allclose(ep["executed_action"], ep["expert_action"])
@@ -103,18 +190,15 @@ def test_dagger_round_labels_are_the_experts_plans(server, tiny_run):
     assert (out / "episodes.jsonl").read_text() == lines
 
 
-def test_widened_corridor_labels_are_the_widened_experts_plans(server, tiny_run):
+def test_widened_corridor_labels_are_the_widened_experts_plans(server, tiny_run, monkeypatch):
     run, _ = tiny_run
     corridor = {"approach_rad": 0.6, "approach_lateral_m": 0.04}
     config = cfg.load(run / "config.json", [f"dagger.{k}={v}" for k, v in corridor.items()])
-    out = dagger_round(server.address, run, config, torch.device("cpu"), "clutter", 1, False)
+    with recorded(monkeypatch) as executed:
+        out = dagger_round(server.address, run, config, torch.device("cpu"), "clutter", 1, False)
     assert json.loads((out / "meta.json").read_text())["rollout"]["corridor"] == corridor
     data = ExpertDataset(out)
-    compared = sum(
-        replay_and_compare(server.address, config, "clutter", data.episode(i), **corridor)
-        for i in range(len(data))
-    )
-    assert compared >= 3
+    assert compare_round(server.address, config, "clutter", data, executed, **corridor) >= 3
 
 
 def test_single_object_round_has_no_obstacles(server, tiny_run):
@@ -129,7 +213,9 @@ def test_single_object_round_has_no_obstacles(server, tiny_run):
     assert (ep["points"][..., 3] < 0.5).all()  # every point is on the target
 
 
-def test_sampled_episodes_are_spread_over_the_round_and_labelled_alike(server, tiny_run):
+def test_sampled_episodes_are_spread_over_the_round_and_labelled_alike(
+    server, tiny_run, monkeypatch
+):
     run, config = tiny_run
     seeds = list(range(128))
     quarter = cfg.load("cpu-small", ["dagger.sampled_fraction=0.25"])
@@ -145,7 +231,8 @@ def test_sampled_episodes_are_spread_over_the_round_and_labelled_alike(server, t
     # A round with the sampler acting on the second of its 3 episodes: each episode's mode is in
     # the index, and the sampled one's labels are still the expert's plans from its states.
     config.dagger.sampled_fraction = 0.5
-    out = dagger_round(server.address, run, config, torch.device("cpu"), "clutter", 2, False)
+    with recorded(monkeypatch) as executed:
+        out = dagger_round(server.address, run, config, torch.device("cpu"), "clutter", 2, False)
     index = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     assert {e["scene_seed"]: e["acting"] for e in index} == {
         2_200_000: "expert_plan",
@@ -156,5 +243,5 @@ def test_sampled_episodes_are_spread_over_the_round_and_labelled_alike(server, t
     data = ExpertDataset(out)
     sampled = [i for i in range(len(data)) if data.episode(i)["scene_seed"] == 2_200_001]
     assert sampled, "the sampled episode stored no labelled state"
-    ep = data.episode(sampled[0])
-    assert replay_and_compare(server.address, config, "clutter", ep) >= 1
+    # Every episode's labels, the sampled one's among them.
+    assert compare_round(server.address, config, "clutter", data, executed) >= len(sampled)
