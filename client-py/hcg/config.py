@@ -93,7 +93,7 @@ class DaggerConfig:
     # The labelling expert's approach corridor (None: the server's 0.25 rad, 0.025 m): from a
     # hand inside it the expert goes straight on to the grasp, from outside back to the
     # standoff. The learned policy's near-target states sit mostly outside the default one,
-    # so their labels say "back off" where the demonstrations say "on" (README, run P).
+    # so their labels say "back off" where the demonstrations say "on" (docs/experiments/cpu-small.md#run-p).
     approach_rad: float | None = None
     approach_lateral_m: float | None = None
     threads: int = 1  # torch threads while the server simulates and plans beside it
@@ -117,7 +117,7 @@ class OnlineConfig:
     # c ~ N(0, latent_scale^2 I), or m(s) + latent_scale s(s) eps with a learned prior (the
     # model option ``sampler_learned_prior``, on in cpu-small); the online phase's exploring
     # actors and the critic's target keep the prior's unit scale, so the critic learns about
-    # all the sampler proposes (1.0: the paper's; README, "Where HCG loses to its plan").
+    # all the sampler proposes (1.0: the paper's; docs/reports/diagnostics.md#the-draws).
     latent_scale: float = 1.0
     random_latent_prob: float = 0.1
     option_threshold: float = 0.7

@@ -88,7 +88,7 @@ class HCGConfig:
     # Does the plan encoder's head also read each plan pose itself (``plan_pose_features``)?
     # Without them the poses reach z only through the moved clouds, each max-pooled, and at
     # cpu_small's 64 plan points a trained policy's turn toward the grasp came out nearly
-    # unrelated to its expert's (README, "What the plan latent failed to carry").
+    # unrelated to its expert's (docs/reports/diagnostics.md#plan-latent).
     plan_poses: bool = False
     # Does the plan-conditioned policy read how the hand moved since its latent was chosen
     # (``hand_motion_features``)? The latent is held up to ``replan_every`` - 1 steps and
@@ -104,7 +104,7 @@ class HCGConfig:
     # encoder? Off, the prior head reads detached features and learns only where the features
     # the ELBO and L_traj shaped put the plans; on, the features also learn to tell from the
     # state where the expert's plan lies (the encoder is shared as in a conditional VAE; the
-    # posterior itself stays held fixed in the fit). Tried as run X (README): it cost both the
+    # posterior itself stays held fixed in the fit). Tried (docs/experiments/cpu-small.md#run-x): it cost both the
     # hierarchy and the plan-conditioned policy on validation, so it stays off.
     sampler_prior_grad: bool = False
 
@@ -119,7 +119,7 @@ class HCGConfig:
     @classmethod
     def cpu_small(cls) -> HCGConfig:
         """Narrow networks for 512-point clouds, fast enough for CPU tests and smoke runs; the
-        plan encoder reads its plan poses and the policy its hand motion (README)."""
+        plan encoder reads its plan poses and the policy its hand motion (docs/experiments/cpu-small.md#run-k)."""
         return cls(
             encoder=PointNet2Config.cpu_small(),
             num_points=512,
