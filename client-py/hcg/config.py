@@ -93,7 +93,8 @@ class DaggerConfig:
     # The labelling expert's approach corridor (None: the server's 0.25 rad, 0.025 m): from a
     # hand inside it the expert goes straight on to the grasp, from outside back to the
     # standoff. The learned policy's near-target states sit mostly outside the default one,
-    # so their labels say "back off" where the demonstrations say "on" (docs/experiments/cpu-small.md#run-p).
+    # so their labels say "back off" where the demonstrations say "on"
+    # (docs/experiments/cpu-small.md#run-p).
     approach_rad: float | None = None
     approach_lateral_m: float | None = None
     threads: int = 1  # torch threads while the server simulates and plans beside it

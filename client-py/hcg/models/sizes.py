@@ -104,8 +104,8 @@ class HCGConfig:
     # encoder? Off, the prior head reads detached features and learns only where the features
     # the ELBO and L_traj shaped put the plans; on, the features also learn to tell from the
     # state where the expert's plan lies (the encoder is shared as in a conditional VAE; the
-    # posterior itself stays held fixed in the fit). Tried (docs/experiments/cpu-small.md#run-x): it cost both the
-    # hierarchy and the plan-conditioned policy on validation, so it stays off.
+    # posterior itself stays held fixed in the fit). Tried (docs/experiments/cpu-small.md#run-x):
+    # it cost both the hierarchy and the plan-conditioned policy on validation, so it stays off.
     sampler_prior_grad: bool = False
 
     @classmethod
@@ -119,7 +119,8 @@ class HCGConfig:
     @classmethod
     def cpu_small(cls) -> HCGConfig:
         """Narrow networks for 512-point clouds, fast enough for CPU tests and smoke runs; the
-        plan encoder reads its plan poses and the policy its hand motion (docs/experiments/cpu-small.md#run-k)."""
+        plan encoder reads its plan poses and the policy its hand motion
+        (docs/experiments/cpu-small.md#run-k)."""
         return cls(
             encoder=PointNet2Config.cpu_small(),
             num_points=512,
