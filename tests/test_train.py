@@ -10,8 +10,10 @@ import subprocess
 import sys
 import time
 
+import matplotlib  # noqa: F401  (the train extra; setup.sh installs it)
 import numpy as np
 import pytest
+import torch
 
 from hcg import config as cfg  # noqa: E402
 from hcg.eval.stats import wilson_interval  # noqa: E402
@@ -167,7 +169,7 @@ def test_train_resume_and_evaluate(server, datasets, tmp_path):
     while not ckpt.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.2)
     proc.kill()
-    proc.wait()
+    proc.wait(timeout=30)
     assert ckpt.exists(), "no checkpoint before the kill"
     first_step = torch.load(ckpt, weights_only=True)["step"]
     assert first_step < 160
