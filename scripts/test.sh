@@ -13,13 +13,13 @@ status=0
 BUF="${HCG_BUF_DIR:-$ROOT/.deps/buf}/node_modules/.bin/buf"
 # The quick checks first: a finding fails the run but does not stop the tests.
 "$BUF" lint || status=1
-"$BUF" breaking --against releases/proto/v0.1.0 || status=1
+"$BUF" breaking --against releases/proto/v0.2.0 || status=1
 cargo fmt --all --check || status=1
-cargo clippy --workspace --all-targets --quiet -- -D warnings || status=1
+cargo clippy --workspace --all-targets --locked --quiet -- -D warnings || status=1
 .venv/bin/ruff check --quiet client-py tests benchmarks scripts || status=1
 .venv/bin/ruff format --check --quiet client-py tests benchmarks scripts || status=1
-cargo test --workspace --no-fail-fast "$@" || status=1
-cargo build --release -p hcg-server
+cargo test --workspace --locked --no-fail-fast "$@" || status=1
+cargo build --release -p hcg-server --locked
 # pytest's exit code 5 means it collected no test: a broken suite, not a pass.
 .venv/bin/python -m pytest tests -q -ra || { rc=$?; [ "$rc" -eq 5 ] && echo "[test] pytest collected no tests" >&2; status=1; }
 exit "$status"

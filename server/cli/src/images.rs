@@ -5,7 +5,7 @@ use std::io::{BufWriter, Write};
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use hcg_core::camera::{Frame, Label};
+use hcg_core::render::{Frame, Label};
 
 pub fn write_png_rgb(path: &Path, size: u32, rgb: &[u8]) -> Result<()> {
     let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;

@@ -188,7 +188,7 @@ fn env_config(cli: &Cli) -> Result<EnvConfig> {
 
 fn main() -> Result<()> {
     // SAFETY: first thing in main, before any thread (tokio, rayon, log drains) is spawned.
-    unsafe { hcg_core::camera::prefer_rasterizing_in_place() };
+    unsafe { hcg_core::render::prefer_rasterizing_in_place() };
     let cli = Cli::parse();
     let env = env_config(&cli)?;
     match cli.command {

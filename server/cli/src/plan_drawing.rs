@@ -2,15 +2,20 @@
 //! gripper at every step's pose (blue to green along the plan) and at the grasp (red).
 
 use hcg_core::camera::Intrinsics;
+use hcg_core::hand::{FINGER_OPEN_M, FINGER_ROOT_Z_M, FINGER_TIP_Z_M, TCP_IN_HAND_M};
 use nalgebra::{Isometry3, Point3};
 
-/// The open gripper as line segments in the hand frame: stem, palm bar, two fingers.
-const GRIPPER_LINES: [([f64; 3], [f64; 3]); 4] = [
-    ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0584]),
-    ([0.0, -0.04, 0.0584], [0.0, 0.04, 0.0584]),
-    ([0.0, -0.04, 0.0584], [0.0, -0.04, 0.113]),
-    ([0.0, 0.04, 0.0584], [0.0, 0.04, 0.113]),
-];
+/// The open gripper as line segments in the hand frame: stem, palm bar, two fingers (along the
+/// pads' inner faces).
+const GRIPPER_LINES: [([f64; 3], [f64; 3]); 4] = {
+    let (y, root, tip) = (FINGER_OPEN_M, FINGER_ROOT_Z_M, FINGER_TIP_Z_M);
+    [
+        ([0.0, 0.0, 0.0], [0.0, 0.0, root]),
+        ([0.0, -y, root], [0.0, y, root]),
+        ([0.0, -y, root], [0.0, -y, tip]),
+        ([0.0, y, root], [0.0, y, tip]),
+    ]
+};
 
 pub struct Canvas<'a> {
     pub rgb: &'a mut [u8],
@@ -65,7 +70,7 @@ impl Canvas<'_> {
         poses: &[Isometry3<f64>],
         grasp: &Isometry3<f64>,
     ) {
-        let tcp = |p: &Isometry3<f64>| p * Point3::from(hcg_core::robot::TCP_IN_HAND_M);
+        let tcp = |p: &Isometry3<f64>| p * Point3::from(TCP_IN_HAND_M);
         let mut last = tcp(start);
         for p in poses {
             let next = tcp(p);

@@ -24,6 +24,7 @@ use crate::service::options::Limits;
 use crate::service::oversize::OversizeAsExhausted;
 use crate::service::proto::simulator_service_server::SimulatorServiceServer;
 use crate::service::registry::Registry;
+use crate::service::runner::PoolRunner;
 use crate::service::simulator::SimulatorService;
 use crate::service::teardown::{self, LivePools};
 
@@ -246,12 +247,17 @@ pub fn run(defaults: EnvConfig, args: ServeArgs) -> Result<()> {
         .build()
         .context("building the simulation thread pool")?;
     let live = Arc::new(LivePools::default());
+    let registry = Arc::new(Registry::new(args.limits.clone()));
+    let runner = PoolRunner::new(
+        registry.clone(),
+        threads,
+        hcg_core::deps_dir(),
+        live.clone(),
+    );
     let service = Arc::new(SimulatorService {
-        registry: Arc::new(Registry::new(args.limits.clone())),
-        threads: Arc::new(threads),
+        registry,
+        runner,
         defaults,
-        deps_dir: hcg_core::deps_dir(),
-        live: live.clone(),
     });
     // The async runtime only moves bytes; two threads keep it off the simulation's cores.
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -292,8 +298,8 @@ async fn serve(service: Arc<SimulatorService>, args: &ServeArgs) -> Result<()> {
             let mut interval = tokio::time::interval(tick);
             loop {
                 tokio::select! {
-                    Some(conn) = closed_rx.recv() => service.connection_closed(&conn),
-                    _ = interval.tick() => service.reap_idle(),
+                    Some(conn) = closed_rx.recv() => service.runner.connection_closed(&conn),
+                    _ = interval.tick() => service.runner.reap_idle(),
                 }
             }
         })
@@ -301,7 +307,7 @@ async fn serve(service: Arc<SimulatorService>, args: &ServeArgs) -> Result<()> {
     let limits = &args.limits;
     tracing::info!(
         address = %local,
-        threads = service.threads.current_num_threads(),
+        threads = service.runner.num_threads(),
         max_envs_per_pool = limits.max_envs_per_pool,
         max_envs_total = limits.max_envs_total,
         max_reply_mb = mb(limits.bytes.max_reply_bytes),
@@ -395,7 +401,7 @@ async fn serve(service: Arc<SimulatorService>, args: &ServeArgs) -> Result<()> {
         _ = forced => tracing::warn!(grace_s = grace.as_secs_f64(), "streams still open after the grace period; stopping anyway"),
     }
     housekeeping.abort();
-    let pools = service.close_all();
+    let pools = service.runner.close_all();
     tracing::info!(pools, "stopped");
     Ok(())
 }

@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::CoreError;
 use crate::objects::{ObjectSet, Split};
+use crate::render::FramePass;
 
 /// Everything that defines one env's task.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -53,11 +54,12 @@ pub struct EnvConfig {
     /// Smallest number of target pixels in the first view for a scene to be kept, for a
     /// 224 x 224 image; other sizes scale it with the image area (`min_target_pixels_scaled`).
     pub min_target_pixels: usize,
-    /// Depth + labels frames hold every pixel as drawn (true), or only the pixels the cloud
-    /// reads exact (false: the table and floor are left out of the pass, 0.1-0.3 ms of a
-    /// frame's 1.4 ms here, and their pixels carry no depth; a frame where an object's pixel
-    /// ties in depth with the table is drawn whole). For pools that stream no depth or labels
-    /// images.
+    /// Depth + labels frames hold every pixel as drawn (true: `FramePass::Whole`), or only the
+    /// pixels the cloud reads exact (false: `FramePass::CloudOnly`, the table and floor left
+    /// out of the pass, 0.1-0.3 ms of a frame's 1.4 ms here, and their pixels carry no depth; a
+    /// frame where an object's pixel ties in depth with the table is drawn whole). False is for
+    /// pools that stream no depth or labels images. (The name is the config files' and the
+    /// CLI's `--full-frames`; in the code the mode is the cloud-only pass.)
     pub full_frames: bool,
 }
 
@@ -91,6 +93,15 @@ impl Default for EnvConfig {
 }
 
 impl EnvConfig {
+    /// The pass every depth + labels frame of the env is drawn in (`full_frames`).
+    pub fn frame_pass(&self) -> FramePass {
+        if self.full_frames {
+            FramePass::Whole
+        } else {
+            FramePass::CloudOnly
+        }
+    }
+
     /// `min_target_pixels` for this image size (at least 1).
     pub fn min_target_pixels_scaled(&self) -> usize {
         let area = (self.image_size as f64 / 224.0).powi(2);

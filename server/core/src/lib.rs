@@ -4,6 +4,12 @@
 //!
 //! Frames: `world` is the robot base (z up, x forward); `ee` is the Panda hand (z toward the
 //! fingers, y along finger motion); `camera` follows OpenCV (z forward, x right, y down).
+//!
+//! Where things live: `env` (one episode) over `robot` (joints, IK), `hand` (the Panda hand's
+//! geometry, the one home of its numbers), `mjcf` and `scene` (building a scene), `camera`
+//! (intrinsics and poses), `render` (drawing frames), `cloud` and `fps` (the observation);
+//! `pool` steps many envs; `expert` plans above them. `tests/module_cycles.rs` keeps the
+//! modules free of cycles.
 
 // Joint loops index several parallel arrays (addresses, targets, limits) by joint number.
 #![allow(clippy::needless_range_loop)]
@@ -12,16 +18,16 @@ pub mod camera;
 pub mod cloud;
 pub mod config;
 pub mod contact;
-mod cull;
 pub mod env;
 pub mod episode;
 pub mod error;
 pub mod expert;
+pub mod fps;
+pub mod hand;
 pub mod mjcf;
 pub mod objects;
-mod osmesa;
 pub mod pool;
-mod readback;
+pub mod render;
 pub mod rng;
 pub mod robot;
 pub mod scene;

@@ -6,6 +6,7 @@ use std::fmt::Write;
 use std::path::Path;
 
 use crate::config::EnvConfig;
+use crate::hand::{CAMERA_POS_IN_HAND_M, CAMERA_TILT_DEG};
 use crate::objects::{ObjectModel, Shape};
 
 const PANDA_TEMPLATE: &str = include_str!("../../../assets/mjcf/panda.xml");
@@ -17,11 +18,6 @@ const VISUAL_LINKS: [&str; 9] = [
 pub const TABLE_TOP_Z_M: f64 = 0.0;
 pub const TABLE_CENTER_XY_M: [f64; 2] = [0.5, 0.0];
 pub const TABLE_HALF_XY_M: [f64; 2] = [0.5, 0.6];
-
-/// Wrist camera mount in the hand frame: 6.5 cm to the side of the fingers, 4 cm down the hand,
-/// tilted 15 degrees toward the grasp axis so the space between the fingers is in view.
-pub const CAMERA_POS_IN_HAND_M: [f64; 3] = [0.065, 0.0, 0.04];
-pub const CAMERA_TILT_DEG: f64 = 15.0;
 
 /// Body name of object `i` of a scene (0 is the target).
 pub fn object_body_name(i: usize) -> String {

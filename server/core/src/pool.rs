@@ -9,12 +9,12 @@ use std::sync::Arc;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::camera::Frame;
 use crate::config::EnvConfig;
 use crate::env::{Env, JOINT_DIMS, ObsSlot, check_action};
 use crate::episode::StepInfo;
 use crate::error::CoreError;
 use crate::objects::catalogue;
+use crate::render::Frame;
 use crate::rng::mix_seed;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -367,9 +367,9 @@ impl EnvPool {
         Ok(out)
     }
 
-    /// The depth + labels frames of envs `ids` with every pixel as drawn (`Env::full_frame`).
-    pub fn full_frames(&mut self, ids: &[usize]) -> Result<Vec<Frame>, CoreError> {
-        self.map_envs(ids, |env| env.full_frame())?
+    /// The depth + labels frames of envs `ids` with every pixel as drawn (`Env::whole_frame`).
+    pub fn whole_frames(&mut self, ids: &[usize]) -> Result<Vec<Frame>, CoreError> {
+        self.map_envs(ids, |env| env.whole_frame())?
             .into_iter()
             .collect()
     }

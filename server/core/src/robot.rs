@@ -9,13 +9,11 @@ use mujoco_rs::wrappers::mj_model::traits::ModelType;
 use nalgebra::{Isometry3, Matrix6, SMatrix, Translation3, UnitQuaternion, Vector3, Vector6};
 
 use crate::error::CoreError;
+use crate::hand::FINGER_OPEN_M;
 
 pub const ARM_JOINTS: usize = 7;
-/// The method's default arm pose (radians); fingers open at 0.04 m.
+/// The method's default arm pose (radians); fingers open (`hand::FINGER_OPEN_M`).
 pub const HOME_Q: [f64; ARM_JOINTS] = [0.0, -1.285, 0.0, -2.356, 0.0, 1.571, 0.785];
-pub const FINGER_OPEN_M: f64 = 0.04;
-/// The grasp point between the finger pads, in the hand frame.
-pub const TCP_IN_HAND_M: [f64; 3] = [0.0, 0.0, 0.1034];
 
 /// Robot indices of one compiled model.
 #[derive(Clone, Debug)]

@@ -4,7 +4,8 @@
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
 use crate::env::Env;
-use crate::robot::{TCP_IN_HAND_M, delta_between};
+use crate::hand::TCP_IN_HAND_M;
+use crate::robot::delta_between;
 
 /// Where the scripted hand goes.
 #[derive(Clone, Copy, Debug, PartialEq)]

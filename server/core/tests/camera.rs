@@ -4,7 +4,7 @@ mod common;
 
 use common::env_with;
 use hcg_core::EnvConfig;
-use hcg_core::camera::Label;
+use hcg_core::render::Label;
 use nalgebra::{Point3, Vector3};
 
 #[test]

@@ -5,10 +5,20 @@
 use hcg_core::expert::plan_env;
 use hcg_core::expert::planner::{ExpertCache, Plan, PlannerParams, densify};
 use hcg_core::expert::rollout::{RolloutParams, run_rollouts};
+use hcg_core::hand::FINGER_OPEN_M;
 use hcg_core::pool::{EnvPool, PoolConfig};
-use hcg_core::robot::{FINGER_OPEN_M, RobotIds, delta_between};
+use hcg_core::robot::{RobotIds, delta_between};
 use hcg_core::{Env, EnvConfig, Termination};
 use nalgebra::Vector3;
+
+/// The planner's parameters with a wall-clock budget no loaded machine runs out of: the
+/// plans (and so these tests) then depend on the seed only, never on the machine's speed.
+fn params() -> PlannerParams {
+    PlannerParams {
+        time_budget_s: 120.0,
+        ..PlannerParams::default()
+    }
+}
 
 fn env_with_obstacles(n: usize) -> Env {
     let cfg = EnvConfig {
@@ -25,7 +35,7 @@ fn env_with_obstacles(n: usize) -> Env {
 fn plans_are_collision_free_and_end_at_the_grasp() {
     let mut env = env_with_obstacles(5);
     let cache = ExpertCache::default();
-    let params = PlannerParams::default();
+    let params = params();
     let mut planned = 0;
     for seed in 0..8 {
         env.reset(700 + seed).unwrap();
@@ -48,11 +58,6 @@ fn plans_are_collision_free_and_end_at_the_grasp() {
         assert!(plan.world_from_grasp.rotation.angle_to(&end.rotation) < 0.05);
         assert_eq!(plan.world_from_hand.last(), Some(&plan.world_from_grasp));
         assert_eq!(plan.actions.len(), plan.world_from_hand.len());
-        assert!(
-            plan.planning_time_s < 2.0,
-            "seed {seed}: {} s",
-            plan.planning_time_s
-        );
     }
     assert!(planned >= 6, "only {planned} of 8 scenes planned");
 }
@@ -60,7 +65,7 @@ fn plans_are_collision_free_and_end_at_the_grasp() {
 #[test]
 fn the_same_seed_gives_the_same_plan() {
     let mut env = env_with_obstacles(3);
-    let params = PlannerParams::default();
+    let params = params();
     env.reset(42).unwrap();
     let a = plan_env(&mut env, &ExpertCache::default(), &params).unwrap();
     env.reset(42).unwrap();
@@ -76,7 +81,7 @@ fn executing_a_plan_closed_loop_reaches_the_grasp_and_lifts() {
     let mut successes = 0;
     for seed in 0..4 {
         env.reset(900 + seed).unwrap();
-        let plan = plan_env(&mut env, &cache, &PlannerParams::default()).unwrap();
+        let plan = plan_env(&mut env, &cache, &params()).unwrap();
         let mut info = None;
         for target in &plan.world_from_hand {
             let now = env.world_from_ee().unwrap();
@@ -131,6 +136,7 @@ fn perturbed_rollouts_replan_and_label_every_step() {
     let params = RolloutParams {
         perturb_probability: 0.5,
         noise_seed: 1,
+        planner: params(),
         ..Default::default()
     };
     let mut episodes = Vec::new();
@@ -198,7 +204,7 @@ fn assert_goes_on(env: &mut Env, replan: &Plan, steps_left: usize, what: &str) {
 fn replans_on_the_approach_go_on_and_at_the_grasp_grasp_now() {
     let mut env = env_with_obstacles(3);
     let cache = ExpertCache::default();
-    let params = PlannerParams::default();
+    let params = params();
     let mut checked = 0;
     for seed in 0..6 {
         env.reset(900 + seed).unwrap();

@@ -27,8 +27,8 @@ mod common;
 use std::fmt::Write as _;
 
 use common::env_with;
-use hcg_core::camera::{Frame, Label, loaded_render_copies};
 use hcg_core::objects::catalogue;
+use hcg_core::render::{Frame, Label, loaded_render_copies};
 use hcg_core::scripted::TopDownGrasp;
 use hcg_core::{Env, EnvConfig};
 
@@ -149,6 +149,13 @@ fn frames_match_the_stored_digests() {
          robot_px background_px_with_depth background_depth_sum_m\n",
     ) + &tables(|cfg| cfg);
     if std::env::var_os("HCG_WRITE_FRAME_DIGESTS").is_some() {
+        // CI checks the digests; it never writes them (a rewrite would pass whatever changed).
+        let ci = std::env::var_os("CI").is_some_and(|v| !v.is_empty());
+        assert!(
+            !ci,
+            "HCG_WRITE_FRAME_DIGESTS is set under CI (CI is set): refusing to rewrite {FIXTURE}; \
+             rewrite the digests on a development machine and commit them"
+        );
         std::fs::create_dir_all(std::path::Path::new(FIXTURE).parent().unwrap()).unwrap();
         std::fs::write(FIXTURE, &got).unwrap();
         return;

@@ -285,7 +285,14 @@ mod tests {
         let h = a.hold();
         assert_eq!(a.idle_for(), None);
         drop(h);
+        // Idle since the touch at most (its clock counts whole milliseconds), whatever the
+        // machine's load: no wall-clock budget here.
+        let since = Instant::now();
         a.touch();
-        assert!(a.idle_for().unwrap() < Duration::from_secs(1));
+        let idle = a.idle_for().unwrap();
+        assert!(
+            idle <= since.elapsed() + Duration::from_millis(1),
+            "{idle:?}"
+        );
     }
 }

@@ -1,10 +1,14 @@
-//! The gRPC service over the simulation core: the generated `hcg.v1` code, tensors on the wire,
-//! the pool registry (owners, limits in envs and bytes), byte budgets, the token check, the
-//! accept loop and connection tracking, pools at work and their teardown, the StepStream loop,
-//! the rollout thread, and the handlers. Only handlers touch tonic request types; only `jobs`
-//! catches panics and only `error` maps errors to statuses.
+//! The gRPC service over the simulation core: the generated `hcg.v1` code (`proto`), tensors on
+//! the wire (`tensor`), request options (`options`), the pool registry (`registry`: owners,
+//! limits in envs and bytes), byte budgets (`budget`) and the one admission gate over both
+//! (`admission`), the token check (`auth`), the accept loop and connection tracking (`accept`,
+//! `connection`, `oversize`), the pool runner the service owns (`runner`: pools at work) and
+//! their teardown (`teardown`), the StepStream loop (`stream`), the rollout thread (`rollout`),
+//! replies (`reply`, `expert`) and the handlers (`simulator`). Only handlers touch tonic request
+//! types; only `jobs` catches panics and only `error` maps errors to statuses.
 
 pub mod accept;
+pub mod admission;
 pub mod auth;
 pub mod budget;
 pub mod connection;
@@ -13,10 +17,10 @@ pub mod expert;
 pub mod jobs;
 pub mod options;
 pub mod oversize;
-pub mod pools;
 pub mod registry;
 pub mod reply;
 pub mod rollout;
+pub mod runner;
 pub mod simulator;
 pub mod stream;
 pub mod teardown;

@@ -1,5 +1,5 @@
 //! Replies from a pool's state: the batch of a Reset or Step (one buffer per field), images,
-//! and the env ids a request lists, checked.
+//! the env ids a request lists, checked, and the hand geometry the server reports.
 
 use std::time::Instant;
 
@@ -79,6 +79,22 @@ pub fn batch_response(
     })
 }
 
+/// The Panda hand's geometry as the core holds it (`hcg_core::hand`).
+pub fn hand_geometry() -> proto::HandGeometry {
+    use hcg_core::hand as h;
+    proto::HandGeometry {
+        tcp_in_hand_m: h::TCP_IN_HAND_M.to_vec(),
+        finger_open_m: h::FINGER_OPEN_M,
+        finger_root_z_m: h::FINGER_ROOT_Z_M,
+        finger_tip_z_m: h::FINGER_TIP_Z_M,
+        finger_half_extents_m: h::FINGER_HALF_M.to_vec(),
+        palm_half_extents_m: h::PALM_HALF_M.to_vec(),
+        palm_centre_z_m: h::PALM_CENTRE_Z_M,
+        camera_in_hand_m: h::CAMERA_POS_IN_HAND_M.to_vec(),
+        camera_tilt_deg: h::CAMERA_TILT_DEG,
+    }
+}
+
 pub fn termination_code(t: Option<Termination>) -> proto::Termination {
     match t {
         None => proto::Termination::Unspecified,
@@ -145,8 +161,8 @@ pub fn render_images(
         }
         proto::ImageKind::Depth | proto::ImageKind::Labels => {
             // Every pixel as drawn: an env whose observations' frames left the table and floor
-            // out draws its frame again whole (`Env::full_frame`).
-            let frames = pool.full_frames(ids)?;
+            // out draws its frame again whole (`Env::whole_frame`).
+            let frames = pool.whole_frames(ids)?;
             if kind == proto::ImageKind::Depth {
                 let out: Vec<f32> = frames
                     .iter()

@@ -3,9 +3,6 @@
 //! before it starts (`expert::rollout_params`, the budgets); its errors go through `error`
 //! like any handler's.
 
-use std::path::PathBuf;
-use std::sync::Arc;
-
 use hcg_core::PoolConfig;
 use hcg_core::expert::rollout::{RolloutParams, run_rollouts};
 use tokio::sync::mpsc;
@@ -14,9 +11,8 @@ use tonic::Status;
 use super::error::{PanicSite, ServiceError};
 use super::expert::rollout_episode;
 use super::jobs::caught;
-use super::pools::build_live_pool;
 use super::proto;
-use super::teardown::LivePools;
+use super::runner::PoolRunner;
 
 /// What a rollout's thread needs, all owned.
 pub struct RolloutJob {
@@ -25,9 +21,8 @@ pub struct RolloutJob {
     pub params: RolloutParams,
     /// The options the replies report.
     pub options: proto::PoolOptions,
-    pub threads: Arc<rayon::ThreadPool>,
-    pub deps_dir: PathBuf,
-    pub live: Arc<LivePools>,
+    /// Builds the rollout's pool, whose envs step on the shared threads.
+    pub runner: PoolRunner,
 }
 
 /// Starts the rollout on a thread of its own; episodes (then an error, if one ends it) arrive
@@ -57,7 +52,7 @@ fn run(
     tx: &mpsc::Sender<Result<proto::RolloutResponse, Status>>,
 ) -> Result<(), ServiceError> {
     let num_points = job.cfg.env.num_points;
-    let mut pool = build_live_pool(job.cfg, &job.deps_dir, job.threads, &job.live)?;
+    let mut pool = job.runner.build_pool_here(job.cfg)?;
     run_rollouts(&mut pool, &job.seeds, &job.params, |episode| {
         let reply = rollout_episode(episode, num_points, &job.options);
         // A client that went away stops the rollout.

@@ -1,10 +1,10 @@
-//! The gRPC handlers. Each one finds the caller's pool, checks the request (its reply's size and
-//! its memory included) before any work, calls the core on the shared rayon pool (never on
-//! tokio's threads; `pools`), and converts the result (`reply`, `expert`). Errors of every
-//! kind, panics included (`jobs`), become statuses in one place (`error`). The rules live in the
-//! core; the StepStream loop in `stream`, the rollout's thread in `rollout`.
+//! The gRPC handlers. Each one validates the request, finds the caller's pool, admits what it
+//! asks for (`admission`: its reply's size and its memory, before any work), calls the core
+//! through the pool runner on the shared rayon pool (never on tokio's threads; `runner`), and
+//! converts the result (`reply`, `expert`). Errors of every kind, panics included (`jobs`),
+//! become statuses in one place (`error`). The rules live in the core; the StepStream loop in
+//! `stream`, the rollout's thread in `rollout`.
 
-use std::path::PathBuf;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
@@ -15,7 +15,8 @@ use tokio::sync::mpsc;
 use tokio_stream::{Stream, wrappers::ReceiverStream};
 use tonic::{Request, Response, Status, Streaming};
 
-use super::budget::{self, describe_pool, mb};
+use super::admission::{Demand, admit};
+use super::budget::mb;
 use super::connection::{ConnectionId, connection_of};
 use super::error::ServiceError;
 use super::expert;
@@ -23,19 +24,16 @@ use super::options::{image_kinds, pool_config, pool_options, step_images};
 // The generated trait is named after the proto service, as this struct is.
 use super::proto::{self, simulator_service_server::SimulatorService as SimulatorRpc};
 use super::registry::Registry;
-use super::reply::{batch_response, env_ids, render_images, require_scenes};
+use super::reply::{batch_response, env_ids, hand_geometry, render_images, require_scenes};
 use super::rollout::{RolloutJob, spawn_rollout};
-use super::teardown::LivePools;
+use super::runner::PoolRunner;
 use super::tensor;
 
 pub struct SimulatorService {
     pub registry: Arc<Registry>,
-    /// The one rayon pool every env of every client is stepped on.
-    pub threads: Arc<rayon::ThreadPool>,
+    /// Runs, builds and frees the pools of `registry`.
+    pub runner: PoolRunner,
     pub defaults: EnvConfig,
-    pub deps_dir: PathBuf,
-    /// Every pool in memory, open or being freed: shutdown waits for them.
-    pub live: Arc<LivePools>,
 }
 
 fn caller<T>(req: &Request<T>) -> Option<ConnectionId> {
@@ -44,20 +42,21 @@ fn caller<T>(req: &Request<T>) -> Option<ConnectionId> {
 
 impl SimulatorService {
     /// One Step of a pool, for Step and StepStream.
-    pub(super) async fn step_pool(
+    async fn step_pool(
         &self,
         req: proto::StepRequest,
         caller: Option<ConnectionId>,
     ) -> Result<proto::StepResponse, ServiceError> {
         let started = Instant::now();
         let entry = self.registry.get(&req.pool_id, caller)?;
-        self.with_pool(entry, move |pool, images| {
-            let actions = tensor::decode_actions(req.actions.as_ref(), pool.len())?;
-            let grasp = tensor::decode_grasp(req.grasp.as_ref(), pool.len())?;
-            pool.step(&actions, grasp.as_deref())?;
-            batch_response(pool, images, started)
-        })
-        .await
+        self.runner
+            .with_pool(entry, move |pool, images| {
+                let actions = tensor::decode_actions(req.actions.as_ref(), pool.len())?;
+                let grasp = tensor::decode_grasp(req.grasp.as_ref(), pool.len())?;
+                pool.step(&actions, grasp.as_deref())?;
+                batch_response(pool, images, started)
+            })
+            .await
     }
 }
 
@@ -79,7 +78,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
             server_version: env!("CARGO_PKG_VERSION").into(),
             api_version: "hcg.v1".into(),
             mujoco_version: super::mujoco_version(),
-            threads: self.threads.current_num_threads() as u32,
+            threads: self.runner.num_threads() as u32,
             max_envs_per_pool: limits.max_envs_per_pool as u32,
             max_envs_total: limits.max_envs_total as u32,
             envs_in_use: usage.envs as u32,
@@ -94,6 +93,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
             max_reply_mb: mb(limits.bytes.max_reply_bytes),
             max_memory_mb: mb(limits.bytes.max_memory_bytes),
             memory_in_use_mb: mb(usage.bytes),
+            hand: Some(hand_geometry()),
         }))
     }
 
@@ -108,16 +108,12 @@ impl SimulatorRpc for Arc<SimulatorService> {
         let limits = &self.registry.limits;
         let cfg = pool_config(&req, &self.defaults, limits)?;
         let images = step_images(req.options.as_ref())?;
-        let what = describe_pool(cfg.num_envs, &cfg.env, &images);
-        budget::check_reply(
-            budget::step_reply_bytes(cfg.num_envs, &cfg.env, &images),
-            &limits.bytes,
-            &format!("each Reset and Step reply of {what}"),
-        )?;
-        let reservation =
-            self.registry
-                .reserve(cfg.num_envs, budget::pool_bytes(&cfg, &images), &what)?;
-        let pool = self.build_pool(cfg).await?;
+        let demand = Demand::Pool {
+            cfg: &cfg,
+            images: &images,
+        };
+        let reservation = admit(&self.registry, demand)?;
+        let pool = self.runner.build_pool(cfg).await?;
         let intrinsics = *pool.env(0).expect("pools have envs").intrinsics();
         let options = pool_options(pool.config(), &images);
         let entry = self
@@ -148,7 +144,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
     ) -> Result<Response<proto::ClosePoolResponse>, Status> {
         let caller = caller(&req);
         let entry = self.registry.remove(&req.into_inner().pool_id, caller)?;
-        self.close_by_client(entry);
+        self.runner.close_by_client(entry);
         Ok(Response::new(proto::ClosePoolResponse {}))
     }
 
@@ -161,6 +157,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
         let started = Instant::now();
         let entry = self.registry.get(&req.pool_id, caller)?;
         let reply = self
+            .runner
             .with_pool(entry, move |pool, images| {
                 let ids = if req.env_ids.is_empty() {
                     Vec::new()
@@ -206,7 +203,12 @@ impl SimulatorRpc for Arc<SimulatorService> {
         req: Request<Streaming<proto::StepRequest>>,
     ) -> Result<Response<StepStream>, Status> {
         let caller = caller(&req);
-        let stream = super::stream::step_stream(self.clone(), req.into_inner(), caller);
+        let service = self.clone();
+        let step = move |req| {
+            let service = service.clone();
+            async move { service.step_pool(req, caller).await }
+        };
+        let stream = super::stream::step_stream(req.into_inner(), step);
         Ok(Response::new(Box::pin(stream)))
     }
 
@@ -220,6 +222,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
         let entry = self.registry.get(&req.pool_id, caller)?;
         let cache = entry.expert.clone();
         let plans = self
+            .runner
             .with_pool(entry, move |pool, _| {
                 let ids = env_ids(&req.env_ids, pool.len())?;
                 require_scenes(pool, &ids)?;
@@ -254,21 +257,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
         cfg.auto_reset = false;
         let params =
             expert::rollout_params(&req, cfg.env.max_translation_m, cfg.env.max_rotation_rad)?;
-        budget::check_reply(
-            budget::rollout_episode_bytes(&cfg.env),
-            &limits.bytes,
-            &format!(
-                "a Rollout episode (horizon = {}, num_points = {})",
-                cfg.env.horizon, cfg.env.num_points
-            ),
-        )?;
-        let what = format!(
-            "this Rollout's {}",
-            describe_pool(cfg.num_envs, &cfg.env, &[])
-        );
-        let reservation =
-            self.registry
-                .reserve(cfg.num_envs, budget::rollout_bytes(&cfg), &what)?;
+        let reservation = admit(&self.registry, Demand::Rollout { cfg: &cfg })?;
         let options = pool_options(&cfg, &[]);
         tracing::info!(
             envs = cfg.num_envs,
@@ -281,9 +270,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
             seeds: req.scene_seeds,
             params,
             options,
-            threads: self.threads.clone(),
-            deps_dir: self.deps_dir.clone(),
-            live: self.live.clone(),
+            runner: self.runner.clone(),
         };
         let (tx, rx) = mpsc::channel(4);
         spawn_rollout(job, tx, (reservation, hold))?;
@@ -307,17 +294,14 @@ impl SimulatorRpc for Arc<SimulatorService> {
         } else {
             req.env_ids.len().min(entry.num_envs)
         };
-        let bytes = budget::render_reply_bytes(envs, entry.image_size, &kinds);
-        let what = format!(
-            "a Render reply of {envs} envs with kinds {} at {} px",
-            budget::kind_names(&kinds),
-            entry.image_size
-        );
-        budget::check_reply(bytes, &self.registry.limits.bytes, &what)?;
-        let _in_flight = self
-            .registry
-            .reserve(0, budget::render_bytes(bytes), &what)?;
+        let demand = Demand::Render {
+            envs,
+            image_size: entry.image_size,
+            kinds: &kinds,
+        };
+        let _in_flight = admit(&self.registry, demand)?;
         let images = self
+            .runner
             .with_pool(entry, move |pool, _| {
                 let ids = env_ids(&req.env_ids, pool.len())?;
                 kinds

@@ -2,24 +2,26 @@
 //! two replies in flight so the client can keep a request queued while one is stepped. The
 //! first error ends the stream (after the client hears it).
 
-use std::sync::Arc;
+use std::future::Future;
 
 use tokio::sync::mpsc;
 use tokio_stream::StreamExt;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Status, Streaming};
 
-use super::connection::ConnectionId;
-use super::error::echo;
+use super::error::{ServiceError, echo};
 use super::proto;
 use super::registry::log_prefix;
-use super::simulator::SimulatorService;
 
-pub fn step_stream(
-    service: Arc<SimulatorService>,
+/// Answers each request of `inbound` with `step` (the Step handler's own work), in order.
+pub fn step_stream<F, Fut>(
     mut inbound: Streaming<proto::StepRequest>,
-    caller: Option<ConnectionId>,
-) -> ReceiverStream<Result<proto::StepResponse, Status>> {
+    step: F,
+) -> ReceiverStream<Result<proto::StepResponse, Status>>
+where
+    F: Fn(proto::StepRequest) -> Fut + Send + 'static,
+    Fut: Future<Output = Result<proto::StepResponse, ServiceError>> + Send,
+{
     let (tx, rx) = mpsc::channel(2);
     tokio::spawn(async move {
         loop {
@@ -36,7 +38,7 @@ pub fn step_stream(
             // Errors quote the id as `echo` writes it; logs show only its start.
             let quoted = echo(&req.pool_id);
             let pool = log_prefix(&quoted).to_string();
-            let reply = service.step_pool(req, caller).await.map_err(|e| {
+            let reply = step(req).await.map_err(|e| {
                 let error = e.to_string().replace(&quoted, &pool);
                 tracing::warn!(%pool, %error, "stream step refused");
                 Status::from(e)

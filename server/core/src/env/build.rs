@@ -7,12 +7,13 @@ use std::sync::Arc;
 use mujoco_rs::prelude::*;
 use nalgebra::Vector3;
 
-use crate::camera::Label;
 use crate::episode::BodyClass;
 use crate::error::CoreError;
+use crate::hand::FINGER_OPEN_M;
 use crate::mjcf::{object_body_name, scene_xml};
+use crate::render::Label;
 use crate::rng::Rng;
-use crate::robot::{FINGER_OPEN_M, HOME_Q, IkParams, RobotIds, solve_ik};
+use crate::robot::{HOME_Q, IkParams, RobotIds, solve_ik};
 use crate::scene::{sample_layout, sample_start_pose};
 
 use super::Env;
@@ -188,6 +189,7 @@ impl Env {
                 &mut sim.data,
                 sim.ids.camera,
                 &sim.geom_labels,
+                self.cfg.frame_pass(),
                 &mut self.frame,
             )?;
             let visible = self.frame.count(Label::Target);

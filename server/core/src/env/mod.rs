@@ -20,12 +20,13 @@ mod state;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use crate::camera::{CloudOnlyCounts, Frame, Intrinsics, Renderer};
+use crate::camera::Intrinsics;
 use crate::cloud::{CloudConfig, CloudMemory};
 use crate::config::EnvConfig;
 use crate::episode::{StepInfo, Termination};
 use crate::error::CoreError;
 use crate::objects::{ObjectModel, catalogue};
+use crate::render::{CloudOnlyCounts, Frame, Renderer};
 use crate::rng::{Rng, mix_seed};
 
 pub use state::{ObjectState, SceneState};
@@ -120,7 +121,7 @@ impl Env {
     }
 
     /// Like `new`, sharing an already loaded catalogue, rendering in OSMesa render slot
-    /// `render_slot` (`camera::Renderer::new`).
+    /// `render_slot` (`render::Renderer::new`).
     pub fn with_catalogue(
         id: usize,
         cfg: EnvConfig,
@@ -139,11 +140,7 @@ impl Env {
         Ok(Self {
             id,
             intrinsics: Intrinsics::from_fov(cfg.image_size, cfg.fov_deg),
-            renderer: {
-                let mut r = Renderer::new(cfg.image_size, cfg.near_m, cfg.far_m, render_slot)?;
-                r.set_cloud_only(!cfg.full_frames);
-                r
-            },
+            renderer: Renderer::new(cfg.image_size, cfg.near_m, cfg.far_m, render_slot)?,
             frame: Frame::new(cfg.image_size),
             cloud_cfg,
             deps_dir: deps_dir.to_path_buf(),

@@ -2,9 +2,10 @@
 //! aggregated cloud, and write points (`ee` frame) and joints into the slot the env was given
 //! (a pool's batch, or a standalone env's own buffers). The only place a step renders.
 
-use crate::camera::{Label, world_from_camera};
+use crate::camera::world_from_camera;
 use crate::episode::StepInfo;
 use crate::error::CoreError;
+use crate::render::Label;
 use crate::robot::{ARM_JOINTS, body_pose};
 
 use super::{Env, ObsSlot};
@@ -31,6 +32,7 @@ impl Env {
             &mut sim.data,
             sim.ids.camera,
             &sim.geom_labels,
+            self.cfg.frame_pass(),
             &mut self.frame,
         )?;
         let t_cloud = std::time::Instant::now();

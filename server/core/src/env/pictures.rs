@@ -4,8 +4,9 @@
 use mujoco_rs::prelude::*;
 use nalgebra::Isometry3;
 
-use crate::camera::{Frame, Intrinsics, world_from_camera};
+use crate::camera::{Intrinsics, world_from_camera};
 use crate::error::CoreError;
+use crate::render::{Frame, FramePass};
 
 use super::Env;
 
@@ -20,11 +21,11 @@ impl Env {
             .rgb(&mut sim.data, sim.ids.camera, self.cfg.visual_meshes, out)
     }
 
-    /// The wrist camera's depth + labels with every pixel as drawn: the observation's own frame
-    /// when the env keeps full frames, else the current state drawn again whole (a frame that
-    /// only fed the cloud left the table and floor out).
-    pub fn full_frame(&mut self) -> Result<Frame, CoreError> {
-        if self.cfg.full_frames {
+    /// The wrist camera's depth + labels with every pixel as drawn (`FramePass::Whole`): the
+    /// observation's own frame when the env draws whole frames, else the current state drawn
+    /// again whole (a cloud-only frame left the table and floor out).
+    pub fn whole_frame(&mut self) -> Result<Frame, CoreError> {
+        if self.cfg.frame_pass() == FramePass::Whole {
             return Ok(self.frame.clone());
         }
         let sim = self
@@ -33,7 +34,13 @@ impl Env {
             .ok_or(CoreError::EpisodeOver { env: self.id })?;
         let mut frame = Frame::new(self.cfg.image_size);
         self.renderer
-            .whole_depth_and_labels(&mut sim.data, sim.ids.camera, &sim.geom_labels, &mut frame)
+            .depth_and_labels(
+                &mut sim.data,
+                sim.ids.camera,
+                &sim.geom_labels,
+                FramePass::Whole,
+                &mut frame,
+            )
             .map(|_| frame)
     }
 

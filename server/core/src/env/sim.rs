@@ -9,10 +9,9 @@ use nalgebra::{Isometry3, Point3, Vector3};
 
 use crate::contact::robot_touches;
 use crate::episode::BodyClass;
+use crate::hand::TCP_IN_HAND_M;
 use crate::mjcf::{PlacedObject, TABLE_TOP_Z_M};
-use crate::robot::{
-    ARM_JOINTS, IkParams, IkSolution, RobotIds, TCP_IN_HAND_M, body_pose, solve_ik,
-};
+use crate::robot::{ARM_JOINTS, IkParams, IkSolution, RobotIds, body_pose, solve_ik};
 
 pub(super) struct Sim {
     pub data: MjData<Arc<MjModel>>,

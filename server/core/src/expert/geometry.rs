@@ -8,6 +8,7 @@ use parry3d_f64::math::{Pose, Rotation, Vector};
 use parry3d_f64::shape::{ConvexPolyhedron, Cuboid, SharedShape};
 
 use crate::error::CoreError;
+use crate::hand::{FINGER_HALF_M, PALM_CENTRE_Z_M, PALM_HALF_M, open_finger_centre};
 use crate::objects::{ObjectModel, Shape, stl_vertices};
 
 pub fn to_pose(iso: &Isometry3<f64>) -> Pose {
@@ -163,22 +164,19 @@ impl SceneGeometry {
 pub fn gripper_boxes(margin_m: f64) -> Vec<(Cuboid, Isometry3<f64>)> {
     let m = margin_m;
     let at = |x: f64, y: f64, z: f64| Isometry3::translation(x, y, z);
+    let (palm, f) = (PALM_HALF_M, FINGER_HALF_M);
+    let finger = || Cuboid::new(Vector::new(f[0] + m, f[1] + m, f[2] + m));
+    let (plus_y, minus_y) = (open_finger_centre(1.0), open_finger_centre(-1.0));
     vec![
         // Palm: the hand body between the finger roots and the flange.
         (
-            Cuboid::new(Vector::new(0.03 + m, 0.105 + m, 0.03 + m)),
-            at(0.0, 0.0, 0.03),
+            Cuboid::new(Vector::new(palm[0] + m, palm[1] + m, palm[2] + m)),
+            at(0.0, 0.0, PALM_CENTRE_Z_M),
         ),
-        // Fingers open at 0.04 m each: pad and finger body span y 0.04-0.07 m and z
-        // 0.0584-0.113 m from the hand origin (assets/mjcf/panda.xml).
-        (
-            Cuboid::new(Vector::new(0.0105 + m, 0.015 + m, 0.0273 + m)),
-            at(0.0, 0.055, 0.0584 + 0.0273),
-        ),
-        (
-            Cuboid::new(Vector::new(0.0105 + m, 0.015 + m, 0.0273 + m)),
-            at(0.0, -0.055, 0.0584 + 0.0273),
-        ),
+        // The open fingers, pad and finger body each (`hand`): y 0.04-0.07 m and z
+        // 0.0584-0.113 m from the hand origin.
+        (finger(), at(plus_y[0], plus_y[1], plus_y[2])),
+        (finger(), at(minus_y[0], minus_y[1], minus_y[2])),
     ]
 }
 

@@ -8,7 +8,7 @@ use super::cache::ExpertCache;
 use super::chomp::Q;
 use super::geometry::{PlacedShape, SceneGeometry, gripper_hits, gripper_lowest_z};
 use super::grasps::{Grasp, GraspParams, antipodal_along, grasp_centre};
-use super::planner::PlannerParams;
+use super::params::PlannerParams;
 
 /// Height above the table the open gripper must keep at the grasp.
 const TABLE_CLEARANCE_M: f64 = 0.004;

@@ -16,9 +16,9 @@ use parry3d_f64::shape::SharedShape;
 
 use super::geometry::{ObjectShape, from_vec, gripper_hits, to_pose, vec};
 use crate::error::CoreError;
+use crate::hand::TCP_IN_HAND_M;
 use crate::objects::ObjectModel;
 use crate::rng::{Rng, mix_seed};
-use crate::robot::TCP_IN_HAND_M;
 
 /// One grasp of an object.
 #[derive(Clone, Copy, Debug)]

@@ -11,6 +11,7 @@ pub mod envs;
 pub mod geometry;
 mod goal_set;
 pub mod grasps;
+pub mod params;
 pub mod planner;
 pub mod rollout;
 mod scene_cost;

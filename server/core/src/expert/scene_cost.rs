@@ -9,7 +9,7 @@ use nalgebra::Vector3;
 use super::arm_model::{ArmSphere, SpheresAt, spheres_at};
 use super::chomp::{Q, WaypointCost, hinge};
 use super::geometry::{SceneGeometry, signed_distance};
-use super::planner::PlannerParams;
+use super::params::PlannerParams;
 use crate::robot::{ARM_JOINTS, RobotIds};
 
 /// The obstacle cost of a waypoint: CHOMP hinges on every arm sphere's clearance to its

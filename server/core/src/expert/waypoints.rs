@@ -9,7 +9,7 @@ use nalgebra::{Isometry3, Translation3, Vector3};
 
 use super::chomp::Q;
 use super::goal_set::Goal;
-use super::planner::PlannerParams;
+use super::params::PlannerParams;
 use crate::robot::{ARM_JOINTS, IkParams, RobotIds, body_pose, delta_between, pose_arm, solve_ik};
 
 /// The env actions that take the hand from `hand_now` through `poses`, one per pose.

@@ -43,6 +43,24 @@ type CreateContextExt = unsafe extern "C" fn(u32, i32, i32, i32, *mut c_void) ->
 type MakeCurrent = unsafe extern "C" fn(*mut c_void, *mut c_void, u32, i32, i32) -> u8;
 type DestroyContext = unsafe extern "C" fn(*mut c_void);
 
+/// Makes llvmpipe rasterize on the thread that renders (`LP_NUM_THREADS=0`) unless the user
+/// has chosen a value. By default llvmpipe hands every frame to rasterizer threads of its own,
+/// one per core, which sit beside the pool's rayon threads on the same cores: on this project's
+/// 2-core machines a 224x224 depth + labels frame then took about 30% more wall time than
+/// rasterizing in place, for the same pixels (tiles are rasterized by the same code either
+/// way; `tests/frames.rs` passes under both). Mesa reads the variable once, when the first
+/// OSMesa context is made.
+///
+/// # Safety
+/// Sets a process environment variable: call it before any other thread exists (first thing
+/// in `main`), as `std::env::set_var` requires.
+pub unsafe fn prefer_rasterizing_in_place() {
+    if std::env::var_os("LP_NUM_THREADS").is_none() {
+        // SAFETY: the caller guarantees that no other thread reads or writes the environment.
+        unsafe { std::env::set_var("LP_NUM_THREADS", "0") };
+    }
+}
+
 /// The entry points of one loaded copy of libOSMesa.
 struct Library {
     create: CreateContextExt,

@@ -3,7 +3,7 @@
 //! once per bound model to give MuJoCo's `mjr_readPixels` values bit for bit, then SIMD depth
 //! and a table lookup per pixel. Owns no drawing.
 
-use crate::camera::{Frame, Label};
+use super::frame::{Frame, Label};
 
 /// How raw depth-buffer values relate to MuJoCo's (`mjr_readPixels`): with reverse Z (clip
 /// control, as llvmpipe has) MuJoCo returns `1 - raw`, without it `raw`. `Mujoco` is the
@@ -41,21 +41,66 @@ impl DepthConvention {
     }
 }
 
-/// Fills `frame` (rows top-down) from GL rows bottom-up: `colour` with `BPP` bytes a pixel
-/// (4 from our own read, 3 from `mjr_readPixels`), `depth` raw (`reversed`: MuJoCo's value is
-/// `1 - raw`) or MuJoCo's. Labels come from `id_labels` (colour id -> label), background
-/// where nothing was drawn. The f32 arithmetic of the depth is the one the frame test pins.
-#[allow(clippy::too_many_arguments)]
-pub fn convert_frame<const BPP: usize>(
-    size: usize,
+/// How a read-back depth + labels frame is laid out and what its depth values mean.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ReadbackFormat {
+    /// Width and height in pixels (frames are square).
+    pub size: usize,
+    /// Bytes a pixel of the colour buffer: 4 (RGBA) from our own read, 3 (RGB) from
+    /// `mjr_readPixels`.
+    pub bytes_per_pixel: usize,
+    /// The depth values are the raw buffer's with reverse Z (MuJoCo's value is `1 - raw`);
+    /// else they are MuJoCo's (or raw values equal to them).
+    pub reversed_depth: bool,
+    /// The camera's clip planes, metres.
+    pub near_m: f32,
+    pub far_m: f32,
+}
+
+impl ReadbackFormat {
+    /// The format a frame read under `convention` arrives in.
+    pub fn new(size: usize, convention: DepthConvention, near_m: f32, far_m: f32) -> Self {
+        Self {
+            size,
+            bytes_per_pixel: if convention == DepthConvention::Mujoco {
+                3
+            } else {
+                4
+            },
+            reversed_depth: convention == DepthConvention::Reversed,
+            near_m,
+            far_m,
+        }
+    }
+}
+
+/// Fills `frame` (rows top-down) from GL rows bottom-up, `colour` and `depth` laid out as
+/// `format` says. Labels come from `id_labels` (colour id -> label), background where nothing
+/// was drawn. The f32 arithmetic of the depth is the one the frame test pins.
+pub fn convert_frame(
+    format: &ReadbackFormat,
     colour: &[u8],
     depth: &[f32],
-    reversed: bool,
-    near: f32,
-    far: f32,
     id_labels: &[u8],
     frame: &mut Frame,
 ) {
+    match format.bytes_per_pixel {
+        3 => convert::<3>(format, colour, depth, id_labels, frame),
+        4 => convert::<4>(format, colour, depth, id_labels, frame),
+        n => panic!("read-back colour has 3 or 4 bytes a pixel, not {n}"),
+    }
+}
+
+/// `convert_frame` for `BPP` bytes a pixel (a constant, so the per-pixel loop knows it).
+fn convert<const BPP: usize>(
+    format: &ReadbackFormat,
+    colour: &[u8],
+    depth: &[f32],
+    id_labels: &[u8],
+    frame: &mut Frame,
+) {
+    let (size, reversed) = (format.size, format.reversed_depth);
+    let (near, far) = (format.near_m, format.far_m);
     let k = 1.0 - near / far;
     let background = Label::Background as u8;
     // Scenes have far fewer than 256 geoms: then a colour id is its red byte (green and blue

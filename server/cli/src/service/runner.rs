@@ -1,8 +1,9 @@
-//! The service's pools at work and at their end: a job on a client's pool (exclusive, on the
-//! shared rayon pool, a panic closing that pool only), building a pool off the async threads,
-//! and freeing pools (closed, idle, disconnected, shutdown). No request types here.
+//! The pool runner the service owns: a job on a client's pool (exclusive, on the shared rayon
+//! pool, a panic closing that pool only), building a pool off the async threads, and freeing
+//! pools (closed, idle, disconnected, shutdown). The handlers call it; it knows no request
+//! types and no handler.
 
-use std::path::Path;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -12,14 +13,44 @@ use super::connection::ConnectionInfo;
 use super::error::{PanicSite, ServiceError};
 use super::jobs::on_rayon;
 use super::proto;
-use super::registry::{PoolEntry, log_prefix};
-use super::simulator::SimulatorService;
+use super::registry::{PoolEntry, Registry, log_prefix};
 use super::teardown::{LivePool, LivePools};
 
-impl SimulatorService {
+/// Runs the service's pools on the one shared rayon pool. Cheap to clone (a rollout's thread
+/// holds one).
+#[derive(Clone)]
+pub struct PoolRunner {
+    registry: Arc<Registry>,
+    /// The one rayon pool every env of every client is stepped on.
+    threads: Arc<rayon::ThreadPool>,
+    deps_dir: PathBuf,
+    /// Every pool in memory, open or being freed: shutdown waits for them.
+    live: Arc<LivePools>,
+}
+
+impl PoolRunner {
+    pub fn new(
+        registry: Arc<Registry>,
+        threads: rayon::ThreadPool,
+        deps_dir: PathBuf,
+        live: Arc<LivePools>,
+    ) -> Self {
+        Self {
+            registry,
+            threads: Arc::new(threads),
+            deps_dir,
+            live,
+        }
+    }
+
+    /// Threads of the shared rayon pool.
+    pub fn num_threads(&self) -> usize {
+        self.threads.current_num_threads()
+    }
+
     /// Runs `work` on the pool with exclusive access to it; a panic closes that pool only.
     /// `work` also gets the images the pool's replies carry.
-    pub(super) async fn with_pool<R: Send + 'static>(
+    pub async fn with_pool<R: Send + 'static>(
         &self,
         entry: Arc<PoolEntry>,
         work: impl FnOnce(&mut LivePool, &[proto::ImageKind]) -> Result<R, ServiceError>
@@ -46,16 +77,19 @@ impl SimulatorService {
 
     /// Builds a pool on the rayon threads (MuJoCo models and GL contexts take a while),
     /// counted by `live` until it is freed.
-    pub(super) async fn build_pool(&self, cfg: PoolConfig) -> Result<LivePool, ServiceError> {
-        let (threads, deps, live) = (
-            self.threads.clone(),
-            self.deps_dir.clone(),
-            self.live.clone(),
-        );
+    pub async fn build_pool(&self, cfg: PoolConfig) -> Result<LivePool, ServiceError> {
+        let runner = self.clone();
         on_rayon(&self.threads, PanicSite::BuildPool, move || {
-            build_live_pool(cfg, &deps, threads, &live)
+            runner.build_pool_here(cfg)
         })
         .await
+    }
+
+    /// Builds a pool on the calling thread (a rollout's own), counted by `live` until it is
+    /// freed; its envs step on the shared threads.
+    pub fn build_pool_here(&self, cfg: PoolConfig) -> Result<LivePool, ServiceError> {
+        let pool = EnvPool::with_thread_pool(cfg, &self.deps_dir, self.threads.clone())?;
+        Ok(self.live.track(pool))
     }
 
     fn close(&self, entry: Arc<PoolEntry>, why: &str) {
@@ -71,7 +105,7 @@ impl SimulatorService {
     }
 
     /// Closes a pool its owner asked to close.
-    pub(super) fn close_by_client(&self, entry: Arc<PoolEntry>) {
+    pub fn close_by_client(&self, entry: Arc<PoolEntry>) {
         self.close(entry, "closed by client");
     }
 
@@ -99,14 +133,4 @@ impl SimulatorService {
         }
         n
     }
-}
-
-/// A pool on the shared threads, counted by `live` until it is freed.
-pub(super) fn build_live_pool(
-    cfg: PoolConfig,
-    deps_dir: &Path,
-    threads: Arc<rayon::ThreadPool>,
-    live: &Arc<LivePools>,
-) -> Result<LivePool, ServiceError> {
-    Ok(live.track(EnvPool::with_thread_pool(cfg, deps_dir, threads)?))
 }
