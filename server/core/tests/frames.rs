@@ -242,7 +242,7 @@ fn a_second_render_slot_draws_the_same_frames() {
 /// scripted episodes on 200 scenes (about 2500 frames): every label, and the depth bits of
 /// every pixel not labelled background. Objects resting on the table tie with it in depth
 /// along their contact line; where the left-out table's exact depth is that close to a
-/// pixel's (`DEPTH_TIE` in `server/core/src/cull.rs`), the frame is drawn whole, since only GL's own depth test knows
+/// pixel's (`DEPTH_TIE` in `server/core/src/render/cloud_only.rs`), the frame is drawn whole, since only GL's own depth test knows
 /// which of the two it shows (without that, 3 of 4940 frames of seeds 5000-5399 differed by
 /// one obstacle pixel).
 #[test]
