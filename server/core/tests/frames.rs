@@ -27,8 +27,8 @@ mod common;
 use std::fmt::Write as _;
 
 use common::env_with;
-use hcg_core::camera::{Frame, Label, loaded_render_copies};
 use hcg_core::objects::catalogue;
+use hcg_core::render::{Frame, Label, loaded_render_copies};
 use hcg_core::scripted::TopDownGrasp;
 use hcg_core::{Env, EnvConfig};
 
@@ -149,6 +149,13 @@ fn frames_match_the_stored_digests() {
          robot_px background_px_with_depth background_depth_sum_m\n",
     ) + &tables(|cfg| cfg);
     if std::env::var_os("HCG_WRITE_FRAME_DIGESTS").is_some() {
+        // CI checks the digests; it never writes them (a rewrite would pass whatever changed).
+        let ci = std::env::var_os("CI").is_some_and(|v| !v.is_empty());
+        assert!(
+            !ci,
+            "HCG_WRITE_FRAME_DIGESTS is set under CI (CI is set): refusing to rewrite {FIXTURE}; \
+             rewrite the digests on a development machine and commit them"
+        );
         std::fs::create_dir_all(std::path::Path::new(FIXTURE).parent().unwrap()).unwrap();
         std::fs::write(FIXTURE, &got).unwrap();
         return;
@@ -235,7 +242,7 @@ fn a_second_render_slot_draws_the_same_frames() {
 /// scripted episodes on 200 scenes (about 2500 frames): every label, and the depth bits of
 /// every pixel not labelled background. Objects resting on the table tie with it in depth
 /// along their contact line; where the left-out table's exact depth is that close to a
-/// pixel's (`DEPTH_TIE` in `server/core/src/cull.rs`), the frame is drawn whole, since only GL's own depth test knows
+/// pixel's (`DEPTH_TIE` in `server/core/src/render/cloud_only.rs`), the frame is drawn whole, since only GL's own depth test knows
 /// which of the two it shows (without that, 3 of 4940 frames of seeds 5000-5399 differed by
 /// one obstacle pixel).
 #[test]
