@@ -9,6 +9,7 @@ aside), and every Rust module file and module folder under ``server/*/src``. Lin
 
 from __future__ import annotations
 
+import ast
 import re
 from pathlib import Path
 
@@ -121,3 +122,104 @@ def test_readme_links_reach_every_docs_guide():
     }
     unlinked = sorted(guides - linked)
     assert not unlinked, f"README.md's map of the docs leaves out: {unlinked}"
+
+
+# -- the Python layers -------------------------------------------------------------------------
+
+PACKAGE = ROOT / "client-py" / "hcg"
+EXTRAS_NOT_IN_FIRST_LAYER = ("torch", "ray")
+
+
+def layers() -> list[list[str]]:
+    """The architecture page's Python layers, in order: each bullet between
+    ``<!-- layers:begin -->`` and ``<!-- layers:end -->`` names its units as code spans before
+    its first colon."""
+    text = LAYOUT_PAGE.read_text()
+    begin, end = "<!-- layers:begin -->", "<!-- layers:end -->"
+    assert text.count(begin) == 1 and text.count(end) == 1, (
+        f"{LAYOUT_PAGE}: one list of layers between {begin} and {end}"
+    )
+    block = text.split(begin, 1)[1].split(end, 1)[0]
+    bullets = re.split(r"\n\s*- ", "\n" + block.strip())
+    out = []
+    for bullet in (b for b in bullets if b.strip()):
+        head = bullet.split(": ", 1)[0]
+        names = re.findall(r"`(hcg(?:\.[a-z_0-9]+)?)`", head)
+        assert names, f"{LAYOUT_PAGE}: a layer that names no unit: {bullet[:60]!r}"
+        out.append(names)
+    return out
+
+
+def unit_of(module: str) -> str:
+    return ".".join(module.split(".")[:2])
+
+
+def module_imports(path: Path) -> list[tuple[str, int]]:
+    """(absolute module name, line) of every import in ``path``, function bodies included."""
+    rel = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    package = list(rel if path.name == "__init__.py" else rel[:-1])
+    if path.name == "__init__.py":
+        package = package[:-1]
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out += [(alias.name, node.lineno) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package[: len(package) - (node.level - 1)]
+                name = ".".join(base + ([node.module] if node.module else []))
+            else:
+                name = node.module or ""
+            out.append((name, node.lineno))
+    return out
+
+
+def units_and_imports() -> dict[str, list[tuple[str, str, int]]]:
+    """Unit -> (imported module, file, line) for every module of ``client-py/hcg`` but the
+    generated ``hcg/v1``."""
+    out: dict[str, list[tuple[str, str, int]]] = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE)
+        if rel.parts[0] == "v1" or path.name == "__main__.py":
+            continue
+        parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        where = path.relative_to(ROOT).as_posix()
+        imports = [(name, where, line) for name, line in module_imports(path)]
+        out.setdefault(unit_of(".".join(parts)), []).extend(imports)
+    return out
+
+
+def test_layers_name_every_unit_once():
+    listed = [u for layer in layers() for u in layer]
+    duplicates = sorted({u for u in listed if listed.count(u) > 1})
+    assert not duplicates, f"docs/architecture.md's layers name twice: {duplicates}"
+    units = set(units_and_imports()) - {"hcg.v1"}
+    assert set(listed) == units, (
+        f"docs/architecture.md's layers leave out {sorted(units - set(listed))} and name "
+        f"{sorted(set(listed) - units)}, which is no part of hcg"
+    )
+
+
+def test_no_layer_imports_a_later_one():
+    rank = {u: i for i, layer in enumerate(layers()) for u in layer}
+    upward = []
+    for unit, imports in sorted(units_and_imports().items()):
+        for name, where, line in imports:
+            target = unit_of(name)
+            if target in rank and target != "hcg.v1" and rank[target] > rank[unit]:
+                upward.append(f"{where}:{line} ({unit}) imports {name}")
+    assert not upward, "imports against docs/architecture.md's layers:\n" + "\n".join(upward)
+
+
+def test_first_layer_needs_no_torch_nor_ray():
+    first = set(layers()[0])
+    found = [
+        f"{where}:{line} imports {name}"
+        for unit, imports in units_and_imports().items()
+        if unit in first
+        for name, where, line in imports
+        if name.split(".")[0] in EXTRAS_NOT_IN_FIRST_LAYER
+    ]
+    assert not found, "the env client's layer imports an extra it must not:\n" + "\n".join(found)
