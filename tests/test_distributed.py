@@ -21,15 +21,13 @@ import tempfile
 import threading
 import time
 from collections import Counter
-from importlib.util import find_spec
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-# Ray reads RAY_AUTH_* when it is imported: the fixture sets them first, then imports it.
-pytestmark = pytest.mark.skipif(find_spec("ray") is None, reason="needs the ray extra")
-
+# Ray reads RAY_AUTH_* when it is imported: the fixture sets them first, then imports it (the
+# ray extra, which scripts/setup.sh installs).
 from conftest import BINARY  # noqa: E402
 
 from hcg.client.connection import EPISODE_ARRAYS  # noqa: E402
@@ -185,6 +183,22 @@ def seed_counts(root: Path) -> Counter:
     return Counter(e["scene_seed"] for e in read_index(root))
 
 
+def assert_every_item_ran_once(stats, items: int | None = None) -> None:
+    """What the work loop guarantees, and no more: it hands each item to whichever actor is
+    free first, so one actor may run them all (on a loaded machine the other node's actor may
+    still be starting). Every item issued ran to a result once, on a live node of the
+    cluster, none lost or re-issued; one actor was asked for per ``hcg_slot`` (one a node)."""
+    import ray
+
+    assert stats.items == sum(stats.by_node.values()) > 0, stats
+    if items is not None:
+        assert stats.items == items, stats
+    assert stats.reissued == 0 and stats.actors_lost == 0, stats
+    assert stats.actors_started == 2, stats
+    nodes = {n["NodeID"] for n in ray.nodes() if n["Alive"]}
+    assert set(stats.by_node) <= nodes, (stats.by_node, nodes)
+
+
 def test_health_of_the_launchers_servers(cluster):
     for i in range(2):
         s = cluster.state(i)
@@ -211,8 +225,7 @@ def test_collect_across_two_nodes_is_the_local_collect(cluster, server, tmp_path
     kw = dict(seed=0, options=OPTIONS, rollout=ROLLOUT, envs=2, progress=False)
     writer = collect_on_ray(cluster.address, tmp_path / "ray", scenes=16, seeds_per_call=4, **kw)
     assert seed_counts(tmp_path / "ray") == Counter(range(16))
-    assert len(writer.stats.by_node) == 2, writer.stats  # both nodes ran chunks
-    assert writer.stats.reissued == 0 and writer.stats.actors_lost == 0
+    assert_every_item_ran_once(writer.stats, items=16 // 4)
     collect(server.address, tmp_path / "local", scenes=16, **kw)
     same_episodes(tmp_path / "ray", tmp_path / "local")
     meta = [json.loads((tmp_path / d / "meta.json").read_text()) for d in ("ray", "local")]
@@ -279,7 +292,7 @@ def test_distributed_evaluation_is_the_local_one(cluster, server, tmp_path):
         remote = evaluate(
             None, run, config, cpu, out_dir=run / "ray", progress=False, runner=runner
         )
-    assert len(stats[0].by_node) == 2  # the two units ran on both nodes
+    assert_every_item_ran_once(stats[0], items=2)  # the two units (obstacle counts 3 and 4)
     timing = {"wall_s", "network_ms", "network_ms_per_step"}
 
     def strip(x):
@@ -335,7 +348,7 @@ def test_online_training_with_actors_on_both_nodes(cluster, tmp_path):
     new = saved["state"]
     assert not all(torch.equal(old[k], new[k]) for k in old if k.startswith("critic."))
     assert all(torch.equal(old[k], new[k]) for k in old if k.startswith(("policy.", "sampler.")))
-    assert len(stats[0].by_node) == 2  # actors acted on both nodes
+    assert_every_item_ran_once(stats[0])
     records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert records and max(r["step"] for r in records) >= 256
     assert any("critic_loss" in r for r in records)
