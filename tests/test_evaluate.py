@@ -13,6 +13,7 @@ import matplotlib  # noqa: F401  (the train extra; setup.sh installs it)
 import numpy as np
 import pytest
 import torch
+from test_hand_geometry import DOCUMENTED_HAND  # noqa: E402  (hcg_core's hand)
 from test_train_parts import synthetic_obs  # noqa: E402  (the same synthetic clouds)
 
 from hcg.agent.agent import Agent  # noqa: E402
@@ -341,7 +342,8 @@ def test_latent_spread_on_small_untrained_networks():
     world = np.broadcast_to(np.eye(4), (2, 4, 4)).copy()
     world[:, :3, 3] = [(0.4, 0.0, 0.5), (0.3, 0.1, 0.45)]
     agent = Agent(nets, "hcg", config, 2, device, seed=3)
-    s = spreads.latent_spread(agent, obs, world, steps=4)
+    tcp = DOCUMENTED_HAND.tcp_in_hand_m
+    s = spreads.latent_spread(agent, obs, world, steps=4, tcp_in_hand_m=tcp)
     n = config.online.num_latents
     assert s["scenes"] == 2 and s["latents"] == n and s["steps"] == 4
     for scene in s["per_scene"]:
@@ -349,14 +351,16 @@ def test_latent_spread_on_small_untrained_networks():
     assert s["end_spread_m"] == pytest.approx(np.mean([x["end_spread_m"] for x in s["per_scene"]]))
     # The same numbers by hand from the same draws.
     paths, goals, q, _ = imagine_latent_plans(Agent(nets, "hcg", config, 2, device, seed=3), obs,
-                                              world[0], 0, 4)  # fmt: skip
+                                              world[0], 0, 4, tcp_in_hand_m=tcp)  # fmt: skip
     ends = paths[:, -1]
     d = [np.linalg.norm(ends[i] - ends[j]) for i in range(n) for j in range(i + 1, n)]
     assert s["per_scene"][0]["end_spread_m"] == pytest.approx(np.mean(d), rel=1e-5)
     assert s["per_scene"][0]["q_span"] == pytest.approx(float(q.max() - q.min()), rel=1e-5)
     # One latent: no spread at all.
     one = load("cpu-small", ["online.num_latents=1"])
-    s1 = spreads.latent_spread(Agent(nets, "hcg", one, 2, device), obs, world, env_ids=[1], steps=2)
+    s1 = spreads.latent_spread(
+        Agent(nets, "hcg", one, 2, device), obs, world, env_ids=[1], steps=2, tcp_in_hand_m=tcp
+    )
     assert s1["per_scene"][0]["end_spread_m"] == 0.0 and s1["q_span"] == 0.0
     assert math.isfinite(s1["travel_m"])
 

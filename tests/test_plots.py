@@ -10,6 +10,7 @@ from pathlib import Path
 import matplotlib.image as mpimg  # noqa: E402
 import numpy as np
 import pytest
+from test_hand_geometry import DOCUMENTED_HAND as HAND  # noqa: E402  (hcg_core's hand)
 
 from hcg.eval import plots  # noqa: E402
 
@@ -224,7 +225,15 @@ def latent_scene(n: int = 4, t: int = 12):
 def test_latent_plans_writes_png(tmp_path):
     points, ee, paths, goals, q = latent_scene()
     out = plots.latent_plans(
-        points, ee, paths, goals, q, chosen=3, out_png=tmp_path / "p" / "plans.png", title="ep 7"
+        points,
+        ee,
+        paths,
+        goals,
+        q,
+        chosen=3,
+        out_png=tmp_path / "p" / "plans.png",
+        title="ep 7",
+        hand=HAND,
     )
     assert out == tmp_path / "p" / "plans.png"
     assert_png(out)
@@ -232,7 +241,8 @@ def test_latent_plans_writes_png(tmp_path):
 
 def test_latent_plans_single_plan_equal_q(tmp_path):
     points, ee, paths, goals, q = latent_scene(n=1, t=1)
-    assert_png(plots.latent_plans(points, ee, paths, goals, q, np.int64(0), tmp_path / "one.png"))
+    one = tmp_path / "one.png"
+    assert_png(plots.latent_plans(points, ee, paths, goals, q, np.int64(0), one, hand=HAND))
 
 
 @pytest.mark.parametrize(
@@ -255,6 +265,13 @@ def test_latent_plans_rejects_bad_inputs(tmp_path, change, message):
     out = tmp_path / "bad.png"
     with pytest.raises(ValueError, match=message):
         plots.latent_plans(
-            args["points"], args["ee"], args["paths"], args["goals"], args["q"], args["chosen"], out
+            args["points"],
+            args["ee"],
+            args["paths"],
+            args["goals"],
+            args["q"],
+            args["chosen"],
+            out,
+            hand=HAND,
         )
     assert not out.exists()

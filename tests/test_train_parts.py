@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from test_hand_geometry import DOCUMENTED_HAND  # noqa: E402  (hcg_core's hand)
 
 from hcg.agent.agent import Agent  # noqa: E402
 from hcg.agent.imagine import imagine_latent_plans  # noqa: E402
@@ -328,7 +329,10 @@ def test_imagined_latent_plans_shapes():
     agent = Agent(nets, "hcg", config, 1, torch.device("cpu"))
     world_from_ee = np.eye(4)
     world_from_ee[:3, 3] = (0.4, 0.0, 0.5)
-    paths, goals, q, chosen = imagine_latent_plans(agent, synthetic_obs(1), world_from_ee, 0, 5)
+    tcp = DOCUMENTED_HAND.tcp_in_hand_m
+    paths, goals, q, chosen = imagine_latent_plans(
+        agent, synthetic_obs(1), world_from_ee, 0, 5, tcp_in_hand_m=tcp
+    )
     n = config.online.num_latents
     assert paths.shape == (n, 6, 3) and goals.shape == (n, 4, 4) and q.shape == (n,)
     np.testing.assert_allclose(paths[:, 0], [[0.4, 0.0, 0.6034]] * n, atol=1e-5)

@@ -35,8 +35,6 @@ from hcg.models.plan_encoder import resample_plan
 from hcg.models.policies import PolicyOutput
 from hcg.poses import delta_between
 
-TCP_IN_HAND_M = (0.0, 0.0, 0.1034)  # the grasp centre between the pads, hand frame
-
 
 def observation_tensors(obs: dict, device: torch.device, rows=None) -> tuple[torch.Tensor, ...]:
     sel = slice(None) if rows is None else rows

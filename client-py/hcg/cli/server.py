@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from hcg.cli.args import add_address
-from hcg.client import Client
+from hcg.client import Client, HandGeometry
 from hcg.client.health import check
 from hcg.images import depth_to_rgb, labels_to_rgb, write_png
 from hcg.v1 import sim_pb2 as pb
@@ -56,10 +56,38 @@ def cmd_info(args: argparse.Namespace) -> None:
         ("action bounds", f"+-{info.max_translation_m:g} m, +-{info.max_rotation_rad:.4f} rad"),
         ("image kinds", ", ".join(info.image_kinds)),
     ]
+    rows += hand_rows(HandGeometry.from_proto(info.hand) if info.HasField("hand") else None)
     width = max(len(k) for k, _ in rows)
     print(f"HCG server at {args.address}")
     for k, v in rows:
         print(f"  {k:<{width}}  {v}")
+
+
+def _m(v: tuple[float, ...]) -> str:
+    return "(" + ", ".join(f"{x:g}" for x in v) + ") m"
+
+
+def hand_rows(hand: HandGeometry | None) -> list[tuple[str, str]]:
+    """``info``'s lines for the hand's geometry (hand frame `ee`); one saying it is missing for
+    a server older than 0.2.0."""
+    if hand is None:
+        return [("hand", "not reported (hcg-server older than 0.2.0)")]
+    return [
+        ("hand TCP", f"{_m(hand.tcp_in_hand_m)} in the hand frame `ee`"),
+        (
+            "hand fingers",
+            f"open to y = +-{hand.finger_open_m:g} m, z {hand.finger_root_z_m:g} m (root) to "
+            f"{hand.finger_tip_z_m:g} m (tip), half extents {_m(hand.finger_half_extents_m)}",
+        ),
+        (
+            "hand palm",
+            f"half extents {_m(hand.palm_half_extents_m)}, centre z {hand.palm_centre_z_m:g} m",
+        ),
+        (
+            "wrist camera",
+            f"at {_m(hand.camera_in_hand_m)}, tilted {hand.camera_tilt_deg:g} deg about y",
+        ),
+    ]
 
 
 def cmd_health(args: argparse.Namespace) -> None:

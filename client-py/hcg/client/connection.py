@@ -22,6 +22,7 @@ import grpc
 import numpy as np
 
 from hcg.client.errors import HcgError
+from hcg.client.hand import HandGeometry
 from hcg.client.tensor import decode, encode
 from hcg.v1 import sim_pb2 as pb
 from hcg.v1 import sim_pb2_grpc as pb_grpc
@@ -221,6 +222,7 @@ class Client:
             credentials = grpc.ssl_channel_credentials(root_certificates=tls_root_cert)
             self.channel = grpc.secure_channel(address, credentials, options=options)
         self.stub = pb_grpc.SimulatorServiceStub(self.channel)
+        self._hand: HandGeometry | None = None
         try:
             grpc.channel_ready_future(self.channel).result(timeout=timeout_s)
         except grpc.FutureTimeoutError:
@@ -245,6 +247,22 @@ class Client:
 
     def info(self) -> pb.GetServerInfoResponse:
         return self._call("GetServerInfo", pb.GetServerInfoRequest())
+
+    def hand(self) -> HandGeometry:
+        """The Panda hand's geometry as the server simulates it (asked once per client, then
+        kept: a server's hand does not change while it runs). A server older than 0.2.0 sends
+        none: HcgError (FAILED_PRECONDITION)."""
+        if self._hand is None:
+            info = self.info()
+            if not info.HasField("hand"):
+                raise HcgError(
+                    grpc.StatusCode.FAILED_PRECONDITION,
+                    f"the server at {self.address} (hcg-server {info.server_version}) reports no "
+                    "hand geometry; it needs hcg-server 0.2.0 or newer",
+                    "GetServerInfo",
+                )
+            self._hand = HandGeometry.from_proto(info.hand)
+        return self._hand
 
     def create_pool(self, num_envs: int, seed: int = 0, **options: Any) -> pb.CreatePoolResponse:
         req = pb.CreatePoolRequest(num_envs=num_envs, seed=seed, options=pool_options(**options))

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from hcg import seeds as seed_map
-from hcg.agent.agent import TCP_IN_HAND_M, Agent
+from hcg.agent.agent import Agent
 from hcg.config import TrainConfig
 from hcg.diagnose.agreement import agreement_rows, format_rows
 from hcg.eval.runner import eval_env
@@ -29,17 +29,17 @@ from hcg.models.losses import pose6_to_matrix
 from hcg.models.networks import Networks
 from hcg.poses import rotation_vector
 
-TCP = np.array([*TCP_IN_HAND_M, 1.0])
-
 
 def turn_deg(a: np.ndarray, b: np.ndarray) -> float:
     """The angle (degrees) of the rotation between two poses' orientations."""
     return float(np.degrees(np.linalg.norm(rotation_vector(a[:3, :3].T @ b[:3, :3]))))
 
 
-def centre_m(a: np.ndarray, b: np.ndarray) -> float:
-    """How far apart two hand poses hold their grasp centres (m)."""
-    return float(np.linalg.norm((a @ TCP)[:3] - (b @ TCP)[:3]))
+def centre_m(a: np.ndarray, b: np.ndarray, tcp: np.ndarray) -> float:
+    """How far apart two hand poses hold their grasp centres (m); ``tcp`` is the grasp centre
+    as a homogeneous point (4,) in the hand frame (the server's:
+    ``Client.hand().tcp_homogeneous()``)."""
+    return float(np.linalg.norm((a @ tcp)[:3] - (b @ tcp)[:3]))
 
 
 def validation_seeds(config: TrainConfig, scenes: int) -> dict[int, list[int]]:
@@ -61,6 +61,7 @@ def run_scenes(address: str, config: TrainConfig, nets: Networks, seeds_by_count
         b = env.num_envs
         agent = Agent(nets, "expert_plan", config, b, torch.device("cpu"), config.seed)
         try:
+            tcp = env.client.hand().tcp_homogeneous()
             for start in range(0, len(seeds), b):
                 chunk = seeds[start : start + b]
                 n = len(chunk)
@@ -84,7 +85,15 @@ def run_scenes(address: str, config: TrainConfig, nets: Networks, seeds_by_count
                     for i in np.flatnonzero(alive & (term | trunc)):
                         alive[i] = False
                         rec = episode_record(
-                            chunk[i], count, info, i, before[i], actions[i], grasp[i], grasps[i]
+                            chunk[i],
+                            count,
+                            info,
+                            i,
+                            before[i],
+                            actions[i],
+                            grasp[i],
+                            grasps[i],
+                            tcp,
                         )
                         if grasps[i] and grasps[i][0] is not None:
                             rec["start_turn_deg"] = turn_deg(start_pose[i], grasps[i][0])
@@ -94,18 +103,18 @@ def run_scenes(address: str, config: TrainConfig, nets: Networks, seeds_by_count
     return pairs, episodes
 
 
-def episode_record(seed, count, info, i, before, action, requested, grasps) -> dict:
+def episode_record(seed, count, info, i, before, action, requested, grasps, tcp) -> dict:
     rec = {"seed": int(seed), "obstacles": count, "ending": str(info["termination_name"][i])}
     known = [g for g in grasps if g is not None]
     rec["label_switches"] = [
-        bool(centre_m(a, b) > 0.01 or turn_deg(a, b) > 10.0)
+        bool(centre_m(a, b, tcp) > 0.01 or turn_deg(a, b) > 10.0)
         for a, b in zip(known, known[1:], strict=False)
     ]
     if bool(info["grasp_attempted"][i]) and grasps and grasps[-1] is not None:
         # A requested grasp closes where the hand was; the trigger fires after the step's move.
         move = pose6_to_matrix(torch.as_tensor(action[None], dtype=torch.float64))[0].numpy()
         hand = before if requested else before @ move
-        rec["grasp_centre_off_m"] = centre_m(hand, grasps[-1])
+        rec["grasp_centre_off_m"] = centre_m(hand, grasps[-1], tcp)
         rec["grasp_turn_deg"] = turn_deg(hand, grasps[-1])
     return rec
 

@@ -24,13 +24,9 @@ from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-DPI = 110
+from hcg.client.hand import HandGeometry  # noqa: E402
 
-# The Panda hand outline in the hand frame (metres): palm at z = PALM_Z between the fingers at
-# y = +-FINGER_Y, fingertips at z = TIP_Z (the approach direction is the hand's +z).
-PALM_Z = 0.0584
-TIP_Z = 0.1134
-FINGER_Y = 0.04
+DPI = 110
 
 
 def _save(fig: Any, out_png: str | Path) -> Path:
@@ -387,18 +383,13 @@ def _eval_sets(results: dict, out_png: str | Path) -> Path:
 # Latent plans
 
 
-def _gripper_lines(world_from_hand: np.ndarray) -> list[np.ndarray]:
-    """The hand's U outline and stem as world-frame polylines, each (k, 3)."""
-    u = np.array(
-        [
-            [0, -FINGER_Y, TIP_Z],
-            [0, -FINGER_Y, PALM_Z],
-            [0, FINGER_Y, PALM_Z],
-            [0, FINGER_Y, TIP_Z],
-        ],
-        float,
-    )
-    stem = np.array([[0, 0, 0], [0, 0, PALM_Z]], float)
+def _gripper_lines(world_from_hand: np.ndarray, hand: HandGeometry) -> list[np.ndarray]:
+    """The hand's U outline (the open pads' inner faces from the finger roots to the tips) and
+    its stem (flange to finger roots) as world-frame polylines, each (k, 3); the approach
+    direction is the hand's +z."""
+    y, root, tip = hand.finger_open_m, hand.finger_root_z_m, hand.finger_tip_z_m
+    u = np.array([[0, -y, tip], [0, -y, root], [0, y, root], [0, y, tip]], float)
+    stem = np.array([[0, 0, 0], [0, 0, root]], float)
     rot, trans = world_from_hand[:3, :3], world_from_hand[:3, 3]
     return [u @ rot.T + trans, stem @ rot.T + trans]
 
@@ -442,10 +433,13 @@ def latent_plans(
     chosen: int,
     out_png: str | Path,
     title: str = "",
+    *,
+    hand: HandGeometry,
 ) -> Path:
     """Top (x-y) and side (x-z) views of the sampled latent plans over the point cloud: each
     imagined grasp-centre path and goal gripper coloured by its critic value, the chosen plan
-    outlined in black, and the current gripper in black."""
+    outlined in black, and the current gripper in black. The grippers are drawn with ``hand``,
+    the server's geometry (``Client.hand()``)."""
     points = np.asarray(points_world, float)
     ee = np.asarray(world_from_ee, float)
     paths = np.asarray(paths_world, float)
@@ -516,7 +510,7 @@ def latent_plans(
                     mew=0.8 if is_chosen else 0.4,
                     zorder=z + 0.5,
                 )
-                for seg in _gripper_lines(goals[i]):
+                for seg in _gripper_lines(goals[i], hand):
                     ax.plot(
                         seg[:, a],
                         seg[:, b],
@@ -526,7 +520,7 @@ def latent_plans(
                         path_effects=effects,
                         solid_capstyle="round",
                     )
-            for seg in _gripper_lines(ee):
+            for seg in _gripper_lines(ee, hand):
                 ax.plot(
                     seg[:, a], seg[:, b], color="black", lw=2.2, zorder=8, solid_capstyle="round"
                 )

@@ -11,8 +11,12 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-# Control points of the Panda gripper in the hand frame (metres): the hand origin, the palm
-# corners and the inner/outer ends of both fingertips.
+# The pose loss's control points (hand frame, metres): the paper's Panda gripper points, the
+# hand origin, the finger roots and two pairs along the open fingers. They are the loss's own
+# definition, not the hand's geometry (that is the server's, ``Client.hand()``), and stay
+# fixed so that training does not change; the numbers they share with the hand (the opening
+# y = +-0.04, the finger roots z = 0.0584) are checked against the server's by
+# tests/test_hand_geometry.py. 0.0934 and 0.1134 are the loss's points only.
 PANDA_GRIPPER_POINTS_M = (
     (0.0, 0.0, 0.0),
     (0.0, 0.04, 0.0584),
