@@ -28,10 +28,12 @@ nav:
   - Expert datasets: datasets.md
   - Training: training.md
   - Evaluation protocol: evaluation.md
+  - Diagnostics: diagnose.md
   - Cluster (Ray): cluster.md
   - The task: task.md
   - Seeding: seeding.md
   - Architecture: architecture.md
+  - Testing: testing.md
   - Reports:
       - Performance: reports/performance.md
       - Expert: reports/expert.md

@@ -223,3 +223,88 @@ def test_first_layer_needs_no_torch_nor_ray():
         if name.split(".")[0] in EXTRAS_NOT_IN_FIRST_LAYER
     ]
     assert not found, "the env client's layer imports an extra it must not:\n" + "\n".join(found)
+
+
+# -- the agent's modes -------------------------------------------------------------------------
+
+EVALUATION_PAGE = ROOT / "docs" / "evaluation.md"
+
+
+def mode_table() -> dict[str, list[str]]:
+    """docs/evaluation.md's mode table (between ``<!-- modes:begin -->`` and
+    ``<!-- modes:end -->``): mode name -> its cells after the name, code spans unwrapped."""
+    text = EVALUATION_PAGE.read_text()
+    begin, end = "<!-- modes:begin -->", "<!-- modes:end -->"
+    assert text.count(begin) == 1 and text.count(end) == 1, (
+        f"{EVALUATION_PAGE}: one mode table between {begin} and {end}"
+    )
+    rows = {}
+    for line in text.split(begin, 1)[1].split(end, 1)[0].splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) < 2 or not cells[0].startswith("`"):
+            continue  # the header, its rule
+        rows[cells[0].strip("`")] = [c.replace("`", "") for c in cells[1:]]
+    return rows
+
+
+def test_every_agent_mode_is_in_the_evaluation_page():
+    from hcg.agent.modes import MODES
+
+    text = EVALUATION_PAGE.read_text()
+    unnamed = sorted(name for name in MODES if f"`{name}`" not in text)
+    assert not unnamed, f"docs/evaluation.md never names the agent modes {unnamed}"
+    table = mode_table()
+    assert list(table) == list(MODES), (
+        f"docs/evaluation.md's mode table lists {list(table)}; hcg.agent.modes.MODES holds "
+        f"{list(MODES)} (in that order)"
+    )
+    for name, m in MODES.items():
+        expected = [
+            m.label,
+            m.latent,
+            m.replan,
+            "yes" if m.option else "no",
+            m.actor,
+            m.networks,
+            ", ".join(m.needs) or "-",
+            "yes" if m.plans else "no",
+        ]
+        assert table[name] == expected, (
+            f"docs/evaluation.md's row of mode {name!r} says {table[name]}; the code's is "
+            f"{expected}"
+        )
+
+
+# -- the seed map ------------------------------------------------------------------------------
+
+SEEDING_PAGE = ROOT / "docs" / "seeding.md"
+
+
+def test_seed_map_page_matches_hcg_seeds():
+    from hcg import seeds
+
+    text = SEEDING_PAGE.read_text()
+    begin, end = "<!-- seeds:begin -->", "<!-- seeds:end -->"
+    assert text.count(begin) == 1 and text.count(end) == 1, (
+        f"{SEEDING_PAGE}: one seed table between {begin} and {end}"
+    )
+    table = text.split(begin, 1)[1].split(end, 1)[0]
+    constants = {
+        name: value
+        for name, value in vars(seeds).items()
+        if name.isupper() and isinstance(value, int | dict)
+    }
+    assert constants, "found no constant in hcg/seeds.py"
+    wrong = []
+    for name, value in constants.items():
+        if isinstance(value, dict):
+            if name == "DATA_FIRST":
+                continue  # CLUTTER_DATA and SINGLE_DATA again, by kind
+            if f"`{name}`" not in table:
+                wrong.append(f"{name} is not named")
+            for key, v in value.items():
+                if not re.search(rf"\b{key} {v:,}(?!\d|,\d)", table):
+                    wrong.append(f"{name}[{key!r}] = {v:,} is not in the table as '{key} {v:,}'")
+        elif not re.search(rf"`{name}` = {value:,}(?!\d|,\d)", table):
+            wrong.append(f"{name} = {value:,} is not in the table as '`{name}` = {value:,}'")
+    assert not wrong, "docs/seeding.md's seed map against hcg/seeds.py:\n" + "\n".join(wrong)
