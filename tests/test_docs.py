@@ -1,10 +1,19 @@
-"""The docs against the tree: the README stays short and its links resolve, and the
-architecture page's module table (between ``<!-- layout:begin -->`` and ``<!-- layout:end -->``
-in ``docs/architecture.md``) lists what exists and every part there is.
+"""The docs against the tree and the code; these need no server.
 
-Listed: every Python subpackage and top-level module of ``client-py/hcg`` (dunder modules
-aside), and every Rust module file and module folder under ``server/*/src``. Links inside
-``docs/`` are checked by the strict mkdocs build (``scripts/test.sh``); these need no server.
+- The README stays short, its links resolve and its map reaches every guide in ``docs/``.
+- The architecture page's module table (between ``<!-- layout:begin -->`` and
+  ``<!-- layout:end -->`` in ``docs/architecture.md``) lists what exists and every part there
+  is: every Python subpackage and top-level module of ``client-py/hcg`` (dunder modules aside),
+  and every Rust module file and module folder under ``server/*/src``.
+- Its Python layers (``<!-- layers:begin -->`` ... ``<!-- layers:end -->``) name every unit of
+  ``hcg`` once, no module imports a later layer (an AST scan, function bodies included), and the
+  first layer, the env client, imports neither torch nor ray.
+- The evaluation page's mode table (``<!-- modes:begin -->`` ... ``<!-- modes:end -->`` in
+  ``docs/evaluation.md``) is ``hcg.agent.modes.MODES``, mode by mode and column by column.
+- The seeding page's seed map (``<!-- seeds:begin -->`` ... ``<!-- seeds:end -->``) states
+  every constant of ``hcg.seeds`` with its value.
+
+Links inside ``docs/`` are checked by the strict mkdocs build (``scripts/test.sh``).
 """
 
 from __future__ import annotations
