@@ -15,7 +15,11 @@ def add_commands(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a run on the fixed test scenes")
     add_address(p)
     add_run_args(p)
-    p.add_argument("--rows", help="comma-separated subset of the config's eval rows")
+    p.add_argument(
+        "--rows",
+        help="comma-separated agent modes to evaluate instead of each set's configured rows "
+        "(any mode of hcg.agent.modes, e.g. hcg,expert_plan,prior_mean)",
+    )
     p.add_argument(
         "--sets",
         help="comma-separated evaluation sets (validation, test, household); "
