@@ -2,7 +2,8 @@
 `hcg.launcher`), drive it from Python, and check how it exits.
 
 The binary is `$HCG_SERVER_BIN`, else the checkout's `target/release/hcg-server` (built by
-scripts/test.sh). Under CI (`$CI` set non-empty) a skipped test fails the run; see README.md."""
+scripts/test.sh). Under CI (`$CI` set non-empty) a skipped test fails the run; see
+tests/README.md."""
 
 from __future__ import annotations
 
