@@ -37,17 +37,6 @@ DEFAULT_DIR = "/tmp/hcg-node"
 UNHEALTHY_CHECKS, WATCH_S = 3, 0.5
 
 
-def server_binary(explicit: str | None) -> str:
-    """``--server-bin``, else ``$HCG_SERVER_BIN``, else ``hcg-server`` on PATH, else the
-    checkout's ``target/release/hcg-server``."""
-    candidates = [explicit, os.environ.get("HCG_SERVER_BIN"), shutil.which("hcg-server")]
-    candidates.append(str(Path(__file__).resolve().parents[3] / "target/release/hcg-server"))
-    for c in candidates:
-        if c and Path(c).is_file():
-            return c
-    raise SystemExit("hcg-server not found: pass --server-bin or set HCG_SERVER_BIN")
-
-
 def ray_command() -> list[str]:
     """The ``ray`` command line of this Python (the venv's), else the one on PATH."""
     beside = Path(sys.executable).parent / "ray"
@@ -81,7 +70,10 @@ class Node:
         self.args = args
         self.dir = Path(args.dir)
         self.dir.mkdir(parents=True, exist_ok=True)
-        self.binary = server_binary(args.server_bin)
+        try:
+            self.binary = launcher.find_binary(args.server_bin)
+        except launcher.ServerError as e:
+            raise SystemExit(f"{e} (the node's --server-bin)") from None
         self.port = args.server_port
         self.server: subprocess.Popen | None = None
         self.ray: subprocess.Popen | None = None
