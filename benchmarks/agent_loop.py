@@ -223,7 +223,8 @@ def measure(args) -> dict:
                     print(f"  {row} at B={b}: {out['acting'][f'{row}@{b}']}", file=sys.stderr)
             out["dagger"] = dagger_rate(server.address, config, nets, args.dagger_episodes)
         envs = config.eval.envs
-        out["bench"].setdefault(str(envs), bench_steps_per_s(binary, config, envs, 2, args.bench_steps))
+        if str(envs) not in out["bench"]:
+            out["bench"][str(envs)] = bench_steps_per_s(binary, config, envs, 2, args.bench_steps)
         out["eval_like"] = eval_like_rate(binary, config, args.episodes)
         out["updates"] = update_rates(config, args.repeats)
     out["eval_envs"] = envs
@@ -256,12 +257,14 @@ def table(results: list[tuple[str, dict]]) -> str:
         line("server alone: `hcg-server bench --threads 2`", b, "env steps/s", vals, "{:.0f}")
         hv = [r["acting"].get(f"hcg@{b}", {}).get("steps_per_s") for _, r in results]
         if None not in hv:
-            line("HCG acting / server alone", b, "", [h / s for h, s in zip(hv, vals)], "{:.2f}")
+            ratios = [h / s for h, s in zip(hv, vals, strict=True)]
+            line("HCG acting / server alone", b, "", ratios, "{:.2f}")
     e = str(first["eval_envs"])
     vals = [r["eval_like"] for _, r in results]
     line("HCG as `hcg eval` acts it, start-up included", e, "env steps/s", vals)
     bench = [r["bench"].get(e) for _, r in results]
-    line("... / server alone at the same envs", e, "", [v / s for v, s in zip(vals, bench)], "{:.2f}")
+    ratios = [v / s for v, s in zip(vals, bench, strict=True)]
+    line("... / server alone at the same envs", e, "", ratios, "{:.2f}")
     line("DAgger labelling", "-", "states/s", [r["dagger"] for _, r in results])
     for key in first["updates"]:
         line(key, "-", "updates/s", [r["updates"].get(key) for _, r in results])

@@ -18,6 +18,7 @@ import time
 import torch
 
 from hcg import config as train_config
+from hcg import runtime
 from hcg.models.losses import pose_loss, vae_loss
 from hcg.models.networks import seeded_networks
 from hcg.models.observation import Observation
@@ -137,7 +138,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--fresh-pages",
+        action="store_true",
+        help="leave glibc's defaults (freed memory back to the system), as before 0.3.0",
+    )
     args = parser.parse_args()
+    if not args.fresh_pages:
+        runtime.keep_freed_memory()
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.set_default_device(args.device)

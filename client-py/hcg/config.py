@@ -45,6 +45,9 @@ class CollectConfig:
 @dataclass
 class OfflineConfig:
     batch_size: int = 32
+    # torch threads for the offline phases (0: the run's ``threads``). Nothing simulates beside
+    # them (the server waits), so the CPU presets give them both cores.
+    threads: int = 0
     policy_steps: int = 1500  # plan encoder + plan-conditioned policy + sampler, jointly
     bc_steps: int = 600  # the policy without a latent (a baseline row)
     single_steps: int = 400  # the single-object policy

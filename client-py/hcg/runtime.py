@@ -3,18 +3,46 @@
 The server simulates and plans on the same cores as the learner beside it, and torch's
 spinning OpenMP threads would starve it: the loops run inside ``torch_threads(n)`` with the
 config's ``threads`` (1 in the presets), and ``set_threads`` sets a command's own count.
+Both also keep freed memory in the process (``keep_freed_memory``).
 Needs the train extra (torch)."""
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import functools
 from collections.abc import Iterator
 from contextlib import contextmanager
 
 import torch
 
+# glibc's mallopt parameters and the largest mmap threshold it accepts on 64-bit hosts.
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD_MAX = 32 * 1024 * 1024
+
+
+@functools.cache
+def keep_freed_memory() -> bool:
+    """Has glibc keep freed memory for the next allocation instead of handing it back to the
+    system? A CPU step of the small networks allocates and frees the same few-MB tensors many
+    times; by default each comes back from the kernel as fresh pages, and the page faults cost
+    more than the arithmetic on them (docs/reports/performance.md#the-torch-side). Up to 32 MB
+    a block is reused; larger ones are still mapped per use. Returns False where the C library
+    is not glibc (nothing changed). Done once per process."""
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError, TypeError):
+        return False
+    return bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_MAX)) and bool(
+        mallopt(M_TRIM_THRESHOLD, 4 * MMAP_THRESHOLD_MAX)
+    )
+
 
 def set_threads(n: int) -> None:
     """torch's CPU threads set to ``n`` for the rest of the process (0: unchanged)."""
+    keep_freed_memory()
     if n > 0:
         torch.set_num_threads(n)
 

@@ -32,6 +32,7 @@ from hcg.models.losses import pose6_to_matrix
 from hcg.models.networks import Networks
 from hcg.models.observation import Observation
 from hcg.models.plan_encoder import resample_plan
+from hcg.models.pointnet2 import unpack_groups
 from hcg.models.policies import PolicyOutput
 from hcg.poses import delta_between
 
@@ -42,6 +43,31 @@ def observation_tensors(obs: dict, device: torch.device, rows=None) -> tuple[tor
     joints = torch.as_tensor(np.asarray(obs["joints"][sel]), dtype=torch.float32, device=device)
     remaining = torch.as_tensor(np.asarray(obs["remaining"][sel]).astype(np.int64), device=device)
     return points, joints, remaining
+
+
+def observe(nets: Networks, obs: dict, device: torch.device, rows=None) -> Observation:
+    """The observation of ``rows`` as the networks read it, with the PointNet++ groups every
+    state encoder of the preset samples alike: the server's (``obs["groups"]``, a pool asked
+    for the encoder's grouping) when it sent them, else sampled here once for all networks."""
+    seen = Observation(*observation_tensors(obs, device, rows))
+    encoder = nets.policy.encoder
+    packed = obs.get("groups")
+    if packed is not None:
+        sel = slice(None) if rows is None else rows
+        packed = torch.as_tensor(np.asarray(packed[sel]), device=device)
+        groups = server_groups(encoder.config.encoder, packed, seen.points.shape[1])
+        if groups is not None:
+            return seen.with_groups(groups)
+    return seen.with_groups(encoder.groups(seen.points))
+
+
+def server_groups(config, packed: torch.Tensor, num_points: int):
+    """The server's packed groups as the encoder's, or None when they were sampled for
+    other levels than ``config``'s (a pool asked for another grouping)."""
+    try:
+        return unpack_groups(config, packed, num_points)
+    except ValueError:
+        return None
 
 
 class Agent:
@@ -99,7 +125,7 @@ class Agent:
                 self.rng.uniform(0.5, window + 0.5) if self.rng.random() < self.switch_prob else -1
             )
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: dict, info: dict, env, active: np.ndarray | None = None, plans=None):
         """Actions (B, 6) float32 and grasp requests (B,) bool for the envs' current
         observations; envs outside ``active`` get zeros. ``plans`` (env index -> the expert's
@@ -115,9 +141,12 @@ class Agent:
         if self.spec.actor == "expert":
             self._open_loop(rows, info, env, actions, grasp)
         else:
-            self._replan(rows, obs, info, env, plans)
             started = time.perf_counter()
-            actions[rows], grasp[rows] = self._policy_actions(rows, obs)
+            seen = observe(self.nets, obs, self.device, rows)  # one sampling for every network
+            self.network_s += time.perf_counter() - started
+            self._replan(rows, seen, obs, info, env, plans)
+            started = time.perf_counter()
+            actions[rows], grasp[rows] = self._policy_actions(rows, seen)
             self.network_s += time.perf_counter() - started
             self.network_calls += 1
             moves = pose6_to_matrix(torch.as_tensor(actions[rows], dtype=torch.float64))
@@ -134,21 +163,22 @@ class Agent:
         due = np.array([self.spec.replans_at(int(t), every) for t in self.t[rows]], bool)
         return rows[due & ~self.switched[rows]]
 
-    def _replan(self, rows, obs, info, env, plans=None) -> None:
+    def _replan(self, rows, seen: Observation, obs, info, env, plans=None) -> None:
         need = self._needs_plan(rows)
         if len(need) == 0:
             return
+        seen = seen[torch.as_tensor(np.isin(rows, need), device=self.device)]
         latent = self.spec.latent
         if latent in ("expert", "oracle"):
-            self._expert_latents(need, obs, info, env, plans)
+            self._expert_latents(need, seen, obs, info, env, plans)
             return
         started = time.perf_counter()
         if latent == "sampled":
-            z = self.draw_latents(obs, need)
+            z = self.draw_latents(obs, need, seen)
         elif latent == "prior_mean":
-            z = self.prior_mean_latents(obs, need)
+            z = self.prior_mean_latents(obs, need, seen)
         else:
-            z = self.choose_latents(obs, need)[0]
+            z = self.choose_latents(obs, need, seen)[0]
         self.z[torch.as_tensor(need, device=self.device)] = z
         self.latent_from_ee[need] = np.eye(4, dtype=np.float32)
         self.network_s += time.perf_counter() - started
@@ -160,13 +190,15 @@ class Agent:
         proposes; acting greedily draws nearer its mean (``online.latent_scale``)."""
         return 1.0 if self.explore else float(self.online.latent_scale)
 
-    def choose_latents(self, obs: dict, rows: np.ndarray):
+    def _seen(self, obs: dict, rows: np.ndarray, seen: Observation | None) -> Observation:
+        return observe(self.nets, obs, self.device, rows) if seen is None else seen
+
+    def choose_latents(self, obs: dict, rows: np.ndarray, seen: Observation | None = None):
         """Samples latent plans for ``rows`` and picks one each by the critic:
-        (chosen z (R, z_dim), all z (R, n, z_dim), min-Q (R, n), chosen index (R,))."""
+        (chosen z (R, z_dim), all z (R, n, z_dim), min-Q (R, n), chosen index (R,)).
+        ``seen``: the rows' observation with its groups, when the caller has it."""
         nets = self.nets
-        seen = Observation(*observation_tensors(obs, self.device, rows))
-        # The sampler and the critic sample alike.
-        seen = seen.with_groups(nets.sampler.encoder.groups(seen.points))
+        seen = self._seen(obs, rows, seen)
         state = nets.sampler.encode_state(seen)
         zs = nets.sampler.sample_from_state(
             state, self.online.num_latents, self.generator, self.latent_scale
@@ -181,29 +213,31 @@ class Agent:
         chosen = zs[torch.arange(len(rows), device=self.device), pick]
         return chosen, zs, q, pick
 
-    def draw_latents(self, obs: dict, rows: np.ndarray) -> torch.Tensor:
+    def draw_latents(self, obs: dict, rows: np.ndarray, seen=None) -> torch.Tensor:
         """One latent plan per row drawn from the sampler at ``latent_scale``: (R, z_dim)."""
-        seen = Observation(*observation_tensors(obs, self.device, rows))
+        seen = self._seen(obs, rows, seen)
         state = self.nets.sampler.encode_state(seen)
         z = self.nets.sampler.sample_from_state(state, 1, self.generator, self.latent_scale)
         return z[:, 0]
 
-    def prior_mean_latents(self, obs: dict, rows: np.ndarray) -> torch.Tensor:
+    def prior_mean_latents(self, obs: dict, rows: np.ndarray, seen=None) -> torch.Tensor:
         """The sampler's plan at its prior's mean m(s) for each row: (R, z_dim)."""
-        seen = Observation(*observation_tensors(obs, self.device, rows))
+        seen = self._seen(obs, rows, seen)
         state = self.nets.sampler.encode_state(seen)
         return self.nets.sampler.decode_prior_mean(state)
 
-    def oracle_latents(self, obs: dict, rows: np.ndarray, z_expert: torch.Tensor) -> torch.Tensor:
+    def oracle_latents(
+        self, obs: dict, rows: np.ndarray, z_expert: torch.Tensor, seen=None
+    ) -> torch.Tensor:
         """Of ``online.num_latents`` draws of the sampler at its prior's own spread (scale 1),
         the one nearest the expert's embedding ``z_expert`` (R, z_dim), per row."""
-        seen = Observation(*observation_tensors(obs, self.device, rows))
+        seen = self._seen(obs, rows, seen)
         state = self.nets.sampler.encode_state(seen)
         zs = self.nets.sampler.sample_from_state(state, self.online.num_latents, self.generator)
         nearest = (zs - z_expert[:, None]).norm(dim=-1).argmin(dim=1)
         return zs[torch.arange(len(rows), device=self.device), nearest]
 
-    def _expert_latents(self, need, obs, info, env, known=None) -> None:
+    def _expert_latents(self, need, seen: Observation, obs, info, env, known=None) -> None:
         if known is not None and all(int(i) in known for i in need):
             plans = [known[int(i)] for i in need]
         else:
@@ -227,27 +261,24 @@ class Agent:
             torch.as_tensor(lengths, device=self.device),
         )
         if self.spec.latent == "oracle":  # rows without an expert plan keep their latent
-            z = self.oracle_latents(obs, idx, z)
+            z = self.oracle_latents(obs, idx, z, seen[torch.as_tensor(np.isin(need, idx))])
         self.z[torch.as_tensor(idx, device=self.device)] = z
         self.latent_from_ee[idx] = np.eye(4, dtype=np.float32)
         self.network_s += time.perf_counter() - started
 
     # -- actions -------------------------------------------------------------------------------
 
-    def _policy_actions(self, rows, obs) -> tuple[np.ndarray, np.ndarray]:
+    def _policy_actions(self, rows, seen: Observation) -> tuple[np.ndarray, np.ndarray]:
         nets = self.nets
-        seen = Observation(*observation_tensors(obs, self.device, rows))
         actor = self.spec.actor
         if actor == "bc_policy":
             out = nets.bc_policy(seen, nets.zero_z(len(rows), self.device))
             return self._decide(out)
-        if actor == "single":
+        if actor == "single":  # samples its own groups, of the target's points
             return self._decide(nets.single(seen))
         z = self.z[torch.as_tensor(rows, device=self.device)]
         if self.spec.latent == "zero":
             z = torch.zeros_like(z)
-        # The policy's groups, shared with the option classifier.
-        seen = seen.with_groups(nets.policy.encoder.groups(seen.points))
         motion = torch.as_tensor(self.latent_from_ee[rows], device=self.device)
         out = nets.policy(seen, z, motion)
         if self.spec.option:

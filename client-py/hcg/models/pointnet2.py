@@ -169,8 +169,11 @@ class SetAbstraction(nn.Module):
         grouped = gather_points(xyz, ball_idx) - centres.unsqueeze(2)  # (B, S, K, 3)
         if features is not None:
             grouped = torch.cat([grouped, gather_points(features, ball_idx)], dim=-1)
-        out = self.mlp(grouped.permute(0, 3, 1, 2).contiguous())  # (B, C_out, S, K)
-        return centres, out.amax(dim=-1).transpose(1, 2)
+        # Neighbours before centres, (B, C, K, S): the max over each ball then runs across
+        # contiguous centres instead of along rows of K, several times faster on a CPU; the
+        # 1x1 convolutions and the per-sample GroupNorm do not care which way the grid lies.
+        out = self.mlp(grouped.permute(0, 3, 2, 1).contiguous())  # (B, C_out, K, S)
+        return centres, out.amax(dim=2).transpose(1, 2)
 
 
 class GlobalSetAbstraction(nn.Module):

@@ -48,6 +48,7 @@ from hcg.models.networks import (
 from hcg.models.observation import Observation
 from hcg.models.pointnet2 import Groups, unpack_groups
 from hcg.models.policies import STEPS_SCALE, PolicyOutput
+from hcg.runtime import torch_threads
 from hcg.train.batches import ExpertSteps, load_expert_steps, split_episodes, with_groups
 from hcg.train.progress import progress_bar
 from hcg.train.runlog import RunLog
@@ -237,22 +238,23 @@ def train_offline(
     datasets: dict[str, tuple[ExpertSteps, ExpertSteps | None]] = {}
     log = RunLog(run_dir)
     try:
-        for phase in todo:
-            if phase.data not in datasets:
-                if not roots[phase.data]:
-                    raise ValueError(f"phase {phase.name} needs a {phase.data} dataset")
-                steps = load_expert_steps(roots[phase.data], config.offline.plan_steps)
-                if config.offline.cache_groups:
-                    steps = with_groups(
-                        steps, model_config.encoder, target_only=phase.data == "single"
+        with torch_threads(config.offline.threads):  # the server waits meanwhile
+            for phase in todo:
+                if phase.data not in datasets:
+                    if not roots[phase.data]:
+                        raise ValueError(f"phase {phase.name} needs a {phase.data} dataset")
+                    steps = load_expert_steps(roots[phase.data], config.offline.plan_steps)
+                    if config.offline.cache_groups:
+                        steps = with_groups(
+                            steps, model_config.encoder, target_only=phase.data == "single"
+                        )
+                    datasets[phase.data] = split_episodes(
+                        steps, config.offline.val_fraction, config.seed
                     )
-                datasets[phase.data] = split_episodes(
-                    steps, config.offline.val_fraction, config.seed
-                )
-            train, val = datasets[phase.data]
-            run_phase(nets, phase, train, val, config, device, run_dir, log, progress)
-            trained[phase.name] = True
-            save_networks(nets, models_path, trained)
+                train, val = datasets[phase.data]
+                run_phase(nets, phase, train, val, config, device, run_dir, log, progress)
+                trained[phase.name] = True
+                save_networks(nets, models_path, trained)
     finally:
         log.close()
     return nets
