@@ -35,8 +35,10 @@ from hcg.models.plan_encoder import (  # noqa: E402
     points_in_plan_frames,
 )
 from hcg.models.pointnet2 import (  # noqa: E402
+    SetAbstraction,
     ball_query,
     farthest_point_sample,
+    gather_points,
     pack_groups,
     sample_groups,
     unpack_groups,
@@ -186,6 +188,29 @@ def test_networks_given_their_groups_compute_exactly_what_they_compute_alone(con
         assert torch.equal(single(obs).action, single(obs, target_groups).action)
         # Someone else's sampling changes the answer: the groups are really used.
         assert not torch.equal(single(obs).action, single(obs, groups).action)
+
+
+@pytest.mark.parametrize("preset", ["cpu_small", "paper"])
+def test_set_abstraction_computes_the_textbook_grid_within_float_rounding(preset):
+    """The level lays its grid out neighbours-before-centres for speed: the same numbers as
+    the straightforward (B, C, S, K) layout with a max along K, up to the order GroupNorm
+    sums in (docs/reports/performance.md#the-torch-side)."""
+    config = getattr(PointNet2Config, preset)()
+    torch.manual_seed(1)
+    level = SetAbstraction(config.levels[0], in_features=3, norm_groups=config.norm_groups)
+    cloud = make_batch(seed=6, p=1024)["points"][..., :3]
+    features = torch.randn(B, 1024, 3)
+    with torch.no_grad():
+        centres, out = level(cloud, features)
+        centre_idx = farthest_point_sample(cloud, config.levels[0].npoint)
+        assert torch.equal(centres, gather_points(cloud, centre_idx))
+        ball = ball_query(config.levels[0].radius_m, config.levels[0].nsample, cloud, centres)
+        grouped = torch.cat(
+            [gather_points(cloud, ball) - centres.unsqueeze(2), gather_points(features, ball)], -1
+        )
+        textbook = level.mlp(grouped.permute(0, 3, 1, 2).contiguous()).amax(-1).transpose(1, 2)
+    assert out.shape == textbook.shape
+    torch.testing.assert_close(out, textbook, rtol=1e-5, atol=1e-5)
 
 
 # --- networks ------------------------------------------------------------------------------
