@@ -206,6 +206,50 @@ def test_replay_ring_and_filtered_sampling():
     assert copy.size == 10 and np.array_equal(copy.data["points"], replay.data["points"])
 
 
+def test_online_updates_from_the_replays_groups_equal_updates_that_sample_them():
+    """The online learner's updates read the groups the replay sampled once per transition:
+    the same indices as sampling them in every update, so the same critic and classifier, bit
+    for bit."""
+    from hcg.config import TrainConfig
+    from hcg.models.networks import seeded_networks
+    from hcg.models.sizes import HCGConfig
+    from hcg.train.online import Learner, replay_groups
+
+    torch.set_num_threads(1)
+    config = TrainConfig()
+    config.online.batch_size = 8
+    model = HCGConfig.cpu_small()
+    rng = np.random.default_rng(0)
+    rows = episode(12, 0.0, switched_from=9)
+    for key in ("points", "next_points"):
+        cloud = rng.normal(0.0, 0.1, (12, 128, 4)).astype(np.float32)
+        cloud[..., 3] = rng.random((12, 128)) < 0.7
+        rows[key] = cloud
+    rows["z"] = rng.normal(size=(12, model.z_dim)).astype(np.float32)
+    rows["reward"][-1] = 1.0
+    rows["success"][:] = 1.0
+    results = []
+    for cached in (False, True):
+        nets = seeded_networks(model, 0)
+        cpu = torch.device("cpu")
+        size = replay_groups(nets, rows["points"][:1], cpu).shape[1] if cached else 0
+        replay = Replay(capacity=32, num_points=128, z_dim=model.z_dim, group_size=size)
+        episode_rows = dict(rows)
+        if cached:
+            episode_rows["groups"] = replay_groups(nets, rows["points"], cpu)
+            episode_rows["next_groups"] = replay_groups(nets, rows["next_points"], cpu)
+        replay.add_episode(episode_rows)
+        learner = Learner(nets, config, cpu)
+        draws = np.random.default_rng(1)
+        torch.manual_seed(2)  # the sampler's draws for the critic's target
+        logs = [learner.update(replay, draws) for _ in range(3)]
+        results.append((logs, nets.critic.state_dict(), nets.classifier.state_dict()))
+    (logs0, critic0, classifier0), (logs1, critic1, classifier1) = results
+    assert logs0 == logs1 and "option_loss" in logs0[0] and "critic_loss" in logs0[0]
+    for state0, state1 in ((critic0, critic1), (classifier0, classifier1)):
+        assert all(torch.equal(state0[k], state1[k]) for k in state0)
+
+
 def test_online_checkpoint_loads_with_weights_only(tmp_path):
     """What the online phase checkpoints (replay, the numpy RNG's state) loads with
     torch.load(weights_only=True), and the RNG carries on where it stopped."""

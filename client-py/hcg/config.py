@@ -111,6 +111,11 @@ class OnlineConfig:
     warmup_steps: int = 400  # env steps before the first update
     batch_size: int = 32
     replay_size: int = 20_000
+    # Sample the PointNet++ groups of each transition's two clouds once, when its episode enters
+    # the replay, instead of in every update that draws it (each is drawn ~8 times at cpu-small's
+    # rates): the same indices, as the update samples them from the stored float16 clouds. Holds
+    # 2 x 2.7 kB per transition at cpu-small's sizes, 2 x 116 kB at the paper's (off there).
+    cache_groups: bool = True
     critic_lr: float = 3e-4
     classifier_lr: float = 3e-4
     gamma: float = 0.99

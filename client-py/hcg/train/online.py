@@ -34,9 +34,10 @@ from hcg.models.networks import (
     save_networks,
 )
 from hcg.models.observation import Observation
+from hcg.models.pointnet2 import Groups, pack_groups, unpack_groups
 from hcg.runtime import torch_threads
 from hcg.train.progress import progress_bar
-from hcg.train.replay import Replay, episode_targets
+from hcg.train.replay import Replay, episode_targets, stored_cloud
 from hcg.train.runlog import RunLog
 
 SWITCH_PROB = 0.3
@@ -55,6 +56,14 @@ class Learner:
         self.critic_opt = torch.optim.Adam(nets.critic.parameters(), lr=o.critic_lr)
         self.classifier_opt = torch.optim.Adam(nets.classifier.parameters(), lr=o.classifier_lr)
 
+    def groups(self, b: dict, key: str, points: torch.Tensor) -> Groups:
+        """The batch's groups of ``points`` (every state encoder of a preset samples alike):
+        the replay's, sampled when the transition entered it, else sampled now."""
+        encoder = self.nets.critic.encoder
+        if key in b:
+            return unpack_groups(encoder.config.encoder, b[key], points.shape[1])
+        return encoder.groups(points)
+
     def update(self, replay: Replay, rng: np.random.Generator) -> dict[str, float]:
         nets, o = self.nets, self.config.online
         out: dict[str, float] = {}
@@ -62,12 +71,17 @@ class Learner:
         keep = ~b["switched"]
         if keep.any():
             with torch.no_grad():
-                after = Observation(b["next_points"], b["next_joints"], b["next_remaining"])
+                after = Observation(
+                    b["next_points"],
+                    b["next_joints"],
+                    b["next_remaining"],
+                    self.groups(b, "next_groups", b["next_points"]),
+                )
                 zs = nets.sampler.sample(after, o.num_latents)
                 q1, q2 = nets.critic_target(after, zs)
                 next_max = torch.minimum(q1, q2).amax(dim=1)
                 y = critic_target(b["reward"], b["done"], next_max, b["mc_return"], o.gamma)
-            q1, q2 = nets.critic(Observation.of(b), b["z"])
+            q1, q2 = nets.critic(Observation.of(b, self.groups(b, "groups", b["points"])), b["z"])
             loss = (F.mse_loss(q1[keep], y[keep]) + F.mse_loss(q2[keep], y[keep])) / 2
             self.critic_opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -85,7 +99,7 @@ class Learner:
             )
         g = replay.sample(o.batch_size, rng, self.device, where="option_mask")
         if g is not None:
-            logits = nets.classifier(Observation.of(g))
+            logits = nets.classifier(Observation.of(g, self.groups(g, "groups", g["points"])))
             loss = option_loss(logits, g["success"], g["option_mask"])
             self.classifier_opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -131,7 +145,13 @@ class OnlineLearning:
             return
         o = config.online
         self.learner = Learner(self.nets, config, device)
-        self.replay = Replay(o.replay_size, config.collect.num_points, model_config.z_dim)
+        self.group_size = 0
+        if o.cache_groups:  # the packed groups' length for the preset's clouds
+            probe = np.zeros((1, config.collect.num_points, 3), np.float32)
+            self.group_size = replay_groups(self.nets, probe, device).shape[1]
+        self.replay = Replay(
+            o.replay_size, config.collect.num_points, model_config.z_dim, self.group_size
+        )
         self.rng = np.random.default_rng(config.seed + 11)
         self.ckpt_path = run_dir / "checkpoints" / "online.pt"
         self.env_steps, self.updates, self.episodes, self.credit = 0, 0, 0, 0.0
@@ -143,6 +163,8 @@ class OnlineLearning:
             nets.classifier.load_state_dict(ckpt["classifier"])
             self.learner.load_state_dict(ckpt["learner"])
             self.replay.load_state_dict(ckpt["replay"])
+            if self.replay.lacks_groups(ckpt["replay"]):  # a checkpoint from before 0.3.0
+                self._regroup()
             self.rng.bit_generator.state = ckpt["rng"]
             self.env_steps, self.updates = ckpt["env_steps"], ckpt["updates"]
             self.episodes = ckpt["episodes"]
@@ -163,8 +185,23 @@ class OnlineLearning:
     def finished(self) -> bool:
         return self.env_steps >= self.config.online.env_steps
 
+    def cloud_groups(self, points: np.ndarray) -> np.ndarray:
+        return replay_groups(self.nets, points, self.device)
+
+    def _regroup(self) -> None:
+        """The groups of every transition already in the replay (a checkpoint without them)."""
+        data = self.replay.data
+        for at in range(0, self.replay.size, 256):
+            rows = slice(at, min(at + 256, self.replay.size))
+            data["groups"][rows] = self.cloud_groups(data["points"][rows])
+            data["next_groups"][rows] = self.cloud_groups(data["next_points"][rows])
+
     def add_episode(self, rows: dict[str, np.ndarray], success: bool, collision: bool) -> None:
         """One finished episode (``finish_episode``'s rows) into the replay buffer."""
+        if self.group_size:
+            rows = dict(rows)
+            rows["groups"] = self.cloud_groups(rows["points"])
+            rows["next_groups"] = self.cloud_groups(rows["next_points"])
         self.replay.add_episode(rows)
         self.recent.append((bool(success), bool(collision)))
         self.episodes += 1
@@ -272,6 +309,14 @@ class Acting:
         agent.reset(next_info["was_reset"])
         self.obs, self.info = next_obs, next_info
         return int(acted.sum()), finished
+
+
+def replay_groups(nets: Networks, points: np.ndarray, device: torch.device) -> np.ndarray:
+    """Packed groups (N, G) of clouds (N, P, 4 or 3) as an update samples them: from the
+    float16 clouds the replay gives back."""
+    xyz = torch.as_tensor(stored_cloud(points[..., :3]), device=device)
+    with torch.no_grad():
+        return pack_groups(nets.critic.encoder.groups(xyz)).cpu().numpy()
 
 
 def exploring_agent(nets, config: TrainConfig, num_envs: int, device, seed: int) -> Agent:

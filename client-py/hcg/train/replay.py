@@ -1,7 +1,8 @@
 """The online replay buffer: a ring of finished-episode transitions in NumPy. Episodes enter
 whole, when they end, so every transition already knows its Monte-Carlo return and whether its
 episode succeeded. Clouds are stored as float16 (millimetre resolution at arm's length) to halve
-the memory."""
+the memory. With ``group_size`` the ring also holds each transition's PointNet++ groups (``groups``,
+``next_groups``: ``hcg.models.pointnet2.pack_groups`` rows), sampled once when it enters."""
 
 from __future__ import annotations
 
@@ -37,20 +38,31 @@ def episode_targets(rewards: np.ndarray, success: bool, gamma: float) -> dict[st
     }
 
 
+GROUP_FIELDS = ("groups", "next_groups")
+
+
+def stored_cloud(points: np.ndarray) -> np.ndarray:
+    """A cloud as the replay gives it back: rounded to float16, as float32."""
+    return np.asarray(points, np.float16).astype(np.float32)
+
+
 class Replay:
-    def __init__(self, capacity: int, num_points: int, z_dim: int):
+    def __init__(self, capacity: int, num_points: int, z_dim: int, group_size: int = 0):
         self.capacity = capacity
+        self.fields = list(FIELDS) + (list(GROUP_FIELDS) if group_size else [])
         self.data = {
             k: np.zeros((capacity, *shape(num_points, z_dim)), dtype)
             for k, (shape, dtype) in FIELDS.items()
         }
+        for k in GROUP_FIELDS if group_size else ():
+            self.data[k] = np.zeros((capacity, group_size), np.int16)
         self.size = 0
         self.next = 0
 
     def add_episode(self, rows: dict[str, np.ndarray]) -> None:
         n = len(rows["reward"])
         idx = (self.next + np.arange(n)) % self.capacity
-        for k in FIELDS:
+        for k in self.fields:
             self.data[k][idx] = rows[k]
         self.next = int((self.next + n) % self.capacity)
         self.size = min(self.capacity, self.size + n)
@@ -74,7 +86,7 @@ class Replay:
                 return None
             idx = rng.choice(candidates, n)
         out = {}
-        for k in FIELDS:
+        for k in self.fields:
             v = self.data[k][idx]
             if v.dtype == np.float16:
                 v = v.astype(np.float32)
@@ -92,4 +104,10 @@ class Replay:
     def load_state_dict(self, state: dict) -> None:
         self.size, self.next = state["size"], state["next"]
         for k, v in state["data"].items():
-            self.data[k][: len(v)] = v.numpy() if isinstance(v, torch.Tensor) else v
+            if k in self.data:
+                self.data[k][: len(v)] = v.numpy() if isinstance(v, torch.Tensor) else v
+
+    def lacks_groups(self, state: dict) -> bool:
+        """Does ``state`` (a checkpoint's, maybe from before groups were kept) lack the groups
+        this replay keeps?"""
+        return any(k in self.data and k not in state["data"] for k in GROUP_FIELDS)
