@@ -30,6 +30,7 @@ import time
 from contextlib import closing
 from pathlib import Path
 
+import network_speed  # a sibling script: this folder is on the path when run as one
 import numpy as np
 import torch
 
@@ -42,7 +43,6 @@ from hcg.launcher import Server, find_binary
 from hcg.models.networks import seeded_networks
 from hcg.runtime import torch_threads
 
-HERE = Path(__file__).resolve().parent
 ROWS = ("hcg", "expert_plan", "bc")
 
 
@@ -118,10 +118,6 @@ def eval_like_rate(binary: str, config, episodes: int) -> float:
 def update_rates(config, repeats: int) -> dict[str, float]:
     """Updates per second of each training phase's step at the preset's batch sizes, on
     synthetic batches of the preset's cloud size."""
-    sys.path.insert(0, str(HERE))
-    import network_speed  # noqa: PLC0415 (a sibling script, not a package)
-
-    from hcg.models.observation import Observation  # noqa: PLC0415
     from hcg.models.pointnet2 import pack_groups  # noqa: PLC0415
     from hcg.train.offline import bc_loss, make_optimizer, policy_loss  # noqa: PLC0415
 
@@ -160,26 +156,47 @@ def update_rates(config, repeats: int) -> dict[str, float]:
             optimizer.step()
 
         rates[name] = 1000.0 / network_speed.timed(step, repeats)
-    # The online learner's critic step at its own batch (target over the sampler's draws).
-    ob = config.online.batch_size
-    xo = network_speed.synthetic_batch(model, ob)
-    obs = Observation.of(xo)
-    critic_opt = torch.optim.Adam(nets.critic.parameters(), lr=config.online.critic_lr)
-    z = torch.randn(ob, model.z_dim)
-
-    def critic_step() -> None:
-        with torch.no_grad():
-            zs = nets.sampler.sample(obs, config.online.num_latents)
-            q1, q2 = nets.critic_target(obs, zs)
-            y = torch.minimum(q1, q2).amax(dim=1)
-        q1, q2 = nets.critic(obs, z)
-        loss = ((q1 - y) ** 2 + (q2 - y) ** 2).mean()
-        critic_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        critic_opt.step()
-
-    rates["online critic step"] = 1000.0 / network_speed.timed(critic_step, repeats)
+    rates["online update (critic + classifier)"] = online_update_rate(config, nets, repeats)
     return rates
+
+
+def online_update_rate(config, nets, repeats: int) -> float:
+    """The online learner's updates per second (critic and classifier, ``Learner.update``) on
+    a replay of synthetic episodes of the preset's cloud size, as ``train online`` feeds it."""
+    import tempfile  # noqa: PLC0415
+
+    from hcg.models.networks import save_networks  # noqa: PLC0415
+    from hcg.train.online import OnlineLearning, finish_episode  # noqa: PLC0415
+
+    rng = np.random.default_rng(0)
+    p, z_dim = config.collect.num_points, config.model_config().z_dim
+    with tempfile.TemporaryDirectory() as run_dir:
+        save_networks(nets, Path(run_dir) / "models.pt", {})
+        learning = OnlineLearning(run_dir, config, torch.device("cpu"), progress=False)
+        for e in range(8):
+            steps = []
+            for t in range(30):
+                cloud = rng.normal(0.0, 0.1, (2, p, 4)).astype(np.float32)
+                cloud[..., 3] = rng.random((2, p)) < 0.7
+                steps.append(
+                    {
+                        "points": cloud[0],
+                        "joints": rng.normal(size=9).astype(np.float32),
+                        "remaining": 50 - t,
+                        "z": rng.normal(size=z_dim).astype(np.float32),
+                        "reward": float(t == 29 and e % 2),
+                        "done": float(t == 29),
+                        "next_points": cloud[1],
+                        "next_joints": rng.normal(size=9).astype(np.float32),
+                        "next_remaining": 49 - t,
+                        "switched": t >= 26,
+                    }
+                )
+            learning.add_episode(finish_episode(steps, bool(e % 2), 0.99), bool(e % 2), False)
+        learner, replay = learning.learner, learning.replay
+        ms = network_speed.timed(lambda: learner.update(replay, rng), repeats)
+        learning.close()
+    return 1000.0 / ms
 
 
 def dagger_rate(address: str, config, nets, episodes: int) -> float:
