@@ -183,6 +183,10 @@ class EvalConfig:
     # reproducible for a fixed envs and threads; float sums differ with either, and closed-loop
     # episodes amplify that into different endings on some scenes.
     threads: int = 1
+    # Env groups stepped in turn, so that the server steps one while the agent acts for the
+    # next (``hcg.eval.runner.run_episodes``). Outcomes are reproducible for a fixed envs,
+    # threads and groups; 1 steps the whole pool at once.
+    groups: int = 1
     seed: int = 500_000
     rows: tuple[str, ...] = (
         "hcg",

@@ -14,6 +14,7 @@ import numpy as np
 import hcg
 from hcg import seeds as seed_map
 from hcg.config import TrainConfig
+from hcg.envs.groups import GroupSteps
 from hcg.eval import policy as policies
 from hcg.eval.policy import Policy, PolicyFactory
 from hcg.eval.sets import SetPlan
@@ -47,12 +48,22 @@ def reset_some(env, seeds: Sequence[int]):
 
 
 def run_episodes(
-    env, policy: Policy, seeds: Sequence[int], on_episode: Callable[[dict], None] | None = None
+    env,
+    policy: Policy,
+    seeds: Sequence[int],
+    on_episode: Callable[[dict], None] | None = None,
+    groups: int = 1,
 ) -> list[dict]:
     """One episode per seed, acted by ``policy``. The first ``num_envs`` seeds start together;
     whenever an env's episode ends it takes the next seed (a masked reset), so no env runs
     scenes nobody counts while seeds are left. Returns the episodes in the order of ``seeds``;
-    ``on_episode`` sees each as it ends."""
+    ``on_episode`` sees each as it ends.
+
+    ``groups`` > 1 splits the envs into that many fixed groups of consecutive ids
+    (``hcg.envs.groups.GroupSteps``), stepped in turn: while the server steps one group the
+    policy acts for the next. Which envs share the policy's batch is then a function of
+    ``num_envs`` and ``groups`` alone, so the episodes are the same on every run (and differ
+    from ``groups`` = 1 only as float sums over other batches do)."""
     seeds = [int(s) for s in seeds]
     if not seeds:
         return []
@@ -69,10 +80,12 @@ def run_episodes(
     total = np.zeros(b)
     age = np.zeros(b, np.int64)
     results: list[dict | None] = [None] * len(seeds)
-    while (slot >= 0).any():
-        active = slot >= 0
-        actions, grasp = policies.act(policy, obs, info, env, active)
-        obs, reward, term, trunc, info = env.step(actions, grasp=grasp)
+
+    def settle(rows: np.ndarray, reward, term, trunc, info) -> np.ndarray:
+        """Books the step of envs ``rows`` (``reward`` ... over all envs); returns the envs
+        that take a new seed now."""
+        active = np.zeros(b, bool)
+        active[rows] = slot[rows] >= 0
         total[active] += reward[active]
         age[active] += 1
         ended = np.flatnonzero(active & (term | trunc))
@@ -95,17 +108,72 @@ def run_episodes(
         stuck = (slot >= 0) & (age > horizon + 1)
         if stuck.any():
             raise RuntimeError(f"episodes of seeds {[seeds[j] for j in slot[stuck]]} did not end")
-        refill = ended[: len(pending)]
-        if len(refill):
-            mask = np.zeros(b, bool)
-            mask[refill] = True
-            nxt = [pending.popleft() for _ in refill]
-            obs, info = env.reset(seed=[seeds[j] for j in nxt], options={"reset_mask": mask})
-            policies.reset_policy(policy, mask)
-            slot[refill] = nxt
-            total[refill] = 0.0
-            age[refill] = 0
+        return ended[: len(pending)]
+
+    def refill(envs: np.ndarray):
+        """The next seeds into ``envs`` (a masked reset): the reset's obs and info."""
+        mask = np.zeros(b, bool)
+        mask[envs] = True
+        nxt = [pending.popleft() for _ in envs]
+        reset = env.reset(seed=[seeds[j] for j in nxt], options={"reset_mask": mask})
+        policies.reset_policy(policy, mask)
+        slot[envs] = nxt
+        total[envs] = 0.0
+        age[envs] = 0
+        return reset
+
+    if groups == 1:
+        everyone = np.arange(b)
+        while (slot >= 0).any():
+            actions, grasp = policies.act(policy, obs, info, env, slot >= 0)
+            obs, reward, term, trunc, info = env.step(actions, grasp=grasp)
+            again = settle(everyone, reward, term, trunc, info)
+            if len(again):
+                obs, info = refill(again)
+    else:
+        stepper = GroupSteps(env, groups)
+        obs, info = writable(obs), writable(info)
+        try:
+            for ids in stepper.ids:  # every group's first step goes out before any returns
+                in_group = np.isin(np.arange(b), ids)
+                actions, grasp = policies.act(policy, obs, info, env, (slot >= 0) & in_group)
+                stepper.send(ids, actions[ids], grasp[ids])
+            while stepper.in_flight:
+                ids = stepper.next_ids
+                part_obs, reward, term, trunc, part_info = stepper.recv()
+                copy_rows(obs, part_obs, ids)
+                copy_rows(info, part_info, ids)
+                again = settle(ids, *(spread(v, ids, b) for v in (reward, term, trunc)), info)
+                if len(again):
+                    reset_obs, reset_info = refill(again)
+                    copy_rows(obs, reset_obs, again, again)
+                    copy_rows(info, reset_info, again, again)
+                live = (slot >= 0) & np.isin(np.arange(b), ids)
+                if live.any():
+                    actions, grasp = policies.act(policy, obs, info, env, live)
+                    stepper.send(ids, actions[ids], grasp[ids])
+        finally:
+            stepper.close()
     return [r for r in results if r is not None]
+
+
+def writable(batch: dict) -> dict:
+    """Own copies of a batch dict's arrays (decoded replies may be read-only views)."""
+    return {k: np.array(v) for k, v in batch.items()}
+
+
+def copy_rows(into: dict, part: dict, rows: np.ndarray, part_rows=None) -> None:
+    """``into[k][rows] = part[k]`` (or ``part[k][part_rows]``) for every key of ``into``."""
+    for k, full in into.items():
+        if k in part:
+            full[rows] = part[k] if part_rows is None else part[k][part_rows]
+
+
+def spread(values: np.ndarray, rows: np.ndarray, b: int) -> np.ndarray:
+    """A group's per-env values as an array over all ``b`` envs (zeros elsewhere)."""
+    out = np.zeros(b, dtype=values.dtype)
+    out[rows] = values
+    return out
 
 
 def episode_labeller(on_episode, mode: str, set_name: str, k: int, run_of: dict, policy: Policy):
@@ -133,11 +201,12 @@ def run_rows(
     policy_for: PolicyFactory,
     on_episode: Callable[[dict], None],
     done: frozenset = frozenset(),
+    groups: int = 1,
 ) -> None:
     """Every row of ``rows`` in order on ``env``: the row's seeds with ``obstacles`` obstacles
     over the plan's runs that ``done`` (``(row, seed)`` pairs) lacks, acted by
     ``policy_for(row, env.num_envs, plan.seed + obstacles)``; ``on_episode`` sees each labelled
-    episode as it ends."""
+    episode as it ends. ``groups``: as ``run_episodes``."""
     k = obstacles
     for row in rows:
         wanted = [(s, r) for r in range(plan.runs) for s in plan.seeds(k, r)]
@@ -146,4 +215,4 @@ def run_rows(
             continue
         policy = policy_for(row, env.num_envs, plan.seed + k)
         record = episode_labeller(on_episode, row, plan.name, k, dict(todo), policy)
-        run_episodes(env, policy, [s for s, _ in todo], on_episode=record)
+        run_episodes(env, policy, [s for s, _ in todo], on_episode=record, groups=groups)

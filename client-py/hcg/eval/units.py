@@ -63,7 +63,7 @@ def evaluate_unit(
     env = eval_env(address, config, plan, k)
     try:
         policies = agent_rows(nets, untrained, config, device)
-        run_rows(env, plan, k, plan.rows, policies, on_episode, unit.done)
+        run_rows(env, plan, k, plan.rows, policies, on_episode, unit.done, config.eval.groups)
         if unit.picture:
             out["picture"] = latent_plan_data(env, nets, config, device, plan, k)
         if unit.spread_scenes > 0:
