@@ -437,3 +437,42 @@ def test_training_batches_carry_the_groups_of_their_own_steps():
                 for x, y in zip(e, g, strict=True)
             )
     assert "groups" not in steps.batch(idx, torch.device("cpu"))
+
+
+def test_grouping_cache_returns_what_sampling_returns_and_tells_clouds_apart(tmp_path):
+    """``with_groups``' cache: a second load reads every chunk's groups instead of sampling,
+    the same tensors; changed clouds or another encoder are sampled anew."""
+    from hcg.models.sizes import HCGConfig
+    from hcg.train.batches import with_groups
+
+    config = HCGConfig.cpu_small().encoder
+    gen = torch.Generator().manual_seed(1)
+    n = 12
+    points = torch.rand(n, 128, 4, generator=gen) * 0.2
+    steps = blank_steps(
+        points, torch.arange(n) // 4, torch.arange(n) % 4, torch.ones(n, dtype=torch.int64)
+    )
+    fresh = with_groups(steps, config, chunk=5).groups
+    cache = tmp_path / "groups"
+    first = with_groups(steps, config, chunk=5, cache=cache).groups
+    entries = sorted(cache.iterdir())
+    assert len(entries) == 3 and torch.equal(first, fresh)
+    stamps = [e.stat().st_mtime_ns for e in entries]
+    again = with_groups(steps, config, chunk=5, cache=cache).groups
+    assert torch.equal(again, fresh)
+    assert [e.stat().st_mtime_ns for e in sorted(cache.iterdir())] == stamps  # read, not redone
+    moved = points.clone()
+    moved[7, 3, 0] += 0.05  # one point of the second chunk
+    other = blank_steps(
+        moved, torch.arange(n) // 4, torch.arange(n) % 4, torch.ones(n, dtype=torch.int64)
+    )
+    assert torch.equal(
+        with_groups(other, config, chunk=5, cache=cache).groups,
+        with_groups(other, config, chunk=5).groups,
+    )
+    assert len(list(cache.iterdir())) == 4
+    paper = HCGConfig.paper().encoder
+    assert torch.equal(
+        with_groups(steps, paper, chunk=5, cache=cache).groups,
+        with_groups(steps, paper, chunk=5).groups,
+    )

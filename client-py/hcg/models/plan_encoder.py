@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from hcg.models.layers import masked_max, mlp
-from hcg.models.pointnet2 import PointwiseMLP
+from hcg.models.pointnet2 import PointwiseMLP, max_over
 from hcg.models.sizes import HCGConfig
 
 
@@ -93,7 +93,7 @@ class PlanEncoder(nn.Module):
         def per_step(net: PointwiseMLP, x: torch.Tensor) -> torch.Tensor:
             # (B, K, P, C) -> one cloud per (B, K) entry -> max over its points -> (B, K, C_out)
             out = net(x.reshape(b * k, p, -1).transpose(1, 2).unsqueeze(-1).contiguous())
-            return out.amax(dim=(2, 3)).reshape(b, k, -1)
+            return max_over(out, (2, 3)).reshape(b, k, -1)
 
         length = plan_length.to(device=points.device, dtype=torch.long).reshape(b, 1)
         valid = torch.arange(k, device=points.device) < length

@@ -65,6 +65,17 @@ def ball_query(
     return idx
 
 
+def max_over(x: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
+    """The max of ``x`` over the adjacent ``dims``, by ``max`` with indices: its gradient goes
+    to one maximal entry where ``amax``'s is shared among ties, which on a CPU costs more than
+    the max itself. The two agree wherever the ties are copies of one input (a ball padded
+    with its first neighbour), as the copies' gradients are summed back into it; ties of
+    ReLU's zeros get no gradient either way."""
+    if len(dims) > 1:
+        x = x.flatten(dims[0], dims[-1])
+    return x.max(dim=dims[0]).values
+
+
 def gather_points(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """``points`` (B, N, C) picked by ``idx`` (B, ...) into (B, ..., C)."""
     b, _, c = points.shape
@@ -173,7 +184,7 @@ class SetAbstraction(nn.Module):
         # contiguous centres instead of along rows of K, several times faster on a CPU; the
         # 1x1 convolutions and the per-sample GroupNorm do not care which way the grid lies.
         out = self.mlp(grouped.permute(0, 3, 2, 1).contiguous())  # (B, C_out, K, S)
-        return centres, out.amax(dim=2).transpose(1, 2)
+        return centres, max_over(out, (2,)).transpose(1, 2)
 
 
 class GlobalSetAbstraction(nn.Module):
@@ -189,7 +200,7 @@ class GlobalSetAbstraction(nn.Module):
         """(B, N, 3), (B, N, C) or None -> (B, C_out)."""
         x = xyz if features is None else torch.cat([xyz, features], dim=-1)
         out = self.mlp(x.transpose(1, 2).unsqueeze(-1).contiguous())  # (B, C_out, N, 1)
-        return out.amax(dim=(2, 3))
+        return max_over(out, (2, 3))
 
 
 class PointNet2Encoder(nn.Module):

@@ -5,6 +5,8 @@ on both sides; an episode's steps stay contiguous and in order)."""
 
 from __future__ import annotations
 
+import hashlib
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -135,18 +137,45 @@ def _append_episode(parts: dict, ep: dict, i: int, plan_steps: int) -> None:
 
 
 def with_groups(
-    steps: ExpertSteps, encoder: PointNet2Config, target_only: bool = False, chunk: int = 256
+    steps: ExpertSteps,
+    encoder: PointNet2Config,
+    target_only: bool = False,
+    chunk: int = 256,
+    cache: str | Path | None = None,
 ) -> ExpertSteps:
     """``steps`` with ``groups``: what a state encoder of ``encoder`` samples from each stored
     cloud (of its target points alone, for the single-object policy), so training reads it
-    instead of sampling every batch anew. The same indices the forward pass would pick."""
+    instead of sampling every batch anew. The same indices the forward pass would pick.
+
+    ``cache``: a folder keeping each chunk's groups under a digest of its clouds and of what
+    is sampled (``encoder``, ``target_only``), so a later load of the same steps (the next
+    phase, each DAgger round's fine-tune over all data so far) reads them instead of sampling
+    again: about 2 s per 1000 cpu-small clouds on one core."""
     packed = []
     for part in steps.points.split(chunk):
+        path = None
+        if cache is not None:
+            key = hashlib.sha256(repr((encoder, target_only, tuple(part.shape))).encode())
+            key.update(part.numpy().tobytes())
+            path = Path(cache) / f"{key.hexdigest()[:32]}.pt"
+            if path.exists():
+                packed.append(torch.load(path, weights_only=True))
+                continue
         cloud = target_only_points(part) if target_only else part
         packed.append(pack_groups(sample_groups(encoder, cloud[..., :3])))
+        if path is not None:
+            save_quietly(packed[-1], path)
     return ExpertSteps(
         **{**{k: getattr(steps, k) for k in steps.fields()}, "groups": torch.cat(packed)}
     )
+
+
+def save_quietly(tensor: torch.Tensor, path: Path) -> None:
+    """Writes a cache entry whole or not at all (a temporary file renamed into place)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    torch.save(tensor.clone(), tmp)
+    os.replace(tmp, path)
 
 
 def split_episodes(

@@ -246,7 +246,10 @@ def train_offline(
                     steps = load_expert_steps(roots[phase.data], config.offline.plan_steps)
                     if config.offline.cache_groups:
                         steps = with_groups(
-                            steps, model_config.encoder, target_only=phase.data == "single"
+                            steps,
+                            model_config.encoder,
+                            target_only=phase.data == "single",
+                            cache=run_dir / "cache" / "groups",
                         )
                     datasets[phase.data] = split_episodes(
                         steps, config.offline.val_fraction, config.seed
