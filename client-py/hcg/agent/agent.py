@@ -156,6 +156,15 @@ class Agent:
         self.t[rows] += 1
         return actions, grasp
 
+    def wants_plans(self, active: np.ndarray | None = None) -> bool:
+        """Will ``act`` on ``active`` read the expert's plans (a latent from the expert's plan
+        is due now)? Otherwise a caller that plans anyway (DAgger's labels) can let the
+        server plan while the agent acts."""
+        if self.spec.latent not in ("expert", "oracle"):
+            return False
+        rows = np.flatnonzero(np.ones(self.num_envs, bool) if active is None else active)
+        return len(self._needs_plan(rows)) > 0
+
     # -- latent plans --------------------------------------------------------------------------
 
     def _needs_plan(self, rows: np.ndarray) -> np.ndarray:

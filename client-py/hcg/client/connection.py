@@ -320,6 +320,20 @@ class Client:
         ``world_from_grasp`` (4, 4), ``planning_time_s``, ``goals``. ``approach_rad`` and
         ``approach_lateral_m`` widen (or narrow) the corridor around a grasp's approach from
         which the expert goes straight on to that grasp (None: the server's 0.25 rad, 2.5 cm)."""
+        return self.plan_async(
+            pool_id, env_ids, time_budget_s, approach_rad, approach_lateral_m
+        ).result()
+
+    def plan_async(
+        self,
+        pool_id: str,
+        env_ids: Sequence[int] | None = None,
+        time_budget_s: float | None = None,
+        approach_rad: float | None = None,
+        approach_lateral_m: float | None = None,
+    ) -> Pending:
+        """``plan`` without waiting: the server plans while the caller goes on (the learner
+        acting beside the expert's labelling); ``.result()`` waits for the plans."""
         req = pb.PlanRequest(
             pool_id=pool_id,
             env_ids=[] if env_ids is None else [int(i) for i in env_ids],
@@ -330,20 +344,12 @@ class Client:
             req.approach_rad = approach_rad
         if approach_lateral_m is not None:
             req.approach_lateral_m = approach_lateral_m
-        reply = self._call("Plan", req)
-        out = []
-        for p in reply.plans:
-            d: dict[str, Any] = {
-                "env_id": p.env_id,
-                "found": p.found,
-                "failure": p.failure,
-                "planning_time_s": p.planning_time_s,
-                "goals": p.goals,
-            }
-            for name in ("world_from_hand", "joint_path", "actions", "world_from_grasp"):
-                d[name] = decode(getattr(p, name)) if p.found else None
-            out.append(d)
-        return out
+        return Pending(self, "Plan", req, plan_dicts)
+
+    def _future(self, method: str, request):
+        deadline = self.deadline(method)
+        call = getattr(self.stub, method).future(request, timeout=deadline, metadata=self.metadata)
+        return call, deadline
 
     def rollout(
         self,
@@ -402,6 +408,39 @@ EPISODE_ARRAYS = (
     "reward",
     "done",
 )
+
+
+def plan_dicts(reply: pb.PlanResponse) -> list[dict[str, Any]]:
+    """A PlanResponse as ``Client.plan`` returns it: one dict per env."""
+    out = []
+    for p in reply.plans:
+        d: dict[str, Any] = {
+            "env_id": p.env_id,
+            "found": p.found,
+            "failure": p.failure,
+            "planning_time_s": p.planning_time_s,
+            "goals": p.goals,
+        }
+        for name in ("world_from_hand", "joint_path", "actions", "world_from_grasp"):
+            d[name] = decode(getattr(p, name)) if p.found else None
+        out.append(d)
+    return out
+
+
+class Pending:
+    """A unary call under way: ``result()`` waits for its reply (converted by ``convert``) or
+    raises its ``HcgError``, as the blocking call would have."""
+
+    def __init__(self, client: Client, method: str, request, convert):
+        self._method, self._address, self._convert = method, client.address, convert
+        self._call, self._deadline = client._future(method, request)
+
+    def result(self):
+        try:
+            reply = self._call.result()
+        except grpc.RpcError as e:
+            raise HcgError.from_rpc(e, self._method, self._address, self._deadline) from None
+        return self._convert(reply)
 
 
 def episode_dict(ep: pb.RolloutResponse) -> dict[str, Any]:

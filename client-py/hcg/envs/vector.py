@@ -168,6 +168,12 @@ class HcgVectorEnv(gym.vector.VectorEnv):
             self.pool_id, env_ids=env_ids, time_budget_s=time_budget_s, **corridor
         )
 
+    def expert_plan_async(self, env_ids=None, time_budget_s: float | None = None, **corridor):
+        """``expert_plan`` without waiting: ``.result()`` gives its list of plans."""
+        return self.client.plan_async(
+            self.pool_id, env_ids=env_ids, time_budget_s=time_budget_s, **corridor
+        )
+
     def close_extras(self, **kwargs) -> None:
         if self._stream is not None:
             self._stream.close()

@@ -209,8 +209,14 @@ def run_labelled(
         rows = [int(i) for i in np.flatnonzero(active)]
         if not rows:
             break
-        plans = dict(zip(rows, env.expert_plan(env_ids=rows, **(corridor or {})), strict=True))
-        actions, grasp = agent.act(obs, info, env, active, plans=plans)
+        # The server plans the labels while the agent acts, unless the agent reads them now.
+        pending = env.expert_plan_async(env_ids=rows, **(corridor or {}))
+        if agent.wants_plans(active):
+            plans = dict(zip(rows, pending.result(), strict=True))
+            actions, grasp = agent.act(obs, info, env, active, plans=plans)
+        else:
+            actions, grasp = agent.act(obs, info, env, active)
+            plans = dict(zip(rows, pending.result(), strict=True))
         labels: dict[int, dict] = {}
         for i in rows:
             p = plans[i]
