@@ -29,6 +29,11 @@ from hcg.train.offline import make_optimizer, policy_loss
 TRAIN_PRESETS = {"cpu_small": "cpu-small", "paper": "paper"}  # model preset -> run config
 
 
+# Plan lengths over one expert episode of 16 steps: the remaining plan, resampled to at most
+# k = 12 poses, shortens to 1 at the grasp (so a batch holds padded plan steps, as real ones do).
+EPISODE_STEPS = 16
+
+
 def synthetic_batch(config: HCGConfig, b: int, k: int = 12) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(0)
     p = config.num_points
@@ -42,7 +47,7 @@ def synthetic_batch(config: HCGConfig, b: int, k: int = 12) -> dict[str, torch.T
         "joints": torch.randn(b, 9, generator=g),
         "remaining": torch.full((b,), 40),
         "plan": plan,
-        "length": torch.full((b,), k),
+        "length": (EPISODE_STEPS - torch.arange(b) % EPISODE_STEPS).clamp(max=k),
         "target": torch.randn(b, 6, generator=g) * 0.01,
     }
 

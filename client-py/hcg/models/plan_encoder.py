@@ -90,13 +90,21 @@ class PlanEncoder(nn.Module):
         step = torch.arange(k, device=points.device, dtype=points.dtype)
         time = (step / float(self.config.horizon)).reshape(1, k, 1, 1).expand(b, k, p, 1)
 
-        def per_step(net: PointwiseMLP, x: torch.Tensor) -> torch.Tensor:
-            # (B, K, P, C) -> one cloud per (B, K) entry -> max over its points -> (B, K, C_out)
-            out = net(x.reshape(b * k, p, -1).transpose(1, 2).unsqueeze(-1).contiguous())
-            return max_over(out, (2, 3)).reshape(b, k, -1)
-
         length = plan_length.to(device=points.device, dtype=torch.long).reshape(b, 1)
         valid = torch.arange(k, device=points.device) < length
+        # Only the valid steps' clouds go through the point MLPs (GroupNorm is per step cloud,
+        # so each valid step's features are what they would be beside the padding); padded
+        # steps get zeros, which every use below masks out. Late in an episode most of the K
+        # steps are padding.
+        rows = valid.reshape(-1).nonzero().squeeze(1)
+
+        def per_step(net: PointwiseMLP, x: torch.Tensor) -> torch.Tensor:
+            # (B, K, P, C) -> one cloud per valid (B, K) entry -> max over its points
+            clouds = x.reshape(b * k, p, -1).index_select(0, rows)
+            out = max_over(net(clouds.transpose(1, 2).unsqueeze(-1).contiguous()), (2, 3))
+            every = out.new_zeros(b * k, out.shape[1]).index_copy(0, rows, out)
+            return every.reshape(b, k, -1)
+
         local = per_step(self.local, torch.cat([xyz, mask], dim=-1))
         global_steps = per_step(self.global_, torch.cat([xyz, mask, time], dim=-1))
         global_ = masked_max(global_steps, valid)  # max over every point of every valid step
