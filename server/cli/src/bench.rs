@@ -117,6 +117,23 @@ pub fn run(cfg: PoolConfig, thread_counts: &[usize], steps: usize) -> Result<()>
         cfg.env.timestep_s,
         cfg.env.substeps()
     );
+    if let Some(g) = &cfg.env.grouping {
+        let levels: Vec<String> = g
+            .levels
+            .iter()
+            .map(|l| {
+                format!(
+                    "{} centres, {} m, {} neighbours",
+                    l.npoint, l.radius_m, l.nsample
+                )
+            })
+            .collect();
+        println!(
+            "PointNet++ grouping computed with every step (the config's `grouping`): {}; {} indices per env",
+            levels.join(" / "),
+            g.indices_per_env()
+        );
+    }
     let runs: Vec<Run> = thread_counts
         .iter()
         .map(|&t| run_pool(&cfg, t, steps))

@@ -4,6 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::CoreError;
+use crate::grouping::GroupingSpec;
 use crate::objects::{ObjectSet, Split};
 use crate::render::FramePass;
 
@@ -61,6 +62,9 @@ pub struct EnvConfig {
     /// pools that stream no depth or labels images. (The name is the config files' and the
     /// CLI's `--full-frames`; in the code the mode is the cloud-only pass.)
     pub full_frames: bool,
+    /// PointNet++ grouping indices computed with each observation (`grouping`), for clients
+    /// whose encoder would otherwise sample them; None: no groups.
+    pub grouping: Option<GroupingSpec>,
 }
 
 impl Default for EnvConfig {
@@ -88,6 +92,7 @@ impl Default for EnvConfig {
             visual_meshes: false,
             min_target_pixels: 40,
             full_frames: true,
+            grouping: None,
         }
     }
 }
@@ -186,6 +191,9 @@ impl EnvConfig {
         }
         if !(self.near_m > 0.0 && self.far_m > self.near_m) {
             return bad("near_m", self.near_m.to_string(), "need 0 < near_m < far_m");
+        }
+        if let Some(grouping) = &self.grouping {
+            grouping.validate(self.num_points)?;
         }
         if !(self.max_translation_m > 0.0 && self.max_rotation_rad > 0.0) {
             return bad(

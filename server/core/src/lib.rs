@@ -7,7 +7,8 @@
 //!
 //! Where things live: `env` (one episode) over `robot` (joints, IK), `hand` (the Panda hand's
 //! geometry, the one home of its numbers), `mjcf` and `scene` (building a scene), `camera`
-//! (intrinsics and poses), `render` (drawing frames), `cloud` and `fps` (the observation);
+//! (intrinsics and poses), `render` (drawing frames), `cloud` and `fps` (the observation),
+//! `grouping` (PointNet++ centres and balls of it);
 //! `pool` steps many envs; `expert` plans above them. `tests/module_cycles.rs` keeps the
 //! modules free of cycles.
 
@@ -23,6 +24,7 @@ pub mod episode;
 pub mod error;
 pub mod expert;
 pub mod fps;
+pub mod grouping;
 pub mod hand;
 pub mod mjcf;
 pub mod objects;

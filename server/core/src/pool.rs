@@ -6,6 +6,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
+use rayon::iter::Either;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -13,6 +14,7 @@ use crate::config::EnvConfig;
 use crate::env::{Env, JOINT_DIMS, ObsSlot, check_action};
 use crate::episode::StepInfo;
 use crate::error::CoreError;
+use crate::grouping::{GroupScratch, GroupingSpec, group_cloud};
 use crate::objects::catalogue;
 use crate::render::Frame;
 use crate::rng::mix_seed;
@@ -51,6 +53,9 @@ pub struct Batch {
     pub points: Arc<Vec<f32>>,
     /// (B, 9) float32: 7 arm joints and 2 finger positions.
     pub joints: Arc<Vec<f32>>,
+    /// (B, G) PointNet++ grouping indices of each env's points (`EnvConfig::grouping`; empty
+    /// without it), computed beside the cloud, shared as `points` is.
+    pub groups: Arc<Vec<u16>>,
     /// (B,) steps left in each episode.
     pub remaining: Vec<u32>,
     pub infos: Vec<StepInfo>,
@@ -63,6 +68,12 @@ impl Batch {
     pub fn points_of(&self, i: usize) -> &[f32] {
         let p = self.points.len() / self.infos.len();
         &self.points[i * p..(i + 1) * p]
+    }
+
+    /// Env `i`'s grouping indices, (G,) (empty without `EnvConfig::grouping`).
+    pub fn groups_of(&self, i: usize) -> &[u16] {
+        let g = self.groups.len() / self.infos.len();
+        &self.groups[i * g..(i + 1) * g]
     }
 
     /// Env `i`'s joints, (9,).
@@ -139,6 +150,14 @@ impl EnvPool {
         let batch = Batch {
             points: Arc::new(vec![0.0; b * 4 * cfg.env.num_points]),
             joints: Arc::new(vec![0.0; b * JOINT_DIMS]),
+            groups: Arc::new(vec![
+                0;
+                b * cfg
+                    .env
+                    .grouping
+                    .as_ref()
+                    .map_or(0, |g| g.indices_per_env())
+            ]),
             remaining: vec![0; b],
             infos: vec![StepInfo::default(); b],
             was_reset: vec![false; b],
@@ -217,6 +236,7 @@ impl EnvPool {
             &mut self.envs,
             &mut self.batch,
             &mut self.errors,
+            self.cfg.env.grouping.as_ref(),
             |i, env, out| plan[i].map(|s| env.reset_into(s, out)),
         )?;
         for (flag, seed) in self.batch.was_reset.iter_mut().zip(&self.seeds) {
@@ -269,6 +289,7 @@ impl EnvPool {
             &mut self.envs,
             &mut self.batch,
             &mut self.errors,
+            self.cfg.env.grouping.as_ref(),
             |i, env, out| {
                 Some(match seeds[i] {
                     Some(s) => env.reset_into(s, out),
@@ -310,6 +331,7 @@ impl EnvPool {
             &mut self.envs,
             &mut self.batch,
             &mut self.errors,
+            self.cfg.env.grouping.as_ref(),
             |i, env, out| {
                 selected[i].then(|| env.step_into(&actions[i], grasp[i], out).map(|_| ()))
             },
@@ -390,35 +412,56 @@ impl EnvPool {
     }
 }
 
+thread_local! {
+    /// Each worker thread's grouping buffers (`group_cloud`), grown once.
+    static GROUP_SCRATCH: std::cell::RefCell<GroupScratch> = Default::default();
+}
+
 /// Runs `work(i, env, slot)` for every env in parallel, each writing its observation straight
-/// into its slot of the batch, then its info and steps left; `work` returns `None` for an env
-/// it leaves alone (its slot keeps what it held). The first env's error (by id) is returned,
-/// after every env has run.
+/// into its slot of the batch, then its grouping indices (with `grouping`), info and steps
+/// left; `work` returns `None` for an env it leaves alone (its slot keeps what it held). The
+/// first env's error (by id) is returned, after every env has run.
 fn run_envs(
     threads: &rayon::ThreadPool,
     envs: &mut [Env],
     batch: &mut Batch,
     errors: &mut [Option<CoreError>],
+    grouping: Option<&GroupingSpec>,
     work: impl Fn(usize, &mut Env, ObsSlot<'_>) -> Option<Result<(), CoreError>> + Sync,
 ) -> Result<(), CoreError> {
     let p = batch.points.len() / envs.len();
+    let g = batch.groups.len() / envs.len();
     let points = Arc::make_mut(&mut batch.points);
     let joints = Arc::make_mut(&mut batch.joints);
+    let groups = Arc::make_mut(&mut batch.groups);
+    // One grouping slot per env, or none for any env without grouping.
+    let group_slots = match grouping {
+        Some(_) if g > 0 => Either::Left(groups.par_chunks_mut(g).map(Some)),
+        _ => Either::Right((0..envs.len()).into_par_iter().map(|_| None)),
+    };
     threads.install(|| {
         envs.par_iter_mut()
             .zip(points.par_chunks_mut(p))
             .zip(joints.par_chunks_mut(JOINT_DIMS))
+            .zip(group_slots)
             .zip(batch.infos.par_iter_mut())
             .zip(batch.remaining.par_iter_mut())
             .zip(errors.par_iter_mut())
             .enumerate()
             .for_each(
-                |(i, (((((env, points), joints), info), remaining), error))| {
-                    let slot = ObsSlot { points, joints };
+                |(i, ((((((env, points), joints), group), info), remaining), error))| {
+                    let slot = ObsSlot {
+                        points: &mut *points,
+                        joints,
+                    };
                     *error = match work(i, env, slot) {
                         None => return,
                         Some(done) => done.err(),
                     };
+                    if let (Some(spec), Some(out), None) = (grouping, group, &error) {
+                        GROUP_SCRATCH
+                            .with_borrow_mut(|scratch| group_cloud(spec, points, scratch, out));
+                    }
                     *info = env.info;
                     *remaining = env.remaining();
                 },

@@ -84,15 +84,23 @@ pub fn image_bytes(kind: ImageKind, size: u32) -> u64 {
 }
 
 /// Observation and info of one env in a Reset or Step reply: the points (P x 4 float32), the
-/// joints, and the info fields (170 bytes, the hand pose's 128 among them), plus framing.
-fn observation_bytes(num_points: usize) -> u64 {
-    num_points as u64 * 16 + 36 + 4 + 170 + 64
+/// joints, the grouping indices (uint16, with `EnvConfig::grouping`) and the info fields (170
+/// bytes, the hand pose's 128 among them), plus framing.
+fn observation_bytes(env: &EnvConfig) -> u64 {
+    env.num_points as u64 * 16 + groups_bytes(env) + 36 + 4 + 170 + 64
+}
+
+/// One env's grouping indices (`EnvConfig::grouping`), 0 without them.
+fn groups_bytes(env: &EnvConfig) -> u64 {
+    env.grouping
+        .as_ref()
+        .map_or(0, |g| 2 * g.indices_per_env() as u64)
 }
 
 /// A Reset or Step reply of a pool: every env's observation and the pool's step images.
 pub fn step_reply_bytes(num_envs: usize, env: &EnvConfig, images: &[ImageKind]) -> u64 {
     let images: u64 = images.iter().map(|&k| image_bytes(k, env.image_size)).sum();
-    num_envs as u64 * (observation_bytes(env.num_points) + images) + 4096
+    num_envs as u64 * (observation_bytes(env) + images) + 4096
 }
 
 /// A Render reply: every listed kind for `envs` envs.
@@ -112,8 +120,8 @@ pub fn rollout_episode_bytes(env: &EnvConfig) -> u64 {
 pub fn pool_bytes(cfg: &PoolConfig, images: &[ImageKind]) -> u64 {
     let e = &cfg.env;
     let pixels = u64::from(e.image_size) * u64::from(e.image_size);
-    // The env's and the batch's copies of the points.
-    let points = 2 * e.num_points as u64 * 16;
+    // The env's and the batch's copies of the points, and the batch's grouping indices.
+    let points = 2 * e.num_points as u64 * 16 + groups_bytes(e);
     let per_env = ENV_BASE_BYTES + BYTES_PER_PIXEL * pixels + points;
     cfg.num_envs as u64 * per_env + REPLY_COPIES * step_reply_bytes(cfg.num_envs, e, images)
 }
@@ -208,6 +216,25 @@ mod tests {
         assert!(bare >= 2 * 4096 * 16, "{bare}");
         let with = step_reply_bytes(2, &c.env, &[ImageKind::Rgb, ImageKind::Depth]);
         assert_eq!(with - bare, 2 * 100 * 100 * 7);
+    }
+
+    #[test]
+    fn a_step_reply_and_a_pool_count_the_grouping_indices() {
+        let mut c = cfg(3, 100);
+        let (bare_reply, bare_pool) = (step_reply_bytes(3, &c.env, &[]), pool_bytes(&c, &[]));
+        c.env.grouping = Some(hcg_core::grouping::GroupingSpec {
+            levels: vec![hcg_core::grouping::GroupLevel {
+                npoint: 512,
+                radius_m: 0.1,
+                nsample: 64,
+            }],
+        });
+        // 512 x 65 uint16 per env.
+        assert_eq!(
+            step_reply_bytes(3, &c.env, &[]) - bare_reply,
+            3 * 512 * 65 * 2
+        );
+        assert!(pool_bytes(&c, &[]) - bare_pool >= 4 * 3 * 512 * 65 * 2);
     }
 
     #[test]

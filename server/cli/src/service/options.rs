@@ -1,6 +1,7 @@
 //! Pool options from the wire to the core's `PoolConfig` and back, and the server's limits.
 //! Unset fields take the server's default `EnvConfig` (embedded, or the `--config` file).
 
+use hcg_core::grouping::{GroupLevel, GroupingSpec};
 use hcg_core::objects::{ObjectSet, Split};
 use hcg_core::{EnvConfig, PoolConfig};
 
@@ -102,6 +103,8 @@ pub fn pool_config(
     if let Some(v) = o.grasp_trigger_points {
         env.grasp_trigger_points = v as usize;
     }
+    // Only a pool that asks gets groups (never the server's defaults); `validate` checks them.
+    env.grouping = o.grouping.as_ref().map(grouping_spec);
     env.validate().map_err(|e| match e {
         hcg_core::CoreError::Config {
             field,
@@ -127,6 +130,21 @@ pub fn pool_config(
         auto_reset: o.auto_reset.unwrap_or(true),
         env,
     })
+}
+
+/// The core's grouping spec of `PoolOptions.grouping`.
+fn grouping_spec(g: &proto::GroupingSpec) -> GroupingSpec {
+    GroupingSpec {
+        levels: g
+            .levels
+            .iter()
+            .map(|l| GroupLevel {
+                npoint: l.npoint as usize,
+                radius_m: l.radius_m,
+                nsample: l.nsample as usize,
+            })
+            .collect(),
+    }
 }
 
 /// The images a pool's replies carry, checked.
@@ -188,6 +206,17 @@ pub fn pool_options(cfg: &PoolConfig, images: &[proto::ImageKind]) -> proto::Poo
         visual_meshes: Some(e.visual_meshes),
         images: images.iter().map(|&k| k as i32).collect(),
         grasp_trigger_points: Some(e.grasp_trigger_points as u32),
+        grouping: e.grouping.as_ref().map(|g| proto::GroupingSpec {
+            levels: g
+                .levels
+                .iter()
+                .map(|l| proto::GroupingLevel {
+                    npoint: l.npoint as u32,
+                    radius_m: l.radius_m,
+                    nsample: l.nsample as u32,
+                })
+                .collect(),
+        }),
     }
 }
 
@@ -239,6 +268,61 @@ mod tests {
             (Split::Test, 512, 128)
         );
         assert_eq!(pool_options(&cfg, &[]).max_obstacles, Some(3));
+    }
+
+    fn grouping(levels: &[(u32, f64, u32)]) -> proto::PoolOptions {
+        proto::PoolOptions {
+            num_points: Some(512),
+            grouping: Some(proto::GroupingSpec {
+                levels: levels
+                    .iter()
+                    .map(|&(npoint, radius_m, nsample)| proto::GroupingLevel {
+                        npoint,
+                        radius_m,
+                        nsample,
+                    })
+                    .collect(),
+            }),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_grouping_spec_applies_and_echoes_and_bad_ones_are_refused_by_name() {
+        let (d, l) = (EnvConfig::default(), Limits::default());
+        let o = grouping(&[(64, 0.1, 16), (16, 0.25, 16)]);
+        let cfg = pool_config(&request(2, o.clone()), &d, &l).unwrap();
+        assert_eq!(
+            cfg.env.grouping.as_ref().unwrap().indices_per_env(),
+            64 * 17 + 16 * 17
+        );
+        assert_eq!(pool_options(&cfg, &[]).grouping, o.grouping);
+        assert_eq!(
+            pool_config(&request(2, Default::default()), &d, &l)
+                .unwrap()
+                .env
+                .grouping,
+            None
+        );
+        for (levels, field) in [
+            (&[][..], "options.grouping.levels"),
+            (&[(600, 0.1, 16)][..], "options.grouping.levels.npoint"),
+            (
+                &[(64, 0.1, 16), (65, 0.1, 16)][..],
+                "options.grouping.levels.npoint",
+            ),
+            (&[(64, 0.1, 200)][..], "options.grouping.levels.nsample"),
+            (
+                &[(64, f64::NAN, 16)][..],
+                "options.grouping.levels.radius_m",
+            ),
+        ] {
+            let e = pool_config(&request(2, grouping(levels)), &d, &l).unwrap_err();
+            assert!(
+                matches!(e, ServiceError::InvalidOption { .. }) && e.to_string().starts_with(field),
+                "{levels:?}: {e}"
+            );
+        }
     }
 
     #[test]

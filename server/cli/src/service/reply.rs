@@ -37,6 +37,12 @@ pub fn batch_response(
             .unwrap_or_else(nalgebra::Isometry3::identity);
         tensor::matrix(&pose)
     });
+    let g = pool
+        .config()
+        .env
+        .grouping
+        .as_ref()
+        .map_or(0, |s| s.indices_per_env());
     let batch = &pool.batch;
     let infos = &batch.infos;
     // Each info field packed once, straight from the infos into its tensor's bytes.
@@ -50,6 +56,7 @@ pub fn batch_response(
             points: Some(tensor::shared_f32s(&batch.points, &[b, p, 4])),
             joints: Some(tensor::shared_f32s(&batch.joints, &[b, JOINT_DIMS])),
             remaining: Some(tensor::u32s(&batch.remaining, &[b])),
+            groups: (g > 0).then(|| tensor::shared_u16s(&batch.groups, &[b, g])),
         }),
         info: Some(proto::EpisodeInfo {
             reward: Some(f32_of(|i| i.reward)),

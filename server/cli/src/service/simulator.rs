@@ -71,7 +71,11 @@ impl SimulatorRpc for Arc<SimulatorService> {
         let usage = self.registry.usage();
         let limits = &self.registry.limits;
         let defaults = hcg_core::PoolConfig {
-            env: self.defaults.clone(),
+            // Groups are a pool's own request, never a default.
+            env: EnvConfig {
+                grouping: None,
+                ..self.defaults.clone()
+            },
             ..Default::default()
         };
         Ok(Response::new(proto::GetServerInfoResponse {
@@ -255,6 +259,8 @@ impl SimulatorRpc for Arc<SimulatorService> {
         let limits = &self.registry.limits;
         let mut cfg = pool_config(&create, &self.defaults, limits)?;
         cfg.auto_reset = false;
+        // Rollout episodes carry no groups.
+        cfg.env.grouping = None;
         let params =
             expert::rollout_params(&req, cfg.env.max_translation_m, cfg.env.max_rotation_rad)?;
         let reservation = admit(&self.registry, Demand::Rollout { cfg: &cfg })?;

@@ -30,10 +30,10 @@ fn tensor(dtype: Dtype, shape: &[usize], data: impl Into<Bytes>) -> Tensor {
     }
 }
 
-/// A share of a pool's float buffer, seen as its little-endian bytes.
-struct SharedF32(Arc<Vec<f32>>);
+/// A share of a pool's buffer, seen as its little-endian bytes.
+struct Shared<T>(Arc<Vec<T>>);
 
-impl AsRef<[u8]> for SharedF32 {
+impl<T: bytemuck::Pod> AsRef<[u8]> for Shared<T> {
     fn as_ref(&self) -> &[u8] {
         bytemuck::cast_slice(&self.0)
     }
@@ -45,7 +45,16 @@ pub fn shared_f32s(values: &Arc<Vec<f32>>, shape: &[usize]) -> Tensor {
     tensor(
         Dtype::Float32,
         shape,
-        Bytes::from_owner(SharedF32(values.clone())),
+        Bytes::from_owner(Shared(values.clone())),
+    )
+}
+
+/// A uint16 tensor over a shared buffer, without copying it (as `shared_f32s`).
+pub fn shared_u16s(values: &Arc<Vec<u16>>, shape: &[usize]) -> Tensor {
+    tensor(
+        Dtype::Uint16,
+        shape,
+        Bytes::from_owner(Shared(values.clone())),
     )
 }
 
