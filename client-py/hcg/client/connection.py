@@ -93,7 +93,38 @@ POOL_OPTIONS = {
     "visual_meshes": bool,
     "images": tuple,
     "grasp_trigger_points": int,
+    "grouping": tuple,
 }
+
+
+def grouping_spec(levels: Any) -> pb.GroupingSpec:
+    """``PoolOptions.grouping`` from levels, each ``(npoint, radius_m, nsample)`` or an object
+    with those attributes (``hcg.models.sizes.SetAbstractionConfig``; for a whole encoder use
+    ``hcg.models.pointnet2.grouping_levels``)."""
+    if isinstance(levels, (str, bytes)) or not hasattr(levels, "__iter__"):
+        raise ValueError(
+            f"grouping must be a sequence of (npoint, radius_m, nsample), got {levels!r}"
+        )
+    spec = pb.GroupingSpec()
+    for level in levels:
+        if hasattr(level, "npoint"):
+            level = (level.npoint, level.radius_m, level.nsample)
+        try:
+            npoint, radius_m, nsample = level
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"each grouping level must be (npoint, radius_m, nsample), got {level!r}"
+            ) from None
+        for name, v in (("npoint", npoint), ("nsample", nsample)):
+            if int(v) != v or v < 0:
+                raise ValueError(f"grouping {name} must be a non-negative integer, got {v!r}")
+        spec.levels.add(npoint=int(npoint), radius_m=float(radius_m), nsample=int(nsample))
+    return spec
+
+
+def _grouping_tuples(spec: pb.GroupingSpec) -> tuple[tuple[int, float, int], ...]:
+    """The levels of ``PoolOptions.grouping`` as ``(npoint, radius_m, nsample)`` tuples."""
+    return tuple((lv.npoint, lv.radius_m, lv.nsample) for lv in spec.levels)
 
 
 def pool_options(**options: Any) -> pb.PoolOptions:
@@ -118,6 +149,8 @@ def pool_options(**options: Any) -> pb.PoolOptions:
             if bad or isinstance(value, str):
                 raise ValueError(f"images must be a list of {list(IMAGE_KINDS)}, got {value!r}")
             o.images.extend(IMAGE_KINDS[k] for k in value)
+        elif name == "grouping":
+            o.grouping.CopyFrom(grouping_spec(value))
         elif POOL_OPTIONS[name] is bool:
             setattr(o, name, bool(value))
         else:
@@ -137,10 +170,12 @@ def options_dict(o: pb.PoolOptions) -> dict[str, Any]:
     if o.split in names[1]:
         out["split"] = names[1][o.split]
     for name in POOL_OPTIONS:
-        if name not in ("object_set", "split", "images") and o.HasField(name):
+        if name not in ("object_set", "split", "images", "grouping") and o.HasField(name):
             out[name] = getattr(o, name)
     if o.images:
         out["images"] = tuple(IMAGE_NAMES[k] for k in o.images)
+    if o.HasField("grouping"):
+        out["grouping"] = _grouping_tuples(o.grouping)
     return out
 
 
@@ -155,6 +190,9 @@ class Batch:
     server_time_s: float
     # The pool's `images` option: {kind: (B, H, W[, 3])}, e.g. {"depth": ...}.
     images: dict[str, np.ndarray]
+    # uint16 (B, G): the PointNet++ groups of each env's points (`pack_groups` layout), for a
+    # pool created with the `grouping` option; else None.
+    groups: np.ndarray | None = None
 
     @classmethod
     def from_reply(cls, reply: pb.StepResponse) -> Batch:
@@ -171,6 +209,7 @@ class Batch:
             info=info,
             server_time_s=reply.server_time_s,
             images={IMAGE_NAMES[img.kind]: decode(img.pixels) for img in reply.images},
+            groups=decode(obs.groups) if obs.HasField("groups") else None,
         )
 
 

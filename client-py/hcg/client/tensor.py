@@ -16,6 +16,7 @@ _TO_NUMPY = {
     pb.DTYPE_UINT32: np.dtype("<u4"),
     pb.DTYPE_UINT64: np.dtype("<u8"),
     pb.DTYPE_BOOL: np.dtype("?"),
+    pb.DTYPE_UINT16: np.dtype("<u2"),
 }
 _FROM_NUMPY = {v: k for k, v in _TO_NUMPY.items()}
 

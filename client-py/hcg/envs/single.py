@@ -104,6 +104,8 @@ class HcgEnv(gym.Env):
             "remaining": batch.remaining[0:1].reshape(()),
         }
         obs.update({kind: image[0] for kind, image in batch.images.items()})
+        if batch.groups is not None:
+            obs["groups"] = batch.groups[0]
         return obs
 
     @staticmethod

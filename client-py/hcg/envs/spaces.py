@@ -25,7 +25,8 @@ MAX_LABEL = 3
 def observation_space(options: pb.PoolOptions) -> gym.spaces.Dict:
     """One env's observation: ``points`` (P, 4) float32 (x, y, z in ``ee``; mask 0 target,
     1 obstacle), ``joints`` (9,) float32, ``remaining`` () uint32 in [0, horizon], plus the
-    images the pool sends with every observation."""
+    images the pool sends with every observation and, with the ``grouping`` option, ``groups``
+    (G,) uint16 (``groups_space``)."""
     p = options.num_points
     low = np.full((p, 4), -np.inf, np.float32)
     high = np.full((p, 4), np.inf, np.float32)
@@ -43,7 +44,22 @@ def observation_space(options: pb.PoolOptions) -> gym.spaces.Dict:
             "depth": gym.spaces.Box(0, np.inf, (side, side), dtype=np.float32),
             "labels": gym.spaces.Box(0, MAX_LABEL, (side, side), dtype=np.uint8),
         }[kind]
+    if options.HasField("grouping"):
+        spaces["groups"] = groups_space(options)
     return gym.spaces.Dict(spaces)
+
+
+def groups_space(options: pb.PoolOptions) -> gym.spaces.Box:
+    """``groups`` (G,) uint16 in the ``pack_groups`` layout: per level its ``npoint`` centre
+    indices, then ``npoint * nsample`` ball indices, each into that level's input points (the
+    cloud's ``num_points`` rows for the first level, the previous level's centres after), so
+    bounded by that count - 1."""
+    highs, n = [], options.num_points
+    for level in options.grouping.levels:
+        highs.append(np.full(level.npoint * (1 + level.nsample), n - 1, dtype=np.uint16))
+        n = level.npoint
+    high = np.concatenate(highs) if highs else np.zeros(0, np.uint16)
+    return gym.spaces.Box(np.zeros_like(high), high, dtype=np.uint16)
 
 
 def action_space(info: pb.GetServerInfoResponse) -> gym.spaces.Box:
@@ -63,6 +79,8 @@ def check_batch(space: gym.spaces.Dict, batch: Batch, num_envs: int) -> None:
     declares for ``num_envs`` envs."""
     arrays = {"points": batch.points, "joints": batch.joints, "remaining": batch.remaining}
     arrays.update(batch.images)
+    if batch.groups is not None:
+        arrays["groups"] = batch.groups
     for name, sub in space.spaces.items():
         a = arrays.get(name)
         want = (num_envs, *sub.shape)

@@ -3,7 +3,8 @@
 Observation (dict): ``points`` float32 (B, P, 4) in each env's ``ee`` frame with a mask channel
 (0 target, 1 obstacle), ``joints`` float32 (B, 9), ``remaining`` uint32 (B,); plus the images
 named by the ``images`` option (``rgb``/``overview`` uint8 (B, H, W, 3), ``depth`` float32
-(B, H, W) in metres, ``labels`` uint8 (B, H, W)). Action: float32
+(B, H, W) in metres, ``labels`` uint8 (B, H, W)); with the ``grouping`` option, ``groups``
+uint16 (B, G), the PointNet++ groups of each env's points (docs/envs.md#grouping). Action: float32
 (B, 6) ``[dx, dy, dz, rx, ry, rz]`` in the current ``ee`` frame, clipped by the server to the
 declared bounds. Spaces come from the pool's options and the server's info
 (``hcg.envs.spaces``); ``info`` holds per-env arrays with ``_key`` masks (``hcg.envs.info``).
@@ -187,6 +188,8 @@ class HcgVectorEnv(gym.vector.VectorEnv):
             self._checked = True
         obs = {"points": batch.points, "joints": batch.joints, "remaining": batch.remaining}
         obs.update(batch.images)
+        if batch.groups is not None:
+            obs["groups"] = batch.groups
         return obs
 
     @staticmethod
@@ -202,7 +205,9 @@ def make_vec(address: str, num_envs: int, seed: int = 0, **options: Any) -> HcgV
     "household"), ``split`` ("train", "test", "all"), ``min_obstacles``, ``max_obstacles``,
     ``num_points``, ``max_target_points``, ``horizon``, ``image_size``, ``visual_meshes``,
     ``grasp_trigger_points`` (0: no automatic grasp), ``images`` (e.g.
-    ``("depth", "labels")``: sent with every observation);
+    ``("depth", "labels")``: sent with every observation), ``grouping`` (PointNet++ levels
+    ``(npoint, radius_m, nsample)``, e.g. ``hcg.models.pointnet2.grouping_levels(config, P)``:
+    the observation's ``groups``);
     plus ``render_mode`` (``"rgb_array"`` or None), ``render_kinds`` (what ``render()`` puts
     side by side, e.g. ``("rgb", "overview")``), ``transport`` ("stream" or "unary"), and the
     connection's ``token``, ``tls_root_cert`` and ``deadline_s`` (see ``hcg.Client``; token and

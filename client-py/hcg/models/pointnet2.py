@@ -5,7 +5,9 @@ Clouds are channels-last: ``xyz`` (B, N, 3) in metres, per-point features (B, N,
 neighbour search carry no gradient (they return indices); the shared MLPs do. They depend on the
 cloud's xyz alone, so ``sample_groups`` can compute them once per cloud (before training, or once
 for every network that reads the same observation) and the encoders take them as ``groups``:
-in a small CPU encoder they are most of its forward pass.
+in a small CPU encoder they are most of its forward pass. The server computes the same indices
+beside each observation's cloud when a pool asks (``grouping_levels`` gives the pool option;
+docs/envs.md#grouping), bit for bit on the same float32 coordinates.
 """
 
 from __future__ import annotations
@@ -44,25 +46,61 @@ def farthest_point_sample(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
     return idx
 
 
+# Elements (batch x centres x points) of one chunk of ``ball_query``'s distances: each of its
+# few temporaries then holds at most 16 MB of float32, whatever the batch and cloud (the paper's
+# first level, 512 centres on 4096 points at batch 64, goes in 32 chunks of 16 centres).
+BALL_QUERY_CHUNK_ELEMENTS = 1 << 22
+
+
+def direct_square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Squared distances (B, S, N) between ``a`` (B, S, 3) and ``b`` (B, N, 3), each summed
+    directly from the coordinate differences, ``((a_x - b_x)^2 + (a_y - b_y)^2) + (a_z -
+    b_z)^2`` in the inputs' dtype: the arithmetic of ``farthest_point_sample`` (and of the
+    server's grouping), unlike ``square_distance``'s expansion."""
+    d2 = None
+    for axis in range(3):
+        diff = a[..., axis].unsqueeze(-1) - b[..., axis].unsqueeze(1)
+        diff = diff.mul_(diff)
+        d2 = diff if d2 is None else d2.add_(diff)
+    return d2
+
+
 @torch.no_grad()
 def ball_query(
     radius_m: float, nsample: int, xyz: torch.Tensor, centres: torch.Tensor
 ) -> torch.Tensor:
     """Indices (B, S, nsample) of up to ``nsample`` points of ``xyz`` (B, N, 3) within
     ``radius_m`` of each centre (B, S, 3), lowest indices first. Short balls are padded with
-    their first index; an empty ball falls back to the centre's nearest point."""
-    _, n, _ = xyz.shape
-    d2 = square_distance(centres, xyz)  # (B, S, N)
-    order = torch.arange(n, device=xyz.device).expand_as(d2)
-    key = torch.where(d2 <= radius_m * radius_m, order, n)
+    their first index; an empty ball falls back to the centre's nearest point (lowest index on
+    ties).
+
+    Distances are summed directly from the coordinate differences (``direct_square_distance``),
+    not by the matrix expansion a^2 + b^2 - 2ab of ``square_distance``: the expansion's rounding
+    depends on the matmul's blocking, so no other code (the server's grouping, in Rust) can
+    reproduce it bit for bit, and a point at the radius would fall in or out by how the BLAS
+    summed. Direct sums are the same in every implementation, and the server computes these
+    indices exactly. ``d2 <= radius_m ** 2`` compares float32 with the radius squared in float64
+    then rounded to float32 (torch's rule for a tensor and a Python float). The centres go in
+    chunks (``BALL_QUERY_CHUNK_ELEMENTS``), so memory stays bounded."""
+    b, n, _ = xyz.shape
+    s = centres.shape[1]
     k = min(nsample, n)
-    idx = key.topk(k, dim=-1, largest=False, sorted=True).values  # (B, S, k)
-    first = idx[..., :1]
-    first = torch.where(first == n, d2.argmin(-1, keepdim=True), first)
-    idx = torch.where(idx == n, first, idx)
-    if k < nsample:
-        idx = torch.cat([idx, first.expand(*first.shape[:-1], nsample - k)], dim=-1)
-    return idx
+    chunk = max(1, BALL_QUERY_CHUNK_ELEMENTS // max(1, b * n))
+    order = torch.arange(n, device=xyz.device)
+    parts = []
+    for start in range(0, s, chunk):
+        d2 = direct_square_distance(centres[:, start : start + chunk], xyz)  # (B, s, N)
+        key = torch.where(d2 <= radius_m * radius_m, order, n)
+        idx = key.topk(k, dim=-1, largest=False, sorted=True).values  # (B, s, k)
+        first = idx[..., :1]
+        first = torch.where(first == n, d2.argmin(-1, keepdim=True), first)
+        idx = torch.where(idx == n, first, idx)
+        if k < nsample:
+            idx = torch.cat([idx, first.expand(*first.shape[:-1], nsample - k)], dim=-1)
+        parts.append(idx)
+    if not parts:
+        return torch.empty(b, 0, nsample, dtype=torch.long, device=xyz.device)
+    return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
 
 def gather_points(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -90,8 +128,25 @@ def sample_groups(config: PointNet2Config, xyz: torch.Tensor) -> Groups:
     return tuple(groups)
 
 
+def grouping_levels(
+    config: PointNet2Config, num_points: int | None = None
+) -> tuple[tuple[int, float, int], ...]:
+    """The pool option ``grouping`` that makes the server send, with every observation, the
+    groups ``sample_groups(config, xyz)`` computes (``pack_groups`` layout, uint16): one
+    ``(npoint, radius_m, nsample)`` per level. With ``num_points``, each ``npoint`` is capped at
+    the level's input size as ``sample_groups`` caps it (the server refuses an npoint past it),
+    e.g. ``make_vec(address, 8, num_points=512, grouping=grouping_levels(config, 512))``."""
+    levels, n = [], num_points
+    for level in config.levels:
+        npoint = level.npoint if n is None else min(level.npoint, n)
+        levels.append((npoint, float(level.radius_m), level.nsample))
+        n = npoint
+    return tuple(levels)
+
+
 def pack_groups(groups: Groups) -> torch.Tensor:
-    """Groups as one int16 row per cloud (B, G), for storing beside a dataset's clouds."""
+    """Groups as one int16 row per cloud (B, G), for storing beside a dataset's clouds. The
+    server's ``groups`` observation has this layout (as uint16)."""
     flat = [idx.reshape(idx.shape[0], -1) for level in groups for idx in level]
     return torch.cat(flat, dim=1).to(torch.int16)
 

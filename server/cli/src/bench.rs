@@ -5,6 +5,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 use hcg_core::env::StepTimings;
+use hcg_core::grouping::{GroupScratch, GroupingSpec, group_cloud};
 use hcg_core::pool::{EnvPool, PoolConfig};
 use hcg_core::scripted::TopDownGrasp;
 
@@ -21,6 +22,8 @@ struct Run {
     timings: StepTimings,
     /// Cloud-only frames in the timed steps, and those drawn whole after a depth tie.
     cloud_only: (u64, u64),
+    /// With the config's `grouping`: one env's grouping alone, ms (`grouping_ms`).
+    grouping_ms: Option<f64>,
 }
 
 fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
@@ -72,7 +75,14 @@ fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
     }
     let timings = pool_timings(&pool);
     let frames = cloud_only_frames(&pool);
+    let grouping_ms = pool
+        .config()
+        .env
+        .grouping
+        .as_ref()
+        .map(|g| grouping_ms(&pool, g));
     Ok(Run {
+        grouping_ms,
         cloud_only: (frames.0 - untimed_frames.0, frames.1 - untimed_frames.1),
         threads: pool.num_threads(),
         env_steps,
@@ -81,6 +91,25 @@ fn run_pool(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<Run> {
         reset_s,
         timings,
     })
+}
+
+/// Milliseconds of one env's grouping alone (what the pool's step adds per env, on one
+/// thread): the median over passes of grouping every env's last cloud again.
+fn grouping_ms(pool: &EnvPool, spec: &GroupingSpec) -> f64 {
+    const PASSES: usize = 21;
+    let mut scratch = GroupScratch::default();
+    let mut out = vec![0u16; spec.indices_per_env()];
+    let mut times: Vec<f64> = (0..PASSES)
+        .map(|_| {
+            let t = Instant::now();
+            for i in 0..pool.len() {
+                group_cloud(spec, pool.batch.points_of(i), &mut scratch, &mut out);
+            }
+            t.elapsed().as_secs_f64() / pool.len() as f64
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    1e3 * times[PASSES / 2]
 }
 
 /// Cloud-only frames so far, and those drawn whole after a tie, summed over the pool's envs.
@@ -169,6 +198,11 @@ pub fn run(cfg: PoolConfig, thread_counts: &[usize], steps: usize) -> Result<()>
             1e3 * other / n,
             1e3 * t.total_s / n,
             reset,
+        );
+    }
+    if let Some(ms) = runs.iter().find_map(|r| r.grouping_ms) {
+        println!(
+            "\nGrouping alone: {ms:.3} ms per env (one thread, each env's last cloud grouped again, median of 21 passes)"
         );
     }
     let (frames, whole) = runs
