@@ -6,10 +6,10 @@ From one run on this machine it prints:
   2. server: the grouping of B envs' clouds alone on one thread (`hcg-server bench`'s
      "Grouping alone" line times B x one env's), and the milliseconds a pool step of B envs
      costs with the `grouping` option and without it, two ways: `server_time_s` of each Step
-     through the service (median over steps, same seeds and actions both times; the server on
-     `--server-threads` threads), and `hcg-server bench` (its scripted episodes, one thread)
-     at B envs, run with and without the config's `grouping`. The step differences are within
-     the steps' own noise when the grouping is this cheap;
+     through the service (median over steps; two pools of the same seeds stepped in turn with
+     the same actions; the server on `--server-threads` threads), and `hcg-server bench` (its
+     scripted episodes, one thread) at B envs, run with and without the config's `grouping`.
+     The step differences are within the steps' own noise when the grouping is this cheap;
   3. with `--agreement N`: on N real observations, how many indices the direct-distance
      ball query (today's) gives differently from the matmul expansion a^2 + b^2 - 2ab it
      replaced, and how far from the radius the points whose in-ball test flipped lie.
@@ -79,23 +79,28 @@ def torch_ms(config, xyz: np.ndarray, repeats: int) -> float:
     return 1e3 * float(np.median(times))
 
 
-def server_step_ms(address: str, b: int, num_points: int, levels, steps: int) -> float:
-    """Median server_time_s of a Step (stream) with `levels` (None: without grouping)."""
-    options = {"num_points": num_points}
-    if levels is not None:
-        options["grouping"] = levels
-    env = hcg.make_vec(address, b, seed=3, **options)
+def server_step_ms(address: str, b: int, num_points: int, levels, steps: int) -> tuple:
+    """Median server_time_s of a Step (stream) without grouping and with `levels`: two pools
+    of the same seeds stepped with the same actions in turn, so that both see the same load."""
+    envs = [
+        hcg.make_vec(address, b, seed=3, num_points=num_points),
+        hcg.make_vec(address, b, seed=3, num_points=num_points, grouping=levels),
+    ]
     try:
         rng = np.random.default_rng(3)
-        env.reset()
-        times = []
+        for env in envs:
+            env.reset()
+        times = ([], [])
         for t in range(steps + 3):
-            env.step(small_moves(rng, b))
-            if t >= 3:
-                times.append(env.server_time_s)
-        return 1e3 * float(np.median(times))
+            actions = small_moves(rng, b)
+            for env, out in zip(envs, times, strict=True):
+                env.step(actions)
+                if t >= 3:
+                    out.append(env.server_time_s)
+        return tuple(1e3 * float(np.median(ts)) for ts in times)
     finally:
-        env.close()
+        for env in envs:
+            env.close()
 
 
 def bench_step_ms(b: int, num_points: int, levels, steps: int) -> tuple[float, float | None]:
@@ -141,10 +146,11 @@ def agreement(config, xyz: np.ndarray) -> dict:
     """Old versus new ball query on the same FPS centres, level by level, over clouds `xyz`
     (M, P, 3): indices that differ, and the (centre, point) pairs whose in-ball test flipped
     between the matmul distance and the direct one, with the largest |d2 - radius^2| among
-    them (by the direct distance) in float32 ulps of radius^2."""
+    them (by the direct distance) in float32 ulps of radius^2 and as a distance from the
+    radius."""
     x = torch.from_numpy(xyz)
     groups = sample_groups(config, x)
-    clouds_differing, indices, differing, flipped, worst_ulps = set(), 0, 0, 0, 0.0
+    clouds_differing, indices, differing, flipped, worst_ulps, worst_um = set(), 0, 0, 0, 0.0, 0.0
     for level, (centre_idx, new) in zip(config.levels, groups, strict=True):
         centres = gather_points(x, centre_idx)
         old = old_ball_query(level.radius_m, level.nsample, x, centres)
@@ -160,6 +166,8 @@ def agreement(config, xyz: np.ndarray) -> dict:
             r2_32 = np.float32(r2)
             gap = (d2_new[flips].double() - float(r2_32)).abs().max().item()
             worst_ulps = max(worst_ulps, gap / float(np.spacing(r2_32)))
+            off_m = (d2_new[flips].double().sqrt() - level.radius_m).abs().max().item()
+            worst_um = max(worst_um, 1e6 * off_m)
         x = centres
     return {
         "clouds": len(xyz),
@@ -168,6 +176,7 @@ def agreement(config, xyz: np.ndarray) -> dict:
         "differing": differing,
         "flipped": flipped,
         "worst_ulps": worst_ulps,
+        "worst_um": worst_um,
     }
 
 
@@ -199,8 +208,7 @@ def main() -> None:
             for b in batches:
                 xyz = observations(server.address, b, n, 5, seed=b)
                 t_torch = torch_ms(config, xyz, args.repeats)
-                off = server_step_ms(server.address, b, n, None, args.steps)
-                on = server_step_ms(server.address, b, n, levels, args.steps)
+                off, on = server_step_ms(server.address, b, n, levels, args.steps)
                 bench_off, _ = bench_step_ms(b, n, None, args.bench_steps)
                 bench_on, alone = bench_step_ms(b, n, levels, args.bench_steps)
                 rows.append((name, n, b, t_torch, b * alone, off, on, bench_off, bench_on))
@@ -228,7 +236,8 @@ def main() -> None:
             f"\n{name}: direct-distance vs matmul ball query on {a['clouds']} real observations: "
             f"{a['differing']} of {a['indices']} indices differ, in {a['clouds_differing']} "
             f"observations; (centre, point) pairs whose in-ball test flipped: {a['flipped']}, "
-            f"the farthest of them {a['worst_ulps']:.1f} float32 ulps of radius^2 from it"
+            f"the farthest of them {a['worst_ulps']:.1f} float32 ulps of radius^2 from it "
+            f"({a['worst_um']:.2f} um from the radius)"
         )
 
 

@@ -13,7 +13,13 @@ import torch
 import hcg
 from hcg.client.connection import options_dict
 from hcg.client.errors import HcgError
-from hcg.models.pointnet2 import ball_query, grouping_levels, pack_groups, sample_groups
+from hcg.models.pointnet2 import (
+    ball_query,
+    grouping_levels,
+    pack_groups,
+    sample_groups,
+    unpack_groups,
+)
 from hcg.models.sizes import PointNet2Config
 
 
@@ -75,6 +81,11 @@ def test_the_unary_step_and_a_single_env_carry_groups_too(server):
         env.reset()
         obs, *_ = env.step(np.zeros((2, 6), np.float32))
         assert_same_groups(config, obs, "unary step")
+        # The uint16 row unpacks into the encoder's groups as they are.
+        unpacked = unpack_groups(config, torch.tensor(obs["groups"]), 512)
+        xyz = torch.from_numpy(obs["points"][..., :3].copy())
+        for (c, b), (want_c, want_b) in zip(unpacked, sample_groups(config, xyz), strict=True):
+            assert torch.equal(c, want_c) and torch.equal(b, want_b)
         one, _ = single.reset(seed=5)
         assert single.observation_space.contains(one)
         assert_same_groups(config, {k: v[None] for k, v in one.items()}, "single env")
