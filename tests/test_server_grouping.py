@@ -159,3 +159,43 @@ def test_direct_distance_ball_query_matches_a_brute_force_reference(coarse, monk
     for radius, k in ((0.03, 16), (0.05, 64), (0.001, 4)):
         got = ball_query(radius, k, torch.from_numpy(xyz), torch.from_numpy(centres)).numpy()
         assert np.array_equal(got, brute_force_ball_query(radius, k, xyz, centres)), (radius, k)
+
+
+def test_the_agent_acts_alike_on_the_servers_groups_and_its_own(server):
+    """The HCG agent on a pool that sends groups (the evaluation's pools) and on one that does
+    not: the same actions and grasps, bit for bit, step after step, and on the first it never
+    samples itself."""
+    from hcg.agent.agent import Agent
+    from hcg.config import TrainConfig
+    from hcg.models.networks import seeded_networks
+
+    torch.set_num_threads(1)
+    config = TrainConfig()
+    config.collect.num_points = 512
+    nets = seeded_networks(config.model_config(), 0).eval()
+    options = config.scene_options((3, 3), grouping=True)
+    plain = {k: v for k, v in options.items() if k != "grouping"}
+    envs = [hcg.make_vec(server.address, 3, seed=5, **o) for o in (options, plain)]
+    agents = [Agent(nets, "hcg", config, 3, torch.device("cpu"), seed=1) for _ in envs]
+    sampled = []
+    encoder = nets.policy.encoder
+    original = encoder.groups
+    encoder.groups = lambda points: sampled.append(len(points)) or original(points)
+    try:
+        steps = [env.reset(seed=11) for env in envs]
+        assert "groups" in steps[0][0] and "groups" not in steps[1][0]
+        for agent in agents:
+            agent.reset(np.ones(3, bool))
+        for _ in range(14):  # past a replan (every 12 steps)
+            sampled.clear()
+            acts = [
+                a.act(obs, info, env)
+                for a, env, (obs, info) in zip(agents, envs, steps, strict=True)
+            ]
+            assert len(sampled) == 1, "only the agent without the server's groups samples"
+            assert np.array_equal(acts[0][0], acts[1][0]) and np.array_equal(acts[0][1], acts[1][1])
+            steps = [env.step(a, grasp=g)[::4] for env, (a, g) in zip(envs, acts, strict=True)]
+    finally:
+        encoder.groups = original
+        for env in envs:
+            env.close()

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hcg.models.sizes import HCGConfig
+from hcg.models.sizes import HCGConfig, grouping_levels
 
 PRESET_DIR = Path(__file__).with_name("configs")
 DEFAULT_PRESET = "cpu-small"
@@ -233,15 +233,21 @@ class TrainConfig:
         split: str | None = None,
         *,
         single: bool = False,
+        grouping: bool = False,
     ) -> dict[str, Any]:
         """The pool options of this run's scenes (``hcg.make_vec`` and ``collect`` keywords):
         the ``collect`` section's objects, split, obstacle range, points and grasp trigger.
         ``obstacles`` (min, max), ``object_set`` and ``split`` replace the section's (an
         evaluation set's own objects and a fixed count); ``single``: the single-object policy's
-        scenes, without obstacles."""
+        scenes, without obstacles; ``grouping``: the server also sends, with every observation,
+        the PointNet++ groups the model's state encoders sample (``grouping_levels``), so the
+        agent acting on the pool does not sample them itself."""
         c = self.collect
         lo, hi = obstacles if obstacles is not None else (0, 0) if single else c.obstacles
-        return {
+        extra = {}
+        if grouping:
+            extra["grouping"] = grouping_levels(self.model_config().encoder, c.num_points)
+        return extra | {
             "object_set": object_set or c.object_set,
             "split": split or c.split,
             "min_obstacles": lo,

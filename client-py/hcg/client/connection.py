@@ -100,7 +100,7 @@ POOL_OPTIONS = {
 def grouping_spec(levels: Any) -> pb.GroupingSpec:
     """``PoolOptions.grouping`` from levels, each ``(npoint, radius_m, nsample)`` or an object
     with those attributes (``hcg.models.sizes.SetAbstractionConfig``; for a whole encoder use
-    ``hcg.models.pointnet2.grouping_levels``)."""
+    ``hcg.models.sizes.grouping_levels``)."""
     if isinstance(levels, (str, bytes)) or not hasattr(levels, "__iter__"):
         raise ValueError(
             f"grouping must be a sequence of (npoint, radius_m, nsample), got {levels!r}"

@@ -60,7 +60,8 @@ class ActingActor(ServerActor):
     def _start(self) -> Acting:
         o = self.config.online
         seed = self.seed + 7919 * self.restarts  # new scenes after a server restart
-        env = hcg.make_vec(self.serving(), o.envs, seed=seed, **self.config.scene_options())
+        options = self.config.scene_options(grouping=True)
+        env = hcg.make_vec(self.serving(), o.envs, seed=seed, **options)
         agent = exploring_agent(self.nets, self.config, env.num_envs, self.device, seed)
         return Acting(env, agent, o.gamma)
 

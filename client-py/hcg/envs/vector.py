@@ -212,7 +212,7 @@ def make_vec(address: str, num_envs: int, seed: int = 0, **options: Any) -> HcgV
     ``num_points``, ``max_target_points``, ``horizon``, ``image_size``, ``visual_meshes``,
     ``grasp_trigger_points`` (0: no automatic grasp), ``images`` (e.g.
     ``("depth", "labels")``: sent with every observation), ``grouping`` (PointNet++ levels
-    ``(npoint, radius_m, nsample)``, e.g. ``hcg.models.pointnet2.grouping_levels(config, P)``:
+    ``(npoint, radius_m, nsample)``, e.g. ``hcg.models.sizes.grouping_levels(config, P)``:
     the observation's ``groups``);
     plus ``render_mode`` (``"rgb_array"`` or None), ``render_kinds`` (what ``render()`` puts
     side by side, e.g. ``("rgb", "overview")``), ``transport`` ("stream" or "unary"), and the

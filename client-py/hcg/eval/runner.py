@@ -27,7 +27,9 @@ REAL_OBSTACLES_KEYS = ("num_obstacles", "obstacles")
 def eval_env(address: str, config: TrainConfig, plan: SetPlan, obstacles: int):
     """One pool for a set's scenes with ``obstacles`` obstacles (asked as min = max)."""
     envs = max(1, min(config.eval.envs, plan.scenes_per_count * plan.runs))
-    options = config.scene_options((obstacles, obstacles), plan.spec.object_set, plan.spec.split)
+    options = config.scene_options(
+        (obstacles, obstacles), plan.spec.object_set, plan.spec.split, grouping=True
+    )
     return hcg.make_vec(address, envs, seed=plan.seed, **options)
 
 

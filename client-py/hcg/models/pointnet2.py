@@ -17,7 +17,7 @@ import math
 import torch
 from torch import nn
 
-from hcg.models.sizes import PointNet2Config, SetAbstractionConfig
+from hcg.models.sizes import PointNet2Config, SetAbstractionConfig, grouping_levels  # noqa: F401 (re-exported)
 
 
 def square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -137,22 +137,6 @@ def sample_groups(config: PointNet2Config, xyz: torch.Tensor) -> Groups:
         groups.append((centre_idx, ball_query(level.radius_m, level.nsample, xyz, centres)))
         xyz = centres
     return tuple(groups)
-
-
-def grouping_levels(
-    config: PointNet2Config, num_points: int | None = None
-) -> tuple[tuple[int, float, int], ...]:
-    """The pool option ``grouping`` that makes the server send, with every observation, the
-    groups ``sample_groups(config, xyz)`` computes (``pack_groups`` layout, uint16): one
-    ``(npoint, radius_m, nsample)`` per level. With ``num_points``, each ``npoint`` is capped at
-    the level's input size as ``sample_groups`` caps it (the server refuses an npoint past it),
-    e.g. ``make_vec(address, 8, num_points=512, grouping=grouping_levels(config, 512))``."""
-    levels, n = [], num_points
-    for level in config.levels:
-        npoint = level.npoint if n is None else min(level.npoint, n)
-        levels.append((npoint, float(level.radius_m), level.nsample))
-        n = npoint
-    return tuple(levels)
 
 
 def pack_groups(groups: Groups) -> torch.Tensor:

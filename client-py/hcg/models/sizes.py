@@ -59,6 +59,23 @@ class PointNet2Config:
         )
 
 
+def grouping_levels(
+    config: PointNet2Config, num_points: int | None = None
+) -> tuple[tuple[int, float, int], ...]:
+    """The pool option ``grouping`` that makes the server send, with every observation, the
+    groups ``hcg.models.pointnet2.sample_groups(config, xyz)`` computes (``pack_groups``
+    layout, uint16): one ``(npoint, radius_m, nsample)`` per level. With ``num_points``, each
+    ``npoint`` is capped at the level's input size as ``sample_groups`` caps it (the server
+    refuses an npoint past it), e.g.
+    ``make_vec(address, 8, num_points=512, grouping=grouping_levels(config, 512))``."""
+    levels, n = [], num_points
+    for level in config.levels:
+        npoint = level.npoint if n is None else min(level.npoint, n)
+        levels.append((npoint, float(level.radius_m), level.nsample))
+        n = npoint
+    return tuple(levels)
+
+
 @dataclass(frozen=True)
 class HCGConfig:
     """Sizes of every HCG network. ``num_points`` is the cloud size the preset is meant for (the

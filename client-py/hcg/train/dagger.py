@@ -119,7 +119,7 @@ def dagger_round(
     run_dir = Path(run_dir)
     out = run_dir / "data" / f"dagger_{kind}_r{round_index}"
     models = run_dir / "models.pt"
-    options = config.scene_options(single=kind == "single")
+    options = config.scene_options(single=kind == "single", grouping=kind == "clutter")
     d = config.dagger
     corridor = labeller_corridor(config)
     seeds = round_seeds(config, kind, round_index)

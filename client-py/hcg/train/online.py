@@ -332,7 +332,7 @@ def _train_online(address, run_dir, config: TrainConfig, device, progress) -> Ne
     o = config.online
     # Scenes continue where the last checkpoint stopped, so a resumed run meets new ones.
     seed = config.seed + 1 + learning.env_steps
-    env = hcg.make_vec(address, o.envs, seed=seed, **config.scene_options())
+    env = hcg.make_vec(address, o.envs, seed=seed, **config.scene_options(grouping=True))
     try:
         agent = exploring_agent(
             learning.nets, config, env.num_envs, device, config.seed + learning.episodes
