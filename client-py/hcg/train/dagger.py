@@ -119,7 +119,7 @@ def dagger_round(
     run_dir = Path(run_dir)
     out = run_dir / "data" / f"dagger_{kind}_r{round_index}"
     models = run_dir / "models.pt"
-    options = config.scene_options(single=kind == "single", grouping=kind == "clutter")
+    options = config.scene_options(single=kind == "single")  # the dataset's scenes
     d = config.dagger
     corridor = labeller_corridor(config)
     seeds = round_seeds(config, kind, round_index)
@@ -157,7 +157,9 @@ def dagger_round(
         # The networks file it started from (a resumed round may meet newer weights: say so).
         with open(writer.root / "policy_digest.txt", "a") as f:
             f.write(file_digest(models) + "\n")
-        env = hcg.make_vec(address, min(d.envs, len(todo)), seed=seeds[0], **options)
+        # The clutter policy acts on the server's groups (the single-object one samples its own).
+        acting = config.scene_options(single=kind == "single", grouping=kind == "clutter")
+        env = hcg.make_vec(address, min(d.envs, len(todo)), seed=seeds[0], **acting)
         bar = progress_bar(
             progress,
             total=len(seeds),
