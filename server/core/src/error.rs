@@ -25,6 +25,8 @@ pub enum CoreError {
     EpisodeOver { env: usize },
     #[error("env id {env} out of range for a pool of {size}")]
     UnknownEnv { env: usize, size: usize },
+    #[error("env id {env} is listed twice")]
+    DuplicateEnv { env: usize },
     #[error("MuJoCo could not compile the scene (seed {seed}): {message}")]
     Compile { seed: u64, message: String },
     #[error("no valid scene after {attempts} attempts (seed {seed}); last rejection: {last}")]

@@ -8,12 +8,13 @@
 //! Where things live: `env` (one episode) over `robot` (joints, IK), `hand` (the Panda hand's
 //! geometry, the one home of its numbers), `mjcf` and `scene` (building a scene), `camera`
 //! (intrinsics and poses), `render` (drawing frames), `cloud` and `fps` (the observation);
-//! `pool` steps many envs; `expert` plans above them. `tests/module_cycles.rs` keeps the
+//! `pool` steps many envs, `async_pool` steps them asynchronously (send/recv); `expert` plans above them. `tests/module_cycles.rs` keeps the
 //! modules free of cycles.
 
 // Joint loops index several parallel arrays (addresses, targets, limits) by joint number.
 #![allow(clippy::needless_range_loop)]
 
+pub mod async_pool;
 pub mod camera;
 pub mod cloud;
 pub mod config;
@@ -33,6 +34,7 @@ pub mod robot;
 pub mod scene;
 pub mod scripted;
 
+pub use async_pool::{AsyncError, AsyncPool};
 pub use config::EnvConfig;
 pub use env::Env;
 pub use episode::{StepInfo, Termination};

@@ -232,36 +232,67 @@ impl EnvPool {
         actions: &[[f32; 6]],
         grasp: Option<&[bool]>,
     ) -> Result<&Batch, CoreError> {
-        if actions.len() != self.envs.len() {
+        self.step_rows(self.envs.len(), |i| Some(i), actions, grasp)
+    }
+
+    /// Steps only the envs in `ids`, each once: `actions[k]` and `grasp[k]` are env `ids[k]`'s,
+    /// and a finished env is reset as `step` does. The others keep their state and their slots
+    /// of the batch (their `was_reset` is false). An env's trajectory depends only on its own
+    /// seed and actions, never on which envs stepped beside it.
+    pub fn step_envs(
+        &mut self,
+        ids: &[usize],
+        actions: &[[f32; 6]],
+        grasp: Option<&[bool]>,
+    ) -> Result<&Batch, CoreError> {
+        let mut row = vec![None; self.envs.len()];
+        for (k, &i) in ids.iter().enumerate() {
+            let slot = row.get_mut(i).ok_or(CoreError::UnknownEnv {
+                env: i,
+                size: self.envs.len(),
+            })?;
+            if slot.replace(k).is_some() {
+                return Err(CoreError::DuplicateEnv { env: i });
+            }
+        }
+        self.step_rows(ids.len(), |i| row[i], actions, grasp)
+    }
+
+    /// Steps env `i` with row `row_of(i)` of `actions` and `grasp` (`rows` of them), or leaves
+    /// it alone when None. Everything is checked before any env moves.
+    fn step_rows(
+        &mut self,
+        rows: usize,
+        row_of: impl Fn(usize) -> Option<usize> + Sync,
+        actions: &[[f32; 6]],
+        grasp: Option<&[bool]>,
+    ) -> Result<&Batch, CoreError> {
+        if actions.len() != rows {
             return Err(CoreError::ActionCount {
-                expected: self.envs.len(),
+                expected: rows,
                 got: actions.len(),
             });
         }
         if let Some(g) = grasp
-            && g.len() != self.envs.len()
+            && g.len() != rows
         {
             return Err(CoreError::ActionCount {
-                expected: self.envs.len(),
+                expected: rows,
                 got: g.len(),
             });
         }
-        for (env, a) in actions.iter().enumerate() {
-            check_action(env, a)?;
-        }
-        if !self.cfg.auto_reset
-            && let Some(env) = self.envs.iter().position(|e| e.is_done())
-        {
-            return Err(CoreError::EpisodeOver { env });
+        for i in 0..self.envs.len() {
+            let Some(k) = row_of(i) else { continue };
+            check_action(i, &actions[k])?;
+            if !self.cfg.auto_reset && self.envs[i].is_done() {
+                return Err(CoreError::EpisodeOver { env: i });
+            }
         }
         for i in 0..self.envs.len() {
-            let seed = self.envs[i]
-                .is_done()
-                .then(|| self.scene_seed(i, self.episodes[i]));
-            if seed.is_some() {
-                self.episodes[i] += 1;
-            }
-            self.seeds[i] = seed;
+            self.seeds[i] = match row_of(i) {
+                Some(_) if self.envs[i].is_done() => Some(self.next_scene_seed(i)),
+                _ => None,
+            };
         }
         let seeds = &self.seeds;
         run_envs(
@@ -270,10 +301,11 @@ impl EnvPool {
             &mut self.batch,
             &mut self.errors,
             |i, env, out| {
+                let k = row_of(i)?;
                 Some(match seeds[i] {
                     Some(s) => env.reset_into(s, out),
                     None => env
-                        .step_into(&actions[i], grasp.is_some_and(|g| g[i]), out)
+                        .step_into(&actions[k], grasp.is_some_and(|g| g[k]), out)
                         .map(|_| ()),
                 })
             },
@@ -282,6 +314,30 @@ impl EnvPool {
             *flag = seed.is_some();
         }
         Ok(&self.batch)
+    }
+
+    /// The scene seed of env `i`'s next episode, counted as begun.
+    pub(crate) fn next_scene_seed(&mut self, i: usize) -> u64 {
+        let seed = self.scene_seed(i, self.episodes[i]);
+        self.episodes[i] += 1;
+        seed
+    }
+
+    /// Lends every env out (the async pool steps them one by one); the pool has none until
+    /// `return_envs`, and nothing but the async pool may use it meanwhile.
+    pub(crate) fn lend_envs(&mut self) -> Vec<Env> {
+        std::mem::take(&mut self.envs)
+    }
+
+    /// Takes back the envs `lend_envs` lent, in env-id order.
+    pub(crate) fn return_envs(&mut self, envs: Vec<Env>) {
+        debug_assert!(self.envs.is_empty() && envs.len() == self.cfg.num_envs);
+        self.envs = envs;
+    }
+
+    /// The rayon pool the envs step on.
+    pub(crate) fn thread_pool(&self) -> &Arc<rayon::ThreadPool> {
+        &self.threads
     }
 
     /// Steps only the envs in `ids` (with `actions[i]` and `grasp[i]` indexed by env id);
