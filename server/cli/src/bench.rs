@@ -1,9 +1,12 @@
 //! `hcg-server bench`: what one env step costs, part by part, and how a pool scales with
-//! threads. Every number comes from real episodes driven by the scripted policy.
+//! threads; with `--async-batch B`, how it scales stepped synchronously and asynchronously
+//! (`AsyncPool`: every env in flight, handed back B at a time). Every number comes from real
+//! episodes driven by the scripted policy.
 
 use std::time::Instant;
 
 use anyhow::Result;
+use hcg_core::AsyncPool;
 use hcg_core::env::StepTimings;
 use hcg_core::pool::{EnvPool, PoolConfig};
 use hcg_core::scripted::TopDownGrasp;
@@ -102,8 +105,177 @@ fn pool_timings(pool: &EnvPool) -> StepTimings {
         sum.render_s += t.render_s;
         sum.cloud_s += t.cloud_s;
         sum.total_s += t.total_s;
+        sum.resets += t.resets;
+        sum.reset_s += t.reset_s;
     }
     sum
+}
+
+/// One run of an agent's loop over an auto-resetting pool, resets inside the wall time.
+struct LoopRun {
+    threads: usize,
+    env_steps: u64,
+    resets: u64,
+    wall_s: f64,
+    /// Seconds inside env steps and resets, all threads together.
+    work_s: f64,
+}
+
+/// A fresh auto-resetting pool after `WARMUP_STEPS` untimed synchronous steps, its timings
+/// cleared, with one scripted policy per env.
+fn warm_pool(cfg: &PoolConfig, threads: usize) -> Result<(EnvPool, Vec<TopDownGrasp>)> {
+    let cfg = PoolConfig {
+        threads,
+        auto_reset: true,
+        ..cfg.clone()
+    };
+    let mut pool = EnvPool::new(cfg, &hcg_core::deps_dir())?;
+    let mut policies: Vec<TopDownGrasp> = (0..pool.len()).map(|_| TopDownGrasp::new(0)).collect();
+    for _ in 0..WARMUP_STEPS {
+        let ids: Vec<usize> = (0..pool.len()).collect();
+        let (actions, grasp) = act_all(&pool, &mut policies, &ids);
+        pool.step(&actions, Some(&grasp))?;
+    }
+    for i in 0..pool.len() {
+        pool.env_mut(i).expect("env").timings = StepTimings::default();
+    }
+    Ok((pool, policies))
+}
+
+/// The scripted actions of envs `ids` (an env whose episode ended gets a fresh policy; its
+/// action is ignored, the step resets it).
+fn act_all(
+    envs: &EnvPool,
+    policies: &mut [TopDownGrasp],
+    ids: &[usize],
+) -> (Vec<[f32; 6]>, Vec<bool>) {
+    ids.iter()
+        .map(|&i| act_one(envs.env(i).expect("env"), &mut policies[i]))
+        .unzip()
+}
+
+fn act_one(env: &hcg_core::Env, policy: &mut TopDownGrasp) -> ([f32; 6], bool) {
+    if env.is_done() {
+        *policy = TopDownGrasp::new(0);
+    }
+    policy.act(env)
+}
+
+fn loop_run(pool: &EnvPool, threads: usize, wall_s: f64) -> LoopRun {
+    let t = pool_timings(pool);
+    LoopRun {
+        threads,
+        env_steps: t.steps,
+        resets: t.resets,
+        wall_s,
+        work_s: t.total_s + t.reset_s,
+    }
+}
+
+/// Whole-pool steps until `steps` pool steps' worth of env steps are done.
+fn run_sync_loop(cfg: &PoolConfig, threads: usize, steps: usize) -> Result<LoopRun> {
+    let (mut pool, mut policies) = warm_pool(cfg, threads)?;
+    let ids: Vec<usize> = (0..pool.len()).collect();
+    let t = Instant::now();
+    for _ in 0..steps {
+        let (actions, grasp) = act_all(&pool, &mut policies, &ids);
+        pool.step(&actions, Some(&grasp))?;
+    }
+    let wall_s = t.elapsed().as_secs_f64();
+    let n = pool.num_threads();
+    Ok(loop_run(&pool, n, wall_s))
+}
+
+/// Every env in flight, received `batch` at a time and sent again at once, until as many env
+/// operations (steps and resets) as `steps` whole-pool steps hold have come back. Each op's
+/// work is read from its env's timings when it comes back.
+fn run_async_loop(cfg: &PoolConfig, threads: usize, steps: usize, batch: usize) -> Result<LoopRun> {
+    let (pool, mut policies) = warm_pool(cfg, threads)?;
+    let n = pool.len();
+    let num_threads = pool.num_threads();
+    let mut pool = AsyncPool::new(pool, batch)?;
+    let work_of = |env: &hcg_core::Env| env.timings.total_s + env.timings.reset_s;
+    let mut run = LoopRun {
+        threads: num_threads,
+        env_steps: 0,
+        resets: 0,
+        wall_s: 0.0,
+        work_s: 0.0,
+    };
+    let mut last_work = vec![0.0; n];
+    let mut ids: Vec<usize> = (0..n).collect();
+    let t = Instant::now();
+    while run.env_steps + run.resets < (steps * n) as u64 {
+        let (actions, grasp): (Vec<_>, Vec<_>) = ids
+            .iter()
+            .map(|&i| act_one(pool.env(i).expect("home"), &mut policies[i]))
+            .unzip();
+        pool.send(&ids, &actions, Some(&grasp))?;
+        ids = pool.recv()?.to_vec();
+        for &i in &ids {
+            // An env's timings grow by exactly the op it came back from.
+            let work = work_of(pool.env(i).expect("received"));
+            run.work_s += work - std::mem::replace(&mut last_work[i], work);
+            match pool.batch().was_reset[i] {
+                true => run.resets += 1,
+                false => run.env_steps += 1,
+            }
+        }
+    }
+    run.wall_s = t.elapsed().as_secs_f64();
+    // The envs still out are not counted; the drop waits for them.
+    Ok(run)
+}
+
+/// Prints the synchronous and asynchronous loops' throughput side by side, per thread count.
+pub fn run_async(
+    cfg: PoolConfig,
+    thread_counts: &[usize],
+    steps: usize,
+    batch: usize,
+) -> Result<()> {
+    println!(
+        "HCG simulation core benchmark, asynchronous: {} envs, {} pool steps' worth of env steps each run, {} points, {}x{} camera; async hands back {batch} envs at a time",
+        cfg.num_envs, steps, cfg.env.num_points, cfg.env.image_size, cfg.env.image_size,
+    );
+    let mut sync = Vec::new();
+    let mut asynchronous = Vec::new();
+    for &t in thread_counts {
+        sync.push(run_sync_loop(&cfg, t, steps)?);
+        asynchronous.push(run_async_loop(&cfg, t, steps, batch)?);
+    }
+    println!(
+        "\nPool throughput with auto-reset, as an agent's loop runs it (env steps per second of wall"
+    );
+    println!(
+        "time, resets inside it; busy: the share of the threads' wall time inside env steps and"
+    );
+    println!("resets; speed-up over the first row of the same mode):");
+    println!("| mode | threads | env steps | resets | wall s | steps/s | speed-up | busy |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|");
+    for (mode, runs) in [
+        ("sync".to_string(), &sync),
+        (format!("async, batch {batch}"), &asynchronous),
+    ] {
+        let base = runs
+            .first()
+            .map(|r| r.env_steps as f64 / r.wall_s)
+            .unwrap_or(1.0);
+        for r in runs {
+            let sps = r.env_steps as f64 / r.wall_s;
+            println!(
+                "| {mode} | {} | {} | {} | {:.2} | {:.0} | {:.2}x | {:.0}% |",
+                r.threads,
+                r.env_steps,
+                r.resets,
+                r.wall_s,
+                sps,
+                sps / base,
+                100.0 * r.work_s / (r.threads as f64 * r.wall_s)
+            );
+        }
+    }
+    Ok(())
 }
 
 pub fn run(cfg: PoolConfig, thread_counts: &[usize], steps: usize) -> Result<()> {

@@ -135,6 +135,10 @@ enum Command {
         /// (by default the frames only feed the cloud, as for every other pool).
         #[arg(long)]
         full_frames: bool,
+        /// Also step asynchronously: every env in flight, handed back this many at a time
+        /// (1..=envs), beside the synchronous loop, both with resets inside the wall time.
+        #[arg(long)]
+        async_batch: Option<usize>,
     },
 }
 
@@ -271,16 +275,19 @@ fn main() -> Result<()> {
             ref threads,
             seed,
             full_frames,
-        } => bench::run(
-            PoolConfig {
+            async_batch,
+        } => {
+            let cfg = PoolConfig {
                 num_envs: envs,
                 threads: 1,
                 seed,
                 auto_reset: false,
                 env: EnvConfig { full_frames, ..env },
-            },
-            threads,
-            steps,
-        ),
+            };
+            match async_batch {
+                Some(batch) => bench::run_async(cfg, threads, steps, batch),
+                None => bench::run(cfg, threads, steps),
+            }
+        }
     }
 }

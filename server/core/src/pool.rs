@@ -232,7 +232,7 @@ impl EnvPool {
         actions: &[[f32; 6]],
         grasp: Option<&[bool]>,
     ) -> Result<&Batch, CoreError> {
-        self.step_rows(self.envs.len(), |i| Some(i), actions, grasp)
+        self.step_rows(self.envs.len(), Some, actions, grasp)
     }
 
     /// Steps only the envs in `ids`, each once: `actions[k]` and `grasp[k]` are env `ids[k]`'s,

@@ -5,7 +5,7 @@
 
 use std::borrow::Cow;
 
-use hcg_core::CoreError;
+use hcg_core::{AsyncError, CoreError};
 use tonic::{Code, Status};
 use tonic_types::{ErrorDetails, StatusExt};
 
@@ -45,6 +45,22 @@ pub enum ServiceError {
     Internal(String),
     #[error(transparent)]
     Core(#[from] CoreError),
+    /// Asynchronous stepping's own refusals (the core's errors inside it become `Core`).
+    #[error(transparent)]
+    Async(AsyncError),
+}
+
+impl From<AsyncError> for ServiceError {
+    fn from(e: AsyncError) -> Self {
+        match e {
+            AsyncError::Core(core) => Self::Core(core),
+            AsyncError::Panicked { env, message } => Self::Panicked {
+                site: PanicSite::Env(env),
+                message,
+            },
+            other => Self::Async(other),
+        }
+    }
 }
 
 /// Where a panic was caught, for its message.
@@ -52,6 +68,8 @@ pub enum ServiceError {
 pub enum PanicSite {
     /// A job on a client's pool (the pool is then closed).
     Pool(String),
+    /// An env of a client's pool stepped asynchronously (the pool is then closed).
+    Env(usize),
     BuildPool,
     Rollout,
 }
@@ -60,6 +78,7 @@ impl std::fmt::Display for PanicSite {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Self::Pool(id) => write!(f, "the simulation of pool {id}"),
+            Self::Env(env) => write!(f, "the simulation of env {env}"),
             Self::BuildPool => f.write_str("building the pool"),
             Self::Rollout => f.write_str("the rollout"),
         }
@@ -70,7 +89,7 @@ impl PanicSite {
     /// What the server did about it, as the message's tail.
     fn consequence(&self) -> &'static str {
         match self {
-            Self::Pool(_) => "; the pool was closed",
+            Self::Pool(_) | Self::Env(_) => "; the pool was closed",
             Self::BuildPool | Self::Rollout => "",
         }
     }
@@ -108,7 +127,10 @@ impl ServiceError {
             Self::Core(CoreError::NonFiniteAction { .. } | CoreError::ActionCount { .. }) => {
                 Some(Cow::Borrowed("actions"))
             }
-            Self::Core(CoreError::UnknownEnv { .. }) => Some(Cow::Borrowed("env_ids")),
+            Self::Core(CoreError::UnknownEnv { .. } | CoreError::DuplicateEnv { .. }) => {
+                Some(Cow::Borrowed("env_ids"))
+            }
+            Self::Async(AsyncError::BatchSize { .. }) => Some(Cow::Borrowed("batch_size")),
             _ => None,
         }
     }
@@ -127,11 +149,19 @@ impl From<ServiceError> for Status {
             ServiceError::ShuttingDown => Code::Unavailable,
             ServiceError::Unauthenticated => Code::Unauthenticated,
             ServiceError::Internal(_) => Code::Internal,
+            ServiceError::Async(e) => match e {
+                AsyncError::BatchSize { .. } => Code::InvalidArgument,
+                AsyncError::EnvInFlight { .. }
+                | AsyncError::NotEnoughInFlight { .. }
+                | AsyncError::Busy { .. } => Code::FailedPrecondition,
+                AsyncError::Core(_) | AsyncError::Panicked { .. } => Code::Internal,
+            },
             ServiceError::Core(core) => match core {
                 CoreError::Config { .. }
                 | CoreError::NonFiniteAction { .. }
                 | CoreError::ActionCount { .. }
-                | CoreError::UnknownEnv { .. } => Code::InvalidArgument,
+                | CoreError::UnknownEnv { .. }
+                | CoreError::DuplicateEnv { .. } => Code::InvalidArgument,
                 CoreError::EpisodeOver { .. } => Code::FailedPrecondition,
                 CoreError::SceneRejected { .. } => Code::Aborted,
                 CoreError::Asset { .. }

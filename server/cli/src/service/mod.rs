@@ -1,7 +1,7 @@
 //! The gRPC service over the simulation core: the generated `hcg.v1` code (`proto`), tensors on
 //! the wire (`tensor`), request options (`options`), the pool registry (`registry`: owners,
 //! limits in envs and bytes), byte budgets (`budget`) and the one admission gate over both
-//! (`admission`), the token check (`auth`), the accept loop and connection tracking (`accept`,
+//! (`admission`), the optional features it lists (`capabilities`), the token check (`auth`), the accept loop and connection tracking (`accept`,
 //! `connection`, `oversize`), the pool runner the service owns (`runner`: pools at work) and
 //! their teardown (`teardown`), the StepStream loop (`stream`), the rollout thread (`rollout`),
 //! replies (`reply`, `expert`) and the handlers (`simulator`). Only handlers touch tonic request
@@ -11,6 +11,7 @@ pub mod accept;
 pub mod admission;
 pub mod auth;
 pub mod budget;
+pub mod capabilities;
 pub mod connection;
 pub mod error;
 pub mod expert;

@@ -200,6 +200,7 @@ mod tests {
             num_envs: n,
             seed: 7,
             options: Some(options),
+            batch_size: None,
         }
     }
 

@@ -55,6 +55,8 @@ pub struct PoolEntry {
     pub pool: Arc<tokio::sync::Mutex<LivePool>>,
     /// The expert's grasp sets and shapes, kept across this pool's Plan calls.
     pub expert: Arc<ExpertCache>,
+    /// Woken each time an env sent asynchronously finishes (RecvStep waits on it).
+    pub finished: Arc<tokio::sync::Notify>,
     last_used: Mutex<Instant>,
     in_flight: AtomicUsize,
 }
@@ -191,6 +193,9 @@ impl Registry {
         step_images: Vec<ImageKind>,
     ) -> Result<Arc<PoolEntry>, ServiceError> {
         let id = new_pool_id()?;
+        let finished = Arc::new(tokio::sync::Notify::new());
+        let wake = finished.clone();
+        pool.set_on_finish(move || wake.notify_waiters());
         let mut s = self.state.lock().unwrap();
         // Checked under the lock that `remove_owned_by` takes after the close is announced:
         // either this sees the close, or the removal sees this pool.
@@ -209,6 +214,7 @@ impl Registry {
             step_images,
             pool: Arc::new(tokio::sync::Mutex::new(pool)),
             expert: Arc::new(ExpertCache::default()),
+            finished,
             last_used: Mutex::new(Instant::now()),
             in_flight: AtomicUsize::new(0),
         });
@@ -330,6 +336,7 @@ mod tests {
             ..Default::default()
         };
         let pool = hcg_core::EnvPool::new(cfg, &hcg_core::deps_dir()).expect("a pool");
+        let pool = hcg_core::AsyncPool::new(pool, 1).expect("a batch of one");
         Arc::new(LivePools::default()).track(pool)
     }
 

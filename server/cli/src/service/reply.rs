@@ -1,11 +1,14 @@
-//! Replies from a pool's state: the batch of a Reset or Step (one buffer per field), images,
-//! the env ids a request lists, checked, and the hand geometry the server reports.
+//! Replies from a pool's state: the batch of a Reset or Step (one buffer per field), or some
+//! of its rows (an env subset's Step, a RecvStep), images, the env ids a request lists,
+//! checked, and the hand geometry the server reports.
 
 use std::time::Instant;
 
 use hcg_core::env::JOINT_DIMS;
 use hcg_core::episode::Termination;
+use hcg_core::pool::Batch;
 use hcg_core::{EnvPool, StepInfo};
+use nalgebra::Isometry3;
 
 use super::error::ServiceError;
 use super::proto;
@@ -76,7 +79,86 @@ pub fn batch_response(
         }),
         server_time_s: started.elapsed().as_secs_f64(),
         images,
+        env_ids: (0..b as u32).collect(),
     })
+}
+
+/// Packs rows `ids` of `batch` (in that order) into one reply, copying each once; `pose_of`
+/// gives an env's hand pose, `images` the rows' images.
+pub fn rows_response(
+    batch: &Batch,
+    ids: &[usize],
+    pose_of: impl Fn(usize) -> Option<Isometry3<f64>>,
+    images: Vec<proto::RenderedImages>,
+    started: Instant,
+) -> proto::StepResponse {
+    let b = ids.len();
+    let p = batch.points.len() / batch.infos.len().max(1) / 4;
+    let mut points = Vec::with_capacity(b * p * 4);
+    let mut joints = Vec::with_capacity(b * JOINT_DIMS);
+    for &i in ids {
+        points.extend_from_slice(batch.points_of(i));
+        joints.extend_from_slice(batch.joints_of(i));
+    }
+    let infos: Vec<&StepInfo> = ids.iter().map(|&i| &batch.infos[i]).collect();
+    let f32_of = |f: fn(&StepInfo) -> f32| tensor::f32s_of(infos.iter().map(|i| f(i)), &[b]);
+    let u32_of = |f: fn(&StepInfo) -> u32| tensor::u32s_of(infos.iter().map(|i| f(i)), &[b]);
+    let u64_of = |f: fn(&StepInfo) -> u64| tensor::u64s_of(infos.iter().map(|i| f(i)), &[b]);
+    let bool_of = |f: fn(&StepInfo) -> bool| tensor::bools(infos.iter().map(|i| f(i)), &[b]);
+    let world_from_ee = ids
+        .iter()
+        .map(|&i| tensor::matrix(&pose_of(i).unwrap_or_else(Isometry3::identity)));
+    let remaining: Vec<u32> = ids.iter().map(|&i| batch.remaining[i]).collect();
+    proto::StepResponse {
+        observation: Some(proto::Observation {
+            points: Some(tensor::f32s(&points, &[b, p, 4])),
+            joints: Some(tensor::f32s(&joints, &[b, JOINT_DIMS])),
+            remaining: Some(tensor::u32s(&remaining, &[b])),
+        }),
+        info: Some(proto::EpisodeInfo {
+            reward: Some(f32_of(|i| i.reward)),
+            done: Some(bool_of(|i| i.done)),
+            success: Some(bool_of(|i| i.success)),
+            collision: Some(bool_of(|i| i.collision)),
+            lifted_m: Some(f32_of(|i| i.lifted_m)),
+            termination: Some(tensor::u8s(
+                infos
+                    .iter()
+                    .map(|i| termination_code(i.termination) as u8)
+                    .collect(),
+                &[b],
+            )),
+            episode: Some(u64_of(|i| i.episode)),
+            scene_seed: Some(u64_of(|i| i.scene_seed)),
+            num_obstacles: Some(u32_of(|i| i.num_obstacles)),
+            step: Some(u32_of(|i| i.step)),
+            target_pixels: Some(u32_of(|i| i.target_pixels)),
+            fresh_target_points: Some(u32_of(|i| i.fresh_target_points)),
+            grasp_attempted: Some(bool_of(|i| i.grasp_attempted)),
+            was_reset: Some(tensor::bools(ids.iter().map(|&i| batch.was_reset[i]), &[b])),
+            world_from_ee: Some(tensor::matrices_of(world_from_ee, &[b, 4, 4])),
+        }),
+        server_time_s: started.elapsed().as_secs_f64(),
+        images,
+        env_ids: ids.iter().map(|&i| i as u32).collect(),
+    }
+}
+
+/// The images of rows `ids` a reply of the pool carries.
+pub fn step_images_of(
+    pool: &mut EnvPool,
+    ids: &[usize],
+    images: &[proto::ImageKind],
+) -> Result<Vec<proto::RenderedImages>, ServiceError> {
+    images
+        .iter()
+        .map(|&kind| {
+            Ok(proto::RenderedImages {
+                kind: kind as i32,
+                pixels: Some(render_images(pool, ids, kind)?),
+            })
+        })
+        .collect()
 }
 
 /// The Panda hand's geometry as the core holds it (`hcg_core::hand`).

@@ -52,8 +52,9 @@ fn run(
     tx: &mpsc::Sender<Result<proto::RolloutResponse, Status>>,
 ) -> Result<(), ServiceError> {
     let num_points = job.cfg.env.num_points;
-    let mut pool = job.runner.build_pool_here(job.cfg)?;
-    run_rollouts(&mut pool, &job.seeds, &job.params, |episode| {
+    let batch_size = job.cfg.num_envs;
+    let mut pool = job.runner.build_pool_here(job.cfg, batch_size)?;
+    run_rollouts(pool.pool_mut()?, &job.seeds, &job.params, |episode| {
         let reply = rollout_episode(episode, num_points, &job.options);
         // A client that went away stops the rollout.
         tx.blocking_send(Ok(reply)).is_ok()

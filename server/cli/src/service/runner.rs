@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
-use hcg_core::{EnvPool, PoolConfig};
+use hcg_core::{AsyncPool, EnvPool, PoolConfig};
 
 use super::connection::ConnectionInfo;
 use super::error::{PanicSite, ServiceError};
@@ -49,13 +49,12 @@ impl PoolRunner {
     }
 
     /// Runs `work` on the pool with exclusive access to it; a panic closes that pool only.
-    /// `work` also gets the images the pool's replies carry.
+    /// `work` also gets the images the pool's replies carry. Refused while envs of the pool
+    /// are in flight (sent asynchronously and not received).
     pub async fn with_pool<R: Send + 'static>(
         &self,
         entry: Arc<PoolEntry>,
-        work: impl FnOnce(&mut LivePool, &[proto::ImageKind]) -> Result<R, ServiceError>
-        + Send
-        + 'static,
+        work: impl FnOnce(&mut EnvPool, &[proto::ImageKind]) -> Result<R, ServiceError> + Send + 'static,
     ) -> Result<R, ServiceError> {
         let in_use = entry.begin_use();
         let mut pool = entry.pool.clone().lock_owned().await;
@@ -65,31 +64,65 @@ impl PoolRunner {
         // freed on the rayon thread, not on an async one.
         let result = on_rayon(&self.threads, PanicSite::Pool(id.clone()), move || {
             let _held = (entry, in_use);
-            work(&mut pool, &images)
+            work(pool.pool_mut()?, &images)
         })
         .await;
-        if let Err(ServiceError::Panicked { message, .. }) = &result {
-            tracing::error!(pool = log_prefix(&id), %message, "simulation panicked; closing the pool");
-            self.registry.discard(&id);
-        }
+        self.discard_if_panicked(&id, &result);
         result
     }
 
+    /// Runs `work` on the pool's async side right here, on the calling (async) thread: it only
+    /// starts envs or takes finished ones back, never steps one, so it does not wait for a
+    /// rayon thread behind the envs it would start. A panic of an env closes the pool.
+    pub async fn with_async<R>(
+        &self,
+        entry: &Arc<PoolEntry>,
+        work: impl FnOnce(&mut AsyncPool, &[proto::ImageKind]) -> Result<R, ServiceError>,
+    ) -> Result<R, ServiceError> {
+        let _in_use = entry.begin_use();
+        let mut pool = entry.pool.lock().await;
+        let result = work(&mut pool, &entry.step_images);
+        drop(pool);
+        self.discard_if_panicked(&entry.id, &result);
+        result
+    }
+
+    /// Lets go of a handler's hold on a pool off the async threads: when that hold is the last
+    /// (the pool was closed meanwhile), freeing it waits for its envs in flight.
+    pub fn release(&self, entry: Arc<PoolEntry>) {
+        self.threads.spawn(move || drop(entry));
+    }
+
+    fn discard_if_panicked<R>(&self, id: &str, result: &Result<R, ServiceError>) {
+        if let Err(ServiceError::Panicked { message, .. }) = result {
+            tracing::error!(pool = log_prefix(id), %message, "simulation panicked; closing the pool");
+            self.registry.discard(id);
+        }
+    }
+
     /// Builds a pool on the rayon threads (MuJoCo models and GL contexts take a while),
-    /// counted by `live` until it is freed.
-    pub async fn build_pool(&self, cfg: PoolConfig) -> Result<LivePool, ServiceError> {
+    /// counted by `live` until it is freed; `batch_size` envs per asynchronous receive.
+    pub async fn build_pool(
+        &self,
+        cfg: PoolConfig,
+        batch_size: usize,
+    ) -> Result<LivePool, ServiceError> {
         let runner = self.clone();
         on_rayon(&self.threads, PanicSite::BuildPool, move || {
-            runner.build_pool_here(cfg)
+            runner.build_pool_here(cfg, batch_size)
         })
         .await
     }
 
     /// Builds a pool on the calling thread (a rollout's own), counted by `live` until it is
     /// freed; its envs step on the shared threads.
-    pub fn build_pool_here(&self, cfg: PoolConfig) -> Result<LivePool, ServiceError> {
+    pub fn build_pool_here(
+        &self,
+        cfg: PoolConfig,
+        batch_size: usize,
+    ) -> Result<LivePool, ServiceError> {
         let pool = EnvPool::with_thread_pool(cfg, &self.deps_dir, self.threads.clone())?;
-        Ok(self.live.track(pool))
+        Ok(self.live.track(AsyncPool::new(pool, batch_size)?))
     }
 
     fn close(&self, entry: Arc<PoolEntry>, why: &str) {

@@ -3,28 +3,34 @@
 //! through the pool runner on the shared rayon pool (never on tokio's threads; `runner`), and
 //! converts the result (`reply`, `expert`). Errors of every kind, panics included (`jobs`),
 //! become statuses in one place (`error`). The rules live in the core; the StepStream loop in
-//! `stream`, the rollout's thread in `rollout`.
+//! `stream`, the rollout's thread in `rollout`. Asynchronous steps (SendStep, RecvStep) run
+//! on the async threads through `PoolRunner::with_async`: they start envs and take finished
+//! ones back, and RecvStep waits for envs to finish without holding the pool.
 
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
 
-use hcg_core::EnvConfig;
 use hcg_core::expert::plan_pool;
+use hcg_core::{Env, EnvConfig};
 use tokio::sync::mpsc;
 use tokio_stream::{Stream, wrappers::ReceiverStream};
 use tonic::{Request, Response, Status, Streaming};
 
 use super::admission::{Demand, admit};
 use super::budget::mb;
+use super::capabilities::CAPABILITIES;
 use super::connection::{ConnectionId, connection_of};
 use super::error::ServiceError;
 use super::expert;
 use super::options::{image_kinds, pool_config, pool_options, step_images};
 // The generated trait is named after the proto service, as this struct is.
 use super::proto::{self, simulator_service_server::SimulatorService as SimulatorRpc};
-use super::registry::Registry;
-use super::reply::{batch_response, env_ids, hand_geometry, render_images, require_scenes};
+use super::registry::{PoolEntry, Registry};
+use super::reply::{
+    batch_response, env_ids, hand_geometry, render_images, require_scenes, rows_response,
+    step_images_of,
+};
 use super::rollout::{RolloutJob, spawn_rollout};
 use super::runner::PoolRunner;
 use super::tensor;
@@ -51,12 +57,86 @@ impl SimulatorService {
         let entry = self.registry.get(&req.pool_id, caller)?;
         self.runner
             .with_pool(entry, move |pool, images| {
-                let actions = tensor::decode_actions(req.actions.as_ref(), pool.len())?;
-                let grasp = tensor::decode_grasp(req.grasp.as_ref(), pool.len())?;
-                pool.step(&actions, grasp.as_deref())?;
-                batch_response(pool, images, started)
+                if req.env_ids.is_empty() {
+                    let actions = tensor::decode_actions(req.actions.as_ref(), pool.len())?;
+                    let grasp = tensor::decode_grasp(req.grasp.as_ref(), pool.len())?;
+                    pool.step(&actions, grasp.as_deref())?;
+                    return batch_response(pool, images, started);
+                }
+                let ids = env_ids(&req.env_ids, pool.len())?;
+                let actions = tensor::decode_actions(req.actions.as_ref(), ids.len())?;
+                let grasp = tensor::decode_grasp(req.grasp.as_ref(), ids.len())?;
+                pool.step_envs(&ids, &actions, grasp.as_deref())?;
+                let images = step_images_of(pool, &ids, images)?;
+                let pose_of = |i| pool.env(i).and_then(Env::world_from_ee);
+                Ok(rows_response(&pool.batch, &ids, pose_of, images, started))
             })
             .await
+    }
+
+    /// Starts the envs a SendStep lists, returning at once.
+    async fn send_pool(
+        &self,
+        entry: &Arc<PoolEntry>,
+        req: proto::StepRequest,
+    ) -> Result<proto::SendStepResponse, ServiceError> {
+        self.runner
+            .with_async(entry, |pool, images| {
+                if !images.is_empty() {
+                    return Err(ServiceError::Precondition(
+                        "this pool's replies carry images (options.images), which asynchronous \
+                         steps do not draw: step it with Step, or create one without images"
+                            .into(),
+                    ));
+                }
+                let ids = env_ids(&req.env_ids, pool.len())?;
+                let actions = tensor::decode_actions(req.actions.as_ref(), ids.len())?;
+                let grasp = tensor::decode_grasp(req.grasp.as_ref(), ids.len())?;
+                pool.send(&ids, &actions, grasp.as_deref())?;
+                Ok(proto::SendStepResponse {
+                    in_flight: pool.in_flight() as u32,
+                })
+            })
+            .await
+    }
+
+    /// Waits until the pool's batch of envs has finished, without holding the pool (a send
+    /// from another call may come meanwhile), and packs it. Cancelled (deadline, client gone)
+    /// while waiting, it takes nothing: the envs stay for the next RecvStep.
+    async fn recv_pool(
+        &self,
+        entry: &Arc<PoolEntry>,
+        started: Instant,
+    ) -> Result<proto::StepResponse, ServiceError> {
+        // Waiting is use: the idle reaper leaves the pool alone meanwhile.
+        let _in_use = entry.begin_use();
+        loop {
+            let finished = entry.finished.notified();
+            tokio::pin!(finished);
+            // Registered before looking, so a finish between the look and the wait still wakes.
+            finished.as_mut().enable();
+            let reply = self
+                .runner
+                .with_async(entry, |pool, _| {
+                    let ids = match pool.try_recv()? {
+                        Some(ids) => ids.to_vec(),
+                        None => return Ok(None),
+                    };
+                    let pose_of = |i| pool.env(i).and_then(Env::world_from_ee);
+                    Ok(Some(rows_response(
+                        pool.batch(),
+                        &ids,
+                        pose_of,
+                        Vec::new(),
+                        started,
+                    )))
+                })
+                .await?;
+            if let Some(reply) = reply {
+                return Ok(reply);
+            }
+            finished.await;
+        }
     }
 }
 
@@ -94,6 +174,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
             max_memory_mb: mb(limits.bytes.max_memory_bytes),
             memory_in_use_mb: mb(usage.bytes),
             hand: Some(hand_geometry()),
+            capabilities: CAPABILITIES.iter().map(|&c| c.into()).collect(),
         }))
     }
 
@@ -108,12 +189,23 @@ impl SimulatorRpc for Arc<SimulatorService> {
         let limits = &self.registry.limits;
         let cfg = pool_config(&req, &self.defaults, limits)?;
         let images = step_images(req.options.as_ref())?;
+        let batch_size = match req.batch_size {
+            None => cfg.num_envs,
+            Some(b) if b == 0 || b as usize > cfg.num_envs => {
+                return Err(ServiceError::invalid(
+                    "batch_size",
+                    format!("{b}: must be between 1 and num_envs ({})", cfg.num_envs),
+                )
+                .into());
+            }
+            Some(b) => b as usize,
+        };
         let demand = Demand::Pool {
             cfg: &cfg,
             images: &images,
         };
         let reservation = admit(&self.registry, demand)?;
-        let pool = self.runner.build_pool(cfg).await?;
+        let pool = self.runner.build_pool(cfg, batch_size).await?;
         let intrinsics = *pool.env(0).expect("pools have envs").intrinsics();
         let options = pool_options(pool.config(), &images);
         let entry = self
@@ -135,6 +227,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
             fy: intrinsics.fy,
             cx: intrinsics.cx,
             cy: intrinsics.cy,
+            batch_size: batch_size as u32,
         }))
     }
 
@@ -212,6 +305,30 @@ impl SimulatorRpc for Arc<SimulatorService> {
         Ok(Response::new(Box::pin(stream)))
     }
 
+    async fn send_step(
+        &self,
+        req: Request<proto::StepRequest>,
+    ) -> Result<Response<proto::SendStepResponse>, Status> {
+        let caller = caller(&req);
+        let req = req.into_inner();
+        let entry = self.registry.get(&req.pool_id, caller)?;
+        let reply = self.send_pool(&entry, req).await;
+        self.runner.release(entry);
+        Ok(Response::new(reply?))
+    }
+
+    async fn recv_step(
+        &self,
+        req: Request<proto::RecvStepRequest>,
+    ) -> Result<Response<proto::StepResponse>, Status> {
+        let caller = caller(&req);
+        let started = Instant::now();
+        let entry = self.registry.get(&req.into_inner().pool_id, caller)?;
+        let reply = self.recv_pool(&entry, started).await;
+        self.runner.release(entry);
+        Ok(Response::new(reply?))
+    }
+
     async fn plan(
         &self,
         req: Request<proto::PlanRequest>,
@@ -251,6 +368,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
             num_envs: if req.num_envs == 0 { 4 } else { req.num_envs },
             seed: 0,
             options: req.options.clone(),
+            batch_size: None,
         };
         let limits = &self.registry.limits;
         let mut cfg = pool_config(&create, &self.defaults, limits)?;

@@ -7,7 +7,7 @@ use std::ops::{Deref, DerefMut};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-use hcg_core::EnvPool;
+use hcg_core::AsyncPool;
 
 /// The count of live pools.
 #[derive(Default)]
@@ -18,7 +18,7 @@ pub struct LivePools {
 
 impl LivePools {
     /// Counts `pool` until it is dropped.
-    pub fn track(self: &Arc<Self>, pool: EnvPool) -> LivePool {
+    pub fn track(self: &Arc<Self>, pool: AsyncPool) -> LivePool {
         *self.alive.lock().unwrap() += 1;
         LivePool {
             pool,
@@ -41,21 +41,22 @@ impl LivePools {
     }
 }
 
-/// An `EnvPool` counted by `LivePools`. Fields drop in order: the pool first, then the count.
+/// A pool (an `EnvPool` stepped synchronously or through its `AsyncPool`) counted by
+/// `LivePools`. Fields drop in order: the pool first (after its envs in flight), then the count.
 pub struct LivePool {
-    pool: EnvPool,
+    pool: AsyncPool,
     _alive: Alive,
 }
 
 impl Deref for LivePool {
-    type Target = EnvPool;
-    fn deref(&self) -> &EnvPool {
+    type Target = AsyncPool;
+    fn deref(&self) -> &AsyncPool {
         &self.pool
     }
 }
 
 impl DerefMut for LivePool {
-    fn deref_mut(&mut self) -> &mut EnvPool {
+    fn deref_mut(&mut self) -> &mut AsyncPool {
         &mut self.pool
     }
 }

@@ -35,10 +35,13 @@ use sim::Sim;
 
 /// Wall-clock seconds spent in each part of the steps so far (for benchmarks). `physics_s` and
 /// `ik_s` are the arm's control steps; `grasp_s` a grasp's close and lift (its own physics and
-/// IK, several control steps' worth, once an episode).
+/// IK, several control steps' worth, once an episode). Resets are counted apart (`resets`,
+/// `reset_s`: building the scene and its first frame), outside `total_s`.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct StepTimings {
     pub steps: u64,
+    pub resets: u64,
+    pub reset_s: f64,
     pub ik_s: f64,
     pub physics_s: f64,
     pub grasp_s: f64,
@@ -231,6 +234,7 @@ impl Env {
     /// Starts a new episode on the scene drawn from `scene_seed`, writing the first
     /// observation into `out`.
     pub fn reset_into(&mut self, scene_seed: u64, mut out: ObsSlot<'_>) -> Result<(), CoreError> {
+        let started = std::time::Instant::now();
         self.sim = None;
         self.done = true;
         self.sim = Some(self.build_scene(scene_seed)?);
@@ -248,8 +252,10 @@ impl Env {
         };
         // The first frame is part of the reset's cost (benchmarks time resets apart), so the
         // step timings leave it out and their parts add up to the whole step.
-        let steps_only = self.timings;
+        let mut steps_only = self.timings;
         let observed = self.observe(&mut out);
+        steps_only.resets += 1;
+        steps_only.reset_s += started.elapsed().as_secs_f64();
         self.timings = steps_only;
         observed
     }
