@@ -6,7 +6,12 @@ channel pings the server every ``keepalive_s`` seconds, so a server that stops a
 stopped, or gone with the network) fails the call, streams included, with an error naming its
 address instead of hanging. A server with a token (``hcg-server serve --token-file``) needs
 ``token=`` (or ``HCG_TOKEN``); one with TLS needs ``tls_root_cert=`` (or
-``HCG_TLS_ROOT_CERT``), the PEM certificate that signed the server's."""
+``HCG_TLS_ROOT_CERT``), the PEM certificate that signed the server's.
+
+``step_async`` starts a Step and returns a handle at once (``handle.result()``), to overlap the
+simulator with the learner; ``send``/``recv`` step a pool asynchronously in the EnvPool manner
+(``batch_size`` envs per ``recv``, set at ``create_pool``). ``capabilities``/``require`` say
+which optional features the server has."""
 
 from __future__ import annotations
 
@@ -44,6 +49,8 @@ DEADLINES_S = {
     "GetServerInfo": 30.0,
     "ClosePool": 60.0,
     "Step": 120.0,
+    "SendStep": 30.0,
+    "RecvStep": 120.0,
     "Reset": 300.0,
     "Render": 300.0,
     "CreatePool": 600.0,
@@ -155,10 +162,14 @@ class Batch:
     server_time_s: float
     # The pool's `images` option: {kind: (B, H, W[, 3])}, e.g. {"depth": ...}.
     images: dict[str, np.ndarray]
+    # int64 (B,): the env of each row (0..B-1 for a whole pool; a server before 0.3.0 sends
+    # none, which means that). None only in a Batch built by hand.
+    env_ids: np.ndarray | None = None
 
     @classmethod
     def from_reply(cls, reply: pb.StepResponse) -> Batch:
         obs, inf = reply.observation, reply.info
+        remaining = decode(obs.remaining)
         info = {f.name: decode(v) for f, v in inf.ListFields()}
         codes = info["termination"]
         info["termination_name"] = _TERMINATION_NAMES[
@@ -167,10 +178,15 @@ class Batch:
         return cls(
             points=decode(obs.points),
             joints=decode(obs.joints),
-            remaining=decode(obs.remaining),
+            remaining=remaining,
             info=info,
             server_time_s=reply.server_time_s,
             images={IMAGE_NAMES[img.kind]: decode(img.pixels) for img in reply.images},
+            env_ids=(
+                np.array(reply.env_ids, dtype=np.int64)
+                if reply.env_ids
+                else np.arange(len(remaining), dtype=np.int64)
+            ),
         )
 
 
@@ -223,6 +239,7 @@ class Client:
             self.channel = grpc.secure_channel(address, credentials, options=options)
         self.stub = pb_grpc.SimulatorServiceStub(self.channel)
         self._hand: HandGeometry | None = None
+        self._info: pb.GetServerInfoResponse | None = None
         try:
             grpc.channel_ready_future(self.channel).result(timeout=timeout_s)
         except grpc.FutureTimeoutError:
@@ -246,7 +263,30 @@ class Client:
             raise HcgError.from_rpc(e, method, self.address, deadline) from None
 
     def info(self) -> pb.GetServerInfoResponse:
-        return self._call("GetServerInfo", pb.GetServerInfoRequest())
+        self._info = self._call("GetServerInfo", pb.GetServerInfoRequest())
+        return self._info
+
+    def capabilities(self) -> tuple[str, ...]:
+        """The optional features the server lists (``GetServerInfoResponse.capabilities``),
+        e.g. ``"step_env_subset"``, ``"async_step"``; empty for a server before 0.3.0. Asked
+        once per client (a server's features do not change while it runs)."""
+        info = self._info if self._info is not None else self.info()
+        return tuple(info.capabilities)
+
+    def require(self, name: str) -> None:
+        """Raises ``HcgError`` (FAILED_PRECONDITION), naming the capability and the server's
+        version, unless the server lists ``name``."""
+        if name in self.capabilities():
+            return
+        info = self._info
+        assert info is not None
+        has = ", ".join(info.capabilities) or "none"
+        raise HcgError(
+            grpc.StatusCode.FAILED_PRECONDITION,
+            f"the server at {self.address} (hcg-server {info.server_version}) lacks the "
+            f"capability {name!r} (it lists: {has}); it needs a newer hcg-server",
+            "GetServerInfo",
+        )
 
     def hand(self) -> HandGeometry:
         """The Panda hand's geometry as the server simulates it (asked once per client, then
@@ -264,8 +304,14 @@ class Client:
             self._hand = HandGeometry.from_proto(info.hand)
         return self._hand
 
-    def create_pool(self, num_envs: int, seed: int = 0, **options: Any) -> pb.CreatePoolResponse:
+    def create_pool(
+        self, num_envs: int, seed: int = 0, batch_size: int | None = None, **options: Any
+    ) -> pb.CreatePoolResponse:
+        """A pool of ``num_envs`` envs; ``batch_size`` (1..num_envs, default num_envs) is how
+        many envs each ``recv`` returns."""
         req = pb.CreatePoolRequest(num_envs=num_envs, seed=seed, options=pool_options(**options))
+        if batch_size is not None:
+            req.batch_size = int(batch_size)
         return self._call("CreatePool", req)
 
     def close_pool(self, pool_id: str) -> None:
@@ -284,8 +330,51 @@ class Client:
         )
         return Batch.from_reply(self._call("Reset", req))
 
-    def step(self, pool_id: str, actions: np.ndarray, grasp: np.ndarray | None = None) -> Batch:
-        return Batch.from_reply(self._call("Step", step_request(pool_id, actions, grasp)))
+    def step(
+        self,
+        pool_id: str,
+        actions: np.ndarray,
+        grasp: np.ndarray | None = None,
+        env_ids: Sequence[int] | None = None,
+    ) -> Batch:
+        """Steps every env, or only ``env_ids`` (each at most once; ``actions`` and ``grasp``
+        then have one row per listed env, and so has the batch, in that order)."""
+        req = step_request(pool_id, actions, grasp, env_ids)
+        return Batch.from_reply(self._call("Step", req))
+
+    def step_async(
+        self,
+        pool_id: str,
+        actions: np.ndarray,
+        grasp: np.ndarray | None = None,
+        env_ids: Sequence[int] | None = None,
+    ) -> StepHandle:
+        """``step`` that returns at once: the handle's ``result()`` waits for the batch (and
+        raises its ``HcgError``). Steps of one pool run one after the other on the server (a
+        pool steps one request at a time), whatever their envs; steps of two pools overlap."""
+        req = step_request(pool_id, actions, grasp, env_ids)
+        deadline = self.deadline("Step")
+        future = self.stub.Step.future(req, timeout=deadline, metadata=self.metadata)
+        return StepHandle(future, self.address, deadline)
+
+    def send(
+        self,
+        pool_id: str,
+        actions: np.ndarray,
+        grasp: np.ndarray | None = None,
+        env_ids: Sequence[int] | None = None,
+    ) -> int:
+        """Starts ``env_ids`` (default every env) on their actions and returns at once, with
+        the number of the pool's envs now in flight. An env already in flight is refused
+        (FAILED_PRECONDITION naming it): ``recv`` it first."""
+        req = step_request(pool_id, actions, grasp, env_ids)
+        return self._call("SendStep", req).in_flight
+
+    def recv(self, pool_id: str) -> Batch:
+        """The next ``batch_size`` envs to finish, first finished first (``Batch.env_ids``
+        says which). Refused at once (FAILED_PRECONDITION) when fewer are in flight."""
+        reply = self._call("RecvStep", pb.RecvStepRequest(pool_id=pool_id))
+        return Batch.from_reply(reply)
 
     def stream(self) -> StepStream:
         """A bidirectional stream for pipelined steps (see ``StepStream``)."""
@@ -418,11 +507,36 @@ def episode_dict(ep: pb.RolloutResponse) -> dict[str, Any]:
     return d
 
 
-def step_request(pool_id: str, actions: np.ndarray, grasp: np.ndarray | None) -> pb.StepRequest:
+def step_request(
+    pool_id: str,
+    actions: np.ndarray,
+    grasp: np.ndarray | None,
+    env_ids: Sequence[int] | None = None,
+) -> pb.StepRequest:
     req = pb.StepRequest(pool_id=pool_id, actions=encode(actions, np.float32))
     if grasp is not None:
         req.grasp.CopyFrom(encode(np.asarray(grasp, dtype=bool), np.bool_))
+    if env_ids is not None:
+        req.env_ids.extend(int(i) for i in env_ids)
     return req
+
+
+class StepHandle:
+    """A Step in flight (``Client.step_async``): ``result()`` waits for its batch."""
+
+    def __init__(self, future: grpc.Future, address: str, deadline_s: float):
+        self._future = future
+        self._address = address
+        self._deadline_s = deadline_s
+
+    def done(self) -> bool:
+        return self._future.done()
+
+    def result(self) -> Batch:
+        try:
+            return Batch.from_reply(self._future.result())
+        except grpc.RpcError as e:
+            raise HcgError.from_rpc(e, "Step", self._address, self._deadline_s) from None
 
 
 _END = object()
@@ -449,8 +563,14 @@ class StepStream:
                 return
             yield req
 
-    def send(self, pool_id: str, actions: np.ndarray, grasp: np.ndarray | None = None) -> None:
-        self._requests.put(step_request(pool_id, actions, grasp))
+    def send(
+        self,
+        pool_id: str,
+        actions: np.ndarray,
+        grasp: np.ndarray | None = None,
+        env_ids: Sequence[int] | None = None,
+    ) -> None:
+        self._requests.put(step_request(pool_id, actions, grasp, env_ids))
         with self._lock:
             self._pending += 1
 
@@ -468,8 +588,14 @@ class StepStream:
                 grpc.StatusCode.UNAVAILABLE, "the server ended the stream", "StepStream"
             ) from None
 
-    def step(self, pool_id: str, actions: np.ndarray, grasp: np.ndarray | None = None) -> Batch:
-        self.send(pool_id, actions, grasp)
+    def step(
+        self,
+        pool_id: str,
+        actions: np.ndarray,
+        grasp: np.ndarray | None = None,
+        env_ids: Sequence[int] | None = None,
+    ) -> Batch:
+        self.send(pool_id, actions, grasp, env_ids)
         return self.recv()
 
     def close(self) -> None:

@@ -11,6 +11,12 @@ Autoreset follows gymnasium's next-step mode: the step after an env's episode en
 (that env's action is ignored, reward 0, ``info["was_reset"]`` true). gymnasium's vector
 wrappers (``RecordEpisodeStatistics``, ``DictInfoToList``, ``RecordVideo``, observation
 wrappers) apply as they are.
+
+Asynchronous stepping in the EnvPool manner: created with ``batch_size`` (< ``num_envs``), the
+env also has ``send(actions, env_id)``, which starts those envs and returns at once, and
+``recv()``, which returns the next ``batch_size`` envs to finish as ``(obs, reward, terminated,
+truncated, info)`` with ``info["env_id"]`` saying which env each row is (first finished
+first). ``step`` keeps working whenever no env is in flight.
 """
 
 from __future__ import annotations
@@ -55,6 +61,7 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         token: str | None = None,
         tls_root_cert: str | bytes | None = None,
         deadline_s: float | None = None,
+        batch_size: int | None = None,
         **options: Any,
     ):
         if transport not in ("stream", "unary"):
@@ -77,7 +84,7 @@ class HcgVectorEnv(gym.vector.VectorEnv):
             bad = [k for k in self.render_kinds if k not in info.image_kinds]
             if bad:
                 raise ValueError(f"render_kinds {bad} unknown; the server has {info.image_kinds}")
-            created = self.client.create_pool(num_envs, seed=seed, **options)
+            created = self.client.create_pool(num_envs, seed=seed, batch_size=batch_size, **options)
         except BaseException:
             self.client.close()
             raise
@@ -85,6 +92,9 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         self.pool_options = created.options
         self.intrinsics = {"fx": created.fx, "fy": created.fy, "cx": created.cx, "cy": created.cy}
         self.num_envs = created.num_envs
+        # Envs each recv() returns, and the envs sent and not received yet.
+        self.batch_size = created.batch_size or self.num_envs
+        self.in_flight = 0
         self.image_kinds = spaces.image_kinds(created.options)
         self.single_observation_space = spaces.observation_space(created.options)
         self.single_action_space = spaces.action_space(info)
@@ -128,6 +138,11 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         actions = np.asarray(actions, dtype=np.float32)
         if actions.shape != (self.num_envs, 6):
             raise ValueError(f"actions must have shape ({self.num_envs}, 6), got {actions.shape}")
+        if self.in_flight:
+            raise RuntimeError(
+                f"{self.in_flight} envs are in flight (send() without recv()): recv() them "
+                "before step()"
+            )
         if self.transport == "stream":
             if self._stream is None:
                 self._stream = self.client.stream()
@@ -140,6 +155,30 @@ class HcgVectorEnv(gym.vector.VectorEnv):
             batch = self.client.step(self.pool_id, actions, grasp)
         terminated, truncated = ends(batch)
         return self._obs(batch), batch.info["reward"], terminated, truncated, self._info(batch)
+
+    def send(self, actions: np.ndarray, env_id=None, grasp: np.ndarray | None = None) -> None:
+        """Starts envs ``env_id`` (ids, default every env) on ``actions`` (one row per env, in
+        that order) and returns at once. An env already in flight is refused (``HcgError``,
+        FAILED_PRECONDITION naming it). A finished env's next send resets it, as ``step`` does."""
+        ids = np.arange(self.num_envs) if env_id is None else np.atleast_1d(env_id)
+        actions = np.asarray(actions, dtype=np.float32).reshape(-1, 6)
+        if len(actions) != len(ids):
+            raise ValueError(f"{len(actions)} actions for {len(ids)} envs")
+        self.in_flight = self.client.send(self.pool_id, actions, grasp, env_ids=ids.tolist())
+
+    def recv(self):
+        """The next ``batch_size`` envs to finish, first finished first:
+        ``(obs, reward, terminated, truncated, info)`` over them, ``info["env_id"]`` saying which
+        env each row is. Refused (``HcgError``, FAILED_PRECONDITION) when fewer than
+        ``batch_size`` envs are in flight."""
+        batch = self.client.recv(self.pool_id)
+        self.in_flight -= len(batch.env_ids)
+        terminated, truncated = ends(batch)
+        info = self._info(batch)
+        info["env_id"] = batch.env_ids
+        info["_env_id"] = np.ones(len(batch.env_ids), dtype=bool)
+        obs = self._obs(batch, rows=len(batch.env_ids))
+        return obs, batch.info["reward"], terminated, truncated, info
 
     def render(self) -> list[np.ndarray] | None:
         """One picture per env, uint8 (H, W, 3): the ``render_kinds`` (default the wrist
@@ -180,10 +219,10 @@ class HcgVectorEnv(gym.vector.VectorEnv):
 
     # -- helpers -------------------------------------------------------------------------------
 
-    def _obs(self, batch: Batch) -> dict[str, np.ndarray]:
+    def _obs(self, batch: Batch, rows: int | None = None) -> dict[str, np.ndarray]:
         self.server_time_s = batch.server_time_s
         if not self._checked:
-            spaces.check_batch(self.single_observation_space, batch, self.num_envs)
+            spaces.check_batch(self.single_observation_space, batch, rows or self.num_envs)
             self._checked = True
         obs = {"points": batch.points, "joints": batch.joints, "remaining": batch.remaining}
         obs.update(batch.images)
@@ -202,7 +241,8 @@ def make_vec(address: str, num_envs: int, seed: int = 0, **options: Any) -> HcgV
     "household"), ``split`` ("train", "test", "all"), ``min_obstacles``, ``max_obstacles``,
     ``num_points``, ``max_target_points``, ``horizon``, ``image_size``, ``visual_meshes``,
     ``grasp_trigger_points`` (0: no automatic grasp), ``images`` (e.g.
-    ``("depth", "labels")``: sent with every observation);
+    ``("depth", "labels")``: sent with every observation); ``batch_size`` (envs per ``recv()``
+    of asynchronous stepping, default ``num_envs``);
     plus ``render_mode`` (``"rgb_array"`` or None), ``render_kinds`` (what ``render()`` puts
     side by side, e.g. ``("rgb", "overview")``), ``transport`` ("stream" or "unary"), and the
     connection's ``token``, ``tls_root_cert`` and ``deadline_s`` (see ``hcg.Client``; token and

@@ -37,7 +37,10 @@ pub enum AsyncError {
          send more envs first"
     )]
     NotEnoughInFlight { in_flight: usize, batch_size: usize },
-    #[error("{in_flight} envs are in flight: receive them (recv) before stepping synchronously")]
+    #[error(
+        "{in_flight} envs are in flight: receive them (recv) before a synchronous call (step, \
+         reset, render, plan)"
+    )]
     Busy { in_flight: usize },
     #[error("env {env}'s step panicked: {message}")]
     Panicked { env: usize, message: String },
