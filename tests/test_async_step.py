@@ -193,7 +193,8 @@ def test_a_recv_past_its_deadline_fails_then_and_takes_nothing(start_server):
         started = time.monotonic()
         with pytest.raises(grpc.RpcError) as e:
             c.stub.RecvStep(pb.RecvStepRequest(pool_id=pool), timeout=0.05)
-        assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        # The client's deadline, or the server's reading of it (tonic says CANCELLED).
+        assert e.value.code() in (grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.CANCELLED)
         assert time.monotonic() - started < 5
         assert not busy.done(), "the reset ended too soon for this test to mean anything"
         busy.result()
