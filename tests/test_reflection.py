@@ -19,6 +19,8 @@ METHODS = {
     "Reset",
     "Step",
     "StepStream",
+    "SendStep",
+    "RecvStep",
     "Render",
     "Plan",
     "Rollout",
