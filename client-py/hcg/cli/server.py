@@ -55,6 +55,7 @@ def cmd_info(args: argparse.Namespace) -> None:
         ("camera", f"{o.image_size} x {o.image_size} px"),
         ("action bounds", f"+-{info.max_translation_m:g} m, +-{info.max_rotation_rad:.4f} rad"),
         ("image kinds", ", ".join(info.image_kinds)),
+        ("capabilities", ", ".join(info.capabilities) or "none (a server before 0.3.0)"),
     ]
     rows += hand_rows(HandGeometry.from_proto(info.hand) if info.HasField("hand") else None)
     width = max(len(k) for k, _ in rows)
