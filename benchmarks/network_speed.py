@@ -18,6 +18,7 @@ import time
 import torch
 
 from hcg import config as train_config
+from hcg import runtime
 from hcg.models.losses import pose_loss, vae_loss
 from hcg.models.networks import seeded_networks
 from hcg.models.observation import Observation
@@ -26,6 +27,11 @@ from hcg.models.sizes import HCGConfig
 from hcg.train.offline import make_optimizer, policy_loss
 
 TRAIN_PRESETS = {"cpu_small": "cpu-small", "paper": "paper"}  # model preset -> run config
+
+
+# Plan lengths over one expert episode of 16 steps: the remaining plan, resampled to at most
+# k = 12 poses, shortens to 1 at the grasp (so a batch holds padded plan steps, as real ones do).
+EPISODE_STEPS = 16
 
 
 def synthetic_batch(config: HCGConfig, b: int, k: int = 12) -> dict[str, torch.Tensor]:
@@ -41,7 +47,7 @@ def synthetic_batch(config: HCGConfig, b: int, k: int = 12) -> dict[str, torch.T
         "joints": torch.randn(b, 9, generator=g),
         "remaining": torch.full((b,), 40),
         "plan": plan,
-        "length": torch.full((b,), k),
+        "length": (EPISODE_STEPS - torch.arange(b) % EPISODE_STEPS).clamp(max=k),
         "target": torch.randn(b, 6, generator=g) * 0.01,
     }
 
@@ -137,7 +143,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--fresh-pages",
+        action="store_true",
+        help="leave glibc's defaults (freed memory back to the system), as before 0.3.0",
+    )
     args = parser.parse_args()
+    if not args.fresh_pages:
+        runtime.keep_freed_memory()
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.set_default_device(args.device)

@@ -19,6 +19,8 @@ N = 4
 STEPS = 8
 SEED = 11
 OPTIONS = {"max_obstacles": 2, "num_points": 512, "max_target_points": 128}
+# The same with the server's PointNet++ grouping: each row's groups come with it.
+GROUPED = {**OPTIONS, "grouping": ((64, 0.1, 16), (16, 0.2, 8))}
 
 
 def action(env: int, t: int) -> tuple[np.ndarray, bool]:
@@ -35,12 +37,14 @@ def rows_of(batch: hcg.Batch) -> dict[int, tuple]:
     out = {}
     for k, i in enumerate(batch.env_ids.tolist()):
         info = tuple(batch.info[f][k].tobytes() for f in sorted(batch.info))
+        groups = None if batch.groups is None else batch.groups[k].tobytes()
         out[i] = (batch.points[k].tobytes(), batch.joints[k].tobytes(), batch.remaining[k], info)
+        out[i] += (groups,)
     return out
 
 
-def synchronous_rows(client: hcg.Client) -> dict[int, list]:
-    pool = client.create_pool(N, seed=SEED, **OPTIONS).pool_id
+def synchronous_rows(client: hcg.Client, options: dict) -> dict[int, list]:
+    pool = client.create_pool(N, seed=SEED, **options).pool_id
     client.reset(pool)
     rows: dict[int, list] = {i: [] for i in range(N)}
     for t in range(STEPS):
@@ -68,9 +72,10 @@ def test_the_server_lists_its_capabilities_and_require_names_a_missing_one(clien
     assert "'teleportation'" in e.message and f"hcg-server {version}" in e.message
 
 
-def test_send_recv_returns_every_env_once_with_the_synchronous_observations(client):
-    expected = synchronous_rows(client)
-    created = client.create_pool(N, seed=SEED, batch_size=2, **OPTIONS)
+@pytest.mark.parametrize("options", [OPTIONS, GROUPED], ids=["plain", "grouped"])
+def test_send_recv_returns_every_env_once_with_the_synchronous_observations(client, options):
+    expected = synchronous_rows(client, options)
+    created = client.create_pool(N, seed=SEED, batch_size=2, **options)
     assert created.batch_size == 2
     pool = created.pool_id
     client.reset(pool)
@@ -100,6 +105,7 @@ def test_send_recv_returns_every_env_once_with_the_synchronous_observations(clie
     assert [len(r) for r in rows.values()] == sent
     for i in range(N):
         assert rows[i][:STEPS] == expected[i], f"env {i} differs from synchronous stepping"
+        assert (rows[i][0][-1] is None) == ("grouping" not in options)
     # Nothing in flight: the synchronous calls work again.
     client.reset(pool)
     client.close_pool(pool)
@@ -115,9 +121,10 @@ def test_on_one_thread_envs_finish_in_the_order_they_were_sent(start_server):
         assert [c.recv(pool).env_ids.tolist() for _ in range(3)] == [[2], [0], [1]]
 
 
-def test_a_subset_step_gives_the_rows_of_a_full_step(client):
-    expected = synchronous_rows(client)
-    pool = client.create_pool(N, seed=SEED, **OPTIONS).pool_id
+@pytest.mark.parametrize("options", [OPTIONS, GROUPED], ids=["plain", "grouped"])
+def test_a_subset_step_gives_the_rows_of_a_full_step(client, options):
+    expected = synchronous_rows(client, options)
+    pool = client.create_pool(N, seed=SEED, **options).pool_id
     client.reset(pool)
     for t in range(STEPS):
         for ids in ([2, 0], [3], [1]):

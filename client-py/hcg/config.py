@@ -45,6 +45,9 @@ class CollectConfig:
 @dataclass
 class OfflineConfig:
     batch_size: int = 32
+    # torch threads for the offline phases (0: the run's ``threads``). Nothing simulates beside
+    # them (the server waits), so the CPU presets give them both cores.
+    threads: int = 0
     policy_steps: int = 1500  # plan encoder + plan-conditioned policy + sampler, jointly
     bc_steps: int = 600  # the policy without a latent (a baseline row)
     single_steps: int = 400  # the single-object policy
@@ -108,6 +111,11 @@ class OnlineConfig:
     warmup_steps: int = 400  # env steps before the first update
     batch_size: int = 32
     replay_size: int = 20_000
+    # Sample the PointNet++ groups of each transition's two clouds once, when its episode enters
+    # the replay, instead of in every update that draws it (each is drawn ~8 times at cpu-small's
+    # rates): the same indices, as the update samples them from the stored float16 clouds. Holds
+    # 2 x 2.7 kB per transition at cpu-small's sizes, 2 x 116 kB at the paper's (off there).
+    cache_groups: bool = True
     critic_lr: float = 3e-4
     classifier_lr: float = 3e-4
     gamma: float = 0.99
@@ -175,6 +183,10 @@ class EvalConfig:
     # reproducible for a fixed envs and threads; float sums differ with either, and closed-loop
     # episodes amplify that into different endings on some scenes.
     threads: int = 1
+    # Env groups stepped in turn, so that the server steps one while the agent acts for the
+    # next (``hcg.eval.runner.run_episodes``). Outcomes are reproducible for a fixed envs,
+    # threads and groups; 1 steps the whole pool at once.
+    groups: int = 1
     seed: int = 500_000
     rows: tuple[str, ...] = (
         "hcg",

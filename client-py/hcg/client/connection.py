@@ -100,7 +100,38 @@ POOL_OPTIONS = {
     "visual_meshes": bool,
     "images": tuple,
     "grasp_trigger_points": int,
+    "grouping": tuple,
 }
+
+
+def grouping_spec(levels: Any) -> pb.GroupingSpec:
+    """``PoolOptions.grouping`` from levels, each ``(npoint, radius_m, nsample)`` or an object
+    with those attributes (``hcg.models.sizes.SetAbstractionConfig``; for a whole encoder use
+    ``hcg.models.pointnet2.grouping_levels``)."""
+    if isinstance(levels, (str, bytes)) or not hasattr(levels, "__iter__"):
+        raise ValueError(
+            f"grouping must be a sequence of (npoint, radius_m, nsample), got {levels!r}"
+        )
+    spec = pb.GroupingSpec()
+    for level in levels:
+        if hasattr(level, "npoint"):
+            level = (level.npoint, level.radius_m, level.nsample)
+        try:
+            npoint, radius_m, nsample = level
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"each grouping level must be (npoint, radius_m, nsample), got {level!r}"
+            ) from None
+        for name, v in (("npoint", npoint), ("nsample", nsample)):
+            if int(v) != v or v < 0:
+                raise ValueError(f"grouping {name} must be a non-negative integer, got {v!r}")
+        spec.levels.add(npoint=int(npoint), radius_m=float(radius_m), nsample=int(nsample))
+    return spec
+
+
+def _grouping_tuples(spec: pb.GroupingSpec) -> tuple[tuple[int, float, int], ...]:
+    """The levels of ``PoolOptions.grouping`` as ``(npoint, radius_m, nsample)`` tuples."""
+    return tuple((lv.npoint, lv.radius_m, lv.nsample) for lv in spec.levels)
 
 
 def pool_options(**options: Any) -> pb.PoolOptions:
@@ -125,6 +156,8 @@ def pool_options(**options: Any) -> pb.PoolOptions:
             if bad or isinstance(value, str):
                 raise ValueError(f"images must be a list of {list(IMAGE_KINDS)}, got {value!r}")
             o.images.extend(IMAGE_KINDS[k] for k in value)
+        elif name == "grouping":
+            o.grouping.CopyFrom(grouping_spec(value))
         elif POOL_OPTIONS[name] is bool:
             setattr(o, name, bool(value))
         else:
@@ -144,10 +177,12 @@ def options_dict(o: pb.PoolOptions) -> dict[str, Any]:
     if o.split in names[1]:
         out["split"] = names[1][o.split]
     for name in POOL_OPTIONS:
-        if name not in ("object_set", "split", "images") and o.HasField(name):
+        if name not in ("object_set", "split", "images", "grouping") and o.HasField(name):
             out[name] = getattr(o, name)
     if o.images:
         out["images"] = tuple(IMAGE_NAMES[k] for k in o.images)
+    if o.HasField("grouping"):
+        out["grouping"] = _grouping_tuples(o.grouping)
     return out
 
 
@@ -162,6 +197,9 @@ class Batch:
     server_time_s: float
     # The pool's `images` option: {kind: (B, H, W[, 3])}, e.g. {"depth": ...}.
     images: dict[str, np.ndarray]
+    # uint16 (B, G): the PointNet++ groups of each env's points (`pack_groups` layout), for a
+    # pool created with the `grouping` option; else None.
+    groups: np.ndarray | None = None
     # int64 (B,): the env of each row (0..B-1 for a whole pool; a server before 0.3.0 sends
     # none, which means that). None only in a Batch built by hand.
     env_ids: np.ndarray | None = None
@@ -182,6 +220,7 @@ class Batch:
             info=info,
             server_time_s=reply.server_time_s,
             images={IMAGE_NAMES[img.kind]: decode(img.pixels) for img in reply.images},
+            groups=decode(obs.groups) if obs.HasField("groups") else None,
             env_ids=(
                 np.array(reply.env_ids, dtype=np.int64)
                 if reply.env_ids
@@ -409,6 +448,20 @@ class Client:
         ``world_from_grasp`` (4, 4), ``planning_time_s``, ``goals``. ``approach_rad`` and
         ``approach_lateral_m`` widen (or narrow) the corridor around a grasp's approach from
         which the expert goes straight on to that grasp (None: the server's 0.25 rad, 2.5 cm)."""
+        return self.plan_async(
+            pool_id, env_ids, time_budget_s, approach_rad, approach_lateral_m
+        ).result()
+
+    def plan_async(
+        self,
+        pool_id: str,
+        env_ids: Sequence[int] | None = None,
+        time_budget_s: float | None = None,
+        approach_rad: float | None = None,
+        approach_lateral_m: float | None = None,
+    ) -> Pending:
+        """``plan`` without waiting: the server plans while the caller goes on (the learner
+        acting beside the expert's labelling); ``.result()`` waits for the plans."""
         req = pb.PlanRequest(
             pool_id=pool_id,
             env_ids=[] if env_ids is None else [int(i) for i in env_ids],
@@ -419,20 +472,12 @@ class Client:
             req.approach_rad = approach_rad
         if approach_lateral_m is not None:
             req.approach_lateral_m = approach_lateral_m
-        reply = self._call("Plan", req)
-        out = []
-        for p in reply.plans:
-            d: dict[str, Any] = {
-                "env_id": p.env_id,
-                "found": p.found,
-                "failure": p.failure,
-                "planning_time_s": p.planning_time_s,
-                "goals": p.goals,
-            }
-            for name in ("world_from_hand", "joint_path", "actions", "world_from_grasp"):
-                d[name] = decode(getattr(p, name)) if p.found else None
-            out.append(d)
-        return out
+        return Pending(self, "Plan", req, plan_dicts)
+
+    def _future(self, method: str, request):
+        deadline = self.deadline(method)
+        call = getattr(self.stub, method).future(request, timeout=deadline, metadata=self.metadata)
+        return call, deadline
 
     def rollout(
         self,
@@ -491,6 +536,39 @@ EPISODE_ARRAYS = (
     "reward",
     "done",
 )
+
+
+def plan_dicts(reply: pb.PlanResponse) -> list[dict[str, Any]]:
+    """A PlanResponse as ``Client.plan`` returns it: one dict per env."""
+    out = []
+    for p in reply.plans:
+        d: dict[str, Any] = {
+            "env_id": p.env_id,
+            "found": p.found,
+            "failure": p.failure,
+            "planning_time_s": p.planning_time_s,
+            "goals": p.goals,
+        }
+        for name in ("world_from_hand", "joint_path", "actions", "world_from_grasp"):
+            d[name] = decode(getattr(p, name)) if p.found else None
+        out.append(d)
+    return out
+
+
+class Pending:
+    """A unary call under way: ``result()`` waits for its reply (converted by ``convert``) or
+    raises its ``HcgError``, as the blocking call would have."""
+
+    def __init__(self, client: Client, method: str, request, convert):
+        self._method, self._address, self._convert = method, client.address, convert
+        self._call, self._deadline = client._future(method, request)
+
+    def result(self):
+        try:
+            reply = self._call.result()
+        except grpc.RpcError as e:
+            raise HcgError.from_rpc(e, self._method, self._address, self._deadline) from None
+        return self._convert(reply)
 
 
 def episode_dict(ep: pb.RolloutResponse) -> dict[str, Any]:

@@ -22,7 +22,8 @@ use std::time::Duration;
 
 use crate::env::{Env, JOINT_DIMS, ObsSlot, check_action};
 use crate::error::CoreError;
-use crate::pool::{Batch, EnvPool};
+use crate::grouping::GroupingSpec;
+use crate::pool::{Batch, EnvPool, group_points};
 
 #[derive(Debug, thiserror::Error)]
 pub enum AsyncError {
@@ -46,10 +47,11 @@ pub enum AsyncError {
     Panicked { env: usize, message: String },
 }
 
-/// One env's observation buffers while it is out.
+/// One env's observation buffers while it is out (`groups` empty without grouping).
 struct EnvOut {
     points: Vec<f32>,
     joints: [f32; JOINT_DIMS],
+    groups: Vec<u16>,
 }
 
 /// An env that finished, with what it wrote.
@@ -95,6 +97,8 @@ pub struct AsyncPool {
     finished: Arc<Finished>,
     /// The ids the last `recv` returned, in order.
     received: Vec<usize>,
+    /// The pool's PointNet++ grouping, computed in each env's job as a pool step does.
+    grouping: Option<Arc<GroupingSpec>>,
 }
 
 impl AsyncPool {
@@ -108,6 +112,8 @@ impl AsyncPool {
             });
         }
         let p = pool.config().env.num_points;
+        let grouping = pool.config().env.grouping.clone().map(Arc::new);
+        let g = grouping.as_ref().map_or(0, |s| s.indices_per_env());
         Ok(Self {
             pool,
             batch_size,
@@ -117,6 +123,7 @@ impl AsyncPool {
                     Some(Box::new(EnvOut {
                         points: vec![0.0; 4 * p],
                         joints: [0.0; JOINT_DIMS],
+                        groups: vec![0; g],
                     }))
                 })
                 .collect(),
@@ -124,6 +131,7 @@ impl AsyncPool {
             num_out: 0,
             finished: Arc::default(),
             received: Vec::new(),
+            grouping,
         })
     }
 
@@ -228,12 +236,26 @@ impl AsyncPool {
             self.out[i] = true;
             self.num_out += 1;
             let finished = self.finished.clone();
+            let grouping = self.grouping.clone();
             threads.spawn(move || {
-                let EnvOut { points, joints } = &mut *out;
-                let slot = ObsSlot { points, joints };
-                let result = catch_unwind(AssertUnwindSafe(|| match seed {
-                    Some(s) => env.reset_into(s, slot),
-                    None => env.step_into(&action, grasp, slot).map(|_| ()),
+                let EnvOut {
+                    points,
+                    joints,
+                    groups,
+                } = &mut *out;
+                let result = catch_unwind(AssertUnwindSafe(|| {
+                    let slot = ObsSlot {
+                        points: &mut *points,
+                        joints,
+                    };
+                    match seed {
+                        Some(s) => env.reset_into(s, slot),
+                        None => env.step_into(&action, grasp, slot).map(|_| ()),
+                    }?;
+                    if let Some(spec) = &grouping {
+                        group_points(spec, points, groups);
+                    }
+                    Ok::<(), CoreError>(())
                 }));
                 let result = match result {
                     Ok(r) => r.map_err(AsyncError::from),
@@ -300,12 +322,15 @@ impl AsyncPool {
         let mut first_error = None;
         let batch = &mut self.pool.batch;
         let p = batch.points.len() / self.out.len();
+        let g = batch.groups.len() / self.out.len();
         let points = Arc::make_mut(&mut batch.points);
         let joints = Arc::make_mut(&mut batch.joints);
+        let groups = Arc::make_mut(&mut batch.groups);
         for done in taken {
             let i = done.id;
             points[i * p..(i + 1) * p].copy_from_slice(&done.out.points);
             joints[i * JOINT_DIMS..(i + 1) * JOINT_DIMS].copy_from_slice(&done.out.joints);
+            groups[i * g..(i + 1) * g].copy_from_slice(&done.out.groups);
             batch.infos[i] = done.env.info;
             batch.remaining[i] = done.env.remaining();
             batch.was_reset[i] = done.was_reset;
@@ -380,6 +405,10 @@ mod tests {
     use crate::scripted::TopDownGrasp;
 
     fn pool(num_envs: usize, threads: usize) -> EnvPool {
+        grouped_pool(num_envs, threads, None)
+    }
+
+    fn grouped_pool(num_envs: usize, threads: usize, grouping: Option<GroupingSpec>) -> EnvPool {
         let cfg = PoolConfig {
             num_envs,
             threads,
@@ -388,19 +417,32 @@ mod tests {
             env: EnvConfig {
                 num_points: 512,
                 max_target_points: 128,
+                grouping,
                 ..Default::default()
             },
         };
         EnvPool::new(cfg, &crate::deps_dir()).unwrap()
     }
 
-    /// One env's row: points, joints, and its info as text.
-    type Row = (Vec<f32>, Vec<f32>, String);
+    fn two_levels() -> GroupingSpec {
+        let level = |npoint, radius_m, nsample| crate::grouping::GroupLevel {
+            npoint,
+            radius_m,
+            nsample,
+        };
+        GroupingSpec {
+            levels: vec![level(64, 0.1, 16), level(16, 0.2, 8)],
+        }
+    }
+
+    /// One env's row: points, joints, grouping indices, and its info as text.
+    type Row = (Vec<f32>, Vec<f32>, Vec<u16>, String);
 
     fn row(batch: &Batch, i: usize) -> Row {
         (
             batch.points_of(i).to_vec(),
             batch.joints_of(i).to_vec(),
+            batch.groups_of(i).to_vec(),
             format!(
                 "{:?} {} {}",
                 batch.infos[i], batch.remaining[i], batch.was_reset[i]
@@ -419,8 +461,8 @@ mod tests {
     const STEPS: usize = 12;
 
     /// Every env's rows over `STEPS` synchronous steps of the whole pool.
-    fn synchronous(n: usize) -> Vec<Vec<Row>> {
-        let mut pool = pool(n, 2);
+    fn synchronous(n: usize, grouping: Option<GroupingSpec>) -> Vec<Vec<Row>> {
+        let mut pool = grouped_pool(n, 2, grouping);
         let mut policies: Vec<_> = (0..n).map(|_| TopDownGrasp::new(0)).collect();
         let mut rows = vec![Vec::new(); n];
         for _ in 0..STEPS {
@@ -437,9 +479,19 @@ mod tests {
 
     #[test]
     fn send_recv_returns_each_env_once_with_the_synchronous_observations() {
+        send_recv_matches_synchronous(None);
+    }
+
+    #[test]
+    fn send_recv_computes_the_grouping_a_pool_step_does() {
+        send_recv_matches_synchronous(Some(two_levels()));
+    }
+
+    fn send_recv_matches_synchronous(grouping: Option<GroupingSpec>) {
         let n = 4;
-        let expected = synchronous(n);
-        let mut pool = AsyncPool::new(pool(n, 2), 2).unwrap();
+        let grouped = grouping.is_some();
+        let expected = synchronous(n, grouping.clone());
+        let mut pool = AsyncPool::new(grouped_pool(n, 2, grouping), 2).unwrap();
         let mut policies: Vec<_> = (0..n).map(|_| TopDownGrasp::new(0)).collect();
         let mut rows = vec![Vec::new(); n];
         let send = |pool: &mut AsyncPool, policies: &mut [TopDownGrasp], ids: &[usize]| {
@@ -491,12 +543,13 @@ mod tests {
             rows, expected,
             "the same rows as synchronous stepping, bit for bit"
         );
+        assert_eq!(rows[0][0].2.is_empty(), !grouped);
     }
 
     #[test]
     fn stepping_a_subset_gives_each_env_the_rows_of_a_full_step() {
         let n = 3;
-        let expected = synchronous(n);
+        let expected = synchronous(n, None);
         let mut pool = pool(n, 1);
         let mut policies: Vec<_> = (0..n).map(|_| TopDownGrasp::new(0)).collect();
         let mut rows = vec![Vec::new(); n];

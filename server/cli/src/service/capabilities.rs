@@ -8,6 +8,8 @@ pub const CAPABILITIES: &[&str] = &[
     "step_env_subset",
     // SendStep / RecvStep and CreatePoolRequest.batch_size: EnvPool-style asynchronous steps.
     "async_step",
+    // PoolOptions.grouping: PointNet++ grouping indices with every observation (groups).
+    "grouping",
 ];
 
 #[cfg(test)]

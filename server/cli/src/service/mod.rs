@@ -1,11 +1,12 @@
 //! The gRPC service over the simulation core: the generated `hcg.v1` code (`proto`), tensors on
 //! the wire (`tensor`), request options (`options`), the pool registry (`registry`: owners,
 //! limits in envs and bytes), byte budgets (`budget`) and the one admission gate over both
-//! (`admission`), the optional features it lists (`capabilities`), the token check (`auth`), the accept loop and connection tracking (`accept`,
-//! `connection`, `oversize`), the pool runner the service owns (`runner`: pools at work) and
-//! their teardown (`teardown`), the StepStream loop (`stream`), the rollout thread (`rollout`),
-//! replies (`reply`, `expert`) and the handlers (`simulator`). Only handlers touch tonic request
-//! types; only `jobs` catches panics and only `error` maps errors to statuses.
+//! (`admission`), the optional features it lists (`capabilities`), the token check (`auth`),
+//! the accept loop and connection tracking (`accept`, `connection`, `oversize`), the pool
+//! runner the service owns (`runner`: pools at work) and their teardown (`teardown`), the
+//! StepStream loop (`stream`), the rollout thread (`rollout`), replies (`reply`, `expert`) and
+//! the handlers (`simulator`). Only handlers touch tonic request types; only `jobs` catches
+//! panics and only `error` maps errors to statuses.
 
 pub mod accept;
 pub mod admission;

@@ -40,6 +40,12 @@ pub fn batch_response(
             .unwrap_or_else(nalgebra::Isometry3::identity);
         tensor::matrix(&pose)
     });
+    let g = pool
+        .config()
+        .env
+        .grouping
+        .as_ref()
+        .map_or(0, |s| s.indices_per_env());
     let batch = &pool.batch;
     let infos = &batch.infos;
     // Each info field packed once, straight from the infos into its tensor's bytes.
@@ -53,6 +59,7 @@ pub fn batch_response(
             points: Some(tensor::shared_f32s(&batch.points, &[b, p, 4])),
             joints: Some(tensor::shared_f32s(&batch.joints, &[b, JOINT_DIMS])),
             remaining: Some(tensor::u32s(&batch.remaining, &[b])),
+            groups: (g > 0).then(|| tensor::shared_u16s(&batch.groups, &[b, g])),
         }),
         info: Some(proto::EpisodeInfo {
             reward: Some(f32_of(|i| i.reward)),
@@ -94,11 +101,14 @@ pub fn rows_response(
 ) -> proto::StepResponse {
     let b = ids.len();
     let p = batch.points.len() / batch.infos.len().max(1) / 4;
+    let g = batch.groups.len() / batch.infos.len().max(1);
     let mut points = Vec::with_capacity(b * p * 4);
     let mut joints = Vec::with_capacity(b * JOINT_DIMS);
+    let mut groups = Vec::with_capacity(b * g);
     for &i in ids {
         points.extend_from_slice(batch.points_of(i));
         joints.extend_from_slice(batch.joints_of(i));
+        groups.extend_from_slice(batch.groups_of(i));
     }
     let infos: Vec<&StepInfo> = ids.iter().map(|&i| &batch.infos[i]).collect();
     let f32_of = |f: fn(&StepInfo) -> f32| tensor::f32s_of(infos.iter().map(|i| f(i)), &[b]);
@@ -114,6 +124,7 @@ pub fn rows_response(
             points: Some(tensor::f32s(&points, &[b, p, 4])),
             joints: Some(tensor::f32s(&joints, &[b, JOINT_DIMS])),
             remaining: Some(tensor::u32s(&remaining, &[b])),
+            groups: (g > 0).then(|| tensor::shared_u16s(&std::sync::Arc::new(groups), &[b, g])),
         }),
         info: Some(proto::EpisodeInfo {
             reward: Some(f32_of(|i| i.reward)),
