@@ -224,6 +224,11 @@ class HcgVectorEnv(gym.vector.VectorEnv):
             pass  # the server may already be gone, or have closed the idle pool
         self.client.close()
 
+    def observation(self, batch: Batch) -> dict[str, np.ndarray]:
+        """The observation dict of a reply over some of the envs (``batch.env_ids``), as
+        ``step`` gives it over all of them."""
+        return self._obs(batch, rows=len(batch.env_ids))
+
     # -- helpers -------------------------------------------------------------------------------
 
     def _obs(self, batch: Batch, rows: int | None = None) -> dict[str, np.ndarray]:
