@@ -87,3 +87,44 @@ def test_an_evaluation_in_groups_is_repeatable_and_like_the_plain_one(server, ac
     only_plain = sum(a == "collision" and b != "collision" for a, b in ended)
     only_grouped = sum(b == "collision" and a != "collision" for a, b in ended)
     assert mcnemar_exact(only_plain, only_grouped) > 0.01, ended
+
+
+def test_online_training_with_the_updates_overlapped_is_repeatable(server, tmp_path):
+    """``online.overlap``: the learner's updates run while the server steps the actors, in a
+    fixed order, so two runs of the same settings train the same critic and classifier."""
+    from hcg import config as cfg
+    from hcg.models.networks import load_networks, save_networks
+    from hcg.train.online import train_online
+
+    config = cfg.load(
+        "cpu-small",
+        [
+            "online.envs=4",
+            "online.env_steps=240",
+            "online.warmup_steps=20",
+            "online.updates_per_step=0.25",
+            "online.checkpoint_every=1000",
+        ],
+    )
+    assert config.online.overlap
+    states = []
+    for name in ("first", "second"):
+        run = tmp_path / name
+        run.mkdir()
+        save_networks(seeded_networks(config.model_config(), 0), run / "models.pt", {})
+        torch.manual_seed(3)  # the critic target's draws come from torch's generator
+        train_online(server.address, run, config, torch.device("cpu"), progress=False)
+        nets, trained = load_networks(config.model_config(), run / "models.pt", "cpu")
+        assert trained["critic"] and trained["classifier"]
+        states.append(
+            {
+                f"{part}.{k}": v
+                for part in ("critic", "classifier")
+                for k, v in getattr(nets, part).state_dict().items()
+            }
+        )
+    assert states[0].keys() == states[1].keys()
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+    # The critic did learn something: it moved away from its initial weights.
+    initial = seeded_networks(config.model_config(), 0).critic.state_dict()
+    assert any(not torch.equal(v, states[0][f"critic.{k}"]) for k, v in initial.items())

@@ -116,6 +116,10 @@ class OnlineConfig:
     # rates): the same indices, as the update samples them from the stored float16 clouds. Holds
     # 2 x 2.7 kB per transition at cpu-small's sizes, 2 x 116 kB at the paper's (off there).
     cache_groups: bool = True
+    # Run the learner's updates while the server steps the actors (the step's send, the
+    # updates, then its reply) instead of after the step: the actors then act on the critic
+    # of one update before, in a fixed order (deterministic for fixed settings).
+    overlap: bool = True
     critic_lr: float = 3e-4
     classifier_lr: float = 3e-4
     gamma: float = 0.99

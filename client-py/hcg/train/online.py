@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import sys
 from collections import deque
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +27,7 @@ import torch.nn.functional as F
 import hcg
 from hcg.agent.agent import Agent
 from hcg.config import TrainConfig
+from hcg.envs.groups import GroupSteps
 from hcg.models.losses import critic_target, option_loss
 from hcg.models.networks import (
     Networks,
@@ -267,22 +270,34 @@ class OnlineLearning:
 
 class Acting:
     """One vector env acted by the exploring hierarchy, its steps kept per env until their
-    episode ends (the local loop and each actor of ``hcg.distributed.online``)."""
+    episode ends (the local loop and each actor of ``hcg.distributed.online``). ``overlap``:
+    steps go out over a stream (``GroupSteps``) so that ``step``'s ``meanwhile`` runs while
+    the server simulates."""
 
-    def __init__(self, env, agent: Agent, gamma: float):
+    def __init__(self, env, agent: Agent, gamma: float, overlap: bool = False):
         self.env, self.agent, self.gamma = env, agent, gamma
         self.pending: list[list[dict]] = [[] for _ in range(env.num_envs)]
         self.obs, self.info = env.reset()
         agent.reset(np.ones(env.num_envs, bool))
+        self.stepper = GroupSteps(env, 1) if overlap else None
 
-    def step(self) -> tuple[int, list[tuple[dict, bool, bool]]]:
+    def step(self, meanwhile: Callable[[], None] | None = None):
         """One step of every env: (env steps acted, finished episodes as (rows, success,
-        collision))."""
+        collision)). ``meanwhile`` runs after the actions went out and before their
+        outcomes come back (with ``overlap``, while the server simulates)."""
         env, agent, obs = self.env, self.agent, self.obs
         actions, grasp = agent.act(obs, self.info, env)
         z = agent.z.cpu().numpy().copy()
         switched = agent.switched.copy()
-        next_obs, reward, term, trunc, next_info = env.step(actions, grasp=grasp)
+        if self.stepper is None:
+            if meanwhile is not None:
+                meanwhile()
+            next_obs, reward, term, trunc, next_info = env.step(actions, grasp=grasp)
+        else:
+            self.stepper.send(self.stepper.ids[0], actions, grasp)
+            if meanwhile is not None:
+                meanwhile()
+            next_obs, reward, term, trunc, next_info = self.stepper.recv()
         done = term | trunc
         acted = ~next_info["was_reset"]
         finished = []
@@ -310,6 +325,10 @@ class Acting:
         self.obs, self.info = next_obs, next_info
         return int(acted.sum()), finished
 
+    def close(self) -> None:
+        if self.stepper is not None:
+            self.stepper.close()
+
 
 def replay_groups(nets: Networks, points: np.ndarray, device: torch.device) -> np.ndarray:
     """Packed groups (N, G) of clouds (N, P, 4 or 3) as an update samples them: from the
@@ -333,18 +352,31 @@ def _train_online(address, run_dir, config: TrainConfig, device, progress) -> Ne
     # Scenes continue where the last checkpoint stopped, so a resumed run meets new ones.
     seed = config.seed + 1 + learning.env_steps
     env = hcg.make_vec(address, o.envs, seed=seed, **config.scene_options(grouping=True))
+    acting = None
     try:
         agent = exploring_agent(
             learning.nets, config, env.num_envs, device, config.seed + learning.episodes
         )
-        acting = Acting(env, agent, o.gamma)
-        while not learning.finished:
-            n, finished = acting.step()
-            for rows, success, collision in finished:
-                learning.add_episode(rows, success, collision)
-            learning.advance(n)
+        acting = Acting(env, agent, o.gamma, overlap=o.overlap)
+        if not o.overlap:
+            while not learning.finished:
+                n, finished = acting.step()
+                for rows, success, collision in finished:
+                    learning.add_episode(rows, success, collision)
+                learning.advance(n)
+        else:
+            # The updates a step earned run during the next step's simulation.
+            earned = 0
+            while learning.env_steps + earned < o.env_steps:
+                n, finished = acting.step(partial(learning.advance, earned) if earned else None)
+                for rows, success, collision in finished:
+                    learning.add_episode(rows, success, collision)
+                earned = n
+            learning.advance(earned)
     finally:
         learning.close()
+        if acting is not None:
+            acting.close()
         env.close()
     return learning.save()
 
