@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import json
 import os
 import platform
@@ -70,13 +71,36 @@ def bench_steps_per_s(binary: str, config, envs: int, threads: int, steps: int) 
     return float(rows[-1])
 
 
-def acting_rate(address: str, config, row: str, envs: int, nets, episodes: int) -> dict:
+def acting_options(config, k: int, plan) -> dict:
+    """The evaluation pool's options, with the server's grouping where this checkout asks
+    for it (``eval_env``'s; older checkouts sample in torch)."""
+    scene = (k, k), plan.spec.object_set, plan.spec.split
+    if "grouping" in inspect.signature(config.scene_options).parameters:
+        return config.scene_options(*scene, grouping=True)
+    return config.scene_options(*scene)
+
+
+def groups_kwargs(groups: int) -> dict | None:
+    """``run_rows``' keyword for ``groups`` env groups, {} for 1, None where this checkout's
+    ``run_rows`` cannot step in groups."""
+    if groups == 1:
+        return {}
+    return {"groups": groups} if "groups" in inspect.signature(run_rows).parameters else None
+
+
+def acting_rate(
+    address: str, config, row: str, envs: int, nets, episodes: int, groups: int = 1
+) -> dict | None:
     """Env steps per second of ``row``'s agent on a pool of ``envs`` envs playing ``episodes``
-    test scenes as the evaluation does (refilling an env as its episode ends)."""
+    test scenes as the evaluation does (refilling an env as its episode ends), stepped in
+    ``groups`` env groups (None where this checkout has no such loop)."""
+    extra = groups_kwargs(groups)
+    if extra is None:
+        return None
     plan = set_plan(config, "test", [row])
     k = plan.obstacle_counts[len(plan.obstacle_counts) // 2]
     plan = dataclasses.replace(plan, scenes_per_count=episodes, runs=1)
-    options = config.scene_options((k, k), plan.spec.object_set, plan.spec.split)
+    options = acting_options(config, k, plan)
     device = torch.device("cpu")
     steps, net_s = [], []
     with closing(hcg.make_vec(address, envs, seed=plan.seed, **options)) as env:
@@ -87,15 +111,18 @@ def acting_rate(address: str, config, row: str, envs: int, nets, episodes: int) 
             net_s.append(agent)
             return agent
 
-        run_rows(env, plan, k, [row], make, lambda ep: steps.append(ep["steps"]))
+        run_rows(env, plan, k, [row], make, lambda ep: steps.append(ep["steps"]), **extra)
         wall = time.perf_counter() - started
     network_s = sum(a.network_s for a in net_s)
     return {"steps_per_s": sum(steps) / wall, "network_share": network_s / wall}
 
 
-def eval_like_rate(binary: str, config, episodes: int) -> float:
+def eval_like_rate(binary: str, config, episodes: int, groups: int = 1) -> float | None:
     """HCG's env steps per second as ``hcg eval`` acts it: the preset's ``eval.envs``, from
     starting the server and building the networks to the last episode's end."""
+    extra = groups_kwargs(groups)
+    if extra is None:
+        return None
     started = time.perf_counter()
     with Server(binary=binary) as server:
         nets = seeded_networks(config.model_config(), config.seed)
@@ -103,7 +130,7 @@ def eval_like_rate(binary: str, config, episodes: int) -> float:
         plan = set_plan(config, "test", ["hcg"])
         k = plan.obstacle_counts[len(plan.obstacle_counts) // 2]
         plan = dataclasses.replace(plan, scenes_per_count=episodes, runs=1)
-        options = config.scene_options((k, k), plan.spec.object_set, plan.spec.split)
+        options = acting_options(config, k, plan)
         steps = []
         envs = max(1, min(config.eval.envs, episodes))
         with closing(hcg.make_vec(server.address, envs, seed=plan.seed, **options)) as env:
@@ -111,7 +138,7 @@ def eval_like_rate(binary: str, config, episodes: int) -> float:
             def make(name: str, num_envs: int, seed: int) -> Agent:
                 return Agent(nets, name, config, num_envs, torch.device("cpu"), seed)
 
-            run_rows(env, plan, k, ["hcg"], make, lambda ep: steps.append(ep["steps"]))
+            run_rows(env, plan, k, ["hcg"], make, lambda ep: steps.append(ep["steps"]), **extra)
     return sum(steps) / (time.perf_counter() - started)
 
 
@@ -232,17 +259,19 @@ def measure(args) -> dict:
         with Server(binary=binary) as server:
             for b in batches:
                 out["bench"][str(b)] = bench_steps_per_s(binary, config, b, 2, args.bench_steps)
-                for row in ROWS:
-                    episodes = max(b, args.episodes)
-                    out["acting"][f"{row}@{b}"] = acting_rate(
-                        server.address, config, row, b, nets, episodes
+                episodes = max(b, args.episodes)
+                for row, groups in [(row, 1) for row in ROWS] + [("hcg", 2)]:
+                    key = f"{row}@{b}" if groups == 1 else f"{row} in {groups} groups@{b}"
+                    out["acting"][key] = acting_rate(
+                        server.address, config, row, b, nets, episodes, groups
                     )
-                    print(f"  {row} at B={b}: {out['acting'][f'{row}@{b}']}", file=sys.stderr)
+                    print(f"  {key}: {out['acting'][key]}", file=sys.stderr)
             out["dagger"] = dagger_rate(server.address, config, nets, args.dagger_episodes)
         envs = config.eval.envs
         if str(envs) not in out["bench"]:
             out["bench"][str(envs)] = bench_steps_per_s(binary, config, envs, 2, args.bench_steps)
         out["eval_like"] = eval_like_rate(binary, config, args.episodes)
+        out["eval_like_groups"] = eval_like_rate(binary, config, args.episodes, groups=2)
         out["updates"] = update_rates(config, args.repeats)
     out["eval_envs"] = envs
     return out
@@ -263,16 +292,17 @@ def table(results: list[tuple[str, dict]]) -> str:
         lines.append(f"| {what} | {b} | {unit} | " + " | ".join(cells) + " |" + r)
 
     first = results[0][1]
-    for key in first["acting"]:
+    keys = list(dict.fromkeys(k for _, r in results for k in r["acting"]))
+    for key in keys:
         row, b = key.split("@")
-        vals = [r["acting"].get(key, {}).get("steps_per_s") for _, r in results]
-        line(f"acting: {row}", b, "env steps/s", vals)
-        shares = [r["acting"].get(key, {}).get("network_share") for _, r in results]
+        got = [r["acting"].get(key) or {} for _, r in results]
+        line(f"acting: {row}", b, "env steps/s", [g.get("steps_per_s") for g in got])
+        shares = [g.get("network_share") for g in got]
         line(f"acting: {row}, torch's share of wall time", b, "", shares, "{:.0%}")
     for b in sorted(first["bench"], key=int):
         vals = [r["bench"].get(b) for _, r in results]
         line("server alone: `hcg-server bench --threads 2`", b, "env steps/s", vals, "{:.0f}")
-        hv = [r["acting"].get(f"hcg@{b}", {}).get("steps_per_s") for _, r in results]
+        hv = [(r["acting"].get(f"hcg@{b}") or {}).get("steps_per_s") for _, r in results]
         if None not in hv:
             ratios = [h / s for h, s in zip(hv, vals, strict=True)]
             line("HCG acting / server alone", b, "", ratios, "{:.2f}")
@@ -282,6 +312,8 @@ def table(results: list[tuple[str, dict]]) -> str:
     bench = [r["bench"].get(e) for _, r in results]
     ratios = [v / s for v, s in zip(vals, bench, strict=True)]
     line("... / server alone at the same envs", e, "", ratios, "{:.2f}")
+    grouped = [r.get("eval_like_groups") for _, r in results]
+    line("... in 2 env groups, overlapped (`eval.groups=2`)", e, "env steps/s", grouped)
     line("DAgger labelling", "-", "states/s", [r["dagger"] for _, r in results])
     for key in first["updates"]:
         line(key, "-", "updates/s", [r["updates"].get(key) for _, r in results])

@@ -104,9 +104,9 @@ def test_online_training_with_the_updates_overlapped_is_repeatable(server, tmp_p
             "online.warmup_steps=20",
             "online.updates_per_step=0.25",
             "online.checkpoint_every=1000",
+            "online.overlap=true",
         ],
     )
-    assert config.online.overlap
     states = []
     for name in ("first", "second"):
         run = tmp_path / name

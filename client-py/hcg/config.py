@@ -118,8 +118,11 @@ class OnlineConfig:
     cache_groups: bool = True
     # Run the learner's updates while the server steps the actors (the step's send, the
     # updates, then its reply) instead of after the step: the actors then act on the critic
-    # of one update before, in a fixed order (deterministic for fixed settings).
-    overlap: bool = True
+    # of one update before, in a fixed order (deterministic for fixed settings). It pays where
+    # the server has cores of its own (another machine, or `serve --threads 1` beside one
+    # learner thread); on 2 cores shared with a 2-thread server it bought nothing
+    # (docs/reports/performance.md#the-torch-side).
+    overlap: bool = False
     critic_lr: float = 3e-4
     classifier_lr: float = 3e-4
     gamma: float = 0.99
