@@ -256,18 +256,19 @@ def test_the_vector_env_sends_and_receives_and_steps_when_nothing_is_in_flight(s
         assert env.in_flight == N
         with pytest.raises(RuntimeError, match="in flight"):
             env.step(np.zeros((N, 6), np.float32))
-        seen = []
-        for _ in range(2):
-            obs, reward, terminated, truncated, info = env.recv()
-            assert obs["points"].shape == (2, 512, 4) and reward.shape == (2,)
-            assert terminated.shape == truncated.shape == (2,)
-            assert info["env_id"].shape == (2,) and info["_env_id"].all()
-            seen += info["env_id"].tolist()
-            env.send(np.zeros((2, 6), np.float32), env_id=info["env_id"])
-        assert sorted(seen) == list(range(N))
-        for _ in range(2):
-            env.recv()
-        assert env.in_flight == 0
+        for round_ in range(2):  # every env once per send; round 2's were sent per batch
+            seen, batches = [], []
+            for _ in range(N // 2):
+                obs, reward, terminated, truncated, info = env.recv()
+                assert obs["points"].shape == (2, 512, 4) and reward.shape == (2,)
+                assert terminated.shape == truncated.shape == (2,)
+                assert info["env_id"].shape == (2,) and info["_env_id"].all()
+                seen += info["env_id"].tolist()
+                batches.append(info["env_id"])
+            assert sorted(seen) == list(range(N)) and env.in_flight == 0
+            if round_ == 0:
+                for ids in batches:
+                    env.send(np.zeros((2, 6), np.float32), env_id=ids)
         obs, *_ = env.step(np.zeros((N, 6), np.float32))
         assert obs["points"].shape == (N, 512, 4)
     finally:
