@@ -46,7 +46,8 @@ class CollectConfig:
 class OfflineConfig:
     batch_size: int = 32
     # torch threads for the offline phases (0: the run's ``threads``). Nothing simulates beside
-    # them (the server waits), so the CPU presets give them both cores.
+    # them (the server waits), but two threads pay only on a machine with nothing else running
+    # and collapse beside anything that is (docs/reports/performance.md#the-torch-side).
     threads: int = 0
     policy_steps: int = 1500  # plan encoder + plan-conditioned policy + sampler, jointly
     bc_steps: int = 600  # the policy without a latent (a baseline row)
