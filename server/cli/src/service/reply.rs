@@ -47,12 +47,7 @@ pub fn batch_response(
         .as_ref()
         .map_or(0, |s| s.indices_per_env());
     let batch = &pool.batch;
-    let infos = &batch.infos;
-    // Each info field packed once, straight from the infos into its tensor's bytes.
-    let f32_of = |f: fn(&StepInfo) -> f32| tensor::f32s_of(infos.iter().map(f), &[b]);
-    let u32_of = |f: fn(&StepInfo) -> u32| tensor::u32s_of(infos.iter().map(f), &[b]);
-    let u64_of = |f: fn(&StepInfo) -> u64| tensor::u64s_of(infos.iter().map(f), &[b]);
-    let bool_of = |f: fn(&StepInfo) -> bool| tensor::bools(infos.iter().map(f), &[b]);
+    let infos: Vec<&StepInfo> = batch.infos.iter().collect();
     Ok(proto::StepResponse {
         observation: Some(proto::Observation {
             // The batch the envs wrote, shared with the reply: no copy.
@@ -61,29 +56,11 @@ pub fn batch_response(
             remaining: Some(tensor::u32s(&batch.remaining, &[b])),
             groups: (g > 0).then(|| tensor::shared_u16s(&batch.groups, &[b, g])),
         }),
-        info: Some(proto::EpisodeInfo {
-            reward: Some(f32_of(|i| i.reward)),
-            done: Some(bool_of(|i| i.done)),
-            success: Some(bool_of(|i| i.success)),
-            collision: Some(bool_of(|i| i.collision)),
-            lifted_m: Some(f32_of(|i| i.lifted_m)),
-            termination: Some(tensor::u8s(
-                infos
-                    .iter()
-                    .map(|i| termination_code(i.termination) as u8)
-                    .collect(),
-                &[b],
-            )),
-            episode: Some(u64_of(|i| i.episode)),
-            scene_seed: Some(u64_of(|i| i.scene_seed)),
-            num_obstacles: Some(u32_of(|i| i.num_obstacles)),
-            step: Some(u32_of(|i| i.step)),
-            target_pixels: Some(u32_of(|i| i.target_pixels)),
-            fresh_target_points: Some(u32_of(|i| i.fresh_target_points)),
-            grasp_attempted: Some(bool_of(|i| i.grasp_attempted)),
-            was_reset: Some(tensor::bools(batch.was_reset.iter().copied(), &[b])),
-            world_from_ee: Some(tensor::matrices_of(world_from_ee, &[b, 4, 4])),
-        }),
+        info: Some(episode_info(
+            &infos,
+            batch.was_reset.iter().copied(),
+            world_from_ee,
+        )),
         server_time_s: started.elapsed().as_secs_f64(),
         images,
         env_ids: (0..b as u32).collect(),
@@ -111,10 +88,6 @@ pub fn rows_response(
         groups.extend_from_slice(batch.groups_of(i));
     }
     let infos: Vec<&StepInfo> = ids.iter().map(|&i| &batch.infos[i]).collect();
-    let f32_of = |f: fn(&StepInfo) -> f32| tensor::f32s_of(infos.iter().map(|i| f(i)), &[b]);
-    let u32_of = |f: fn(&StepInfo) -> u32| tensor::u32s_of(infos.iter().map(|i| f(i)), &[b]);
-    let u64_of = |f: fn(&StepInfo) -> u64| tensor::u64s_of(infos.iter().map(|i| f(i)), &[b]);
-    let bool_of = |f: fn(&StepInfo) -> bool| tensor::bools(infos.iter().map(|i| f(i)), &[b]);
     let world_from_ee = ids
         .iter()
         .map(|&i| tensor::matrix(&pose_of(i).unwrap_or_else(Isometry3::identity)));
@@ -126,32 +99,52 @@ pub fn rows_response(
             remaining: Some(tensor::u32s(&remaining, &[b])),
             groups: (g > 0).then(|| tensor::shared_u16s(&std::sync::Arc::new(groups), &[b, g])),
         }),
-        info: Some(proto::EpisodeInfo {
-            reward: Some(f32_of(|i| i.reward)),
-            done: Some(bool_of(|i| i.done)),
-            success: Some(bool_of(|i| i.success)),
-            collision: Some(bool_of(|i| i.collision)),
-            lifted_m: Some(f32_of(|i| i.lifted_m)),
-            termination: Some(tensor::u8s(
-                infos
-                    .iter()
-                    .map(|i| termination_code(i.termination) as u8)
-                    .collect(),
-                &[b],
-            )),
-            episode: Some(u64_of(|i| i.episode)),
-            scene_seed: Some(u64_of(|i| i.scene_seed)),
-            num_obstacles: Some(u32_of(|i| i.num_obstacles)),
-            step: Some(u32_of(|i| i.step)),
-            target_pixels: Some(u32_of(|i| i.target_pixels)),
-            fresh_target_points: Some(u32_of(|i| i.fresh_target_points)),
-            grasp_attempted: Some(bool_of(|i| i.grasp_attempted)),
-            was_reset: Some(tensor::bools(ids.iter().map(|&i| batch.was_reset[i]), &[b])),
-            world_from_ee: Some(tensor::matrices_of(world_from_ee, &[b, 4, 4])),
-        }),
+        info: Some(episode_info(
+            &infos,
+            ids.iter().map(|&i| batch.was_reset[i]),
+            world_from_ee,
+        )),
         server_time_s: started.elapsed().as_secs_f64(),
         images,
         env_ids: ids.iter().map(|&i| i as u32).collect(),
+    }
+}
+
+/// The info tensors of one reply's rows (`infos`, in order), each field packed once, straight
+/// from the infos into its tensor's bytes; `was_reset` and `world_from_ee` give each row's
+/// reset flag and hand pose.
+fn episode_info(
+    infos: &[&StepInfo],
+    was_reset: impl Iterator<Item = bool>,
+    world_from_ee: impl ExactSizeIterator<Item = [f64; 16]>,
+) -> proto::EpisodeInfo {
+    let b = infos.len();
+    let f32_of = |f: fn(&StepInfo) -> f32| tensor::f32s_of(infos.iter().map(|i| f(i)), &[b]);
+    let u32_of = |f: fn(&StepInfo) -> u32| tensor::u32s_of(infos.iter().map(|i| f(i)), &[b]);
+    let u64_of = |f: fn(&StepInfo) -> u64| tensor::u64s_of(infos.iter().map(|i| f(i)), &[b]);
+    let bool_of = |f: fn(&StepInfo) -> bool| tensor::bools(infos.iter().map(|i| f(i)), &[b]);
+    proto::EpisodeInfo {
+        reward: Some(f32_of(|i| i.reward)),
+        done: Some(bool_of(|i| i.done)),
+        success: Some(bool_of(|i| i.success)),
+        collision: Some(bool_of(|i| i.collision)),
+        lifted_m: Some(f32_of(|i| i.lifted_m)),
+        termination: Some(tensor::u8s(
+            infos
+                .iter()
+                .map(|i| termination_code(i.termination) as u8)
+                .collect(),
+            &[b],
+        )),
+        episode: Some(u64_of(|i| i.episode)),
+        scene_seed: Some(u64_of(|i| i.scene_seed)),
+        num_obstacles: Some(u32_of(|i| i.num_obstacles)),
+        step: Some(u32_of(|i| i.step)),
+        target_pixels: Some(u32_of(|i| i.target_pixels)),
+        fresh_target_points: Some(u32_of(|i| i.fresh_target_points)),
+        grasp_attempted: Some(bool_of(|i| i.grasp_attempted)),
+        was_reset: Some(tensor::bools(was_reset, &[b])),
+        world_from_ee: Some(tensor::matrices_of(world_from_ee, &[b, 4, 4])),
     }
 }
 
