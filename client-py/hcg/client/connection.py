@@ -387,14 +387,13 @@ class Client:
         actions: np.ndarray,
         grasp: np.ndarray | None = None,
         env_ids: Sequence[int] | None = None,
-    ) -> StepHandle:
+    ) -> Pending:
         """``step`` that returns at once: the handle's ``result()`` waits for the batch (and
         raises its ``HcgError``). Steps of one pool run one after the other on the server (a
         pool steps one request at a time), whatever their envs; steps of two pools overlap."""
-        req = step_request(pool_id, actions, grasp, env_ids)
-        deadline = self.deadline("Step")
-        future = self.stub.Step.future(req, timeout=deadline, metadata=self.metadata)
-        return StepHandle(future, self.address, deadline)
+        return Pending(
+            self, "Step", step_request(pool_id, actions, grasp, env_ids), Batch.from_reply
+        )
 
     def send(
         self,
@@ -556,12 +555,16 @@ def plan_dicts(reply: pb.PlanResponse) -> list[dict[str, Any]]:
 
 
 class Pending:
-    """A unary call under way: ``result()`` waits for its reply (converted by ``convert``) or
-    raises its ``HcgError``, as the blocking call would have."""
+    """A unary call under way (``Client.step_async``, ``Client.plan_async``): ``result()``
+    waits for its reply (converted by ``convert``) or raises its ``HcgError``, as the blocking
+    call would have."""
 
     def __init__(self, client: Client, method: str, request, convert):
         self._method, self._address, self._convert = method, client.address, convert
         self._call, self._deadline = client._future(method, request)
+
+    def done(self) -> bool:
+        return self._call.done()
 
     def result(self):
         try:
@@ -597,24 +600,6 @@ def step_request(
     if env_ids is not None:
         req.env_ids.extend(int(i) for i in env_ids)
     return req
-
-
-class StepHandle:
-    """A Step in flight (``Client.step_async``): ``result()`` waits for its batch."""
-
-    def __init__(self, future: grpc.Future, address: str, deadline_s: float):
-        self._future = future
-        self._address = address
-        self._deadline_s = deadline_s
-
-    def done(self) -> bool:
-        return self._future.done()
-
-    def result(self) -> Batch:
-        try:
-            return Batch.from_reply(self._future.result())
-        except grpc.RpcError as e:
-            raise HcgError.from_rpc(e, "Step", self._address, self._deadline_s) from None
 
 
 _END = object()
