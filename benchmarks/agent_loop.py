@@ -150,25 +150,8 @@ def update_rates(config, repeats: int) -> dict[str, float]:
 
     model = config.model_config()
     nets = seeded_networks(model, 0)
-    b = config.offline.batch_size
-    x = network_speed.synthetic_batch(model, b)
-    groups = pack_groups(nets.policy.encoder.groups(x["points"]))
-    batch = {
-        "points": x["points"],
-        "joints": x["joints"],
-        "remaining": x["remaining"],
-        "action": x["target"],
-        "goal": x["target"],
-        "grasp": torch.zeros(b),
-        "steps_to_go": torch.full((b,), 5.0),
-        "ee_from_plan": x["plan"],
-        "plan_length": x["length"],
-        "plan_points": x["points"],
-        "plan_joints": x["joints"],
-        "plan_remaining": x["remaining"],
-        "groups": groups,
-        "plan_groups": groups,
-    }
+    x = network_speed.synthetic_batch(model, config.offline.batch_size)
+    batch = network_speed.policy_batch(x, pack_groups(nets.policy.encoder.groups(x["points"])))
     rates = {}
     for name, modules, loss in (
         ("Alg. 1 policy step", [nets.plan_encoder, nets.policy, nets.sampler], policy_loss),

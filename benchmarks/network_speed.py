@@ -52,6 +52,28 @@ def synthetic_batch(config: HCGConfig, b: int, k: int = 12) -> dict[str, torch.T
     }
 
 
+def policy_batch(x: dict[str, torch.Tensor], groups: torch.Tensor | None = None) -> dict:
+    """An offline policy step's batch from ``synthetic_batch``'s tensors: the expert's targets,
+    the plan, the replanning step's state (the same step's here) and, if given, the packed
+    groups of both clouds (the cache ``offline.cache_groups`` builds)."""
+    b = len(x["points"])
+    batch = {
+        "points": x["points"],
+        "joints": x["joints"],
+        "remaining": x["remaining"],
+        "action": x["target"],
+        "goal": x["target"],
+        "grasp": torch.zeros(b),
+        "steps_to_go": torch.full((b,), 5.0),
+        "ee_from_plan": x["plan"],
+        "plan_length": x["length"],
+        "plan_points": x["points"],
+        "plan_joints": x["joints"],
+        "plan_remaining": x["remaining"],
+    }
+    return batch if groups is None else {**batch, "groups": groups, "plan_groups": groups}
+
+
 def timed(fn, repeats: int) -> float:
     fn()  # warm-up (allocator, lazy init)
     started = time.perf_counter()
@@ -108,21 +130,7 @@ def measure(preset: str, b: int, repeats: int, num_latents: int = 8) -> dict[str
 def algorithm1_steps(preset: str, nets, x: dict, repeats: int) -> tuple[float, float]:
     """The offline policy phase's step, sampling in the step and from cached groups."""
     config = train_config.load(TRAIN_PRESETS[preset])
-    b = len(x["points"])
-    batch = {
-        "points": x["points"],
-        "joints": x["joints"],
-        "remaining": x["remaining"],
-        "action": x["target"],
-        "goal": x["target"],
-        "grasp": torch.zeros(b),
-        "steps_to_go": torch.full((b,), 5.0),
-        "ee_from_plan": x["plan"],
-        "plan_length": x["length"],
-        "plan_points": x["points"],
-        "plan_joints": x["joints"],
-        "plan_remaining": x["remaining"],
-    }
+    batch = policy_batch(x)
     optimizer = make_optimizer([nets.plan_encoder, nets.policy, nets.sampler], config)
 
     def step(b: dict) -> None:
@@ -131,8 +139,7 @@ def algorithm1_steps(preset: str, nets, x: dict, repeats: int) -> tuple[float, f
         loss.backward()
         optimizer.step()
 
-    groups = pack_groups(nets.policy.encoder.groups(x["points"]))
-    cached = {**batch, "groups": groups, "plan_groups": groups}
+    cached = policy_batch(x, pack_groups(nets.policy.encoder.groups(x["points"])))
     return timed(lambda: step(batch), repeats), timed(lambda: step(cached), repeats)
 
 
