@@ -111,6 +111,11 @@ class Agent:
         self.network_s = 0.0
         self.network_calls = 0
 
+    @property
+    def privileged(self) -> bool:
+        """Whether this mode reads the simulator's true state (the server expert's plans)."""
+        return self.spec.plans
+
     def reset(self, mask: np.ndarray) -> None:
         """Envs in ``mask`` start a new episode with their next observation."""
         mask = np.asarray(mask, bool)

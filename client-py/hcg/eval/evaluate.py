@@ -1,9 +1,11 @@
-"""The evaluation: a run's networks on the protocol's scene sets (``hcg.eval.sets``), into
+"""The evaluation: policies on the protocol's scene sets (``hcg.eval.sets``; versioned by
+``hcg.eval.protocol``) through one runner, ``evaluate_rows``: a run's networks (``evaluate``,
+``python -m hcg eval``) or any policy (``hcg.eval.api.evaluate_policy``), into
 ``OUT/`` (``hcg.eval.report``): per set ``OUT/<set>/`` with ``results.json``, ``results.md``
-(success and collision rates with 95% Wilson score intervals over the row's episodes, mean ± std
-over runs, reward ± standard error, the episode endings, success by obstacle count, paired
-comparisons with HCG on the same scenes), ``episodes.jsonl`` (one line per episode: a rerun
-skips what is there) and ``eval_bars.png``. ``OUT/results.json`` and ``OUT/results.md`` hold
+(success and collision rates with 95% Wilson score intervals over the row's episodes, mean ±
+std over runs, reward ± standard error, the episode endings, success by obstacle count, paired
+comparisons with the other rows on the same scenes), ``episodes.jsonl`` (one line per episode:
+a rerun skips what is there) and ``eval_bars.png``. ``OUT/results.json`` and ``OUT/results.md`` hold
 every set, ``OUT/eval_bars.png`` compares them, ``OUT/latent_plans.png`` draws the sampled plans
 of the first test scene, the ``hcg`` row of the test set carries the measured spread of its
 sampled plans (``latent_spread``), and ``OUT/<set>/videos/<row>.mp4`` shows a few episodes of
@@ -12,23 +14,38 @@ each row (``hcg.eval.videos``)."""
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from hcg.agent.agent import agent_rows
 from hcg.agent.modes import row_name
+from hcg.client.connection import Client
 from hcg.config import TrainConfig
+from hcg.eval import protocol
+from hcg.eval.policy import PolicyFactory
+from hcg.eval.provenance import provenance
 from hcg.eval.report import EpisodeLogs, read_episodes, write_results, write_set
 from hcg.eval.runner import eval_env
 from hcg.eval.sets import SetPlan, set_plan
 from hcg.eval.spread import draw_latent_plans, latent_spread_summary
 from hcg.eval.summary import summarise_set
-from hcg.eval.units import EvalUnit, UnitRunner, diversity_quota, local_runner
+from hcg.eval.units import EvalUnit, UnitRunner, diversity_quota, local_runner, policy_runner
 from hcg.eval.videos import record_row_videos
-from hcg.models.networks import load_networks, seeded_networks
+from hcg.models.networks import Networks, load_networks, seeded_networks
 from hcg.runtime import torch_threads
 from hcg.train.progress import progress_bar
+
+
+@dataclass
+class HcgParts:
+    """The HCG run's networks for the evaluation's extras: the latent-plan picture, the plan
+    spread, and the record of which phases trained them."""
+
+    nets: Networks
+    untrained: Networks
+    trained: dict
 
 
 def evaluate(
@@ -46,26 +63,59 @@ def evaluate(
     (default RUN/eval), resuming from each set's ``episodes.jsonl``, with torch at
     ``eval.threads``; returns the combined results (``{"sets": {name: set results}, ...}``, as
     in ``OUT/results.json``). ``runner(config, nets, untrained, device)`` makes the
-    ``UnitRunner`` (default: every unit here, against the server at ``address``)."""
+    ``UnitRunner`` (default: every unit here, against the server at ``address``). The rows go
+    through ``evaluate_rows``, the one runner any policy is scored with."""
     with torch_threads(config.eval.threads):
-        return _evaluate(address, run_dir, config, device, rows, out_dir, progress, sets, runner)
+        run_dir = Path(run_dir)
+        model_config = config.model_config()
+        nets, trained = load_networks(model_config, run_dir / "models.pt", device)
+        untrained = seeded_networks(model_config, config.seed + 1).to(device)
+        nets.eval()
+        untrained.eval()
+        make_runner = runner or (lambda *a: local_runner(address, *a))
+        return evaluate_rows(
+            address,
+            config,
+            agent_rows(nets, untrained, config, device),
+            out_dir or run_dir / "eval",
+            sets=sets,
+            rows=rows,
+            progress=progress,
+            runner=make_runner(config, nets, untrained, device),
+            device=str(device),
+            hcg_parts=HcgParts(nets, untrained, trained),
+        )
 
 
-def _evaluate(address, run_dir, config, device, rows, out_dir, progress, sets, runner) -> dict:
-    run_dir = Path(run_dir)
-    out = Path(out_dir) if out_dir else run_dir / "eval"
+def evaluate_rows(
+    address: str | None,
+    config: TrainConfig,
+    policy_for: PolicyFactory,
+    out_dir: str | Path,
+    sets: Sequence[str] | None = None,
+    rows: Sequence[str] | None = None,
+    own: Sequence[str] = (),
+    progress: bool = True,
+    runner: UnitRunner | None = None,
+    device: str = "cpu",
+    hcg_parts: HcgParts | None = None,
+    title: str = "HCG evaluation",
+) -> dict:
+    """The protocol's sets ``sets`` (default ``eval.sets``), every row of ``own`` (policies of
+    one's own) and ``rows`` (agent modes; default the sets' configured rows when ``own`` is
+    empty) acted by ``policy_for(row, num_envs, seed)``, into ``out_dir``: per set its
+    episodes (resumed), results and pictures, and the combined results with the protocol's
+    conformance and the run's provenance. ``runner`` runs the units (default: one after
+    another against ``address``); ``hcg_parts`` adds the HCG networks' extras."""
+    out = Path(out_dir)
     names = list(sets or config.eval.sets)
     if not names or len(set(names)) != len(names):
         raise ValueError(f"eval sets must be distinct and not empty: {names}")
-    plans = [set_plan(config, name, rows) for name in names]
+    plans = [set_plan(config, name, rows, own) for name in names]
     out.mkdir(parents=True, exist_ok=True)
-    model_config = config.model_config()
-    nets, trained = load_networks(model_config, run_dir / "models.pt", device)
-    untrained = seeded_networks(model_config, config.seed + 1).to(device)
-    nets.eval()
-    untrained.eval()
+    server_info = server_facts(address)
     e = config.eval
-    with_hcg = [p for p in plans if "hcg" in p.rows]
+    with_hcg = [p for p in plans if "hcg" in p.rows] if hcg_parts else []
     picture_set = next((p for p in with_hcg if p.name == "test"), with_hcg[0] if with_hcg else None)
     video_set = next((p for p in plans if p.name == e.video_set), plans[0])
     bar = progress_bar(
@@ -89,7 +139,7 @@ def _evaluate(address, run_dir, config, device, rows, out_dir, progress, sets, r
                     plan,
                     k,
                     keys,
-                    quota[k] if plan.name == "test" and "hcg" in plan.rows else 0,
+                    quota[k] if plan.name == "test" and plan in with_hcg else 0,
                     plan is picture_set and k == plan.obstacle_counts[0],
                 )
             )
@@ -110,35 +160,50 @@ def _evaluate(address, run_dir, config, device, rows, out_dir, progress, sets, r
         if all((plan.name, k) in unit_results for k in plan.obstacle_counts):
             per_set[plan.name] = finish_set(plan, done[plan.name], unit_results, out)
 
-    make_runner = runner or (lambda *a: local_runner(address, *a))
+    if runner is None:
+        runner = policy_runner(address, config, policy_for, grouping=hcg_parts is not None)
     try:
-        make_runner(config, nets, untrained, device)(units, on_episode, on_unit)
+        runner(units, on_episode, on_unit)
         if address and e.video_episodes:
-            eval_videos(address, config, video_set, nets, untrained, device, out)
+            eval_videos(address, config, video_set, policy_for, out, hcg_parts is not None)
     finally:
         bar.close()
         logs.close()
     per_set = {plan.name: per_set[plan.name] for plan in plans}
+    options = None if server_info is None else {"horizon": server_info.default_options.horizon}
     combined = {
-        "title": "HCG evaluation: " + ", ".join(per_set),
+        "title": f"{title}: " + ", ".join(per_set),
         "preset": config.preset,
-        "device": str(device),
-        "trained": trained,
+        "device": device,
+        "trained": hcg_parts.trained if hcg_parts else None,
         "protocol": {
             "sets": names,
             "seed": e.seed,
             "interval": "95% Wilson score interval over the row's episodes",
+            **protocol.conformance(config, names, options, server_info),
         },
+        "provenance": provenance(config, device, server_info),
         "sets": per_set,
     }
     write_results(combined, out)
     return combined
 
 
+def server_facts(address: str | None):
+    """The server's GetServerInfoResponse (None without a local server: a Ray evaluation)."""
+    if not address:
+        return None
+    client = Client(address)
+    try:
+        return client.info()
+    finally:
+        client.close()
+
+
 def finish_set(plan: SetPlan, done: dict, unit_results: dict, out: Path) -> dict:
     """A set's summary once all its units are in: the rows, the plan spread (the units' scenes
     in obstacle-count order), the seconds its units took; written to ``out/<set>/``."""
-    results = summarise_set(plan, done)
+    results = summarise_set(plan, done, protocol.expert_solved(plan.name))
     spread = [s for k in plan.obstacle_counts for s in unit_results[(plan.name, k)]["spread"]]
     if spread:
         summary = latent_spread_summary(spread)
@@ -150,20 +215,19 @@ def finish_set(plan: SetPlan, done: dict, unit_results: dict, out: Path) -> dict
     return results
 
 
-def eval_videos(address, config, plan: SetPlan, nets, untrained, device, out: Path) -> None:
+def eval_videos(address, config, plan: SetPlan, policy_for, out: Path, grouping: bool) -> None:
     """``eval.video_episodes`` episodes of every row of ``plan`` on its first scenes, as
     videos in ``OUT/<set>/videos`` (``hcg.eval.videos``), played on the driver's server apart
     from the counted episodes; with a distributed evaluation and no local server, none."""
     k = plan.obstacle_counts[0]
-    policies = agent_rows(nets, untrained, config, device)
-    env = eval_env(address, config, plan, k)
+    env = eval_env(address, config, plan, k, grouping=grouping)
     try:
         record_row_videos(
             address,
             env,
             [(m, row_name(m)) for m in plan.rows],
             plan.seeds(k, 0)[: config.eval.video_episodes],
-            lambda m, venv: policies(m, venv.num_envs, plan.seed + k),
+            lambda m, venv: policy_for(m, venv.num_envs, plan.seed + k),
             out / plan.name / "videos",
             plan.seed,
         )

@@ -10,7 +10,7 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
-from hcg.agent.modes import row_name
+from hcg.agent.modes import MODES, row_name
 from hcg.eval.plots import eval_bars
 
 
@@ -64,6 +64,11 @@ def _rate_cell(r: dict | None, digits: int = 3) -> str:
     return f"{r['rate']:.{digits}f} [{r['lo']:.{digits}f}, {r['hi']:.{digits}f}]"
 
 
+def label(row: dict) -> str:
+    """A row's name in the tables, marked † when it read the simulator's true state."""
+    return row["name"] + (" †" if row.get("privileged") else "")
+
+
 def _counts_phrase(counts: Sequence[int]) -> str:
     counts = list(counts)
     if len(counts) > 1 and counts == list(range(counts[0], counts[-1] + 1)):
@@ -96,6 +101,8 @@ def markdown_set(results: dict, level: int = 2) -> str:
     p = results["protocol"]
     rows = results["rows"]
     counts = p["obstacle_counts"]
+    solved_n = p.get("expert_solved")
+    solved_head = f" success on the {solved_n} expert-solved scenes |" if solved_n else ""
     lines = [
         f"{h} Evaluation set {results['title']}",
         "",
@@ -107,17 +114,18 @@ def markdown_set(results: dict, level: int = 2) -> str:
         "mean ± standard error (+1 success, -1 collision, 0 otherwise).",
         "",
         "| policy | success [95% CI] | collision [95% CI] | reward ± s.e. | episodes "
-        "| success per run, mean ± std | network ms / step |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| success per run, mean ± std | network ms / step |" + solved_head,
+        "|---|---:|---:|---:|---:|---:|---:|" + ("---:|" if solved_head else ""),
     ]
     for r in rows:
         rw = r["reward"]
         reward = f"{_f(rw['mean'])} ± {_f(rw['se'])}" if rw["mean"] is not None else "-"
+        solved = f" {_rate_cell(r.get('on_expert_solved'))} |" if solved_head else ""
         lines.append(
-            f"| {r['name']} | {_rate_cell(r['success'])} | {_rate_cell(r['collision'])} "
+            f"| {label(r)} | {_rate_cell(r['success'])} | {_rate_cell(r['collision'])} "
             f"| {reward} | {r['episodes']} "
             f"| {_f(r['success_mean'])} ± {_f(r['success_std'])} "
-            f"| {_f(r['network_ms_per_step'], 1)} |"
+            f"| {_f(r['network_ms_per_step'], 1)} |{solved}"
         )
     endings = []
     for r in rows:
@@ -187,6 +195,22 @@ def markdown_set(results: dict, level: int = 2) -> str:
                 f"| {c['only_this']} | {c['neither']} | {c['p_mcnemar']:.3g} |"
             )
     for r in rows:
+        if r["key"] in MODES or not r.get("paired"):
+            continue
+        lines += [
+            "",
+            f"{r['name']} paired with each other row on the same scenes: scenes both solved, "
+            "only the other row, only this one, neither; p: two-sided exact McNemar test.",
+            "",
+            "| other row | scenes | both | only the other | only " + r["name"] + " | neither | p |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        for other, c in r["paired"].items():
+            lines.append(
+                f"| {row_name(other)} | {c['scenes']} | {c['both']} | {c['only_reference']} "
+                f"| {c['only_this']} | {c['neither']} | {c['p_mcnemar']:.3g} |"
+            )
+    for r in rows:
         if r.get("latent_spread"):
             lines += ["", spread_line(r["latent_spread"])]
     notes = [
@@ -199,10 +223,47 @@ def markdown_set(results: dict, level: int = 2) -> str:
             "simulator's privileged state and then tracks that plan: a reference, not the "
             "paper's open-loop baseline (which plans from the observed cloud)."
         )
+    if any(r.get("privileged") for r in rows):
+        notes.append(
+            "†: the row read the simulator's true state (the server's expert), which a "
+            "policy on the observations alone cannot."
+        )
+    if solved_head:
+        notes.append(
+            "Expert-solved scenes: the scenes of this set the protocol's expert "
+            "(planned once from the true state) solves, frozen with the protocol's version; the "
+            "subset the original paper reports on."
+        )
     if results.get("wall_s") is not None:
         notes.append(f"This call took {results['wall_s']:.0f} s (episodes read back cost none).")
     lines += ["", " ".join(notes)]
     return "\n".join(lines) + "\n"
+
+
+def provenance_lines(results: dict) -> list[str]:
+    """The protocol run and what produced the results, as a paragraph (none for results
+    written before either was recorded)."""
+    p, v = results.get("protocol", {}), results.get("provenance")
+    if "version" not in p or v is None:
+        return []
+    conforms = (
+        "conforms to it"
+        if p["conforms"]
+        else "does not conform to it (" + "; ".join(p["differs"]) + ")"
+    )
+    commit = (v.get("commit") or "unknown")[:12] + (
+        " (uncommitted changes)" if v.get("dirty") else ""
+    )
+    return [
+        f"Protocol `{p['name']}` {p['version']} (digest `{p['digest'][:12]}`); this evaluation "
+        f"{conforms}. Code {commit}, client {v['hcg_version']}, server "
+        f"{v.get('server_version', '?')} (MuJoCo {v.get('mujoco_version', '?')}), torch "
+        f"{v.get('torch')} on {v.get('torch_threads')} thread(s), eval.envs "
+        f"{v['eval_envs']}, eval.groups {v['eval_groups']}, CPU {v['cpu_model']}, "
+        f"{v['date_utc']}. Closed-loop outcomes reproduce bit for bit for the same code, "
+        "server, envs, groups, threads and CPU (docs/evaluation.md#what-reproduces).",
+        "",
+    ]
 
 
 def markdown(results: dict) -> str:
@@ -221,6 +282,7 @@ def markdown(results: dict) -> str:
         "scenes. Rates carry 95% Wilson score intervals over the row's episodes.",
         "",
     ]
+    lines += provenance_lines(results)
     keys: list[str] = []
     names: dict[str, str] = {}
     for s in sorted(sets.values(), key=lambda s: len(s["rows"]), reverse=True):

@@ -24,11 +24,14 @@ from hcg.eval.sets import SetPlan
 REAL_OBSTACLES_KEYS = ("num_obstacles", "obstacles")
 
 
-def eval_env(address: str, config: TrainConfig, plan: SetPlan, obstacles: int):
-    """One pool for a set's scenes with ``obstacles`` obstacles (asked as min = max)."""
+def eval_env(
+    address: str, config: TrainConfig, plan: SetPlan, obstacles: int, grouping: bool = True
+):
+    """One pool for a set's scenes with ``obstacles`` obstacles (asked as min = max); with
+    ``grouping`` its observations carry the HCG networks' PointNet++ groups."""
     envs = max(1, min(config.eval.envs, plan.scenes_per_count * plan.runs))
     options = config.scene_options(
-        (obstacles, obstacles), plan.spec.object_set, plan.spec.split, grouping=True
+        (obstacles, obstacles), plan.spec.object_set, plan.spec.split, grouping=grouping
     )
     return hcg.make_vec(address, envs, seed=plan.seed, **options)
 
@@ -180,7 +183,9 @@ def spread(values: np.ndarray, rows: np.ndarray, b: int) -> np.ndarray:
 
 def episode_labeller(on_episode, mode: str, set_name: str, k: int, run_of: dict, policy: Policy):
     """A ``run_episodes`` callback: labels each episode (row, set, obstacles, run, network
-    time) and hands it to ``on_episode``."""
+    time, whether the policy read the true state) and hands it to ``on_episode``."""
+
+    privileged = policies.is_privileged(policy)
 
     def record(ep: dict) -> None:
         ep.update(
@@ -189,6 +194,7 @@ def episode_labeller(on_episode, mode: str, set_name: str, k: int, run_of: dict,
             obstacles=k,
             run=run_of[ep["seed"]],
             network_ms=policies.network_ms(policy),
+            privileged=privileged,
         )
         on_episode(ep)
 

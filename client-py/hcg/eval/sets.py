@@ -12,13 +12,16 @@ training data's."""
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 from hcg import seeds
-from hcg.agent.modes import check_rows
+from hcg.agent.modes import MODES, check_rows
 from hcg.config import TrainConfig
 
+# A row name of a policy from outside the mode table: it names files and table rows.
+OWN_ROW = re.compile(r"[a-z][a-z0-9_-]{0,47}")
 SEED_RUN_STRIDE = seeds.EVAL_RUN_STRIDE
 SEED_COUNT_STRIDE = seeds.EVAL_COUNT_STRIDE
 SET_SEED_SPAN = seeds.EVAL_SET_SPAN
@@ -89,10 +92,18 @@ class SetPlan:
         return len(self.obstacle_counts) * self.runs * self.scenes_per_count
 
 
-def set_plan(config: TrainConfig, name: str, rows: Sequence[str] | None = None) -> SetPlan:
-    """The plan of set ``name`` from ``config.eval``; ``rows`` (if given) replaces the set's
-    rows. Raises ValueError for unknown sets or rows, sizes the seed layout cannot hold, and
-    validation seeds that meet the training data's."""
+def set_plan(
+    config: TrainConfig,
+    name: str,
+    rows: Sequence[str] | None = None,
+    own: Sequence[str] = (),
+) -> SetPlan:
+    """The plan of set ``name`` from ``config.eval``; ``rows`` (agent modes, if given) replaces
+    the set's rows. ``own`` names rows of policies from outside the mode table (a user's,
+    ``hcg.eval.api``): they come first, and with them the set's configured rows are left out
+    unless ``rows`` names some. Raises ValueError for unknown sets or rows, own rows named like
+    a mode, sizes the seed layout cannot hold, and validation seeds that meet the training
+    data's."""
     if name not in EVAL_SETS:
         raise ValueError(f"unknown eval set {name!r}; choose from {list(EVAL_SETS)}")
     e = config.eval
@@ -108,8 +119,15 @@ def set_plan(config: TrainConfig, name: str, rows: Sequence[str] | None = None) 
         default_rows = e.household_rows or e.rows
     else:
         scenes, runs, default_rows = e.scenes_per_count, e.runs, e.rows
-    chosen = tuple(rows) if rows else tuple(default_rows)
-    check_rows(chosen, "eval rows")
+    modes = tuple(rows) if rows else () if own else tuple(default_rows)
+    check_rows(modes, "eval rows")
+    for key in own:
+        if not OWN_ROW.fullmatch(key) or key in MODES:
+            raise ValueError(
+                f"a policy's row name must match {OWN_ROW.pattern} and not be an agent mode "
+                f"({list(MODES)}), got {key!r}"
+            )
+    chosen = tuple(own) + modes
     if len(set(chosen)) != len(chosen) or not chosen:
         raise ValueError(f"eval rows of {name!r} must be distinct and not empty: {list(chosen)}")
     if not 1 <= scenes <= SEED_COUNT_STRIDE:

@@ -1,6 +1,11 @@
 """A set's summary as typed dataclasses: per row the pooled rates with Wilson intervals, mean ±
 std over runs, reward ± s.e., the episode endings, success by obstacle count, network time and
-(rows other than ``hcg``) the paired comparison with ``hcg`` on the same scenes.
+the paired comparisons with every other row on the same scenes (``paired_vs_hcg`` for the
+``hcg`` row, as the tables have always shown), whether the row read the simulator's true state
+(``privileged``) and, where the protocol froze the set's expert-solved scenes
+(``hcg.eval.protocol``), the success on that subset, the one the original paper reports on.
+A set's rows are the plan's, then every other row whose episodes in the folder cover the same
+scenes (so a policy scored into a folder is paired with the rows already there).
 ``SetSummary.to_dict()`` is the form ``results.json`` holds (its fields unchanged) and the one
 ``hcg.eval.report`` and ``hcg.eval.plots`` read, so a summary read back from a file reads alike.
 """
@@ -13,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hcg.agent.modes import row_name
+from hcg.agent.modes import MODES, mode, row_name
 from hcg.eval.sets import SEED_COUNT_STRIDE, SEED_RUN_STRIDE, SetPlan
 from hcg.eval.stats import mean_se, paired_with, rate
 
@@ -85,12 +90,15 @@ class RowSummary:
     endings: dict[str, Ending]
     by_obstacles: dict[str, AtObstacles]
     network_ms_per_step: float | None
+    privileged: bool | None = None  # read the simulator's true state (None: not recorded)
+    on_expert_solved: Rate | None = None  # success on the protocol's expert-solved scenes
     paired_vs_hcg: Paired | None = None
+    paired: dict[str, Paired] = field(default_factory=dict)  # other row key -> comparison
     latent_spread: dict | None = None  # hcg.eval.spread.latent_spread_summary's, hcg row
 
     def to_dict(self) -> dict:
         out = dataclasses.asdict(self)
-        for optional in ("paired_vs_hcg", "latent_spread"):
+        for optional in ("paired_vs_hcg", "latent_spread", "on_expert_solved", "privileged"):
             if out[optional] is None:
                 del out[optional]
         return out
@@ -109,6 +117,7 @@ class SetProtocol:
     episodes_per_row: int
     obstacle_counts_from: str  # "scene": the counts the env's info reports; "asked"
     episodes_with_other_count: int | None
+    expert_solved: int | None = None  # of the set's scenes, those the protocol froze as solved
 
 
 @dataclass
@@ -151,7 +160,9 @@ def endings(episodes: Sequence[dict]) -> dict[str, Ending]:
     return out
 
 
-def row_summary(mode: str, eps: list[dict], runs: int, count_key: str) -> RowSummary:
+def row_summary(
+    key: str, eps: list[dict], runs: int, count_key: str, solved: frozenset | None = None
+) -> RowSummary:
     per_run: dict[str, list[float | None]] = {m: [] for m in METRICS}
     for r in range(runs):
         in_run = [ep for ep in eps if ep.get("run") == r]
@@ -169,9 +180,14 @@ def row_summary(mode: str, eps: list[dict], runs: int, count_key: str) -> RowSum
             len(at_k), Rate(**rate(at_k, "success")), Rate(**rate(at_k, "collision"))
         )
     ms = [ep["network_ms"] for ep in eps if ep.get("network_ms") is not None]
+    flags = [ep["privileged"] for ep in eps if "privileged" in ep]
+    privileged = any(flags) if flags else (mode(key).plans if key in MODES else None)
+    subset = None
+    if solved is not None:
+        subset = Rate(**rate([ep for ep in eps if ep["seed"] in solved], "success"))
     return RowSummary(
-        key=mode,
-        name=row_name(mode),
+        key=key,
+        name=row_name(key),
         episodes=len(eps),
         success=Rate(**rate(eps, "success")),
         collision=Rate(**rate(eps, "collision")),
@@ -180,31 +196,51 @@ def row_summary(mode: str, eps: list[dict], runs: int, count_key: str) -> RowSum
         endings=endings(eps),
         by_obstacles=by_obstacles,
         network_ms_per_step=float(np.mean(ms)) if ms else None,
+        privileged=privileged,
+        on_expert_solved=subset,
         **spread,
     )
 
 
-def summarise(plan: SetPlan, done: dict[tuple[str, int], dict]) -> SetSummary:
-    """The summary of ``plan``'s episodes found in ``done`` (``(mode, seed)`` -> episode)."""
+def set_rows(plan: SetPlan, done: dict[tuple[str, int], dict]) -> list[str]:
+    """The plan's rows, then (in the order they first appear in ``done``) every other row
+    that ran every one of the plan's scenes."""
+    wanted = [s for k in plan.obstacle_counts for r in range(plan.runs) for s in plan.seeds(k, r)]
+    rows = list(plan.rows)
+    for key, _ in done:
+        if key not in rows and all((key, s) in done for s in wanted):
+            rows.append(key)
+    return rows
+
+
+def summarise(
+    plan: SetPlan, done: dict[tuple[str, int], dict], solved: frozenset | None = None
+) -> SetSummary:
+    """The summary of ``plan``'s episodes found in ``done`` (``(row, seed)`` -> episode);
+    ``solved``: the set's frozen expert-solved seeds, if the protocol has them."""
+    keys = set_rows(plan, done)
+    wanted = {s for k in plan.obstacle_counts for r in range(plan.runs) for s in plan.seeds(k, r)}
     episodes = {
-        mode: [
-            done[(mode, s)]
+        key: [
+            done[(key, s)]
             for k in plan.obstacle_counts
             for r in range(plan.runs)
             for s in plan.seeds(k, r)
-            if (mode, s) in done
+            if (key, s) in done
         ]
-        for mode in plan.rows
+        for key in keys
     }
     every = [ep for eps in episodes.values() for ep in eps]
     real = bool(every) and all("obstacles_real" in ep for ep in every)
     count_key = "obstacles_real" if real else "obstacles"
     differing = sum(1 for ep in every if real and ep["obstacles_real"] != ep["obstacles"])
     rows = []
-    for mode in plan.rows:
-        row = row_summary(mode, episodes[mode], plan.runs, count_key)
-        if mode != "hcg" and "hcg" in episodes:
-            row.paired_vs_hcg = Paired(**paired_with(episodes["hcg"], episodes[mode]))
+    for key in keys:
+        row = row_summary(key, episodes[key], plan.runs, count_key, solved)
+        for other in keys:
+            if other != key:
+                row.paired[other] = Paired(**paired_with(episodes[other], episodes[key]))
+        row.paired_vs_hcg = row.paired.get("hcg")
         rows.append(row)
     p = plan
     counts = list(p.obstacle_counts)
@@ -221,6 +257,7 @@ def summarise(plan: SetPlan, done: dict[tuple[str, int], dict]) -> SetSummary:
         episodes_per_row=p.episodes_per_row,
         obstacle_counts_from="scene" if real else "asked",
         episodes_with_other_count=differing if real else None,
+        expert_solved=None if solved is None else len(solved.intersection(wanted)),
     )
     title = (
         f"{p.name}: {p.spec.label}, obstacles {counts[0]}-{counts[-1]}"
@@ -230,6 +267,8 @@ def summarise(plan: SetPlan, done: dict[tuple[str, int], dict]) -> SetSummary:
     return SetSummary(p.name, title, protocol, rows)
 
 
-def summarise_set(plan: SetPlan, done: dict[tuple[str, int], dict]) -> dict:
+def summarise_set(
+    plan: SetPlan, done: dict[tuple[str, int], dict], solved: frozenset | None = None
+) -> dict:
     """``summarise``'s summary in the form ``results.json`` holds."""
-    return summarise(plan, done).to_dict()
+    return summarise(plan, done, solved).to_dict()

@@ -14,6 +14,7 @@ import torch
 
 from hcg.agent.agent import agent_rows
 from hcg.config import TrainConfig
+from hcg.eval.policy import PolicyFactory
 from hcg.eval.runner import eval_env, run_rows
 from hcg.eval.sets import SetPlan
 from hcg.eval.spread import latent_plan_data, scene_spreads
@@ -45,6 +46,35 @@ class EvalUnit:
     picture: bool = False
 
 
+def play_unit(
+    address: str,
+    config: TrainConfig,
+    unit: EvalUnit,
+    policy_for: PolicyFactory,
+    on_episode: Callable[[dict], None],
+    grouping: bool = True,
+    after: Callable[[object, dict], None] | None = None,
+) -> dict:
+    """Runs ``unit``'s rows against the server at ``address``, each row's policy from
+    ``policy_for``; ``on_episode`` sees each labelled episode as it ends; ``after(env, out)``
+    (if given) runs on the unit's pool once the rows are done and may add to the result.
+    ``grouping``: the pool sends the PointNet++ groups the HCG networks read (the scenes are
+    the same either way). Returns ``{"spread": [], "picture": None, "wall_s": seconds}`` and
+    what ``after`` added."""
+    plan, k = unit.plan, unit.obstacles
+    started = time.perf_counter()
+    out: dict = {"spread": [], "picture": None}
+    env = eval_env(address, config, plan, k, grouping=grouping)
+    try:
+        run_rows(env, plan, k, plan.rows, policy_for, on_episode, unit.done, config.eval.groups)
+        if after is not None:
+            after(env, out)
+    finally:
+        env.close()
+    out["wall_s"] = time.perf_counter() - started
+    return out
+
+
 def evaluate_unit(
     address: str,
     config: TrainConfig,
@@ -54,24 +84,18 @@ def evaluate_unit(
     device: torch.device,
     on_episode: Callable[[dict], None],
 ) -> dict:
-    """Runs ``unit`` against the server at ``address``; ``on_episode`` sees each labelled
-    episode as it ends. Returns ``{"spread": [per-scene spreads], "picture": arrays or None,
-    "wall_s": seconds}``."""
+    """``play_unit`` with the HCG agent's rows (``agent_rows``), then (on the same pool) the
+    latent-plan picture's data and the plan spread the unit asks for."""
     plan, k = unit.plan, unit.obstacles
-    started = time.perf_counter()
-    out: dict = {"spread": [], "picture": None}
-    env = eval_env(address, config, plan, k)
-    try:
-        policies = agent_rows(nets, untrained, config, device)
-        run_rows(env, plan, k, plan.rows, policies, on_episode, unit.done, config.eval.groups)
+
+    def hcg_extras(env, out: dict) -> None:
         if unit.picture:
             out["picture"] = latent_plan_data(env, nets, config, device, plan, k)
         if unit.spread_scenes > 0:
             out["spread"] = scene_spreads(env, nets, config, device, plan, k, unit.spread_scenes)
-    finally:
-        env.close()
-    out["wall_s"] = time.perf_counter() - started
-    return out
+
+    policies = agent_rows(nets, untrained, config, device)
+    return play_unit(address, config, unit, policies, on_episode, after=hcg_extras)
 
 
 # A runner runs units and reports back: runner(units, on_episode(unit, ep), on_unit(unit,
@@ -92,6 +116,24 @@ def local_runner(address: str, config: TrainConfig, nets, untrained, device) -> 
                 untrained,
                 device,
                 lambda ep, unit=unit: on_episode(unit, ep),
+            )
+            on_unit(unit, result)
+
+    return run
+
+
+def policy_runner(address: str, config: TrainConfig, policy_for: PolicyFactory, grouping: bool):
+    """A ``UnitRunner`` of any rows' policies (``policy_for``), units one after another."""
+
+    def run(units, on_episode, on_unit) -> None:
+        for unit in units:
+            result = play_unit(
+                address,
+                config,
+                unit,
+                policy_for,
+                lambda ep, unit=unit: on_episode(unit, ep),
+                grouping=grouping,
             )
             on_unit(unit, result)
 

@@ -1,0 +1,209 @@
+"""The evaluation protocol as a named, versioned thing (docs/evaluation.md#the-protocol), so that
+numbers from different people are comparable: ``NAME`` at ``VERSION`` fixes the scene sets (their
+objects, splits and seed ranges), the obstacle counts and the standard sizes, the env's rules
+(horizon, points, grasp trigger, success lift, action bounds), the expert's planning budget, what
+every row means (the mode table, ``hcg.agent.modes``) and the statistics. ``definition()`` holds
+all of it; ``digest()`` is a SHA-256 over it and the frozen lists of the scenes the expert solves
+(``expert_solved``). The committed ``protocol_lock.json`` keeps, per version, the digest it was
+released with, and the lists; ``tests/test_protocol.py`` fails when the definition changes and
+the version does not. ``python -m hcg protocol`` prints it; ``--freeze ADDRESS`` recomputes the
+expert-solved lists on a server (after a version bump) and writes the lock.
+
+An evaluation records the protocol it ran (``conformance``): the name, version and digest, and
+whether its sizes, pool options and the server's rules and planner are the protocol's. Results
+whose ``conforms`` is false are still honest tables, of another protocol: compare them only
+with results of the same settings."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+from hcg import seeds
+from hcg.agent.modes import MODES
+from hcg.config import TrainConfig, load
+from hcg.eval.sets import EVAL_SETS
+
+NAME = "hcg-clutter"
+VERSION = "1.0"
+LOCK = Path(__file__).with_name("protocol_lock.json")
+# The preset whose eval section and scene options are the protocol's standard sizes.
+STANDARD_PRESET = "cpu-small"
+# The env's rules as the server's EnvConfig defaults hold them (server/core/src/config.rs);
+# an evaluation checks the pools' options and the server's info against them.
+ENV_RULES = {
+    "horizon": 50,
+    "control_period_s": 0.15,
+    "success_lift_m": 0.04,
+    "max_translation_m": 0.1,
+    "max_rotation_rad": 0.5235987755982988,
+    "terminations": {
+        "success": "the target lifted success_lift_m above its rest height, held in the hand",
+        "collision": "the arm or hand touched an obstacle or the table hard enough to count",
+        "failed_grasp": "the fingers closed (asked, or the trigger) and the target was not held",
+        "dropped": "the target fell out of the hand while lifting",
+        "timeout": "horizon steps without another ending (truncated)",
+        "unstable": "the simulator's state became invalid (truncated; not the task)",
+    },
+    "grasp": "a grasp step closes the fingers and lifts; asked by the policy, or automatic "
+    "once grasp_trigger_points aggregated target points lie between the fingers",
+}
+# The expert rows' planner: an iteration budget (the same plans on any machine, under any load).
+EXPERT_PLANNER = {"mode": "iterations", "budget": "the server's default planning_iterations"}
+STATISTICS = {
+    "interval": "95% Wilson score interval over the row's episodes",
+    "paired": "two-sided exact McNemar test on the scenes only one of two rows solved",
+    "spread": "mean ± std of the per-run rates; reward mean ± standard error",
+}
+# The row whose successes define each set's frozen expert-solved scenes.
+SOLVER_ROW = "open_loop_expert"
+
+
+def standard_config() -> TrainConfig:
+    return load(STANDARD_PRESET)
+
+
+def set_sizes(config: TrainConfig) -> dict[str, dict]:
+    """Per set: scenes per obstacle count and runs, as ``config.eval`` asks."""
+    e = config.eval
+    return {
+        "validation": {
+            "scenes_per_count": e.validation_scenes_per_count,
+            "runs": e.validation_runs,
+        },
+        "test": {"scenes_per_count": e.scenes_per_count, "runs": e.runs},
+        "household": {"scenes_per_count": e.household_scenes_per_count, "runs": e.household_runs},
+    }
+
+
+def scene_settings(config: TrainConfig) -> dict:
+    """What of ``config`` decides the scenes and the observation: the eval seed, the obstacle
+    counts, the pool options."""
+    options = config.scene_options()
+    return {
+        "eval_seed": config.eval.seed,
+        "obstacle_counts": list(config.eval.obstacle_counts),
+        "num_points": options["num_points"],
+        "max_target_points": options["max_target_points"],
+        "grasp_trigger_points": options["grasp_trigger_points"],
+    }
+
+
+def definition() -> dict:
+    """Everything the protocol fixes, as plain JSON values."""
+    config = standard_config()
+    return {
+        "name": NAME,
+        "sets": {
+            name: {
+                "object_set": s.object_set,
+                "split": s.split,
+                "label": s.label,
+                "seed_offset": s.seed_offset,
+                **set_sizes(config)[name],
+            }
+            for name, s in EVAL_SETS.items()
+        },
+        "seeds": {
+            "scene": "eval_seed + set offset + run_stride * run + count_stride * obstacles + i",
+            "run_stride": seeds.EVAL_RUN_STRIDE,
+            "count_stride": seeds.EVAL_COUNT_STRIDE,
+            "set_span": seeds.EVAL_SET_SPAN,
+        },
+        "scenes": scene_settings(config),
+        "env": ENV_RULES,
+        "expert_planner": EXPERT_PLANNER,
+        "rows": {
+            name: {k: v for k, v in dataclasses.asdict(m).items() if k not in ("name", "needs")}
+            for name, m in MODES.items()
+        },
+        "solver_row": SOLVER_ROW,
+        "statistics": STATISTICS,
+    }
+
+
+def canonical(value) -> bytes:
+    return json.dumps(value, sort_keys=True, separators=(",", ":")).encode()
+
+
+def digest(expert_solved: dict[str, list[int]] | None = None) -> str:
+    """SHA-256 over the definition and the expert-solved lists (the lock's, by default)."""
+    solved = read_lock()["expert_solved"] if expert_solved is None else expert_solved
+    return hashlib.sha256(
+        canonical({"definition": definition(), "expert_solved": solved})
+    ).hexdigest()
+
+
+def read_lock() -> dict:
+    """The committed lock: ``{"name", "version", "digests": {version: sha256},
+    "expert_solved": {set: [seeds]}, "expert_solved_by": {...}}``."""
+    if not LOCK.exists():
+        return {"name": NAME, "version": None, "digests": {}, "expert_solved": {}}
+    return json.loads(LOCK.read_text())
+
+
+def write_lock(expert_solved: dict[str, list[int]], solved_by: dict) -> dict:
+    """Writes the lock for ``VERSION`` with these expert-solved lists. Refuses to give a
+    released version a second digest: bump ``VERSION`` first."""
+    lock = read_lock()
+    new = digest(expert_solved)
+    released = lock.get("digests", {}).get(VERSION)
+    if released is not None and released != new:
+        raise ValueError(
+            f"protocol {NAME} {VERSION} was released with digest {released[:12]}; this "
+            f"definition gives {new[:12]}: bump VERSION in hcg/eval/protocol.py"
+        )
+    lock = {
+        "name": NAME,
+        "version": VERSION,
+        "digests": {**lock.get("digests", {}), VERSION: new},
+        "expert_solved": {k: sorted(int(s) for s in v) for k, v in expert_solved.items()},
+        "expert_solved_by": solved_by,
+    }
+    LOCK.write_text(json.dumps(lock, indent=1) + "\n")
+    return lock
+
+
+def expert_solved(set_name: str) -> frozenset[int] | None:
+    """The frozen seeds the protocol's expert solves in ``set_name`` (None if not frozen)."""
+    solved = read_lock().get("expert_solved", {}).get(set_name)
+    return None if solved is None else frozenset(int(s) for s in solved)
+
+
+def conformance(config: TrainConfig, sets, pool_options: dict | None, server_info=None) -> dict:
+    """What an evaluation with ``config`` on ``sets`` ran: the protocol's name, version and
+    digest, and ``conforms`` with the reasons it does not (``differs``): sizes, scene settings,
+    pool options (``pool_options``: a pool's options as created, if any was) and the server's
+    rules and planner (``server_info``: its GetServerInfoResponse)."""
+    standard = standard_config()
+    differs = []
+    sizes, want = set_sizes(config), set_sizes(standard)
+    for name in sets:
+        if sizes[name] != want[name]:
+            differs.append(f"{name} sizes {sizes[name]} (protocol {want[name]})")
+    mine, theirs = scene_settings(config), scene_settings(standard)
+    for key, value in mine.items():
+        if value != theirs[key]:
+            differs.append(f"{key} {value} (protocol {theirs[key]})")
+    if pool_options is not None:
+        if pool_options.get("horizon") not in (None, ENV_RULES["horizon"]):
+            differs.append(f"horizon {pool_options['horizon']} (protocol {ENV_RULES['horizon']})")
+    if server_info is not None:
+        for key in ("max_translation_m", "max_rotation_rad", "control_period_s"):
+            value = getattr(server_info, key, None)
+            if value and abs(value - ENV_RULES[key]) > 1e-9:
+                differs.append(f"server {key} {value} (protocol {ENV_RULES[key]})")
+    lock = read_lock()
+    released = lock.get("digests", {}).get(VERSION)
+    current = digest()
+    if released != current:
+        differs.append(f"this client's definition ({current[:12]}) is not {VERSION}'s released one")
+    return {
+        "name": NAME,
+        "version": VERSION,
+        "digest": current,
+        "conforms": not differs,
+        "differs": differs,
+    }
