@@ -16,8 +16,8 @@ BUF="${HCG_BUF_DIR:-$ROOT/.deps/buf}/node_modules/.bin/buf"
 "$BUF" breaking --against releases/proto/v0.3.0 || status=1
 cargo fmt --all --check || status=1
 cargo clippy --workspace --all-targets --locked --quiet -- -D warnings || status=1
-.venv/bin/ruff check --quiet client-py tests benchmarks scripts experiments || status=1
-.venv/bin/ruff format --check --quiet client-py tests benchmarks scripts experiments || status=1
+.venv/bin/ruff check --quiet client-py tests benchmarks scripts experiments examples || status=1
+.venv/bin/ruff format --check --quiet client-py tests benchmarks scripts experiments examples || status=1
 # The docs site, strictly: a broken link, a missing anchor or a page outside the nav fails.
 .venv/bin/mkdocs build --strict --quiet --site-dir "$ROOT/target/site" || status=1
 cargo test --workspace --locked --no-fail-fast "$@" || status=1

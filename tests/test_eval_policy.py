@@ -33,32 +33,8 @@ SMALL = [
 ]
 OUTCOME = ("success", "collision", "reward", "steps", "termination", "obstacles_real")
 
-OUTSIDE_POLICY = '''
-import numpy as np
-
-
-class Descend:
-    """Moves the hand toward the target points' centroid (a scripted baseline)."""
-
-    name = "descend"
-
-    def __init__(self, num_envs, high):
-        self.num_envs, self.high = num_envs, high
-
-    def act(self, obs):
-        points = obs["points"]
-        out = np.zeros((self.num_envs, 6), np.float32)
-        for i in range(self.num_envs):
-            target = points[i][points[i][:, 3] < 0.5, :3]
-            if len(target):
-                out[i, :3] = np.clip(target.mean(0) - [0.0, 0.0, 0.1], -self.high, self.high)
-        return out
-
-
-def make(num_envs, observation_space, action_space, step_m=0.05):
-    assert observation_space["points"].shape[1] == 4
-    return Descend(num_envs, min(step_m, float(action_space.high[0])))
-'''
+# A policy written outside the package (the docs' example).
+OUTSIDE_POLICY = Path(__file__).resolve().parents[1] / "examples" / "descend_policy.py"
 
 
 @pytest.fixture(scope="module")
@@ -130,9 +106,7 @@ def test_evaluate_policy_plays_hcg_eval_s_episodes_and_pairs_with_its_rows(serve
 
 
 def test_a_policy_file_outside_the_package_runs_through_the_cli(server, tmp_path):
-    path = tmp_path / "elsewhere" / "descend_policy.py"
-    path.parent.mkdir()
-    path.write_text(OUTSIDE_POLICY)
+    path = OUTSIDE_POLICY
     out = tmp_path / "scored"
     command = [
         sys.executable,
