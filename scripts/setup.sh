@@ -4,8 +4,17 @@
 # (all pinned in assets/pins.env, sha256-checked), into .deps/ of this checkout;
 # then the Python venv .venv (through uv) with the `hcg` client package installed
 # editable, its gRPC stubs generated from proto/.
+# With --test (scripts/test.sh), also the LeRobot test venv .venv-lerobot
+# (scripts/setup-lerobot.sh: lerobot's dataset reader, whose pins clash with the project's).
 # A second run only checks stamps and returns in well under a second.
 set -euo pipefail
+WITH_TEST_VENVS=0
+for arg in "$@"; do
+  case "$arg" in
+    --test) WITH_TEST_VENVS=1 ;;
+    *) printf '[setup] unknown argument %s (only --test)\n' "$arg" >&2; exit 2 ;;
+  esac
+done
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 DEPS="$ROOT/.deps"
 # shellcheck source=../assets/pins.env
@@ -92,8 +101,8 @@ fi
 # The Python client: a venv with uv (which caches wheels, unlike pip here), the `hcg` package
 # editable with its pinned dependencies and every extra: `train` (torch's CUDA build with its
 # nvidia libraries: about 5.2 GB to download the first time), `video` (imageio, its ffmpeg,
-# moviepy), `export` (h5py), `ray` (Ray Core, for hcg.distributed and its tests), `test`,
-# `docs` (mkdocs, for the docs site).
+# moviepy), `export` (h5py, pyarrow), `ray` (Ray Core, for hcg.distributed and its tests),
+# `test`, `docs` (mkdocs, for the docs site).
 # Redone when the package's metadata or the proto change.
 PY_STAMP="$ROOT/.venv/.hcg-stamp"
 py_inputs=$(cat "$ROOT/client-py/pyproject.toml" "$ROOT/client-py/setup.py" "$ROOT"/proto/hcg/v1/*.proto \
@@ -108,6 +117,9 @@ if [ "$(cat "$PY_STAMP" 2>/dev/null)" != "$py_inputs-$UV_VERSION" ] \
   VIRTUAL_ENV="$ROOT/.venv" "$ROOT/.venv/bin/uv" pip install --quiet --compile-bytecode \
     -e "$ROOT/client-py[test,train,video,export,ray,docs]"
   echo "$py_inputs-$UV_VERSION" > "$PY_STAMP"
+fi
+if [ "$WITH_TEST_VENVS" = 1 ]; then
+  bash "$ROOT/scripts/setup-lerobot.sh"
 fi
 
 if ! command -v cargo >/dev/null; then

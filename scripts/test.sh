@@ -7,7 +7,7 @@
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
-bash scripts/setup.sh
+bash scripts/setup.sh --test  # with the LeRobot test venv (scripts/setup-lerobot.sh)
 [ -f "$HOME/.cargo/env" ] && source "$HOME/.cargo/env"
 status=0
 BUF="${HCG_BUF_DIR:-$ROOT/.deps/buf}/node_modules/.bin/buf"

@@ -7,6 +7,7 @@ import argparse
 from hcg.cli.args import add_address, add_ray_args, parse_range, ray_summary
 from hcg.data.collect import collect
 from hcg.data.export import export_hdf5
+from hcg.data.lerobot_export import export_lerobot
 
 
 def add_commands(sub) -> None:
@@ -31,10 +32,25 @@ def add_commands(sub) -> None:
     add_ray_args(p, "seeds")
     p.add_argument("--seeds-per-call", type=int, default=8, help="with --ray: seeds per call")
     p.set_defaults(func=cmd_collect)
-    p = sub.add_parser("export", help="write a dataset folder as one HDF5 file (robomimic layout)")
-    p.add_argument("dataset", help="dataset folder written by collect")
-    p.add_argument("--out", required=True, help="HDF5 file to write, e.g. data/expert.hdf5")
-    p.add_argument("--compression", default="none", choices=["none", "gzip", "lzf"])
+    p = sub.add_parser(
+        "export",
+        help="write a dataset folder as one HDF5 file (robomimic layout) or a LeRobot dataset",
+    )
+    p.add_argument("dataset", help="dataset folder written by collect or a DAgger round")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="HDF5 file to write (e.g. data/expert.hdf5), or with --format lerobot a new folder",
+    )
+    p.add_argument(
+        "--format",
+        default="hdf5",
+        choices=["hdf5", "lerobot"],
+        help="hdf5: robomimic's layout (the default); lerobot: LeRobotDataset v3.0 (parquet)",
+    )
+    p.add_argument(
+        "--compression", choices=["none", "gzip", "lzf"], help="HDF5 only (default none)"
+    )
     p.set_defaults(func=cmd_export)
 
 
@@ -84,7 +100,17 @@ def cmd_collect(args: argparse.Namespace) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> None:
-    done = export_hdf5(args.dataset, args.out, compression=args.compression)
+    if args.format == "lerobot":
+        if args.compression is not None:
+            raise ValueError("--compression is for --format hdf5 (LeRobot's parquet is snappy)")
+        done = export_lerobot(args.dataset, args.out)
+        mb = done["bytes"] / 1e6
+        print(
+            f"{args.out}: {done['episodes']} episodes, {done['frames']} frames, "
+            f"{done['files']} files, {mb:.1f} MB (LeRobot v3.0)"
+        )
+        return
+    done = export_hdf5(args.dataset, args.out, compression=args.compression or "none")
     mb = done["bytes"] / 1e6
     print(
         f"{args.out}: {done['demos']} demos, {done['steps']} steps, {mb:.1f} MB (robomimic layout)"

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
@@ -12,13 +13,18 @@ from hcg.client import Client
 from hcg.data.dataset import FORMAT, ExpertDatasetWriter
 
 
-def server_versions(info) -> dict[str, str]:
-    """What a dataset records of the server that made it (from ``Client.info()``)."""
-    return {
+def server_versions(info) -> dict[str, Any]:
+    """What a dataset records of the server that made it (from ``Client.info()``): versions,
+    and the control period where the server reports one (the LeRobot export's fps)."""
+    out: dict[str, Any] = {
         "server_version": info.server_version,
         "api_version": info.api_version,
         "mujoco_version": info.mujoco_version,
     }
+    period_s = getattr(info, "control_period_s", 0.0)  # absent from servers before 0.4
+    if period_s > 0:
+        out["control_period_s"] = float(period_s)
+    return out
 
 
 def open_dataset(

@@ -176,3 +176,17 @@ class ExpertDataset:
     def episodes(self) -> Iterator[dict[str, np.ndarray]]:
         for i in range(len(self)):
             yield self.episode(i)
+
+    def array(self, name: str) -> np.ndarray:
+        """One per-step array of every stored episode back to back, in index order, read
+        alone from each chunk (a dataset's plan lengths, say, without loading its points)."""
+        if name not in EPISODE_ARRAYS:
+            raise ValueError(f"unknown array {name!r}; choose from {EPISODE_ARRAYS}")
+        parts, chunk, arrays = [], None, None
+        for e in self.index:
+            if e["chunk"] != chunk:
+                chunk = e["chunk"]
+                with np.load(self.root / "chunks" / f"chunk_{chunk:06d}.npz") as npz:
+                    arrays = npz[name]
+            parts.append(arrays[e["start"] : e["start"] + e["steps"]])
+        return np.concatenate(parts)
