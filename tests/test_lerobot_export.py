@@ -17,7 +17,7 @@ import pytest
 
 from hcg.client.connection import EPISODE_ARRAYS
 from hcg.data import ExpertDataset, ExpertDatasetWriter
-from hcg.data.lerobot_export import CONTROL_PERIOD_S, task_string
+from hcg.data.lerobot_export import CONTROL_PERIOD_S, export_lerobot, task_string
 
 ROOT = Path(__file__).resolve().parents[1]
 LEROBOT_PYTHON = Path(
@@ -208,13 +208,22 @@ def check_round_trip(source: ExpertDataset, arrays: dict, meta: dict) -> None:
 
 
 def test_lerobot_reads_exported_episodes_exactly(collected, dagger_form, tmp_path):
-    roots = [tmp_path / "expert", tmp_path / "dagger"]
+    roots = [tmp_path / "expert", tmp_path / "dagger", tmp_path / "files"]
     export(collected, roots[0])
     export(dagger_form, roots[1])
-    (expert, expert_meta), (dagger, dagger_meta) = read_with_lerobot(roots, tmp_path)
+    # Data files of 20 kB: a new file for every episode (one holds about 60 kB).
+    done = export_lerobot(collected, roots[2], data_file_size_mb=0.02)
+    (expert, expert_meta), (dagger, dagger_meta), (files, files_meta) = read_with_lerobot(
+        roots, tmp_path
+    )
     source = ExpertDataset(collected)
     assert len(source) >= 3
     check_round_trip(source, expert, expert_meta)
+    check_round_trip(source, files, files_meta)
+    data = sorted(p.relative_to(roots[2]).as_posix() for p in roots[2].glob("data/*/*"))
+    assert data == [f"data/chunk-000/file-{i:03d}.parquet" for i in range(len(source))]
+    assert [e["data/file_index"] for e in files_meta["episodes"]] == list(range(len(source)))
+    assert done["files"] == len(source) + 5  # info, stats, tasks, episodes, hcg.json
     # Expert episodes step one control period at a time.
     for i, entry in enumerate(source.index):
         ep = source.episode(i)

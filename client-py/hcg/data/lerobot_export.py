@@ -126,39 +126,23 @@ def export_lerobot(
     task = task_string(dataset.meta)
     plan_poses = max(1, int(dataset.array("plan_length").max()))
 
-    features: dict[str, dict] | None = None
-    writer = None
-    chunk_index = file_index = 0
-    file_bytes = 0
+    features: dict[str, dict] = {}
+    files = None
     frames = 0
     rows: list[dict[str, Any]] = []
     all_stats: list[dict[str, dict[str, np.ndarray]]] = []
     try:
         for i, (entry, ep) in enumerate(zip(dataset.index, dataset.episodes(), strict=True)):
             columns = frame_columns(ep, i, frames, period_s, entry["termination"], plan_poses)
-            if features is None:
-                features = feature_specs(columns)
-                schema = arrow_schema(pa, features)
-            elif (shapes := {k: v["shape"] for k, v in feature_specs(columns).items()}) != {
-                k: v["shape"] for k, v in features.items()
-            }:
-                raise ValueError(f"{root}: episode {i} has other shapes than episode 0: {shapes}")
-            if writer is not None and file_bytes >= data_file_size_mb * 1e6:
-                writer.close()
-                writer = None
-                file_index += 1
-                if file_index == CHUNKS_SIZE:
-                    chunk_index, file_index = chunk_index + 1, 0
-            if writer is None:
-                path = tmp / DATA_PATH.format(chunk_index=chunk_index, file_index=file_index)
-                path.parent.mkdir(parents=True, exist_ok=True)
-                writer = pq.ParquetWriter(path, schema, compression="snappy")
-                file_bytes = 0
-            table = pa.Table.from_arrays(
-                [arrow_column(pa, columns[k], features[k]) for k in features], schema=schema
+            specs = feature_specs(columns)
+            if files is None:
+                features = specs
+                files = DataFiles(pa, pq, tmp, arrow_schema(pa, features), data_file_size_mb)
+            elif specs != features:
+                raise ValueError(f"{root}: episode {i}'s arrays differ from episode 0's: {specs}")
+            chunk_index, file_index = files.write(
+                [arrow_column(pa, columns[k], features[k]) for k in features]
             )
-            writer.write_table(table)
-            file_bytes += table.nbytes
             n = int(entry["steps"])
             stats = {k: feature_stats(v) for k, v in columns.items()}
             all_stats.append(stats)
@@ -167,9 +151,8 @@ def export_lerobot(
             )
             frames += n
     finally:
-        if writer is not None:
-            writer.close()
-    assert features is not None
+        if files is not None:
+            files.close()
     write_episodes(pa, pq, tmp, rows, features)
     write_tasks(pa, pq, tmp, [task])
     info = {
@@ -210,6 +193,42 @@ def export_lerobot(
         "files": sum(1 for p in files if p.is_file()),
         "bytes": sum(p.stat().st_size for p in files if p.is_file()),
     }
+
+
+class DataFiles:
+    """The frame files, ``data/chunk-CCC/file-FFF.parquet``: one row group per episode, the
+    next file once one holds ``size_mb`` (in memory), ``CHUNKS_SIZE`` files a chunk folder."""
+
+    def __init__(self, pa, pq, root: Path, schema, size_mb: float):
+        self.pa, self.pq, self.root, self.schema = pa, pq, root, schema
+        self.size_bytes = size_mb * 1e6
+        self.chunk_index = self.file_index = 0
+        self.writer = None
+        self.bytes = 0
+
+    def write(self, arrays: list) -> tuple[int, int]:
+        """Appends one episode's columns; returns the (chunk, file) index it went to."""
+        if self.writer is not None and self.bytes >= self.size_bytes:
+            self.close()
+            self.file_index += 1
+            if self.file_index == CHUNKS_SIZE:
+                self.chunk_index, self.file_index = self.chunk_index + 1, 0
+        if self.writer is None:
+            path = self.root / DATA_PATH.format(
+                chunk_index=self.chunk_index, file_index=self.file_index
+            )
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.writer = self.pq.ParquetWriter(path, self.schema, compression="snappy")
+            self.bytes = 0
+        table = self.pa.Table.from_arrays(arrays, schema=self.schema)
+        self.writer.write_table(table)
+        self.bytes += table.nbytes
+        return self.chunk_index, self.file_index
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
 
 
 def frame_columns(
