@@ -162,8 +162,8 @@ def check_round_trip(source: ExpertDataset, arrays: dict, meta: dict) -> None:
     assert meta["num_frames"] == sum(e["steps"] for e in source.index) == len(arrays["index"])
     task = task_string(source.meta)
     assert meta["tasks"] == [task] and set(meta["frame_tasks"]) == {task}
-    assert "0-2 obstacles" in task and "procedural" in task
-    assert meta["features"]["observation.points"]["shape"] == [128, 4]
+    points = source.meta["options"]["num_points"]
+    assert meta["features"]["observation.points"]["shape"] == [points, 4]
     assert meta["features"]["observation.remaining"]["dtype"] == "uint32"
     assert set(meta["stats_keys"]) == set(meta["features"])
     start = 0
@@ -219,6 +219,9 @@ def test_lerobot_reads_exported_episodes_exactly(collected, dagger_form, tmp_pat
     source = ExpertDataset(collected)
     assert len(source) >= 3
     check_round_trip(source, expert, expert_meta)
+    assert expert_meta["tasks"] == [
+        "grasp and lift the target object among 0-2 obstacles (procedural objects, train split)"
+    ]
     check_round_trip(source, files, files_meta)
     data = sorted(p.relative_to(roots[2]).as_posix() for p in roots[2].glob("data/*/*"))
     assert data == [f"data/chunk-000/file-{i:03d}.parquet" for i in range(len(source))]
