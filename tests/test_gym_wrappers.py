@@ -181,8 +181,8 @@ def test_gymnasium_make_passes_the_env_checker(server):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             check_env(env.unwrapped)
-        # The only warnings: point coordinates and joints are unbounded (the server reports
-        # no bounds for them).
+        # The only warnings: point coordinates are unbounded (hcg.envs.spaces says why); the
+        # joints are bounded by the server's joint ranges.
         other = [str(w.message) for w in caught if "infinity" not in str(w.message)]
         assert not other, other
         obs, info = env.reset(seed=SEEDS[0])

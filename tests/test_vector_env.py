@@ -44,7 +44,7 @@ def test_reset_and_step_shapes_dtypes_and_spaces(server):
         obs, info = env.reset()
         assert obs["points"].shape == (3, 1024, 4) and obs["points"].dtype == np.float32
         assert obs["joints"].shape == (3, 9) and obs["joints"].dtype == np.float32
-        assert obs["remaining"].shape == (3,) and obs["remaining"].dtype == np.uint32
+        assert obs["remaining"].shape == (3, 1) and obs["remaining"].dtype == np.uint32
         assert env.observation_space.contains(obs)
         assert env.single_action_space.shape == (6,)
         assert np.isclose(env.single_action_space.high[0], 0.1)

@@ -41,8 +41,9 @@ def observation_tensors(obs: dict, device: torch.device, rows=None) -> tuple[tor
     sel = slice(None) if rows is None else rows
     points = torch.as_tensor(np.asarray(obs["points"][sel]), dtype=torch.float32, device=device)
     joints = torch.as_tensor(np.asarray(obs["joints"][sel]), dtype=torch.float32, device=device)
-    remaining = torch.as_tensor(np.asarray(obs["remaining"][sel]).astype(np.int64), device=device)
-    return points, joints, remaining
+    # The env's (B, 1) (a (B,) before 0.4.0, as datasets and replays still hold it) as (B,).
+    remaining = np.asarray(obs["remaining"][sel]).reshape(-1).astype(np.int64)
+    return points, joints, torch.as_tensor(remaining, device=device)
 
 
 def observe(nets: Networks, obs: dict, device: torch.device, rows=None) -> Observation:

@@ -1,15 +1,17 @@
 """``HcgEnv``: one env as a ``gymnasium.Env`` (a pool of one on the server, no auto-reset), for
 code written against single envs: ``gymnasium.make("hcg/PandaClutter-v0")``, gymnasium's
-``check_env``, ``SyncVectorEnv``/``AsyncVectorEnv`` (``make_vec(...,
-vectorization_mode="sync")``). For many envs ``HcgVectorEnv`` is faster: one call steps them
-all.
+``check_env``, Stable-Baselines3 (docs/envs.md#stable-baselines3), ``SyncVectorEnv``/
+``AsyncVectorEnv`` (``make_vec(..., vectorization_mode="sync")``). For many envs
+``HcgVectorEnv`` is faster: one call steps them all.
 
-Observation and action as one env of ``HcgVectorEnv`` (the same spaces, without the batch
-dimension). Scenes follow gymnasium's seeding: ``reset(seed=s)`` gives scene ``s``; a reset
-without a seed draws the scene's seed from ``np_random`` (seeded by the last seeded reset,
-else by gymnasium from entropy), so the episodes after ``reset(seed=s)`` are the same every
-time. ``info`` holds the episode's facts (``hcg.envs.info``) without the server's per-env
-episode counter, which would make equal episodes look different.
+A thin view of a one-env ``HcgVectorEnv`` (``pool``): the same connection, pool, spaces
+(without the batch dimension), observation check, decoding and close; only the pool resets
+when asked instead of on the step after an end. Scenes follow gymnasium's seeding:
+``reset(seed=s)`` gives scene ``s``; a reset without a seed draws the scene's seed from
+``np_random`` (seeded by the last seeded reset, else by gymnasium from entropy), so the
+episodes after ``reset(seed=s)`` are the same every time. ``info`` holds the episode's facts
+(``hcg.envs.info``) without the server's per-env episode counter, which would make equal
+episodes look different.
 """
 
 from __future__ import annotations
@@ -19,18 +21,23 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from hcg.client.connection import Batch, Client
-from hcg.envs import spaces
-from hcg.envs.info import INFO_FIELDS, ends
-from hcg.envs.vector import DEFAULT_ADDRESS, RENDER_FPS
-from hcg.images import side_by_side
+from hcg.client.connection import Client
+from hcg.envs.info import INFO_KEYS
+from hcg.envs.vector import DEFAULT_ADDRESS, RENDER_FPS, HcgVectorEnv
 
 # Per-episode facts of a single env's info (the server's episode counter left out).
-SINGLE_INFO = tuple(k for k in INFO_FIELDS if k != "episode_number")
+SINGLE_INFO = tuple(k for k in INFO_KEYS if k != "episode_number")
 SCENE_SEEDS = 2**63
 
 
+class _OnePool(HcgVectorEnv):
+    """The one-env pool under an ``HcgEnv``: autoreset off (``HcgEnv.reset`` resets it)."""
+
+    _manual_reset = True
+
+
 class HcgEnv(gym.Env):
+    # The class's defaults; an instance's render_fps comes from its server.
     metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
 
     def __init__(
@@ -40,78 +47,90 @@ class HcgEnv(gym.Env):
         render_kinds: tuple[str, ...] = ("rgb",),
         **options: Any,
     ):
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        """``options``: the pool options and connection arguments of ``hcg.make_vec`` (no
+        ``auto_reset``, ``num_envs``, ``seed`` or ``batch_size``: ``reset(seed=...)`` picks the
+        scene)."""
         if options.pop("auto_reset", False):
             raise ValueError("HcgEnv resets only when asked (reset()); use HcgVectorEnv")
+        self.pool = _OnePool(
+            address,
+            num_envs=1,
+            render_mode=render_mode,
+            render_kinds=render_kinds,
+            transport="unary",
+            auto_reset=False,
+            **options,
+        )
         self.render_mode = render_mode
-        self.render_kinds = tuple(render_kinds)
-        self.client = Client(address)
-        try:
-            info = self.client.info()
-            created = self.client.create_pool(1, auto_reset=False, **options)
-        except BaseException:
-            self.client.close()
-            raise
-        self.pool_id = created.pool_id
-        self.pool_options = created.options
-        self.intrinsics = {"fx": created.fx, "fy": created.fy, "cx": created.cx, "cy": created.cy}
-        self.observation_space = spaces.observation_space(created.options)
-        self.action_space = spaces.action_space(info)
-        self.server_time_s = 0.0
-        self._checked = False
-        self._closed = False
+        self.observation_space = self.pool.single_observation_space
+        self.action_space = self.pool.single_action_space
+        self.metadata = {**type(self).metadata, "render_fps": self.pool.metadata["render_fps"]}
+
+    # The pool's facts, under the names the single env has always had.
+    @property
+    def client(self) -> Client:
+        return self.pool.client
+
+    @property
+    def pool_id(self) -> str:
+        return self.pool.pool_id
+
+    @property
+    def pool_options(self):
+        return self.pool.pool_options
+
+    @property
+    def intrinsics(self) -> dict[str, float]:
+        return self.pool.intrinsics
+
+    @property
+    def render_kinds(self) -> tuple[str, ...]:
+        return self.pool.render_kinds
+
+    @property
+    def server_time_s(self) -> float:
+        """Seconds the server spent on the last reply."""
+        return self.pool.server_time_s
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         scene = seed if seed is not None else int(self.np_random.integers(SCENE_SEEDS))
-        batch = self.client.reset(self.pool_id, seeds=[scene])
-        return self._obs(batch), self._info(batch)
+        obs, info = self.pool.reset(seed=[scene])
+        return _row(obs), _single_info(info)
 
     def step(self, action: np.ndarray, grasp: bool = False):
         """One control step; ``grasp`` asks the env to grasp now."""
         actions = np.asarray(action, dtype=np.float32).reshape(1, 6)
-        batch = self.client.step(self.pool_id, actions, np.array([grasp]) if grasp else None)
-        terminated, truncated = ends(batch)
-        reward = float(batch.info["reward"][0])
-        return self._obs(batch), reward, bool(terminated[0]), bool(truncated[0]), self._info(batch)
+        obs, reward, terminated, truncated, info = self.pool.step(
+            actions, np.array([grasp]) if grasp else None
+        )
+        return (
+            _row(obs),
+            float(reward[0]),
+            bool(terminated[0]),
+            bool(truncated[0]),
+            _single_info(info),
+        )
 
     def render(self) -> np.ndarray | None:
         """uint8 (H, W, 3): the ``render_kinds`` side by side (default the wrist camera)."""
-        if self.render_mode is None:
-            return None
-        images = self.client.render(self.pool_id, kinds=self.render_kinds)
-        return side_by_side([(kind, images[kind][0]) for kind in self.render_kinds])
+        pictures = self.pool.render()
+        return None if pictures is None else pictures[0]
 
     def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self.client.close_pool(self.pool_id)
-        except Exception:
-            pass  # the server may already be gone, or have closed the idle pool
-        self.client.close()
+        # Idempotent, and safe on an env whose construction failed before its pool existed.
+        pool = self.__dict__.get("pool")
+        if pool is not None:
+            pool.close()
 
-    def _obs(self, batch: Batch) -> dict[str, np.ndarray]:
-        self.server_time_s = batch.server_time_s
-        if not self._checked:
-            spaces.check_batch(self.observation_space, batch, 1)
-            self._checked = True
-        obs = {
-            "points": batch.points[0],
-            "joints": batch.joints[0],
-            "remaining": batch.remaining[0:1].reshape(()),
-        }
-        obs.update({kind: image[0] for kind, image in batch.images.items()})
-        if batch.groups is not None:
-            obs["groups"] = batch.groups[0]
-        return obs
 
-    @staticmethod
-    def _info(batch: Batch) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for key in SINGLE_INFO:
-            value = batch.info[INFO_FIELDS[key]][0]
-            out[key] = value.item() if np.ndim(value) == 0 else value
-        return out
+def _row(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {name: value[0] for name, value in obs.items()}
+
+
+def _single_info(info: dict[str, np.ndarray]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key in SINGLE_INFO:
+        value = info[key][0]
+        out[key] = value.item() if np.ndim(value) == 0 else value
+    return out

@@ -1,13 +1,15 @@
 """``HcgVectorEnv``: a ``gymnasium.vector.VectorEnv`` over one pool of a server.
 
 Observation (dict): ``points`` float32 (B, P, 4) in each env's ``ee`` frame with a mask channel
-(0 target, 1 obstacle), ``joints`` float32 (B, 9), ``remaining`` uint32 (B,); plus the images
+(0 target, 1 obstacle), ``joints`` float32 (B, 9), ``remaining`` uint32 (B, 1) (steps left
+in the episode; (B,) before 0.4.0); plus the images
 named by the ``images`` option (``rgb``/``overview`` uint8 (B, H, W, 3), ``depth`` float32
 (B, H, W) in metres, ``labels`` uint8 (B, H, W)); with the ``grouping`` option, ``groups``
 uint16 (B, G), the PointNet++ groups of each env's points (docs/envs.md#grouping). Action: float32
 (B, 6) ``[dx, dy, dz, rx, ry, rz]`` in the current ``ee`` frame, clipped by the server to the
-declared bounds. Spaces come from the pool's options and the server's info
-(``hcg.envs.spaces``); ``info`` holds per-env arrays with ``_key`` masks (``hcg.envs.info``).
+declared bounds. Spaces come from the pool's options and the server's info, joint ranges
+included (``hcg.envs.spaces``); ``metadata["render_fps"]`` from the server's control period
+(``spaces.render_fps``). ``info`` holds per-env arrays with ``_key`` masks (``hcg.envs.info``).
 Autoreset follows gymnasium's next-step mode: the step after an env's episode ends resets it
 (that env's action is ignored, reward 0, ``info["was_reset"]`` true). gymnasium's vector
 wrappers (``RecordEpisodeStatistics``, ``DictInfoToList``, ``RecordVideo``, observation
@@ -37,10 +39,9 @@ from hcg.images import side_by_side
 __all__ = ["DEFAULT_ADDRESS", "INFO_KEYS", "RENDER_FPS", "HcgVectorEnv", "make_vec"]
 
 DEFAULT_ADDRESS = "127.0.0.1:50051"  # where `hcg-server serve` listens by default
-# Frames per second of videos: one frame per control step (0.15 s, a period the proto does not
-# carry) played at 0.125 s, 1.2 x real time. A power of two: moviepy, which gymnasium's
-# RecordVideo writes with, counts int(frames * (1 / fps) * fps) frames and drops the last one
-# when 1 / fps is inexact (at 7 fps, 6 frames became 5).
+# Frames per second of videos at the default control period (0.15 s), and against a server
+# older than 0.4.0, which does not report its period: an env's own metadata["render_fps"]
+# comes from its server (spaces.render_fps, which says why a power of two).
 RENDER_FPS = 8
 
 
@@ -50,6 +51,9 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         "render_fps": RENDER_FPS,
         "autoreset_mode": AutoresetMode.NEXT_STEP,
     }
+    # A pool without autoreset (auto_reset=False) only for the single env's view (HcgEnv),
+    # which resets its one env itself; the vector API's next-step autoreset needs it on.
+    _manual_reset = False
 
     def __init__(
         self,
@@ -72,7 +76,7 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         if isinstance(render_kinds, str) or not render_kinds:
             raise ValueError(f"render_kinds must be a non-empty tuple, got {render_kinds!r}")
         options.setdefault("auto_reset", True)
-        if not options["auto_reset"]:
+        if not options["auto_reset"] and not self._manual_reset:
             raise ValueError("HcgVectorEnv needs auto_reset=True; use hcg.Client for manual resets")
         self.client = Client(
             address, token=token, tls_root_cert=tls_root_cert, deadline_s=deadline_s
@@ -97,8 +101,9 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         self.batch_size = created.batch_size or self.num_envs
         self.in_flight = 0
         self.image_kinds = spaces.image_kinds(created.options)
-        self.single_observation_space = spaces.observation_space(created.options)
+        self.single_observation_space = spaces.observation_space(created.options, info)
         self.single_action_space = spaces.action_space(info)
+        self.metadata = {**type(self).metadata, "render_fps": spaces.render_fps(info, RENDER_FPS)}
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         # Seconds the server spent on the last reply's batch (simulation, rendering, packing).
@@ -236,7 +241,7 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         if not self._checked:
             spaces.check_batch(self.single_observation_space, batch, rows or self.num_envs)
             self._checked = True
-        obs = {"points": batch.points, "joints": batch.joints, "remaining": batch.remaining}
+        obs = {"points": batch.points, "joints": batch.joints, "remaining": spaces.remaining(batch)}
         obs.update(batch.images)
         if batch.groups is not None:
             obs["groups"] = batch.groups

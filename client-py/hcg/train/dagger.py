@@ -238,7 +238,7 @@ def run_labelled(
                     {
                         "points": np.array(before["points"][i]),
                         "joints": np.array(before["joints"][i]),
-                        "remaining": int(before["remaining"][i]),
+                        "remaining": int(before["remaining"][i, 0]),
                         "executed_action": actions[i].copy(),
                         "perturbed": False,
                         "reward": float(reward[i]),

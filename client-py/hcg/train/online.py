@@ -306,13 +306,13 @@ class Acting:
                 {
                     "points": obs["points"][i],
                     "joints": obs["joints"][i],
-                    "remaining": int(obs["remaining"][i]),
+                    "remaining": int(obs["remaining"][i, 0]),
                     "z": z[i],
                     "reward": float(reward[i]),
                     "done": float(done[i]),
                     "next_points": next_obs["points"][i],
                     "next_joints": next_obs["joints"][i],
-                    "next_remaining": int(next_obs["remaining"][i]),
+                    "next_remaining": int(next_obs["remaining"][i, 0]),
                     "switched": bool(switched[i]),
                 }
             )

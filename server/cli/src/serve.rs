@@ -246,6 +246,9 @@ pub fn run(defaults: EnvConfig, args: ServeArgs) -> Result<()> {
         .panic_handler(|_| tracing::error!("a simulation job panicked"))
         .build()
         .context("building the simulation thread pool")?;
+    // The robot as the envs build it, compiled once: GetServerInfo reports its joint ranges.
+    let joint_ranges = hcg_core::robot::robot_joint_ranges(&defaults, &hcg_core::deps_dir())
+        .context("compiling the robot's model for its joint ranges")?;
     let live = Arc::new(LivePools::default());
     let registry = Arc::new(Registry::new(args.limits.clone()));
     let runner = PoolRunner::new(
@@ -258,6 +261,7 @@ pub fn run(defaults: EnvConfig, args: ServeArgs) -> Result<()> {
         registry,
         runner,
         defaults,
+        joint_ranges,
     });
     // The async runtime only moves bytes; two threads keep it off the simulation's cores.
     let runtime = tokio::runtime::Builder::new_multi_thread()

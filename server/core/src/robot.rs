@@ -6,14 +6,69 @@ use mujoco_rs::mujoco_c::{mj_comPos, mj_jacBody, mj_kinematics};
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::MjtObjBase as mjtObj;
 use mujoco_rs::wrappers::mj_model::traits::ModelType;
+use std::path::Path;
+
 use nalgebra::{Isometry3, Matrix6, SMatrix, Translation3, UnitQuaternion, Vector3, Vector6};
 
+use crate::config::EnvConfig;
 use crate::error::CoreError;
 use crate::hand::FINGER_OPEN_M;
+use crate::mjcf::scene_xml;
 
 pub const ARM_JOINTS: usize = 7;
 /// The method's default arm pose (radians); fingers open (`hand::FINGER_OPEN_M`).
 pub const HOME_Q: [f64; ARM_JOINTS] = [0.0, -1.285, 0.0, -2.356, 0.0, 1.571, 0.785];
+
+/// The joints an observation reports (`Env::joints`): the arm's seven, then the left and right
+/// finger.
+pub const OBSERVED_JOINTS: usize = ARM_JOINTS + 2;
+const OBSERVED_JOINT_NAMES: [&str; OBSERVED_JOINTS] = [
+    "joint1",
+    "joint2",
+    "joint3",
+    "joint4",
+    "joint5",
+    "joint6",
+    "joint7",
+    "finger_left",
+    "finger_right",
+];
+
+/// `[lower, upper]` of each observed joint as `model` limits it, in the observation's order and
+/// units (radians for the arm, metres for the fingers); a joint the model leaves unlimited
+/// spans `(-inf, inf)`. MuJoCo's limits are soft: a joint pushed against one passes it by a
+/// little.
+pub fn observed_joint_ranges(model: &MjModel) -> Result<[[f64; 2]; OBSERVED_JOINTS], CoreError> {
+    let mut out = [[f64::NEG_INFINITY, f64::INFINITY]; OBSERVED_JOINTS];
+    for (range, name) in out.iter_mut().zip(OBSERVED_JOINT_NAMES) {
+        let jid =
+            model
+                .name_to_id(mjtObj::mjOBJ_JOINT, name)
+                .ok_or_else(|| CoreError::Compile {
+                    seed: 0,
+                    message: format!("robot part {name} not in the model"),
+                })?;
+        if model.jnt_limited()[jid] {
+            *range = model.jnt_range()[jid];
+        }
+    }
+    Ok(out)
+}
+
+/// The observed joints' ranges (`observed_joint_ranges`) of the robot an env of `cfg` builds:
+/// the scene's MJCF without objects, compiled.
+pub fn robot_joint_ranges(
+    cfg: &EnvConfig,
+    deps_dir: &Path,
+) -> Result<[[f64; 2]; OBSERVED_JOINTS], CoreError> {
+    let model = MjModel::from_xml_string(&scene_xml(cfg, deps_dir, &[])).map_err(|e| {
+        CoreError::Compile {
+            seed: 0,
+            message: e.to_string(),
+        }
+    })?;
+    observed_joint_ranges(&model)
+}
 
 /// Robot indices of one compiled model.
 #[derive(Clone, Debug)]

@@ -130,3 +130,34 @@ fn non_finite_actions_are_refused_and_change_nothing() {
     assert_eq!(env.steps_taken(), 0);
     env.step(&[0.0; 6], false).unwrap();
 }
+
+#[test]
+fn joint_ranges_are_the_compiled_robots_and_hold_the_start_pose() {
+    use hcg_core::hand::FINGER_OPEN_M;
+    use hcg_core::robot::{HOME_Q, robot_joint_ranges};
+
+    let cfg = EnvConfig::default();
+    let ranges = robot_joint_ranges(&cfg, &hcg_core::deps_dir()).expect("robot compiles");
+    // assets/mjcf/panda.xml: joint 4's range is all negative, the fingers travel 0..open.
+    assert_eq!(ranges[3], [-3.0718, -0.0698]);
+    assert_eq!(ranges[7], [0.0, FINGER_OPEN_M]);
+    assert_eq!(ranges[8], [0.0, FINGER_OPEN_M]);
+    for (j, &[lo, hi]) in ranges.iter().enumerate() {
+        assert!(lo.is_finite() && hi.is_finite() && lo < hi, "joint {j}: {lo}..{hi}");
+    }
+    for j in 0..7 {
+        assert!((ranges[j][0]..=ranges[j][1]).contains(&HOME_Q[j]), "home of joint {j}");
+    }
+    // A reset's observation (the start pose, fingers open) lies within them.
+    let mut env = env_with(cfg);
+    for seed in [1, 2, 3] {
+        env.reset(seed).unwrap();
+        for (j, &q) in env.joints().iter().enumerate() {
+            let [lo, hi] = ranges[j];
+            assert!(
+                (lo as f32..=hi as f32).contains(&q),
+                "seed {seed}, joint {j}: {q} outside {lo}..{hi}"
+            );
+        }
+    }
+}

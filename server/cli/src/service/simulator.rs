@@ -11,6 +11,7 @@ use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
 
+use hcg_core::env::JOINT_DIMS;
 use hcg_core::expert::plan_pool;
 use hcg_core::{Env, EnvConfig};
 use tokio::sync::mpsc;
@@ -40,6 +41,9 @@ pub struct SimulatorService {
     /// Runs, builds and frees the pools of `registry`.
     pub runner: PoolRunner,
     pub defaults: EnvConfig,
+    /// `[lower, upper]` of each observed joint in the model the envs are built from
+    /// (`hcg_core::robot::robot_joint_ranges`, compiled once at start-up).
+    pub joint_ranges: [[f64; 2]; JOINT_DIMS],
 }
 
 fn caller<T>(req: &Request<T>) -> Option<ConnectionId> {
@@ -179,6 +183,10 @@ impl SimulatorRpc for Arc<SimulatorService> {
             memory_in_use_mb: mb(usage.bytes),
             hand: Some(hand_geometry()),
             capabilities: CAPABILITIES.iter().map(|&c| c.into()).collect(),
+            joint_lower: self.joint_ranges.iter().map(|r| r[0]).collect(),
+            joint_upper: self.joint_ranges.iter().map(|r| r[1]).collect(),
+            // Every pool steps at the defaults' period (no pool option changes it).
+            control_period_s: self.defaults.control_dt_s,
         }))
     }
 

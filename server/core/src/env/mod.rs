@@ -58,8 +58,8 @@ pub fn check_action(env: usize, action: &[f32; 6]) -> Result<(), CoreError> {
     }
 }
 
-/// Number of joint values in an observation: 7 arm + 2 fingers.
-pub const JOINT_DIMS: usize = 9;
+/// Number of joint values in an observation: 7 arm + 2 fingers (`robot::OBSERVED_JOINTS`).
+pub const JOINT_DIMS: usize = crate::robot::OBSERVED_JOINTS;
 
 /// Where an env writes its observation: `num_points` x (x, y, z, mask) points in the `ee`
 /// frame and `JOINT_DIMS` joint values. A pool hands out slices of its batch.
