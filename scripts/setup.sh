@@ -92,7 +92,8 @@ fi
 # The Python client: a venv with uv (which caches wheels, unlike pip here), the `hcg` package
 # editable with its pinned dependencies and every extra: `train` (torch's CUDA build with its
 # nvidia libraries: about 5.2 GB to download the first time), `video` (imageio, its ffmpeg,
-# moviepy), `export` (h5py), `ray` (Ray Core, for hcg.distributed and its tests), `test`,
+# moviepy), `export` (h5py), `ray` (Ray Core, for hcg.distributed and its tests), `test`
+# (pytest, Stable-Baselines3 for tests/test_sb3.py, grpcio-tools for the released-client test),
 # `docs` (mkdocs, for the docs site).
 # Redone when the package's metadata or the proto change.
 PY_STAMP="$ROOT/.venv/.hcg-stamp"

@@ -9,8 +9,8 @@ Bounds (docs/envs.md#spaces):
 - ``joints``: the simulated model's joint ranges (``GetServerInfoResponse.joint_lower`` /
   ``joint_upper``, since server 0.4.0) widened by ``JOINT_SLACK``: MuJoCo's limits are soft,
   so a joint pushed against one is observed past it (the arm by up to 0.125 rad and the
-  fingers by up to 17 mm over 12,800 steps of full-scale random actions; the open fingers sit
-  a hair past 0.04 m in most steps). Against an older server, which reports no ranges, the
+  fingers by up to 17 mm over 12,800 steps of full-scale random actions; the fingers sit a
+  hair past theirs in most steps). Against an older server, which reports no ranges, the
   joints are unbounded (with a warning).
 - ``points`` x, y, z: unbounded. The cloud keeps points seen from earlier hand poses and
   re-expresses them in the current ``ee`` frame, so the camera's far plane bounds no point, and
