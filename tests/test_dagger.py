@@ -131,7 +131,7 @@ def replay_and_compare(address, config, kind, episode, executed, **corridor) -> 
         obs, info = env.reset(seed=[int(episode["scene_seed"])])
         for t, (action, grasp) in enumerate(executed):
             plan = env.expert_plan(time_budget_s=BUDGET_S, **corridor)[0]
-            here = int(obs["remaining"][0])
+            here = int(obs["remaining"][0, 0])
             if compared < stored and here == int(episode["remaining"][compared]):
                 np.testing.assert_array_equal(obs["points"][0], episode["points"][compared])
                 assert plan["found"], (t, plan["failure"])

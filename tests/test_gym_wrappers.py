@@ -8,6 +8,7 @@ import warnings
 
 import gymnasium as gym
 import numpy as np
+import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.wrappers import vector as wrappers
 
@@ -221,3 +222,22 @@ def test_unstable_is_a_truncation_and_the_task_outcomes_terminate():
     terminated, truncated = ends(batch)
     assert terminated.tolist() == [False, True, True, True, True, False, False]
     assert truncated.tolist() == [False, False, False, False, False, True, True]
+
+
+def test_spaces_of_a_server_older_than_the_joint_ranges():
+    """A 0.3.0 server sends no joint ranges and no control period: the joints are unbounded,
+    with a warning that says so, and videos play at 8 fps; a server's period picks the power
+    of two nearest its rate."""
+    from hcg.envs import spaces
+
+    old = pb.GetServerInfoResponse(server_version="0.3.0")
+    with pytest.warns(UserWarning, match="no joint ranges"):
+        joints = spaces.joints_space(old)
+    assert not joints.is_bounded() and joints.shape == (9,)
+    assert spaces.render_fps(old, 8) == 8
+    periods = {0.15: 8, 0.1: 8, 0.05: 16, 0.25: 4, 1.0: 1, 5.0: 1}
+    for period, fps in periods.items():
+        assert spaces.render_fps(pb.GetServerInfoResponse(control_period_s=period), 8) == fps
+    new = pb.GetServerInfoResponse(joint_lower=[-1.0] * 9, joint_upper=[1.0] * 9)
+    bounded = spaces.joints_space(new)
+    np.testing.assert_allclose(bounded.high, 1.0 + spaces.JOINT_SLACK, rtol=1e-6)

@@ -299,8 +299,26 @@ def synthetic_obs(b: int, p: int = 128, seed: int = 0) -> dict:
     return {
         "points": points,
         "joints": rng.normal(0, 0.5, (b, 9)).astype(np.float32),
-        "remaining": np.full(b, 50, np.uint32),
+        "remaining": np.full((b, 1), 50, np.uint32),  # the env's (B, 1)
     }
+
+
+def test_the_agent_reads_remaining_as_the_env_and_as_datasets_hold_it():
+    """The env's ``remaining`` is (B, 1) since 0.4.0, datasets and replays keep (N,): the agent
+    (whose critic reads the remaining time when it picks a plan) acts the same on both, bit for
+    bit."""
+    config = load("cpu-small")
+    nets = seeded_networks(config.model_config(), 0).eval()
+    acted = []
+    for shape in ((2, 1), (2,)):
+        obs = synthetic_obs(2)
+        obs["remaining"] = np.array([50, 7], np.uint32).reshape(shape)
+        agent = Agent(nets, "hcg", config, 2, torch.device("cpu"), seed=1)
+        agent.reset(np.ones(2, bool))
+        actions, grasp = agent.act(obs, {}, env=None)
+        acted.append((actions, grasp, agent.z.clone()))
+    (a0, g0, z0), (a1, g1, z1) = acted
+    assert a0.tobytes() == a1.tobytes() and np.array_equal(g0, g1) and torch.equal(z0, z1)
 
 
 def test_agent_replans_every_k_steps_and_switches():
