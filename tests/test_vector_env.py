@@ -218,6 +218,9 @@ def test_cli_info(server):
     )
     assert out.returncode == 0, out.stderr
     assert "3.17.0" in out.stdout and "hcg.v1" in out.stdout
+    # The joint ranges of assets/mjcf/panda.xml as the server compiled them, and the period.
+    assert "0.15 s per step" in out.stdout
+    assert "-3.0718..-0.0698" in out.stdout and "fingers 0..0.04, 0..0.04 m" in out.stdout
 
 
 def test_cli_render_writes_pngs(server, tmp_path):

@@ -56,12 +56,27 @@ def cmd_info(args: argparse.Namespace) -> None:
         ("action bounds", f"+-{info.max_translation_m:g} m, +-{info.max_rotation_rad:.4f} rad"),
         ("image kinds", ", ".join(info.image_kinds)),
         ("capabilities", ", ".join(info.capabilities) or "none (a server before 0.3.0)"),
+        (
+            "control period",
+            f"{info.control_period_s:g} s per step"
+            if info.control_period_s > 0
+            else "not reported (a server before 0.4.0)",
+        ),
+        ("joint ranges", joint_ranges(info)),
     ]
     rows += hand_rows(HandGeometry.from_proto(info.hand) if info.HasField("hand") else None)
     width = max(len(k) for k, _ in rows)
     print(f"HCG server at {args.address}")
     for k, v in rows:
         print(f"  {k:<{width}}  {v}")
+
+
+def joint_ranges(info: pb.GetServerInfoResponse) -> str:
+    """The 7 arm joints' ranges in rad, then the fingers' in m."""
+    if len(info.joint_lower) != 9 or len(info.joint_upper) != 9:
+        return "not reported (a server before 0.4.0)"
+    pairs = [f"{lo:g}..{hi:g}" for lo, hi in zip(info.joint_lower, info.joint_upper, strict=True)]
+    return f"arm {', '.join(pairs[:7])} rad; fingers {', '.join(pairs[7:])} m"
 
 
 def _m(v: tuple[float, ...]) -> str:

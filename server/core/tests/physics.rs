@@ -143,10 +143,16 @@ fn joint_ranges_are_the_compiled_robots_and_hold_the_start_pose() {
     assert_eq!(ranges[7], [0.0, FINGER_OPEN_M]);
     assert_eq!(ranges[8], [0.0, FINGER_OPEN_M]);
     for (j, &[lo, hi]) in ranges.iter().enumerate() {
-        assert!(lo.is_finite() && hi.is_finite() && lo < hi, "joint {j}: {lo}..{hi}");
+        assert!(
+            lo.is_finite() && hi.is_finite() && lo < hi,
+            "joint {j}: {lo}..{hi}"
+        );
     }
     for j in 0..7 {
-        assert!((ranges[j][0]..=ranges[j][1]).contains(&HOME_Q[j]), "home of joint {j}");
+        assert!(
+            (ranges[j][0]..=ranges[j][1]).contains(&HOME_Q[j]),
+            "home of joint {j}"
+        );
     }
     // A reset's observation (the start pose, fingers open) lies within them.
     let mut env = env_with(cfg);
