@@ -102,7 +102,8 @@ fi
 # editable with its pinned dependencies and every extra: `train` (torch's CUDA build with its
 # nvidia libraries: about 5.2 GB to download the first time), `video` (imageio, its ffmpeg,
 # moviepy), `export` (h5py, pyarrow), `ray` (Ray Core, for hcg.distributed and its tests),
-# `test`, `docs` (mkdocs, for the docs site).
+# `test` (pytest, Stable-Baselines3 for tests/test_sb3.py, grpcio-tools for the
+# released-client test), `docs` (mkdocs, for the docs site).
 # Redone when the package's metadata or the proto change.
 PY_STAMP="$ROOT/.venv/.hcg-stamp"
 py_inputs=$(cat "$ROOT/client-py/pyproject.toml" "$ROOT/client-py/setup.py" "$ROOT"/proto/hcg/v1/*.proto \

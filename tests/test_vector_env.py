@@ -44,7 +44,7 @@ def test_reset_and_step_shapes_dtypes_and_spaces(server):
         obs, info = env.reset()
         assert obs["points"].shape == (3, 1024, 4) and obs["points"].dtype == np.float32
         assert obs["joints"].shape == (3, 9) and obs["joints"].dtype == np.float32
-        assert obs["remaining"].shape == (3,) and obs["remaining"].dtype == np.uint32
+        assert obs["remaining"].shape == (3, 1) and obs["remaining"].dtype == np.uint32
         assert env.observation_space.contains(obs)
         assert env.single_action_space.shape == (6,)
         assert np.isclose(env.single_action_space.high[0], 0.1)
@@ -218,6 +218,9 @@ def test_cli_info(server):
     )
     assert out.returncode == 0, out.stderr
     assert "3.17.0" in out.stdout and "hcg.v1" in out.stdout
+    # The joint ranges of assets/mjcf/panda.xml as the server compiled them, and the period.
+    assert "0.15 s per step" in out.stdout
+    assert "-3.0718..-0.0698" in out.stdout and "fingers 0..0.04, 0..0.04 m" in out.stdout
 
 
 def test_cli_render_writes_pngs(server, tmp_path):
