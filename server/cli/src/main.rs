@@ -109,9 +109,19 @@ enum Command {
         envs: usize,
         #[arg(long, default_value_t = 0)]
         threads: usize,
-        /// Wall-clock budget of one plan, seconds.
-        #[arg(long, default_value_t = 1.0)]
-        budget_s: f64,
+        /// Wall-clock budget of one plan, seconds (alone: the wall-clock planner; with
+        /// --planning-iterations, both bound the plan). Default: neither, the count.
+        #[arg(long)]
+        budget_s: Option<f64>,
+        /// CHOMP iterations one plan may spend, summed over its goals (default: the server's
+        /// default budget, the iteration-bounded planner).
+        #[arg(long)]
+        planning_iterations: Option<usize>,
+        /// Play every row with the wall-clock planner (--budget-s, default 1 s) and with the
+        /// iteration-bounded one (--planning-iterations, default the default) on the same
+        /// scenes, and print them side by side: plan found, success, plan time per plan.
+        #[arg(long)]
+        compare: bool,
         /// DART perturbation chance per step (0: the expert alone); perturbed steps replan.
         #[arg(long, default_value_t = 0.0)]
         perturb: f64,
@@ -246,6 +256,8 @@ fn main() -> Result<()> {
             envs,
             threads,
             budget_s,
+            planning_iterations,
+            compare,
             perturb,
             verbose,
         } => expert_eval::run(
@@ -260,12 +272,13 @@ fn main() -> Result<()> {
             seed,
             counts,
             hcg_core::expert::rollout::RolloutParams {
-                planner: hcg_core::expert::planner::PlannerParams {
-                    time_budget_s: budget_s,
-                    ..Default::default()
-                },
                 perturb_probability: perturb,
                 ..Default::default()
+            },
+            expert_eval::Budgets {
+                time_s: budget_s,
+                iterations: planning_iterations,
+                compare,
             },
             verbose,
         ),

@@ -1,22 +1,116 @@
 //! The expert on real scenes: plans are collision-free under MuJoCo's own contacts, end at the
-//! chosen grasp, are the same for the same seed, go on (not back) from the approach, and
-//! executing one closed-loop grasps.
+//! chosen grasp, are the same for the same seed (bit for bit under the iteration budget, run
+//! after run and whatever the thread count), go on (not back) from the approach, and executing
+//! one closed-loop grasps.
 
-use hcg_core::expert::plan_env;
-use hcg_core::expert::planner::{ExpertCache, Plan, PlannerParams, densify};
+use hcg_core::expert::params::DEFAULT_PLANNING_ITERATIONS;
+use hcg_core::expert::planner::{ExpertCache, Plan, PlanFailure, PlannerParams, densify};
 use hcg_core::expert::rollout::{RolloutParams, run_rollouts};
+use hcg_core::expert::{plan_env, plan_pool};
 use hcg_core::hand::FINGER_OPEN_M;
 use hcg_core::pool::{EnvPool, PoolConfig};
 use hcg_core::robot::{RobotIds, delta_between};
 use hcg_core::{Env, EnvConfig, Termination};
 use nalgebra::Vector3;
 
-/// The planner's parameters with a wall-clock budget no loaded machine runs out of: the
-/// plans (and so these tests) then depend on the seed only, never on the machine's speed.
+/// The planner's default parameters: an iteration budget, no clock, so the plans (and these
+/// tests) depend on the seed only, never on the machine's speed or load.
 fn params() -> PlannerParams {
-    PlannerParams {
-        time_budget_s: 120.0,
-        ..PlannerParams::default()
+    let p = PlannerParams::default();
+    assert_eq!(
+        p.time_budget_s, None,
+        "the default planner must not read the clock"
+    );
+    p
+}
+
+/// A plan as bits: every number of its path, actions and grasp, its counts; or its failure.
+type PlanBits = Result<(Vec<u64>, usize, usize), PlanFailure>;
+
+fn plan_bits(plan: Result<Plan, PlanFailure>) -> PlanBits {
+    plan.map(|p| {
+        let mut bits: Vec<u64> = p.joint_path.iter().flatten().map(|v| v.to_bits()).collect();
+        bits.extend(p.actions.iter().flatten().map(|v| v.to_bits()));
+        bits.extend(
+            p.world_from_grasp
+                .to_homogeneous()
+                .iter()
+                .map(|v| v.to_bits()),
+        );
+        (bits, p.chomp_iterations, p.goals_tried)
+    })
+}
+
+/// The plans of a `threads`-thread pool for the scenes `seeds`, four envs at a time.
+fn pool_plans(threads: usize, seeds: &[u64], params: &PlannerParams) -> Vec<PlanBits> {
+    let cfg = PoolConfig {
+        num_envs: 4,
+        threads,
+        seed: 0,
+        auto_reset: false,
+        env: EnvConfig {
+            min_obstacles: 5,
+            max_obstacles: 7,
+            num_points: 256,
+            max_target_points: 64,
+            ..Default::default()
+        },
+    };
+    let mut pool = EnvPool::new(cfg, &hcg_core::deps_dir()).unwrap();
+    let cache = ExpertCache::default();
+    let mut out = Vec::new();
+    for wave in seeds.chunks(4) {
+        let ids: Vec<usize> = (0..wave.len()).collect();
+        pool.reset(&ids, Some(wave)).unwrap();
+        let plans = plan_pool(&mut pool, &ids, &cache, params).unwrap();
+        out.extend(plans.into_iter().map(plan_bits));
+    }
+    out
+}
+
+#[test]
+fn iteration_bounded_plans_are_bit_identical_across_runs_and_threads() {
+    let seeds: Vec<u64> = (300..312).collect();
+    // The default budget, and one so small that it binds (a goal whose CHOMP needs more than a
+    // few iterations is cut short, and the search ends with it).
+    for budget in [DEFAULT_PLANNING_ITERATIONS, 3] {
+        let params = PlannerParams {
+            planning_iterations: Some(budget),
+            ..params()
+        };
+        let reference = pool_plans(1, &seeds, &params);
+        for threads in [2, 4, 1] {
+            let again = pool_plans(threads, &seeds, &params);
+            for (k, (a, b)) in reference.iter().zip(&again).enumerate() {
+                assert_eq!(
+                    a, b,
+                    "budget {budget}, seed {}: {threads} threads planned otherwise than 1",
+                    seeds[k]
+                );
+            }
+        }
+        let found = reference.iter().filter(|p| p.is_ok()).count();
+        assert!(
+            found >= 6,
+            "budget {budget}: only {found} of 12 scenes planned"
+        );
+        let spent = reference
+            .iter()
+            .filter_map(|p| p.as_ref().ok())
+            .map(|p| p.1)
+            .max()
+            .unwrap();
+        assert!(
+            spent <= budget,
+            "a plan spent {spent} of {budget} iterations"
+        );
+        if budget == 3 {
+            let bound = reference.iter().any(|p| match p {
+                Ok((_, spent, _)) => *spent == budget,
+                Err(e) => matches!(e, PlanFailure::OutOfIterations { .. }),
+            });
+            assert!(bound, "the 3-iteration budget never bound on these scenes");
+        }
     }
 }
 

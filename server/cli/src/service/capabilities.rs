@@ -10,6 +10,9 @@ pub const CAPABILITIES: &[&str] = &[
     "async_step",
     // PoolOptions.grouping: PointNet++ grouping indices with every observation (groups).
     "grouping",
+    // PlanRequest / RolloutRequest.planning_iterations: the expert's iteration-bounded
+    // planner (the default), GetServerInfoResponse.planning_iterations its default budget.
+    "planning_iterations",
 ];
 
 #[cfg(test)]

@@ -11,8 +11,13 @@ use super::error::ServiceError;
 use super::proto;
 use super::tensor::{self, matrix};
 
-/// The planner's settings for a request's optional time budget.
-pub fn planner_params(time_budget_s: Option<f64>) -> Result<PlannerParams, ServiceError> {
+/// The planner's settings for a request's optional budgets: neither set, the default count of
+/// CHOMP iterations; `time_budget_s` alone, the wall clock alone (the planner before 0.4.0);
+/// `planning_iterations` alone, that count; both, both bound the plan.
+pub fn planner_params(
+    time_budget_s: Option<f64>,
+    planning_iterations: Option<u32>,
+) -> Result<PlannerParams, ServiceError> {
     let mut p = PlannerParams::default();
     if let Some(t) = time_budget_s {
         if !(t.is_finite() && t > 0.0 && t <= 60.0) {
@@ -21,14 +26,31 @@ pub fn planner_params(time_budget_s: Option<f64>) -> Result<PlannerParams, Servi
                 format!("{t} is not in (0, 60] seconds"),
             ));
         }
-        p.time_budget_s = t;
+        p.time_budget_s = Some(t);
+        p.planning_iterations = None;
+    }
+    if let Some(n) = planning_iterations {
+        // The whole search (every goal optimised in full) is the most a plan can spend: about
+        // 2 s on an idle core, so no validated request holds a worker for long.
+        let max = p.max_planning_iterations();
+        if n == 0 || n as usize > max {
+            return Err(ServiceError::invalid(
+                "planning_iterations",
+                format!(
+                    "{n} is not in [1, {max}] CHOMP iterations ({} goals of {} at most: the \
+                     whole search)",
+                    p.max_goals, p.chomp.max_iterations
+                ),
+            ));
+        }
+        p.planning_iterations = Some(n as usize);
     }
     Ok(p)
 }
 
-/// A Plan request's settings: its time budget and approach corridor.
+/// A Plan request's settings: its budgets and approach corridor.
 pub fn plan_params(req: &proto::PlanRequest) -> Result<PlannerParams, ServiceError> {
-    let mut p = planner_params(req.time_budget_s)?;
+    let mut p = planner_params(req.time_budget_s, req.planning_iterations)?;
     if let Some(rad) = req.approach_rad {
         p.approach_rad = within("approach_rad", rad, std::f64::consts::PI, " radians")?;
     }
@@ -76,7 +98,7 @@ pub fn rollout_params(
     max_rotation_rad: f64,
 ) -> Result<RolloutParams, ServiceError> {
     let mut p = RolloutParams {
-        planner: planner_params(req.time_budget_s)?,
+        planner: planner_params(req.time_budget_s, req.planning_iterations)?,
         perturb_probability: req.perturb_probability,
         noise_seed: req.noise_seed,
         ..Default::default()
@@ -194,6 +216,34 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_budgets_select_the_planner() {
+        let default = planner_params(None, None).unwrap();
+        assert_eq!(
+            (default.planning_iterations, default.time_budget_s),
+            (
+                Some(hcg_core::expert::params::DEFAULT_PLANNING_ITERATIONS),
+                None
+            )
+        );
+        let clock = planner_params(Some(0.5), None).unwrap();
+        assert_eq!(
+            (clock.planning_iterations, clock.time_budget_s),
+            (None, Some(0.5))
+        );
+        let both = planner_params(Some(0.5), Some(80)).unwrap();
+        assert_eq!(
+            (both.planning_iterations, both.time_budget_s),
+            (Some(80), Some(0.5))
+        );
+        let max = default.max_planning_iterations() as u32;
+        assert!(planner_params(None, Some(max)).is_ok());
+        for bad in [0, max + 1, u32::MAX] {
+            let e = planner_params(None, Some(bad)).unwrap_err();
+            assert!(e.to_string().contains("planning_iterations"), "{e}");
+        }
+    }
+
+    #[test]
     fn a_grasp_now_plan_encodes_as_empty_arrays() {
         let grasp = Isometry3::translation(0.5, 0.0, 0.1);
         let plan = Plan {
@@ -202,6 +252,7 @@ mod tests {
             actions: Vec::new(),
             world_from_grasp: grasp,
             planning_time_s: 0.01,
+            chomp_iterations: 0,
             goals: 1,
             goals_tried: 0,
         };

@@ -179,6 +179,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
             memory_in_use_mb: mb(usage.bytes),
             hand: Some(hand_geometry()),
             capabilities: CAPABILITIES.iter().map(|&c| c.into()).collect(),
+            planning_iterations: hcg_core::expert::params::DEFAULT_PLANNING_ITERATIONS as u32,
         }))
     }
 

@@ -4,10 +4,22 @@
 
 use super::chomp::ChompParams;
 
+/// The CHOMP iterations a plan may spend by default, summed over the goals it optimises: six
+/// goals optimised in full (40 iterations each), about what the former default, a 1 s wall
+/// clock, allowed on an idle 2-core machine (a goal's 40 iterations and its contact checks
+/// take 0.12-0.16 s there; docs/reports/expert.md, "Iteration-bounded planner"). A count, not
+/// the clock: the plan is a function of the state alone, on any machine under any load.
+pub const DEFAULT_PLANNING_ITERATIONS: usize = 240;
+
 #[derive(Clone, Debug)]
 pub struct PlannerParams {
-    /// Wall-clock budget of one plan.
-    pub time_budget_s: f64,
+    /// Most CHOMP iterations one plan spends, summed over the goals it optimises (the last goal
+    /// tried gets what is left); `None`: the whole search, `max_planning_iterations()`. The
+    /// default bound: counted, so plans depend on the state only.
+    pub planning_iterations: Option<usize>,
+    /// An optional wall-clock budget of one plan, checked between goals (IK and CHOMP); `None`:
+    /// no clock. Where it binds, the plan depends on the machine's speed and load.
+    pub time_budget_s: Option<f64>,
     /// Distance of the standoff pose behind the grasp, along the approach.
     pub standoff_m: f64,
     /// Most goals (grasp + standoff with IK) kept from the grasp set.
@@ -40,7 +52,8 @@ pub struct PlannerParams {
 impl Default for PlannerParams {
     fn default() -> Self {
         Self {
-            time_budget_s: 1.0,
+            planning_iterations: Some(DEFAULT_PLANNING_ITERATIONS),
+            time_budget_s: None,
             standoff_m: 0.08,
             max_goals: 12,
             chomp: ChompParams::default(),
@@ -55,6 +68,23 @@ impl Default for PlannerParams {
             approach_rad: 0.25,
             approach_lateral_m: 0.025,
             approach_along_m: 0.01,
+        }
+    }
+}
+
+impl PlannerParams {
+    /// The CHOMP iterations of the whole search: every goal (at most `max_goals`) optimised
+    /// in full. A larger `planning_iterations` changes nothing.
+    pub fn max_planning_iterations(&self) -> usize {
+        self.max_goals * self.chomp.max_iterations
+    }
+
+    /// The wall-clock planner of releases before 0.4.0: `time_budget_s` alone, no count.
+    pub fn wall_clock(time_budget_s: f64) -> Self {
+        Self {
+            planning_iterations: None,
+            time_budget_s: Some(time_budget_s),
+            ..Self::default()
         }
     }
 }

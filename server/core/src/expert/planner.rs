@@ -12,13 +12,17 @@
 //! `cache` (what plans share across scenes), `goal_set` (grasps placed in the scene, the hand
 //! near one), `waypoints` (joint paths to env steps), `scene_cost` (the obstacle cost CHOMP
 //! minimises).
+//!
+//! The search's work is bounded by a count (`PlannerParams.planning_iterations`: CHOMP
+//! iterations summed over the goals tried), so the same state gives the same plan on any
+//! machine; a wall-clock budget (`time_budget_s`) is an option, checked between goals.
 
 use std::time::{Duration, Instant};
 
 use nalgebra::Isometry3;
 
 use super::arm_model::{ArmSphere, SpheresAt};
-use super::chomp::{Q, optimise};
+use super::chomp::{ChompParams, Q, optimise};
 use super::goal_set::{Goal, Rejected, at_grasp, on_approach, scene_grasp};
 use super::scene_cost::SceneCost;
 use super::waypoints::{actions_along, approach_path, env_steps, straight_on};
@@ -46,6 +50,9 @@ pub struct Plan {
     pub actions: Vec<[f64; 6]>,
     pub world_from_grasp: Isometry3<f64>,
     pub planning_time_s: f64,
+    /// CHOMP iterations spent, summed over the goals optimised (what `planning_iterations`
+    /// bounds).
+    pub chomp_iterations: usize,
     /// Goals (reachable, collision-free grasps) found, and how many were optimised (1 and 0
     /// when the hand was at or on the approach of a grasp: no search).
     pub goals: usize,
@@ -71,6 +78,14 @@ pub enum PlanFailure {
     NoPath { goals: usize, tried: usize },
     #[error("the time budget ran out after {tried} of {goals} goals")]
     OutOfTime { goals: usize, tried: usize },
+    #[error(
+        "the iteration budget ({iterations} CHOMP iterations) ran out after {tried} of {goals} goals"
+    )]
+    OutOfIterations {
+        goals: usize,
+        tried: usize,
+        iterations: usize,
+    },
     #[error("the env has no scene")]
     NoScene,
     #[error("{0}")]
@@ -85,7 +100,10 @@ pub fn plan(
     params: &PlannerParams,
 ) -> Result<Plan, PlanFailure> {
     let started = Instant::now();
-    let deadline = started + Duration::from_secs_f64(params.time_budget_s);
+    let deadline = params
+        .time_budget_s
+        .map(|t| started + Duration::from_secs_f64(t));
+    let out_of_time = || deadline.is_some_and(|d| Instant::now() > d);
     let SceneState {
         scratch,
         qpos,
@@ -136,6 +154,7 @@ pub fn plan(
         world_from_hand,
         world_from_grasp: grasp,
         planning_time_s: started.elapsed().as_secs_f64(),
+        chomp_iterations: 0,
         goals: 1,
         goals_tried: 0,
     };
@@ -163,7 +182,7 @@ pub fn plan(
     let mut goals = Vec::new();
     let mut unreachable = 0;
     for (_, grasp, standoff) in &candidates {
-        if goals.len() >= params.max_goals || Instant::now() > deadline {
+        if goals.len() >= params.max_goals || out_of_time() {
             break;
         }
         let s = solve_ik(scratch, ids, &q_now, standoff, &ik);
@@ -200,14 +219,28 @@ pub fn plan(
 
     let spheres: &[ArmSphere] = cache.spheres(scratch.model(), ids);
     let mut tried = 0;
+    // CHOMP iterations left to spend: the last goal tried gets what remains of the budget.
+    let budget = params.planning_iterations.unwrap_or(usize::MAX);
+    let mut spent = 0;
     for goal in &goals {
-        if Instant::now() > deadline {
+        if out_of_time() {
             return Err(PlanFailure::OutOfTime {
                 goals: goals.len(),
                 tried,
             });
         }
+        if spent >= budget {
+            return Err(PlanFailure::OutOfIterations {
+                goals: goals.len(),
+                tried,
+                iterations: budget,
+            });
+        }
         tried += 1;
+        let chomp = ChompParams {
+            max_iterations: params.chomp.max_iterations.min(budget - spent),
+            ..params.chomp.clone()
+        };
         let mut cost = SceneCost {
             scratch,
             ids,
@@ -223,12 +256,13 @@ pub fn plan(
             &q_now,
             &goal.q_standoff,
             &ids.arm_range,
-            &params.chomp,
+            &chomp,
             &mut cost,
-            // A fixed iteration count keeps plans deterministic; the budget is checked between
-            // goals.
+            // Counted iterations keep plans deterministic; the clock, if any, is checked
+            // between goals.
             || true,
         );
+        spent += trajectory.iterations;
         let to_standoff = trajectory.waypoints;
         if first_contact(scratch, ids, body_class, &densify(&to_standoff, 0.02), true).is_some() {
             continue;
@@ -256,6 +290,7 @@ pub fn plan(
             world_from_hand,
             world_from_grasp: goal.grasp,
             planning_time_s: started.elapsed().as_secs_f64(),
+            chomp_iterations: spent,
             goals: goals.len(),
             goals_tried: tried,
         });

@@ -73,6 +73,25 @@ pub struct RolloutEpisode {
     pub termination: Option<Termination>,
     pub planning_time_s: f64,
     pub replans: u32,
+    /// Each plan found (the first, then every replan): its planning time and the CHOMP
+    /// iterations it spent, in order.
+    pub plans: Vec<PlanCost>,
+}
+
+/// What one plan cost: wall-clock seconds (the machine's) and CHOMP iterations (the state's).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PlanCost {
+    pub time_s: f64,
+    pub chomp_iterations: usize,
+}
+
+impl PlanCost {
+    fn of(plan: &Plan) -> Self {
+        Self {
+            time_s: plan.planning_time_s,
+            chomp_iterations: plan.chomp_iterations,
+        }
+    }
 }
 
 struct Active {
@@ -109,6 +128,7 @@ pub fn run_rollouts(
                         termination: None,
                         planning_time_s: plan.planning_time_s,
                         replans: 0,
+                        plans: vec![PlanCost::of(&plan)],
                     },
                     plan,
                     next: 0,
@@ -122,6 +142,7 @@ pub fn run_rollouts(
                         termination: None,
                         planning_time_s: 0.0,
                         replans: 0,
+                        plans: Vec::new(),
                     };
                     if !emit(failed) {
                         return Ok(());
@@ -227,6 +248,7 @@ pub fn run_rollouts(
                         Ok(plan) => {
                             a.episode.planning_time_s += plan.planning_time_s;
                             a.episode.replans += 1;
+                            a.episode.plans.push(PlanCost::of(&plan));
                             a.plan = plan;
                             a.next = 0;
                         }
