@@ -28,7 +28,8 @@ def run_story(
     timings_path = run / "timings.json"
     timings = json.loads(timings_path.read_text()) if timings_path.exists() else {}
     c = config.collect
-    rollout = {"perturb_probability": c.perturb, "noise_seed": config.seed, "time_budget_s": 1.0}
+    # No budget: the server's iteration-bounded expert, the same demonstrations on any machine.
+    rollout = {"perturb_probability": c.perturb, "noise_seed": config.seed}
 
     def stage(name: str, fn: Callable[[], object]) -> None:
         started = time.perf_counter()

@@ -25,7 +25,20 @@ def add_commands(sub) -> None:
     )
     p.add_argument("--perturb", type=float, default=0.0, help="DART: chance per step of noise")
     p.add_argument("--noise-seed", type=int, default=0)
-    p.add_argument("--budget", type=float, default=1.0, help="seconds per plan")
+    p.add_argument(
+        "--planning-iterations",
+        type=int,
+        default=None,
+        help="the expert's budget per plan in CHOMP iterations (default: the server's; "
+        "the same episodes on any machine under any load)",
+    )
+    p.add_argument(
+        "--budget",
+        type=float,
+        default=None,
+        help="a wall-clock budget per plan, seconds, instead (episodes then depend on the "
+        "machine's load where it binds); with --planning-iterations, both bound the plan",
+    )
     p.add_argument("--chunk", type=int, default=16, help="episodes per chunk file")
     p.add_argument("--timeout", type=float, default=5.0)
     add_ray_args(p, "seeds")
@@ -48,11 +61,11 @@ def cmd_collect(args: argparse.Namespace) -> None:
         "num_points": args.num_points,
         "max_target_points": args.max_target_points or min(1024, args.num_points // 4),
     }
-    rollout = {
-        "perturb_probability": args.perturb,
-        "noise_seed": args.noise_seed,
-        "time_budget_s": args.budget,
-    }
+    rollout = {"perturb_probability": args.perturb, "noise_seed": args.noise_seed}
+    if args.budget is not None:
+        rollout["time_budget_s"] = args.budget
+    if args.planning_iterations is not None:
+        rollout["planning_iterations"] = args.planning_iterations
     common = dict(scenes=args.scenes, seed=args.seed, options=options, rollout=rollout)
     if args.ray:
         # The ray extra, imported only for --ray (see hcg/cli/__init__.py).
@@ -80,7 +93,9 @@ def cmd_collect(args: argparse.Namespace) -> None:
     total = len(writer.index)
     steps = sum(e["steps"] for e in writer.index)
     ran = writer.this_run or "nothing to do"
-    print(f"{args.out}: {total} episodes ({steps} steps); this run: {ran}")
+    print(
+        f"{args.out}: {total} episodes ({steps} steps); planner {writer.planner}; this run: {ran}"
+    )
 
 
 def cmd_export(args: argparse.Namespace) -> None:

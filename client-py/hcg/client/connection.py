@@ -441,14 +441,26 @@ class Client:
         time_budget_s: float | None = None,
         approach_rad: float | None = None,
         approach_lateral_m: float | None = None,
+        planning_iterations: int | None = None,
     ) -> list[dict[str, Any]]:
         """The expert's plans from the envs' current states, one dict per env: ``found``,
         ``failure``, ``world_from_hand`` (K, 4, 4), ``joint_path`` (M, 7), ``actions`` (K, 6),
         ``world_from_grasp`` (4, 4), ``planning_time_s``, ``goals``. ``approach_rad`` and
         ``approach_lateral_m`` widen (or narrow) the corridor around a grasp's approach from
-        which the expert goes straight on to that grasp (None: the server's 0.25 rad, 2.5 cm)."""
+        which the expert goes straight on to that grasp (None: the server's 0.25 rad, 2.5 cm).
+
+        The budget: by default the server's count of CHOMP iterations (``planner_budget()``),
+        so the plans depend on the states alone; ``planning_iterations`` a count of one's own
+        (1 to 480, needs the server's ``planning_iterations`` capability); ``time_budget_s``
+        the wall clock instead (plans then depend on the machine's load where it binds); both:
+        both bound the plan."""
         return self.plan_async(
-            pool_id, env_ids, time_budget_s, approach_rad, approach_lateral_m
+            pool_id,
+            env_ids,
+            time_budget_s,
+            approach_rad,
+            approach_lateral_m,
+            planning_iterations=planning_iterations,
         ).result()
 
     def plan_async(
@@ -458,6 +470,7 @@ class Client:
         time_budget_s: float | None = None,
         approach_rad: float | None = None,
         approach_lateral_m: float | None = None,
+        planning_iterations: int | None = None,
     ) -> Pending:
         """``plan`` without waiting: the server plans while the caller goes on (the learner
         acting beside the expert's labelling); ``.result()`` waits for the plans."""
@@ -465,13 +478,26 @@ class Client:
             pool_id=pool_id,
             env_ids=[] if env_ids is None else [int(i) for i in env_ids],
         )
-        if time_budget_s is not None:
-            req.time_budget_s = time_budget_s
+        self._budget(req, time_budget_s, planning_iterations)
         if approach_rad is not None:
             req.approach_rad = approach_rad
         if approach_lateral_m is not None:
             req.approach_lateral_m = approach_lateral_m
         return Pending(self, "Plan", req, plan_dicts)
+
+    def planner_budget(self) -> dict[str, Any]:
+        """The budget the server's expert plans with when a request names none
+        (``default_planner``)."""
+        return default_planner(self._info if self._info is not None else self.info())
+
+    def _budget(self, req, time_budget_s: float | None, planning_iterations: int | None) -> None:
+        """Sets a Plan or Rollout request's budget fields; a count needs a server that knows
+        it (an older one would drop the field and plan by its clock)."""
+        if time_budget_s is not None:
+            req.time_budget_s = time_budget_s
+        if planning_iterations is not None:
+            self.require("planning_iterations")
+            req.planning_iterations = int(planning_iterations)
 
     def _future(self, method: str, request):
         deadline = self.deadline(method)
@@ -487,11 +513,13 @@ class Client:
         perturb_rotation_rad: float | None = None,
         noise_seed: int = 0,
         time_budget_s: float | None = None,
+        planning_iterations: int | None = None,
         **options: Any,
     ) -> Iterator[dict[str, Any]]:
         """Expert episodes on the seeded scenes, as they finish (not in seed order): dicts of
         per-step arrays (see ``RolloutResponse`` in the proto) plus ``scene_seed``,
-        ``termination`` (a name), ``failure``, ``replans``, ``planning_time_s``."""
+        ``termination`` (a name), ``failure``, ``replans``, ``planning_time_s``. The expert's
+        budget per plan as in ``plan`` (default: the server's iteration count)."""
         req = pb.RolloutRequest(
             scene_seeds=[int(s) for s in scene_seeds],
             num_envs=num_envs,
@@ -503,8 +531,7 @@ class Client:
             req.perturb_translation_m = perturb_translation_m
         if perturb_rotation_rad is not None:
             req.perturb_rotation_rad = perturb_rotation_rad
-        if time_budget_s is not None:
-            req.time_budget_s = time_budget_s
+        self._budget(req, time_budget_s, planning_iterations)
         try:
             for ep in self.stub.Rollout(req, metadata=self.metadata):
                 yield episode_dict(ep)
@@ -535,6 +562,33 @@ EPISODE_ARRAYS = (
     "reward",
     "done",
 )
+
+
+def default_planner(info: pb.GetServerInfoResponse) -> dict[str, Any]:
+    """The budget a server's expert plans with when a request names none:
+    ``{"planner": "iterations", "planning_iterations": N}``, or, from a server before 0.4.0
+    (``planning_iterations`` 0: it lacks the field), ``{"planner": "wall_clock",
+    "time_budget_s": 1.0}``."""
+    if info.planning_iterations > 0:
+        return {"planner": "iterations", "planning_iterations": int(info.planning_iterations)}
+    return {"planner": "wall_clock", "time_budget_s": 1.0}
+
+
+def planner_of(budget: dict[str, Any], default: dict[str, Any]) -> dict[str, Any]:
+    """The planner a request's budget keys (``time_budget_s``, ``planning_iterations``, as
+    ``Client.plan``/``rollout`` take them) select on a server whose default is ``default``."""
+    t, n = budget.get("time_budget_s"), budget.get("planning_iterations")
+    if t is not None and n is not None:
+        return {
+            "planner": "iterations_and_wall_clock",
+            "planning_iterations": int(n),
+            "time_budget_s": float(t),
+        }
+    if n is not None:
+        return {"planner": "iterations", "planning_iterations": int(n)}
+    if t is not None:
+        return {"planner": "wall_clock", "time_budget_s": float(t)}
+    return dict(default)
 
 
 def plan_dicts(reply: pb.PlanResponse) -> list[dict[str, Any]]:

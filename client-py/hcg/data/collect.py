@@ -9,7 +9,8 @@ from tqdm import tqdm
 
 import hcg
 from hcg.client import Client
-from hcg.data.dataset import FORMAT, ExpertDatasetWriter
+from hcg.client.connection import default_planner, planner_of
+from hcg.data.dataset import FORMAT, PLANNER_KEYS, ExpertDatasetWriter, rollout_settings
 
 
 def server_versions(info) -> dict[str, str]:
@@ -22,21 +23,41 @@ def server_versions(info) -> dict[str, str]:
 
 
 def open_dataset(
-    out, versions: dict, options: dict, rollout: dict, seed: int, scenes: int, chunk: int
+    out,
+    versions: dict,
+    options: dict,
+    rollout: dict,
+    seed: int,
+    scenes: int,
+    chunk: int,
+    server_planner: dict,
 ) -> tuple[ExpertDatasetWriter, list[int]]:
     """The dataset at ``out`` for seeds ``seed .. seed + scenes - 1``, made or resumed (the
-    writer refuses a folder made with other settings), and the seeds it still lacks."""
+    writer refuses a folder made with other settings), and the seeds it still lacks.
+    ``rollout``'s budget keys (``PLANNER_KEYS``) with the server's default planner
+    (``server_planner``, ``default_planner``) make the dataset's recorded ``planner``; a folder
+    planned by another planner is refused while it lacks seeds (a complete one has nothing to
+    mix in)."""
+    planner = planner_of({k: rollout.get(k) for k in PLANNER_KEYS}, server_planner)
     meta = {
         "format": FORMAT,
         "hcg_version": hcg.__version__,
         **versions,
         "options": options,
-        "rollout": rollout,
+        "rollout": rollout_settings(rollout),
+        "planner": planner,
         "requested_seeds": {"first": seed, "count": scenes},
     }
     writer = ExpertDatasetWriter(out, meta, chunk_episodes=chunk)
     done = writer.done_seeds()
-    return writer, [s for s in range(seed, seed + scenes) if s not in done]
+    todo = [s for s in range(seed, seed + scenes) if s not in done]
+    if todo and writer.planner != planner:
+        raise ValueError(
+            f"{writer.root} holds episodes planned by {writer.planner}, this collection plans "
+            f"by {planner}; use another folder, or the folder's budget (--budget SECONDS for a "
+            "wall clock, --planning-iterations N for a count)"
+        )
+    return writer, todo
 
 
 def ending(episode: dict) -> str:
@@ -60,10 +81,19 @@ def collect(
 ) -> ExpertDatasetWriter:
     """Expert episodes for seeds ``seed .. seed + scenes - 1`` into ``out``, skipping the seeds
     already there. ``options`` are pool options, ``rollout`` the Rollout settings
-    (perturb_probability, noise_seed, time_budget_s). Returns the writer (its ``index``)."""
+    (perturb_probability, noise_seed; the expert's budget: time_budget_s, planning_iterations,
+    neither for the server's iteration-bounded default). Returns the writer (its ``index``)."""
     with Client(address, timeout_s=timeout_s) as client:
+        info = client.info()
         writer, todo = open_dataset(
-            out, server_versions(client.info()), options, rollout, seed, scenes, chunk
+            out,
+            server_versions(info),
+            options,
+            rollout,
+            seed,
+            scenes,
+            chunk,
+            default_planner(info),
         )
         wanted = range(seed, seed + scenes)
         bar = tqdm(

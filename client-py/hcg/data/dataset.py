@@ -4,7 +4,9 @@ resumable without duplicates.
 Layout of a dataset folder::
 
     meta.json            format "hcg-expert-v1", hcg and server versions, scene options,
-                         rollout settings (perturbation, noise seed), the seeds asked for
+                         rollout settings (perturbation, noise seed), the expert's planner
+                         ("planner": {"planner": "iterations", "planning_iterations": N} or
+                         "wall_clock" with "time_budget_s"), the seeds asked for
     episodes.jsonl       one line per finished episode, in the order written:
                          {"scene_seed", "chunk", "start", "steps", "termination", "failure",
                           "replans", "planning_time_s"[, "acting": DAgger's acting mode]}
@@ -44,6 +46,28 @@ import numpy as np
 from hcg.client.connection import EPISODE_ARRAYS
 
 FORMAT = "hcg-expert-v1"
+# Rollout keys that choose the expert's planner: recorded under meta["planner"], not "rollout".
+PLANNER_KEYS = ("time_budget_s", "planning_iterations")
+
+
+def rollout_settings(rollout: dict[str, Any] | None) -> dict[str, Any] | None:
+    """A dataset's rollout settings without the planner's budget keys (``PLANNER_KEYS``)."""
+    if rollout is None:
+        return None
+    return {k: v for k, v in rollout.items() if k not in PLANNER_KEYS}
+
+
+def dataset_planner(meta: dict[str, Any]) -> dict[str, Any] | None:
+    """The planner a dataset's episodes were planned by: ``meta["planner"]``; for a dataset
+    collected before it was recorded (hcg 0.3.0 and older), the wall clock its rollout
+    settings name (1 s by default, the only planner then); None for a dataset without
+    rollout settings."""
+    if "planner" in meta:
+        return meta["planner"]
+    rollout = meta.get("rollout")
+    if rollout is None or "source" in meta:
+        return None
+    return {"planner": "wall_clock", "time_budget_s": float(rollout.get("time_budget_s", 1.0))}
 
 
 class ExpertDatasetWriter:
@@ -56,14 +80,19 @@ class ExpertDatasetWriter:
         meta_path = self.root / "meta.json"
         if meta_path.exists():
             old = json.loads(meta_path.read_text())
+            mine = {**old, "rollout": rollout_settings(old.get("rollout"))}
+            theirs = {**meta, "rollout": rollout_settings(meta.get("rollout"))}
             for key in ("format", "options", "rollout"):
-                if old.get(key) != meta.get(key):
+                if mine.get(key) != theirs.get(key):
                     raise ValueError(
-                        f"{self.root} holds a dataset with other {key} ({old.get(key)} vs "
-                        f"{meta.get(key)}); use another folder"
+                        f"{self.root} holds a dataset with other {key} ({mine.get(key)} vs "
+                        f"{theirs.get(key)}); use another folder"
                     )
+            # Compared by the collector, which knows whether any episode is left to add.
+            self.planner = dataset_planner(old)
         else:
             meta_path.write_text(json.dumps(meta, indent=2, sort_keys=True))
+            self.planner = dataset_planner(meta)
         for stale in (self.root / "chunks").glob("*.tmp.npz"):
             stale.unlink()  # an interrupted write; its episodes were never indexed
         self.index = read_index(self.root)

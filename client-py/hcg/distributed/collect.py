@@ -16,6 +16,7 @@ import ray
 from tqdm import tqdm
 
 from hcg.client import Client
+from hcg.client.connection import default_planner
 from hcg.data.collect import ending, open_dataset, server_versions
 from hcg.data.dataset import ExpertDatasetWriter
 from hcg.distributed.cluster import (
@@ -31,9 +32,11 @@ from hcg.distributed.cluster import (
 class RolloutActor(ServerActor):
     """Runs the expert on its node's server and returns whole episodes (numpy arrays)."""
 
-    def info(self) -> dict:
+    def info(self) -> tuple[dict, dict]:
+        """The server's versions and its expert's default planner."""
         with Client(self.serving()) as client:
-            return server_versions(client.info())
+            info = client.info()
+            return server_versions(info), default_planner(info)
 
     def rollout(self, seeds: list[int], envs: int, rollout: dict, options: dict) -> list[dict]:
         # A channel per call: a pool of a call the driver gave up on closes with its connection.
@@ -68,12 +71,14 @@ def collect_on_ray(
     Actor = actor_class(RolloutActor, max_concurrency=inflight)
     probe = Actor.remote()
     try:
-        info = ray.get(probe.info.remote(), timeout=wait_s)
+        versions, server_planner = ray.get(probe.info.remote(), timeout=wait_s)
     except ray.exceptions.GetTimeoutError:
         raise ValueError(f"no rollout actor started in {wait_s:g} s on {ray_address}") from None
     finally:
         ray.kill(probe, no_restart=True)
-    writer, todo = open_dataset(out, info, options, rollout, seed, scenes, chunk)
+    writer, todo = open_dataset(
+        out, versions, options, rollout, seed, scenes, chunk, server_planner
+    )
     wanted = range(seed, seed + scenes)
     recorded = writer.done_seeds()
     calls = [tuple(todo[i : i + seeds_per_call]) for i in range(0, len(todo), seeds_per_call)]

@@ -198,20 +198,40 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         return self.client.render(self.pool_id, kinds=kinds, env_ids=env_ids)
 
     def expert_plan(
-        self, env_ids=None, time_budget_s: float | None = None, **corridor
+        self,
+        env_ids=None,
+        time_budget_s: float | None = None,
+        planning_iterations: int | None = None,
+        **corridor,
     ) -> list[dict]:
         """The expert's plan for each env (default all) from its current state: numpy arrays
         ``world_from_hand`` (K, 4, 4), ``actions`` (K, 6), ``joint_path``, ``world_from_grasp``,
         with ``found``/``failure``. Following ``actions`` then grasping reaches the grasp.
+        The budget (``Client.plan``): by default the server's iteration count;
+        ``planning_iterations`` or ``time_budget_s`` (the wall clock) otherwise.
         ``corridor``: ``approach_rad``, ``approach_lateral_m`` (``Client.plan``)."""
         return self.client.plan(
-            self.pool_id, env_ids=env_ids, time_budget_s=time_budget_s, **corridor
+            self.pool_id,
+            env_ids=env_ids,
+            time_budget_s=time_budget_s,
+            planning_iterations=planning_iterations,
+            **corridor,
         )
 
-    def expert_plan_async(self, env_ids=None, time_budget_s: float | None = None, **corridor):
+    def expert_plan_async(
+        self,
+        env_ids=None,
+        time_budget_s: float | None = None,
+        planning_iterations: int | None = None,
+        **corridor,
+    ):
         """``expert_plan`` without waiting: ``.result()`` gives its list of plans."""
         return self.client.plan_async(
-            self.pool_id, env_ids=env_ids, time_budget_s=time_budget_s, **corridor
+            self.pool_id,
+            env_ids=env_ids,
+            time_budget_s=time_budget_s,
+            planning_iterations=planning_iterations,
+            **corridor,
         )
 
     def close_extras(self, **kwargs) -> None:

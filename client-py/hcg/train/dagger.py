@@ -142,6 +142,8 @@ def dagger_round(
                 "noise_seed": config.seed,
             },
             "policy": {"networks": str(models), "phases_trained": sorted(trained)},
+            # The labeller plans with the server's default budget (no budget is asked).
+            "planner": labeller_planner(address),
             "requested_seeds": {"first": seeds[0], "count": len(seeds)},
         }
         writer = ExpertDatasetWriter(out, meta)
@@ -183,6 +185,13 @@ def dagger_round(
             bar.close()
             env.close()
     return out
+
+
+def labeller_planner(address: str) -> dict:
+    """The planner the labelling expert plans with: the server's default (``Client.plan``
+    without a budget; the iteration-bounded one from hcg-server 0.4.0 on)."""
+    with hcg.Client(address) as client:
+        return client.planner_budget()
 
 
 def labeller_corridor(config: TrainConfig) -> dict[str, float]:
