@@ -80,27 +80,6 @@ def readline(stream, timeout_s: float = 60.0) -> str:
         pytest.fail(f"no line within {timeout_s:g} s")
 
 
-# A plan's budget far beyond what one takes (the planner stops at its goal and iteration counts
-# first), for tests whose data must not depend on the machine's load.
-PLAN_BUDGET_S = 30.0
-
-
-@pytest.fixture
-def generous_plans(monkeypatch):
-    """Every plan asked without a budget (the agent's, the DAgger labeller's) gets
-    PLAN_BUDGET_S instead of the server's default of 1 s of wall time."""
-    from hcg.envs.vector import HcgVectorEnv
-
-    plan = HcgVectorEnv.expert_plan
-
-    def expert_plan(self, env_ids=None, time_budget_s=None, **corridor):
-        budget = PLAN_BUDGET_S if time_budget_s is None else time_budget_s
-        return plan(self, env_ids, time_budget_s=budget, **corridor)
-
-    monkeypatch.setattr(HcgVectorEnv, "expert_plan", expert_plan)
-    return PLAN_BUDGET_S
-
-
 @pytest.fixture
 def client(server):
     import hcg

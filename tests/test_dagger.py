@@ -47,19 +47,15 @@ def tiny_run(tmp_path):
     return run, config
 
 
-# A plan's budget far beyond what one takes (the planner stops at its goal and iteration counts
-# first): the round's labels and the replay's plans cannot depend on the machine's load.
-BUDGET_S = 30.0
-
-
 @contextmanager
 def recorded(monkeypatch):
     """While a round runs: every (action, grasp) its envs are sent, per scene seed, up to the
-    end of that seed's episode (steps the round stored no label for included), and every plan
-    asked with BUDGET_S unless the caller gave a budget."""
+    end of that seed's episode (steps the round stored no label for included). The round's
+    labels and the replay's plans are the server's default, iteration-bounded planner's: they
+    cannot depend on the machine's load."""
     executed: dict[int, list[tuple[np.ndarray, bool]]] = {}
     rows: list[int | None] = []  # the seed each env row is running, None once it ended
-    reset, step, plan = HcgVectorEnv.reset, HcgVectorEnv.step, HcgVectorEnv.expert_plan
+    reset, step = HcgVectorEnv.reset, HcgVectorEnv.step
 
     def on_reset(self, *, seed=None, options=None):
         assert options is None and isinstance(seed, list), "the round resets every env by seed"
@@ -80,14 +76,9 @@ def recorded(monkeypatch):
                     rows[i] = None
         return out
 
-    def on_plan(self, env_ids=None, time_budget_s=None, **corridor):
-        budget = BUDGET_S if time_budget_s is None else time_budget_s
-        return plan(self, env_ids, time_budget_s=budget, **corridor)
-
     with monkeypatch.context() as m:
         m.setattr(HcgVectorEnv, "reset", on_reset)
         m.setattr(HcgVectorEnv, "step", on_step)
-        m.setattr(HcgVectorEnv, "expert_plan", on_plan)
         yield executed
 
 
@@ -130,7 +121,7 @@ def replay_and_compare(address, config, kind, episode, executed, **corridor) -> 
     try:
         obs, info = env.reset(seed=[int(episode["scene_seed"])])
         for t, (action, grasp) in enumerate(executed):
-            plan = env.expert_plan(time_budget_s=BUDGET_S, **corridor)[0]
+            plan = env.expert_plan(**corridor)[0]
             here = int(obs["remaining"][0])
             if compared < stored and here == int(episode["remaining"][compared]):
                 np.testing.assert_array_equal(obs["points"][0], episode["points"][compared])

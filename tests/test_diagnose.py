@@ -45,7 +45,7 @@ def tiny_run(server, tmp_path_factory):
         scenes=2,
         seed=0,
         options=config.scene_options(obstacles=(3, 3)),
-        rollout={"perturb_probability": 0.0, "noise_seed": 0, "time_budget_s": 5.0},
+        rollout={"perturb_probability": 0.0, "noise_seed": 0},
         envs=2,
         progress=False,
     )

@@ -44,8 +44,9 @@ OPTIONS = {
     "num_points": 512,
     "max_target_points": 128,
 }
-# A generous planning budget: the same seed gives the same plan however loaded the cores are.
-ROLLOUT = {"perturb_probability": 0.2, "noise_seed": 0, "time_budget_s": 5.0}
+# The server's iteration-bounded planner: the same seed gives the same plan however loaded the
+# cores are.
+ROLLOUT = {"perturb_probability": 0.2, "noise_seed": 0}
 RAY_ENV = {
     "RAY_health_check_period_ms": "500",
     "RAY_health_check_timeout_ms": "500",

@@ -17,8 +17,9 @@ import hcg
 from hcg.data import ExpertDataset
 from hcg.poses import delta_between
 
-# A plan's budget far beyond what one takes: the planner stops at `max_goals` goals and its
-# iteration counts well before it, so what it finds does not depend on the machine's load.
+# A wall-clock budget far beyond what one plan takes, where a test asks for the wall clock; the
+# other plans use the server's default, iteration-bounded planner, whose plans do not depend
+# on the machine's load.
 BUDGET_S = 30.0
 
 
@@ -28,7 +29,7 @@ def test_plans_follow_to_a_grasp(server):
     )
     try:
         _, info = env.reset()
-        plans = env.expert_plan(time_budget_s=BUDGET_S)
+        plans = env.expert_plan()
         # The open-loop actions are the relative moves between consecutive plan poses.
         for p in plans:
             np.testing.assert_allclose(
@@ -90,7 +91,7 @@ def test_plan_corridor_decides_straight_on_or_back(server):
     env = hcg.make_vec(server.address, 1, seed=5, min_obstacles=1, max_obstacles=2)
     try:
         _, info = env.reset(seed=[41])
-        plan = env.expert_plan(time_budget_s=5.0)[0]
+        plan = env.expert_plan()[0]
         assert plan["found"], plan["failure"]
         poses, grasp = plan["world_from_hand"], plan["world_from_grasp"][:3, 3]
         assert len(poses) >= 4
@@ -101,8 +102,8 @@ def test_plan_corridor_decides_straight_on_or_back(server):
             )
             assert not (term | trunc).any()
         hand = info["world_from_ee"][0][:3, 3]
-        back = env.expert_plan(time_budget_s=5.0)[0]
-        on = env.expert_plan(time_budget_s=5.0, approach_rad=0.6)[0]
+        back = env.expert_plan()[0]
+        on = env.expert_plan(approach_rad=0.6)[0]
         assert back["found"] and on["found"]
         for p in (back, on):  # the same grasp: only the way there differs
             np.testing.assert_allclose(p["world_from_grasp"][:3, 3], grasp, atol=1e-3)
@@ -137,6 +138,10 @@ def test_plan_errors(client):
             ({"approach_rad": -0.1}, "approach_rad"),
             ({"approach_rad": float("nan")}, "approach_rad"),
             ({"approach_lateral_m": 0.5}, "approach_lateral_m"),
+            ({"planning_iterations": 0}, "planning_iterations"),
+            ({"planning_iterations": 481}, "planning_iterations"),
+            ({"planning_iterations": 2**32 - 1}, "planning_iterations"),
+            ({"planning_iterations": 0, "time_budget_s": 1.0}, "planning_iterations"),
         ]:
             with pytest.raises(hcg.HcgError) as e:
                 client.plan(pool, **kwargs)
@@ -144,7 +149,10 @@ def test_plan_errors(client):
         with pytest.raises(hcg.HcgError) as e:
             client.plan(pool, env_ids=[3])
         assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
+        # Each budget alone, and both: the wall clock and a count of CHOMP iterations.
         assert client.plan(pool, time_budget_s=BUDGET_S)[0]["found"]
+        assert client.plan(pool, planning_iterations=480)[0]["found"]
+        assert client.plan(pool, planning_iterations=240, time_budget_s=BUDGET_S)[0]["found"]
     finally:
         client.close_pool(pool)
 
@@ -184,6 +192,9 @@ def test_rollout_errors(client):
         ({"perturb_probability": 2.0}, "perturb_probability"),
         ({"perturb_translation_m": 0.5}, "perturb_translation_m"),
         ({"max_obstacles": 11}, "max_obstacles"),
+        ({"planning_iterations": 0}, "planning_iterations"),
+        ({"planning_iterations": 10_000}, "planning_iterations"),
+        ({"time_budget_s": 0.0}, "time_budget_s"),
     ]:
         with pytest.raises(hcg.HcgError) as e:
             list(client.rollout([1], **kwargs))
@@ -239,6 +250,8 @@ def test_collect_writes_resumes_and_never_duplicates(server, tmp_path):
     assert sorted(seeds) == list(range(8)), seeds
     meta = json.loads((out / "meta.json").read_text())
     assert meta["format"] == "hcg-expert-v1" and meta["rollout"]["perturb_probability"] == 0.2
+    # Collected by the server's default, iteration-bounded expert, and recorded so.
+    assert meta["planner"] == {"planner": "iterations", "planning_iterations": 240}
     assert meta["mujoco_version"] == "3.17.0"
     data = ExpertDataset(out)
     assert len(data) >= 6
@@ -252,6 +265,14 @@ def test_collect_writes_resumes_and_never_duplicates(server, tmp_path):
         timeout=300,
     )
     assert other.returncode == 1 and "other rollout" in other.stderr
+    # More seeds planned by another planner (the wall clock) are refused too.
+    clock = subprocess.run(
+        collect(server.address, out, 9, "--perturb", "0.2", "--budget", "1"),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert clock.returncode == 1 and "planned by" in clock.stderr, clock.stderr
 
 
 def test_grasp_trigger_off_grasps_only_on_request(server):
@@ -270,7 +291,7 @@ def test_grasp_trigger_off_grasps_only_on_request(server):
         try:
             assert env.pool_options.grasp_trigger_points == (30 if trigger is None else 0)
             _, info = env.reset()
-            plans = env.expert_plan(time_budget_s=BUDGET_S)
+            plans = env.expert_plan()
             assert all(p["found"] for p in plans)
             k = max(p["actions"].shape[0] for p in plans)
             names = [""] * 2

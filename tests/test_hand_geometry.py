@@ -13,7 +13,6 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import PLAN_BUDGET_S
 
 from hcg.client import HandGeometry
 from hcg.models.losses import PANDA_GRIPPER_POINTS_M
@@ -91,7 +90,7 @@ def test_the_expert_grasps_the_target_at_the_reported_tcp(client):
     try:
         for start in (0, 4, 8):
             batch = client.reset(pool.pool_id, seeds=list(range(start, start + 4)))
-            plans = client.plan(pool.pool_id, time_budget_s=PLAN_BUDGET_S)
+            plans = client.plan(pool.pool_id)
             for i, p in enumerate(plans):
                 if not p["found"]:
                     continue

@@ -2,10 +2,10 @@
 3000 steps of the joint policy phase) makes the plan-conditioned policy, handed the expert's
 plan, grasp more often than the untrained networks on the same 100 validation scenes, by a
 margin the paired episode count resolves (exact McNemar test on the scenes only one row
-solved, p < 0.05). Every plan, the demonstrations' and the evaluation's, gets a 30 s budget
-(conftest.PLAN_BUDGET_S): the planner stops at its goal and iteration counts long before it, so
-the data do not depend on the machine's load. `HCG_LEARNING_SEED` (default 0) moves the
-training seed, the demonstrations' scenes and noise, and the validation scenes together.
+solved, p < 0.05). Every plan, the demonstrations' and the evaluation's, is the server's
+default, iteration-bounded planner's, so the data do not depend on the machine's load.
+`HCG_LEARNING_SEED` (default 0) moves the training seed, the demonstrations' scenes and noise,
+and the validation scenes together.
 About 25 minutes on 2 shared cores, or on one core beside a busy loop (tests/README.md)."""
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ import os
 
 import pytest
 import torch
-from conftest import PLAN_BUDGET_S
 
 from hcg import config as cfg  # noqa: E402
 from hcg.data.collect import collect  # noqa: E402
@@ -31,7 +30,7 @@ SEED = int(os.environ.get("HCG_LEARNING_SEED", "0"))
 # The one test past pytest.ini's bound: 200 demonstrations, 3000 training steps and 200
 # evaluation episodes took 25 minutes on 2 cores shared with other work.
 @pytest.mark.timeout(2400)
-def test_imitation_beats_the_untrained_policy_closed_loop(server, tmp_path, generous_plans):
+def test_imitation_beats_the_untrained_policy_closed_loop(server, tmp_path):
     config = cfg.load(
         "cpu-small",
         [
@@ -52,7 +51,7 @@ def test_imitation_beats_the_untrained_policy_closed_loop(server, tmp_path, gene
     run = tmp_path / "run"
     run.mkdir()
     config.save(run / "config.json")
-    rollout = {"perturb_probability": 0.2, "noise_seed": SEED, "time_budget_s": PLAN_BUDGET_S}
+    rollout = {"perturb_probability": 0.2, "noise_seed": SEED}
     collect(
         server.address,
         run / "clutter",
