@@ -35,7 +35,8 @@ OPTIONS = {
     "num_points": 512,
     "max_target_points": 128,
 }
-ROLLOUT = {"perturb_probability": 0.2, "noise_seed": 0, "time_budget_s": 1.0}
+# The server's default, iteration-bounded expert: the same episodes on every node.
+ROLLOUT = {"perturb_probability": 0.2, "noise_seed": 0}
 RAY_ENV = {
     "RAY_health_check_period_ms": "500",
     "RAY_health_check_timeout_ms": "500",

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from hcg.cli.args import add_address
 from hcg.client import Client, HandGeometry
+from hcg.client.connection import default_planner
 from hcg.client.health import check
 from hcg.images import depth_to_rgb, labels_to_rgb, write_png
 from hcg.v1 import sim_pb2 as pb
@@ -48,6 +49,7 @@ def cmd_info(args: argparse.Namespace) -> None:
             f"({info.memory_in_use_mb:.0f} MB in use)",
         ),
         ("idle pools closed after", f"{info.idle_timeout_s:g} s"),
+        ("expert budget", expert_budget(info)),
         ("default objects", f"{pb.ObjectSet.Name(o.object_set)} / {pb.Split.Name(o.split)}"),
         ("default obstacles", f"{o.min_obstacles}-{o.max_obstacles}"),
         ("default points", f"{o.num_points} (at most {o.max_target_points} on the target)"),
@@ -62,6 +64,14 @@ def cmd_info(args: argparse.Namespace) -> None:
     print(f"HCG server at {args.address}")
     for k, v in rows:
         print(f"  {k:<{width}}  {v}")
+
+
+def expert_budget(info) -> str:
+    """``info``'s line for the budget the expert plans with when a request names none."""
+    planner = default_planner(info)
+    if planner["planner"] == "iterations":
+        return f"{planner['planning_iterations']} CHOMP iterations per plan (load-independent)"
+    return f"{planner['time_budget_s']:g} s of wall clock per plan (a server before 0.4.0)"
 
 
 def _m(v: tuple[float, ...]) -> str:
