@@ -30,8 +30,9 @@ pub fn planner_params(
         p.planning_iterations = None;
     }
     if let Some(n) = planning_iterations {
-        // The whole search (every goal optimised in full) is the most a plan can spend: about
-        // 2 s on an idle core, so no validated request holds a worker for long.
+        // The whole search (every goal optimised in full, 0.1-0.2 s a goal) is the most a plan
+        // can spend: a few seconds on an idle core, so no validated request holds a worker long
+        // (a wall clock alone leaves the same bound: the search holds no more).
         let max = p.max_planning_iterations();
         if n == 0 || n as usize > max {
             return Err(ServiceError::invalid(
