@@ -187,6 +187,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
             joint_upper: self.joint_ranges.iter().map(|r| r[1]).collect(),
             // Every pool steps at the defaults' period (no pool option changes it).
             control_period_s: self.defaults.control_dt_s,
+            planning_iterations: hcg_core::expert::params::DEFAULT_PLANNING_ITERATIONS as u32,
         }))
     }
 
