@@ -51,7 +51,7 @@ ENV_RULES = {
     "once grasp_trigger_points aggregated target points lie between the fingers",
 }
 # The expert rows' planner: an iteration budget (the same plans on any machine, under any load).
-EXPERT_PLANNER = {"mode": "iterations", "budget": "the server's default planning_iterations"}
+EXPERT_PLANNER = {"mode": "iterations", "planning_iterations": 240}
 STATISTICS = {
     "interval": "95% Wilson score interval over the row's episodes",
     "paired": "two-sided exact McNemar test on the scenes only one of two rows solved",
@@ -195,6 +195,13 @@ def conformance(config: TrainConfig, sets, pool_options: dict | None, server_inf
             value = getattr(server_info, key, None)
             if value and abs(value - ENV_RULES[key]) > 1e-9:
                 differs.append(f"server {key} {value} (protocol {ENV_RULES[key]})")
+        budget = getattr(server_info, "planning_iterations", 0)
+        if budget != EXPERT_PLANNER["planning_iterations"]:
+            said = f"{budget} planning iterations" if budget else "a wall-clock planner"
+            differs.append(
+                f"server's expert plans with {said} "
+                f"(protocol {EXPERT_PLANNER['planning_iterations']} iterations)"
+            )
     lock = read_lock()
     released = lock.get("digests", {}).get(VERSION)
     current = digest()
