@@ -87,7 +87,7 @@ def test_evaluate_policy_plays_hcg_eval_s_episodes_and_pairs_with_its_rows(serve
         by_eval, by_api = outcomes(log, mode), outcomes(log, f"{mode}_api")
         assert len(by_eval) == 3 and by_api == by_eval, mode
     rows = {r["key"]: r for r in results["sets"]["validation"]["rows"]}
-    assert list(rows) == ["bc_api", "hcg", "bc", "hcg_api"]
+    assert list(rows) == ["hcg", "bc", "hcg_api", "bc_api"]  # in the order they were played
     # Every row is paired with every other on the same three scenes; equal rows disagree nowhere.
     pair = rows["bc_api"]["paired"]["bc"]
     assert pair["scenes"] == 3 and pair["only_reference"] == pair["only_this"] == 0
@@ -103,6 +103,8 @@ def test_evaluate_policy_plays_hcg_eval_s_episodes_and_pairs_with_its_rows(serve
     assert v["eval_envs"] == 3 and v["torch_threads"] == config.eval.threads
     assert v["server_version"] and v["mujoco_version"] and v["cpu_model"]
     assert len(v["config_sha256"]) == 64 and v["hcg_version"]
+    history = results["provenance_history"]  # eval, then one call per mode, each logged
+    assert [c["played"] for c in history] == [{"hcg": 3, "bc": 3}, {"hcg_api": 3}, {"bc_api": 3}]
 
 
 def test_a_policy_file_outside_the_package_runs_through_the_cli(server, tmp_path):
@@ -131,13 +133,13 @@ def test_a_policy_file_outside_the_package_runs_through_the_cli(server, tmp_path
     assert done.returncode == 0, done.stderr
     results = json.loads((out / "results.json").read_text())
     rows = {r["key"]: r for r in results["sets"]["validation"]["rows"]}
-    assert list(rows) == ["descend_policy", "open_loop_expert"]  # the file names the row
-    assert rows["descend_policy"]["episodes"] == 3 and not rows["descend_policy"]["privileged"]
+    assert list(rows) == ["descend", "open_loop_expert"]  # the policy's name names the row
+    assert rows["descend"]["episodes"] == 3 and not rows["descend"]["privileged"]
     assert rows["open_loop_expert"]["privileged"]  # it plans from the true state
-    assert rows["descend_policy"]["paired"]["open_loop_expert"]["scenes"] == 3
+    assert rows["descend"]["paired"]["open_loop_expert"]["scenes"] == 3
     videos = out / "validation" / "videos"
-    assert (videos / "descend_policy.mp4").stat().st_size > 0
-    assert "descend_policy" in done.stdout  # the table is printed
+    assert (videos / "descend.mp4").stat().st_size > 0
+    assert "descend" in done.stdout  # the table is printed
     # A rerun reads the episodes back and plays none again.
     lines = (out / "validation" / "episodes.jsonl").read_text().splitlines()
     again = subprocess.run(command, capture_output=True, text=True, timeout=600)

@@ -64,15 +64,16 @@ def load_factory(spec: str) -> Callable[..., Any]:
         raise ValueError(f"{where} has no {attr!r}") from None
 
 
-def row_key(policy: Any, name: str | None) -> str:
-    """The row's key: ``name``, else the policy's ``name`` attribute, else its (factory's or
-    class's) name, lower-cased to the row pattern."""
+def row_key(policy: Any, name: str | None, fallback: Any = None) -> str:
+    """The row's key: ``name``, else the policy's ``name`` attribute, else the name of
+    ``fallback`` (its factory) or of its class, lower-cased to the row pattern."""
     if name:
         return name
     given = getattr(policy, "name", None)
     if isinstance(given, str) and OWN_ROW.fullmatch(given):
         return given
-    raw = getattr(policy, "__name__", None) or type(policy).__name__
+    named = policy if fallback is None else fallback
+    raw = getattr(named, "__name__", None) or type(named).__name__
     if raw in GENERIC_NAMES:  # ``file.py:make``: the file's name says more
         module = getattr(policy, "__module__", "") or ""
         raw = module.rpartition(".")[2].removeprefix(USER_MODULE)
@@ -119,17 +120,20 @@ def evaluate_policy(
         cfg = for_run(run)
     else:
         cfg = load(config or STANDARD_PRESET)
-    key = row_key(policy, name)
     kwargs = dict(policy_kwargs or {})
     names = list(sets or cfg.eval.sets)
-    plans = [set_plan(cfg, n, rows, own=(key,)) for n in names]  # checks names and rows early
+    if not names:
+        raise ValueError("no evaluation sets: give sets=[...] (--sets)")
+    for n in names:  # unknown sets and rows fail before any pool is made
+        set_plan(cfg, n, rows, own=(name or "policy",))
     needs_nets = [r for r in rows if mode(r).networks != "none"]
     if needs_nets and run is None:
         raise ValueError(f"rows {needs_nets} act with a run's networks: give run=RUN (--run)")
     if hasattr(policy, "act"):
+        key = row_key(policy, name)
         make_own = lambda num_envs, seed: policy  # noqa: E731
     elif callable(policy):
-        observation_space, action_space = single_spaces(address, cfg, plans[0])
+        observation_space, action_space = single_spaces(address, cfg, set_plan(cfg, names[0]))
 
         def make_own(num_envs: int, seed: int):
             extra = {"seed": seed} if accepts(policy, "seed") and "seed" not in kwargs else {}
@@ -137,8 +141,13 @@ def evaluate_policy(
             if not hasattr(made, "act"):
                 raise ValueError(f"the policy factory returned {type(made).__name__}, not a policy")
             return made
+
+        # The row is named by what the factory makes (its ``name``), else by the factory.
+        key = name or row_key(make_own(1, 0), None, fallback=policy)
     else:
         raise ValueError(f"policy must have act(obs) or be a factory, got {type(policy).__name__}")
+    for n in names:
+        set_plan(cfg, n, rows, own=(key,))
     agent_for = agent_factory(run, cfg, device) if rows else None
 
     def policy_for(row: str, num_envs: int, seed: int):

@@ -13,6 +13,7 @@ each row (``hcg.eval.videos``)."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -147,7 +148,10 @@ def evaluate_rows(
     unit_results: dict[tuple[str, int], dict] = {}
     per_set = {}
 
+    played: dict[str, int] = {}  # row -> episodes this call played
+
     def on_episode(unit: EvalUnit, ep: dict) -> None:
+        played[ep["mode"]] = played.get(ep["mode"], 0) + 1
         logs.write(unit.plan.name, ep)
         done[unit.plan.name][(ep["mode"], ep["seed"])] = ep
         bar.update(1)
@@ -185,8 +189,19 @@ def evaluate_rows(
         "provenance": provenance(config, device, server_info),
         "sets": per_set,
     }
+    combined["provenance_history"] = log_provenance(out, combined["provenance"], names, played)
     write_results(combined, out)
     return combined
+
+
+def log_provenance(out: Path, facts: dict, sets: list[str], played: dict[str, int]) -> list:
+    """Appends this call's provenance, with the episodes it played per row, to
+    ``OUT/provenance.jsonl``; returns every call's (a folder's rows may come from several
+    calls, each with its own code and machine)."""
+    path = out / "provenance.jsonl"
+    with open(path, "a") as f:
+        f.write(json.dumps({"sets": sets, "played": played, **facts}) + "\n")
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def server_facts(address: str | None):

@@ -3,8 +3,11 @@
 config (its SHA-256 and the settings closed-loop outcomes depend on: ``eval.envs``,
 ``eval.groups``, torch's threads, the device), the server (its version, MuJoCo's, its threads,
 the expert's planning budget) and the machine (CPU model, cores, Python, numpy and torch
-versions, host, date). docs/evaluation.md#what-reproduces says which of these a result's bits
-depend on."""
+versions, host, date). A folder's rows may come from several calls (``eval``, then
+``eval-policy`` into the same folder): each call appends its own to ``OUT/provenance.jsonl``
+with the episodes it played per row, and ``results.json`` holds them all
+(``provenance_history``). docs/evaluation.md#what-reproduces says which of these a result's
+bits depend on."""
 
 from __future__ import annotations
 

@@ -254,6 +254,14 @@ def provenance_lines(results: dict) -> list[str]:
     commit = (v.get("commit") or "unknown")[:12] + (
         " (uncommitted changes)" if v.get("dirty") else ""
     )
+    calls = results.get("provenance_history") or []
+    others = sorted({(c.get("commit") or "unknown")[:12] for c in calls} - {commit[:12]})
+    earlier = (
+        f" Rows played by earlier calls into this folder ran on {', '.join(others)} "
+        "(`provenance.jsonl`)."
+        if others
+        else ""
+    )
     return [
         f"Protocol `{p['name']}` {p['version']} (digest `{p['digest'][:12]}`); this evaluation "
         f"{conforms}. Code {commit}, client {v['hcg_version']}, server "
@@ -261,7 +269,7 @@ def provenance_lines(results: dict) -> list[str]:
         f"{v.get('torch')} on {v.get('torch_threads')} thread(s), eval.envs "
         f"{v['eval_envs']}, eval.groups {v['eval_groups']}, CPU {v['cpu_model']}, "
         f"{v['date_utc']}. Closed-loop outcomes reproduce bit for bit for the same code, "
-        "server, envs, groups, threads and CPU (docs/evaluation.md#what-reproduces).",
+        "server, envs, groups, threads and CPU (docs/evaluation.md#what-reproduces)." + earlier,
         "",
     ]
 

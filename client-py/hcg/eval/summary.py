@@ -203,14 +203,15 @@ def row_summary(
 
 
 def set_rows(plan: SetPlan, done: dict[tuple[str, int], dict]) -> list[str]:
-    """The plan's rows, then (in the order they first appear in ``done``) every other row
-    that ran every one of the plan's scenes."""
+    """In the order they first appear in ``done`` (the folder's log: the order they were
+    played in), the plan's rows and every other row that ran every one of the plan's
+    scenes; then the plan's rows without an episode yet."""
     wanted = [s for k in plan.obstacle_counts for r in range(plan.runs) for s in plan.seeds(k, r)]
-    rows = list(plan.rows)
+    rows: list[str] = []
     for key, _ in done:
-        if key not in rows and all((key, s) in done for s in wanted):
+        if key not in rows and (key in plan.rows or all((key, s) in done for s in wanted)):
             rows.append(key)
-    return rows
+    return rows + [key for key in plan.rows if key not in rows]
 
 
 def summarise(
