@@ -109,6 +109,9 @@ class Agent:
         # when the plan steps to go first fall to switch_at (-1: only G decides).
         self.switch_at = np.full(num_envs, -1.0)
         self.plans: list[dict | None] = [None] * num_envs
+        # Keywords of the open-loop expert's Plan calls (``time_budget_s``,
+        # ``planning_iterations``); none: the server's default, load-independent budget.
+        self.plan_budget: dict = {}
         self.network_s = 0.0
         self.network_calls = 0
 
@@ -333,7 +336,7 @@ class Agent:
     def _open_loop(self, rows, info, env, actions, grasp) -> None:
         first = [int(i) for i in rows if self.plans[i] is None]
         if first:
-            for i, p in zip(first, env.expert_plan(env_ids=first), strict=True):
+            for i, p in zip(first, env.expert_plan(env_ids=first, **self.plan_budget), strict=True):
                 self.plans[i] = p
         for i in rows:
             p = self.plans[i]

@@ -40,9 +40,21 @@ def random_policy(num_envs, observation_space, action_space, seed: int = 0) -> R
     return RandomPolicy(num_envs, action_space, seed)
 
 
-def open_loop_expert(num_envs, observation_space, action_space, seed: int = 0) -> Agent:
-    """The protocol's ``open_loop_expert`` row as a policy of its own."""
-    return Agent(None, "open_loop_expert", TrainConfig(), num_envs, pick_device("cpu"), seed)
+def open_loop_expert(
+    num_envs,
+    observation_space,
+    action_space,
+    seed: int = 0,
+    time_budget_s: float | None = None,
+    planning_iterations: int | None = None,
+) -> Agent:
+    """The protocol's ``open_loop_expert`` row as a policy of its own; ``time_budget_s`` or
+    ``planning_iterations`` plan with another budget than the server's default (the wall
+    clock, e.g., to compare it with the protocol's count)."""
+    expert = Agent(None, "open_loop_expert", TrainConfig(), num_envs, pick_device("cpu"), seed)
+    budget = {"time_budget_s": time_budget_s, "planning_iterations": planning_iterations}
+    expert.plan_budget = {k: v for k, v in budget.items() if v is not None}
+    return expert
 
 
 def agent(
