@@ -28,6 +28,7 @@ nav:
   - Expert datasets: datasets.md
   - Training: training.md
   - Evaluation protocol: evaluation.md
+  - Results on the protocol: results.md
   - Diagnostics: diagnose.md
   - Cluster (Ray): cluster.md
   - The task: task.md
