@@ -33,15 +33,20 @@ def add_run_args(p: argparse.ArgumentParser, run_flag: str = "--run") -> None:
         help="preset name (cpu-small, cpu-long, paper) or JSON file; default: the run's "
         f"config.json, else {DEFAULT_PRESET}",
     )
+    add_set_arg(p, "offline.policy_steps=200")
+    p.add_argument("--device", help="torch device (default: the config's, auto = cuda if any)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def add_set_arg(p: argparse.ArgumentParser, example: str) -> None:
+    """``--set SECTION.KEY=VALUE`` (repeatable): one config value overridden."""
     p.add_argument(
         "--set",
         action="append",
         default=[],
         metavar="SECTION.KEY=VALUE",
-        help="override one config value (repeatable), e.g. --set offline.policy_steps=200",
+        help=f"override one config value (repeatable), e.g. --set {example}",
     )
-    p.add_argument("--device", help="torch device (default: the config's, auto = cuda if any)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def parse_range(text: str) -> tuple[int, int]:

@@ -8,7 +8,7 @@ import argparse
 import json
 from pathlib import Path
 
-from hcg.cli.args import add_address, add_ray_args, add_run_args, ray_summary
+from hcg.cli.args import add_address, add_ray_args, add_run_args, add_set_arg, ray_summary
 from hcg.cli.training import run_config
 
 # The train extra (torch) and the ray extra load inside the command (see hcg/cli/__init__.py).
@@ -71,13 +71,7 @@ def add_commands(sub) -> None:
         help="preset name or JSON file sizing the sets (default: the --run's config, else "
         "the protocol's standard preset, cpu-small)",
     )
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="override one config value (repeatable), e.g. --set eval.video_episodes=0",
-    )
+    add_set_arg(p, "eval.video_episodes=0")
     p.add_argument("--device", default="cpu", help="torch device of the --rows' networks")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_eval_policy)
