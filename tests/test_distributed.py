@@ -294,7 +294,8 @@ def test_distributed_evaluation_is_the_local_one(cluster, server, tmp_path):
             None, run, config, cpu, out_dir=run / "ray", progress=False, runner=runner
         )
     assert_every_item_ran_once(stats[0], items=2)  # the two units (obstacle counts 3 and 4)
-    timing = {"wall_s", "network_ms", "network_ms_per_step"}
+    # Timings, and what produced each (the local call asked its server, the Ray one has none).
+    timing = {"wall_s", "network_ms", "network_ms_per_step", "provenance", "provenance_history"}
 
     def strip(x):
         if isinstance(x, dict):
