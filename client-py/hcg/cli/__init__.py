@@ -1,11 +1,13 @@
 """``python -m hcg``: the command line. ``info ADDRESS`` describes a server; ``health ADDRESS``
 asks its grpc.health.v1 status; ``render ADDRESS`` writes pictures of a few seeded scenes;
 ``collect ADDRESS --out DIR`` writes expert episodes to a dataset (resumable); ``export
-DATASET --out FILE.hdf5`` writes one as HDF5 in robomimic's layout (needs the export extra);
-``train offline|online``, ``eval`` and ``story`` train and evaluate the HCG hierarchy
-(``hcg.train``, needs the train extra); ``node start|stop`` makes a Ray cluster node with its
-own server, and ``collect --ray``, ``train online --ray`` and ``eval --ray`` spread the work
-over such a cluster (``hcg.distributed``, needs the ray extra)."""
+DATASET --out FILE.hdf5`` writes one as HDF5 in robomimic's layout, ``--format lerobot --out
+DIR`` as a LeRobot dataset (needs the export extra); ``train offline|online``, ``eval`` and
+``story`` train and evaluate the HCG hierarchy (``hcg.train``, needs the train extra);
+``eval-policy ADDRESS --policy module:factory`` scores any policy on the evaluation protocol
+and ``protocol`` prints its version and digest; ``node start|stop`` makes a Ray cluster node
+with its own server, and ``collect --ray``, ``train online --ray`` and ``eval --ray`` spread
+the work over such a cluster (``hcg.distributed``, needs the ray extra)."""
 
 # Only argument parsing lives in this package: one module per command group, each with an
 # ``add_commands(sub)`` and command functions that parse and call into the domain packages.
@@ -34,7 +36,7 @@ def parser() -> argparse.ArgumentParser:
     server.add_commands(sub)  # info, health, render
     datasets.add_commands(sub)  # collect, export
     training.add_commands(sub)  # train offline|dagger|online
-    evaluation.add_commands(sub)  # eval
+    evaluation.add_commands(sub)  # eval, eval-policy, protocol
     diagnose.add_commands(sub)  # diagnose imitation-gap|label-fit|sampler-gap
     story.add_commands(sub)  # story
     nodes.add_commands(sub)  # node start|run|stop|status
