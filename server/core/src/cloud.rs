@@ -54,7 +54,59 @@ pub struct CloudMemory {
     fps: FpsScratch,
 }
 
+/// What `CloudMemory` holds that later frames and observations read (its scratch buffers
+/// aside): the points kept and the counts seen, for saving an env (`env_state`).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct CloudState {
+    pub target_world: Vec<[f32; 3]>,
+    pub obstacle_world: Vec<[f32; 3]>,
+    pub target_seen: u64,
+    pub obstacle_seen: u64,
+    pub frames: u64,
+}
+
 impl CloudMemory {
+    /// The memory's state (points and counts), for `restore`.
+    pub fn state(&self) -> CloudState {
+        CloudState {
+            target_world: self.target_world.clone(),
+            obstacle_world: self.obstacle_world.clone(),
+            target_seen: self.target_seen as u64,
+            obstacle_seen: self.obstacle_seen as u64,
+            frames: self.frames as u64,
+        }
+    }
+
+    /// Puts back a state `state` returned under the same `cfg`; refuses one memory could not
+    /// have held (more points than seen or than the reservoir keeps, non-finite points).
+    pub fn restore(&mut self, cfg: &CloudConfig, state: &CloudState) -> Result<(), String> {
+        let cap = cfg.reservoir();
+        for (name, points, seen) in [
+            ("target", &state.target_world, state.target_seen),
+            ("obstacle", &state.obstacle_world, state.obstacle_seen),
+        ] {
+            if points.len() as u64 != seen.min(cap as u64) {
+                return Err(format!(
+                    "the cloud keeps {} {name} points of {seen} seen, not min(seen, {cap})",
+                    points.len()
+                ));
+            }
+            if points.iter().flatten().any(|v| !v.is_finite()) {
+                return Err(format!("a {name} point of the cloud is not finite"));
+            }
+        }
+        if state.frames > u32::MAX as u64 {
+            return Err(format!("the cloud counts {} frames", state.frames));
+        }
+        self.target_world.clone_from(&state.target_world);
+        self.obstacle_world.clone_from(&state.obstacle_world);
+        self.target_seen = state.target_seen as usize;
+        self.obstacle_seen = state.obstacle_seen as usize;
+        self.frames = state.frames as usize;
+        self.reservoir_cap = cap;
+        Ok(())
+    }
+
     pub fn clear(&mut self) {
         self.target_world.clear();
         self.obstacle_world.clear();

@@ -35,6 +35,16 @@ pub enum CoreError {
         attempts: usize,
         last: String,
     },
+    #[error("env {env} has no episode yet: reset it first")]
+    NoEpisode { env: usize },
+    /// A saved env state refused (`env_state`): malformed, or from an incompatible pool.
+    #[error("env {env}: {source}")]
+    State {
+        env: usize,
+        source: crate::env_state::StateError,
+    },
+    #[error("expected {expected} states (one per env), got {got}")]
+    StateCount { expected: usize, got: usize },
     #[error("rendering: {0}")]
     Render(String),
     #[error("building the rayon pool: {0}")]

@@ -8,7 +8,8 @@
 //! Where things live: `env` (one episode) over `robot` (joints, IK), `hand` (the Panda hand's
 //! geometry, the one home of its numbers), `mjcf` and `scene` (building a scene), `camera`
 //! (intrinsics and poses), `render` (drawing frames), `cloud` and `fps` (the observation),
-//! `grouping` (PointNet++ centres and balls of it); `pool` steps many envs, `async_pool` steps
+//! `grouping` (PointNet++ centres and balls of it), `env_state` (an env's saved state as a
+//! versioned blob); `pool` steps many envs, `async_pool` steps
 //! them asynchronously (send/recv); `expert` plans above them. `tests/module_cycles.rs` keeps the
 //! modules free of cycles.
 
@@ -21,6 +22,7 @@ pub mod cloud;
 pub mod config;
 pub mod contact;
 pub mod env;
+pub mod env_state;
 pub mod episode;
 pub mod error;
 pub mod expert;

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::EnvConfig;
 use crate::env::{Env, JOINT_DIMS, ObsSlot, check_action};
+use crate::env_state::EnvState;
 use crate::episode::StepInfo;
 use crate::error::CoreError;
 use crate::grouping::{GroupScratch, GroupingSpec, group_cloud};
@@ -334,6 +335,59 @@ impl EnvPool {
         for (flag, seed) in self.batch.was_reset.iter_mut().zip(&self.seeds) {
             *flag = seed.is_some();
         }
+        Ok(&self.batch)
+    }
+
+    /// The saved states (`env_state` blobs) of the envs in `ids`, in that order, saved in
+    /// parallel. The pool is not changed.
+    pub fn save_states(&mut self, ids: &[usize]) -> Result<Vec<Vec<u8>>, CoreError> {
+        self.map_envs(ids, |env| env.save_state().map(|s| s.encode()))?
+            .into_iter()
+            .collect()
+    }
+
+    /// Restores env `ids[k]` to the state in `blobs[k]` (saved by any env of a pool with the
+    /// same env options), each env at most once, and writes their observations and infos into
+    /// the batch (their `was_reset` false; the others keep their slots). Every blob is decoded
+    /// and checked against the pool's options before any env changes. A restored env that
+    /// ends is reset by the next step to this pool's next scene for it, as any env is.
+    pub fn restore_states(&mut self, ids: &[usize], blobs: &[&[u8]]) -> Result<&Batch, CoreError> {
+        if blobs.len() != ids.len() {
+            return Err(CoreError::StateCount {
+                expected: ids.len(),
+                got: blobs.len(),
+            });
+        }
+        let mut row = vec![None; self.envs.len()];
+        for (k, &i) in ids.iter().enumerate() {
+            let slot = row.get_mut(i).ok_or(CoreError::UnknownEnv {
+                env: i,
+                size: self.envs.len(),
+            })?;
+            if slot.replace(k).is_some() {
+                return Err(CoreError::DuplicateEnv { env: i });
+            }
+        }
+        let mut states = Vec::with_capacity(blobs.len());
+        for (k, blob) in blobs.iter().enumerate() {
+            let state = EnvState::decode(blob)
+                .and_then(|s| s.check_compatible(&self.cfg.env).map(|()| s))
+                .map_err(|source| CoreError::State {
+                    env: ids[k],
+                    source,
+                })?;
+            states.push(state);
+        }
+        let states = &states;
+        run_envs(
+            &self.threads,
+            &mut self.envs,
+            &mut self.batch,
+            &mut self.errors,
+            self.cfg.env.grouping.as_ref(),
+            |i, env, out| row[i].map(|k| env.restore_state_into(&states[k], out)),
+        )?;
+        self.batch.was_reset.fill(false);
         Ok(&self.batch)
     }
 

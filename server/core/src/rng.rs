@@ -36,6 +36,16 @@ impl Rng {
         Self { s }
     }
 
+    /// The generator's whole state (for saving an env, `env_state`).
+    pub fn state(&self) -> [u64; 4] {
+        self.s
+    }
+
+    /// A generator that continues from `state` (what `state` returned).
+    pub fn from_state(state: [u64; 4]) -> Self {
+        Self { s: state }
+    }
+
     pub fn next_u64(&mut self) -> u64 {
         let result = self.s[1].wrapping_mul(5).rotate_left(7).wrapping_mul(9);
         let t = self.s[1] << 17;

@@ -76,6 +76,7 @@ pub(super) fn move_arm(
 /// One physics step; true when the physics diverged.
 pub(super) fn physics_substep(sim: &mut Sim) -> bool {
     let before: i32 = sim.data.ffi().warning.iter().map(|w| w.number).sum();
+    sim.record_forward_state();
     sim.data.step();
     let after: i32 = sim.data.ffi().warning.iter().map(|w| w.number).sum();
     after > before || !sim.data.qpos().iter().all(|v| v.is_finite())

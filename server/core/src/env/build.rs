@@ -152,6 +152,7 @@ impl Env {
             layout,
             object_bodies,
             xml,
+            forward_state: Vec::new(),
         };
         self.renderer.bind(&model)?;
         let target = Vector3::from(sim.data.xpos()[sim.object_bodies[0]]);
@@ -197,6 +198,7 @@ impl Env {
                 last = format!("target barely visible ({visible} pixels)");
                 continue;
             }
+            sim.record_forward_state();
             return Ok(sim);
         }
         Err(Reject::Retry(last))

@@ -4,7 +4,8 @@
 //! This file holds the env's state and its lifecycle (`new`, `reset`, `step`); each part of a
 //! step lives in a file of its own: `build` (scene building), `arm` (arm control), `grasp`
 //! (grasp trigger and execution), `observe` (render and cloud into the observation), `pictures`
-//! (RGB for people), `state` (what tools and the expert read). The env writes its observation
+//! (RGB for people), `state` (what tools and the expert read), `snapshot` (saving and
+//! restoring the env's state, `env_state`). The env writes its observation
 //! into the slot it is given (`reset_into`, `step_into`): an env of a pool writes straight into
 //! the pool's batch, a standalone env (`reset`, `step`) into buffers of its own. It knows
 //! nothing of threads, of any wire format, or of the expert that plans on it.
@@ -15,6 +16,7 @@ mod grasp;
 mod observe;
 mod pictures;
 mod sim;
+mod snapshot;
 mod state;
 
 use std::path::{Path, PathBuf};
@@ -88,6 +90,10 @@ pub struct Env {
     cloud: CloudMemory,
     frame: Frame,
     obs_rng: Rng,
+    /// `obs_rng` before the last observation was drawn (a saved state draws it again).
+    obs_rng_before_observe: Rng,
+    /// `env_state::compat_key` of `cfg`, which saved states carry.
+    compat_key: u64,
     episode: u64,
     scene_seed: u64,
     t: u32,
@@ -151,6 +157,8 @@ impl Env {
             sim: None,
             cloud: CloudMemory::default(),
             obs_rng: Rng::new(0),
+            obs_rng_before_observe: Rng::new(0),
+            compat_key: crate::env_state::compat_key(&cfg),
             episode: 0,
             scene_seed: 0,
             t: 0,

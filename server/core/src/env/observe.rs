@@ -47,6 +47,7 @@ impl Env {
         info.target_pixels = self.cloud.last_target_pixels() as u32;
         debug_assert_eq!(info.target_pixels as usize, self.frame.count(Label::Target));
         let world_from_ee = body_pose(&sim.data, sim.ids.hand_body);
+        self.obs_rng_before_observe.clone_from(&self.obs_rng);
         self.cloud.observe(
             &self.cloud_cfg,
             &world_from_ee,
@@ -63,6 +64,35 @@ impl Env {
         out.joints[7] = f[0] as f32;
         out.joints[8] = f[1] as f32;
         info.lifted_m = sim.target_lift() as f32;
+        Ok(())
+    }
+
+    /// The observation of a restored env (`snapshot`): the frame drawn again and the points
+    /// drawn again from the cloud as it is, adding nothing to it; `info` is left as restored.
+    pub(super) fn observe_again(&mut self, out: &mut ObsSlot<'_>) -> Result<(), CoreError> {
+        let sim = self.sim.as_mut().expect("env has a scene");
+        self.renderer.depth_and_labels(
+            &mut sim.data,
+            sim.ids.camera,
+            &sim.geom_labels,
+            self.cfg.frame_pass(),
+            &mut self.frame,
+        )?;
+        let world_from_ee = body_pose(&sim.data, sim.ids.hand_body);
+        self.obs_rng_before_observe.clone_from(&self.obs_rng);
+        self.cloud.observe(
+            &self.cloud_cfg,
+            &world_from_ee,
+            &mut self.obs_rng,
+            out.points,
+        );
+        let q = sim.ids.arm_q(&sim.data);
+        let f = sim.ids.finger_q(&sim.data);
+        for j in 0..ARM_JOINTS {
+            out.joints[j] = q[j] as f32;
+        }
+        out.joints[7] = f[0] as f32;
+        out.joints[8] = f[1] as f32;
         Ok(())
     }
 }

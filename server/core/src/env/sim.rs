@@ -27,9 +27,28 @@ pub(super) struct Sim {
     pub target_rest_z_m: f64,
     /// The MJCF text the model was compiled from (for tools that rebuild the scene elsewhere).
     pub xml: String,
+    /// MuJoCo's integration state (`STATE_SPEC`) at which `data`'s derived quantities (poses,
+    /// contacts) were last computed: the state before the last `mj_step`, whose forward pass
+    /// they come from, or the start pose's `mj_forward`. Saving an env needs it, since what a
+    /// step reads of the hand's pose before its first substep is that pass's (`snapshot`).
+    pub forward_state: Vec<f64>,
 }
 
+/// The parts of MuJoCo's state an env saves: everything `mj_step` reads
+/// (`mjSTATE_INTEGRATION`: time, positions, velocities, activations, history, warm start,
+/// controls, applied forces, equality flags, mocap, user data, plugin state).
+pub const STATE_SPEC: u32 = MjtState::mjSTATE_INTEGRATION as u32;
+
 impl Sim {
+    /// Records the state now as the one `data`'s derived quantities come from (after an
+    /// `mj_forward`, or before an `mj_step`).
+    pub fn record_forward_state(&mut self) {
+        let n = self.data.model().state_size(STATE_SPEC);
+        self.forward_state.resize(n, 0.0);
+        self.data
+            .read_state_into(STATE_SPEC, &mut self.forward_state);
+    }
+
     /// IK (on the scratch data, default parameters) from the arm's current configuration to
     /// the hand pose `goal`: the current configuration and the solution.
     pub fn ik_from_here(&mut self, goal: &Isometry3<f64>) -> ([f64; ARM_JOINTS], IkSolution) {
