@@ -30,6 +30,22 @@ pub const MAGIC: &[u8; 8] = b"HCGSTATE";
 pub const FORMAT_VERSION: u32 = 1;
 /// Header bytes before the payload.
 pub const HEADER_BYTES: usize = 36;
+/// Most values each of a state's MuJoCo lists may hold (a scene's integration state is a few
+/// hundred; saving a larger one fails, decoding one refuses it).
+pub const MAX_STATE_VALUES: usize = 2048;
+
+/// The largest blob an env of these options saves: the bound of what SaveState replies and
+/// RestoreState takes per env.
+pub fn max_blob_bytes(cfg: &EnvConfig) -> usize {
+    let reservoir = crate::cloud::CloudConfig {
+        num_points: cfg.num_points,
+        max_target_points: cfg.max_target_points,
+        first_frame_points: cfg.first_frame_points,
+        frame_points: cfg.frame_points,
+    }
+    .reservoir();
+    HEADER_BYTES + 256 + 3 * (8 + 8 * MAX_STATE_VALUES) + 2 * (8 + 12 * reservoir)
+}
 
 /// Why a blob was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -52,6 +68,13 @@ pub enum StateError {
          options, on a server of the same version)"
     )]
     Incompatible(String),
+}
+
+impl StateError {
+    /// A sound blob from a pool of other options (FAILED_PRECONDITION, not INVALID_ARGUMENT).
+    pub fn is_incompatible(&self) -> bool {
+        matches!(self, Self::Incompatible(_))
+    }
 }
 
 /// Counts that identify the compiled scene a state belongs to, checked after the scene is
@@ -425,6 +448,11 @@ impl Reader<'_> {
     }
     fn f64s(&mut self, name: &str) -> Result<Vec<f64>, StateError> {
         let n = self.count(name, 8)?;
+        if n > MAX_STATE_VALUES {
+            return Err(StateError::Malformed(format!(
+                "{name} holds {n} values, more than {MAX_STATE_VALUES}"
+            )));
+        }
         (0..n).map(|_| self.f64()).collect()
     }
     fn points(&mut self, name: &str) -> Result<Vec<[f32; 3]>, StateError> {

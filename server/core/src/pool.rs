@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::EnvConfig;
 use crate::env::{Env, JOINT_DIMS, ObsSlot, check_action};
-use crate::env_state::EnvState;
+use crate::env_state::{EnvState, StateError};
 use crate::episode::StepInfo;
 use crate::error::CoreError;
 use crate::grouping::{GroupScratch, GroupingSpec, group_cloud};
@@ -369,7 +369,17 @@ impl EnvPool {
             }
         }
         let mut states = Vec::with_capacity(blobs.len());
+        let max_bytes = crate::env_state::max_blob_bytes(&self.cfg.env);
         for (k, blob) in blobs.iter().enumerate() {
+            if blob.len() > max_bytes {
+                return Err(CoreError::State {
+                    env: ids[k],
+                    source: StateError::Malformed(format!(
+                        "{} bytes, more than a state of this pool can be ({max_bytes})",
+                        blob.len()
+                    )),
+                });
+            }
             let state = EnvState::decode(blob)
                 .and_then(|s| s.check_compatible(&self.cfg.env).map(|()| s))
                 .map_err(|source| CoreError::State {

@@ -22,6 +22,12 @@ pub enum Demand<'a> {
     },
     /// A Rollout's own pool, whose replies are episodes.
     Rollout { cfg: &'a PoolConfig },
+    /// A SaveState reply of `envs` envs of an open pool, at most `state_bytes` each, while it
+    /// is built and sent.
+    SaveState { envs: usize, state_bytes: u64 },
+    /// The states a RestoreState request brought (`request_bytes` in all), while they are
+    /// decoded; its reply is rows of a Step reply, which the pool's admission counted.
+    RestoreState { envs: usize, request_bytes: u64 },
     /// One Render reply of `envs` envs of an open pool, while it is built and sent.
     Render {
         envs: usize,
@@ -66,6 +72,28 @@ impl Demand<'_> {
                     "this Rollout's {}",
                     describe_pool(cfg.num_envs, &cfg.env, &[])
                 ),
+            },
+            Demand::SaveState { envs, state_bytes } => {
+                let reply_bytes = envs as u64 * state_bytes + 1024;
+                let what = format!("a SaveState reply of {envs} envs");
+                Terms {
+                    reply_bytes,
+                    reply: what.clone(),
+                    envs: 0,
+                    bytes: budget::render_bytes(reply_bytes),
+                    what,
+                }
+            }
+            Demand::RestoreState {
+                envs,
+                request_bytes,
+            } => Terms {
+                reply_bytes: 0,
+                reply: "a RestoreState reply".into(),
+                envs: 0,
+                // The decoded states beside the request's blobs.
+                bytes: request_bytes,
+                what: format!("the {envs} states of a RestoreState request"),
             },
             Demand::Render {
                 envs,

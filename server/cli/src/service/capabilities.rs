@@ -13,6 +13,9 @@ pub const CAPABILITIES: &[&str] = &[
     // PlanRequest / RolloutRequest.planning_iterations: the expert's iteration-bounded
     // planner (the default), GetServerInfoResponse.planning_iterations its default budget.
     "planning_iterations",
+    // SaveState / RestoreState: an env's whole state as an opaque blob, restored into the same
+    // or another pool of the same options, continuing bit for bit (since 0.5.0).
+    "env_state",
 ];
 
 #[cfg(test)]

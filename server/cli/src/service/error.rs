@@ -130,6 +130,10 @@ impl ServiceError {
             Self::Core(CoreError::UnknownEnv { .. } | CoreError::DuplicateEnv { .. }) => {
                 Some(Cow::Borrowed("env_ids"))
             }
+            Self::Core(CoreError::State { source, .. }) if !source.is_incompatible() => {
+                Some(Cow::Borrowed("states"))
+            }
+            Self::Core(CoreError::StateCount { .. }) => Some(Cow::Borrowed("states")),
             Self::Async(AsyncError::BatchSize { .. }) => Some(Cow::Borrowed("batch_size")),
             _ => None,
         }
@@ -162,7 +166,13 @@ impl From<ServiceError> for Status {
                 | CoreError::ActionCount { .. }
                 | CoreError::UnknownEnv { .. }
                 | CoreError::DuplicateEnv { .. } => Code::InvalidArgument,
-                CoreError::EpisodeOver { .. } => Code::FailedPrecondition,
+                CoreError::State { source, .. } if source.is_incompatible() => {
+                    Code::FailedPrecondition
+                }
+                CoreError::State { .. } | CoreError::StateCount { .. } => Code::InvalidArgument,
+                CoreError::EpisodeOver { .. } | CoreError::NoEpisode { .. } => {
+                    Code::FailedPrecondition
+                }
                 CoreError::SceneRejected { .. } => Code::Aborted,
                 CoreError::Asset { .. }
                 | CoreError::Compile { .. }
@@ -184,6 +194,7 @@ impl From<ServiceError> for Status {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use hcg_core::env_state::StateError;
 
     #[test]
     fn codes_follow_the_design() {
@@ -199,6 +210,14 @@ mod tests {
         assert_eq!(s.code(), Code::NotFound);
         let s: Status = ServiceError::Core(CoreError::EpisodeOver { env: 0 }).into();
         assert_eq!(s.code(), Code::FailedPrecondition);
+        // A damaged state is the request's fault, one of another pool's options a mismatch.
+        let state = |source| ServiceError::Core(CoreError::State { env: 1, source });
+        let s: Status = state(StateError::Corrupted).into();
+        assert_eq!(s.code(), Code::InvalidArgument);
+        assert_eq!(violated_field(&s).as_deref(), Some("states"));
+        let s: Status = state(StateError::Incompatible("num_points".into())).into();
+        assert_eq!(s.code(), Code::FailedPrecondition);
+        assert!(s.message().contains("env 1") && s.message().contains("incompatible"));
     }
 
     /// The field a BadRequest violation names, or None without one.

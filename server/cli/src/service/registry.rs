@@ -47,6 +47,8 @@ pub struct PoolEntry {
     pub image_size: u32,
     /// The memory the pool is counted for (`budget::pool_bytes`).
     pub bytes: u64,
+    /// The largest saved state of one of its envs (`hcg_core::env_state::max_blob_bytes`).
+    pub state_bytes: u64,
     owner: Option<ConnectionId>,
     /// Keeps the owner's connection from idling out while the pool is open.
     _owner_hold: Option<Hold>,
@@ -209,6 +211,7 @@ impl Registry {
             num_envs: pool.len(),
             image_size: pool.config().env.image_size,
             bytes: reservation.bytes,
+            state_bytes: hcg_core::env_state::max_blob_bytes(&pool.config().env) as u64,
             owner: owner.map(|c| c.id),
             _owner_hold: owner.map(|c| c.activity.hold()),
             step_images,

@@ -410,6 +410,65 @@ impl SimulatorRpc for Arc<SimulatorService> {
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
+    async fn save_state(
+        &self,
+        req: Request<proto::SaveStateRequest>,
+    ) -> Result<Response<proto::SaveStateResponse>, Status> {
+        let caller = caller(&req);
+        let req = req.into_inner();
+        let entry = self.registry.get(&req.pool_id, caller)?;
+        // Ids past the pool's size are refused by `env_ids`; here they only bound the count.
+        let envs = if req.env_ids.is_empty() {
+            entry.num_envs
+        } else {
+            req.env_ids.len().min(entry.num_envs)
+        };
+        let demand = Demand::SaveState {
+            envs,
+            state_bytes: entry.state_bytes,
+        };
+        let _in_flight = admit(&self.registry, demand)?;
+        let reply = self
+            .runner
+            .with_pool(entry, move |pool, _| {
+                let ids = env_ids(&req.env_ids, pool.len())?;
+                let states = pool.save_states(&ids)?;
+                Ok(proto::SaveStateResponse {
+                    states: states.into_iter().map(Into::into).collect(),
+                    env_ids: ids.iter().map(|&i| i as u32).collect(),
+                })
+            })
+            .await?;
+        Ok(Response::new(reply))
+    }
+
+    async fn restore_state(
+        &self,
+        req: Request<proto::RestoreStateRequest>,
+    ) -> Result<Response<proto::StepResponse>, Status> {
+        let caller = caller(&req);
+        let req = req.into_inner();
+        let started = Instant::now();
+        let entry = self.registry.get(&req.pool_id, caller)?;
+        let demand = Demand::RestoreState {
+            envs: req.states.len(),
+            request_bytes: req.states.iter().map(|s| s.len() as u64).sum(),
+        };
+        let _in_flight = admit(&self.registry, demand)?;
+        let reply = self
+            .runner
+            .with_pool(entry, move |pool, images| {
+                let ids = env_ids(&req.env_ids, pool.len())?;
+                let blobs: Vec<&[u8]> = req.states.iter().map(|s| s.as_ref()).collect();
+                pool.restore_states(&ids, &blobs)?;
+                let images = step_images_of(pool, &ids, images)?;
+                let pose_of = |i| pool.env(i).and_then(Env::world_from_ee);
+                Ok(rows_response(&pool.batch, &ids, pose_of, images, started))
+            })
+            .await?;
+        Ok(Response::new(reply))
+    }
+
     async fn render(
         &self,
         req: Request<proto::RenderRequest>,

@@ -23,7 +23,18 @@ impl Env {
             .sim
             .as_ref()
             .ok_or(CoreError::NoEpisode { env: self.id })?;
-        let mut physics = vec![0.0; sim.data.model().state_size(STATE_SPEC)];
+        let size = sim.data.model().state_size(STATE_SPEC);
+        if size > crate::env_state::MAX_STATE_VALUES {
+            return Err(CoreError::State {
+                env: self.id,
+                source: StateError::Malformed(format!(
+                    "this scene's MuJoCo state holds {size} values, more than a saved state may \
+                     ({})",
+                    crate::env_state::MAX_STATE_VALUES
+                )),
+            });
+        }
+        let mut physics = vec![0.0; size];
         sim.data.read_state_into(STATE_SPEC, &mut physics);
         Ok(EnvState {
             compat_key: self.compat_key,
