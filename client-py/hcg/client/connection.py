@@ -10,8 +10,10 @@ address instead of hanging. A server with a token (``hcg-server serve --token-fi
 
 ``step_async`` starts a Step and returns a handle at once (``handle.result()``), to overlap the
 simulator with the learner; ``send``/``recv`` step a pool asynchronously in the EnvPool manner
-(``batch_size`` envs per ``recv``, set at ``create_pool``). ``capabilities``/``require`` say
-which optional features the server has."""
+(``batch_size`` envs per ``recv``, set at ``create_pool``). ``save_state``/``restore_state``
+branch an episode: an env's whole state as opaque bytes, put back into the same env or one of
+another pool with the same options, which then continues bit for bit. ``capabilities``/``require``
+say which optional features the server has."""
 
 from __future__ import annotations
 
@@ -55,6 +57,9 @@ DEADLINES_S = {
     "Render": 300.0,
     "CreatePool": 600.0,
     "Plan": 600.0,
+    "SaveState": 120.0,
+    # A restore into an env on another scene rebuilds that scene first, as a reset does.
+    "RestoreState": 300.0,
 }
 # Seconds between keepalive pings; a ping unanswered for as long again fails the calls in
 # flight (the server answers pings even while every simulation thread is busy).
@@ -413,6 +418,32 @@ class Client:
         says which). Refused at once (FAILED_PRECONDITION) when fewer are in flight."""
         reply = self._call("RecvStep", pb.RecvStepRequest(pool_id=pool_id))
         return Batch.from_reply(reply)
+
+    def save_state(self, pool_id: str, env_ids: Sequence[int] | None = None) -> list[bytes]:
+        """The whole state of every env, or of ``env_ids`` (in that order), each as an opaque,
+        versioned blob (docs/server.md#env-state); the server keeps nothing. An env never reset
+        has none (FAILED_PRECONDITION). Needs the capability ``env_state``."""
+        self.require("env_state")
+        req = pb.SaveStateRequest(
+            pool_id=pool_id, env_ids=[] if env_ids is None else [int(i) for i in env_ids]
+        )
+        return list(self._call("SaveState", req).states)
+
+    def restore_state(
+        self, pool_id: str, states: Sequence[bytes], env_ids: Sequence[int] | None = None
+    ) -> Batch:
+        """Puts every env, or ``env_ids``, in ``states`` (one blob of ``save_state`` per env,
+        from this pool or another created with the same options) and returns their batch, as
+        they were when saved; stepping them on with the same actions gives what the saved envs
+        would have. A damaged blob is INVALID_ARGUMENT, one from other options FAILED_PRECONDITION;
+        a refused restore changes nothing. Needs the capability ``env_state``."""
+        self.require("env_state")
+        req = pb.RestoreStateRequest(
+            pool_id=pool_id,
+            env_ids=[] if env_ids is None else [int(i) for i in env_ids],
+            states=[bytes(s) for s in states],
+        )
+        return Batch.from_reply(self._call("RestoreState", req))
 
     def stream(self) -> StepStream:
         """A bidirectional stream for pipelined steps (see ``StepStream``)."""

@@ -20,6 +20,12 @@ env also has ``send(actions, env_id)``, which starts those envs and returns at o
 ``recv()``, which returns the next ``batch_size`` envs to finish as ``(obs, reward, terminated,
 truncated, info)`` with ``info["env_id"]`` saying which env each row is (first finished
 first). ``step`` keeps working whenever no env is in flight.
+
+Branching: ``save_state(env_ids)`` returns each env's whole state as opaque bytes (nothing stays
+on the server), and ``restore_state(states, env_ids)`` puts envs of this env, or of another
+made with the same options, back in them and returns ``(obs, info)`` as ``reset`` does; the
+restored envs then step on bit for bit as the saved ones would, and one whose episode had ended
+is reset by its next step, as after any step that ended it.
 """
 
 from __future__ import annotations
@@ -186,6 +192,34 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         obs = self._obs(batch, rows=len(batch.env_ids))
         return obs, batch.info["reward"], terminated, truncated, info
 
+    def save_state(self, env_ids=None) -> list[bytes]:
+        """Each env's whole state (default every env; else ``env_ids``, in that order) as an
+        opaque blob for ``restore_state``, here or in another env made with the same options."""
+        self._no_env_in_flight("save_state")
+        return self.client.save_state(self.pool_id, env_ids=_env_id_list(env_ids))
+
+    def restore_state(self, states, env_ids=None):
+        """Puts envs (default every env, else ``env_ids``: one blob each, in that order) back in
+        saved states: ``(obs, info)`` over them, as they were when saved (with ``env_ids``, one
+        row per listed env and ``info["env_id"]``). Their next ``step`` continues from there; an
+        env saved after its episode ended is reset by it, as ``step`` does after an ending."""
+        self._no_env_in_flight("restore_state")
+        ids = _env_id_list(env_ids)
+        batch = self.client.restore_state(self.pool_id, states, env_ids=ids)
+        info = self._info(batch)
+        if ids is None:
+            return self._obs(batch), info
+        info["env_id"] = batch.env_ids
+        info["_env_id"] = np.ones(len(batch.env_ids), dtype=bool)
+        return self._obs(batch, rows=len(batch.env_ids)), info
+
+    def _no_env_in_flight(self, what: str) -> None:
+        if self.in_flight:
+            raise RuntimeError(
+                f"{self.in_flight} envs are in flight (send() without recv()): recv() them "
+                f"before {what}()"
+            )
+
     def render(self) -> list[np.ndarray] | None:
         """One picture per env, uint8 (H, W, 3): the ``render_kinds`` (default the wrist
         camera's RGB) side by side, depth and labels in false colour. A list, as gymnasium's
@@ -270,6 +304,13 @@ class HcgVectorEnv(gym.vector.VectorEnv):
     @staticmethod
     def _info(batch: Batch) -> dict[str, np.ndarray]:
         return vector_info(batch)
+
+
+def _env_id_list(env_ids) -> list[int] | None:
+    """``env_ids`` (an int, ids, or None for every env) as a list of ints, or None."""
+    if env_ids is None:
+        return None
+    return [int(i) for i in np.atleast_1d(env_ids)]
 
 
 def make_vec(address: str, num_envs: int, seed: int = 0, **options: Any) -> HcgVectorEnv:

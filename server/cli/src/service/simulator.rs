@@ -434,7 +434,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
                 let ids = env_ids(&req.env_ids, pool.len())?;
                 let states = pool.save_states(&ids)?;
                 Ok(proto::SaveStateResponse {
-                    states: states.into_iter().map(Into::into).collect(),
+                    states,
                     env_ids: ids.iter().map(|&i| i as u32).collect(),
                 })
             })
