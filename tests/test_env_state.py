@@ -1,8 +1,10 @@
 """Branching env state (SaveState / RestoreState, capability ``env_state``) against the real
 server: a state saved at step k and restored into an env of another pool continues bit for bit
-as the original for the same actions, a grasp from a branched state included; the vector env
-returns what ``reset`` would; damaged, foreign and incompatible blobs are refused with a clear
-status and change nothing; another connection cannot touch the pool. See
+as the original for the same actions, a grasp from a branched state included; the expert plans
+the same from a restored state (a branch makes the same Plan calls as the original, since a plan
+leaves the IK's scratch data where it planned, which later steps read to the last bit); the
+vector env returns what ``reset`` would; damaged, foreign and incompatible blobs are refused
+with a clear status and change nothing; another connection cannot touch the pool. See
 docs/server.md#env-state and docs/envs.md#branching."""
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ def test_a_restored_env_of_another_pool_continues_bit_for_bit(client):
     assert states[0][:8] == b"HCGSTATE"
     one = client.save_state(pool, env_ids=[1])
     assert one == [states[1]], "saving moves nothing: the same env saves the same bytes"
+    (plan,) = client.plan(pool, env_ids=[0], planning_iterations=40)
     original = []
     for t in range(PREFIX, PREFIX + MORE):
         batch = step_env(client, pool, 0, t)
@@ -74,10 +77,17 @@ def test_a_restored_env_of_another_pool_continues_bit_for_bit(client):
     assert restored.env_ids.tolist() == [2, 0]
     assert row(restored, 0) == row(at_save, 0), "the restored env's observation and info"
     assert row(restored, 1) == row(at_save, 1)
+    # The expert plans from the restored state what it planned from the saved one.
+    (replanned,) = client.plan(other, env_ids=[2], planning_iterations=40)
+    assert replanned["found"] == plan["found"] and replanned["failure"] == plan["failure"]
+    for key in ("world_from_hand", "joint_path", "actions"):
+        np.testing.assert_array_equal(replanned[key], plan[key])
     branch = [row(step_env(client, other, 2, t)) for t in range(PREFIX, PREFIX + len(original))]
     assert branch == original
-    # The same env, restored to its own earlier state, replays it too.
+    # The same env, restored to its own earlier state and planned on as the original was,
+    # replays it too.
     client.restore_state(pool, [states[0]], env_ids=[0])
+    client.plan(pool, env_ids=[0], planning_iterations=40)
     again = [row(step_env(client, pool, 0, t)) for t in range(PREFIX, PREFIX + len(original))]
     assert again == original
     client.close_pool(pool)
