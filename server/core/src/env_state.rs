@@ -23,6 +23,7 @@
 use crate::cloud::CloudState;
 use crate::config::EnvConfig;
 use crate::episode::{StepInfo, Termination};
+pub use crate::error::StateError;
 
 /// The blob's first 8 bytes.
 pub const MAGIC: &[u8; 8] = b"HCGSTATE";
@@ -45,36 +46,6 @@ pub fn max_blob_bytes(cfg: &EnvConfig) -> usize {
     }
     .reservoir();
     HEADER_BYTES + 256 + 3 * (8 + 8 * MAX_STATE_VALUES) + 2 * (8 + 12 * reservoir)
-}
-
-/// Why a blob was refused.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum StateError {
-    #[error("not an env state: it does not start with the magic bytes HCGSTATE")]
-    BadMagic,
-    #[error(
-        "env state format version {found}, but this server reads version {FORMAT_VERSION} only"
-    )]
-    Version { found: u32 },
-    #[error("env state truncated: {got} bytes where its header promises {want}")]
-    Truncated { got: usize, want: usize },
-    #[error("env state corrupted: its checksum does not match its bytes")]
-    Corrupted,
-    #[error("env state malformed: {0}")]
-    Malformed(String),
-    /// The blob is sound but comes from a pool whose env options (or server build) differ.
-    #[error(
-        "env state from an incompatible pool: {0} (restore into a pool created with the same \
-         options, on a server of the same version)"
-    )]
-    Incompatible(String),
-}
-
-impl StateError {
-    /// A sound blob from a pool of other options (FAILED_PRECONDITION, not INVALID_ARGUMENT).
-    pub fn is_incompatible(&self) -> bool {
-        matches!(self, Self::Incompatible(_))
-    }
 }
 
 /// Counts that identify the compiled scene a state belongs to, checked after the scene is
@@ -205,7 +176,10 @@ impl EnvState {
         }
         let version = u32::from_le_bytes(blob[8..12].try_into().expect("4 bytes"));
         if version != FORMAT_VERSION {
-            return Err(StateError::Version { found: version });
+            return Err(StateError::Version {
+                found: version,
+                reads: FORMAT_VERSION,
+            });
         }
         if blob.len() < HEADER_BYTES {
             return Err(StateError::Truncated {
@@ -532,7 +506,13 @@ mod tests {
         let mut blob = sample().encode();
         blob[8..12].copy_from_slice(&2u32.to_le_bytes());
         let e = EnvState::decode(&blob).unwrap_err();
-        assert_eq!(e, StateError::Version { found: 2 });
+        assert_eq!(
+            e,
+            StateError::Version {
+                found: 2,
+                reads: FORMAT_VERSION
+            }
+        );
         assert!(e.to_string().contains("version 2"), "{e}");
     }
 

@@ -39,14 +39,39 @@ pub enum CoreError {
     NoEpisode { env: usize },
     /// A saved env state refused (`env_state`): malformed, or from an incompatible pool.
     #[error("env {env}: {source}")]
-    State {
-        env: usize,
-        source: crate::env_state::StateError,
-    },
+    State { env: usize, source: StateError },
     #[error("expected {expected} states (one per env), got {got}")]
     StateCount { expected: usize, got: usize },
     #[error("rendering: {0}")]
     Render(String),
     #[error("building the rayon pool: {0}")]
     ThreadPool(String),
+}
+
+/// Why a saved env state (`env_state`) was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum StateError {
+    #[error("not an env state: it does not start with the magic bytes HCGSTATE")]
+    BadMagic,
+    #[error("env state format version {found}, but this server reads version {reads} only")]
+    Version { found: u32, reads: u32 },
+    #[error("env state truncated: {got} bytes where its header promises {want}")]
+    Truncated { got: usize, want: usize },
+    #[error("env state corrupted: its checksum does not match its bytes")]
+    Corrupted,
+    #[error("env state malformed: {0}")]
+    Malformed(String),
+    /// The blob is sound but comes from a pool whose env options (or server build) differ.
+    #[error(
+        "env state from an incompatible pool: {0} (restore into a pool created with the same \
+         options, on a server of the same version)"
+    )]
+    Incompatible(String),
+}
+
+impl StateError {
+    /// A sound blob from a pool of other options (FAILED_PRECONDITION, not INVALID_ARGUMENT).
+    pub fn is_incompatible(&self) -> bool {
+        matches!(self, Self::Incompatible(_))
+    }
 }

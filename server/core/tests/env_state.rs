@@ -155,7 +155,13 @@ fn damaged_foreign_and_incompatible_states_are_refused_and_change_nothing() {
     ));
     let mut foreign = blob.clone();
     foreign[8] = 9;
-    assert_eq!(refused(&mut a, &foreign), StateError::Version { found: 9 });
+    assert_eq!(
+        refused(&mut a, &foreign),
+        StateError::Version {
+            found: 9,
+            reads: hcg_core::env_state::FORMAT_VERSION
+        }
+    );
     assert_eq!(refused(&mut a, b"not a state"), StateError::BadMagic);
     assert_eq!(row(&a, 0), before, "a refused restore changed the env");
 
