@@ -1,6 +1,6 @@
-"""A pool belongs to the connection that created it: nobody else can step, reset, render, plan
-or close it, or learn that it exists; ids cannot be predicted from other ids; logs and
-GetServerInfo give no ids away."""
+"""A pool belongs to the connection that created it: nobody else can step, reset, render, plan,
+save or restore its envs' states, or close it, or learn that it exists; ids cannot be predicted
+from other ids; logs and GetServerInfo give no ids away."""
 
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ def test_a_second_connection_cannot_touch_a_first_connections_pool(server):
         pool = owner.create_pool(1, seed=3, max_obstacles=1).pool_id
         owner.reset(pool)
         owner.step(pool, ZERO)
+        (state,) = owner.save_state(pool)
         unknown = "pool-" + "0" * 32
         attempts = {
             "Step": lambda p: other.step(p, ZERO),
@@ -36,6 +37,8 @@ def test_a_second_connection_cannot_touch_a_first_connections_pool(server):
             "Reset": lambda p: other.reset(p),
             "Render": lambda p: other.render(p),
             "Plan": lambda p: other.plan(p, time_budget_s=0.1),
+            "SaveState": lambda p: other.save_state(p),
+            "RestoreState": lambda p: other.restore_state(p, [state]),
             "ClosePool": lambda p: other.close_pool(p),
         }
         for method, attempt in attempts.items():

@@ -24,6 +24,8 @@ METHODS = {
     "Render",
     "Plan",
     "Rollout",
+    "SaveState",
+    "RestoreState",
 }
 
 
