@@ -185,6 +185,28 @@ def test_damaged_foreign_and_incompatible_states_are_refused_and_change_nothing(
         client.close_pool(p)
 
 
+def test_states_wait_for_envs_in_flight_and_a_save_reply_is_byte_budgeted(client, start_server):
+    pool = client.create_pool(2, seed=2, batch_size=1, **OPTIONS).pool_id
+    client.reset(pool)
+    (state, _) = client.save_state(pool)
+    client.send(pool, action(0)[None], env_ids=[0])
+    for call, args in [(client.save_state, (pool,)), (client.restore_state, (pool, [state]))]:
+        e = refusal(call, *args)
+        assert e.code == grpc.StatusCode.FAILED_PRECONDITION and "in flight" in e.message, e
+    client.recv(pool)
+    client.restore_state(pool, [state], env_ids=[1])
+    client.close_pool(pool)
+    # 8 envs' states may take more than a 1 MB reply: refused before any work, naming the flag.
+    small = start_server("--threads", "1", "--max-reply-mb", "1")
+    with hcg.Client(small.address) as c:
+        pool = c.create_pool(8, seed=2, **OPTIONS).pool_id
+        c.reset(pool)
+        e = refusal(c.save_state, pool)
+        assert e.code == grpc.StatusCode.RESOURCE_EXHAUSTED, e
+        assert "SaveState reply of 8 envs" in e.message and "--max-reply-mb" in e.message
+        assert len(c.save_state(pool, env_ids=[0, 1])) == 2
+
+
 def test_another_connection_can_neither_save_nor_restore_your_pool(client, server):
     pool, _ = prefix_pool(client, num_envs=1, seed=4)
     (state,) = client.save_state(pool)
