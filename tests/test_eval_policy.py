@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from hcg import config as cfg
-from hcg.eval import api, baselines, protocol
+from hcg.eval import api, baselines, protocol, report
 from hcg.eval import policy as policies
 from hcg.eval.evaluate import evaluate
 from hcg.eval.report import read_episodes
@@ -218,3 +218,32 @@ def test_the_protocol_digest_is_guarded_by_its_version(monkeypatch):
             s for k in plan.obstacle_counts for r in range(plan.runs) for s in plan.seeds(k, r)
         }
         assert seeds == sorted(set(seeds)) and set(seeds) <= scenes
+
+
+def test_an_evaluation_killed_mid_line_resumes_to_the_same_results(server, tmp_path):
+    out = tmp_path / "torn"
+    config = cfg.load("cpu-small", SMALL)
+
+    def score():
+        return api.evaluate_policy(
+            baselines.random_policy,
+            server.address,
+            ["validation"],
+            out,
+            config=config,
+            progress=False,
+        )
+
+    first = score()["sets"]["validation"]["rows"]
+    log = out / "validation" / "episodes.jsonl"
+    lines = log.read_text().splitlines(keepends=True)
+    # Killed while writing its last episode: that line half written, no newline.
+    log.write_text("".join(lines[:-1]) + lines[-1][: len(lines[-1]) // 2])
+    assert len(report.read_episodes(log)) == len(lines) - 1  # the torn line is left out
+    again = score()["sets"]["validation"]["rows"]
+    assert log.read_text().splitlines(keepends=True) == lines  # played again, appended whole
+    assert again == first
+    # Any other line that is not an episode is an error naming the file and line.
+    log.write_text(lines[0] + "{not json\n" + "".join(lines[1:]))
+    with pytest.raises(ValueError, match="line 2, is not an episode"):
+        report.read_episodes(log)

@@ -15,19 +15,47 @@ from hcg.eval.plots import eval_bars
 
 
 def read_episodes(path: Path) -> dict[tuple[str, int], dict]:
+    """``(row, seed)`` -> episode of an ``episodes.jsonl``. A last line without its newline
+    (an evaluation killed while writing it) is left out: that episode is played again. Any
+    other line that is not an episode is an error naming the file and the line."""
     done = {}
-    if path.exists():
-        for line in path.read_text().splitlines():
-            if line.strip():
-                ep = json.loads(line)
-                done[(ep["mode"], ep["seed"])] = ep
+    if not path.exists():
+        return done
+    for i, line in enumerate(complete_lines(path.read_bytes()), 1):
+        if not line.strip():
+            continue
+        try:
+            ep = json.loads(line)
+            done[(ep["mode"], ep["seed"])] = ep
+        except (ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{path}, line {i}, is not an episode ({e}): {line[:80]!r}") from None
     return done
 
 
+def complete_lines(data: bytes) -> list[str]:
+    """The lines of ``data`` that end in a newline (a torn last line is not one)."""
+    end = data.rfind(b"\n") + 1
+    return data[:end].decode().splitlines()
+
+
+def drop_torn_line(path: Path) -> None:
+    """Cuts a last line without its newline off ``path``, so appending starts a fresh line."""
+    if not path.exists():
+        return
+    data = path.read_bytes()
+    end = data.rfind(b"\n") + 1
+    if end < len(data):
+        with open(path, "r+b") as f:
+            f.truncate(end)
+
+
 class EpisodeLogs:
-    """The sets' ``episodes.jsonl`` files open for appending, one line per episode as it ends."""
+    """The sets' ``episodes.jsonl`` files open for appending, one line per episode as it ends
+    (a line torn by a kill is cut off first)."""
 
     def __init__(self, out: Path, set_names: Sequence[str]):
+        for name in set_names:
+            drop_torn_line(out / name / "episodes.jsonl")
         self.files = {name: open(out / name / "episodes.jsonl", "a") for name in set_names}
 
     def write(self, set_name: str, ep: dict) -> None:
