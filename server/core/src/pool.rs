@@ -266,16 +266,7 @@ impl EnvPool {
         actions: &[[f32; 6]],
         grasp: Option<&[bool]>,
     ) -> Result<&Batch, CoreError> {
-        let mut row = vec![None; self.envs.len()];
-        for (k, &i) in ids.iter().enumerate() {
-            let slot = row.get_mut(i).ok_or(CoreError::UnknownEnv {
-                env: i,
-                size: self.envs.len(),
-            })?;
-            if slot.replace(k).is_some() {
-                return Err(CoreError::DuplicateEnv { env: i });
-            }
-        }
+        let row = self.rows_of(ids)?;
         self.step_rows(ids.len(), |i| row[i], actions, grasp)
     }
 
@@ -358,16 +349,7 @@ impl EnvPool {
                 got: blobs.len(),
             });
         }
-        let mut row = vec![None; self.envs.len()];
-        for (k, &i) in ids.iter().enumerate() {
-            let slot = row.get_mut(i).ok_or(CoreError::UnknownEnv {
-                env: i,
-                size: self.envs.len(),
-            })?;
-            if slot.replace(k).is_some() {
-                return Err(CoreError::DuplicateEnv { env: i });
-            }
-        }
+        let row = self.rows_of(ids)?;
         let mut states = Vec::with_capacity(blobs.len());
         let max_bytes = crate::env_state::max_blob_bytes(&self.cfg.env);
         for (k, blob) in blobs.iter().enumerate() {
@@ -514,6 +496,22 @@ impl EnvPool {
         self.map_envs(ids, |env| env.whole_frame())?
             .into_iter()
             .collect()
+    }
+
+    /// Per env, its index in `ids` (None for envs `ids` leaves out), each env named at most
+    /// once and within the pool.
+    fn rows_of(&self, ids: &[usize]) -> Result<Vec<Option<usize>>, CoreError> {
+        let mut row = vec![None; self.envs.len()];
+        for (k, &i) in ids.iter().enumerate() {
+            let slot = row.get_mut(i).ok_or(CoreError::UnknownEnv {
+                env: i,
+                size: self.envs.len(),
+            })?;
+            if slot.replace(k).is_some() {
+                return Err(CoreError::DuplicateEnv { env: i });
+            }
+        }
+        Ok(row)
     }
 
     /// Which envs `ids` names, checked against the pool size.

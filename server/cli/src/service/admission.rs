@@ -47,6 +47,19 @@ struct Terms {
     what: String,
 }
 
+impl Terms {
+    /// A demand that holds no envs, only its reply of `reply_bytes` (`what`) while it is built.
+    fn reply_only(reply_bytes: u64, what: String) -> Self {
+        Terms {
+            reply_bytes,
+            reply: what.clone(),
+            envs: 0,
+            bytes: budget::render_bytes(reply_bytes),
+            what,
+        }
+    }
+}
+
 impl Demand<'_> {
     fn terms(&self) -> Terms {
         match *self {
@@ -73,17 +86,10 @@ impl Demand<'_> {
                     describe_pool(cfg.num_envs, &cfg.env, &[])
                 ),
             },
-            Demand::SaveState { envs, state_bytes } => {
-                let reply_bytes = envs as u64 * state_bytes + 1024;
-                let what = format!("a SaveState reply of {envs} envs");
-                Terms {
-                    reply_bytes,
-                    reply: what.clone(),
-                    envs: 0,
-                    bytes: budget::render_bytes(reply_bytes),
-                    what,
-                }
-            }
+            Demand::SaveState { envs, state_bytes } => Terms::reply_only(
+                envs as u64 * state_bytes + 1024,
+                format!("a SaveState reply of {envs} envs"),
+            ),
             Demand::RestoreState {
                 envs,
                 request_bytes,
@@ -99,20 +105,13 @@ impl Demand<'_> {
                 envs,
                 image_size,
                 kinds,
-            } => {
-                let reply_bytes = budget::render_reply_bytes(envs, image_size, kinds);
-                let what = format!(
+            } => Terms::reply_only(
+                budget::render_reply_bytes(envs, image_size, kinds),
+                format!(
                     "a Render reply of {envs} envs with kinds {} at {image_size} px",
                     budget::kind_names(kinds),
-                );
-                Terms {
-                    reply_bytes,
-                    reply: what.clone(),
-                    envs: 0,
-                    bytes: budget::render_bytes(reply_bytes),
-                    what,
-                }
-            }
+                ),
+            ),
         }
     }
 }
