@@ -32,7 +32,7 @@ from hcg.config import TrainConfig
 from hcg.eval.runner import eval_env, run_episodes
 from hcg.eval.sets import set_plan
 from hcg.eval.stats import mcnemar_exact, wilson_interval
-from hcg.models.networks import Networks, seeded_networks
+from hcg.models.networks import Networks, untrained_networks
 
 ROWS = ("expert_plan", "no_option", "sampled", "prior_mean", "oracle_best_of_n")
 
@@ -53,7 +53,7 @@ def sampler_gap(
         raise ValueError(f"the reference row {reference!r} is not among the rows {list(rows)}")
     plan = set_plan(config, "validation")
     device = torch.device("cpu")
-    untrained = seeded_networks(config.model_config(), config.seed + 1).eval()
+    untrained = untrained_networks(config.model_config(), config.seed).eval()
     policy_for = agent_rows(nets, untrained, config, device)
     episodes: dict[str, list[dict]] = {}
     with torch.no_grad():

@@ -29,7 +29,7 @@ from hcg.eval.evaluate import evaluate_rows
 from hcg.eval.protocol import STANDARD_PRESET
 from hcg.eval.runner import eval_env
 from hcg.eval.sets import OWN_ROW, set_plan
-from hcg.models.networks import load_networks, seeded_networks
+from hcg.models.networks import acting_networks
 from hcg.runtime import pick_device, torch_threads
 
 DEFAULT_OUT = "eval-policy"
@@ -182,10 +182,10 @@ def agent_factory(run: str | Path | None, config: TrainConfig, device: str):
     torch_device = pick_device(device)
     if run is None:
         return agent_rows(None, None, config, torch_device)
-    model_config = config.model_config()
-    nets, _ = load_networks(model_config, Path(run) / "models.pt", torch_device)
-    untrained = seeded_networks(model_config, config.seed + 1).to(torch_device)
-    return agent_rows(nets.eval(), untrained.eval(), config, torch_device)
+    nets, untrained, _ = acting_networks(
+        config.model_config(), config.seed, Path(run) / "models.pt", torch_device
+    )
+    return agent_rows(nets, untrained, config, torch_device)
 
 
 # Re-exported for ``hcg.eval``'s readers.

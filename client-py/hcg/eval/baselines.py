@@ -17,7 +17,7 @@ import numpy as np
 
 from hcg.agent.agent import Agent
 from hcg.config import TrainConfig, for_run
-from hcg.models.networks import load_networks, seeded_networks
+from hcg.models.networks import load_networks, untrained_networks
 from hcg.runtime import pick_device
 
 
@@ -71,7 +71,7 @@ def agent(
     torch_device = pick_device(device)
     model_config = config.model_config()
     if mode == "untrained":
-        nets = seeded_networks(model_config, config.seed + 1).to(torch_device)
+        nets = untrained_networks(model_config, config.seed).to(torch_device)
     else:
         nets, _ = load_networks(model_config, Path(run) / "models.pt", torch_device)
     return Agent(nets.eval(), mode, config, num_envs, torch_device, seed)

@@ -34,7 +34,7 @@ from hcg.eval.spread import draw_latent_plans, latent_spread_summary
 from hcg.eval.summary import summarise_set
 from hcg.eval.units import EvalUnit, UnitRunner, diversity_quota, local_runner, policy_runner
 from hcg.eval.videos import record_row_videos
-from hcg.models.networks import Networks, load_networks, seeded_networks
+from hcg.models.networks import Networks, acting_networks
 from hcg.runtime import torch_threads
 from hcg.train.progress import progress_bar
 
@@ -68,11 +68,9 @@ def evaluate(
     through ``evaluate_rows``, the one runner any policy is scored with."""
     with torch_threads(config.eval.threads):
         run_dir = Path(run_dir)
-        model_config = config.model_config()
-        nets, trained = load_networks(model_config, run_dir / "models.pt", device)
-        untrained = seeded_networks(model_config, config.seed + 1).to(device)
-        nets.eval()
-        untrained.eval()
+        nets, untrained, trained = acting_networks(
+            config.model_config(), config.seed, run_dir / "models.pt", device
+        )
         make_runner = runner or (lambda *a: local_runner(address, *a))
         return evaluate_rows(
             address,

@@ -105,36 +105,29 @@ UnitRunner = Callable[
 ]
 
 
-def local_runner(address: str, config: TrainConfig, nets, untrained, device) -> UnitRunner:
+def one_after_another(play: Callable[[EvalUnit, Callable[[dict], None]], dict]) -> UnitRunner:
+    """A ``UnitRunner`` that plays each unit in turn: ``play(unit, on_episode)`` -> result."""
+
     def run(units, on_episode, on_unit) -> None:
         for unit in units:
-            result = evaluate_unit(
-                address,
-                config,
-                unit,
-                nets,
-                untrained,
-                device,
-                lambda ep, unit=unit: on_episode(unit, ep),
-            )
-            on_unit(unit, result)
+            on_unit(unit, play(unit, lambda ep, unit=unit: on_episode(unit, ep)))
 
     return run
+
+
+def local_runner(address: str, config: TrainConfig, nets, untrained, device) -> UnitRunner:
+    """The HCG agent's rows (``evaluate_unit``), units one after another."""
+    return one_after_another(
+        lambda unit, on_episode: evaluate_unit(
+            address, config, unit, nets, untrained, device, on_episode
+        )
+    )
 
 
 def policy_runner(address: str, config: TrainConfig, policy_for: PolicyFactory, grouping: bool):
     """A ``UnitRunner`` of any rows' policies (``policy_for``), units one after another."""
-
-    def run(units, on_episode, on_unit) -> None:
-        for unit in units:
-            result = play_unit(
-                address,
-                config,
-                unit,
-                policy_for,
-                lambda ep, unit=unit: on_episode(unit, ep),
-                grouping=grouping,
-            )
-            on_unit(unit, result)
-
-    return run
+    return one_after_another(
+        lambda unit, on_episode: play_unit(
+            address, config, unit, policy_for, on_episode, grouping=grouping
+        )
+    )

@@ -50,6 +50,22 @@ def seeded_networks(config: HCGConfig, seed: int) -> Networks:
         return Networks(config)
 
 
+def untrained_networks(config: HCGConfig, run_seed: int) -> Networks:
+    """The 'untrained' row's networks of a run seeded ``run_seed``: seeded with it + 1, so
+    they differ from the run's own initialisation."""
+    return seeded_networks(config, run_seed + 1)
+
+
+def acting_networks(
+    config: HCGConfig, run_seed: int, path: str | Path, device: torch.device
+) -> tuple[Networks, Networks, dict[str, bool]]:
+    """A run's networks for acting, both in eval mode on ``device``: its trained ones from
+    ``path``, the untrained row's, and which phases trained them."""
+    nets, trained = load_networks(config, path, device)
+    untrained = untrained_networks(config, run_seed).to(device)
+    return nets.eval(), untrained.eval(), trained
+
+
 def load_checkpoint(path: str | Path) -> dict:
     """A file written by ``save_atomic``, loaded with ``weights_only=True`` onto the CPU."""
     try:
