@@ -40,6 +40,9 @@ class CollectConfig:
     # eval); None keeps the server's (30 target points between the pads), 0 turns it off so
     # that every policy, the expert included, grasps only when it asks to.
     grasp_trigger_points: int | None = None
+    # Probe every demonstration step with a grasp in the server (Rollout's probe_grasps) and
+    # store whether closing there succeeds (closure_success): hindsight grasp labels.
+    probe_grasps: bool = False
 
 
 @dataclass
@@ -59,6 +62,10 @@ class OfflineConfig:
     kl_free_nats: float = 0.5  # per sampler latent dimension, KL below this is not penalised
     goal_weight: float = 0.5  # weight of the auxiliary goal-pose loss
     grasp_weight: float = 0.05  # weight of the grasp decision's cross-entropy
+    # What the grasp decision learns: "expert" (the expert grasps on this step: one positive
+    # per demonstration) or "hindsight" (closing on this step succeeds, probed in the server:
+    # collect.probe_grasps / dagger.probe_grasps; steps of data without probes keep "expert").
+    grasp_labels: str = "expert"
     steps_weight: float = 0.02  # weight of the plan-steps-to-go error
     # Weight (metres per radian) of the action's rotation-vector L1 beside the point matching,
     # which alone under-weighs turns about the approach axis (``rotation_loss``); 0.1 makes a
@@ -102,6 +109,9 @@ class DaggerConfig:
     approach_rad: float | None = None
     approach_lateral_m: float | None = None
     threads: int = 1  # torch threads while the server simulates and plans beside it
+    # Probe every labelled state with a grasp in the server (ProbeGrasp) and store whether
+    # closing there succeeds (closure_success), as collect.probe_grasps does for the expert.
+    probe_grasps: bool = False
 
 
 @dataclass

@@ -30,6 +30,8 @@ def run_story(
     c = config.collect
     # No budget: the server's iteration-bounded expert, the same demonstrations on any machine.
     rollout = {"perturb_probability": c.perturb, "noise_seed": config.seed}
+    if c.probe_grasps:
+        rollout["probe_grasps"] = True
 
     def stage(name: str, fn: Callable[[], object]) -> None:
         started = time.perf_counter()

@@ -40,6 +40,12 @@ def add_commands(sub) -> None:
         help="a wall-clock budget per plan, seconds, instead (episodes then depend on the "
         "machine's load where it binds); with --planning-iterations, both bound the plan",
     )
+    p.add_argument(
+        "--probe-grasps",
+        action="store_true",
+        help="probe every step with a grasp in the server and store closure_success "
+        "(hindsight grasp labels)",
+    )
     p.add_argument("--chunk", type=int, default=16, help="episodes per chunk file")
     p.add_argument("--timeout", type=float, default=5.0)
     add_ray_args(p, "seeds")
@@ -82,6 +88,8 @@ def cmd_collect(args: argparse.Namespace) -> None:
         rollout["time_budget_s"] = args.budget
     if args.planning_iterations is not None:
         rollout["planning_iterations"] = args.planning_iterations
+    if args.probe_grasps:
+        rollout["probe_grasps"] = True
     common = dict(scenes=args.scenes, seed=args.seed, options=options, rollout=rollout)
     if args.ray:
         # The ray extra, imported only for --ray (see hcg/cli/__init__.py).

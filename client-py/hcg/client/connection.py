@@ -12,7 +12,8 @@ address instead of hanging. A server with a token (``hcg-server serve --token-fi
 simulator with the learner; ``send``/``recv`` step a pool asynchronously in the EnvPool manner
 (``batch_size`` envs per ``recv``, set at ``create_pool``). ``save_state``/``restore_state``
 branch an episode: an env's whole state as opaque bytes, put back into the same env or one of
-another pool with the same options, which then continues bit for bit. ``capabilities``/``require``
+another pool with the same options, which then continues bit for bit; ``probe_grasp`` says what
+a grasp asked now would end in, tried and undone in the server. ``capabilities``/``require``
 say which optional features the server has."""
 
 from __future__ import annotations
@@ -60,6 +61,8 @@ DEADLINES_S = {
     "SaveState": 120.0,
     # A restore into an env on another scene rebuilds that scene first, as a reset does.
     "RestoreState": 300.0,
+    # A close and lift per env, as a grasp step's.
+    "ProbeGrasp": 120.0,
 }
 # Seconds between keepalive pings; a ping unanswered for as long again fails the calls in
 # flight (the server answers pings even while every simulation thread is busy).
@@ -445,6 +448,24 @@ class Client:
         )
         return Batch.from_reply(self._call("RestoreState", req))
 
+    def probe_grasp(self, pool_id: str, env_ids: Sequence[int] | None = None) -> dict[str, Any]:
+        """What a grasp asked now (``step(..., grasp=...)`` on the env's next step) would end
+        in, for every env or ``env_ids``, tried in the server and undone: the envs go on as if
+        never probed. ``{"env_ids", "success" (bool), "termination" (names), "lifted_m"}``
+        arrays in the request's order. An env whose episode is over is FAILED_PRECONDITION.
+        Needs the capability ``grasp_probe``."""
+        self.require("grasp_probe")
+        req = pb.ProbeGraspRequest(
+            pool_id=pool_id, env_ids=[] if env_ids is None else [int(i) for i in env_ids]
+        )
+        reply = self._call("ProbeGrasp", req)
+        return {
+            "env_ids": np.array(reply.env_ids, np.int64),
+            "success": np.array(reply.success, bool),
+            "termination": np.array([TERMINATIONS.get(t, "?") for t in reply.termination]),
+            "lifted_m": np.array(reply.lifted_m, np.float64),
+        }
+
     def stream(self) -> StepStream:
         """A bidirectional stream for pipelined steps (see ``StepStream``)."""
         return StepStream(self.stub, self.metadata, self.address)
@@ -545,18 +566,24 @@ class Client:
         noise_seed: int = 0,
         time_budget_s: float | None = None,
         planning_iterations: int | None = None,
+        probe_grasps: bool = False,
         **options: Any,
     ) -> Iterator[dict[str, Any]]:
         """Expert episodes on the seeded scenes, as they finish (not in seed order): dicts of
         per-step arrays (see ``RolloutResponse`` in the proto) plus ``scene_seed``,
         ``termination`` (a name), ``failure``, ``replans``, ``planning_time_s``. The expert's
-        budget per plan as in ``plan`` (default: the server's iteration count)."""
+        budget per plan as in ``plan`` (default: the server's iteration count). With
+        ``probe_grasps`` every step's state is probed as ``probe_grasp`` does and the episode
+        holds ``closure_success`` (T,) (capability ``grasp_probe``)."""
+        if probe_grasps:
+            self.require("grasp_probe")
         req = pb.RolloutRequest(
             scene_seeds=[int(s) for s in scene_seeds],
             num_envs=num_envs,
             options=pool_options(**options),
             perturb_probability=perturb_probability,
             noise_seed=noise_seed,
+            probe_grasps=probe_grasps,
         )
         if perturb_translation_m is not None:
             req.perturb_translation_m = perturb_translation_m
@@ -593,6 +620,9 @@ EPISODE_ARRAYS = (
     "reward",
     "done",
 )
+# Per-step arrays an episode holds only when asked for: closure_success (RolloutRequest.
+# probe_grasps, DAgger's probed rounds).
+OPTIONAL_EPISODE_ARRAYS = ("closure_success",)
 
 
 def default_planner(info: pb.GetServerInfoResponse) -> dict[str, Any]:
@@ -670,6 +700,8 @@ def episode_dict(ep: pb.RolloutResponse) -> dict[str, Any]:
     }
     for name in EPISODE_ARRAYS:
         d[name] = decode(getattr(ep, name))
+    if ep.HasField("closure_success"):
+        d["closure_success"] = decode(ep.closure_success)
     return d
 
 

@@ -27,6 +27,9 @@ Each chunk holds the steps of its episodes back to back (episode e's steps are r
     plan_length      uint32  (N,)        valid entries of ee_from_plan
     reward           float32 (N,)
     done             bool    (N,)
+    closure_success  bool    (N,)        optional (``collect.probe_grasps``, DAgger's
+                                         ``dagger.probe_grasps``): a grasp asked on this step
+                                         instead of its action would have succeeded
 
 A chunk is written to a temporary name and renamed when complete; its index lines are appended
 after the rename. An interrupted collection therefore leaves no partial episode in the index,
@@ -43,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from hcg.client.connection import EPISODE_ARRAYS
+from hcg.client.connection import EPISODE_ARRAYS, OPTIONAL_EPISODE_ARRAYS
 
 FORMAT = "hcg-expert-v1"
 # Rollout keys that choose the expert's planner: recorded under meta["planner"], not "rollout".
@@ -158,6 +161,10 @@ def _concatenate(episodes: list[dict[str, Any]]) -> dict[str, np.ndarray]:
                 a = np.concatenate([a, pad], axis=1)
             parts.append(a)
         out[name] = np.concatenate(parts)
+    for name in OPTIONAL_EPISODE_ARRAYS:
+        # Kept when every episode of the chunk has it (a dataset is collected one way).
+        if all(name in e for e in episodes):
+            out[name] = np.concatenate([np.asarray(e[name]) for e in episodes])
     return out
 
 
@@ -198,6 +205,9 @@ class ExpertDataset:
         arrays = self._load(e["chunk"])
         rows = slice(e["start"], e["start"] + e["steps"])
         out = {name: arrays[name][rows] for name in EPISODE_ARRAYS}
+        for name in OPTIONAL_EPISODE_ARRAYS:
+            if name in arrays:
+                out[name] = arrays[name][rows]
         out["scene_seed"] = e["scene_seed"]
         out["termination"] = e["termination"]
         return out
@@ -209,13 +219,16 @@ class ExpertDataset:
     def array(self, name: str) -> np.ndarray:
         """One per-step array of every stored episode back to back, in index order, read
         alone from each chunk (a dataset's plan lengths, say, without loading its points)."""
-        if name not in EPISODE_ARRAYS:
-            raise ValueError(f"unknown array {name!r}; choose from {EPISODE_ARRAYS}")
+        known = EPISODE_ARRAYS + OPTIONAL_EPISODE_ARRAYS
+        if name not in known:
+            raise ValueError(f"unknown array {name!r}; choose from {known}")
         parts, chunk, arrays = [], None, None
         for e in self.index:
             if e["chunk"] != chunk:
                 chunk = e["chunk"]
                 with np.load(self.root / "chunks" / f"chunk_{chunk:06d}.npz") as npz:
+                    if name not in npz.files:
+                        raise KeyError(f"{self.root}: chunk {chunk} holds no {name!r}")
                     arrays = npz[name]
             parts.append(arrays[e["start"] : e["start"] + e["steps"]])
         return np.concatenate(parts)

@@ -213,6 +213,14 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         info["_env_id"] = np.ones(len(batch.env_ids), dtype=bool)
         return self._obs(batch, rows=len(batch.env_ids)), info
 
+    def probe_grasp(self, env_ids=None) -> dict[str, np.ndarray]:
+        """Would a grasp asked now (``step(actions, grasp=...)`` on the next step) succeed?
+        Tried in the server and undone, so the envs go on as if never probed: arrays
+        ``success``, ``termination``, ``lifted_m`` and ``env_ids`` over every env (default) or
+        ``env_ids``, in that order (hindsight grasp labels; ``Client.probe_grasp``)."""
+        self._no_env_in_flight("probe_grasp")
+        return self.client.probe_grasp(self.pool_id, env_ids=_env_id_list(env_ids))
+
     def _no_env_in_flight(self, what: str) -> None:
         if self.in_flight:
             raise RuntimeError(

@@ -96,9 +96,18 @@ class ExpertSteps:
         return idx - torch.minimum(lag, self.step[idx])
 
 
-def load_expert_steps(roots: str | Path | list, plan_steps: int) -> ExpertSteps:
+GRASP_LABELS = ("expert", "hindsight")
+
+
+def load_expert_steps(
+    roots: str | Path | list, plan_steps: int, grasp_labels: str = "expert"
+) -> ExpertSteps:
     """Every stored step of the dataset(s) at ``roots`` (one folder or a list: expert data and
-    DAgger rounds alike), episodes numbered across them. Raises ValueError on an empty one."""
+    DAgger rounds alike), episodes numbered across them. Raises ValueError on an empty one.
+    ``grasp``: the expert grasps on the step, or with ``grasp_labels="hindsight"`` closing
+    there succeeds (``closure_success``, where the data holds it)."""
+    if grasp_labels not in GRASP_LABELS:
+        raise ValueError(f"grasp_labels {grasp_labels!r}: choose from {GRASP_LABELS}")
     roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
     parts: dict[str, list[np.ndarray]] = {
         k: [] for k in ExpertSteps.__dataclass_fields__ if k != "groups"
@@ -109,12 +118,12 @@ def load_expert_steps(roots: str | Path | list, plan_steps: int) -> ExpertSteps:
         if len(dataset) == 0:
             raise ValueError(f"{root}: no stored expert episodes (collect some first)")
         for ep in dataset.episodes():
-            _append_episode(parts, ep, i, plan_steps)
+            _append_episode(parts, ep, i, plan_steps, grasp_labels == "hindsight")
             i += 1
     return ExpertSteps(**{k: torch.from_numpy(np.concatenate(v)) for k, v in parts.items()})
 
 
-def _append_episode(parts: dict, ep: dict, i: int, plan_steps: int) -> None:
+def _append_episode(parts: dict, ep: dict, i: int, plan_steps: int, hindsight: bool) -> None:
     n = ep["points"].shape[0]
     plans = np.empty((n, plan_steps, 4, 4), np.float32)
     lengths = np.empty(n, np.int64)
@@ -128,7 +137,8 @@ def _append_episode(parts: dict, ep: dict, i: int, plan_steps: int) -> None:
     parts["action"].append(ep["expert_action"].astype(np.float32))
     parts["executed"].append(ep["executed_action"].astype(np.float32))
     parts["goal"].append(ep["expert_goal"].astype(np.float32))
-    parts["grasp"].append(ep["expert_grasp"].astype(np.float32))
+    grasp = ep["closure_success"] if hindsight and "closure_success" in ep else ep["expert_grasp"]
+    parts["grasp"].append(grasp.astype(np.float32))
     parts["steps_to_go"].append(ep["plan_length"].astype(np.float32))
     parts["ee_from_plan"].append(plans)
     parts["plan_length"].append(lengths)

@@ -83,7 +83,11 @@ def _episode_arrays(steps: list[dict]) -> dict[str, np.ndarray]:
     plans = np.broadcast_to(eye, (len(steps), k, 4, 4)).copy()
     for t, s in enumerate(steps):
         plans[t, : s["plan_length"]] = s["ee_from_plan"]
+    probed = {}
+    if all("closure_success" in s for s in steps):
+        probed["closure_success"] = np.array([s["closure_success"] for s in steps], bool)
     return {
+        **probed,
         "points": np.stack([s["points"] for s in steps]).astype(np.float32),
         "joints": np.stack([s["joints"] for s in steps]).astype(np.float32),
         "remaining": np.array([s["remaining"] for s in steps], np.uint32),
@@ -138,6 +142,7 @@ def dagger_round(
                 "acting": KINDS[kind],  # the rest: "sampled" (each episode's in the index)
                 "sampled_fraction": d.sampled_fraction if kind == "clutter" else 0.0,
                 "expert_action_prob": d.expert_action_prob,
+                "probe_grasps": d.probe_grasps,
                 "corridor": corridor,
                 "noise_seed": config.seed,
             },
@@ -175,7 +180,9 @@ def dagger_round(
             seed = config.seed + round_index
             for mode, wave in waves:
                 agent = Agent(nets, mode, config, env.num_envs, device, seed=seed)
-                for ep in run_labelled(env, agent, wave, d.expert_action_prob, rng, corridor):
+                for ep in run_labelled(
+                    env, agent, wave, d.expert_action_prob, rng, corridor, d.probe_grasps
+                ):
                     writer.add({**ep, "acting": mode})
                     ends[ep["termination"]] = ends.get(ep["termination"], 0) + 1
                     bar.update(1)
@@ -203,10 +210,17 @@ def labeller_corridor(config: TrainConfig) -> dict[str, float]:
 
 
 def run_labelled(
-    env, agent: Agent, seeds: list[int], expert_prob: float, rng, corridor: dict | None = None
+    env,
+    agent: Agent,
+    seeds: list[int],
+    expert_prob: float,
+    rng,
+    corridor: dict | None = None,
+    probe_grasps: bool = False,
 ) -> list[dict]:
     """One episode per seed, acted by ``agent`` and labelled by the expert at every step
-    (planning with the approach ``corridor``, ``labeller_corridor``)."""
+    (planning with the approach ``corridor``, ``labeller_corridor``); with ``probe_grasps``
+    each labelled state also gets ``closure_success``, probed in the server before the step."""
     b = env.num_envs
     padded = list(seeds) + [seeds[-1] + 10_000 + i for i in range(b - len(seeds))]
     obs, info = env.reset(seed=padded)
@@ -220,6 +234,11 @@ def run_labelled(
         rows = [int(i) for i in np.flatnonzero(active)]
         if not rows:
             break
+        # Probed first: a probe leaves the env as it was, and plans read the same state.
+        closure = {}
+        if probe_grasps:
+            probe = env.probe_grasp(env_ids=rows)
+            closure = dict(zip(rows, probe["success"].tolist(), strict=True))
         # The server plans the labels while the agent acts, unless the agent reads them now.
         pending = env.expert_plan_async(env_ids=rows, **(corridor or {}))
         if agent.wants_plans(active):
@@ -253,6 +272,7 @@ def run_labelled(
                         "reward": float(reward[i]),
                         "done": bool(done[i]),
                         **labels[i],
+                        **({"closure_success": closure[i]} if i in closure else {}),
                     }
                 )
             if done[i]:

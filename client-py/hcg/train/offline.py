@@ -243,7 +243,9 @@ def train_offline(
                 if phase.data not in datasets:
                     if not roots[phase.data]:
                         raise ValueError(f"phase {phase.name} needs a {phase.data} dataset")
-                    steps = load_expert_steps(roots[phase.data], config.offline.plan_steps)
+                    steps = load_expert_steps(
+                        roots[phase.data], config.offline.plan_steps, config.offline.grasp_labels
+                    )
                     if config.offline.cache_groups:
                         steps = with_groups(
                             steps,

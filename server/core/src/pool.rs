@@ -11,7 +11,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::EnvConfig;
-use crate::env::{Env, JOINT_DIMS, ObsSlot, check_action};
+use crate::env::{Env, GraspProbe, JOINT_DIMS, ObsSlot, check_action};
 use crate::env_state::{EnvState, StateError};
 use crate::episode::StepInfo;
 use crate::error::CoreError;
@@ -335,6 +335,13 @@ impl EnvPool {
         self.map_envs(ids, |env| env.save_state().map(|s| s.encode()))?
             .into_iter()
             .collect()
+    }
+
+    /// What a grasp asked now would end in, for each env of `ids` (each at most once, each in
+    /// an episode), probed in parallel; every env is left as it was (`Env::probe_grasp`).
+    pub fn probe_grasps(&mut self, ids: &[usize]) -> Result<Vec<GraspProbe>, CoreError> {
+        self.rows_of(ids)?;
+        self.map_envs(ids, Env::probe_grasp)?.into_iter().collect()
     }
 
     /// Restores env `ids[k]` to the state in `blobs[k]` (saved by any env of a pool with the

@@ -28,6 +28,8 @@ pub enum Demand<'a> {
     /// The states a RestoreState request brought (`request_bytes` in all), while they are
     /// decoded; its reply is rows of a Step reply, which the pool's admission counted.
     RestoreState { envs: usize, request_bytes: u64 },
+    /// One ProbeGrasp reply of `envs` envs (a few numbers each).
+    ProbeGrasp { envs: usize },
     /// One Render reply of `envs` envs of an open pool, while it is built and sent.
     Render {
         envs: usize,
@@ -101,6 +103,10 @@ impl Demand<'_> {
                 bytes: request_bytes,
                 what: format!("the {envs} states of a RestoreState request"),
             },
+            Demand::ProbeGrasp { envs } => Terms::reply_only(
+                envs as u64 * 32 + 1024,
+                format!("a ProbeGrasp reply of {envs} envs"),
+            ),
             Demand::Render {
                 envs,
                 image_size,

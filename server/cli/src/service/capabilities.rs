@@ -16,6 +16,9 @@ pub const CAPABILITIES: &[&str] = &[
     // SaveState / RestoreState: an env's whole state as an opaque blob, restored into the same
     // or another pool of the same options, continuing bit for bit (since 0.5.0).
     "env_state",
+    // ProbeGrasp and RolloutRequest.probe_grasps: would a grasp asked now succeed, tried and
+    // undone in the server (hindsight grasp labels, since 0.5.0).
+    "grasp_probe",
 ];
 
 #[cfg(test)]

@@ -102,6 +102,7 @@ pub fn rollout_params(
         planner: planner_params(req.time_budget_s, req.planning_iterations)?,
         perturb_probability: req.perturb_probability,
         noise_seed: req.noise_seed,
+        probe_grasps: req.probe_grasps,
         ..Default::default()
     };
     within("perturb_probability", p.perturb_probability, 1.0, "")?;
@@ -152,6 +153,7 @@ pub fn rollout_episode(
     options: &proto::PoolOptions,
 ) -> proto::RolloutResponse {
     let t = e.steps.len();
+    let probed = e.steps.iter().any(|s| s.closure_success.is_some());
     let k = e
         .steps
         .iter()
@@ -209,6 +211,12 @@ pub fn rollout_episode(
         reward: Some(tensor::f32s(&reward, &[t])),
         done: Some(tensor::bools(e.steps.iter().map(|s| s.info.done), &[t])),
         options: Some(options.clone()),
+        closure_success: probed.then(|| {
+            tensor::bools(
+                e.steps.iter().map(|s| s.closure_success == Some(true)),
+                &[t],
+            )
+        }),
     }
 }
 

@@ -469,6 +469,39 @@ impl SimulatorRpc for Arc<SimulatorService> {
         Ok(Response::new(reply))
     }
 
+    async fn probe_grasp(
+        &self,
+        req: Request<proto::ProbeGraspRequest>,
+    ) -> Result<Response<proto::ProbeGraspResponse>, Status> {
+        let caller = caller(&req);
+        let req = req.into_inner();
+        let entry = self.registry.get(&req.pool_id, caller)?;
+        // Ids past the pool's size are refused by `env_ids`; here they only bound the count.
+        let envs = if req.env_ids.is_empty() {
+            entry.num_envs
+        } else {
+            req.env_ids.len().min(entry.num_envs)
+        };
+        let _in_flight = admit(&self.registry, Demand::ProbeGrasp { envs })?;
+        let reply = self
+            .runner
+            .with_pool(entry, move |pool, _| {
+                let ids = env_ids(&req.env_ids, pool.len())?;
+                let probes = pool.probe_grasps(&ids)?;
+                Ok(proto::ProbeGraspResponse {
+                    env_ids: ids.iter().map(|&i| i as u32).collect(),
+                    success: probes.iter().map(|p| p.success()).collect(),
+                    termination: probes
+                        .iter()
+                        .map(|p| super::reply::termination_code(Some(p.termination)) as i32)
+                        .collect(),
+                    lifted_m: probes.iter().map(|p| p.lifted_m).collect(),
+                })
+            })
+            .await?;
+        Ok(Response::new(reply))
+    }
+
     async fn render(
         &self,
         req: Request<proto::RenderRequest>,

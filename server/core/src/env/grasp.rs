@@ -1,9 +1,11 @@
-//! The grasp: when the cloud says the target is between the fingers (the trigger), and what a
-//! grasp does (close, lift in small IK steps, judge the lift). Owns no observation.
+//! The grasp: when the cloud says the target is between the fingers (the trigger), what a
+//! grasp does (close, lift in small IK steps, judge the lift), and the probe that tries one
+//! and puts the scene back (hindsight labels: would closing now succeed?). Owns no observation.
 
 use nalgebra::Point3;
 
 use crate::episode::{StepInfo, Termination};
+use crate::error::CoreError;
 use crate::robot::body_pose;
 
 use super::Env;
@@ -48,6 +50,31 @@ impl Env {
         }
     }
 
+    /// What a grasp asked now would end in (`step` with `grasp`: close where the hand is,
+    /// lift), found by trying it and putting the scene back: the env is left bit for bit as it
+    /// was (its later steps are those it would have taken without the probe), its cloud,
+    /// counters and step timings untouched.
+    pub fn probe_grasp(&mut self) -> Result<GraspProbe, CoreError> {
+        if self.done || self.sim.is_none() {
+            return Err(CoreError::EpisodeOver { env: self.id });
+        }
+        let before = self.sim.as_ref().expect("a scene").checkpoint();
+        let timings = self.timings;
+        let mut info = StepInfo::default();
+        self.execute_grasp(&mut info);
+        let lifted_m = self.sim.as_ref().expect("a scene").target_lift();
+        self.timings = timings;
+        let sim = self.sim.as_mut().expect("a scene");
+        sim.rewind_to(&before).map_err(|source| CoreError::State {
+            env: self.id,
+            source,
+        })?;
+        Ok(GraspProbe {
+            termination: info.termination.unwrap_or(Termination::FailedGrasp),
+            lifted_m,
+        })
+    }
+
     /// Are enough of the cloud's target points between the finger pads to grasp now?
     pub(super) fn grasp_triggered(&self) -> bool {
         // 0 turns the trigger off: the env grasps only on request.
@@ -78,5 +105,20 @@ impl Env {
         // them after: the count scales by seen / kept (exact before, unbiased after).
         between as u128 * self.cloud.target_seen() as u128
             >= self.cfg.grasp_trigger_points as u128 * kept as u128
+    }
+}
+
+/// The outcome of a probed grasp (`Env::probe_grasp`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GraspProbe {
+    /// Success, failed grasp or unstable: how the episode would have ended.
+    pub termination: Termination,
+    /// How far the target rose above its resting height at the end of the lift.
+    pub lifted_m: f64,
+}
+
+impl GraspProbe {
+    pub fn success(&self) -> bool {
+        self.termination == Termination::Success
     }
 }

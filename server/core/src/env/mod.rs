@@ -31,6 +31,7 @@ use crate::objects::{ObjectModel, catalogue};
 use crate::render::{CloudOnlyCounts, Frame, Renderer};
 use crate::rng::{Rng, mix_seed};
 
+pub use grasp::GraspProbe;
 pub use state::{ObjectState, SceneState};
 
 use sim::Sim;

@@ -34,8 +34,11 @@ impl Env {
                 )),
             });
         }
-        let mut physics = vec![0.0; size];
-        sim.data.read_state_into(STATE_SPEC, &mut physics);
+        let PhysicsCheckpoint {
+            physics,
+            physics_at_forward,
+            scratch_qpos,
+        } = sim.checkpoint();
         Ok(EnvState {
             compat_key: self.compat_key,
             scene_seed: self.scene_seed,
@@ -46,8 +49,8 @@ impl Env {
             obs_rng_before_observe: self.obs_rng_before_observe.state(),
             info: self.info,
             physics,
-            physics_at_forward: sim.forward_state.clone(),
-            scratch_qpos: sim.scratch.qpos().to_vec(),
+            physics_at_forward,
+            scratch_qpos,
             cloud: self.cloud.state(),
         })
     }
@@ -115,16 +118,12 @@ impl Env {
             self.sim = Some(sim);
         }
         let sim = self.sim.as_mut().expect("a scene");
-        // The derived quantities of the forward pass the original last made, then the state.
-        let set = |data: &mut MjData<std::sync::Arc<MjModel>>, values: &[f64]| {
-            data.set_state(values, STATE_SPEC)
-                .map_err(|e| StateError::Malformed(e.to_string()))
-        };
-        set(&mut sim.data, &state.physics_at_forward).map_err(refuse)?;
-        sim.data.forward();
-        set(&mut sim.data, &state.physics).map_err(refuse)?;
-        sim.forward_state.clone_from(&state.physics_at_forward);
-        sim.scratch.qpos_mut().copy_from_slice(&state.scratch_qpos);
+        sim.rewind(
+            &state.physics,
+            &state.physics_at_forward,
+            &state.scratch_qpos,
+        )
+        .map_err(refuse)?;
         self.cloud
             .restore(&self.cloud_cfg, &state.cloud)
             .map_err(|e| refuse(StateError::Malformed(e)))?;
@@ -135,6 +134,58 @@ impl Env {
         self.info = state.info;
         self.obs_rng = Rng::from_state(state.obs_rng_before_observe);
         self.observe_again(&mut out)
+    }
+}
+
+/// MuJoCo's side of an env's state (what `save_state` keeps of it), for putting the scene
+/// back after trying something on it (`Env::probe_grasp`).
+pub(super) struct PhysicsCheckpoint {
+    physics: Vec<f64>,
+    physics_at_forward: Vec<f64>,
+    scratch_qpos: Vec<f64>,
+}
+
+impl Sim {
+    pub(super) fn checkpoint(&self) -> PhysicsCheckpoint {
+        let mut physics = vec![0.0; self.data.model().state_size(STATE_SPEC)];
+        self.data.read_state_into(STATE_SPEC, &mut physics);
+        PhysicsCheckpoint {
+            physics,
+            physics_at_forward: self.forward_state.clone(),
+            scratch_qpos: self.scratch.qpos().to_vec(),
+        }
+    }
+
+    /// Puts the scene back to `checkpoint`, bit for bit.
+    pub(super) fn rewind_to(&mut self, checkpoint: &PhysicsCheckpoint) -> Result<(), StateError> {
+        let PhysicsCheckpoint {
+            physics,
+            physics_at_forward,
+            scratch_qpos,
+        } = checkpoint;
+        self.rewind(physics, physics_at_forward, scratch_qpos)
+    }
+
+    /// Sets MuJoCo's state to `physics`, with the derived quantities of the forward pass at
+    /// `physics_at_forward` (what a step reads before its first substep), and the IK scratch
+    /// data's positions.
+    fn rewind(
+        &mut self,
+        physics: &[f64],
+        physics_at_forward: &[f64],
+        scratch_qpos: &[f64],
+    ) -> Result<(), StateError> {
+        let set = |data: &mut MjData<std::sync::Arc<MjModel>>, values: &[f64]| {
+            data.set_state(values, STATE_SPEC)
+                .map_err(|e| StateError::Malformed(e.to_string()))
+        };
+        set(&mut self.data, physics_at_forward)?;
+        self.data.forward();
+        set(&mut self.data, physics)?;
+        self.forward_state.clear();
+        self.forward_state.extend_from_slice(physics_at_forward);
+        self.scratch.qpos_mut().copy_from_slice(scratch_qpos);
+        Ok(())
     }
 }
 

@@ -28,6 +28,9 @@ pub struct RolloutParams {
     /// where the policy must learn precise corrections rather than big ones.
     pub approach_noise_scale: f64,
     pub noise_seed: u64,
+    /// Probe every step's state with a grasp (`Env::probe_grasp`) and record whether closing
+    /// there would have succeeded (`RolloutStep::closure_success`): hindsight grasp labels.
+    pub probe_grasps: bool,
 }
 
 impl Default for RolloutParams {
@@ -39,6 +42,7 @@ impl Default for RolloutParams {
             perturb_rotation_rad: 0.2,
             approach_noise_scale: 0.3,
             noise_seed: 0,
+            probe_grasps: false,
         }
     }
 }
@@ -56,6 +60,9 @@ pub struct RolloutStep {
     pub expert_goal: [f64; 6],
     /// Does the expert grasp on this step?
     pub expert_grasp: bool,
+    /// Would a grasp asked on this step (instead of the action) have succeeded? Probed from
+    /// the state before the step when `RolloutParams::probe_grasps`, else `None`.
+    pub closure_success: Option<bool>,
     /// What was executed (the expert's action, perturbed or not).
     pub executed_action: [f64; 6],
     pub perturbed: bool,
@@ -166,6 +173,12 @@ pub fn run_rollouts(
             let mut actions = vec![[0.0f32; 6]; b];
             let mut grasp = vec![false; b];
             let mut perturbed = vec![false; b];
+            let mut closure = vec![None; b];
+            if params.probe_grasps {
+                for (&i, probe) in running.iter().zip(pool.probe_grasps(&running)?) {
+                    closure[i] = Some(probe.success());
+                }
+            }
             for &i in &running {
                 let a = active[i].as_mut().expect("running");
                 let env = pool.env(i).expect("env");
@@ -208,6 +221,7 @@ pub fn run_rollouts(
                     expert_action,
                     expert_goal: delta_between(&now, &a.plan.world_from_grasp),
                     expert_grasp: at_grasp,
+                    closure_success: closure[i],
                     executed_action: executed,
                     perturbed: perturbed[i],
                     ee_from_plan: a.plan.world_from_hand
