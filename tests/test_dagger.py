@@ -236,3 +236,42 @@ def test_sampled_episodes_are_spread_over_the_round_and_labelled_alike(
     assert sampled, "the sampled episode stored no labelled state"
     # Every episode's labels, the sampled one's among them.
     assert compare_round(server.address, config, "clutter", data, executed) >= len(sampled)
+
+
+def test_a_probed_round_labels_each_state_with_what_closing_there_does(
+    server, tiny_run, monkeypatch
+):
+    """``dagger.probe_grasps``: each stored state's ``closure_success`` is what a grasp asked
+    from that state ends in, found here by replaying the round's actions (its plans too, which
+    later steps read) and grasping in a branch (SaveState, a grasp step, RestoreState)."""
+    run, _ = tiny_run
+    config = cfg.load(run / "config.json", ["dagger.probe_grasps=true", "dagger.episodes=2"])
+    with recorded(monkeypatch) as executed:
+        out = dagger_round(server.address, run, config, torch.device("cpu"), "clutter", 1, False)
+    assert json.loads((out / "meta.json").read_text())["rollout"]["probe_grasps"] is True
+    data = ExpertDataset(out)
+    compared = 0
+    env = hcg.make_vec(server.address, 1, seed=0, **config.scene_options())
+    try:
+        for i in range(len(data)):
+            episode = data.episode(i)
+            labels = episode["closure_success"]
+            assert labels.shape == episode["remaining"].shape and labels.dtype == bool
+            obs, _ = env.reset(seed=[int(episode["scene_seed"])])
+            k = 0
+            for action, grasp in executed[int(episode["scene_seed"])]:
+                if k < len(labels) and int(obs["remaining"][0, 0]) == int(episode["remaining"][k]):
+                    state = env.save_state()
+                    _, _, _, _, info = env.step(np.zeros((1, 6), np.float32), grasp=[True])
+                    assert bool(info["success"][0]) == bool(labels[k]), (i, k)
+                    env.restore_state(state)
+                    k += 1
+                    compared += 1
+                env.expert_plan()  # the round planned here too
+                obs, _, term, trunc, _ = env.step(action[None], grasp=np.array([grasp]))
+                if term[0] or trunc[0]:
+                    break
+            assert k == len(labels), (i, k, len(labels))
+    finally:
+        env.close()
+    assert compared >= 3
