@@ -1,7 +1,7 @@
 //! `hcg-server serve`: its flags, the gRPC service bound behind the accept loop (and TLS and the
 //! token check when asked for), grpc.health.v1 (open to probes without the token), the
-//! housekeeping that frees the pools of closed connections and idle pools, and a shutdown on
-//! SIGINT or SIGTERM that waits for every pool to be freed.
+//! housekeeping that frees the pools of closed connections, expired sessions and idle pools,
+//! and a shutdown on SIGINT or SIGTERM that waits for every pool to be freed.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -25,6 +25,7 @@ use crate::service::oversize::OversizeAsExhausted;
 use crate::service::proto::simulator_service_server::SimulatorServiceServer;
 use crate::service::registry::Registry;
 use crate::service::runner::PoolRunner;
+use crate::service::session::{self, SessionLimits, Sessions};
 use crate::service::simulator::SimulatorService;
 use crate::service::teardown::{self, LivePools};
 
@@ -74,6 +75,16 @@ pub struct ServeFlags {
     /// new one refused (default: 512, or fewer where the open-file limit is lower).
     #[arg(long)]
     max_connections: Option<usize>,
+    /// Sessions open at once over all clients (OpenSession); past it, OpenSession is
+    /// RESOURCE_EXHAUSTED until one is closed or expires.
+    #[arg(long, default_value_t = SessionLimits::default().max_sessions)]
+    max_sessions: usize,
+    /// Seconds a session lives without a call when its OpenSession names no ttl_s.
+    #[arg(long, default_value_t = SessionLimits::default().default_ttl.as_secs_f64())]
+    session_ttl_s: f64,
+    /// The longest ttl_s an OpenSession may ask for.
+    #[arg(long, default_value_t = SessionLimits::default().max_ttl.as_secs_f64())]
+    max_session_ttl_s: f64,
     /// Seconds a new connection may take to send its first bytes (HTTP/2 preface or TLS hello).
     #[arg(long, default_value_t = ConnectionLimits::default().deadlines.handshake.as_secs_f64())]
     handshake_timeout_s: f64,
@@ -158,6 +169,17 @@ impl ServeFlags {
             _ => None,
         };
         let token = Token::load(self.token_file.as_deref()).map_err(anyhow::Error::msg)?;
+        let sessions = SessionLimits {
+            max_sessions: self.max_sessions,
+            default_ttl: seconds("session-ttl-s", self.session_ttl_s, false)?,
+            max_ttl: seconds("max-session-ttl-s", self.max_session_ttl_s, false)?,
+        };
+        ensure!(sessions.max_sessions > 0, "--max-sessions must be positive");
+        ensure!(
+            session::MIN_TTL <= sessions.default_ttl && sessions.default_ttl <= sessions.max_ttl,
+            "--session-ttl-s must be between {} s and --max-session-ttl-s",
+            session::MIN_TTL.as_secs_f64()
+        );
         Ok(ServeArgs {
             address: self.address,
             threads: self.threads,
@@ -169,6 +191,7 @@ impl ServeFlags {
                     max_reply_bytes,
                     max_memory_bytes,
                 },
+                sessions,
             },
             connections: ConnectionLimits {
                 max_connections: self.max_connections.unwrap_or(0),
@@ -258,6 +281,7 @@ pub fn run(defaults: EnvConfig, args: ServeArgs) -> Result<()> {
         live.clone(),
     );
     let service = Arc::new(SimulatorService {
+        sessions: Sessions::new(args.limits.sessions),
         registry,
         runner,
         defaults,
@@ -300,10 +324,12 @@ async fn serve(service: Arc<SimulatorService>, args: &ServeArgs) -> Result<()> {
             .clamp(Duration::from_millis(100), Duration::from_secs(10));
         tokio::spawn(async move {
             let mut interval = tokio::time::interval(tick);
+            let mut sessions = tokio::time::interval(session::REAP_EVERY);
             loop {
                 tokio::select! {
                     Some(conn) = closed_rx.recv() => service.runner.connection_closed(&conn),
                     _ = interval.tick() => service.runner.reap_idle(),
+                    _ = sessions.tick() => service.reap_sessions(),
                 }
             }
         })
@@ -318,6 +344,7 @@ async fn serve(service: Arc<SimulatorService>, args: &ServeArgs) -> Result<()> {
         max_memory_mb = mb(limits.bytes.max_memory_bytes),
         idle_timeout_s = limits.idle_timeout.as_secs_f64(),
         max_connections = args.connections.max_connections,
+        max_sessions = limits.sessions.max_sessions,
         tls = args.tls.is_some(),
         token = args.token.is_some(),
         mujoco = %crate::service::mujoco_version(),

@@ -16,6 +16,9 @@ pub const CAPABILITIES: &[&str] = &[
     // SaveState / RestoreState: an env's whole state as an opaque blob, restored into the same
     // or another pool of the same options, continuing bit for bit (since 0.5.0).
     "env_state",
+    // OpenSession / RenewSession / CloseSession and the metadata `x-hcg-session`: pools owned
+    // by a session, reached from any connection, closed when it expires (since 0.5.0).
+    "sessions",
 ];
 
 #[cfg(test)]

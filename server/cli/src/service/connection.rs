@@ -89,8 +89,9 @@ impl Activity {
         self.holds.load(Ordering::SeqCst)
     }
 
-    /// How long the connection has held nothing and made no request; None while it holds.
-    fn idle_for(&self) -> Option<Duration> {
+    /// How long the connection (or session) has held nothing and made no request; None while
+    /// it holds.
+    pub fn idle_for(&self) -> Option<Duration> {
         if self.holds.load(Ordering::SeqCst) > 0 {
             return None;
         }

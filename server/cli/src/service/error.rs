@@ -21,10 +21,10 @@ pub enum ServiceError {
         value: String,
         reason: String,
     },
-    /// Also for pools of other connections: ids must not tell which exist.
+    /// Also for pools of other connections and sessions: ids must not tell which exist.
     #[error(
-        "no pool {pool:?} on this connection (closed, timed out after being idle, never \
-         created, or created on another connection)"
+        "no pool {pool:?} on this connection or session (closed, timed out after being idle, \
+         never created, or created on another connection or session)"
     )]
     UnknownPool { pool: String },
     #[error("{0}")]
@@ -41,6 +41,13 @@ pub enum ServiceError {
          takes token= or HCG_TOKEN)"
     )]
     Unauthenticated,
+    /// A call's `x-hcg-session` names no open session; `prefix` is the start of what it sent.
+    #[error(
+        "no open session {prefix:?} (the call's x-hcg-session): it expired after its ttl_s \
+         without a call (and its pools were closed), was closed, was opened on a server that \
+         has since restarted, or never existed; open a new one with OpenSession"
+    )]
+    UnknownSession { prefix: String },
     #[error("{0}")]
     Internal(String),
     #[error(transparent)]
@@ -151,7 +158,9 @@ impl From<ServiceError> for Status {
             ServiceError::Precondition(_) => Code::FailedPrecondition,
             ServiceError::Panicked { .. } => Code::Internal,
             ServiceError::ShuttingDown => Code::Unavailable,
-            ServiceError::Unauthenticated => Code::Unauthenticated,
+            ServiceError::Unauthenticated | ServiceError::UnknownSession { .. } => {
+                Code::Unauthenticated
+            }
             ServiceError::Internal(_) => Code::Internal,
             ServiceError::Async(e) => match e {
                 AsyncError::BatchSize { .. } => Code::InvalidArgument,

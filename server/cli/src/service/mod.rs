@@ -2,7 +2,8 @@
 //! the wire (`tensor`), request options (`options`), the pool registry (`registry`: owners,
 //! limits in envs and bytes), byte budgets (`budget`) and the one admission gate over both
 //! (`admission`), the optional features it lists (`capabilities`), the token check (`auth`),
-//! the accept loop and connection tracking (`accept`, `connection`, `oversize`), the pool
+//! the accept loop and connection tracking (`accept`, `connection`, `oversize`), sessions that
+//! own pools across connections (`session`), the pool
 //! runner the service owns (`runner`: pools at work) and their teardown (`teardown`), the
 //! StepStream loop (`stream`), the rollout thread (`rollout`), replies (`reply`, `expert`) and
 //! the handlers (`simulator`). Only handlers touch tonic request types; only `jobs` catches
@@ -23,6 +24,7 @@ pub mod registry;
 pub mod reply;
 pub mod rollout;
 pub mod runner;
+pub mod session;
 pub mod simulator;
 pub mod stream;
 pub mod teardown;

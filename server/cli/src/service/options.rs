@@ -8,6 +8,7 @@ use hcg_core::{EnvConfig, PoolConfig};
 use super::budget::ByteLimits;
 use super::error::ServiceError;
 use super::proto;
+use super::session::SessionLimits;
 
 /// What one server allows.
 #[derive(Clone, Debug)]
@@ -17,6 +18,7 @@ pub struct Limits {
     /// A pool unused this long is closed.
     pub idle_timeout: std::time::Duration,
     pub bytes: ByteLimits,
+    pub sessions: SessionLimits,
 }
 
 impl Default for Limits {
@@ -26,6 +28,7 @@ impl Default for Limits {
             max_envs_total: 256,
             idle_timeout: std::time::Duration::from_secs(600),
             bytes: ByteLimits::for_this_machine(),
+            sessions: SessionLimits::default(),
         }
     }
 }

@@ -1,6 +1,7 @@
 //! The open pools of all clients: ids, owners, limits in envs and bytes, and the rules that free
-//! a pool (closed by its client, its client's connection gone, or idle past the timeout). A pool
-//! is only visible to the connection that created it.
+//! a pool (closed by its client, its owner gone: the connection closed or the session expired,
+//! or idle past the timeout). A pool is only visible to its owner: the session it was created
+//! under (`session`), else the connection that created it.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -10,10 +11,11 @@ use std::time::Instant;
 use hcg_core::expert::planner::ExpertCache;
 
 use super::budget::mb;
-use super::connection::{ConnectionId, ConnectionInfo, Hold};
+use super::connection::{ConnectionId, Hold};
 use super::error::ServiceError;
 use super::options::Limits;
 use super::proto::ImageKind;
+use super::session::{Caller, Owner, SessionId};
 use super::teardown::LivePool;
 
 /// Random bytes in a pool id: ids cannot be guessed from other ids.
@@ -49,8 +51,9 @@ pub struct PoolEntry {
     pub bytes: u64,
     /// The largest saved state of one of its envs (`hcg_core::env_state::max_blob_bytes`).
     pub state_bytes: u64,
-    owner: Option<ConnectionId>,
-    /// Keeps the owner's connection from idling out while the pool is open.
+    owner: Option<Owner>,
+    /// Keeps the owner's connection from idling out while the pool is open (none for a
+    /// session's pool).
     _owner_hold: Option<Hold>,
     /// Images sent with every Reset and Step reply of this pool.
     pub step_images: Vec<ImageKind>,
@@ -185,13 +188,13 @@ impl Registry {
         })
     }
 
-    /// Registers a built pool under a new id, owned by `owner`'s connection (refused if that
-    /// connection has closed meanwhile: nobody could use or close the pool).
+    /// Registers a built pool under a new id, owned by `owner` (its session, else its
+    /// connection; refused if that has gone meanwhile: nobody could use or close the pool).
     pub fn insert(
         &self,
         mut reservation: Reservation,
         pool: LivePool,
-        owner: Option<&ConnectionInfo>,
+        owner: &Caller,
         step_images: Vec<ImageKind>,
     ) -> Result<Arc<PoolEntry>, ServiceError> {
         let id = new_pool_id()?;
@@ -199,12 +202,10 @@ impl Registry {
         let wake = finished.clone();
         pool.set_on_finish(move || wake.notify_waiters());
         let mut s = self.state.lock().unwrap();
-        // Checked under the lock that `remove_owned_by` takes after the close is announced:
-        // either this sees the close, or the removal sees this pool.
-        if owner.is_some_and(|c| c.activity.is_closed()) {
-            return Err(ServiceError::Precondition(
-                "the connection that asked for this pool closed while it was built".into(),
-            ));
+        // Checked under the lock that `remove_owned_by` takes after the close (or expiry) is
+        // announced: either this sees the close, or the removal sees this pool.
+        if let Some(why) = owner.owner_gone() {
+            return Err(ServiceError::Precondition(why.into()));
         }
         let entry = Arc::new(PoolEntry {
             id: id.clone(),
@@ -212,8 +213,8 @@ impl Registry {
             image_size: pool.config().env.image_size,
             bytes: reservation.bytes,
             state_bytes: hcg_core::env_state::max_blob_bytes(&pool.config().env) as u64,
-            owner: owner.map(|c| c.id),
-            _owner_hold: owner.map(|c| c.activity.hold()),
+            owner: owner.owner(),
+            _owner_hold: owner.pool_hold(),
             step_images,
             pool: Arc::new(tokio::sync::Mutex::new(pool)),
             expert: Arc::new(ExpertCache::default()),
@@ -232,11 +233,7 @@ impl Registry {
     }
 
     /// Pool `id` if `caller` owns it; anyone else gets the same answer as for an unknown id.
-    pub fn get(
-        &self,
-        id: &str,
-        caller: Option<ConnectionId>,
-    ) -> Result<Arc<PoolEntry>, ServiceError> {
+    pub fn get(&self, id: &str, caller: Option<Owner>) -> Result<Arc<PoolEntry>, ServiceError> {
         self.state
             .lock()
             .unwrap()
@@ -248,11 +245,7 @@ impl Registry {
     }
 
     /// Removes pool `id` if `caller` owns it.
-    pub fn remove(
-        &self,
-        id: &str,
-        caller: Option<ConnectionId>,
-    ) -> Result<Arc<PoolEntry>, ServiceError> {
+    pub fn remove(&self, id: &str, caller: Option<Owner>) -> Result<Arc<PoolEntry>, ServiceError> {
         let mut s = self.state.lock().unwrap();
         match s.pools.get(id) {
             Some(p) if p.owner == caller => Ok(s.pools.remove(id).expect("present")),
@@ -267,7 +260,18 @@ impl Registry {
 
     /// Removes the pools a closed connection created.
     pub fn remove_owned_by(&self, conn: ConnectionId) -> Vec<Arc<PoolEntry>> {
-        self.remove_where(|p| p.owner == Some(conn))
+        self.remove_where(|p| p.owner == Some(Owner::Connection(conn)))
+    }
+
+    /// Removes the pools of a session that expired or was closed.
+    pub fn remove_session(&self, session: SessionId) -> Vec<Arc<PoolEntry>> {
+        self.remove_where(|p| p.owner == Some(Owner::Session(session)))
+    }
+
+    /// The pools `owner` has open.
+    pub fn count_owned(&self, owner: Owner) -> usize {
+        let s = self.state.lock().unwrap();
+        s.pools.values().filter(|p| p.owner == Some(owner)).count()
     }
 
     /// Removes the pools nobody used for longer than the idle timeout.
@@ -309,7 +313,8 @@ impl Registry {
 #[cfg(test)]
 mod tests {
     use super::super::budget::{ByteLimits, MB};
-    use super::super::connection::Activity;
+    use super::super::connection::{Activity, ConnectionInfo};
+    use super::super::session::Sessions;
     use super::super::teardown::LivePools;
     use super::*;
 
@@ -374,37 +379,91 @@ mod tests {
         let _b = r.reserve(10, 100 * MB, "c").unwrap();
     }
 
+    /// Who a request on `conn` acts for, with the session `secret` if given.
+    fn caller(sessions: &Sessions, conn: &ConnectionInfo, secret: Option<&str>) -> Caller {
+        Caller::of(sessions, Some(conn.clone()), secret.map(Some)).unwrap()
+    }
+
     #[test]
     fn a_pool_is_invisible_to_other_connections() {
         let r = registry(4, 1000);
+        let sessions = Sessions::new(Default::default());
         let (owner, other) = (connection(1), connection(2));
+        let by = |c: &ConnectionInfo| Some(Owner::Connection(c.id));
         let reservation = r.reserve(1, MB, "a pool").unwrap();
         let entry = r
-            .insert(reservation, one_env_pool(), Some(&owner), Vec::new())
+            .insert(
+                reservation,
+                one_env_pool(),
+                &caller(&sessions, &owner, None),
+                Vec::new(),
+            )
             .unwrap();
         assert_eq!(r.usage().bytes, MB);
         assert!(
             owner.activity.hold_count() == 1,
             "the pool holds its connection"
         );
-        let theirs = r.get(&entry.id, Some(other.id)).err().unwrap();
-        let unknown = r.get("pool-00", Some(other.id)).err().unwrap();
+        let theirs = r.get(&entry.id, by(&other)).err().unwrap();
+        let unknown = r.get("pool-00", by(&other)).err().unwrap();
         // The same answer as for an id that does not exist, so ids are not an oracle.
         assert_eq!(
             theirs.to_string().replace(&entry.id, "ID"),
             unknown.to_string().replace("pool-00", "ID")
         );
-        assert!(r.remove(&entry.id, Some(other.id)).is_err());
+        assert!(r.remove(&entry.id, by(&other)).is_err());
         assert!(r.remove(&entry.id, None).is_err());
-        assert!(r.get(&entry.id, Some(owner.id)).is_ok());
-        let removed = r.remove(&entry.id, Some(owner.id)).unwrap();
+        assert!(r.get(&entry.id, by(&owner)).is_ok());
+        let removed = r.remove(&entry.id, by(&owner)).unwrap();
         drop((entry, removed));
         assert_eq!(owner.activity.hold_count(), 0);
         // A pool finished after its connection closed has nobody to use it: refused.
         owner.activity.mark_closed();
         let reservation = r.reserve(1, MB, "a pool").unwrap();
-        let e = r.insert(reservation, one_env_pool(), Some(&owner), Vec::new());
+        let e = r.insert(
+            reservation,
+            one_env_pool(),
+            &caller(&sessions, &owner, None),
+            Vec::new(),
+        );
         assert!(matches!(e, Err(ServiceError::Precondition(_))));
+        assert_eq!(r.usage().pools + r.usage().envs, 0);
+    }
+
+    #[test]
+    fn a_sessions_pool_is_its_own_from_any_connection_and_outlives_them() {
+        let r = registry(4, 1000);
+        let sessions = Sessions::new(Default::default());
+        let (first, second) = (connection(1), connection(2));
+        let s = sessions.open(std::time::Duration::from_secs(60)).unwrap();
+        let reservation = r.reserve(1, MB, "a pool").unwrap();
+        let under = caller(&sessions, &first, Some(s.secret()));
+        let entry = r
+            .insert(reservation, one_env_pool(), &under, Vec::new())
+            .unwrap();
+        assert_eq!(
+            first.activity.hold_count(),
+            0,
+            "a session's pool holds no connection"
+        );
+        // Another connection with the secret reaches it; the creating connection without it
+        // does not, and its close leaves the pool alone.
+        let again = caller(&sessions, &second, Some(s.secret()));
+        assert!(r.get(&entry.id, again.owner()).is_ok());
+        let plain = caller(&sessions, &first, None);
+        assert!(r.get(&entry.id, plain.owner()).is_err());
+        let other = sessions.open(std::time::Duration::from_secs(60)).unwrap();
+        let theirs = caller(&sessions, &second, Some(other.secret()));
+        assert!(r.get(&entry.id, theirs.owner()).is_err());
+        assert!(r.remove_owned_by(first.id).is_empty());
+        assert_eq!(r.count_owned(Owner::Session(s.id)), 1);
+        // The session ends: its pools go, and one still being built is refused.
+        sessions.close(s.secret());
+        assert_eq!(r.remove_session(s.id).len(), 1);
+        let reservation = r.reserve(1, MB, "a pool").unwrap();
+        let e = r.insert(reservation, one_env_pool(), &under, Vec::new());
+        assert!(matches!(e, Err(ServiceError::Precondition(ref m)) if m.contains("session")));
+        drop(entry);
         assert_eq!(r.usage().pools + r.usage().envs, 0);
     }
 

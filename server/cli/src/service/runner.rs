@@ -1,6 +1,6 @@
 //! The pool runner the service owns: a job on a client's pool (exclusive, on the shared rayon
 //! pool, a panic closing that pool only), building a pool off the async threads, and freeing
-//! pools (closed, idle, disconnected, shutdown). The handlers call it; it knows no request
+//! pools (closed, idle, disconnected, their session ended, shutdown). The handlers call it; it knows no request
 //! types and no handler.
 
 use std::path::PathBuf;
@@ -14,6 +14,7 @@ use super::error::{PanicSite, ServiceError};
 use super::jobs::on_rayon;
 use super::proto;
 use super::registry::{PoolEntry, Registry, log_prefix};
+use super::session::SessionId;
 use super::teardown::{LivePool, LivePools};
 
 /// Runs the service's pools on the one shared rayon pool. Cheap to clone (a rollout's thread
@@ -148,6 +149,16 @@ impl PoolRunner {
         for entry in self.registry.remove_owned_by(conn.id) {
             self.close(entry, "client disconnected");
         }
+    }
+
+    /// Frees the pools of a session that expired or was closed (`why`); returns how many.
+    pub fn session_ended(&self, session: SessionId, why: &str) -> usize {
+        let pools = self.registry.remove_session(session);
+        let n = pools.len();
+        for entry in pools {
+            self.close(entry, why);
+        }
+        n
     }
 
     /// Frees pools left idle past the timeout.

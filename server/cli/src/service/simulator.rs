@@ -21,7 +21,7 @@ use tonic::{Request, Response, Status, Streaming};
 use super::admission::{Demand, admit};
 use super::budget::mb;
 use super::capabilities::CAPABILITIES;
-use super::connection::{ConnectionId, connection_of};
+use super::connection::connection_of;
 use super::error::ServiceError;
 use super::expert;
 use super::options::{image_kinds, pool_config, pool_options, step_images};
@@ -34,28 +34,59 @@ use super::reply::{
 };
 use super::rollout::{RolloutJob, spawn_rollout};
 use super::runner::PoolRunner;
+use super::session::{Caller, Owner, SESSION_HEADER, Sessions};
 use super::tensor;
 
 pub struct SimulatorService {
     pub registry: Arc<Registry>,
     /// Runs, builds and frees the pools of `registry`.
     pub runner: PoolRunner,
+    /// The sessions that own pools across connections.
+    pub sessions: Sessions,
     pub defaults: EnvConfig,
     /// `[lower, upper]` of each observed joint in the model the envs are built from
     /// (`hcg_core::robot::robot_joint_ranges`, compiled once at start-up).
     pub joint_ranges: [[f64; 2]; JOINT_DIMS],
 }
 
-fn caller<T>(req: &Request<T>) -> Option<ConnectionId> {
-    connection_of(req).map(|c| c.id)
-}
-
 impl SimulatorService {
+    /// Who `req` acts for: the session its `x-hcg-session` names (renewed, and held open while
+    /// the caller lives; an unknown one refused), else its connection.
+    fn caller<T>(&self, req: &Request<T>) -> Result<Caller, ServiceError> {
+        let secret = req.metadata().get(SESSION_HEADER).map(|v| v.to_str().ok());
+        Caller::of(&self.sessions, connection_of(req).cloned(), secret)
+    }
+
+    /// The session a session call (RenewSession, CloseSession) names: it must carry one.
+    fn session_of<T>(&self, req: &Request<T>) -> Result<Caller, ServiceError> {
+        let caller = self.caller(req)?;
+        if caller.session().is_none() {
+            return Err(ServiceError::invalid(
+                SESSION_HEADER,
+                "this call needs the metadata x-hcg-session: <secret> (from OpenSession)".into(),
+            ));
+        }
+        Ok(caller)
+    }
+
+    /// Ends the sessions past their ttl and closes their pools (the housekeeping's tick).
+    pub fn reap_sessions(&self) {
+        for s in self.sessions.remove_expired() {
+            let pools = self.runner.session_ended(s.id, "session expired");
+            tracing::info!(
+                session = s.log_id(),
+                pools,
+                ttl_s = s.ttl.as_secs_f64(),
+                "session expired"
+            );
+        }
+    }
+
     /// One Step of a pool, for Step and StepStream.
     async fn step_pool(
         &self,
         req: proto::StepRequest,
-        caller: Option<ConnectionId>,
+        caller: Option<Owner>,
     ) -> Result<proto::StepResponse, ServiceError> {
         let started = Instant::now();
         let entry = self.registry.get(&req.pool_id, caller)?;
@@ -150,8 +181,10 @@ type StepStream = Pin<Box<dyn Stream<Item = Result<proto::StepResponse, Status>>
 impl SimulatorRpc for Arc<SimulatorService> {
     async fn get_server_info(
         &self,
-        _req: Request<proto::GetServerInfoRequest>,
+        req: Request<proto::GetServerInfoRequest>,
     ) -> Result<Response<proto::GetServerInfoResponse>, Status> {
+        // A session's call renews it, as every call does.
+        let _caller = self.caller(&req)?;
         let usage = self.registry.usage();
         let limits = &self.registry.limits;
         let defaults = hcg_core::PoolConfig {
@@ -188,6 +221,8 @@ impl SimulatorRpc for Arc<SimulatorService> {
             // Every pool steps at the defaults' period (no pool option changes it).
             control_period_s: self.defaults.control_dt_s,
             planning_iterations: hcg_core::expert::params::DEFAULT_PLANNING_ITERATIONS as u32,
+            sessions_open: self.sessions.count() as u32,
+            max_sessions: self.sessions.limits.max_sessions as u32,
         }))
     }
 
@@ -195,9 +230,10 @@ impl SimulatorRpc for Arc<SimulatorService> {
         &self,
         req: Request<proto::CreatePoolRequest>,
     ) -> Result<Response<proto::CreatePoolResponse>, Status> {
-        let owner = connection_of(&req).cloned();
-        // Building a pool is activity: the connection must not idle out meanwhile.
-        let _building = owner.as_ref().map(|c| c.activity.hold());
+        let owner = self.caller(&req)?;
+        // Building a pool is activity: the connection must not idle out meanwhile (a session
+        // is held by `owner` itself).
+        let _building = owner.hold_connection();
         let req = req.into_inner();
         let limits = &self.registry.limits;
         let cfg = pool_config(&req, &self.defaults, limits)?;
@@ -221,15 +257,14 @@ impl SimulatorRpc for Arc<SimulatorService> {
         let pool = self.runner.build_pool(cfg, batch_size).await?;
         let intrinsics = *pool.env(0).expect("pools have envs").intrinsics();
         let options = pool_options(pool.config(), &images);
-        let entry = self
-            .registry
-            .insert(reservation, pool, owner.as_ref(), images)?;
+        let entry = self.registry.insert(reservation, pool, &owner, images)?;
         tracing::info!(
             pool = entry.log_id(),
             envs = entry.num_envs,
             seed = req.seed,
             memory_mb = mb(entry.bytes),
-            connection = owner.map(|c| c.id.0),
+            connection = owner.connection().map(|c| c.id.0),
+            session = owner.session().map(|s| s.log_id()),
             "pool created"
         );
         Ok(Response::new(proto::CreatePoolResponse {
@@ -248,8 +283,10 @@ impl SimulatorRpc for Arc<SimulatorService> {
         &self,
         req: Request<proto::ClosePoolRequest>,
     ) -> Result<Response<proto::ClosePoolResponse>, Status> {
-        let caller = caller(&req);
-        let entry = self.registry.remove(&req.into_inner().pool_id, caller)?;
+        let caller = self.caller(&req)?;
+        let entry = self
+            .registry
+            .remove(&req.into_inner().pool_id, caller.owner())?;
         self.runner.close_by_client(entry);
         Ok(Response::new(proto::ClosePoolResponse {}))
     }
@@ -258,10 +295,10 @@ impl SimulatorRpc for Arc<SimulatorService> {
         &self,
         req: Request<proto::ResetRequest>,
     ) -> Result<Response<proto::StepResponse>, Status> {
-        let caller = caller(&req);
+        let caller = self.caller(&req)?;
         let req = req.into_inner();
         let started = Instant::now();
-        let entry = self.registry.get(&req.pool_id, caller)?;
+        let entry = self.registry.get(&req.pool_id, caller.owner())?;
         let reply = self
             .runner
             .with_pool(entry, move |pool, images| {
@@ -296,9 +333,9 @@ impl SimulatorRpc for Arc<SimulatorService> {
         &self,
         req: Request<proto::StepRequest>,
     ) -> Result<Response<proto::StepResponse>, Status> {
-        let caller = caller(&req);
+        let caller = self.caller(&req)?;
         Ok(Response::new(
-            self.step_pool(req.into_inner(), caller).await?,
+            self.step_pool(req.into_inner(), caller.owner()).await?,
         ))
     }
 
@@ -308,11 +345,13 @@ impl SimulatorRpc for Arc<SimulatorService> {
         &self,
         req: Request<Streaming<proto::StepRequest>>,
     ) -> Result<Response<StepStream>, Status> {
-        let caller = caller(&req);
+        let caller = self.caller(&req)?;
         let service = self.clone();
+        // The closure keeps `caller` (and so its session) for as long as the stream is open.
         let step = move |req| {
             let service = service.clone();
-            async move { service.step_pool(req, caller).await }
+            let owner = caller.owner();
+            async move { service.step_pool(req, owner).await }
         };
         let stream = super::stream::step_stream(req.into_inner(), step);
         Ok(Response::new(Box::pin(stream)))
@@ -322,9 +361,9 @@ impl SimulatorRpc for Arc<SimulatorService> {
         &self,
         req: Request<proto::StepRequest>,
     ) -> Result<Response<proto::SendStepResponse>, Status> {
-        let caller = caller(&req);
+        let caller = self.caller(&req)?;
         let req = req.into_inner();
-        let entry = self.registry.get(&req.pool_id, caller)?;
+        let entry = self.registry.get(&req.pool_id, caller.owner())?;
         let reply = self.send_pool(&entry, req).await;
         self.runner.release(entry);
         Ok(Response::new(reply?))
@@ -334,9 +373,11 @@ impl SimulatorRpc for Arc<SimulatorService> {
         &self,
         req: Request<proto::RecvStepRequest>,
     ) -> Result<Response<proto::StepResponse>, Status> {
-        let caller = caller(&req);
+        let caller = self.caller(&req)?;
         let started = Instant::now();
-        let entry = self.registry.get(&req.into_inner().pool_id, caller)?;
+        let entry = self
+            .registry
+            .get(&req.into_inner().pool_id, caller.owner())?;
         let reply = self.recv_pool(&entry, started).await;
         self.runner.release(entry);
         Ok(Response::new(reply?))
@@ -346,10 +387,10 @@ impl SimulatorRpc for Arc<SimulatorService> {
         &self,
         req: Request<proto::PlanRequest>,
     ) -> Result<Response<proto::PlanResponse>, Status> {
-        let caller = caller(&req);
+        let caller = self.caller(&req)?;
         let req = req.into_inner();
         let params = expert::plan_params(&req)?;
-        let entry = self.registry.get(&req.pool_id, caller)?;
+        let entry = self.registry.get(&req.pool_id, caller.owner())?;
         let cache = entry.expert.clone();
         let plans = self
             .runner
@@ -373,8 +414,10 @@ impl SimulatorRpc for Arc<SimulatorService> {
         &self,
         req: Request<proto::RolloutRequest>,
     ) -> Result<Response<Self::RolloutStream>, Status> {
-        // A running rollout is activity: its connection must not idle out meanwhile.
-        let hold = connection_of(&req).map(|c| c.activity.hold());
+        // A running rollout is activity: its connection must not idle out meanwhile, nor its
+        // session expire.
+        let caller = self.caller(&req)?;
+        let hold = (caller.hold_connection(), caller);
         let req = req.into_inner();
         expert::rollout_seeds(&req)?;
         let create = proto::CreatePoolRequest {
@@ -414,9 +457,9 @@ impl SimulatorRpc for Arc<SimulatorService> {
         &self,
         req: Request<proto::SaveStateRequest>,
     ) -> Result<Response<proto::SaveStateResponse>, Status> {
-        let caller = caller(&req);
+        let caller = self.caller(&req)?;
         let req = req.into_inner();
-        let entry = self.registry.get(&req.pool_id, caller)?;
+        let entry = self.registry.get(&req.pool_id, caller.owner())?;
         // Ids past the pool's size are refused by `env_ids`; here they only bound the count.
         let envs = if req.env_ids.is_empty() {
             entry.num_envs
@@ -446,10 +489,10 @@ impl SimulatorRpc for Arc<SimulatorService> {
         &self,
         req: Request<proto::RestoreStateRequest>,
     ) -> Result<Response<proto::StepResponse>, Status> {
-        let caller = caller(&req);
+        let caller = self.caller(&req)?;
         let req = req.into_inner();
         let started = Instant::now();
-        let entry = self.registry.get(&req.pool_id, caller)?;
+        let entry = self.registry.get(&req.pool_id, caller.owner())?;
         let demand = Demand::RestoreState {
             envs: req.states.len(),
             request_bytes: req.states.iter().map(|s| s.len() as u64).sum(),
@@ -473,13 +516,13 @@ impl SimulatorRpc for Arc<SimulatorService> {
         &self,
         req: Request<proto::RenderRequest>,
     ) -> Result<Response<proto::RenderResponse>, Status> {
-        let caller = caller(&req);
+        let caller = self.caller(&req)?;
         let req = req.into_inner();
         let mut kinds = image_kinds("kinds", &req.kinds)?;
         if kinds.is_empty() {
             kinds.push(proto::ImageKind::Rgb);
         }
-        let entry = self.registry.get(&req.pool_id, caller)?;
+        let entry = self.registry.get(&req.pool_id, caller.owner())?;
         // Ids past the pool's size are refused by `env_ids`; here they only bound the count.
         let envs = if req.env_ids.is_empty() {
             entry.num_envs
@@ -508,5 +551,53 @@ impl SimulatorRpc for Arc<SimulatorService> {
             })
             .await?;
         Ok(Response::new(proto::RenderResponse { images }))
+    }
+
+    async fn open_session(
+        &self,
+        req: Request<proto::OpenSessionRequest>,
+    ) -> Result<Response<proto::OpenSessionResponse>, Status> {
+        // Any x-hcg-session it carries is ignored: a client whose session expired opens anew.
+        let connection = connection_of(&req).map(|c| c.id.0);
+        let ttl = self.sessions.ttl(req.into_inner().ttl_s)?;
+        // Room held by sessions that expired since the last tick is given back first.
+        self.reap_sessions();
+        let session = self.sessions.open(ttl)?;
+        tracing::info!(
+            session = session.log_id(),
+            ttl_s = ttl.as_secs_f64(),
+            connection,
+            "session opened"
+        );
+        Ok(Response::new(proto::OpenSessionResponse {
+            session: session.secret().into(),
+            ttl_s: ttl.as_secs_f64(),
+        }))
+    }
+
+    async fn renew_session(
+        &self,
+        req: Request<proto::RenewSessionRequest>,
+    ) -> Result<Response<proto::RenewSessionResponse>, Status> {
+        let caller = self.session_of(&req)?;
+        let session = caller.session().expect("a session call");
+        Ok(Response::new(proto::RenewSessionResponse {
+            ttl_s: session.ttl.as_secs_f64(),
+            pools_open: self.registry.count_owned(Owner::Session(session.id)) as u32,
+        }))
+    }
+
+    async fn close_session(
+        &self,
+        req: Request<proto::CloseSessionRequest>,
+    ) -> Result<Response<proto::CloseSessionResponse>, Status> {
+        let caller = self.session_of(&req)?;
+        let session = caller.session().expect("a session call");
+        self.sessions.close(session.secret());
+        let pools = self.runner.session_ended(session.id, "session closed");
+        tracing::info!(session = session.log_id(), pools, "session closed");
+        Ok(Response::new(proto::CloseSessionResponse {
+            pools_closed: pools as u32,
+        }))
     }
 }
