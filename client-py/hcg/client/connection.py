@@ -13,7 +13,16 @@ simulator with the learner; ``send``/``recv`` step a pool asynchronously in the 
 (``batch_size`` envs per ``recv``, set at ``create_pool``). ``save_state``/``restore_state``
 branch an episode: an env's whole state as opaque bytes, put back into the same env or one of
 another pool with the same options, which then continues bit for bit. ``capabilities``/``require``
-say which optional features the server has."""
+say which optional features the server has.
+
+By default a pool belongs to the connection that created it, and is freed when that connection
+closes. With a session (``Client(address, session=True)``, or ``open_session()``; capability
+``sessions``) the pools created from then on belong to the session instead: every call carries
+its secret (metadata ``x-hcg-session``, ``Client.session``), a background thread renews it
+while the client is idle, ``reconnect()`` opens a new channel that reaches the same pools, and
+another client (another process, after a crash) joins it with ``Client(address,
+session=secret)``. A session without a call for its ttl expires and its pools are closed;
+``close()`` ends a session this client opened."""
 
 from __future__ import annotations
 
@@ -60,7 +69,12 @@ DEADLINES_S = {
     "SaveState": 120.0,
     # A restore into an env on another scene rebuilds that scene first, as a reset does.
     "RestoreState": 300.0,
+    "OpenSession": 30.0,
+    "RenewSession": 30.0,
+    "CloseSession": 60.0,
 }
+# The metadata that names a session (docs/server.md#sessions).
+SESSION_HEADER = "x-hcg-session"
 # Seconds between keepalive pings; a ping unanswered for as long again fails the calls in
 # flight (the server answers pings even while every simulation thread is busy).
 KEEPALIVE_S = 20.0
@@ -242,7 +256,13 @@ class Client:
     ping interval (also ``HCG_KEEPALIVE_S``). ``token``: the server's shared token (default
     ``HCG_TOKEN``). ``tls_root_cert``: a PEM file (or its bytes) to trust for a TLS server
     (default ``HCG_TLS_ROOT_CERT``); ``tls_server_name`` when the certificate names another
-    host than ``address``."""
+    host than ``address``.
+
+    ``session``: ``True`` opens a session (``open_session``: pools belong to it, not to the
+    connection), a secret string joins an open one (``join_session``), None or False keeps the
+    connection rule. ``session_ttl_s``: the session's ttl (default: the server's).
+    ``renew_session``: renew it from a background thread every third of its ttl, so an idle
+    client keeps its pools (default True)."""
 
     def __init__(
         self,
@@ -254,12 +274,20 @@ class Client:
         token: str | None = None,
         tls_root_cert: str | Path | bytes | None = None,
         tls_server_name: str | None = None,
+        session: bool | str | None = None,
+        session_ttl_s: float | None = None,
+        renew_session: bool = True,
     ):
         self.address = address
+        self.session: str | None = None
+        self.session_ttl_s: float | None = None
+        self._owns_session = False
+        self._renewer: _Renewer | None = None
         self.deadline_s = deadline_s if deadline_s is not None else _env_float("HCG_DEADLINE_S")
         keepalive_s = keepalive_s or _env_float("HCG_KEEPALIVE_S") or KEEPALIVE_S
         token = token if token is not None else os.environ.get("HCG_TOKEN", "").strip()
-        self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        self._auth = (("authorization", f"Bearer {token}"),) if token else ()
+        self.metadata = self._auth
         keepalive_ms = int(keepalive_s * 1000)
         options = _CHANNEL_OPTIONS + [
             ("grpc.keepalive_time_ms", keepalive_ms),
@@ -272,28 +300,112 @@ class Client:
         ]
         if tls_root_cert is None:
             tls_root_cert = os.environ.get("HCG_TLS_ROOT_CERT") or None
-        if tls_root_cert is None:
-            self.channel = grpc.insecure_channel(address, options=options)
-        else:
+        self._credentials = None
+        if tls_root_cert is not None:
             if not isinstance(tls_root_cert, bytes):
                 tls_root_cert = Path(tls_root_cert).read_bytes()
             if tls_server_name:
                 options.append(("grpc.ssl_target_name_override", tls_server_name))
-            credentials = grpc.ssl_channel_credentials(root_certificates=tls_root_cert)
-            self.channel = grpc.secure_channel(address, credentials, options=options)
-        self.stub = pb_grpc.SimulatorServiceStub(self.channel)
+            self._credentials = grpc.ssl_channel_credentials(root_certificates=tls_root_cert)
+        self._options = options
         self._hand: HandGeometry | None = None
         self._info: pb.GetServerInfoResponse | None = None
+        self._connect(timeout_s)
+        if session:
+            try:
+                if session is True:
+                    self.open_session(session_ttl_s, renew=renew_session)
+                else:
+                    self.join_session(str(session), renew=renew_session)
+            except BaseException:
+                self.channel.close()
+                raise
+
+    def _connect(self, timeout_s: float) -> None:
+        """Opens ``self.channel`` (a connection of its own) and waits for the server."""
+        if self._credentials is None:
+            self.channel = grpc.insecure_channel(self.address, options=self._options)
+        else:
+            self.channel = grpc.secure_channel(self.address, self._credentials, self._options)
+        self.stub = pb_grpc.SimulatorServiceStub(self.channel)
         try:
             grpc.channel_ready_future(self.channel).result(timeout=timeout_s)
         except grpc.FutureTimeoutError:
             self.channel.close()
             raise HcgError(
                 grpc.StatusCode.UNAVAILABLE,
-                f"no HCG server answered at {address} within {timeout_s:.0f} s "
+                f"no HCG server answered at {self.address} within {timeout_s:.0f} s "
                 "(start one with `hcg-server serve`; a TLS server needs tls_root_cert=)",
                 "connect",
             ) from None
+
+    def reconnect(self, timeout_s: float = 10.0) -> None:
+        """Closes the channel and opens a new one (a new connection). With a session, the new
+        channel reaches the session's pools; without one, the old connection's pools are freed
+        by the server as that connection closes."""
+        self.channel.close()
+        self._connect(timeout_s)
+
+    # -- sessions ------------------------------------------------------------------------------
+
+    def open_session(self, ttl_s: float | None = None, *, renew: bool = True) -> str:
+        """Opens a session and sends its secret on every later call of this client, so the
+        pools created from now on belong to it (pools created before stay the connection's).
+        ``ttl_s``: seconds it lives without a call (1 to the server's --max-session-ttl-s;
+        default its --session-ttl-s). ``renew``: renew it in the background every third of
+        that. Returns the secret (also ``self.session``); ``close()`` ends the session. Needs
+        the capability ``sessions``."""
+        self.require("sessions")
+        req = pb.OpenSessionRequest()
+        if ttl_s is not None:
+            req.ttl_s = float(ttl_s)
+        self._stop_renewing()
+        self.metadata = self._auth
+        reply = self._call("OpenSession", req)
+        self._use_session(reply.session, reply.ttl_s, renew)
+        self._owns_session = True
+        return reply.session
+
+    def join_session(self, secret: str, *, renew: bool = True) -> int:
+        """Acts for an open session (its secret, from ``open_session`` of this or another
+        client): its pools become reachable from this client. Returns how many it has open;
+        an expired or unknown secret raises UNAUTHENTICATED. ``close()`` leaves a joined
+        session open. Needs the capability ``sessions``."""
+        self.require("sessions")
+        self._stop_renewing()
+        self.metadata = (*self._auth, (SESSION_HEADER, secret))
+        try:
+            reply = self._call("RenewSession", pb.RenewSessionRequest())
+        except HcgError:
+            self.metadata = self._auth
+            raise
+        self._use_session(secret, reply.ttl_s, renew)
+        self._owns_session = False
+        return reply.pools_open
+
+    def renew_session(self) -> int:
+        """Renews the session now (any call does); returns its pools open."""
+        return self._call("RenewSession", pb.RenewSessionRequest()).pools_open
+
+    def close_session(self) -> int:
+        """Ends the session and closes its pools; returns how many. Later calls act for the
+        connection again."""
+        self._stop_renewing()
+        closed = self._call("CloseSession", pb.CloseSessionRequest()).pools_closed
+        self.metadata = self._auth
+        self.session, self.session_ttl_s, self._owns_session = None, None, False
+        return closed
+
+    def _use_session(self, secret: str, ttl_s: float, renew: bool) -> None:
+        self.session, self.session_ttl_s = secret, ttl_s
+        self.metadata = (*self._auth, (SESSION_HEADER, secret))
+        if renew:
+            self._renewer = _Renewer(self, max(ttl_s / 3.0, 0.2))
+
+    def _stop_renewing(self) -> None:
+        if self._renewer is not None:
+            self._renewer.stop()
+            self._renewer = None
 
     def deadline(self, method: str) -> float:
         """Seconds `method` may take before it fails with DEADLINE_EXCEEDED."""
@@ -569,7 +681,18 @@ class Client:
         except grpc.RpcError as e:
             raise HcgError.from_rpc(e, "Rollout", self.address) from None
 
-    def close(self) -> None:
+    def close(self, end_session: bool | None = None) -> None:
+        """Closes the channel. ``end_session`` (default: whether this client opened the
+        session) first ends the session and closes its pools; False leaves it to another client
+        (``join_session``) or to its expiry."""
+        self._stop_renewing()
+        if self.session is not None and (
+            self._owns_session if end_session is None else end_session
+        ):
+            try:
+                self.close_session()
+            except (HcgError, ValueError):  # gone already, or the channel was closed
+                pass
         self.channel.close()
 
     def __enter__(self) -> Client:
@@ -637,6 +760,33 @@ def plan_dicts(reply: pb.PlanResponse) -> list[dict[str, Any]]:
             d[name] = decode(getattr(p, name)) if p.found else None
         out.append(d)
     return out
+
+
+class _Renewer:
+    """Renews a client's session every ``every_s`` seconds on a daemon thread until stopped
+    or the session is gone (a failed renewal is left for the client's next call to report)."""
+
+    def __init__(self, client: Client, every_s: float):
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=self._run, args=(client, every_s), name="hcg-session-renew", daemon=True
+        )
+        self._thread.start()
+
+    def _run(self, client: Client, every_s: float) -> None:
+        while not self._stop.wait(every_s):
+            try:
+                client.renew_session()
+            except HcgError as e:
+                if e.code == grpc.StatusCode.UNAUTHENTICATED:
+                    return
+            except ValueError:  # the channel was closed (reconnect): try again next time
+                pass
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
 
 
 class Pending:

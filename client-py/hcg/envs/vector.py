@@ -73,6 +73,7 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         tls_root_cert: str | bytes | None = None,
         deadline_s: float | None = None,
         batch_size: int | None = None,
+        session: bool | str | None = None,
         **options: Any,
     ):
         if transport not in ("stream", "unary"):
@@ -85,7 +86,11 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         if not options["auto_reset"] and not self._manual_reset:
             raise ValueError("HcgVectorEnv needs auto_reset=True; use hcg.Client for manual resets")
         self.client = Client(
-            address, token=token, tls_root_cert=tls_root_cert, deadline_s=deadline_s
+            address,
+            token=token,
+            tls_root_cert=tls_root_cert,
+            deadline_s=deadline_s,
+            session=session,
         )
         self.transport = transport
         self.render_mode = render_mode
@@ -327,7 +332,10 @@ def make_vec(address: str, num_envs: int, seed: int = 0, **options: Any) -> HcgV
     stepping, default ``num_envs``);
     plus ``render_mode`` (``"rgb_array"`` or None), ``render_kinds`` (what ``render()`` puts
     side by side, e.g. ``("rgb", "overview")``), ``transport`` ("stream" or "unary"), and the
-    connection's ``token``, ``tls_root_cert`` and ``deadline_s`` (see ``hcg.Client``; token and
-    certificate also come from ``HCG_TOKEN`` and ``HCG_TLS_ROOT_CERT``).
+    connection's ``token``, ``tls_root_cert``, ``deadline_s`` and ``session`` (see
+    ``hcg.Client``; token and certificate also come from ``HCG_TOKEN`` and
+    ``HCG_TLS_ROOT_CERT``). ``session=True`` puts the pool in a session of its own
+    (``env.client.session`` is its secret), so ``env.client.reconnect()`` keeps it; a secret
+    string creates the pool in that open session.
     """
     return HcgVectorEnv(address, num_envs, seed=seed, **options)

@@ -79,9 +79,10 @@ pub struct ServeFlags {
     /// RESOURCE_EXHAUSTED until one is closed or expires.
     #[arg(long, default_value_t = SessionLimits::default().max_sessions)]
     max_sessions: usize,
-    /// Seconds a session lives without a call when its OpenSession names no ttl_s.
-    #[arg(long, default_value_t = SessionLimits::default().default_ttl.as_secs_f64())]
-    session_ttl_s: f64,
+    /// Seconds a session lives without a call when its OpenSession names no ttl_s (default:
+    /// 300, or --max-session-ttl-s if that is lower).
+    #[arg(long)]
+    session_ttl_s: Option<f64>,
     /// The longest ttl_s an OpenSession may ask for.
     #[arg(long, default_value_t = SessionLimits::default().max_ttl.as_secs_f64())]
     max_session_ttl_s: f64,
@@ -169,10 +170,19 @@ impl ServeFlags {
             _ => None,
         };
         let token = Token::load(self.token_file.as_deref()).map_err(anyhow::Error::msg)?;
+        let max_ttl = seconds("max-session-ttl-s", self.max_session_ttl_s, false)?;
+        ensure!(
+            max_ttl >= session::MIN_TTL,
+            "--max-session-ttl-s must be at least {} s",
+            session::MIN_TTL.as_secs_f64()
+        );
         let sessions = SessionLimits {
             max_sessions: self.max_sessions,
-            default_ttl: seconds("session-ttl-s", self.session_ttl_s, false)?,
-            max_ttl: seconds("max-session-ttl-s", self.max_session_ttl_s, false)?,
+            default_ttl: match self.session_ttl_s {
+                Some(s) => seconds("session-ttl-s", s, false)?,
+                None => SessionLimits::default().default_ttl.min(max_ttl),
+            },
+            max_ttl,
         };
         ensure!(sessions.max_sessions > 0, "--max-sessions must be positive");
         ensure!(

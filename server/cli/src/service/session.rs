@@ -313,7 +313,7 @@ mod tests {
         assert_eq!(t.ttl(None).unwrap(), Duration::from_secs(60));
         assert_eq!(t.ttl(Some(1.5)).unwrap(), Duration::from_millis(1500));
         for bad in [0.5, 121.0, f64::NAN, f64::INFINITY, -1.0] {
-            let e = t.ttl(Some(bad)).err().expect("refused");
+            let e = t.ttl(Some(bad)).expect_err("refused");
             assert_eq!(e.bad_field().as_deref(), Some("ttl_s"), "{bad}");
         }
     }
