@@ -179,6 +179,25 @@ def test_an_expired_session_frees_its_pools(server):
         observer.close()
 
 
+def test_a_vector_env_in_a_session_keeps_its_pool_across_a_reconnect(server):
+    with hcg.Client(server.address) as observer:
+        start = observer.info()
+        env = hcg.make_vec(server.address, num_envs=2, seed=1, max_obstacles=1, session=True)
+        try:
+            assert env.client.session is not None
+            env.reset(seed=3)
+            env.step(np.zeros((2, 6), np.float32))  # on the env's StepStream
+            env.reconnect()
+            obs, reward, terminated, truncated, info = env.step(np.zeros((2, 6), np.float32))
+            assert info["step"].tolist() == [2, 2]
+            assert observer.info().pools_open == start.pools_open + 1
+        finally:
+            env.close()
+        # Closing the env ends its session, and so its pool.
+        wait_until(lambda: observer.info().pools_open == start.pools_open, what="pool closed")
+        assert observer.info().sessions_open == start.sessions_open
+
+
 def test_the_background_renewal_keeps_an_idle_session(server):
     with hcg.Client(server.address, session=True, session_ttl_s=2) as client:
         pool = client.create_pool(1, max_obstacles=1).pool_id

@@ -16,7 +16,8 @@ class HcgError(RuntimeError):
     ``code`` is the ``grpc.StatusCode`` (INVALID_ARGUMENT for bad shapes, NaN/inf or out-of-range
     values; NOT_FOUND for an unknown pool, or one another connection created; RESOURCE_EXHAUSTED
     past the server's limits in envs or bytes; FAILED_PRECONDITION for stepping a finished
-    episode without auto-reset; UNAUTHENTICATED without the server's token; UNAVAILABLE when no
+    episode without auto-reset; UNAUTHENTICATED without the server's token, or with a session
+    the server does not know (expired, closed, or from before a restart); UNAVAILABLE when no
     server answers or it stopped answering keepalive pings; DEADLINE_EXCEEDED past a call's
     deadline). ``message`` is the server's explanation, which names the field, or for the last
     two the client's, which names the server's address.

@@ -26,6 +26,10 @@ on the server), and ``restore_state(states, env_ids)`` puts envs of this env, or
 made with the same options, back in them and returns ``(obs, info)`` as ``reset`` does; the
 restored envs then step on bit for bit as the saved ones would, and one whose episode had ended
 is reset by its next step, as after any step that ended it.
+
+Sessions: made with ``session=True`` the env's pool belongs to a session of its own (not to
+its connection), so ``reconnect()`` (a new connection) keeps the pool and its episodes; a
+session's secret string instead creates the pool in that open session (docs/envs.md#sessions).
 """
 
 from __future__ import annotations
@@ -278,10 +282,19 @@ class HcgVectorEnv(gym.vector.VectorEnv):
             **corridor,
         )
 
-    def close_extras(self, **kwargs) -> None:
+    def reconnect(self) -> None:
+        """A new connection to the server (``Client.reconnect``); the pool is kept when the env
+        was made with ``session`` (otherwise the server frees it with the old connection)."""
+        self._end_stream()
+        self.client.reconnect()
+
+    def _end_stream(self) -> None:
         if self._stream is not None:
             self._stream.close()
             self._stream = None
+
+    def close_extras(self, **kwargs) -> None:
+        self._end_stream()
         try:
             self.client.close_pool(self.pool_id)
         except Exception:
