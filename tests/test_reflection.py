@@ -26,6 +26,9 @@ METHODS = {
     "Rollout",
     "SaveState",
     "RestoreState",
+    "OpenSession",
+    "RenewSession",
+    "CloseSession",
 }
 
 
