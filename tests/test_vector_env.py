@@ -221,6 +221,7 @@ def test_cli_info(server):
     # The joint ranges of assets/mjcf/panda.xml as the server compiled them, and the period.
     assert "0.15 s per step" in out.stdout
     assert "-3.0718..-0.0698" in out.stdout and "fingers 0..0.04, 0..0.04 m" in out.stdout
+    assert "open of at most 256" in out.stdout  # sessions (--max-sessions)
 
 
 def test_cli_render_writes_pngs(server, tmp_path):

@@ -49,6 +49,12 @@ def cmd_info(args: argparse.Namespace) -> None:
             f"({info.memory_in_use_mb:.0f} MB in use)",
         ),
         ("idle pools closed after", f"{info.idle_timeout_s:g} s"),
+        (
+            "sessions",
+            f"{info.sessions_open} open of at most {info.max_sessions}"
+            if info.max_sessions > 0
+            else "none (a server before 0.5.0)",
+        ),
         ("expert budget", expert_budget(info)),
         ("default objects", f"{pb.ObjectSet.Name(o.object_set)} / {pb.Split.Name(o.split)}"),
         ("default obstacles", f"{o.min_obstacles}-{o.max_obstacles}"),
