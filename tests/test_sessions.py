@@ -146,12 +146,12 @@ def test_two_sessions_on_one_connection_cannot_touch_each_others_pools(server):
 
 def test_an_expired_session_frees_its_pools(server):
     observer = hcg.Client(server.address)
-    client = hcg.Client(server.address, session=True, session_ttl_s=1, renew_session=False)
+    client = hcg.Client(server.address, session=True, session_ttl_s=2, renew_session=False)
     try:
-        assert client.session_ttl_s == 1.0
+        assert client.session_ttl_s == 2.0
         before = observer.info()
         pool = client.create_pool(2, max_obstacles=1).pool_id
-        client.reset(pool)
+        assert client.renew_session() == 1
         info = observer.info()
         assert (info.pools_open, info.envs_in_use) == (
             before.pools_open + 1,
@@ -199,10 +199,10 @@ def test_a_vector_env_in_a_session_keeps_its_pool_across_a_reconnect(server):
 
 
 def test_the_background_renewal_keeps_an_idle_session(server):
-    with hcg.Client(server.address, session=True, session_ttl_s=2) as client:
+    with hcg.Client(server.address, session=True, session_ttl_s=3) as client:
         pool = client.create_pool(1, max_obstacles=1).pool_id
         client.reset(pool)
-        time.sleep(4.0)  # twice the ttl without a call of its own; renewed every 2/3 s
+        time.sleep(5.0)  # past the ttl without a call of its own; renewed every 1 s
         assert client.step(pool, ZERO).info["step"].tolist() == [1]
 
 
