@@ -19,6 +19,7 @@ METHODS = {
     "Reset",
     "Step",
     "StepStream",
+    "ProbeGrasp",
     "SendStep",
     "RecvStep",
     "Render",
@@ -26,6 +27,9 @@ METHODS = {
     "Rollout",
     "SaveState",
     "RestoreState",
+    "OpenSession",
+    "RenewSession",
+    "CloseSession",
 }
 
 

@@ -26,6 +26,10 @@ on the server), and ``restore_state(states, env_ids)`` puts envs of this env, or
 made with the same options, back in them and returns ``(obs, info)`` as ``reset`` does; the
 restored envs then step on bit for bit as the saved ones would, and one whose episode had ended
 is reset by its next step, as after any step that ended it.
+
+Sessions: made with ``session=True`` the env's pool belongs to a session of its own (not to
+its connection), so ``reconnect()`` (a new connection) keeps the pool and its episodes; a
+session's secret string instead creates the pool in that open session (docs/envs.md#sessions).
 """
 
 from __future__ import annotations
@@ -73,6 +77,7 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         tls_root_cert: str | bytes | None = None,
         deadline_s: float | None = None,
         batch_size: int | None = None,
+        session: bool | str | None = None,
         **options: Any,
     ):
         if transport not in ("stream", "unary"):
@@ -85,7 +90,11 @@ class HcgVectorEnv(gym.vector.VectorEnv):
         if not options["auto_reset"] and not self._manual_reset:
             raise ValueError("HcgVectorEnv needs auto_reset=True; use hcg.Client for manual resets")
         self.client = Client(
-            address, token=token, tls_root_cert=tls_root_cert, deadline_s=deadline_s
+            address,
+            token=token,
+            tls_root_cert=tls_root_cert,
+            deadline_s=deadline_s,
+            session=session,
         )
         self.transport = transport
         self.render_mode = render_mode
@@ -281,10 +290,19 @@ class HcgVectorEnv(gym.vector.VectorEnv):
             **corridor,
         )
 
-    def close_extras(self, **kwargs) -> None:
+    def reconnect(self) -> None:
+        """A new connection to the server (``Client.reconnect``); the pool is kept when the env
+        was made with ``session`` (otherwise the server frees it with the old connection)."""
+        self._end_stream()
+        self.client.reconnect()
+
+    def _end_stream(self) -> None:
         if self._stream is not None:
             self._stream.close()
             self._stream = None
+
+    def close_extras(self, **kwargs) -> None:
+        self._end_stream()
         try:
             self.client.close_pool(self.pool_id)
         except Exception:
@@ -335,7 +353,10 @@ def make_vec(address: str, num_envs: int, seed: int = 0, **options: Any) -> HcgV
     stepping, default ``num_envs``);
     plus ``render_mode`` (``"rgb_array"`` or None), ``render_kinds`` (what ``render()`` puts
     side by side, e.g. ``("rgb", "overview")``), ``transport`` ("stream" or "unary"), and the
-    connection's ``token``, ``tls_root_cert`` and ``deadline_s`` (see ``hcg.Client``; token and
-    certificate also come from ``HCG_TOKEN`` and ``HCG_TLS_ROOT_CERT``).
+    connection's ``token``, ``tls_root_cert``, ``deadline_s`` and ``session`` (see
+    ``hcg.Client``; token and certificate also come from ``HCG_TOKEN`` and
+    ``HCG_TLS_ROOT_CERT``). ``session=True`` puts the pool in a session of its own
+    (``env.client.session`` is its secret), so ``env.client.reconnect()`` keeps it; a secret
+    string creates the pool in that open session.
     """
     return HcgVectorEnv(address, num_envs, seed=seed, **options)

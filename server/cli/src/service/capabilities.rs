@@ -19,6 +19,9 @@ pub const CAPABILITIES: &[&str] = &[
     // ProbeGrasp and RolloutRequest.probe_grasps: would a grasp asked now succeed, tried and
     // undone in the server (hindsight grasp labels, since 0.5.0).
     "grasp_probe",
+    // OpenSession / RenewSession / CloseSession and the metadata `x-hcg-session`: pools owned
+    // by a session, reached from any connection, closed when it expires (since 0.5.0).
+    "sessions",
 ];
 
 #[cfg(test)]
