@@ -67,6 +67,11 @@ def main() -> None:
             still = np.zeros((args.envs, 6), np.float32)
             step_s = median_call_s(lambda: client.step(pool, still), args.repeats)
             probe_s = median_call_s(lambda: client.probe_grasp(pool), args.repeats)
+            # The same pool with the hands moved onto the targets: probes that simulate.
+            for _ in range(12):
+                client.step(pool, np.tile([0, 0, 0.04, 0, 0, 0], (args.envs, 1)).astype(np.float32))
+            tried = client.probe_grasp(pool)["tried"]
+            near_s = median_call_s(lambda: client.probe_grasp(pool), args.repeats)
     print(f"host: {platform.node()}, {os.cpu_count()} CPUs; server threads {args.threads}")
     print(f"\n{args.scenes} expert rollouts, {args.envs} envs, {steps} steps\n")
     print("| rollouts | wall s | s per step |")
@@ -80,7 +85,11 @@ def main() -> None:
     print(f"\n| call over {args.envs} envs | median ms |")
     print("|---|---:|")
     print(f"| Step (no move) | {1000 * step_s:.1f} |")
-    print(f"| ProbeGrasp | {1000 * probe_s:.1f} |")
+    print(f"| ProbeGrasp, targets out of reach (start poses) | {1000 * probe_s:.1f} |")
+    print(
+        f"| ProbeGrasp, hands moved toward the targets ({int(tried.sum())} tried) | "
+        f"{1000 * near_s:.1f} |"
+    )
 
 
 if __name__ == "__main__":

@@ -36,11 +36,11 @@ def test_a_probe_is_the_asked_grasp_and_changes_nothing(server):
     asked = hcg.make_vec(server.address, 1, seed=11, **OPTIONS)
     try:
         assert "grasp_probe" in probed.client.capabilities()
-        obs, _ = probed.reset(seed=[11, 12])
-        plain.reset(seed=[11, 12])
-        asked.reset(seed=[11])
+        obs, _ = probed.reset(seed=[16, 15])
+        plain.reset(seed=[16, 15])
+        asked.reset(seed=[16])
         outcomes = []
-        for _ in range(12):
+        for _ in range(40):
             probe = probed.probe_grasp()
             assert probe["env_ids"].tolist() == [0, 1]
             # The same state, grasped for real in another env.
@@ -49,8 +49,9 @@ def test_a_probe_is_the_asked_grasp_and_changes_nothing(server):
             assert term[0] and info["grasp_attempted"][0]
             assert bool(probe["success"][0]) == bool(info["success"][0])
             assert probe["termination"][0] == info["termination_name"][0]
-            assert np.float32(probe["lifted_m"][0]) == np.float32(info["lifted_m"][0])
-            outcomes.append(str(probe["termination"][0]))
+            if probe["tried"][0]:
+                assert np.float32(probe["lifted_m"][0]) == np.float32(info["lifted_m"][0])
+            outcomes.append((str(probe["termination"][0]), bool(probe["tried"][0])))
             actions = toward_target(obs)
             obs, _, term_p, trunc_p, _ = probed.step(actions)
             obs_plain, _, _, _, _ = plain.step(actions)
@@ -58,7 +59,9 @@ def test_a_probe_is_the_asked_grasp_and_changes_nothing(server):
                 assert np.array_equal(obs[key], obs_plain[key]), f"probing changed {key}"
             if (term_p | trunc_p).any():
                 break
-        assert set(outcomes) <= {"success", "failed_grasp", "unstable"}
+        assert {end for end, _ in outcomes} <= {"success", "failed_grasp", "unstable"}
+        # The episode starts with the target out of reach and comes to the hand on it.
+        assert not outcomes[0][1] and any(tried for _, tried in outcomes), outcomes
     finally:
         for env in (probed, plain, asked):
             env.close()

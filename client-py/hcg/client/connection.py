@@ -563,9 +563,10 @@ class Client:
     def probe_grasp(self, pool_id: str, env_ids: Sequence[int] | None = None) -> dict[str, Any]:
         """What a grasp asked now (``step(..., grasp=...)`` on the env's next step) would end
         in, for every env or ``env_ids``, tried in the server and undone: the envs go on as if
-        never probed. ``{"env_ids", "success" (bool), "termination" (names), "lifted_m"}``
-        arrays in the request's order. An env whose episode is over is FAILED_PRECONDITION.
-        Needs the capability ``grasp_probe``."""
+        never probed. ``{"env_ids", "success" (bool), "termination" (names), "lifted_m",
+        "tried"}`` arrays in the request's order (a target out of the fingers' reach is a
+        failed grasp without simulating it: ``tried`` False). An env whose episode is over is
+        FAILED_PRECONDITION. Needs the capability ``grasp_probe``."""
         self.require("grasp_probe")
         req = pb.ProbeGraspRequest(
             pool_id=pool_id, env_ids=[] if env_ids is None else [int(i) for i in env_ids]
@@ -576,6 +577,7 @@ class Client:
             "success": np.array(reply.success, bool),
             "termination": np.array([TERMINATIONS.get(t, "?") for t in reply.termination]),
             "lifted_m": np.array(reply.lifted_m, np.float64),
+            "tried": np.array(reply.tried, bool),
         }
 
     def stream(self) -> StepStream:

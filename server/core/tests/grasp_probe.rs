@@ -1,5 +1,6 @@
-//! A grasp probe says what a grasp asked at that step ends in, and leaves the env as it was:
-//! an episode probed at every step goes on bit for bit as one never probed.
+//! A grasp probe says what a grasp asked at that step ends in (tried, or out of the fingers'
+//! reach and a failed grasp without trying), and leaves the env as it was: an episode probed
+//! at every step goes on bit for bit as one never probed.
 
 use hcg_core::env::GraspProbe;
 use hcg_core::pool::{EnvPool, PoolConfig};
@@ -54,10 +55,12 @@ fn probed_episode(seed: u64) -> Vec<GraspProbe> {
             .unwrap()
             .infos[0];
         assert_eq!(Some(probe[0].termination), info.termination);
-        assert_eq!(
-            (probe[0].lifted_m as f32).to_bits(),
-            info.lifted_m.to_bits()
-        );
+        if probe[0].tried {
+            assert_eq!(
+                (probe[0].lifted_m as f32).to_bits(),
+                info.lifted_m.to_bits()
+            );
+        }
         outcomes.push(probe[0]);
 
         let (action, grasp) = policy.act(probed.env(0).unwrap());
@@ -84,17 +87,19 @@ fn probed_episode(seed: u64) -> Vec<GraspProbe> {
 
 #[test]
 fn probes_match_asked_grasps_and_leave_the_episode_unchanged() {
-    // Scenes until one whose approach has states where closing fails and ones where it holds.
+    // Scenes until one whose approach has states where closing fails and ones where it holds,
+    // and probes skipped out of reach beside tried ones.
     let mut seen = Vec::new();
     for seed in 1..=8 {
         let outcomes = probed_episode(seed);
         let successes = outcomes.iter().filter(|o| o.success()).count();
-        if successes > 0 && successes < outcomes.len() {
+        let tried = outcomes.iter().filter(|o| o.tried).count();
+        if successes > 0 && successes < tried && tried < outcomes.len() {
             return;
         }
-        seen.push((seed, outcomes.len(), successes));
+        seen.push((seed, outcomes.len(), tried, successes));
     }
-    panic!("no scene with both outcomes (seed, probes, successes): {seen:?}");
+    panic!("no scene with every kind of probe (seed, probes, tried, successes): {seen:?}");
 }
 
 #[test]

@@ -539,6 +539,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
                         .map(|p| super::reply::termination_code(Some(p.termination)) as i32)
                         .collect(),
                     lifted_m: probes.iter().map(|p| p.lifted_m).collect(),
+                    tried: probes.iter().map(|p| p.tried).collect(),
                 })
             })
             .await?;

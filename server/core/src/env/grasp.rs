@@ -53,12 +53,22 @@ impl Env {
     /// What a grasp asked now would end in (`step` with `grasp`: close where the hand is,
     /// lift), found by trying it and putting the scene back: the env is left bit for bit as it
     /// was (its later steps are those it would have taken without the probe), its cloud,
-    /// counters and step timings untouched.
+    /// counters and step timings untouched. A target out of the fingers' reach is a failed
+    /// grasp without trying (most of an approach: the probe then costs nothing).
     pub fn probe_grasp(&mut self) -> Result<GraspProbe, CoreError> {
         if self.done || self.sim.is_none() {
             return Err(CoreError::EpisodeOver { env: self.id });
         }
-        let before = self.sim.as_ref().expect("a scene").checkpoint();
+        let sim = self.sim.as_ref().expect("a scene");
+        if sim.target_out_of_reach() {
+            // Closing there grasps nothing: the asked grasp's ending without its simulation.
+            return Ok(GraspProbe {
+                termination: Termination::FailedGrasp,
+                lifted_m: sim.target_lift(),
+                tried: false,
+            });
+        }
+        let before = sim.checkpoint();
         let timings = self.timings;
         let mut info = StepInfo::default();
         self.execute_grasp(&mut info);
@@ -72,6 +82,7 @@ impl Env {
         Ok(GraspProbe {
             termination: info.termination.unwrap_or(Termination::FailedGrasp),
             lifted_m,
+            tried: true,
         })
     }
 
@@ -113,8 +124,12 @@ impl Env {
 pub struct GraspProbe {
     /// Success, failed grasp or unstable: how the episode would have ended.
     pub termination: Termination,
-    /// How far the target rose above its resting height at the end of the lift.
+    /// How far the target rose above its resting height at the end of the lift (untried:
+    /// where it is now).
     pub lifted_m: f64,
+    /// Was the grasp simulated? A target out of the fingers' reach (`Sim::target_out_of_reach`)
+    /// cannot be held, and its probe ends at once in a failed grasp.
+    pub tried: bool,
 }
 
 impl GraspProbe {

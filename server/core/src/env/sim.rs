@@ -9,7 +9,7 @@ use nalgebra::{Isometry3, Point3, Vector3};
 
 use crate::contact::robot_touches;
 use crate::episode::BodyClass;
-use crate::hand::TCP_IN_HAND_M;
+use crate::hand::{FINGER_HALF_M, FINGER_OPEN_M, FINGER_ROOT_Z_M, FINGER_TIP_Z_M, TCP_IN_HAND_M};
 use crate::mjcf::{PlacedObject, TABLE_TOP_Z_M};
 use crate::robot::{ARM_JOINTS, IkParams, IkSolution, RobotIds, body_pose, solve_ik};
 
@@ -33,6 +33,18 @@ pub(super) struct Sim {
     /// step reads of the hand's pose before its first substep is that pass's (`snapshot`).
     pub forward_state: Vec<f64>,
 }
+
+/// Farthest a point of the open finger pads lies from the TCP: the pads span x +-half width,
+/// y out to the opening plus the pad's thickness, z from the finger roots to the tips.
+fn finger_reach_m() -> f64 {
+    let x = FINGER_HALF_M[0];
+    let y = FINGER_OPEN_M + 2.0 * FINGER_HALF_M[1];
+    let z = (TCP_IN_HAND_M[2] - FINGER_ROOT_Z_M).max(FINGER_TIP_Z_M - TCP_IN_HAND_M[2]);
+    (x * x + y * y + z * z).sqrt()
+}
+/// Slack beyond the pads' reach before a probe is skipped (objects move a little as the
+/// fingers close).
+const REACH_MARGIN_M: f64 = 0.03;
 
 /// The parts of MuJoCo's state an env saves: everything `mj_step` reads
 /// (`mjSTATE_INTEGRATION`: time, positions, velocities, activations, history, warm start,
@@ -72,6 +84,19 @@ impl Sim {
     pub fn tcp_position(&self) -> Vector3<f64> {
         let hand = body_pose(&self.data, self.ids.hand_body);
         (hand * Point3::from(TCP_IN_HAND_M)).coords
+    }
+
+    /// Is the target beyond anything the fingers can close on: its centre farther from the
+    /// grasp point than its own bounding radius plus the reach of the open finger pads (every
+    /// point of the pads lies within `finger_reach_m` of the TCP) and a margin?
+    pub fn target_out_of_reach(&self) -> bool {
+        let (lo, hi) = self.layout[0].model.bounds_m;
+        let radius = (0..3)
+            .map(|k| lo[k].abs().max(hi[k].abs()).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        let centre = Vector3::from(self.data.xpos()[self.object_bodies[0]]);
+        (centre - self.tcp_position()).norm() > radius + finger_reach_m() + REACH_MARGIN_M
     }
 
     /// Height the target rose above where it rested at the start of the episode.
