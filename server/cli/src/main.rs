@@ -165,7 +165,11 @@ fn parse_split(s: &str) -> Result<Split, String> {
         "train" => Ok(Split::Train),
         "test" => Ok(Split::Test),
         "all" => Ok(Split::All),
-        _ => Err(format!("unknown split {s:?} (train, test, all)")),
+        "validation" => Ok(Split::Validation),
+        "fit" => Ok(Split::Fit),
+        _ => Err(format!(
+            "unknown split {s:?} (train, test, all, validation, fit)"
+        )),
     }
 }
 

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::CoreError;
 use crate::grouping::GroupingSpec;
-use crate::objects::{ObjectSet, Split};
+use crate::objects::{ObjectSet, Split, has_split, no_validation_split};
 use crate::render::FramePass;
 
 /// Everything that defines one env's task.
@@ -191,6 +191,9 @@ impl EnvConfig {
         }
         if !(self.near_m > 0.0 && self.far_m > self.near_m) {
             return bad("near_m", self.near_m.to_string(), "need 0 < near_m < far_m");
+        }
+        if !has_split(self.object_set, self.split) {
+            return Err(no_validation_split(self.object_set));
         }
         if let Some(grouping) = &self.grouping {
             grouping.validate(self.num_points)?;

@@ -3,7 +3,8 @@
 //! Owns the shapes and sizes of objects; knows nothing of placement or MuJoCo.
 //! `procedural`: boxes, cylinders, capsules, ellipsoids and random convex hulls drawn from a
 //! fixed catalogue seed (100 objects: 80 train, 20 test), sized so that their narrow horizontal
-//! side fits the Panda's 8 cm opening. `household`: real meshes from a pinned registry package
+//! side fits the Panda's 8 cm opening. The train objects split again into fit (the first 64:
+//! what protocol 2.0 trains on) and validation (the last 16: held out for tuning decisions). `household`: real meshes from a pinned registry package
 //! (bottle, bread, can, cereal, lemon, milk), held out from training by default.
 
 use std::path::{Path, PathBuf};
@@ -29,6 +30,11 @@ pub enum Split {
     Test,
     /// Every object of the set.
     All,
+    /// Train objects held out for validation (procedural only: the last
+    /// `PROCEDURAL_VALIDATION` of the train objects; the household set has none).
+    Validation,
+    /// The train objects less the validation ones (household: its train split).
+    Fit,
 }
 
 /// Geometry of one object, in its own body frame (z up when resting).
@@ -100,6 +106,8 @@ impl ObjectModel {
 const CATALOGUE_SEED: u64 = 0x4843_475f_6f62_6a73;
 const PROCEDURAL_COUNT: usize = 100;
 const PROCEDURAL_TRAIN: usize = 80;
+/// Of the procedural train objects, the last this many are the validation split.
+const PROCEDURAL_VALIDATION: usize = 16;
 const HOUSEHOLD: [(&str, [f64; 3], [f32; 4]); 6] = [
     ("can", [1.0, 1.0, 1.0], [0.75, 0.2, 0.2, 1.0]),
     ("cereal", [1.0, 1.0, 1.0], [0.9, 0.75, 0.3, 1.0]),
@@ -116,19 +124,47 @@ pub fn catalogue(
     split: Split,
     deps_dir: &Path,
 ) -> Result<Vec<ObjectModel>, CoreError> {
+    if !has_split(set, split) {
+        return Err(no_validation_split(set));
+    }
     let all = match set {
         ObjectSet::Procedural => procedural_catalogue(),
         ObjectSet::Household => household_catalogue(deps_dir)?,
     };
-    let train = match set {
-        ObjectSet::Procedural => PROCEDURAL_TRAIN,
-        ObjectSet::Household => HOUSEHOLD_TRAIN,
+    let (train, validation) = match set {
+        ObjectSet::Procedural => (PROCEDURAL_TRAIN, PROCEDURAL_VALIDATION),
+        ObjectSet::Household => (HOUSEHOLD_TRAIN, 0),
     };
+    let fit = train - validation;
     Ok(match split {
         Split::Train => all.into_iter().take(train).collect(),
         Split::Test => all.into_iter().skip(train).collect(),
         Split::All => all,
+        Split::Fit => all.into_iter().take(fit).collect(),
+        Split::Validation => all.into_iter().take(train).skip(fit).collect(),
     })
+}
+
+/// The error for a set without a validation split (the household set: its 3 train meshes are
+/// too few to hold any out).
+pub fn no_validation_split(set: ObjectSet) -> CoreError {
+    CoreError::Config {
+        field: "split",
+        value: "validation".into(),
+        reason: format!(
+            "the {} object set has no validation split (only procedural objects do); \
+             use fit, train or test",
+            match set {
+                ObjectSet::Procedural => "procedural",
+                ObjectSet::Household => "household",
+            }
+        ),
+    }
+}
+
+/// Whether `set` has objects in `split` (the household set has no validation split).
+pub fn has_split(set: ObjectSet, split: Split) -> bool {
+    !(set == ObjectSet::Household && split == Split::Validation)
 }
 
 fn procedural_catalogue() -> Vec<ObjectModel> {
@@ -330,6 +366,47 @@ mod tests {
         let test = catalogue(ObjectSet::Procedural, Split::Test, dir).unwrap();
         assert_eq!(train.len() + test.len(), PROCEDURAL_COUNT);
         assert!(train.iter().all(|t| test.iter().all(|s| s.name != t.name)));
+    }
+
+    #[test]
+    fn fit_and_validation_split_the_train_objects() {
+        let dir = Path::new("/nonexistent");
+        let names = |split| -> Vec<String> {
+            catalogue(ObjectSet::Procedural, split, dir)
+                .unwrap()
+                .into_iter()
+                .map(|o| o.name)
+                .collect()
+        };
+        let (all, train, test) = (names(Split::All), names(Split::Train), names(Split::Test));
+        let (fit, validation) = (names(Split::Fit), names(Split::Validation));
+        // Train and test are protocol 1.0's: objects 0..80 and 80..100 of the catalogue.
+        assert_eq!(train, all[..PROCEDURAL_TRAIN]);
+        assert_eq!(test, all[PROCEDURAL_TRAIN..]);
+        // Fit then validation is train, in order: the first 64 and the last 16.
+        assert_eq!(fit.len(), PROCEDURAL_TRAIN - PROCEDURAL_VALIDATION);
+        assert_eq!(validation.len(), PROCEDURAL_VALIDATION);
+        assert_eq!([fit.clone(), validation.clone()].concat(), train);
+        for v in &validation {
+            assert!(
+                !fit.contains(v) && !test.contains(v),
+                "{v} is in two splits"
+            );
+        }
+        assert!(fit.iter().all(|f| !test.contains(f)));
+    }
+
+    #[test]
+    fn household_has_no_validation_split() {
+        let err = catalogue(
+            ObjectSet::Household,
+            Split::Validation,
+            Path::new("/nonexistent"),
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("household"), "{err}");
+        assert!(!has_split(ObjectSet::Household, Split::Validation));
+        assert!(has_split(ObjectSet::Procedural, Split::Validation));
     }
 
     #[test]

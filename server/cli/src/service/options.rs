@@ -68,6 +68,8 @@ pub fn pool_config(
         Ok(proto::Split::Train) => env.split = Split::Train,
         Ok(proto::Split::Test) => env.split = Split::Test,
         Ok(proto::Split::All) => env.split = Split::All,
+        Ok(proto::Split::Validation) => env.split = Split::Validation,
+        Ok(proto::Split::Fit) => env.split = Split::Fit,
         Err(_) => {
             return Err(ServiceError::invalid(
                 "options.split",
@@ -195,6 +197,8 @@ pub fn pool_options(cfg: &PoolConfig, images: &[proto::ImageKind]) -> proto::Poo
             Split::Train => proto::Split::Train,
             Split::Test => proto::Split::Test,
             Split::All => proto::Split::All,
+            Split::Validation => proto::Split::Validation,
+            Split::Fit => proto::Split::Fit,
         } as i32,
         min_obstacles: Some(e.min_obstacles as u32),
         max_obstacles: Some(e.max_obstacles as u32),
@@ -269,6 +273,33 @@ mod tests {
             (Split::Test, 512, 128)
         );
         assert_eq!(pool_options(&cfg, &[]).max_obstacles, Some(3));
+    }
+
+    #[test]
+    fn the_validation_and_fit_splits_parse_echo_and_household_has_no_validation() {
+        let (d, l) = (EnvConfig::default(), Limits::default());
+        for (split, want) in [
+            (proto::Split::Validation, Split::Validation),
+            (proto::Split::Fit, Split::Fit),
+        ] {
+            let o = proto::PoolOptions {
+                split: split as i32,
+                ..Default::default()
+            };
+            let cfg = pool_config(&request(1, o), &d, &l).unwrap();
+            assert_eq!(cfg.env.split, want);
+            assert_eq!(pool_options(&cfg, &[]).split, split as i32);
+        }
+        let o = proto::PoolOptions {
+            object_set: proto::ObjectSet::Household as i32,
+            split: proto::Split::Validation as i32,
+            ..Default::default()
+        };
+        let err = pool_config(&request(1, o), &d, &l).unwrap_err();
+        assert_eq!(err.bad_field().as_deref(), Some("options.split"));
+        assert!(err.to_string().contains("household"), "{err}");
+        let status = tonic::Status::from(err);
+        assert_eq!(status.code(), tonic::Code::InvalidArgument);
     }
 
     fn grouping(levels: &[(u32, f64, u32)]) -> proto::PoolOptions {
