@@ -125,6 +125,8 @@ def test_unknown_env_ids_and_seed_counts(client, pool):
         ({"num_points": 256, "max_target_points": 300}, "max_target_points"),
         ({"horizon": 0}, "horizon"),
         ({"image_size": 4}, "image_size"),
+        # Only procedural objects have a validation split (protocol 2.0's held-out objects).
+        ({"object_set": "household", "split": "validation"}, "split"),
     ],
 )
 def test_options_out_of_range(client, options, field):
@@ -160,7 +162,7 @@ def test_client_side_option_checks():
     with pytest.raises(TypeError, match="unknown pool option"):
         hcg.client.connection.pool_options(max_obstacle=3)
     with pytest.raises(ValueError, match="split"):
-        hcg.client.connection.pool_options(split="validation")
+        hcg.client.connection.pool_options(split="holdout")
 
 
 def test_stepping_a_finished_episode_without_auto_reset(client):

@@ -31,7 +31,10 @@ class CollectConfig:
     single_scenes: int = 40
     obstacles: tuple[int, int] = (3, 7)
     object_set: str = "procedural"
-    split: str = "train"
+    # The objects every stage trains on (collect, DAgger, online): protocol 2.0 trains on
+    # "fit", the train objects less the validation ones, so that the validation set sees
+    # objects no stage trained on; "train" (fit + validation) is protocol 1.0's.
+    split: str = "fit"
     num_points: int = 512
     max_target_points: int = 128
     perturb: float = 0.2
@@ -174,11 +177,12 @@ class EvalConfig:
     """The evaluation protocol: named scene sets, each of seeded scenes per obstacle count,
     every row of a set on exactly the same scenes (``hcg.eval.sets.EVAL_SETS``):
 
-    - ``validation``: procedural objects of the train split, seeds ``seed + 200_000 + ...``
-      (disjoint from the training data's 0.. and 1_000_000..); for every tuning decision,
-      with its own sizes and rows (``validation_*``).
-    - ``test``: procedural objects of the held-out test split, seeds ``seed + ...``;
-      ``scenes_per_count`` x ``runs`` per obstacle count.
+    - ``validation``: held-out procedural objects of the validation split (no stage trains on
+      them: ``collect.split`` is "fit"), seeds ``seed + 400_000 + ...`` (disjoint from the
+      training data's 0.. and 1_000_000..); for every tuning decision, with its own sizes and
+      rows (``validation_*``).
+    - ``test``: procedural objects of the held-out test split, seeds ``seed + 300_000 + ...``
+      (protocol 2.0's fresh range); ``scenes_per_count`` x ``runs`` per obstacle count.
     - ``household``: the held-out household meshes, seeds ``seed + 100_000 + ...``; its own
       sizes (``household_*``), and the test rows unless ``household_rows`` names others.
 
@@ -297,6 +301,25 @@ SECTIONS = {
 }
 
 
+OBJECT_SETS = ("procedural", "household")
+# The object splits a pool can ask for (proto Split); the household set has no validation one.
+SPLITS = ("train", "test", "all", "validation", "fit")
+
+
+def check_objects(object_set: str, split: str, where: str) -> None:
+    """Raises ValueError naming ``where`` for an unknown object set or split, or a split the
+    set does not have (the household set's validation)."""
+    if object_set not in OBJECT_SETS:
+        raise ValueError(f"{where}: object_set must be one of {OBJECT_SETS}, got {object_set!r}")
+    if split not in SPLITS:
+        raise ValueError(f"{where}: split must be one of {SPLITS}, got {split!r}")
+    if object_set == "household" and split == "validation":
+        raise ValueError(
+            f"{where}: the household object set has no validation split (only procedural "
+            "objects do); use fit, train or test"
+        )
+
+
 def preset_names() -> list[str]:
     return sorted(p.stem for p in PRESET_DIR.glob("*.json"))
 
@@ -350,6 +373,7 @@ def load(name_or_path: str | Path, overrides: list[str] | None = None) -> TrainC
             value = {**config.model_options, name: value}
             name = ""
         from_dict({section: {name: value}} if name else {section: value}, config)
+    check_objects(config.collect.object_set, config.collect.split, "collect")
     return config
 
 

@@ -9,7 +9,10 @@ the datasets and the evaluation sets; changing one changes the scenes.
 - Evaluation sets: from ``eval.seed`` + the set's offset (``EVAL_SET_OFFSETS``); run r,
   obstacle count k, scene i is ``base + EVAL_RUN_STRIDE r + EVAL_COUNT_STRIDE k + i``, so a set
   spans ``EVAL_SET_SPAN`` seeds. ``eval.seed`` defaults to 500_000: every set lies between the
-  single-object data and the DAgger rounds.
+  clutter data and the single-object data. Protocol 2.0 moved test and validation to fresh
+  ranges (test 800_000.., validation 900_000..); protocol 1.0's (``RETIRED_EVAL_SET_OFFSETS``:
+  test 500_000.., validation 700_000..) are read by no set now, so 2.0's test scenes are
+  scenes no earlier table read.
 - Envs of a batch with no counted episode play ``last seed + PAD_OFFSET + j``.
 
 Online actors draw hashed 64-bit seeds (``hcg.envs``), not from this map."""
@@ -21,7 +24,10 @@ SINGLE_DATA = 1_000_000
 DAGGER_FIRST = 2_000_000
 DAGGER_ROUND_STRIDE = 100_000
 DAGGER_SINGLE_OFFSET = 50_000
-EVAL_SET_OFFSETS = {"validation": 200_000, "test": 0, "household": 100_000}
+EVAL_SET_OFFSETS = {"validation": 400_000, "test": 300_000, "household": 100_000}
+# Protocol 1.0's offsets of the sets 2.0 moved: no set plays them (``hcg.eval.sets`` refuses a
+# set that meets them), so the seeds an earlier table read are not read again as fresh.
+RETIRED_EVAL_SET_OFFSETS = {"test": 0, "validation": 200_000}
 EVAL_RUN_STRIDE = 1000
 EVAL_COUNT_STRIDE = 100
 EVAL_SET_SPAN = 100_000

@@ -84,6 +84,12 @@ def add_commands(sub) -> None:
         "bump).",
     )
     p.add_argument("--freeze", metavar="ADDRESS", help="recompute the expert-solved scenes")
+    p.add_argument(
+        "--version",
+        dest="protocol_version",
+        metavar="V",
+        help="print an earlier version as the lock keeps it (e.g. 1.0)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_protocol)
 
@@ -173,6 +179,17 @@ def cmd_eval_policy(args: argparse.Namespace) -> None:
 def cmd_protocol(args: argparse.Namespace) -> None:
     from hcg.eval import protocol
 
+    version = getattr(args, "protocol_version", None)
+    if version not in (None, protocol.VERSION):
+        kept = protocol.released_definition(version)
+        released = protocol.read_lock()["digests"][version]
+        counts = {k: len(v) for k, v in kept["expert_solved"].items()}
+        print(
+            f"protocol {protocol.NAME} {version} (earlier; current {protocol.VERSION}), digest "
+            f"{released} (released), expert-solved scenes per set {counts}"
+        )
+        print(json.dumps(kept["definition"], indent=1))
+        return
     if args.freeze:
         from hcg.eval.freeze import freeze_expert_solved
 

@@ -75,7 +75,14 @@ def _env_float(name: str) -> float | None:
 
 
 OBJECT_SETS = {"procedural": pb.OBJECT_SET_PROCEDURAL, "household": pb.OBJECT_SET_HOUSEHOLD}
-SPLITS = {"train": pb.SPLIT_TRAIN, "test": pb.SPLIT_TEST, "all": pb.SPLIT_ALL}
+# "validation" (procedural only) and "fit" split the train objects (protocol 2.0).
+SPLITS = {
+    "train": pb.SPLIT_TRAIN,
+    "test": pb.SPLIT_TEST,
+    "all": pb.SPLIT_ALL,
+    "validation": pb.SPLIT_VALIDATION,
+    "fit": pb.SPLIT_FIT,
+}
 IMAGE_KINDS = {
     "rgb": pb.IMAGE_KIND_RGB,
     "depth": pb.IMAGE_KIND_DEPTH,

@@ -172,7 +172,14 @@ def evaluate_rows(
         bar.close()
         logs.close()
     per_set = {plan.name: per_set[plan.name] for plan in plans}
-    options = None if server_info is None else {"horizon": server_info.default_options.horizon}
+    options = None
+    if server_info is not None:
+        # The pools' horizon and grasp trigger: the server's defaults unless the config sets
+        # the trigger (which conformance checks on its own).
+        d = server_info.default_options
+        options = {"horizon": d.horizon}
+        if config.collect.grasp_trigger_points is None and d.HasField("grasp_trigger_points"):
+            options["grasp_trigger_points"] = d.grasp_trigger_points
     combined = {
         "title": f"{title}: " + ", ".join(per_set),
         "preset": config.preset,

@@ -12,7 +12,15 @@ expert-solved lists on a server (after a version bump) and writes the lock.
 An evaluation records the protocol it ran (``conformance``): the name, version and digest, and
 whether its sizes, pool options and the server's rules and planner are the protocol's. Results
 whose ``conforms`` is false are still honest tables, of another protocol: compare them only
-with results of the same settings."""
+with results of the same settings.
+
+Versions (docs/evaluation.md#the-protocol): 1.0 held validation on the train objects and test
+on seeds 500_000..; 2.0 holds validation out (split ``validation``: objects no stage trains on,
+the presets training on split ``fit``), moves test and validation to fresh seed ranges and
+reports every set also on its expert-solved subset. A bump keeps the earlier version in the
+lock's ``history`` (its definition, expert-solved lists and who froze them), so
+``definition("1.0")`` and ``python -m hcg protocol --version 1.0`` still print it and its
+digest still checks (``released_definition``)."""
 
 from __future__ import annotations
 
@@ -27,13 +35,22 @@ from hcg.config import TrainConfig, load
 from hcg.eval.sets import EVAL_SETS
 
 NAME = "hcg-clutter"
-VERSION = "1.0"
+VERSION = "2.0"
 LOCK = Path(__file__).with_name("protocol_lock.json")
 # The preset whose eval section and scene options are the protocol's standard sizes.
 STANDARD_PRESET = "cpu-small"
+# The env's automatic grasp trigger: a grasp step once this many aggregated target points lie
+# between the fingers (the server's default, server/core/src/config.rs). Its one place in the
+# definition; every row plays under it, so changing it is a version bump.
+GRASP_TRIGGER_POINTS = 30
+# The objects every training stage draws from (collect, DAgger, online: ``collect.split``):
+# the train objects less the validation ones, so that validation, like test, sees objects no
+# stage trained on.
+TRAINING = {"object_set": "procedural", "split": "fit"}
 # The env's rules as the server's EnvConfig defaults hold them (server/core/src/config.rs);
 # an evaluation checks the pools' options and the server's info against them.
 ENV_RULES = {
+    "grasp_trigger_points": GRASP_TRIGGER_POINTS,
     "horizon": 50,
     "control_period_s": 0.15,
     "success_lift_m": 0.04,
@@ -56,6 +73,8 @@ STATISTICS = {
     "interval": "95% Wilson score interval over the row's episodes",
     "paired": "two-sided exact McNemar test on the scenes only one of two rows solved",
     "spread": "mean ± std of the per-run rates; reward mean ± standard error",
+    "subset": "every set's rows again on its frozen expert-solved scenes (the paper's "
+    "protocol), with their intervals, episode counts and endings",
 }
 # The row whose successes define each set's frozen expert-solved scenes.
 SOLVER_ROW = "open_loop_expert"
@@ -80,19 +99,33 @@ def set_sizes(config: TrainConfig) -> dict[str, dict]:
 
 def scene_settings(config: TrainConfig) -> dict:
     """What of ``config`` decides the scenes and the observation: the eval seed, the obstacle
-    counts, the pool options."""
+    counts, the pool options (the grasp trigger is the env's rule, ``trigger``)."""
     options = config.scene_options()
     return {
         "eval_seed": config.eval.seed,
         "obstacle_counts": list(config.eval.obstacle_counts),
         "num_points": options["num_points"],
         "max_target_points": options["max_target_points"],
-        "grasp_trigger_points": options["grasp_trigger_points"],
     }
 
 
-def definition() -> dict:
-    """Everything the protocol fixes, as plain JSON values."""
+def trigger(config: TrainConfig) -> int:
+    """The grasp trigger ``config``'s pools run with (None: the server's default, which
+    ``conformance`` checks against the pools' echoed options)."""
+    value = config.collect.grasp_trigger_points
+    return GRASP_TRIGGER_POINTS if value is None else int(value)
+
+
+def training(config: TrainConfig) -> dict:
+    """The objects ``config``'s stages train on."""
+    return {"object_set": config.collect.object_set, "split": config.collect.split}
+
+
+def definition(version: str | None = None) -> dict:
+    """Everything the protocol fixes, as plain JSON values; ``version``: an earlier one, as
+    the lock's history keeps it (ValueError if it keeps none)."""
+    if version not in (None, VERSION):
+        return released_definition(version)["definition"]
     config = standard_config()
     return {
         "name": NAME,
@@ -113,6 +146,7 @@ def definition() -> dict:
             "set_span": seeds.EVAL_SET_SPAN,
         },
         "scenes": scene_settings(config),
+        "training": TRAINING,
         "env": ENV_RULES,
         "expert_planner": EXPERT_PLANNER,
         "rows": {
@@ -131,22 +165,51 @@ def canonical(value) -> bytes:
 def digest(expert_solved: dict[str, list[int]] | None = None) -> str:
     """SHA-256 over the definition and the expert-solved lists (the lock's, by default)."""
     solved = read_lock()["expert_solved"] if expert_solved is None else expert_solved
+    return digest_of(definition(), solved)
+
+
+def digest_of(definition_: dict, expert_solved_: dict) -> str:
     return hashlib.sha256(
-        canonical({"definition": definition(), "expert_solved": solved})
+        canonical({"definition": definition_, "expert_solved": expert_solved_})
     ).hexdigest()
+
+
+def versions() -> list[str]:
+    """Every version the lock knows: the earlier ones its history keeps, then the current."""
+    lock = read_lock()
+    return sorted(
+        set(lock.get("history", {})) | ({lock["version"]} if lock.get("version") else set())
+    )
+
+
+def released_definition(version: str) -> dict:
+    """An earlier version as the lock's history keeps it: ``{"definition", "expert_solved",
+    "expert_solved_by"}``, checked against the digest it was released with."""
+    lock = read_lock()
+    kept = lock.get("history", {}).get(version)
+    if kept is None:
+        raise ValueError(f"protocol {NAME} keeps no version {version!r}; known: {versions()}")
+    released = lock["digests"].get(version)
+    if digest_of(kept["definition"], kept["expert_solved"]) != released:
+        raise ValueError(f"the lock's history of {NAME} {version} does not give its digest")
+    return kept
 
 
 def read_lock() -> dict:
     """The committed lock: ``{"name", "version", "digests": {version: sha256},
-    "expert_solved": {set: [seeds]}, "expert_solved_by": {...}}``."""
+    "definition": {...}, "expert_solved": {set: [seeds]}, "expert_solved_by": {...},
+    "history": {version: {"definition", "expert_solved", "expert_solved_by"}}}`` (history:
+    the earlier versions)."""
     if not LOCK.exists():
         return {"name": NAME, "version": None, "digests": {}, "expert_solved": {}}
     return json.loads(LOCK.read_text())
 
 
 def write_lock(expert_solved: dict[str, list[int]], solved_by: dict) -> dict:
-    """Writes the lock for ``VERSION`` with these expert-solved lists. Refuses to give a
-    released version a second digest: bump ``VERSION`` first."""
+    """Writes the lock for ``VERSION`` with these expert-solved lists and its definition.
+    Refuses to give a released version a second digest: bump ``VERSION`` first. On a bump the
+    lock's earlier version moves to its ``history`` with the definition the lock kept for it
+    (``definition()`` no longer computes it)."""
     lock = read_lock()
     new = digest(expert_solved)
     released = lock.get("digests", {}).get(VERSION)
@@ -155,12 +218,28 @@ def write_lock(expert_solved: dict[str, list[int]], solved_by: dict) -> dict:
             f"protocol {NAME} {VERSION} was released with digest {released[:12]}; this "
             f"definition gives {new[:12]}: bump VERSION in hcg/eval/protocol.py"
         )
+    history = dict(lock.get("history", {}))
+    previous = lock.get("version")
+    if previous not in (None, VERSION) and previous not in history:
+        kept = lock.get("definition")
+        if kept is None or digest_of(kept, lock["expert_solved"]) != lock["digests"][previous]:
+            raise ValueError(
+                f"the lock keeps no definition of {NAME} {previous} that gives its digest, so "
+                "the bump would lose it: add it to the lock's history first"
+            )
+        history[previous] = {
+            "definition": kept,
+            "expert_solved": lock["expert_solved"],
+            "expert_solved_by": lock.get("expert_solved_by", {}),
+        }
     lock = {
         "name": NAME,
         "version": VERSION,
         "digests": {**lock.get("digests", {}), VERSION: new},
+        "definition": definition(),
         "expert_solved": {k: sorted(int(s) for s in v) for k, v in expert_solved.items()},
         "expert_solved_by": solved_by,
+        "history": history,
     }
     LOCK.write_text(json.dumps(lock, indent=1) + "\n")
     return lock
@@ -187,9 +266,23 @@ def conformance(config: TrainConfig, sets, pool_options: dict | None, server_inf
     for key, value in mine.items():
         if value != theirs[key]:
             differs.append(f"{key} {value} (protocol {theirs[key]})")
+    if trigger(config) != GRASP_TRIGGER_POINTS:
+        differs.append(f"grasp_trigger_points {trigger(config)} (protocol {GRASP_TRIGGER_POINTS})")
+    if training(config) != TRAINING:
+        t = training(config)
+        differs.append(
+            f"trained on {t['object_set']} objects, split {t['split']} (protocol "
+            f"{TRAINING['object_set']}, split {TRAINING['split']}: no stage on validation "
+            "objects)"
+        )
     if pool_options is not None:
         if pool_options.get("horizon") not in (None, ENV_RULES["horizon"]):
             differs.append(f"horizon {pool_options['horizon']} (protocol {ENV_RULES['horizon']})")
+        echoed = pool_options.get("grasp_trigger_points")
+        if echoed not in (None, GRASP_TRIGGER_POINTS):
+            differs.append(
+                f"pools' grasp_trigger_points {echoed} (protocol {GRASP_TRIGGER_POINTS})"
+            )
     if server_info is not None:
         for key in ("max_translation_m", "max_rotation_rad", "control_period_s"):
             value = getattr(server_info, key, None)

@@ -1,14 +1,15 @@
 """The evaluation's scene sets (``EVAL_SETS``), each of seeded scenes per obstacle count, every
 row of a set on exactly the same scenes; their seeds come from the one seed map ``hcg.seeds``.
 
-- ``validation``: procedural objects of the train split on seeds no training data uses; for
-  every tuning decision (its own sizes and rows: ``eval.validation_*``).
+- ``validation``: held-out procedural objects of the validation split (the last 16 of the 80
+  train objects; no stage trains on them: the presets train on split ``fit``), on seeds no
+  training data uses; for every tuning decision (its own sizes and rows: ``eval.validation_*``).
 - ``test``: held-out procedural objects (the test split); for reporting.
 - ``household``: the held-out household meshes (test split); for reporting.
 
 ``set_plan`` turns the config's ``eval`` section into a set's plan and refuses rows the agent's
-mode table does not know, sizes the seed layout cannot hold and validation seeds that meet the
-training data's."""
+mode table does not know, sizes the seed layout cannot hold, seeds that meet the training
+data's or protocol 1.0's retired ranges, and a set whose objects the run trains on."""
 
 from __future__ import annotations
 
@@ -19,6 +20,23 @@ from dataclasses import dataclass
 from hcg import seeds
 from hcg.agent.modes import MODES, check_rows
 from hcg.config import TrainConfig
+
+# Which parts of a set's objects each split holds (server/core/src/objects.rs): train is fit
+# and validation; the household set has no validation split (its fit is its train split).
+SPLIT_PARTS = {
+    "fit": {"fit"},
+    "validation": {"validation"},
+    "train": {"fit", "validation"},
+    "test": {"test"},
+    "all": {"fit", "validation", "test"},
+}
+
+
+def shares_objects(set_a: str, split_a: str, set_b: str, split_b: str) -> bool:
+    """Whether split ``split_a`` of object set ``set_a`` and ``split_b`` of ``set_b`` hold a
+    common object."""
+    return set_a == set_b and bool(SPLIT_PARTS[split_a] & SPLIT_PARTS[split_b])
+
 
 # A row name of a policy from outside the mode table: it names files and table rows.
 OWN_ROW = re.compile(r"[a-z][a-z0-9_-]{0,47}")
@@ -44,9 +62,9 @@ EVAL_SETS = {
         EvalSet(
             "validation",
             "procedural",
-            "train",
+            "validation",
             seeds.EVAL_SET_OFFSETS["validation"],
-            "procedural objects, train split",
+            "held-out procedural objects, validation split",
         ),
         EvalSet(
             "test",
@@ -102,8 +120,9 @@ def set_plan(
     the set's rows. ``own`` names rows of policies from outside the mode table (a user's,
     ``hcg.eval.api``): they come first, and with them the set's configured rows are left out
     unless ``rows`` names some. Raises ValueError for unknown sets or rows, own rows named like
-    a mode, sizes the seed layout cannot hold, and validation seeds that meet the training
-    data's."""
+    a mode, sizes the seed layout cannot hold, seeds that meet the training data's or a
+    retired range (``seeds.RETIRED_EVAL_SET_OFFSETS``), and a held-out set (validation, test)
+    whose objects the run's training split (``collect.split``) holds."""
     if name not in EVAL_SETS:
         raise ValueError(f"unknown eval set {name!r}; choose from {list(EVAL_SETS)}")
     e = config.eval
@@ -138,14 +157,28 @@ def set_plan(
     if not counts or any(not 0 <= k < SEED_RUN_STRIDE // SEED_COUNT_STRIDE for k in counts):
         raise ValueError(f"eval.obstacle_counts must be in 0..9, got {list(counts)}")
     plan = SetPlan(spec, counts, scenes, runs, chosen, seeds.eval_base(e.seed, name))
-    if name == "validation":
-        lo, hi = plan.seed, plan.seed + SET_SEED_SPAN
-        for first, n, what in training_seed_ranges(config):
-            if n > 0 and lo < first + n and first < hi:
-                raise ValueError(
-                    f"validation seeds {lo}..{hi - 1} meet the {what} training seeds "
-                    f"{first}..{first + n - 1}; move eval.seed"
-                )
+    lo, hi = plan.seed, plan.seed + SET_SEED_SPAN
+    for first, n, what in training_seed_ranges(config):
+        if n > 0 and lo < first + n and first < hi:
+            raise ValueError(
+                f"{name} seeds {lo}..{hi - 1} meet the {what} training seeds "
+                f"{first}..{first + n - 1}; move eval.seed"
+            )
+    for old, offset in seeds.RETIRED_EVAL_SET_OFFSETS.items():
+        first = e.seed + offset
+        if lo < first + SET_SEED_SPAN and first < hi:
+            raise ValueError(
+                f"{name} seeds {lo}..{hi - 1} meet protocol 1.0's retired {old} seeds "
+                f"{first}..{first + SET_SEED_SPAN - 1}, which earlier tables read"
+            )
+    c = config.collect
+    if name == "validation" and shares_objects(c.object_set, c.split, spec.object_set, spec.split):
+        raise ValueError(
+            f"the {name} set's objects ({spec.object_set}, split {spec.split}) are among "
+            f"those this run trains on (collect.split {c.split!r}): train on split 'fit' "
+            "(protocol 2.0's presets do); a run trained on 'train' holds the validation "
+            "objects and can be scored on test and household only"
+        )
     return plan
 
 
