@@ -123,6 +123,37 @@ def spread_line(s: dict) -> str:
     )
 
 
+def subset_lines(rows: list[dict], solved_n: int) -> list[str]:
+    """The rows again on the set's expert-solved scenes (the paper's protocol): rates with
+    Wilson intervals, episodes, failed grasps, and the paired test with HCG on the subset."""
+    lines = [
+        f"On the expert-solved subset ({solved_n} scenes of the set, those the protocol's expert "
+        "solves; the paper's protocol): rate [95% CI] over the row's episodes on them; paired "
+        "with HCG (full) on the same subset scenes, exact McNemar p.",
+        "",
+        "| policy | success [95% CI] | collision [95% CI] | failed grasps | episodes "
+        "| only HCG / only this row | p |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        sub = r.get("expert_solved_subset")
+        if sub is None:
+            continue
+        failed = sub["endings"].get("failed_grasp", {"count": 0, "fraction": None})
+        failed_cell = (
+            f"{failed['count']} ({_f(failed['fraction'], 2)})"
+            if failed["fraction"] is not None
+            else "-"
+        )
+        c = sub.get("paired_vs_hcg")
+        pair = f"{c['only_reference']} / {c['only_this']} | {c['p_mcnemar']:.3g}" if c else "- | -"
+        lines.append(
+            f"| {label(r)} | {_rate_cell(sub['success'])} | {_rate_cell(sub['collision'])} "
+            f"| {failed_cell} | {sub['episodes']} | {pair} |"
+        )
+    return lines
+
+
 def markdown_set(results: dict, level: int = 2) -> str:
     """One set's tables; ``level`` is its heading's level."""
     h = "#" * level
@@ -130,7 +161,13 @@ def markdown_set(results: dict, level: int = 2) -> str:
     rows = results["rows"]
     counts = p["obstacle_counts"]
     solved_n = p.get("expert_solved")
-    solved_head = f" success on the {solved_n} expert-solved scenes |" if solved_n else ""
+    # Results written before the subset had its own table show it as a column.
+    subset_table = bool(solved_n) and any("expert_solved_subset" in r for r in rows)
+    solved_head = (
+        f" success on the {solved_n} expert-solved scenes |"
+        if solved_n and not subset_table
+        else ""
+    )
     lines = [
         f"{h} Evaluation set {results['title']}",
         "",
@@ -155,6 +192,8 @@ def markdown_set(results: dict, level: int = 2) -> str:
             f"| {_f(r['success_mean'])} ± {_f(r['success_std'])} "
             f"| {_f(r['network_ms_per_step'], 1)} |{solved}"
         )
+    if subset_table:
+        lines += ["", *subset_lines(rows, solved_n)]
     endings = []
     for r in rows:
         for name in r["endings"]:
@@ -256,7 +295,7 @@ def markdown_set(results: dict, level: int = 2) -> str:
             "†: the row read the simulator's true state (the server's expert), which a "
             "policy on the observations alone cannot."
         )
-    if solved_head:
+    if solved_head or subset_table:
         notes.append(
             "Expert-solved scenes: the scenes of this set the protocol's expert "
             "(planned once from the true state) solves, frozen with the protocol's version; the "

@@ -3,7 +3,8 @@ std over runs, reward ± s.e., the episode endings, success by obstacle count, n
 the paired comparisons with every other row on the same scenes (``paired_vs_hcg`` for the
 ``hcg`` row, as the tables have always shown), whether the row read the simulator's true state
 (``privileged``) and, where the protocol froze the set's expert-solved scenes
-(``hcg.eval.protocol``), the success on that subset, the one the original paper reports on.
+(``hcg.eval.protocol``), the row again on that subset, the one the original paper reports on
+(``expert_solved_subset``: rates with intervals, episodes, endings, paired with HCG there).
 A set's rows are the plan's, then every other row whose episodes in the folder cover the same
 scenes (so a policy scored into a folder is paired with the rows already there).
 ``SetSummary.to_dict()`` is the form ``results.json`` holds (its fields unchanged) and the one
@@ -73,6 +74,19 @@ class Paired:
 
 
 @dataclass
+class SubsetSummary:
+    """A row on the set's frozen expert-solved scenes (the paper's protocol): its pooled
+    success and collision with Wilson intervals, the episodes, the endings, and the paired
+    comparison with HCG on the same subset."""
+
+    episodes: int
+    success: Rate
+    collision: Rate
+    endings: dict[str, Ending]
+    paired_vs_hcg: Paired | None = None
+
+
+@dataclass
 class RowSummary:
     key: str
     name: str
@@ -92,15 +106,25 @@ class RowSummary:
     network_ms_per_step: float | None
     privileged: bool | None = None  # read the simulator's true state (None: not recorded)
     on_expert_solved: Rate | None = None  # success on the protocol's expert-solved scenes
+    expert_solved_subset: SubsetSummary | None = None  # the row on that subset, in full
     paired_vs_hcg: Paired | None = None
     paired: dict[str, Paired] = field(default_factory=dict)  # other row key -> comparison
     latent_spread: dict | None = None  # hcg.eval.spread.latent_spread_summary's, hcg row
 
     def to_dict(self) -> dict:
         out = dataclasses.asdict(self)
-        for optional in ("paired_vs_hcg", "latent_spread", "on_expert_solved", "privileged"):
+        for optional in (
+            "paired_vs_hcg",
+            "latent_spread",
+            "on_expert_solved",
+            "expert_solved_subset",
+            "privileged",
+        ):
             if out[optional] is None:
                 del out[optional]
+        subset = out.get("expert_solved_subset")
+        if subset is not None and subset["paired_vs_hcg"] is None:
+            del subset["paired_vs_hcg"]
         return out
 
 
@@ -182,9 +206,16 @@ def row_summary(
     ms = [ep["network_ms"] for ep in eps if ep.get("network_ms") is not None]
     flags = [ep["privileged"] for ep in eps if "privileged" in ep]
     privileged = any(flags) if flags else (mode(key).plans if key in MODES else None)
-    subset = None
+    subset, in_subset = None, None
     if solved is not None:
-        subset = Rate(**rate([ep for ep in eps if ep["seed"] in solved], "success"))
+        on = [ep for ep in eps if ep["seed"] in solved]
+        subset = Rate(**rate(on, "success"))
+        in_subset = SubsetSummary(
+            episodes=len(on),
+            success=subset,
+            collision=Rate(**rate(on, "collision")),
+            endings=endings(on),
+        )
     return RowSummary(
         key=key,
         name=row_name(key),
@@ -198,6 +229,7 @@ def row_summary(
         network_ms_per_step=float(np.mean(ms)) if ms else None,
         privileged=privileged,
         on_expert_solved=subset,
+        expert_solved_subset=in_subset,
         **spread,
     )
 
@@ -242,6 +274,10 @@ def summarise(
             if other != key:
                 row.paired[other] = Paired(**paired_with(episodes[other], episodes[key]))
         row.paired_vs_hcg = row.paired.get("hcg")
+        if row.expert_solved_subset is not None and "hcg" in episodes and key != "hcg":
+            on_hcg = [ep for ep in episodes["hcg"] if ep["seed"] in solved]
+            on_row = [ep for ep in episodes[key] if ep["seed"] in solved]
+            row.expert_solved_subset.paired_vs_hcg = Paired(**paired_with(on_hcg, on_row))
         rows.append(row)
     p = plan
     counts = list(p.obstacle_counts)
