@@ -145,6 +145,17 @@ def test_options_out_of_range(client, options, field):
     assert client.info().pools_open == before
 
 
+def test_the_validation_and_fit_splits_make_scenes_and_echo(client):
+    # Protocol 2.0's splits of the procedural train objects: pools on them play scenes.
+    for split in ("validation", "fit"):
+        created = client.create_pool(1, seed=5, split=split, max_obstacles=1)
+        try:
+            assert hcg.client.connection.options_dict(created.options)["split"] == split
+            client.reset(created.pool_id)
+        finally:
+            client.close_pool(created.pool_id)
+
+
 def test_zero_envs_and_unknown_enum_values(client):
     with pytest.raises(hcg.HcgError) as e:
         client.create_pool(0)

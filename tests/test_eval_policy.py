@@ -220,6 +220,39 @@ def test_the_protocol_digest_is_guarded_by_its_version(monkeypatch):
         assert seeds == sorted(set(seeds)) and set(seeds) <= scenes
 
 
+def test_protocol_1_0_is_kept_beside_2_0():
+    lock = protocol.read_lock()
+    assert protocol.VERSION == "2.0" and protocol.versions() == ["1.0", "2.0"]
+    # 1.0 keeps the digest it was released with, and its definition and lists still give it.
+    assert lock["digests"]["1.0"].startswith("81da8a3ba367")
+    old = protocol.released_definition("1.0")
+    assert protocol.definition("1.0") == old["definition"]
+    assert {k: len(v) for k, v in old["expert_solved"].items()} == {
+        "validation": 106,
+        "test": 255,
+        "household": 98,
+    }
+    # What 2.0 changed: validation on held-out objects, training on fit, fresh seed ranges,
+    # household as it was.
+    new = protocol.definition()
+    assert old["definition"]["sets"]["validation"]["split"] == "train"
+    assert new["sets"]["validation"]["split"] == "validation"
+    assert new["training"] == {"object_set": "procedural", "split": "fit"}
+    assert [old["definition"]["sets"][s]["seed_offset"] for s in ("test", "validation")] == [
+        0,
+        200_000,
+    ]
+    assert [new["sets"][s]["seed_offset"] for s in ("test", "validation")] == [300_000, 400_000]
+    assert new["sets"]["household"] == old["definition"]["sets"]["household"]
+    assert new["env"]["grasp_trigger_points"] == protocol.GRASP_TRIGGER_POINTS == 30
+    with pytest.raises(ValueError, match="keeps no version '0.9'"):
+        protocol.definition("0.9")
+    # A run trained on protocol 1.0's objects does not conform to 2.0.
+    config = cfg.load("cpu-small", ["collect.split=train"])
+    differs = protocol.conformance(config, ["test"], None)["differs"]
+    assert any("split train" in d for d in differs)
+
+
 def test_an_evaluation_killed_mid_line_resumes_to_the_same_results(server, tmp_path):
     out = tmp_path / "torn"
     config = cfg.load("cpu-small", SMALL)

@@ -110,8 +110,8 @@ def outcome(mode, k, run, i):
 def test_set_summary_rates_endings_counts_and_pairs():
     config = load("cpu-small", SMALL)
     plan = sets.set_plan(config, "test")
-    assert plan.seed == 500_000 and plan.episodes_per_row == 16
-    assert plan.seeds(5, 1) == [501_500, 501_501, 501_502, 501_503]
+    assert plan.seed == 800_000 and plan.episodes_per_row == 16
+    assert plan.seeds(5, 1) == [801_500, 801_501, 801_502, 801_503]
     results = summary.summarise_set(plan, synthetic_done(plan, outcome))
     rows = {r["key"]: r for r in results["rows"]}
     assert list(rows) == ["hcg", "bc", "open_loop_expert"]
@@ -220,7 +220,8 @@ def test_markdown_and_pictures_of_several_sets(tmp_path):
 def test_set_plans_and_their_seeds():
     config = load("cpu-small", SMALL)
     plans = {name: sets.set_plan(config, name) for name in sets.EVAL_SETS}
-    assert plans["validation"].spec.split == "train" and plans["validation"].rows == ("hcg", "bc")
+    assert plans["validation"].spec.split == "validation"
+    assert plans["validation"].rows == ("hcg", "bc")
     assert plans["household"].spec.object_set == "household"
     assert plans["validation"].episodes_per_row == 4
     seeds = {
@@ -228,7 +229,7 @@ def test_set_plans_and_their_seeds():
         for name, p in plans.items()
     }
     assert not (seeds["validation"] & seeds["test"]) and not (seeds["test"] & seeds["household"])
-    assert plans["validation"].seed == 700_000 and min(seeds["validation"]) == 700_300
+    assert plans["validation"].seed == 900_000 and min(seeds["validation"]) == 900_300
     # Explicit rows replace every set's.
     assert sets.set_plan(config, "validation", ["bc"]).rows == ("bc",)
     with pytest.raises(ValueError, match="unknown eval set"):
@@ -238,7 +239,7 @@ def test_set_plans_and_their_seeds():
     with pytest.raises(ValueError, match="scenes per count"):
         sets.set_plan(load("cpu-small", ["eval.scenes_per_count=101"]), "test")
     # Validation scenes must not be training scenes.
-    clash = load("cpu-small", ["eval.seed=-199500"])  # validation from 500: clutter 0..799
+    clash = load("cpu-small", ["eval.seed=-399500"])  # validation from 500: clutter 0..799
     with pytest.raises(ValueError, match="clutter training seeds"):
         sets.set_plan(clash, "validation")
 
@@ -251,7 +252,9 @@ def test_every_preset_plans_its_sets_on_scenes_its_training_never_sees(preset):
     config = load(preset)
     plans = {name: sets.set_plan(config, name) for name in sets.EVAL_SETS}  # raises on a clash
     assert plans["test"].episodes_per_row >= 300
-    assert plans["validation"].spec.split == "train" and plans["test"].spec.split == "test"
+    assert plans["validation"].spec.split == "validation" and plans["test"].spec.split == "test"
+    # Protocol 2.0: no stage trains on the validation objects.
+    assert config.collect.split == "fit"
 
 
 class FakeEnv:
@@ -383,15 +386,105 @@ def test_the_seed_map_keeps_todays_scenes():
     assert list(seeds.data_seeds("single", 2)) == [1_000_000, 1_000_001]
     assert seeds.dagger_first("clutter", 1) == 2_100_000
     assert seeds.dagger_first("single", 2) == 2_250_000
+    # Protocol 2.0's test and validation ranges (1.0's 500_000 and 700_000 are retired).
     assert [seeds.eval_base(500_000, s) for s in ("test", "household", "validation")] == [
-        500_000,
+        800_000,
         600_000,
-        700_000,
+        900_000,
     ]
-    assert seeds.eval_scene(500_000, run=1, obstacles=3, index=2) == 501_302
+    assert seeds.eval_scene(800_000, run=1, obstacles=3, index=2) == 801_302
     assert seeds.padding(41, 2) == [10_041, 10_042]
     with pytest.raises(ValueError, match="unknown DAgger kind"):
         seeds.dagger_first("household", 1)
+
+
+def test_protocol_2_splits_hold_out_the_validation_objects():
+    # The splits' objects as the server's catalogue holds them (server/core/src/objects.rs
+    # tests the same on the objects themselves): fit + validation = train, validation and
+    # test held out from fit and from each other.
+    parts = sets.SPLIT_PARTS
+    assert parts["fit"] | parts["validation"] == parts["train"]
+    assert not parts["fit"] & parts["validation"] and not parts["validation"] & parts["test"]
+    assert parts["train"] | parts["test"] == parts["all"]
+    assert not sets.shares_objects("procedural", "fit", "procedural", "validation")
+    assert sets.shares_objects("procedural", "train", "procedural", "validation")
+    assert not sets.shares_objects("household", "fit", "procedural", "test")
+    # A run training on the train objects (protocol 1.0's) is refused the validation set, and
+    # scored on test and household only.
+    old = load("cpu-small", SMALL + ["collect.split=train"])
+    with pytest.raises(ValueError, match="collect.split 'train'"):
+        sets.set_plan(old, "validation")
+    assert sets.set_plan(old, "test").spec.split == "test"
+    # The config refuses unknown splits and the household set's validation.
+    with pytest.raises(ValueError, match="split must be one of"):
+        load("cpu-small", ["collect.split=holdout"])
+    with pytest.raises(ValueError, match="household object set has no validation split"):
+        load("cpu-small", ["collect.object_set=household", "collect.split=validation"])
+
+
+def test_protocol_2_seed_ranges_are_fresh_and_disjoint(monkeypatch):
+    from hcg import seeds
+
+    for preset in ("cpu-small", "cpu-long", "paper"):
+        config = load(preset)
+        plans = {name: sets.set_plan(config, name) for name in sets.EVAL_SETS}
+        spans = {name: range(p.seed, p.seed + seeds.EVAL_SET_SPAN) for name, p in plans.items()}
+        retired = {
+            f"1.0 {name}": range(config.eval.seed + o, config.eval.seed + o + seeds.EVAL_SET_SPAN)
+            for name, o in seeds.RETIRED_EVAL_SET_OFFSETS.items()
+        }
+        training = {
+            what: range(first, first + n)
+            for first, n, what in sets.training_seed_ranges(config)
+            if n
+        }
+        every = list({**spans, **retired, **training}.items())
+        for i, (a, ra) in enumerate(every):
+            for b, rb in every[i + 1 :]:
+                assert ra.stop <= rb.start or rb.stop <= ra.start, (preset, a, b)
+    # A set laid on a retired range is refused.
+    monkeypatch.setitem(seeds.EVAL_SET_OFFSETS, "test", 0)
+    with pytest.raises(ValueError, match="retired test seeds"):
+        sets.set_plan(load("cpu-small", SMALL), "test")
+
+
+def test_each_set_has_a_table_on_its_expert_solved_subset():
+    config = load("cpu-small", SMALL)
+    plan = sets.set_plan(config, "test")
+    done = synthetic_done(plan, outcome)
+    # The expert "solved" scenes 0 and 3 of every count and run: 8 of the 16.
+    solved = frozenset(
+        s for k in plan.obstacle_counts for r in range(plan.runs) for s in plan.seeds(k, r)[::3]
+    )
+    results = summary.summarise_set(plan, done, solved)
+    assert results["protocol"]["expert_solved"] == 8
+    rows = {r["key"]: r for r in results["rows"]}
+    sub = rows["hcg"]["expert_solved_subset"]
+    # HCG solves scene 0 and collides on scene 3.
+    assert sub["episodes"] == 8 and sub["success"]["count"] == 4 and sub["collision"]["count"] == 4
+    assert sub["success"] == rows["hcg"]["on_expert_solved"] and "paired_vs_hcg" not in sub
+    bc = rows["bc"]["expert_solved_subset"]
+    assert bc["endings"]["failed_grasp"]["count"] == 4
+    assert bc["paired_vs_hcg"] == {
+        "scenes": 8, "both": 4, "only_reference": 0, "only_this": 0, "neither": 4,
+        "p_mcnemar": 1.0,
+    }  # fmt: skip
+    text = report.markdown_set(results)
+    assert "On the expert-solved subset (8 scenes of the set" in text
+    assert (
+        "| HCG (full) | 0.500 [0.215, 0.785] | 0.500 [0.215, 0.785] | 0 (0.00) | 8 | - | - |"
+        in text
+    )
+    assert (
+        "| BC (no latent) | 0.500 [0.215, 0.785] | 0.000 [0.000, 0.324] | 4 (0.50) | 8 "
+        "| 0 / 0 | 1 |" in text
+    )
+    assert "success on the 8 expert-solved scenes |" not in text
+    # A results.json of protocol 1.0 (no subset table) still reads, its subset a column.
+    for r in results["rows"]:
+        del r["expert_solved_subset"]
+    old = report.markdown_set(results)
+    assert "success on the 8 expert-solved scenes |" in old and "On the expert-solved" not in old
 
 
 def test_run_episodes_takes_any_policy_actions_alone_and_no_reset():
