@@ -19,7 +19,12 @@ def add_commands(sub) -> None:
     p.add_argument("--envs", type=int, default=4, help="envs the server steps in parallel")
     p.add_argument("--obstacles", default="0-7", help="obstacle count or range, e.g. 3-7")
     p.add_argument("--objects", default="procedural", choices=["procedural", "household"])
-    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p.add_argument(
+        "--split",
+        default="train",
+        choices=["train", "test", "all", "validation", "fit"],
+        help="the objects (protocol 2.0's stories train on fit; validation: procedural only)",
+    )
     p.add_argument("--num-points", type=int, default=4096)
     p.add_argument(
         "--max-target-points", type=int, default=0, help="default: a quarter of the points"
