@@ -352,7 +352,8 @@ def markdown(results: dict) -> str:
         f"Preset `{results['preset']}`, networks on `{results['device']}`, trained phases: "
         f"{phases}. Sets: "
         + "; ".join(f"`{name}` ({s['title'].split(': ', 1)[-1]})" for name, s in sets.items())
-        + ". Tune on `validation` (train-split objects, scenes no training data used); "
+        + ". Tune on `validation` (held-out objects of the validation split, scenes no training "
+        "data used); "
         "`test` and `household` are for reporting. Within a set every row runs on the same "
         "scenes. Rates carry 95% Wilson score intervals over the row's episodes.",
         "",
