@@ -235,6 +235,7 @@ def test_protocol_1_0_is_kept_beside_2_0():
     # What 2.0 changed: validation on held-out objects, training on fit, fresh seed ranges,
     # household as it was.
     new = protocol.definition()
+    assert lock["definition"] == new  # kept for the next bump's history
     assert old["definition"]["sets"]["validation"]["split"] == "train"
     assert new["sets"]["validation"]["split"] == "validation"
     assert new["training"] == {"object_set": "procedural", "split": "fit"}
