@@ -1,6 +1,7 @@
 """``python -m hcg``: the command line. ``info ADDRESS`` describes a server; ``health ADDRESS``
 asks its grpc.health.v1 status; ``render ADDRESS`` writes pictures of a few seeded scenes;
-``collect ADDRESS --out DIR`` writes expert episodes to a dataset (resumable); ``export
+``collect ADDRESS --out DIR`` writes expert episodes to a dataset (resumable, and repairing);
+``verify DIR`` checks its chunks against their checksums; ``export
 DATASET --out FILE.hdf5`` writes one as HDF5 in robomimic's layout, ``--format lerobot --out
 DIR`` as a LeRobot dataset (needs the export extra); ``train offline|online``, ``eval`` and
 ``story`` train and evaluate the HCG hierarchy (``hcg.train``, needs the train extra);
@@ -34,7 +35,7 @@ def parser() -> argparse.ArgumentParser:
     top = argparse.ArgumentParser(prog="python -m hcg", description=__doc__)
     sub = top.add_subparsers(dest="command", required=True)
     server.add_commands(sub)  # info, health, render
-    datasets.add_commands(sub)  # collect, export
+    datasets.add_commands(sub)  # collect, verify, export
     training.add_commands(sub)  # train offline|dagger|online
     evaluation.add_commands(sub)  # eval, eval-policy, protocol
     diagnose.add_commands(sub)  # diagnose imitation-gap|label-fit|sampler-gap

@@ -1,13 +1,15 @@
-"""``collect`` and ``export``: expert datasets."""
+"""``collect``, ``verify`` and ``export``: expert datasets."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
 from hcg.cli.args import add_address, add_ray_args, parse_range, ray_summary
 from hcg.data.collect import collect
 from hcg.data.export import export_hdf5
 from hcg.data.lerobot_export import export_lerobot
+from hcg.data.verify import find_datasets, verify_dataset
 
 
 def add_commands(sub) -> None:
@@ -45,6 +47,18 @@ def add_commands(sub) -> None:
     add_ray_args(p, "seeds")
     p.add_argument("--seeds-per-call", type=int, default=8, help="with --ray: seeds per call")
     p.set_defaults(func=cmd_collect)
+    p = sub.add_parser(
+        "verify",
+        help="check a dataset's chunks against their recorded sizes and SHA-256 digests; "
+        "exits 1 if one is missing, truncated or corrupted",
+    )
+    p.add_argument(
+        "paths",
+        nargs="+",
+        metavar="DIR",
+        help="a dataset folder, or a folder (a story's run) whose datasets below it are checked",
+    )
+    p.set_defaults(func=cmd_verify)
     p = sub.add_parser(
         "export",
         help="write a dataset folder as one HDF5 file (robomimic layout) or a LeRobot dataset",
@@ -106,12 +120,49 @@ def cmd_collect(args: argparse.Namespace) -> None:
             chunk=args.chunk,
             timeout_s=args.timeout,
         )
+    for problem in writer.found_broken:
+        fixed = "redone" if problem.chunk not in writer.broken_chunks() else "still broken"
+        print(f"{problem.path}: {problem.kind}, {fixed} (scene seeds {problem.seeds})")
     total = len(writer.index)
     steps = sum(e["steps"] for e in writer.index)
     ran = writer.this_run or "nothing to do"
     print(
         f"{args.out}: {total} episodes ({steps} steps); planner {writer.planner}; this run: {ran}"
     )
+
+
+def cmd_verify(args: argparse.Namespace) -> None:
+    roots = [root for path in args.paths for root in find_datasets(path)]
+    if not roots:
+        raise ValueError(f"no dataset folder (with meta.json and chunks/) in {args.paths}")
+    broken = 0
+    for root in roots:
+        v = verify_dataset(root)
+        unchecked = v.chunks - v.checksummed
+        sums = (
+            "no checksums (written before hcg 0.5): chunks checked by loading them, a flipped "
+            "bit inside an array goes unseen"
+            if v.checksummed == 0 and v.chunks
+            else f"{v.checksummed} with sha256"
+            + (f", {unchecked} without (checked by loading)" if unchecked else "")
+        )
+        print(f"{root}: {v.chunks} chunks, {v.episodes} episodes ({v.steps} steps); {sums}")
+        for p in v.problems:
+            seeds = ", ".join(str(s) for s in p.seeds)
+            print(f"  {p.path.name}: {p.kind} ({p.detail}); episodes of scene seeds {seeds}")
+        if v.problems:
+            broken += 1
+            lost = sum(len(p.seeds) for p in v.problems)
+            print(
+                f"  BROKEN: {len(v.problems)} of {v.chunks} chunks, {lost} of {v.episodes} "
+                "episodes; collecting into this folder again (the same `collect` or story) "
+                "redoes exactly those"
+            )
+        else:
+            print("  ok")
+    if broken:
+        print(f"{broken} of {len(roots)} datasets broken", file=sys.stderr)
+        sys.exit(1)
 
 
 def cmd_export(args: argparse.Namespace) -> None:

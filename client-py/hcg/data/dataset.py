@@ -28,9 +28,14 @@ Each chunk holds the steps of its episodes back to back (episode e's steps are r
     reward           float32 (N,)
     done             bool    (N,)
 
-A chunk is written to a temporary name and renamed when complete; its index lines are appended
-after the rename. An interrupted collection therefore leaves no partial episode in the index,
-and resuming skips exactly the seeds already indexed.
+A chunk is written to a temporary name, fsynced and renamed when complete; then its size,
+SHA-256, step count and seeds go into ``meta["chunks"]["chunk_NNNNNN.npz"]`` (``meta.json``
+replaced atomically), then its index lines are appended. An interrupted collection therefore
+leaves no partial episode in the index (a torn last index line is ignored and cut off), and
+resuming skips exactly the seeds already stored. The reader checks every indexed chunk's size
+on open and its digest before using any of its arrays (``hcg.data.integrity``); the writer
+checks every digest on open and treats the episodes of a missing, truncated or corrupted chunk
+as not stored: collecting them again rewrites that chunk in place, in its old order.
 """
 
 from __future__ import annotations
@@ -44,6 +49,16 @@ from typing import Any
 import numpy as np
 
 from hcg.client.connection import EPISODE_ARRAYS
+from hcg.data.files import atomic_write, complete_lines, drop_torn_line, fsync_dir
+from hcg.data.integrity import (
+    check_chunks,
+    chunk_name,
+    chunk_path,
+    chunk_record,
+    chunks_of,
+    corrupt_error,
+    load_checked,
+)
 
 FORMAT = "hcg-expert-v1"
 # Rollout keys that choose the expert's planner: recorded under meta["planner"], not "rollout".
@@ -90,60 +105,129 @@ class ExpertDatasetWriter:
                     )
             # Compared by the collector, which knows whether any episode is left to add.
             self.planner = dataset_planner(old)
+            self.meta = old  # chunks written before checksums have no record: checked by loading
+            self.meta.setdefault("chunks", {})
         else:
-            meta_path.write_text(json.dumps(meta, indent=2, sort_keys=True))
+            self.meta = {**meta, "chunks": {}}
+            self._write_meta()
             self.planner = dataset_planner(meta)
         for stale in (self.root / "chunks").glob("*.tmp.npz"):
             stale.unlink()  # an interrupted write; its episodes were never indexed
+        drop_torn_line(self.root / "episodes.jsonl")  # a kill mid-append
         self.index = read_index(self.root)
         self.next_chunk = 1 + max((e["chunk"] for e in self.index if e["chunk"] >= 0), default=-1)
         self.chunk_episodes = chunk_episodes
         self.pending: list[dict[str, Any]] = []
+        # Missing, truncated or corrupted chunks: their episodes count as not stored, and the
+        # episodes collected again are written back into the same chunk, in the same order.
+        self.broken = check_chunks(self.root, self.meta, self.index, full=True)
+        self.found_broken = list(self.broken)  # what this writer found on open (for reports)
+        entries = chunks_of(self.index)
+        self._repair = {p.chunk: [e["scene_seed"] for e in entries[p.chunk]] for p in self.broken}
+        self._repair_of = {s: k for k, seeds in self._repair.items() for s in seeds}
+        self._repaired: dict[int, dict[int, dict[str, Any]]] = {k: {} for k in self._repair}
 
     def done_seeds(self) -> set[int]:
-        return {e["scene_seed"] for e in self.index}
+        """The seeds whose episodes are stored (not those of a broken chunk)."""
+        return {e["scene_seed"] for e in self.index} - set(self._repair_of)
+
+    def broken_chunks(self) -> set[int]:
+        """The chunks still broken (those found on open, less those written again since)."""
+        return {p.chunk for p in self.broken}
 
     def add(self, episode: dict[str, Any]) -> None:
+        chunk = self._repair_of.get(int(episode["scene_seed"]))
+        if chunk is not None:
+            got = self._repaired[chunk]
+            got[int(episode["scene_seed"])] = episode
+            if len(got) == len(self._repair[chunk]):
+                self._rewrite(chunk)
+            return
         self.pending.append(episode)
         if sum(1 for e in self.pending if e["steps"] > 0) >= self.chunk_episodes:
             self.flush()
+
+    def _write_meta(self) -> None:
+        atomic_write(self.root / "meta.json", json.dumps(self.meta, indent=2, sort_keys=True))
+
+    def _write_chunk(self, chunk: int, stored: list[dict[str, Any]]) -> None:
+        """Writes chunk ``chunk`` (temporary file, fsync, rename) and records its checksum."""
+        arrays = _concatenate(stored)
+        path = chunk_path(self.root, chunk)
+        tmp = path.with_name(f"chunk_{chunk:06d}.tmp.npz")
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        fsync_dir(path.parent)
+        seeds = [int(e["scene_seed"]) for e in stored]
+        rows = sum(int(e["steps"]) for e in stored)
+        self.meta["chunks"][chunk_name(chunk)] = chunk_record(path, seeds, rows)
+        self._write_meta()
+
+    def _rewrite(self, chunk: int) -> None:
+        """The episodes of broken chunk ``chunk``, collected again, written back in its place
+        (the index's order), with their index lines rewritten where they stood."""
+        got = self._repaired.pop(chunk)
+        order = self._repair.pop(chunk)
+        for s in order:
+            del self._repair_of[s]
+        episodes = [got[s] for s in order]
+        stored = [e for e in episodes if e["steps"] > 0]
+        if stored:
+            self._write_chunk(chunk, stored)
+        else:  # collected again without steps (a wall-clock planner found no plan this time)
+            chunk_path(self.root, chunk).unlink(missing_ok=True)
+            self.meta["chunks"].pop(chunk_name(chunk), None)
+            self._write_meta()
+        entries = {int(e["scene_seed"]): e for e in index_entries(episodes, chunk)}
+        self.index = [entries.get(int(e["scene_seed"]), e) for e in self.index]
+        atomic_write(
+            self.root / "episodes.jsonl", "".join(json.dumps(e) + "\n" for e in self.index)
+        )
+        self.broken = [p for p in self.broken if p.chunk != chunk]
 
     def flush(self) -> None:
         if not self.pending:
             return
         stored = [e for e in self.pending if e["steps"] > 0]
-        lines = []
         chunk = -1
         if stored:
             chunk = self.next_chunk
-            arrays = _concatenate(stored)
-            tmp = self.root / "chunks" / f"chunk_{chunk:06d}.tmp.npz"
-            np.savez(tmp, **arrays)
-            os.replace(tmp, self.root / "chunks" / f"chunk_{chunk:06d}.npz")
+            self._write_chunk(chunk, stored)
             self.next_chunk += 1
-        start = 0
-        for e in self.pending:
-            entry = {
-                "scene_seed": int(e["scene_seed"]),
-                "chunk": chunk if e["steps"] > 0 else -1,
-                "start": start if e["steps"] > 0 else 0,
-                "steps": int(e["steps"]),
-                "termination": e["termination"],
-                "failure": e["failure"],
-                "replans": int(e["replans"]),
-                "planning_time_s": float(e["planning_time_s"]),
-            }
-            if "acting" in e:
-                entry["acting"] = str(e["acting"])
-            if e["steps"] > 0:
-                start += int(e["steps"])
-            lines.append(json.dumps(entry))
+        lines = [json.dumps(entry) for entry in index_entries(self.pending, chunk)]
         with open(self.root / "episodes.jsonl", "a") as f:
             f.write("".join(line + "\n" for line in lines))
             f.flush()
             os.fsync(f.fileno())
         self.index.extend(json.loads(line) for line in lines)
         self.pending = []
+
+
+def index_entries(episodes: list[dict[str, Any]], chunk: int) -> list[dict[str, Any]]:
+    """The index lines of ``episodes`` written together, those with steps stored in ``chunk``
+    back to back in their order."""
+    out = []
+    start = 0
+    for e in episodes:
+        entry = {
+            "scene_seed": int(e["scene_seed"]),
+            "chunk": chunk if e["steps"] > 0 else -1,
+            "start": start if e["steps"] > 0 else 0,
+            "steps": int(e["steps"]),
+            "termination": e["termination"],
+            "failure": e["failure"],
+            "replans": int(e["replans"]),
+            "planning_time_s": float(e["planning_time_s"]),
+        }
+        if "acting" in e:
+            entry["acting"] = str(e["acting"])
+        if e["steps"] > 0:
+            start += int(e["steps"])
+        out.append(entry)
+    return out
 
 
 def _concatenate(episodes: list[dict[str, Any]]) -> dict[str, np.ndarray]:
@@ -162,18 +246,25 @@ def _concatenate(episodes: list[dict[str, Any]]) -> dict[str, np.ndarray]:
 
 
 def read_index(root: Path) -> list[dict[str, Any]]:
+    """Every episode line of ``root/episodes.jsonl`` (a torn last line, a kill mid-append,
+    left out); another line that is not an episode is an error naming the file and line."""
     path = Path(root) / "episodes.jsonl"
-    if not path.exists():
-        return []
     entries = []
-    for line in path.read_text().splitlines():
+    for i, line in enumerate(complete_lines(path), 1):
         if line.strip():
-            entries.append(json.loads(line))
+            try:
+                entries.append(json.loads(line))
+            except ValueError as e:
+                raise ValueError(
+                    f"{path}, line {i}, is not an episode ({e}): {line[:80]!r}"
+                ) from None
     return entries
 
 
 class ExpertDataset:
-    """Reads a dataset folder: ``meta``, ``index`` (one dict per episode), ``episode(i)``."""
+    """Reads a dataset folder: ``meta``, ``index`` (one dict per episode), ``episode(i)``.
+    Opening checks that every indexed chunk is there with its recorded size; a chunk's arrays
+    are used only after its digest matched (DatasetCorruptError, naming the file, otherwise)."""
 
     def __init__(self, root: str | Path):
         self.root = Path(root)
@@ -181,16 +272,23 @@ class ExpertDataset:
         if self.meta.get("format") != FORMAT:
             raise ValueError(f"{self.root}: format {self.meta.get('format')!r}, want {FORMAT!r}")
         self.index = [e for e in read_index(self.root) if e["steps"] > 0]
+        problems = check_chunks(self.root, self.meta, self.index, full=False)
+        if problems:
+            raise corrupt_error(self.root, problems)
+        self._entries = chunks_of(self.index)
         self._chunk: tuple[int, Any] | None = None
 
     def __len__(self) -> int:
         return len(self.index)
 
+    def _read(self, chunk: int, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        record = self.meta.get("chunks", {}).get(chunk_name(chunk))
+        return load_checked(self.root, chunk, self._entries[chunk], record, names)
+
     def _load(self, chunk: int):
         if self._chunk is None or self._chunk[0] != chunk:
             # Read every array once: an NpzFile re-reads an array from the zip on each access.
-            with np.load(self.root / "chunks" / f"chunk_{chunk:06d}.npz") as npz:
-                self._chunk = (chunk, {name: npz[name] for name in npz.files})
+            self._chunk = (chunk, self._read(chunk))
         return self._chunk[1]
 
     def episode(self, i: int) -> dict[str, np.ndarray]:
@@ -215,7 +313,6 @@ class ExpertDataset:
         for e in self.index:
             if e["chunk"] != chunk:
                 chunk = e["chunk"]
-                with np.load(self.root / "chunks" / f"chunk_{chunk:06d}.npz") as npz:
-                    arrays = npz[name]
+                arrays = self._read(chunk, (name,))[name]
             parts.append(arrays[e["start"] : e["start"] + e["steps"]])
         return np.concatenate(parts)
