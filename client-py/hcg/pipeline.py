@@ -1,7 +1,8 @@
 """``python -m hcg story``'s pipeline: collect the expert datasets, train offline with DAgger,
 train online and evaluate, all on one server into one run folder, resumable stage by stage
 (each stage skips what the folder already holds); the seconds each stage took add up in
-``RUN/timings.json``. Needs the train extra (torch)."""
+``RUN/timings.json``. Each stage's start (with what it resumes from) and end (with its
+seconds) are logged as ``== NAME: ...`` lines (``hcg.stagelog``). Needs the train extra (torch)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,9 @@ import torch
 from hcg import seeds
 from hcg.config import TrainConfig
 from hcg.data.collect import collect
+from hcg.data.files import atomic_write
 from hcg.eval.evaluate import evaluate
+from hcg.stagelog import resume_note, stage_ended, stage_started
 from hcg.train.dagger import train_with_dagger
 from hcg.train.online import train_online
 
@@ -31,12 +34,17 @@ def run_story(
     # No budget: the server's iteration-bounded expert, the same demonstrations on any machine.
     rollout = {"perturb_probability": c.perturb, "noise_seed": config.seed}
 
+    wanted = {"clutter": c.clutter_scenes, "single": c.single_scenes}
+
     def stage(name: str, fn: Callable[[], object]) -> None:
+        """Runs one stage, logging its start (what it resumes from) and end (its seconds)."""
+        print(stage_started(name, resume_note(run, name, wanted)), flush=True)
         started = time.perf_counter()
-        print(f"== {name}", flush=True)
         fn()
-        timings[name] = timings.get(name, 0.0) + time.perf_counter() - started
-        timings_path.write_text(json.dumps(timings, indent=2) + "\n")
+        took = time.perf_counter() - started
+        print(stage_ended(name, took), flush=True)
+        timings[name] = timings.get(name, 0.0) + took
+        atomic_write(timings_path, json.dumps(timings, indent=2) + "\n")
 
     clutter, single = run / "data" / "clutter", run / "data" / "single"
     stage(

@@ -6,12 +6,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
 import hcg
 from hcg.client import Client
 from hcg.client.connection import default_planner, planner_of
 from hcg.data.dataset import FORMAT, PLANNER_KEYS, ExpertDatasetWriter, rollout_settings
+from hcg.progress import progress_bar
 
 
 def server_versions(info) -> dict[str, Any]:
@@ -102,12 +101,8 @@ def collect(
             default_planner(info),
         )
         wanted = range(seed, seed + scenes)
-        bar = tqdm(
-            total=len(wanted),
-            initial=len(wanted) - len(todo),
-            unit="episode",
-            desc=desc,
-            disable=not progress,
+        bar = progress_bar(
+            progress, total=len(wanted), initial=len(wanted) - len(todo), unit="episode", desc=desc
         )
         ends: dict[str, int] = {}
         try:

@@ -13,7 +13,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import ray
-from tqdm import tqdm
 
 from hcg.client import Client
 from hcg.client.connection import default_planner
@@ -27,6 +26,7 @@ from hcg.distributed.cluster import (
     connect,
     run_on_actors,
 )
+from hcg.progress import progress_bar
 
 
 class RolloutActor(ServerActor):
@@ -82,12 +82,8 @@ def collect_on_ray(
     wanted = range(seed, seed + scenes)
     recorded = writer.done_seeds()
     calls = [tuple(todo[i : i + seeds_per_call]) for i in range(0, len(todo), seeds_per_call)]
-    bar = tqdm(
-        total=len(wanted),
-        initial=len(wanted) - len(todo),
-        unit="episode",
-        desc=desc,
-        disable=not progress,
+    bar = progress_bar(
+        progress, total=len(wanted), initial=len(wanted) - len(todo), unit="episode", desc=desc
     )
     ends: dict[str, int] = {}
 

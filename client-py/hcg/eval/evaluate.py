@@ -35,8 +35,8 @@ from hcg.eval.summary import summarise_set
 from hcg.eval.units import EvalUnit, UnitRunner, diversity_quota, local_runner, policy_runner
 from hcg.eval.videos import record_row_videos
 from hcg.models.networks import Networks, acting_networks
+from hcg.progress import progress_bar
 from hcg.runtime import torch_threads
-from hcg.train.progress import progress_bar
 
 
 @dataclass

@@ -33,9 +33,9 @@ from hcg.config import TrainConfig
 from hcg.data.dataset import FORMAT, ExpertDatasetWriter
 from hcg.models.networks import load_networks
 from hcg.poses import delta_between
+from hcg.progress import progress_bar
 from hcg.runtime import torch_threads
 from hcg.train.offline import train_offline
-from hcg.train.progress import progress_bar
 
 KINDS = {"clutter": "expert_plan", "single": "single"}  # dataset kind -> acting mode
 

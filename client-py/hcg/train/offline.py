@@ -48,9 +48,9 @@ from hcg.models.networks import (
 from hcg.models.observation import Observation
 from hcg.models.pointnet2 import Groups, unpack_groups
 from hcg.models.policies import STEPS_SCALE, PolicyOutput
+from hcg.progress import progress_bar
 from hcg.runtime import torch_threads
 from hcg.train.batches import ExpertSteps, load_expert_steps, split_episodes, with_groups
-from hcg.train.progress import progress_bar
 from hcg.train.runlog import RunLog
 
 BASE_PHASES = ("policy", "bc", "single")  # what ``train offline`` runs without DAgger

@@ -38,8 +38,8 @@ from hcg.models.networks import (
 )
 from hcg.models.observation import Observation
 from hcg.models.pointnet2 import Groups, pack_groups, unpack_groups
+from hcg.progress import progress_bar
 from hcg.runtime import torch_threads
-from hcg.train.progress import progress_bar
 from hcg.train.replay import Replay, episode_targets, stored_cloud
 from hcg.train.runlog import RunLog
 
