@@ -72,7 +72,8 @@ def test_export_round_trips_through_h5py(collected, tmp_path):
         env_args = json.loads(data.attrs["env_args"])
         assert env_args["env_name"] == "hcg/PandaClutter-v0"
         assert env_args["env_kwargs"] == dataset.meta["options"]
-        assert json.loads(data.attrs["hcg_meta"]) == dataset.meta
+        meta = {k: v for k, v in dataset.meta.items() if k != "chunks"}
+        assert json.loads(data.attrs["hcg_meta"]) == meta and "chunks" in dataset.meta
         for i, entry in enumerate(dataset.index):
             ep, demo = dataset.episode(i), data[f"demo_{i}"]
             assert demo.attrs["num_samples"] == entry["steps"] == len(demo["actions"])

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -122,6 +123,12 @@ class ExpertDatasetWriter:
         # episodes collected again are written back into the same chunk, in the same order.
         self.broken = check_chunks(self.root, self.meta, self.index, full=True)
         self.found_broken = list(self.broken)  # what this writer found on open (for reports)
+        for p in self.broken:
+            print(
+                f"{p}: its {len(p.seeds)} episodes (scene seeds {p.seeds}) are collected again",
+                file=sys.stderr,
+                flush=True,
+            )
         entries = chunks_of(self.index)
         self._repair = {p.chunk: [e["scene_seed"] for e in entries[p.chunk]] for p in self.broken}
         self._repair_of = {s: k for k, seeds in self._repair.items() for s in seeds}

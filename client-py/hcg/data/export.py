@@ -4,7 +4,8 @@ the converters to other formats read, and any HDF5 reader opens (``h5py``: the `
 extra)::
 
     data                        attrs: total (steps), env_args (JSON: env_name, type, env_kwargs),
-                                       hcg_meta (JSON: the folder's meta.json)
+                                       hcg_meta (JSON: the folder's meta.json
+                                       less its "chunks" checksums)
     data/demo_0                 attrs: num_samples, scene_seed, termination, failure, replans,
                                        planning_time_s
     data/demo_0/obs/points      float32 (N, P, 4)  x, y, z in the current ee frame, mask
@@ -85,6 +86,9 @@ def export_hdf5(root: str | Path, out: str | Path, compression: str = "none") ->
             "env_kwargs": dataset.meta.get("options", {}),
         }
         data.attrs["env_args"] = json.dumps(env_args)
-        data.attrs["hcg_meta"] = json.dumps(dataset.meta, sort_keys=True)
+        # Less the chunk records: they describe the folder's files, and grow past what an
+        # HDF5 attribute holds (64 kB) on a large dataset.
+        meta = {k: v for k, v in dataset.meta.items() if k != "chunks"}
+        data.attrs["hcg_meta"] = json.dumps(meta, sort_keys=True)
     os.replace(tmp, out)
     return {"demos": len(dataset), "steps": total, "bytes": out.stat().st_size}
