@@ -230,7 +230,9 @@ def test_collect_across_two_nodes_is_the_local_collect(cluster, server, tmp_path
     collect(server.address, tmp_path / "local", scenes=16, **kw)
     same_episodes(tmp_path / "ray", tmp_path / "local")
     meta = [json.loads((tmp_path / d / "meta.json").read_text()) for d in ("ray", "local")]
-    assert meta[0] == meta[1]
+    # The same settings; the chunk records differ with the order the episodes came back in.
+    chunks = [m.pop("chunks") for m in meta]
+    assert meta[0] == meta[1] and [len(c) for c in chunks] == [1, 1]
     # Resuming with more seeds runs only the new ones.
     writer = collect_on_ray(cluster.address, tmp_path / "ray", scenes=20, seeds_per_call=4, **kw)
     assert seed_counts(tmp_path / "ray") == Counter(range(20))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from hcg.cli.args import add_address, add_ray_args, parse_range, ray_summary
 from hcg.data.collect import collect
@@ -132,6 +133,9 @@ def cmd_collect(args: argparse.Namespace) -> None:
 
 
 def cmd_verify(args: argparse.Namespace) -> None:
+    for path in args.paths:
+        if not Path(path).is_dir():
+            raise ValueError(f"{path} is not a folder")
     roots = [root for path in args.paths for root in find_datasets(path)]
     if not roots:
         raise ValueError(f"no dataset folder (with meta.json and chunks/) in {args.paths}")

@@ -6,7 +6,9 @@ Layout of a dataset folder::
     meta.json            format "hcg-expert-v1", hcg and server versions, scene options,
                          rollout settings (perturbation, noise seed), the expert's planner
                          ("planner": {"planner": "iterations", "planning_iterations": N} or
-                         "wall_clock" with "time_budget_s"), the seeds asked for
+                         "wall_clock" with "time_budget_s"), the seeds asked for, and
+                         "chunks": {"chunk_000000.npz": {"bytes", "sha256", "rows", "seeds"}}
+                         (absent from datasets written by hcg 0.4.0 and older)
     episodes.jsonl       one line per finished episode, in the order written:
                          {"scene_seed", "chunk", "start", "steps", "termination", "failure",
                           "replans", "planning_time_s"[, "acting": DAgger's acting mode]}
