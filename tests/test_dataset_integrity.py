@@ -12,6 +12,7 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -214,3 +215,38 @@ def test_a_torn_last_index_line_is_left_out_and_cut_off(server, pristine, tmp_pa
         sorted(e["steps"] for e in read_index(torn)),
         sorted(e["steps"] for e in read_index(pristine)),
     )
+
+
+def test_a_collection_killed_mid_run_is_sound_and_resumes(server, pristine, tmp_path):
+    """SIGKILL once the first chunk is indexed: what is there verifies, and the same command
+    completes it to the untouched dataset's episodes, seed for seed."""
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        collect_args(server.address, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    index = out / "episodes.jsonl"
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:
+        if index.exists() and index.stat().st_size > 0:
+            break
+        time.sleep(0.01)
+    proc.kill()
+    proc.wait(timeout=30)
+    held = read_index(out)
+    assert 0 < len(held) < 6, "finished before the kill: make the collection longer"
+    done = hcg("verify", str(out))
+    assert done.returncode == 0, done.stdout
+    resumed = subprocess.run(
+        collect_args(server.address, out), capture_output=True, text=True, timeout=300
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    ran = json.loads(resumed.stdout.split("this run: ")[1].replace("'", '"'))
+    assert sum(ran.values()) == 6 - len(held)
+    assert hcg("verify", str(out)).returncode == 0
+    a, b = ExpertDataset(pristine), ExpertDataset(out)
+    by_seed = {e["scene_seed"]: i for i, e in enumerate(b.index)}
+    assert sorted(by_seed) == sorted(e["scene_seed"] for e in a.index)
+    for i, e in enumerate(a.index):
+        x, y = a.episode(i), b.episode(by_seed[e["scene_seed"]])
+        for name in EPISODE_ARRAYS:
+            assert x[name].tobytes() == y[name].tobytes(), (e["scene_seed"], name)
