@@ -1,7 +1,8 @@
 """Logs a cluster job can read: with stderr not a terminal (a file, a pipe) a progress bar
 never redraws, it writes a line every ``HCG_PROGRESS_INTERVAL_S`` and one when it ends; a
 collection and a tiny story with their output in a file stay small, and the story says each
-stage's start (with what it resumes from) and end (with its seconds)."""
+stage's start (with what it resumes from) and end (with its seconds); run again after one of
+its DAgger rounds' chunks rotted, it redoes that chunk's episodes."""
 
 from __future__ import annotations
 
@@ -132,7 +133,17 @@ def test_a_tiny_story_logs_each_stage_and_what_it_resumed_from(server, tmp_path)
     assert len(descs) == len(set(descs)), bars
     assert {"collect clutter", "collect single", "offline/policy", "online", "eval"} <= set(descs)
 
+    # A DAgger round's chunk rots meanwhile: the story's second run redoes its episodes.
+    chunk = run / "data" / "dagger_clutter_r1" / "chunks" / "chunk_000000.npz"
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    chunk.write_bytes(bytes(data))
     second = run_logged(args, tmp_path / "again.log", 600)
+    assert f"{chunk}: corrupted" in second and "are collected again" in second, second[-3000:]
+    verify = subprocess.run(
+        [sys.executable, "-m", "hcg", "verify", str(run)], capture_output=True, text=True
+    )
+    assert verify.returncode == 0 and verify.stdout.count("  ok") == 3, verify.stdout
     resumed = dict(re.findall(r"^== (.+?): started .*; resumes from: (.*)$", second, re.M))
     assert resumed["collect"] == "data/clutter 4/4 episodes; data/single 2/2 episodes"
     assert resumed["train offline"] == "trained policy, single"
