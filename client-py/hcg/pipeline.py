@@ -33,6 +33,8 @@ def run_story(
     c = config.collect
     # No budget: the server's iteration-bounded expert, the same demonstrations on any machine.
     rollout = {"perturb_probability": c.perturb, "noise_seed": config.seed}
+    if c.probe_grasps:
+        rollout["probe_grasps"] = True
 
     wanted = {"clutter": c.clutter_scenes, "single": c.single_scenes}
 

@@ -29,6 +29,9 @@ Each chunk holds the steps of its episodes back to back (episode e's steps are r
     plan_length      uint32  (N,)        valid entries of ee_from_plan
     reward           float32 (N,)
     done             bool    (N,)
+    closure_success  bool    (N,)        optional (``collect.probe_grasps``, DAgger's
+                                         ``dagger.probe_grasps``): a grasp asked on this step
+                                         instead of its action would have succeeded
 
 A chunk is written to a temporary name, fsynced and renamed when complete; then its size,
 SHA-256, step count and seeds go into ``meta["chunks"]["chunk_NNNNNN.npz"]`` (``meta.json``
@@ -51,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from hcg.client.connection import EPISODE_ARRAYS
+from hcg.client.connection import EPISODE_ARRAYS, OPTIONAL_EPISODE_ARRAYS
 from hcg.data.files import atomic_write, complete_lines, drop_torn_line, fsync_dir
 from hcg.data.integrity import (
     check_chunks,
@@ -251,6 +254,10 @@ def _concatenate(episodes: list[dict[str, Any]]) -> dict[str, np.ndarray]:
                 a = np.concatenate([a, pad], axis=1)
             parts.append(a)
         out[name] = np.concatenate(parts)
+    for name in OPTIONAL_EPISODE_ARRAYS:
+        # Kept when every episode of the chunk has it (a dataset is collected one way).
+        if all(name in e for e in episodes):
+            out[name] = np.concatenate([np.asarray(e[name]) for e in episodes])
     return out
 
 
@@ -305,6 +312,9 @@ class ExpertDataset:
         arrays = self._load(e["chunk"])
         rows = slice(e["start"], e["start"] + e["steps"])
         out = {name: arrays[name][rows] for name in EPISODE_ARRAYS}
+        for name in OPTIONAL_EPISODE_ARRAYS:
+            if name in arrays:
+                out[name] = arrays[name][rows]
         out["scene_seed"] = e["scene_seed"]
         out["termination"] = e["termination"]
         return out
@@ -316,12 +326,16 @@ class ExpertDataset:
     def array(self, name: str) -> np.ndarray:
         """One per-step array of every stored episode back to back, in index order, read
         alone from each chunk (a dataset's plan lengths, say, without loading its points)."""
-        if name not in EPISODE_ARRAYS:
-            raise ValueError(f"unknown array {name!r}; choose from {EPISODE_ARRAYS}")
+        known = EPISODE_ARRAYS + OPTIONAL_EPISODE_ARRAYS
+        if name not in known:
+            raise ValueError(f"unknown array {name!r}; choose from {known}")
         parts, chunk, arrays = [], None, None
         for e in self.index:
             if e["chunk"] != chunk:
                 chunk = e["chunk"]
-                arrays = self._read(chunk, (name,))[name]
+                read = self._read(chunk, (name,))
+                if name not in read:
+                    raise KeyError(f"{self.root}: chunk {chunk} holds no {name!r}")
+                arrays = read[name]
             parts.append(arrays[e["start"] : e["start"] + e["steps"]])
         return np.concatenate(parts)

@@ -128,22 +128,24 @@ def load_checked(
     record: dict | None,
     names: tuple[str, ...] | None = None,
 ) -> dict[str, np.ndarray]:
-    """The arrays ``names`` (all by default) of one chunk, read only after the whole file was
-    checked against its ``record`` (size, digest, the index's ``entries``) or, without one,
-    read whole; raises DatasetCorruptError naming the file instead of returning part of it."""
+    """The arrays ``names`` (all by default; of those, the ones it holds) of one chunk, read
+    only after the whole file was checked against its ``record`` (size, digest, the index's
+    ``entries``) or, without one, read whole; raises DatasetCorruptError naming the file
+    instead of returning part of it."""
     p = check_chunk(root, chunk, entries, record, full=record is not None)
     if p is not None:
         raise corrupt_error(root, [p])
     path = chunk_path(root, chunk)
     try:
         with np.load(path) as npz:
-            arrays = {name: npz[name] for name in (names or npz.files)}
+            # An optional array a chunk lacks is left out (the caller says so if it needs it).
+            arrays = {name: npz[name] for name in (names or npz.files) if name in npz.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
         p = ChunkProblem(chunk, path, "unreadable", f"{type(e).__name__}: {e}")
         raise corrupt_error(root, [p]) from None
     rows = sum(int(e["steps"]) for e in entries)
     lengths = {len(a) for a in arrays.values()}
-    if lengths != {rows}:
+    if arrays and lengths != {rows}:
         p = ChunkProblem(chunk, path, "index disagrees", f"{sorted(lengths)} rows, indexed {rows}")
         raise corrupt_error(root, [p])
     return arrays
