@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hcg.client.connection import EPISODE_ARRAYS
+from hcg.client.connection import EPISODE_ARRAYS, OPTIONAL_EPISODE_ARRAYS
 from hcg.data import ExpertDataset
 from hcg.data.dataset import read_index
 from hcg.data.integrity import DatasetCorruptError
@@ -26,7 +26,7 @@ from hcg.data.integrity import DatasetCorruptError
 CHUNKS = ("chunk_000000.npz", "chunk_000001.npz", "chunk_000002.npz")
 
 
-def collect_args(address: str, out: Path) -> list[str]:
+def collect_args(address: str, out: Path, *extra: str) -> list[str]:
     """Six seeds in chunks of two: three chunk files (tiny clouds, few obstacles)."""
     return [
         sys.executable,
@@ -46,6 +46,7 @@ def collect_args(address: str, out: Path) -> list[str]:
         "2",
         "--chunk",
         "2",
+        *extra,
     ]
 
 
@@ -96,7 +97,10 @@ def assert_same_dataset(a: Path, b: Path) -> None:
 
     assert index(da) == index(db)
     for ea, eb in zip(da.episodes(), db.episodes(), strict=True):
-        for name in EPISODE_ARRAYS:
+        assert ea.keys() == eb.keys()
+        for name in [*EPISODE_ARRAYS, *OPTIONAL_EPISODE_ARRAYS]:
+            if name not in ea:
+                continue
             x, y = ea[name], eb[name]
             assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
 
@@ -250,3 +254,30 @@ def test_a_collection_killed_mid_run_is_sound_and_resumes(server, pristine, tmp_
         x, y = a.episode(i), b.episode(by_seed[e["scene_seed"]])
         for name in EPISODE_ARRAYS:
             assert x[name].tobytes() == y[name].tobytes(), (e["scene_seed"], name)
+
+
+def test_a_repaired_chunk_keeps_its_grasp_probe_labels(server, tmp_path):
+    """With ``--probe-grasps`` (the optional closure_success array) a rotted chunk is redone
+    with its labels, equal to the untouched collection's."""
+    first = tmp_path / "probed"
+    done = subprocess.run(
+        collect_args(server.address, first, "--probe-grasps"),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    assert "closure_success" in ExpertDataset(first).episode(0)
+    broken = copy(first, tmp_path / "probed-broken")
+    flip_bit(broken / "chunks" / CHUNKS[0])
+    (broken / "chunks" / CHUNKS[2]).unlink()
+    assert hcg("verify", str(broken)).returncode == 1
+    done = subprocess.run(
+        collect_args(server.address, broken, "--probe-grasps"),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    assert hcg("verify", str(broken)).returncode == 0
+    assert_same_dataset(first, broken)
