@@ -23,13 +23,26 @@ its secret (metadata ``x-hcg-session``, ``Client.session``), a background thread
 while the client is idle, ``reconnect()`` opens a new channel that reaches the same pools, and
 another client (another process, after a crash) joins it with ``Client(address,
 session=secret)``. A session without a call for its ttl expires and its pools are closed;
-``close()`` ends a session this client opened."""
+``close()`` ends a session this client opened.
+
+A server that goes away (exits, restarts, or the connection drops) fails the calls in flight and
+the next ones with UNAVAILABLE. With ``reconnect_s`` (or ``HCG_RECONNECT_S``; default 0: fail at
+once) the client waits for it instead, with backoff, for at most that many seconds from the first
+failure, and sends the call again once it answers; past that, HcgError (UNAVAILABLE) names the
+address and how long it waited. Pools do not survive a restart, nor the loss of the connection
+that owns them: a call on a pool this client created that the server no longer has raises
+``ServerRestarted`` (an HcgError) at once, never retried; so does a Rollout or StepStream cut
+mid-stream (after the wait, so the caller can go on at once), and a session the server no longer
+knows. With a session and the same server, a Step, Reset, SendStep, RecvStep or RestoreState
+whose reply was lost is not sent again (whether it ran is unknown): HcgError (UNAVAILABLE)."""
 
 from __future__ import annotations
 
+import logging
 import os
 import queue
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +51,7 @@ from typing import Any
 import grpc
 import numpy as np
 
-from hcg.client.errors import HcgError
+from hcg.client.errors import HcgError, ServerRestarted
 from hcg.client.hand import HandGeometry
 from hcg.client.tensor import decode, encode
 from hcg.v1 import sim_pb2 as pb
@@ -81,6 +94,20 @@ SESSION_HEADER = "x-hcg-session"
 # Seconds between keepalive pings; a ping unanswered for as long again fails the calls in
 # flight (the server answers pings even while every simulation thread is busy).
 KEEPALIVE_S = 20.0
+# Calls not sent again after a lost connection: closing is moot (the server frees a lost
+# connection's pools, and a restarted server has none).
+_NOT_RESENT = frozenset({"ClosePool", "CloseSession"})
+# Calls on a session's pool that change it: after a lost reply, whether they ran is unknown.
+_CHANGING = frozenset({"Step", "SendStep", "RecvStep", "Reset", "RestoreState"})
+# The longest pause between two tries while waiting for a server (seconds).
+_MAX_BACKOFF_S = 1.0
+# gRPC's own reconnect backoff (a minute and more by default) bounded to the same.
+_RECONNECT_OPTIONS = [
+    ("grpc.initial_reconnect_backoff_ms", 100),
+    ("grpc.min_reconnect_backoff_ms", 100),
+    ("grpc.max_reconnect_backoff_ms", int(_MAX_BACKOFF_S * 1000)),
+]
+log = logging.getLogger("hcg.client")
 
 
 def _env_float(name: str) -> float | None:
@@ -272,7 +299,12 @@ class Client:
     connection), a secret string joins an open one (``join_session``), None or False keeps the
     connection rule. ``session_ttl_s``: the session's ttl (default: the server's).
     ``renew_session``: renew it from a background thread every third of its ttl, so an idle
-    client keeps its pools (default True)."""
+    client keeps its pools (default True).
+
+    ``reconnect_s``: how long a call waits for a server that went away (UNAVAILABLE: exited,
+    restarted, connection refused or reset) before it fails, and the start-up wait's floor
+    (default ``HCG_RECONNECT_S``, else 0: fail at once). A pool the server lost meanwhile raises
+    ``ServerRestarted`` (see the module's docstring)."""
 
     def __init__(
         self,
@@ -287,8 +319,19 @@ class Client:
         session: bool | str | None = None,
         session_ttl_s: float | None = None,
         renew_session: bool = True,
+        reconnect_s: float | None = None,
     ):
         self.address = address
+        if reconnect_s is None:
+            reconnect_s = _env_float("HCG_RECONNECT_S") or 0.0
+        if reconnect_s < 0:
+            raise ValueError(f"reconnect_s must be >= 0, got {reconnect_s!r}")
+        self.reconnect_s = float(reconnect_s)
+        # The pools this client created and has not closed: one the server no longer has was
+        # lost (ServerRestarted), not mistyped.
+        self._pools: set[str] = set()
+        # Whether the connection was lost at least once (a restarted server's refusals).
+        self._lost_connection = False
         self.session: str | None = None
         self.session_ttl_s: float | None = None
         self._owns_session = False
@@ -308,6 +351,8 @@ class Client:
             ("grpc.keepalive_permit_without_calls", 1),
             ("grpc.http2.max_pings_without_data", 0),
         ]
+        if self.reconnect_s > 0:
+            options += _RECONNECT_OPTIONS
         if tls_root_cert is None:
             tls_root_cert = os.environ.get("HCG_TLS_ROOT_CERT") or None
         self._credentials = None
@@ -338,6 +383,7 @@ class Client:
         else:
             self.channel = grpc.secure_channel(self.address, self._credentials, self._options)
         self.stub = pb_grpc.SimulatorServiceStub(self.channel)
+        timeout_s = max(timeout_s, self.reconnect_s)
         try:
             grpc.channel_ready_future(self.channel).result(timeout=timeout_s)
         except grpc.FutureTimeoutError:
@@ -421,12 +467,132 @@ class Client:
         """Seconds `method` may take before it fails with DEADLINE_EXCEEDED."""
         return self.deadline_s if self.deadline_s is not None else DEADLINES_S[method]
 
-    def _call(self, method: str, request):
+    def _call(self, method: str, request, lost_at: float | None = None):
+        """One unary call; a lost server is waited for (``reconnect_s``) and the call sent
+        again. ``lost_at``: when the connection was lost, for a call already waited for."""
         deadline = self.deadline(method)
+        while True:
+            try:
+                return getattr(self.stub, method)(request, timeout=deadline, metadata=self.metadata)
+            except grpc.RpcError as e:
+                error = HcgError.from_rpc(e, method, self.address, deadline)
+            if not self._retries(error, method):
+                raise self._lost(error, request) from None
+            lost_at = lost_at if lost_at is not None else time.monotonic()
+            self._resend_or_raise(error, method, request, lost_at)
+
+    def _retries(self, error: HcgError, method: str) -> bool:
+        """Whether a failed call waits for the server and goes again."""
+        return (
+            error.code == grpc.StatusCode.UNAVAILABLE
+            and self.reconnect_s > 0
+            and method not in _NOT_RESENT
+        )
+
+    def _resend_or_raise(self, error: HcgError, method: str, request, lost_at: float) -> None:
+        """Waits for the server after ``error`` (UNAVAILABLE), then returns if ``request`` may
+        go again, else raises what the caller must see."""
+        self.await_server(method, lost_at, error)
+        pool = getattr(request, "pool_id", "")
+        if self.session is None or not pool or method not in _CHANGING:
+            return
+        # A session's pools outlive the connection on the same server: did this one run?
         try:
-            return getattr(self.stub, method)(request, timeout=deadline, metadata=self.metadata)
-        except grpc.RpcError as e:
-            raise HcgError.from_rpc(e, method, self.address, deadline) from None
+            self.renew_session()
+        except ServerRestarted:
+            raise
+        except HcgError as renew_error:
+            raise self._lost(renew_error, request) from None
+        raise HcgError(
+            grpc.StatusCode.UNAVAILABLE,
+            f"the connection to the HCG server at {self.address} was lost during {method} on "
+            f"{pool}; the server answers again and the session's pools live on, but whether "
+            f"this {method} ran is unknown (its reply was lost), so it was not sent again",
+            method,
+        )
+
+    def await_server(self, method: str, lost_at: float, error: HcgError | None = None) -> float:
+        """Waits, with backoff, until the server answers again, at most ``reconnect_s`` from
+        ``lost_at`` (``time.monotonic()``); returns the seconds since ``lost_at``. Past the bound:
+        HcgError (UNAVAILABLE) naming the address and the wait."""
+        self._lost_connection = True
+        self._info = None  # a restarted server may be another version
+        log.warning(
+            "lost the HCG server at %s during %s; waiting up to %g s for it to answer again",
+            self.address,
+            method,
+            self.reconnect_s,
+        )
+        pause = 0.05
+        while True:
+            waited = time.monotonic() - lost_at
+            left = self.reconnect_s - waited
+            if left <= 0:
+                cause = f" (first: {error.message})" if error is not None else ""
+                raise HcgError(
+                    grpc.StatusCode.UNAVAILABLE,
+                    f"no HCG server answered at {self.address} for {waited:.1f} s after "
+                    f"{method} lost it (reconnect_s={self.reconnect_s:g}, or HCG_RECONNECT_S: "
+                    f"how long to wait){cause}",
+                    method,
+                ) from None
+            time.sleep(min(pause, left))
+            pause = min(pause * 2, _MAX_BACKOFF_S)
+            try:
+                grpc.channel_ready_future(self.channel).result(timeout=max(left - pause, 0.01))
+            except grpc.FutureTimeoutError:
+                continue
+            waited = time.monotonic() - lost_at
+            log.warning(
+                "the HCG server at %s answers again after %.1f s; %s goes on",
+                self.address,
+                waited,
+                method,
+            )
+            return waited
+
+    def _lost(self, error: HcgError, request) -> HcgError:
+        """``error``, or ServerRestarted where it shows that the server lost this client's
+        pool or session."""
+        pool = getattr(request, "pool_id", "")
+        if error.code == grpc.StatusCode.NOT_FOUND and pool in self._pools:
+            self._pools.discard(pool)
+            return ServerRestarted(
+                error.code,
+                f"the HCG server at {self.address} no longer has {pool}, which this client "
+                "created and did not close: the server restarted, or the connection that "
+                "owned the pool dropped, or it was closed idle; its envs are gone, so create "
+                f"a new pool with explicit seeds and redo the work in flight ({error.message})",
+                error.method,
+                error.field_violations,
+            )
+        if (
+            error.code == grpc.StatusCode.UNAUTHENTICATED
+            and self.session is not None
+            and (self._lost_connection or pool in self._pools)
+        ):
+            return ServerRestarted(
+                error.code,
+                f"the HCG server at {self.address} no longer knows this client's session (it "
+                "restarted, or the session expired) and its pools are gone: open a new one and "
+                f"redo the work in flight ({error.message})",
+                error.method,
+                error.field_violations,
+            )
+        return error
+
+    def _cut(self, method: str, error: HcgError, lost_at: float, detail: str) -> HcgError:
+        """For a stream cut by a lost connection: waits for the server (``reconnect_s``), then
+        ServerRestarted; without ``reconnect_s``, ``error``."""
+        if not self._retries(error, method):
+            return error
+        self.await_server(method, lost_at, error)
+        return ServerRestarted(
+            error.code,
+            f"the {method} stream to the HCG server at {self.address} was cut (the server "
+            f"went away); it answers again: {detail} ({error.message})",
+            method,
+        )
 
     def info(self) -> pb.GetServerInfoResponse:
         self._info = self._call("GetServerInfo", pb.GetServerInfoRequest())
@@ -478,10 +644,17 @@ class Client:
         req = pb.CreatePoolRequest(num_envs=num_envs, seed=seed, options=pool_options(**options))
         if batch_size is not None:
             req.batch_size = int(batch_size)
-        return self._call("CreatePool", req)
+        created = self._call("CreatePool", req)
+        self._pools.add(created.pool_id)
+        return created
 
     def close_pool(self, pool_id: str) -> None:
-        self._call("ClosePool", pb.ClosePoolRequest(pool_id=pool_id))
+        """Closes a pool; one the server lost already (``ServerRestarted``) is gone."""
+        try:
+            self._call("ClosePool", pb.ClosePoolRequest(pool_id=pool_id))
+        except ServerRestarted:
+            pass
+        self._pools.discard(pool_id)
 
     def reset(
         self,
@@ -589,7 +762,7 @@ class Client:
 
     def stream(self) -> StepStream:
         """A bidirectional stream for pipelined steps (see ``StepStream``)."""
-        return StepStream(self.stub, self.metadata, self.address)
+        return StepStream(self.stub, self.metadata, self.address, client=self)
 
     def render(
         self, pool_id: str, kinds: Sequence[str] = ("rgb",), env_ids: Sequence[int] | None = None
@@ -711,11 +884,27 @@ class Client:
         if perturb_rotation_rad is not None:
             req.perturb_rotation_rad = perturb_rotation_rad
         self._budget(req, time_budget_s, planning_iterations)
-        try:
-            for ep in self.stub.Rollout(req, metadata=self.metadata):
-                yield episode_dict(ep)
-        except grpc.RpcError as e:
-            raise HcgError.from_rpc(e, "Rollout", self.address) from None
+        lost_at = None
+        while True:
+            sent = 0
+            try:
+                for ep in self.stub.Rollout(req, metadata=self.metadata):
+                    sent += 1
+                    yield episode_dict(ep)
+                return
+            except grpc.RpcError as e:
+                error = HcgError.from_rpc(e, "Rollout", self.address)
+            lost_at = lost_at if lost_at is not None else time.monotonic()
+            if sent == 0 and self._retries(error, "Rollout"):
+                # Nothing came: the stream goes again once the server answers.
+                self.await_server("Rollout", lost_at, error)
+                continue
+            raise self._cut(
+                "Rollout",
+                error,
+                lost_at,
+                f"{sent} of its {len(req.scene_seeds)} episodes came; ask again for the rest",
+            ) from None
 
     def close(self, end_session: bool | None = None) -> None:
         """Closes the channel. ``end_session`` (default: whether this client opened the
@@ -835,6 +1024,7 @@ class Pending:
 
     def __init__(self, client: Client, method: str, request, convert):
         self._method, self._address, self._convert = method, client.address, convert
+        self._client, self._request = client, request
         self._call, self._deadline = client._future(method, request)
 
     def done(self) -> bool:
@@ -844,7 +1034,14 @@ class Pending:
         try:
             reply = self._call.result()
         except grpc.RpcError as e:
-            raise HcgError.from_rpc(e, self._method, self._address, self._deadline) from None
+            error = HcgError.from_rpc(e, self._method, self._address, self._deadline)
+            client = self._client
+            if not client._retries(error, self._method):
+                raise client._lost(error, self._request) from None
+            # The server went away: wait for it and go again as a blocking call.
+            lost_at = time.monotonic()
+            client._resend_or_raise(error, self._method, self._request, lost_at)
+            reply = client._call(self._method, self._request, lost_at)
         return self._convert(reply)
 
 
@@ -886,9 +1083,17 @@ class StepStream:
     replies in order. ``step`` is send + recv. A refused step raises ``HcgError`` from ``recv``
     and ends the stream (the pool stays usable; open a new stream)."""
 
-    def __init__(self, stub: pb_grpc.SimulatorServiceStub, metadata=(), address: str | None = None):
+    def __init__(
+        self,
+        stub: pb_grpc.SimulatorServiceStub,
+        metadata=(),
+        address: str | None = None,
+        client: Client | None = None,
+    ):
         self._requests: queue.Queue = queue.Queue()
         self._address = address
+        # Its client waits for a lost server (reconnect_s) before the stream's error.
+        self._client = client
         self._replies: Iterator[pb.StepResponse] = stub.StepStream(
             self._request_iter(), metadata=metadata
         )
@@ -921,11 +1126,19 @@ class StepStream:
         try:
             return Batch.from_reply(next(self._replies))
         except grpc.RpcError as e:
-            raise HcgError.from_rpc(e, "StepStream", self._address) from None
+            error = HcgError.from_rpc(e, "StepStream", self._address)
         except StopIteration:
             raise HcgError(
                 grpc.StatusCode.UNAVAILABLE, "the server ended the stream", "StepStream"
             ) from None
+        if self._client is None:
+            raise error
+        raise self._client._cut(
+            "StepStream",
+            error,
+            time.monotonic(),
+            "its pool is gone; create a new pool and a new stream",
+        )
 
     def step(
         self,

@@ -1,4 +1,4 @@
-"""The one exception type of the client."""
+"""The client's exception type, ``HcgError``, and its one subclass ``ServerRestarted``."""
 
 from __future__ import annotations
 
@@ -70,6 +70,16 @@ class HcgError(RuntimeError):
                 "again, rerun: collecting, training and evaluating resume where they stopped"
             )
         return cls(code, details, method, field_violations(err))
+
+
+class ServerRestarted(HcgError):
+    """The server no longer has work this client had on it: a pool this client created and did
+    not close (NOT_FOUND), its session (UNAUTHENTICATED), or a stream in flight (UNAVAILABLE).
+    It restarted, or the connection that owned the pools dropped (the server frees a
+    connection's pools when it closes). The call was not retried: create new pools (with
+    explicit seeds, a new pool restarts its own seed stream) and redo the unit of work that was
+    in flight. ``code`` is the status that showed it; the server answers again when this is
+    raised."""
 
 
 def field_violations(err: grpc.RpcError) -> tuple[tuple[str, str], ...]:
