@@ -14,7 +14,10 @@ into ``log`` (or written to ``log_path``), so the server never blocks on a full 
 ``python -m hcg.launcher [--binary B] [--server-arg FLAG]... -- COMMAND...`` runs COMMAND
 beside a server, with ``{address}`` in its arguments replaced by the server's address (also in
 ``$HCG_SERVER_ADDRESS``), then stops the server; it exits with COMMAND's status, or 1 if the
-command passed and the server did not exit 0.
+command passed and the server did not exit 0. With ``--restarts N`` a server that dies while
+COMMAND runs is started again on the same address (the port the first start bound), at most N
+times (``Supervisor``), and COMMAND gets ``HCG_RECONNECT_S=120`` unless set, so its clients wait
+for the restarted server (``hcg.Client``'s ``reconnect_s``).
 
 No torch, no ray: the standard library only."""
 
@@ -32,6 +35,9 @@ import time
 from pathlib import Path
 
 LISTENING = "listening on "
+# HCG_RECONNECT_S for a command beside a server with restarts, unless set: seconds its clients
+# wait for the server to answer again.
+RECONNECT_S = 120
 # Where `cargo build --release -p hcg-server` puts it in this checkout.
 CHECKOUT_BINARY = Path(__file__).resolve().parents[2] / "target" / "release" / "hcg-server"
 
@@ -187,6 +193,104 @@ class Server:
         self.stop(expect=0 if kind is None else None)
 
 
+class Supervisor:
+    """A ``Server`` that is started again on the same address whenever it exits, at most
+    ``restarts`` times, until ``stop()``. The first start may bind port 0; the restarts bind the
+    port it got, so clients keep their address. ``server`` is the one running now, ``exits``
+    the statuses of those that died, ``restarted`` how many restarts were made. Each restart
+    waits up to ``wait_s`` (retrying while the port is still taken) and is reported on stderr
+    (``announce``). Arguments as ``Server``'s."""
+
+    def __init__(
+        self,
+        *flags: str,
+        restarts: int,
+        announce=None,
+        **options,
+    ):
+        if restarts < 0:
+            raise ValueError(f"restarts must be >= 0, got {restarts}")
+        self.restarts = restarts
+        self.restarted = 0
+        self.exits: list[int] = []
+        self._announce = announce or (lambda text: print(f"[hcg.launcher] {text}", file=sys.stderr))
+        self._flags, self._options = flags, options
+        self.server = Server(*flags, **options)
+        self.servers = [self.server]
+        self.address = self.server.address
+        self._options["address"] = self.address  # the same port from now on
+        self._stopping = threading.Event()
+        self._lock = threading.Lock()
+        self._watcher = threading.Thread(target=self._watch, name="hcg-supervisor", daemon=True)
+        self._watcher.start()
+
+    @property
+    def pid(self) -> int:
+        return self.server.pid
+
+    def log_text(self) -> str:
+        """What the servers have logged so far, the first start's first (one file with
+        ``log_path``: each start appends to it)."""
+        if self.server.log_path is not None:
+            return self.servers[0].log_text()
+        return "".join(s.log_text() for s in self.servers)
+
+    def _watch(self) -> None:
+        while not self._stopping.is_set():
+            try:
+                code = self.server.proc.wait(timeout=0.2)
+            except subprocess.TimeoutExpired:
+                continue
+            with self._lock:
+                if self._stopping.is_set():
+                    return
+                self.server._reap(timeout_s=10)
+                self.exits.append(code)
+                if self.restarted >= self.restarts:
+                    self._announce(
+                        f"hcg-server {self.address} exited {code}; not restarted "
+                        f"({self.restarted} of {self.restarts} restarts made)"
+                    )
+                    return
+                try:
+                    self.server = self._start_again()
+                except ServerError as e:
+                    self._announce(f"hcg-server {self.address} exited {code}; restart failed: {e}")
+                    return
+                self.servers.append(self.server)
+                self.restarted += 1
+                self._announce(
+                    f"hcg-server {self.address} exited {code}; restarted on the same address "
+                    f"(pid {self.server.pid}, restart {self.restarted} of {self.restarts})"
+                )
+
+    def _start_again(self) -> Server:
+        """A new server on the address, retried while its port is still held (up to
+        ``wait_s``)."""
+        deadline = time.monotonic() + self._options.get("wait_s", 60.0)
+        while True:
+            try:
+                return Server(*self._flags, **self._options)
+            except ServerError:
+                if time.monotonic() > deadline or self._stopping.is_set():
+                    raise
+                time.sleep(0.5)
+
+    def stop(self, timeout_s: float = 20.0, expect: int | None = None) -> int:
+        """Stops watching, then stops the server running now (``Server.stop``)."""
+        self._stopping.set()
+        with self._lock:
+            code = self.server.stop(timeout_s=timeout_s, expect=expect)
+        self._watcher.join(timeout=5)
+        return code
+
+    def __enter__(self) -> Supervisor:
+        return self
+
+    def __exit__(self, kind, value, traceback) -> None:
+        self.stop(expect=0 if kind is None else None)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m hcg.launcher",
@@ -199,14 +303,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log", help="append the server's log to this file")
     p.add_argument("--wait-s", type=float, default=60.0, help="start-up timeout")
     p.add_argument("--stop-s", type=float, default=60.0, help="how long its exit may take")
+    p.add_argument(
+        "--restarts",
+        type=int,
+        default=0,
+        metavar="N",
+        help="start a server that dies again on the same address, at most N times (default 0)",
+    )
     p.add_argument("command", nargs=argparse.REMAINDER, help="-- COMMAND ARG...")
     args = p.parse_args(argv)
     command = args.command[1:] if args.command[:1] == ["--"] else args.command
     if not command:
         p.error("no command given")
+    if args.restarts < 0:
+        p.error("--restarts must be >= 0")
     try:
-        server = Server(
+        server = Supervisor(
             *args.server_arg,
+            restarts=args.restarts,
             binary=args.binary,
             address=args.address,
             wait_s=args.wait_s,
@@ -217,6 +331,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     print(f"[hcg.launcher] hcg-server {server.address} (pid {server.pid})", file=sys.stderr)
     env = {**os.environ, "HCG_SERVER_ADDRESS": server.address}
+    if args.restarts:
+        # The command's clients wait for a restarted server rather than fail at once.
+        env.setdefault("HCG_RECONNECT_S", str(RECONNECT_S))
     child = subprocess.Popen([a.replace("{address}", server.address) for a in command], env=env)
     # SIGTERM to us goes on to the command; Ctrl-C reaches it already (same process group).
     signal.signal(signal.SIGTERM, lambda *_: child.send_signal(signal.SIGTERM))

@@ -2,11 +2,18 @@
 train online and evaluate, all on one server into one run folder, resumable stage by stage
 (each stage skips what the folder already holds); the seconds each stage took add up in
 ``RUN/timings.json``. Each stage's start (with what it resumes from) and end (with its
-seconds) are logged as ``== NAME: ...`` lines (``hcg.stagelog``). Needs the train extra (torch)."""
+seconds) are logged as ``== NAME: ...`` lines (``hcg.stagelog``). Needs the train extra (torch).
+
+A server that goes away under a stage is waited for (``reconnect_s``: the story's clients get
+``HCG_RECONNECT_S``); one that comes back without the stage's pools (it restarted: the client's
+``ServerRestarted``) has the stage run again from its last checkpointed unit, on new pools
+seeded per unit as a resumed run's, at most ``restarts`` times per stage, each logged as an
+``== NAME: the server restarted ...`` line (docs/training.md#surviving-a-server-restart)."""
 
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -14,6 +21,7 @@ from pathlib import Path
 import torch
 
 from hcg import seeds
+from hcg.client.errors import ServerRestarted
 from hcg.config import TrainConfig
 from hcg.data.collect import collect
 from hcg.data.files import atomic_write
@@ -22,12 +30,44 @@ from hcg.stagelog import resume_note, stage_ended, stage_started
 from hcg.train.dagger import train_with_dagger
 from hcg.train.online import train_online
 
+# Seconds a story's client waits for a server that went away, unless HCG_RECONNECT_S says.
+RECONNECT_S = 120.0
+# Times a stage is run again after the server restarted under it.
+RESTARTS = 3
+
 
 def run_story(
-    address: str, run: str | Path, config: TrainConfig, device: torch.device, progress: bool
+    address: str,
+    run: str | Path,
+    config: TrainConfig,
+    device: torch.device,
+    progress: bool,
+    *,
+    reconnect_s: float | None = None,
+    restarts: int = RESTARTS,
 ) -> dict[str, float]:
-    """Every stage of the pipeline in ``run``; returns the seconds per stage so far."""
-    run = Path(run)
+    """Every stage of the pipeline in ``run``; returns the seconds per stage so far.
+    ``reconnect_s``: how long its clients wait for a lost server (default ``HCG_RECONNECT_S``,
+    else ``RECONNECT_S``; 0 fails at once); ``restarts``: how many times a stage is run again
+    after the server restarted under it (0: the ServerRestarted goes up)."""
+    if restarts < 0:
+        raise ValueError(f"restarts must be >= 0, got {restarts}")
+    if reconnect_s is None:
+        reconnect_s = float(os.environ.get("HCG_RECONNECT_S") or RECONNECT_S)
+    saved = os.environ.get("HCG_RECONNECT_S")
+    os.environ["HCG_RECONNECT_S"] = str(reconnect_s)  # every client the stages open
+    try:
+        return _run_story(address, Path(run), config, device, progress, restarts)
+    finally:
+        if saved is None:
+            os.environ.pop("HCG_RECONNECT_S", None)
+        else:
+            os.environ["HCG_RECONNECT_S"] = saved
+
+
+def _run_story(
+    address: str, run: Path, config: TrainConfig, device: torch.device, progress, restarts: int
+) -> dict[str, float]:
     timings_path = run / "timings.json"
     timings = json.loads(timings_path.read_text()) if timings_path.exists() else {}
     c = config.collect
@@ -42,7 +82,20 @@ def run_story(
         """Runs one stage, logging its start (what it resumes from) and end (its seconds)."""
         print(stage_started(name, resume_note(run, name, wanted)), flush=True)
         started = time.perf_counter()
-        fn()
+        for attempt in range(restarts + 1):
+            try:
+                fn()
+                break
+            except ServerRestarted as e:
+                if attempt == restarts:
+                    print(f"== {name}: the server restarted; {restarts} re-runs spent", flush=True)
+                    raise
+                note = resume_note(run, name, wanted)
+                print(
+                    f"== {name}: the server restarted ({e.method}: {e.code.name}); "
+                    f"re-run {attempt + 1} of {restarts} on new pools; resumes from: {note}",
+                    flush=True,
+                )
         took = time.perf_counter() - started
         print(stage_ended(name, took), flush=True)
         timings[name] = timings.get(name, 0.0) + took

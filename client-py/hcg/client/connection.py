@@ -538,9 +538,11 @@ class Client:
                 ) from None
             time.sleep(min(pause, left))
             pause = min(pause * 2, _MAX_BACKOFF_S)
+            ready = grpc.channel_ready_future(self.channel)
             try:
-                grpc.channel_ready_future(self.channel).result(timeout=max(left - pause, 0.01))
+                ready.result(timeout=max(left - pause, 0.01))
             except grpc.FutureTimeoutError:
+                ready.cancel()  # its polling thread ends
                 continue
             waited = time.monotonic() - lost_at
             log.warning(
@@ -556,7 +558,6 @@ class Client:
         pool or session."""
         pool = getattr(request, "pool_id", "")
         if error.code == grpc.StatusCode.NOT_FOUND and pool in self._pools:
-            self._pools.discard(pool)
             return ServerRestarted(
                 error.code,
                 f"the HCG server at {self.address} no longer has {pool}, which this client "
