@@ -23,7 +23,9 @@ cargo build --release --quiet -p hcg-server
 
 # The HCG story against a server on a free port for as long as it runs (hcg.launcher: a bounded
 # wait for the server's address, its log in out/hcg-server.log, SIGTERM after the story and a
-# failure if the server then exits non-zero).
+# failure if the server then exits non-zero). A server that dies is started again on the same
+# port (up to 3 times); the story waits for it and re-runs the stage from its last checkpoint.
 # shellcheck disable=SC2086
-.venv/bin/python -m hcg.launcher --binary target/release/hcg-server --log out/hcg-server.log -- \
+.venv/bin/python -m hcg.launcher --binary target/release/hcg-server --log out/hcg-server.log \
+  --restarts 3 -- \
   .venv/bin/python -m hcg story "{address}" --out out/hcg --config cpu-small ${HCG_STORY_ARGS:-}

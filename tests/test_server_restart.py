@@ -245,7 +245,7 @@ def test_a_tiny_story_survives_three_server_kills_with_an_undisturbed_storys_res
     assert text.count("restarted on the same address") == 3, text[-4000:]
     reruns = re.findall(r"^== (.+?): the server restarted \(.*re-run 1 of 3", text, re.M)
     assert reruns, text[-6000:]  # at least one stage met a lost pool (the others waited)
-    print("stages re-run:", reruns)
+    print("\n".join(line for line in text.splitlines() if "restarted" in line))
 
     for name in ("clutter", "single", "dagger_clutter_r1"):
         a, b = episodes_of(plain / "data" / name), episodes_of(killed / "data" / name)
