@@ -75,6 +75,21 @@ def test_a_call_waits_for_a_server_restarted_on_its_port_and_a_lost_pool_is_an_e
             s.stop(expect=0)
 
 
+def test_a_session_the_restarted_server_does_not_know_is_server_restarted():
+    sup = launcher.Supervisor("--threads", "1", binary=BINARY, restarts=1, announce=print)
+    try:
+        client = hcg.Client(sup.address, session=True, reconnect_s=30)
+        pool = client.create_pool(1, seed=0, **POOL).pool_id
+        client.reset(pool, seeds=[1])
+        sup.server.proc.send_signal(signal.SIGKILL)
+        with pytest.raises(ServerRestarted, match="no longer knows this client's session") as e:
+            client.reset(pool, seeds=[1])  # waits for the restart, then meets the new server
+        assert e.value.code.name == "UNAUTHENTICATED" and sup.restarted == 1
+        client.close()
+    finally:
+        sup.stop()
+
+
 def test_a_server_gone_past_the_bound_fails_naming_its_address_and_the_wait():
     server = launcher.Server("--threads", "1", binary=BINARY)
     waiting = hcg.Client(server.address, reconnect_s=1.5)
