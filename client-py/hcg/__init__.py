@@ -15,7 +15,7 @@ import os
 # must be set before grpc is first imported; a user's own setting wins.
 os.environ.setdefault("GRPC_ENABLE_FORK_SUPPORT", "false")
 
-from hcg.client import Batch, Client, HcgError
+from hcg.client import Batch, Client, HcgError, ServerRestarted
 from hcg.envs import ENV_ID, HcgEnv, HcgVectorEnv, make_vec
 
 __version__ = "0.4.0"
@@ -26,6 +26,7 @@ __all__ = [
     "HcgEnv",
     "HcgError",
     "HcgVectorEnv",
+    "ServerRestarted",
     "make_vec",
     "__version__",
 ]
