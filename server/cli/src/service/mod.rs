@@ -16,6 +16,8 @@ pub mod capabilities;
 pub mod connection;
 pub mod error;
 pub mod expert;
+#[cfg(test)]
+mod fuzz;
 pub mod jobs;
 pub mod options;
 pub mod oversize;
