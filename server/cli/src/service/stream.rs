@@ -27,8 +27,18 @@ where
         loop {
             let req = match inbound.next().await {
                 Some(Ok(req)) => req,
-                // A request tonic could not read (too large, say): the client hears why.
+                // A request tonic could not read (too large, say): the client hears why. A
+                // message that is not a StepRequest (tonic's decoder says INTERNAL) is the
+                // client's: INVALID_ARGUMENT, as for any bad request.
                 Some(Err(status)) => {
+                    let status = if status.code() == tonic::Code::Internal {
+                        Status::invalid_argument(format!(
+                            "a message on this stream is not a StepRequest: {}",
+                            status.message()
+                        ))
+                    } else {
+                        status
+                    };
                     let _ = tx.send(Err(status)).await;
                     break;
                 }

@@ -189,7 +189,15 @@ pub fn case(t: &Targets) -> Boxed<Case> {
     ];
     let callers = prop_oneof![9 => Just(Caller::Owner), 1 => Just(Caller::Other)];
     (callers, Union::new_weighted(arms))
-        .prop_map(|(caller, (pool, call))| Case { caller, pool, call })
+        .prop_map(|(caller, (pool, call))| {
+            // A fixture pool is closed only by a caller that does not own it.
+            let caller = match (&call, &pool) {
+                (Call::ClosePool(_), Some(PoolRef::Own(_))) => Caller::Other,
+                (Call::ClosePool(_), Some(PoolRef::Foreign)) => Caller::Owner,
+                _ => caller,
+            };
+            Case { caller, pool, call }
+        })
         .boxed()
 }
 
@@ -197,7 +205,7 @@ fn create_pool() -> Boxed<proto::CreatePoolRequest> {
     (
         prop_oneof![6 => 1u32..=2, 1 => select_u32(&[0, 8, 9, 21, 1 << 20, u32::MAX])],
         any::<u64>(),
-        pool_options(),
+        prop_oneof![1 => Just(None), 2 => pool_options()],
         prop_oneof![3 => Just(None), 1 => u32_value(1..=2)],
     )
         .prop_map(
@@ -215,9 +223,8 @@ fn select_u32(values: &[u32]) -> Boxed<u32> {
     prop::sample::select(values.to_vec()).boxed()
 }
 
-/// ClosePool never names one of the owner's fixture pools as the owner (that would close it
-/// for the rest of the run); it names them as the other caller, names the other caller's pool,
-/// or an id no pool has. The owner's valid closes are CreatePool's cases, which close the pool
+/// ClosePool names a fixture pool only as a caller that does not own it (`case` sees to that:
+/// its owner would close it for the rest of the run), or an id no pool has. The owner's valid closes are CreatePool's cases, which close the pool
 /// they made.
 fn close_pool(t: &Targets) -> Boxed<(Option<PoolRef>, proto::ClosePoolRequest)> {
     let own: Vec<String> = t.own.iter().map(|p| p.id.clone()).collect();
@@ -340,7 +347,8 @@ fn rollout_request() -> Boxed<proto::RolloutRequest> {
     (
         scene_seeds,
         prop_oneof![6 => 1u32..=2, 1 => select_u32(&[0, 9, u32::MAX])],
-        pool_options(),
+        // Mostly the small defaults, so that rollouts run as often as they are refused.
+        prop_oneof![3 => Just(None), 2 => pool_options()],
         f64_value(0.0..1.0),
         f64_value(0.0..0.03),
         f64_value(0.0..0.2),

@@ -306,7 +306,7 @@ async fn in_flight(ctx: &Ctx, pool: &FixturePool) -> usize {
     }
 }
 
-/// Receives every env a case left in flight, sending the others first where fewer than a batch
+/// Receives every env a case left in flight, first topping them up to a whole batch where fewer
 /// are (a zero action each), through the service's own SendStep and RecvStep.
 async fn drain(ctx: &Ctx, pool: &FixturePool) -> Result<(), String> {
     let s = &ctx.service;
@@ -317,6 +317,9 @@ async fn drain(ctx: &Ctx, pool: &FixturePool) -> Result<(), String> {
         }
         if n < pool.batch_size as usize {
             for env in 0..pool.num_envs {
+                if in_flight(ctx, pool).await >= pool.batch_size as usize {
+                    break;
+                }
                 let send = proto::StepRequest {
                     pool_id: pool.id.clone(),
                     actions: Some(super::super::tensor::f32s(&[0.0; 6], &[1, 6])),

@@ -9,6 +9,7 @@
 
 mod calls;
 mod fixture;
+mod regressions;
 mod requests;
 
 use std::collections::BTreeMap;
@@ -97,6 +98,9 @@ fn check_case(
     seen: &Mutex<BTreeMap<&'static str, Seen>>,
 ) -> Result<(), String> {
     let name = case.call.name();
+    if std::env::var_os("HCG_FUZZ_VERBOSE").is_some() {
+        println!("case: {}", shown(&case));
+    }
     let started = Instant::now();
     let outcome = fx
         .rt
@@ -190,15 +194,31 @@ fn fuzz_the_request_surface() {
         // Shrinking replays cases on pools the earlier cases changed: a few tries name the
         // failing request well enough.
         max_shrink_iters: 32,
+        max_shrink_time: 120_000,
         ..Config::default()
     });
+    // The first failure as it happened; once the fixture is broken (a pool gone, usage off
+    // its baseline) later cases, shrinking's included, fail at once.
+    let first: Mutex<Option<(String, bool)>> = Mutex::new(None);
     let result = runner.run(&calls::case(&fx.targets), |case| {
-        check_case(&fx, case, &seen).map_err(TestCaseError::fail)
+        if let Some((e, true)) = &*first.lock().unwrap() {
+            return Err(TestCaseError::fail(format!("the fixture is broken: {e}")));
+        }
+        let shown_case = shown(&case);
+        check_case(&fx, case, &seen).map_err(|e| {
+            let broken = fx.settle(Duration::from_secs(5)).is_err();
+            first
+                .lock()
+                .unwrap()
+                .get_or_insert_with(|| (format!("{e}\n  in {shown_case}"), broken));
+            TestCaseError::fail(e)
+        })
     });
     let seen = seen.into_inner().unwrap();
     print_table(&seen, cases, seed, built, started.elapsed());
     if let Err(e) = result {
-        panic!("the fuzzer found a bug: {e}");
+        let (first, _) = first.into_inner().unwrap().unwrap_or_default();
+        panic!("the fuzzer found a bug: {first}\n(proptest: {e})");
     }
     let missing: Vec<&str> = Call::NAMES
         .iter()
