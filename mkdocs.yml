@@ -40,6 +40,7 @@ nav:
       - Expert: reports/expert.md
       - Learning results: reports/learning.md
       - Diagnostics: reports/diagnostics.md
+      - Request fuzzer: reports/request-fuzzer.md
   - Experiments:
       - Experiment log: experiments/index.md
       - How cpu-small was chosen: experiments/cpu-small.md

@@ -1,4 +1,4 @@
-//! A structure-aware fuzzer of the request surface (docs/server.md#the-request-fuzzer): proptest
+//! A structure-aware fuzzer of the request surface (docs/server.md#request-fuzzer): proptest
 //! generates hcg.v1 requests of every RPC (`calls`, from the parts in `requests`), valid ones
 //! mixed with mutated ones, and drives the real handlers in-process against real pools built
 //! once per run (`fixture`). Properties of every case: no panic escapes, no call hangs past its
@@ -24,7 +24,7 @@ use calls::{Call, Case, Reply};
 use fixture::{Caller, Fixture, PoolRef};
 
 /// Cases of the run in the test command (about a minute on two cores).
-const DEFAULT_CASES: u32 = 300;
+const DEFAULT_CASES: u32 = 600;
 const DEFAULT_SEED: u64 = 34;
 /// A case slower than this is printed (it is not a failure: `calls::DEADLINE` is).
 const SLOW: Duration = Duration::from_secs(2);
@@ -177,7 +177,7 @@ fn code_name(c: Code) -> &'static str {
     }
 }
 
-/// The run: `HCG_FUZZ_CASES` cases (default 300) from seed `HCG_FUZZ_SEED` (default 34), with a
+/// The run: `HCG_FUZZ_CASES` cases (default 600) from seed `HCG_FUZZ_SEED` (default 34), with a
 /// table per RPC at the end (`--nocapture` shows it).
 #[test]
 fn fuzz_the_request_surface() {

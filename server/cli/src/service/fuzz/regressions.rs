@@ -1,5 +1,5 @@
 //! Regression tests of what the fuzzer found, each named after the bug it pins
-//! (docs/reports/2026-12-24-request-fuzzer.md), run on the fuzzer's own fixture.
+//! (docs/reports/request-fuzzer.md), run on the fuzzer's own fixture.
 
 use tonic::Code;
 
