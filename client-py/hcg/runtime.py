@@ -11,9 +11,11 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import functools
+import random
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+import numpy as np
 import torch
 
 # glibc's mallopt parameters and the largest mmap threshold it accepts on 64-bit hosts.
@@ -69,3 +71,30 @@ def local_device(name: str) -> torch.device:
     """The driver's device ``name`` where this process runs (a Ray actor): cpu when it names
     another and this node has no GPU."""
     return torch.device(name if name == "cpu" or torch.cuda.is_available() else "cpu")
+
+
+def rng_state() -> dict:
+    """The process's global random states (torch's CPU and CUDA generators, numpy's and
+    Python's), as tensors and plain values a checkpoint loads with ``weights_only=True``:
+    what a resumed loop restores (``set_rng_state``) to draw what it would have drawn."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    version, internal, python_gauss = random.getstate()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, gauss],
+        "python": [version, list(internal), python_gauss],
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    """Restores what ``rng_state`` captured."""
+    torch.set_rng_state(state["torch"])
+    kind, keys, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
+    version, internal, python_gauss = state["python"]
+    random.setstate((version, tuple(internal), python_gauss))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])

@@ -45,6 +45,7 @@ as not stored: collecting them again rewrites that chunk in place, in its old or
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import sys
@@ -54,6 +55,7 @@ from typing import Any
 
 import numpy as np
 
+from hcg import killpoints
 from hcg.client.connection import EPISODE_ARRAYS, OPTIONAL_EPISODE_ARRAYS
 from hcg.data.files import atomic_write, complete_lines, drop_torn_line, fsync_dir
 from hcg.data.integrity import (
@@ -167,8 +169,10 @@ class ExpertDatasetWriter:
         arrays = _concatenate(stored)
         path = chunk_path(self.root, chunk)
         tmp = path.with_name(f"chunk_{chunk:06d}.tmp.npz")
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
         with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
+            killpoints.write("chunk", buffer.getvalue(), f.write)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -177,6 +181,7 @@ class ExpertDatasetWriter:
         rows = sum(int(e["steps"]) for e in stored)
         self.meta["chunks"][chunk_name(chunk)] = chunk_record(path, seeds, rows)
         self._write_meta()
+        killpoints.written("chunk")
 
     def _rewrite(self, chunk: int) -> None:
         """The episodes of broken chunk ``chunk``, collected again, written back in its place

@@ -7,10 +7,13 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from hcg import killpoints
 from hcg.agent.modes import MODES, row_name
+from hcg.data.files import atomic_write
 from hcg.eval.plots import eval_bars
 
 
@@ -56,11 +59,15 @@ class EpisodeLogs:
     def __init__(self, out: Path, set_names: Sequence[str]):
         for name in set_names:
             drop_torn_line(out / name / "episodes.jsonl")
-        self.files = {name: open(out / name / "episodes.jsonl", "a") for name in set_names}
+        self.files = {name: open(out / name / "episodes.jsonl", "ab") for name in set_names}
 
     def write(self, set_name: str, ep: dict) -> None:
-        self.files[set_name].write(json.dumps(ep) + "\n")
-        self.files[set_name].flush()
+        """Appends ``ep``'s line, flushed and fsynced (an episode costs far more than that)."""
+        f = self.files[set_name]
+        killpoints.write("eval", (json.dumps(ep) + "\n").encode(), f.write)
+        f.flush()
+        os.fsync(f.fileno())
+        killpoints.written("eval")
 
     def close(self) -> None:
         for f in self.files.values():
@@ -68,15 +75,15 @@ class EpisodeLogs:
 
 
 def write_set(results: dict, set_out: Path) -> None:
-    (set_out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    (set_out / "results.md").write_text(markdown_set(results, level=1))
+    atomic_write(set_out / "results.json", json.dumps(results, indent=2) + "\n")
+    atomic_write(set_out / "results.md", markdown_set(results, level=1))
     eval_bars(results, set_out / "eval_bars.png")
 
 
 def write_results(combined: dict, out: Path) -> None:
     """Every set's results into ``out``: results.json, results.md, eval_bars.png."""
-    (out / "results.json").write_text(json.dumps(combined, indent=2) + "\n")
-    (out / "results.md").write_text(markdown(combined))
+    atomic_write(out / "results.json", json.dumps(combined, indent=2) + "\n")
+    atomic_write(out / "results.md", markdown(combined))
     eval_bars(combined, out / "eval_bars.png")
 
 

@@ -212,15 +212,25 @@ def run_rows(
     groups: int = 1,
 ) -> None:
     """Every row of ``rows`` in order on ``env``: the row's seeds with ``obstacles`` obstacles
-    over the plan's runs that ``done`` (``(row, seed)`` pairs) lacks, acted by
+    over the plan's runs that ``done`` (``(row, seed)`` pairs) lacks (a row with any left is
+played whole, its other episodes not handed on, so each episode meets the batch of an
+uninterrupted run), acted by
     ``policy_for(row, env.num_envs, plan.seed + obstacles)``; ``on_episode`` sees each labelled
     episode as it ends. ``groups``: as ``run_episodes``."""
     k = obstacles
     for row in rows:
         wanted = [(s, r) for r in range(plan.runs) for s in plan.seeds(k, r)]
-        todo = [(s, r) for s, r in wanted if (row, s) not in done]
+        todo = {s for s, _ in wanted if (row, s) not in done}
         if not todo:
             continue
+        # A row with any episode left is played whole again, in the batches (which scenes
+        # share the policy's batch, in which order) of an uninterrupted run, and hands on only
+        # the episodes ``done`` lacks: closed-loop outcomes depend on the batch.
         policy = policy_for(row, env.num_envs, plan.seed + k)
-        record = episode_labeller(on_episode, row, plan.name, k, dict(todo), policy)
-        run_episodes(env, policy, [s for s, _ in todo], on_episode=record, groups=groups)
+        record = episode_labeller(on_episode, row, plan.name, k, dict(wanted), policy)
+
+        def missing(ep: dict, record=record, todo=todo) -> None:
+            if ep["seed"] in todo:
+                record(ep)
+
+        run_episodes(env, policy, [s for s, _ in wanted], on_episode=missing, groups=groups)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import io
 import os
 import pickle
 from pathlib import Path
@@ -16,6 +17,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from hcg import killpoints
+from hcg.data.files import fsync_dir
 from hcg.models.critic import PlanCritic
 from hcg.models.option import OptionClassifier
 from hcg.models.plan_encoder import PlanEncoder
@@ -78,13 +81,26 @@ def load_checkpoint(path: str | Path) -> dict:
         ) from None
 
 
-def save_atomic(obj, path: str | Path) -> None:
-    """torch.save to a temporary name, then rename: a killed run never leaves half a file."""
+def save_atomic(obj, path: str | Path, site: str | None = None) -> None:
+    """torch.save to a temporary name, fsynced, then renamed over ``path`` (and the folder
+    fsynced): a killed run never leaves half a file, and a finished one survives a power
+    loss. ``site``: the ``hcg.killpoints`` site this write counts at (the kill tests)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)  # e.g. a run's checkpoints/, not made yet
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    with open(tmp, "wb") as f:
+        if site is None:
+            f.write(buffer.getbuffer())
+        else:
+            killpoints.write(site, buffer.getvalue(), f.write)
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
+    fsync_dir(path.parent)
+    if site is not None:
+        killpoints.written(site)
 
 
 def save_networks(nets: Networks, path: str | Path, trained: dict[str, bool]) -> None:

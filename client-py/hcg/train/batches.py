@@ -103,7 +103,8 @@ def load_expert_steps(
     roots: str | Path | list, plan_steps: int, grasp_labels: str = "expert"
 ) -> ExpertSteps:
     """Every stored step of the dataset(s) at ``roots`` (one folder or a list: expert data and
-    DAgger rounds alike), episodes numbered across them. Raises ValueError on an empty one.
+    DAgger rounds alike), episodes numbered across them, each folder's in scene-seed order.
+    Raises ValueError on an empty one.
     ``grasp``: the expert grasps on the step, or with ``grasp_labels="hindsight"`` closing
     there succeeds (``closure_success``, where the data holds it)."""
     if grasp_labels not in GRASP_LABELS:
@@ -117,7 +118,9 @@ def load_expert_steps(
         dataset = ExpertDataset(root)
         if len(dataset) == 0:
             raise ValueError(f"{root}: no stored expert episodes (collect some first)")
-        for ep in dataset.episodes():
+        # In scene-seed order: a resumed collection stores its episodes in another order than
+        # an uninterrupted one (or a DAgger round's waves), and training must not see that.
+        for ep in sorted(dataset.episodes(), key=lambda e: int(e["scene_seed"])):
             _append_episode(parts, ep, i, plan_steps, grasp_labels == "hindsight")
             i += 1
     return ExpertSteps(**{k: torch.from_numpy(np.concatenate(v)) for k, v in parts.items()})

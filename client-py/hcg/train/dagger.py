@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 import hcg
+from hcg import killpoints
 from hcg import seeds as seed_map
 from hcg.agent.agent import Agent
 from hcg.config import TrainConfig
@@ -156,17 +157,20 @@ def dagger_round(
         todo = [s for s in seeds if s not in done]
         if not todo:
             return out
-        # One acting mode per wave: the seeds of each mode in turn, in seed order.
+        # One acting mode per wave: the seeds of each mode in turn, in seed order. The waves
+        # are cut from all the round's seeds, not the ones left, and a wave with any seed left
+        # is played whole again (storing only what is missing): a resumed round acts every
+        # episode in the batch it had in an uninterrupted one, to the same labels.
         waves = []
         for mode in sorted(set(modes.values())):
-            group = [s for s in todo if modes[s] == mode]
+            group = [s for s in seeds if modes[s] == mode]
             waves += [(mode, group[i : i + d.envs]) for i in range(0, len(group), d.envs)]
         # The networks file it started from (a resumed round may meet newer weights: say so).
         with open(writer.root / "policy_digest.txt", "a") as f:
             f.write(file_digest(models) + "\n")
         # The clutter policy acts on the server's groups (the single-object one samples its own).
         acting = config.scene_options(single=kind == "single", grouping=kind == "clutter")
-        env = hcg.make_vec(address, min(d.envs, len(todo)), seed=seeds[0], **acting)
+        env = hcg.make_vec(address, min(d.envs, len(seeds)), seed=seeds[0], **acting)
         bar = progress_bar(
             progress,
             total=len(seeds),
@@ -174,19 +178,28 @@ def dagger_round(
             desc=f"dagger {kind} r{round_index}",
             unit="episode",
         )
-        rng = np.random.default_rng([config.seed, round_index, 0 if kind == "clutter" else 1])
         ends: dict[str, int] = {}
         try:
             seed = config.seed + round_index
-            for mode, wave in waves:
+            for w, (mode, wave) in enumerate(waves):
+                left = [s for s in wave if s not in done]
+                if not left:
+                    continue
+                # Each wave's own streams: the same draws whichever waves ran before it.
+                rng = np.random.default_rng(
+                    [config.seed, round_index, 0 if kind == "clutter" else 1, w]
+                )
                 agent = Agent(nets, mode, config, env.num_envs, device, seed=seed)
                 for ep in run_labelled(
                     env, agent, wave, d.expert_action_prob, rng, corridor, d.probe_grasps
                 ):
+                    if ep["scene_seed"] not in left:
+                        continue  # stored before a kill; played again for the batch's sake
                     writer.add({**ep, "acting": mode})
                     ends[ep["termination"]] = ends.get(ep["termination"], 0) + 1
                     bar.update(1)
                     bar.set_postfix(ends)
+                killpoints.reached("dagger")
         finally:
             writer.flush()
             bar.close()

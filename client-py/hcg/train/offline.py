@@ -19,8 +19,10 @@ expert's grasp label: one grasp rule for the expert and the learned policies) an
 ``steps_weight`` times the error in plan steps left (which the option window reads).
 
 Each phase checkpoints every ``checkpoint_every`` steps (networks, optimiser, scheduler,
-sampling generator) and, when done, marks itself in ``models.pt``; a rerun skips finished
-phases and continues an interrupted one from its checkpoint.
+the batch sampler's generator and torch's, numpy's and Python's global random states) and,
+when done, marks itself in ``models.pt``; a rerun skips finished phases and continues an
+interrupted one from its checkpoint, to the same tensors as an uninterrupted run (CPU, fixed
+threads; docs/training.md#what-resumes-exactly).
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ from hcg.models.observation import Observation
 from hcg.models.pointnet2 import Groups, unpack_groups
 from hcg.models.policies import STEPS_SCALE, PolicyOutput
 from hcg.progress import progress_bar
-from hcg.runtime import torch_threads
+from hcg.runtime import rng_state, set_rng_state, torch_threads
 from hcg.train.batches import ExpertSteps, load_expert_steps, split_episodes, with_groups
 from hcg.train.runlog import RunLog
 
@@ -278,7 +280,12 @@ def run_phase(nets, phase, train, val, config, device, run_dir, log, progress) -
             final + (1 - final) * 0.5 * (1 + math.cos(math.pi * min(s, phase.steps) / phase.steps))
         ),
     )
-    generator = torch.Generator().manual_seed(config.seed * 1000 + zlib.crc32(phase.name.encode()))
+    phase_seed = config.seed * 1000 + zlib.crc32(phase.name.encode())
+    generator = torch.Generator().manual_seed(phase_seed)
+    # Torch's global generator draws the sampler's noise (and, without cached groups, the
+    # PointNet++ sampling): seeded per phase and checkpointed, so a resumed phase draws what
+    # the uninterrupted one would have, whatever ran before it in the process.
+    torch.manual_seed(phase_seed + 1)
     ckpt_path = run_dir / "checkpoints" / f"offline_{phase.name.replace('@', '_')}.pt"
     start = 0
     if ckpt_path.exists():
@@ -287,6 +294,8 @@ def run_phase(nets, phase, train, val, config, device, run_dir, log, progress) -
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         generator.set_state(ckpt["generator"])
+        if "rng" in ckpt:  # older checkpoints lack it (their resume is not exact)
+            set_rng_state(ckpt["rng"])
         start = ckpt["step"]
         print(f"{tag}: resuming at step {start} of {phase.steps}", file=sys.stderr, flush=True)
     log.truncate(tag, start)
@@ -319,7 +328,9 @@ def run_phase(nets, phase, train, val, config, device, run_dir, log, progress) -
                     "optimizer": optimizer.state_dict(),
                     "scheduler": scheduler.state_dict(),
                     "generator": generator.get_state(),
+                    "rng": rng_state(),
                 },
                 ckpt_path,
+                site="offline",
             )
     bar.close()

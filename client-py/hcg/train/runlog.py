@@ -8,6 +8,8 @@ import json
 import math
 from pathlib import Path
 
+from hcg.data.files import atomic_write, complete_lines
+
 
 class RunLog:
     def __init__(self, run_dir: str | Path, tensorboard: bool = True):
@@ -27,14 +29,14 @@ class RunLog:
         if not self.path.exists():
             return
         kept = []
-        for line in self.path.read_text().splitlines():
+        for line in complete_lines(self.path):  # a torn last line (a kill mid-append) goes
             if not line.strip():
                 continue
             record = json.loads(line)
             if record.get("phase") == phase and record.get("step", 0) > after_step:
                 continue
             kept.append(line)
-        self.path.write_text("".join(line + "\n" for line in kept))
+        atomic_write(self.path, "".join(line + "\n" for line in kept))
 
     def log(self, phase: str, step: int, **scalars: float) -> None:
         clean = {k: float(v) for k, v in scalars.items() if v is not None}
