@@ -164,6 +164,10 @@ class OnlineConfig:
     goal_reach_m: float = 0.0
     log_every: int = 200  # env steps
     checkpoint_every: int = 1000  # env steps
+    # Restart the actors (new scenes, episodes in flight dropped) at every checkpoint, as a
+    # resume from it does, so a run killed and resumed ends with the same tensors as one
+    # that was not; costs the dropped steps, up to envs x horizon per checkpoint.
+    exact_resume: bool = False
     threads: int = 1  # torch threads while the server simulates beside it (0: unchanged)
     # On a Ray cluster (`train online --ray`): acting actors, each with its own `envs` envs on
     # its node's server (0: one per hcg_slot), and vector steps per actor call (each call

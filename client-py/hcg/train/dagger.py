@@ -199,6 +199,7 @@ def dagger_round(
                     ends[ep["termination"]] = ends.get(ep["termination"], 0) + 1
                     bar.update(1)
                     bar.set_postfix(ends)
+                writer.flush()  # a wave is the unit a resume restarts from: stored whole
                 killpoints.reached("dagger")
         finally:
             writer.flush()

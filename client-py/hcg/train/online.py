@@ -9,7 +9,11 @@ leads to). Finished episodes go
 into the replay buffer; updates regress the twin critic on the mixed target
 0.5 (r + gamma max_z' Q_target(s', z')) + 0.5 gamma^(T-t) r_T, over steps the plan policy acted,
 and G on the episode's success, over steps at or after the switch. A checkpoint (critic, target,
-classifier, optimisers, replay, counters) is written every ``checkpoint_every`` env steps.
+classifier, optimisers, replay, counters, torch's random state) is written every
+``checkpoint_every`` env steps. A resume starts fresh actors on new scenes (the episodes in flight
+at the checkpoint are lost: their state lives in the server's envs and the agent); with
+``online.exact_resume`` an uninterrupted run restarts its actors at every checkpoint alike, so a
+killed and resumed run ends with the same tensors (docs/training.md#what-resumes-exactly).
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ from hcg.models.networks import (
 from hcg.models.observation import Observation
 from hcg.models.pointnet2 import Groups, pack_groups, unpack_groups
 from hcg.progress import progress_bar
-from hcg.runtime import torch_threads
+from hcg.runtime import rng_state, set_rng_state, torch_threads
 from hcg.train.replay import Replay, episode_targets, stored_cloud
 from hcg.train.runlog import RunLog
 
@@ -158,6 +162,11 @@ class OnlineLearning:
         self.rng = np.random.default_rng(config.seed + 11)
         self.ckpt_path = run_dir / "checkpoints" / "online.pt"
         self.env_steps, self.updates, self.episodes, self.credit = 0, 0, 0, 0.0
+        self.checkpointed = False  # set when ``advance`` wrote a checkpoint
+        self.resumed_recent: list = []
+        self.resumed_stats: dict[str, list[float]] = {}
+        # The sampler's noise in the critic's targets comes from torch's global generator.
+        torch.manual_seed(config.seed + 12)
         if self.ckpt_path.exists():
             ckpt = load_checkpoint(self.ckpt_path)
             nets = self.nets
@@ -171,6 +180,11 @@ class OnlineLearning:
             self.rng.bit_generator.state = ckpt["rng"]
             self.env_steps, self.updates = ckpt["env_steps"], ckpt["updates"]
             self.episodes = ckpt["episodes"]
+            self.credit = ckpt.get("credit", 0.0)
+            if "torch_rng" in ckpt:  # older checkpoints lack these (a resume not exact)
+                set_rng_state(ckpt["torch_rng"])
+                self.resumed_recent = [tuple(r) for r in ckpt["recent"]]
+                self.resumed_stats = ckpt["stats"]
             print(
                 f"{TAG}: resuming at env step {self.env_steps} of {o.env_steps}",
                 file=sys.stderr,
@@ -178,8 +192,8 @@ class OnlineLearning:
             )
         self.log = RunLog(run_dir)
         self.log.truncate(TAG, self.env_steps)
-        self.recent = deque(maxlen=50)
-        self.stats: dict[str, list[float]] = {}
+        self.recent = deque(self.resumed_recent, maxlen=50)
+        self.stats: dict[str, list[float]] = self.resumed_stats
         self.bar = progress_bar(
             progress, total=o.env_steps, initial=self.env_steps, desc=TAG, unit="step"
         )
@@ -253,9 +267,15 @@ class OnlineLearning:
                     "env_steps": env_steps,
                     "updates": self.updates,
                     "episodes": self.episodes,
+                    "credit": self.credit,
+                    "torch_rng": rng_state(),
+                    "recent": [list(r) for r in self.recent],
+                    "stats": self.stats,
                 },
                 self.ckpt_path,
+                site="online",
             )
+            self.checkpointed = True
 
     def close(self) -> None:
         self.bar.close()
@@ -349,26 +369,49 @@ def _train_online(address, run_dir, config: TrainConfig, device, progress) -> Ne
     if learning.complete:
         return learning.nets
     o = config.online
-    # Scenes continue where the last checkpoint stopped, so a resumed run meets new ones.
-    seed = config.seed + 1 + learning.env_steps
-    env = hcg.make_vec(address, o.envs, seed=seed, **config.scene_options(grouping=True))
-    acting = None
-    try:
+    env = acting = None
+
+    def start_actors() -> Acting:
+        """Fresh actors as a resume from the last checkpoint starts them: scenes continue
+        where it stopped (a resumed run meets new ones), the agent seeded by the episodes."""
+        nonlocal env
+        seed = config.seed + 1 + learning.env_steps
+        env = hcg.make_vec(address, o.envs, seed=seed, **config.scene_options(grouping=True))
         agent = exploring_agent(
             learning.nets, config, env.num_envs, device, config.seed + learning.episodes
         )
-        acting = Acting(env, agent, o.gamma, overlap=o.overlap)
+        return Acting(env, agent, o.gamma, overlap=o.overlap)
+
+    def restart_if_checkpointed() -> bool:
+        """With ``online.exact_resume``, after a checkpoint the actors start again as a resume
+        from it would (their episodes in flight dropped): the run goes on as a killed and
+        resumed one does, so the two end alike."""
+        nonlocal acting
+        wrote, learning.checkpointed = learning.checkpointed, False
+        if not (wrote and o.exact_resume) or learning.finished:
+            return False
+        acting.close()
+        env.close()
+        acting = start_actors()
+        return True
+
+    try:
+        acting = start_actors()
         if not o.overlap:
             while not learning.finished:
                 n, finished = acting.step()
                 for rows, success, collision in finished:
                     learning.add_episode(rows, success, collision)
                 learning.advance(n)
+                restart_if_checkpointed()
         else:
             # The updates a step earned run during the next step's simulation.
             earned = 0
             while learning.env_steps + earned < o.env_steps:
                 n, finished = acting.step(partial(learning.advance, earned) if earned else None)
+                if restart_if_checkpointed():
+                    earned = 0  # the step in flight is dropped with its actors
+                    continue
                 for rows, success, collision in finished:
                     learning.add_episode(rows, success, collision)
                 earned = n
@@ -377,7 +420,8 @@ def _train_online(address, run_dir, config: TrainConfig, device, progress) -> Ne
         learning.close()
         if acting is not None:
             acting.close()
-        env.close()
+        if env is not None:
+            env.close()
     return learning.save()
 
 

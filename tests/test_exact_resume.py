@@ -1,0 +1,161 @@
+"""Exact resume: a tiny story killed (SIGKILL, ``hcg.killpoints``) at seeded points of every
+stage, after the k-th checkpoint or unit and in the middle of a write, and restarted until it
+finishes, ends with the artefacts of an uninterrupted one: the same datasets (per scene
+seed, every array), the same networks (every tensor of ``models.pt`` equal, on CPU with the
+story's fixed thread counts), the same logged losses and the same evaluation episodes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from hcg.data import ExpertDataset
+
+TINY = [
+    "collect.clutter_scenes=4",
+    "collect.single_scenes=2",
+    "collect.envs=2",
+    "offline.policy_steps=20",
+    "offline.bc_steps=5",
+    "offline.single_steps=5",
+    "offline.log_every=5",
+    "offline.checkpoint_every=10",
+    "offline.val_fraction=0.25",
+    "dagger.rounds=1",
+    "dagger.episodes=2",
+    "dagger.single_rounds=0",
+    "dagger.envs=1",  # two waves: a kill between them leaves one stored
+    "dagger.finetune_steps=5",
+    "online.envs=2",
+    "online.env_steps=240",
+    "online.warmup_steps=40",
+    "online.updates_per_step=0.25",
+    "online.log_every=40",
+    "online.checkpoint_every=120",  # 60 steps per actor: each ends an episode (horizon 50)
+    "online.exact_resume=true",
+    "eval.obstacle_counts=[3]",
+    "eval.scenes_per_count=3",  # a row of 3 episodes on 2 envs: a resume must keep its batches
+    "eval.runs=1",
+    "eval.envs=2",
+    'eval.rows=["hcg"]',
+    "eval.household_rows=[]",
+    "eval.validation_scenes_per_count=1",
+    "eval.validation_runs=1",
+    "eval.household_scenes_per_count=1",
+    "eval.household_runs=1",
+    'eval.validation_rows=["hcg"]',
+    "eval.diversity_scenes=0",
+    "eval.video_episodes=0",
+]
+
+# Where the killed story dies, one kill per attempt, in the order the stages meet them (the
+# counts are per process: each attempt counts from 1 again).
+KILLS = [
+    "chunk:1",  # collect: the clutter chunk renamed into place, its index lines not written
+    "chunk:1:mid",  # collect again: the clutter chunk torn mid-write
+    "offline:1",  # the policy phase's first checkpoint (step 10 of 20)
+    "offline:2:mid",  # the single phase's checkpoint torn (the policy phase's last is #1)
+    "dagger:1",  # DAgger round 1's first wave stored, its second not played
+    "offline:1:mid",  # policy@r1's checkpoint torn
+    "online:1",  # the online checkpoint at env step 120 of 240
+    "eval:2",  # validation's episode and the first test one written, its row's others not
+    "eval:1:mid",  # that row played again whole; its second episode's line torn
+]
+
+
+def story(server, run: Path, kill: str | None, timeout: int = 300) -> int:
+    args = [sys.executable, "-m", "hcg", "story", server.address, "--out", str(run)]
+    args += ["--config", "cpu-small", "--device", "cpu", "--quiet"]
+    args += [x for s in TINY for x in ("--set", s)]
+    env = {k: v for k, v in os.environ.items() if k != "HCG_KILL_AT"}
+    if kill:
+        env["HCG_KILL_AT"] = kill
+    with open(run.parent / f"{run.name}.log", "a") as log:
+        log.write(f"--- HCG_KILL_AT={kill}\n")
+        log.flush()
+        done = subprocess.run(args, stdout=log, stderr=subprocess.STDOUT, env=env, timeout=timeout)
+    return done.returncode
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(server, tmp_path_factory):
+    run = tmp_path_factory.mktemp("resume") / "whole"
+    run.mkdir()
+    assert story(server, run, None) == 0, (run.parent / "whole.log").read_text()[-3000:]
+    return run
+
+
+def dataset_contents(root: Path) -> dict[int, dict]:
+    d = ExpertDataset(root)
+    return {int(e["scene_seed"]): e for e in d.episodes()}
+
+
+def assert_same_datasets(a: Path, b: Path) -> int:
+    ea, eb = dataset_contents(a), dataset_contents(b)
+    assert sorted(ea) == sorted(eb), (a, sorted(ea), sorted(eb))
+    for seed, x in ea.items():
+        y = eb[seed]
+        assert x.keys() == y.keys()
+        for k in x:
+            assert np.array_equal(np.asarray(x[k]), np.asarray(y[k])), (a.name, seed, k)
+    return len(ea)
+
+
+def episodes(run: Path, name: str) -> dict:
+    lines = (run / "eval" / name / "episodes.jsonl").read_text().splitlines()
+    out = {}
+    for line in lines:
+        ep = json.loads(line)
+        ep.pop("network_ms")  # a timing
+        key = (ep["mode"], ep["seed"])
+        assert key not in out, f"{name}: {key} twice"
+        out[key] = ep
+    return out
+
+
+def metrics(run: Path) -> list[dict]:
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    return sorted((json.loads(line) for line in lines), key=lambda r: (r["phase"], r["step"]))
+
+
+def test_a_story_killed_in_every_stage_ends_as_an_uninterrupted_one(server, uninterrupted):
+    run = uninterrupted.parent / "killed"
+    run.mkdir()
+    log = run.parent / "killed.log"
+    for kill in KILLS:
+        code = story(server, run, kill)
+        assert code == -signal.SIGKILL, f"{kill}: exited {code}, not killed\n" + log.read_text()[
+            -3000:
+        ]
+    assert story(server, run, None) == 0, log.read_text()[-3000:]
+    text = log.read_text()
+    assert "offline/policy: resuming at step 10 of 20" in text
+    assert "online: resuming at env step" in text
+
+    # Datasets: the same episodes per scene seed, every array equal.
+    for name in ("clutter", "single", "dagger_clutter_r1"):
+        assert assert_same_datasets(uninterrupted / "data" / name, run / "data" / name) > 0
+    # Networks: every tensor equal.
+    a = torch.load(uninterrupted / "models.pt", weights_only=True)
+    b = torch.load(run / "models.pt", weights_only=True)
+    assert a["trained"] == b["trained"]
+    assert a["state"].keys() == b["state"].keys()
+    differ = [k for k in a["state"] if not torch.equal(a["state"][k], b["state"][k])]
+    assert not differ, f"{len(differ)} of {len(a['state'])} tensors differ: {differ[:5]}"
+    # The logged losses and rates, step by step (each step once).
+    ma, mb = metrics(uninterrupted), metrics(run)
+    assert [(r["phase"], r["step"]) for r in ma] == [(r["phase"], r["step"]) for r in mb]
+    assert ma == mb
+    # Evaluation: the same episodes, each once.
+    for name in ("test", "validation", "household"):
+        ea, eb = episodes(uninterrupted, name), episodes(run, name)
+        assert ea == eb, name
+    assert len(episodes(run, "test")) == 3
