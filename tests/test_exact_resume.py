@@ -132,9 +132,9 @@ def test_a_story_killed_in_every_stage_ends_as_an_uninterrupted_one(server, unin
     log = run.parent / "killed.log"
     for kill in KILLS:
         code = story(server, run, kill)
-        assert code == -signal.SIGKILL, f"{kill}: exited {code}, not killed\n" + log.read_text()[
-            -3000:
-        ]
+        assert code == -signal.SIGKILL, (
+            f"{kill}: exited {code}, not killed\n" + log.read_text()[-3000:]
+        )
     assert story(server, run, None) == 0, log.read_text()[-3000:]
     text = log.read_text()
     assert "offline/policy: resuming at step 10 of 20" in text

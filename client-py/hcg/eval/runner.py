@@ -213,10 +213,9 @@ def run_rows(
 ) -> None:
     """Every row of ``rows`` in order on ``env``: the row's seeds with ``obstacles`` obstacles
     over the plan's runs that ``done`` (``(row, seed)`` pairs) lacks (a row with any left is
-played whole, its other episodes not handed on, so each episode meets the batch of an
-uninterrupted run), acted by
-    ``policy_for(row, env.num_envs, plan.seed + obstacles)``; ``on_episode`` sees each labelled
-    episode as it ends. ``groups``: as ``run_episodes``."""
+    played whole, its other episodes not handed on, so each episode meets the batch of an
+    uninterrupted run), acted by ``policy_for(row, env.num_envs, plan.seed + obstacles)``;
+    ``on_episode`` sees each labelled episode as it ends. ``groups``: as ``run_episodes``."""
     k = obstacles
     for row in rows:
         wanted = [(s, r) for r in range(plan.runs) for s in plan.seeds(k, r)]
