@@ -159,3 +159,40 @@ def test_a_story_killed_in_every_stage_ends_as_an_uninterrupted_one(server, unin
         ea, eb = episodes(uninterrupted, name), episodes(run, name)
         assert ea == eb, name
     assert len(episodes(run, "test")) == 3
+
+
+def test_online_without_exact_resume_restarts_its_actors_at_the_resume(server, uninterrupted):
+    """Without ``online.exact_resume`` (the default) a resume is bounded, not exact: the
+    episodes in flight at the checkpoint are lost and the actors start on new scenes, which
+    an uninterrupted run of that mode never does. Killed after its first checkpoint and
+    resumed, such a run ends exactly as the story's ``exact_resume`` run (which restarts its
+    actors at every checkpoint alike): the resume is a restart of the actors, nothing else."""
+    run = uninterrupted.parent / "online-default"
+    run.mkdir()
+    config = json.loads((uninterrupted / "config.json").read_text())
+    assert config["online"]["exact_resume"] is True
+    config["online"]["exact_resume"] = False
+    (run / "config.json").write_text(json.dumps(config))
+    # The story's networks before its online stage: the critic and classifier as initialised.
+    from hcg import config as cfg
+    from hcg.models.networks import seeded_networks
+
+    fresh = seeded_networks(cfg.load(uninterrupted / "config.json").model_config(), 0)
+    whole = torch.load(uninterrupted / "models.pt", weights_only=True)
+    state = dict(whole["state"])
+    for k, v in fresh.state_dict().items():
+        if k.split(".")[0] in ("critic", "critic_target", "classifier"):
+            state[k] = v
+    trained = {k: v for k, v in whole["trained"].items() if k not in ("critic", "classifier")}
+    torch.save({"state": state, "trained": trained}, run / "models.pt")
+    args = [sys.executable, "-m", "hcg", "train", "online", server.address, "--run", str(run)]
+    args.append("--quiet")
+    env = {k: v for k, v in os.environ.items() if k != "HCG_KILL_AT"}
+    killed = subprocess.run(args, env={**env, "HCG_KILL_AT": "online:1"}, capture_output=True)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    resumed = subprocess.run(args, env=env, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "online: resuming at env step 120 of 240" in resumed.stderr
+    mine = torch.load(run / "models.pt", weights_only=True)["state"]
+    differ = [k for k in mine if not torch.equal(mine[k], whole["state"][k])]
+    assert not differ, f"{len(differ)} tensors differ: {differ[:5]}"
