@@ -24,6 +24,7 @@ from hcg.agent.agent import agent_rows
 from hcg.agent.modes import row_name
 from hcg.client.connection import Client
 from hcg.config import TrainConfig
+from hcg.data.files import complete_lines, drop_torn_line
 from hcg.eval import protocol
 from hcg.eval.policy import PolicyFactory
 from hcg.eval.provenance import provenance
@@ -204,9 +205,10 @@ def log_provenance(out: Path, facts: dict, sets: list[str], played: dict[str, in
     ``OUT/provenance.jsonl``; returns every call's (a folder's rows may come from several
     calls, each with its own code and machine)."""
     path = out / "provenance.jsonl"
+    drop_torn_line(path)  # a kill mid-append
     with open(path, "a") as f:
         f.write(json.dumps({"sets": sets, "played": played, **facts}) + "\n")
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [json.loads(line) for line in complete_lines(path) if line.strip()]
 
 
 def server_facts(address: str | None):
