@@ -14,12 +14,10 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import time
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from hcg import seeds
@@ -28,6 +26,7 @@ from hcg.config import TrainConfig
 from hcg.data.collect import collect
 from hcg.data.files import atomic_write
 from hcg.eval.evaluate import evaluate
+from hcg.runtime import rng_state, set_rng_state
 from hcg.stagelog import resume_note, stage_ended, stage_started
 from hcg.train.dagger import train_with_dagger
 from hcg.train.online import train_online
@@ -36,21 +35,6 @@ from hcg.train.online import train_online
 RECONNECT_S = 120.0
 # Times a stage is run again after the server restarted under it.
 RESTARTS = 3
-
-
-def global_rng_state() -> tuple:
-    """The process-wide random states (Python's, numpy's, torch's CPU and CUDA ones)."""
-    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
-    return random.getstate(), np.random.get_state(), torch.get_rng_state(), cuda
-
-
-def set_global_rng_state(state: tuple) -> None:
-    py, np_state, cpu, cuda = state
-    random.setstate(py)
-    np.random.set_state(np_state)
-    torch.set_rng_state(cpu)
-    if cuda is not None:
-        torch.cuda.set_rng_state_all(cuda)
 
 
 def run_story(
@@ -99,12 +83,12 @@ def _run_story(
         """Runs one stage, logging its start (what it resumes from) and end (its seconds)."""
         print(stage_started(name, resume_note(run, name, wanted)), flush=True)
         started = time.perf_counter()
-        rng = global_rng_state()
+        rng = rng_state()
         for attempt in range(restarts + 1):
             try:
                 if attempt:
                     # As the first try began: the work it lost drew from these too.
-                    set_global_rng_state(rng)
+                    set_rng_state(rng)
                 fn()
                 break
             except ServerRestarted as e:
