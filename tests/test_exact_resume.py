@@ -196,3 +196,67 @@ def test_online_without_exact_resume_restarts_its_actors_at_the_resume(server, u
     mine = torch.load(run / "models.pt", weights_only=True)["state"]
     differ = [k for k in mine if not torch.equal(mine[k], whole["state"][k])]
     assert not differ, f"{len(differ)} tensors differ: {differ[:5]}"
+
+
+NOISY_POLICY = '''
+import numpy as np
+
+
+class Noisy:
+    """Descends toward the target with noise drawn per call for the whole batch: an env's
+    actions depend on which envs share its batch, as a sampling policy's do."""
+
+    name = "noisy"
+
+    def __init__(self, num_envs, seed):
+        self.num_envs, self.rng = num_envs, np.random.default_rng(seed)
+
+    def act(self, obs):
+        points = obs["points"]
+        actions = np.zeros((self.num_envs, 6), np.float32)
+        noise = self.rng.normal(0, 0.03, (self.num_envs, 3))
+        for i in range(self.num_envs):
+            target = points[i][points[i][:, 3] < 0.5, :3]
+            if len(target):
+                goal = target.mean(axis=0) - np.array([0, 0, 0.1]) + noise[i]
+                actions[i, :3] = np.clip(goal, -0.05, 0.05)
+        return actions
+
+
+def make(num_envs, observation_space, action_space, seed=0):
+    return Noisy(num_envs, seed)
+'''
+
+
+def test_a_resumed_evaluation_plays_its_rows_in_the_uninterrupted_batches(server, tmp_path):
+    """A policy whose actions depend on its batch (noise drawn for all envs at once), 6 scenes
+    on 3 envs, killed after its second episode and resumed: the same 6 episodes. (Playing
+    the 4 seeds left in a new batch, as before, changed 4 of them.)"""
+    policy = tmp_path / "noisy.py"
+    policy.write_text(NOISY_POLICY)
+    sizes = ["eval.obstacle_counts=[3]", "eval.scenes_per_count=6", "eval.runs=1", "eval.envs=3"]
+    env = {k: v for k, v in os.environ.items() if k != "HCG_KILL_AT"}
+
+    def scored(out: Path, kill: str | None) -> int:
+        args = [sys.executable, "-m", "hcg", "eval-policy", server.address, "--policy"]
+        args += [f"{policy}:make", "--out", str(out), "--sets", "test", "--quiet"]
+        args += [x for s in sizes for x in ("--set", s)]
+        done = subprocess.run(
+            args, env={**env, **({"HCG_KILL_AT": kill} if kill else {})}, capture_output=True
+        )
+        return done.returncode
+
+    assert scored(tmp_path / "whole", None) == 0
+    assert scored(tmp_path / "killed", "eval:2") == -signal.SIGKILL
+    assert len((tmp_path / "killed" / "test" / "episodes.jsonl").read_text().splitlines()) == 2
+    assert scored(tmp_path / "killed", None) == 0
+
+    def played(out: Path) -> dict:
+        lines = (out / "test" / "episodes.jsonl").read_text().splitlines()
+        eps = [json.loads(line) for line in lines]
+        for ep in eps:
+            ep.pop("network_ms")
+        assert len({ep["seed"] for ep in eps}) == len(eps) == 6
+        return {ep["seed"]: ep for ep in eps}
+
+    assert played(tmp_path / "whole") == played(tmp_path / "killed")
