@@ -13,7 +13,7 @@ status=0
 BUF="${HCG_BUF_DIR:-$ROOT/.deps/buf}/node_modules/.bin/buf"
 # The quick checks first: a finding fails the run but does not stop the tests.
 "$BUF" lint || status=1
-"$BUF" breaking --against releases/proto/v0.4.0 || status=1
+"$BUF" breaking --against releases/proto/v0.5.0 || status=1
 cargo fmt --all --check || status=1
 cargo clippy --workspace --all-targets --locked --quiet -- -D warnings || status=1
 .venv/bin/ruff check --quiet client-py tests benchmarks scripts experiments examples || status=1

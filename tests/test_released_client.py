@@ -1,5 +1,5 @@
 """Today's released client against this server: Python stubs generated from the last released
-contract (releases/proto/v0.3.0, with the grpcio-tools the package builds its own stubs with)
+contract (releases/proto/v0.4.0, with the grpcio-tools the package builds its own stubs with)
 drive the server through GetServerInfo, CreatePool, Reset, Step, Plan and ClosePool, in a
 process that never imports this checkout's ``hcg``. The fields added since (the joint ranges
 and control period of GetServerInfo, ...) reach it as unknown fields and change nothing: its
@@ -19,7 +19,7 @@ import numpy as np
 import hcg
 
 ROOT = Path(__file__).resolve().parents[1]
-RELEASE = ROOT / "releases" / "proto" / "v0.3.0"
+RELEASE = ROOT / "releases" / "proto" / "v0.4.0"
 OPTIONS = {"num_points": 128, "max_obstacles": 2}
 SEED, SCENES = 7, [3, 4]
 ACTION = [0.0, 0.0, 0.02, 0.0, 0.0, 0.05]
@@ -120,9 +120,10 @@ def test_the_released_client_drives_this_server(server, tmp_path):
         assert old["server_version"] == info.server_version
         assert old["capabilities"] == list(info.capabilities)
         assert old["horizon"] == info.default_options.horizon
-        # The fields the release lacks reach the old client as unknown fields, ignored.
-        assert len(info.joint_lower) == 9 and info.control_period_s > 0
-        assert {19, 20, 21} <= set(old["unknown_fields"]), old["unknown_fields"]
+        # The fields the release lacks (sessions_open, max_sessions since 0.5.0) reach the old
+        # client as unknown fields, ignored.
+        assert info.max_sessions > 0
+        assert {23, 24} <= set(old["unknown_fields"]), old["unknown_fields"]
         assert old["num_points"] == OPTIONS["num_points"]
         assert old["remaining_shape"] == [len(SCENES)]  # the wire keeps (B,)
         # The same pool and actions through this checkout's client: the same bytes.

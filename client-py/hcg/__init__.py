@@ -18,7 +18,7 @@ os.environ.setdefault("GRPC_ENABLE_FORK_SUPPORT", "false")
 from hcg.client import Batch, Client, HcgError, ServerRestarted
 from hcg.envs import ENV_ID, HcgEnv, HcgVectorEnv, make_vec
 
-__version__ = "0.4.0"
+__version__ = "0.5.0"
 __all__ = [
     "ENV_ID",
     "Batch",

@@ -16,8 +16,8 @@ use super::super::options::Limits;
 use super::super::proto::{self, simulator_service_server::SimulatorService as _};
 use super::super::registry::{Registry, Usage};
 use super::super::runner::PoolRunner;
-use super::super::simulator::SimulatorService;
 use super::super::session::{Owner, SessionLimits, Sessions};
+use super::super::simulator::SimulatorService;
 use super::super::teardown::LivePools;
 
 /// The limits of the fuzzed server: room for the fixture's pools and a few more small ones.
