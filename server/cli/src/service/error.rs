@@ -9,6 +9,18 @@ use hcg_core::{AsyncError, CoreError};
 use tonic::{Code, Status};
 use tonic_types::{ErrorDetails, StatusExt};
 
+/// Characters of an id that logs show ("pool-" and 8 hex digits, or a session's "sess-" and
+/// 8): enough to follow a pool or a session through the log, far too few to use it.
+const LOG_ID_CHARS: usize = 13;
+
+/// The start of a pool id or session secret (or of what a client sent as one), for logs.
+pub fn log_prefix(id: &str) -> &str {
+    match id.char_indices().nth(LOG_ID_CHARS) {
+        Some((cut, _)) => &id[..cut],
+        None => id,
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
     #[error("{field}: {reason}")]

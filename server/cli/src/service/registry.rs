@@ -12,7 +12,7 @@ use hcg_core::expert::planner::ExpertCache;
 
 use super::budget::mb;
 use super::connection::{ConnectionId, Hold};
-use super::error::ServiceError;
+use super::error::{ServiceError, log_prefix};
 use super::options::Limits;
 use super::proto::ImageKind;
 use super::session::{Caller, Owner, SessionId};
@@ -20,17 +20,6 @@ use super::teardown::LivePool;
 
 /// Random bytes in a pool id: ids cannot be guessed from other ids.
 const ID_RANDOM_BYTES: usize = 16;
-/// Characters of an id that logs show ("pool-" and 8 hex digits): enough to follow a pool
-/// through the log, far too few to use it.
-const LOG_ID_CHARS: usize = 13;
-
-/// The start of a pool id (or of what a client sent as one), for logs.
-pub fn log_prefix(id: &str) -> &str {
-    match id.char_indices().nth(LOG_ID_CHARS) {
-        Some((cut, _)) => &id[..cut],
-        None => id,
-    }
-}
 
 /// A new pool id: "pool-" and 32 hex digits from the OS's random source.
 fn new_pool_id() -> Result<String, ServiceError> {

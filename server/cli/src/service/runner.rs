@@ -10,10 +10,10 @@ use std::time::Instant;
 use hcg_core::{AsyncPool, EnvPool, PoolConfig};
 
 use super::connection::ConnectionInfo;
-use super::error::{PanicSite, ServiceError};
+use super::error::{PanicSite, ServiceError, log_prefix};
 use super::jobs::on_rayon;
 use super::proto;
-use super::registry::{PoolEntry, Registry, log_prefix};
+use super::registry::{PoolEntry, Registry};
 use super::session::SessionId;
 use super::teardown::{LivePool, LivePools};
 

@@ -14,8 +14,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use super::connection::{Activity, ConnectionId, ConnectionInfo, Hold};
-use super::error::{ServiceError, echo};
-use super::registry::log_prefix;
+use super::error::{ServiceError, echo, log_prefix};
 
 /// The call metadata that names a session.
 pub const SESSION_HEADER: &str = "x-hcg-session";

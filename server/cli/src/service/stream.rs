@@ -9,9 +9,8 @@ use tokio_stream::StreamExt;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Status, Streaming};
 
-use super::error::{ServiceError, echo};
+use super::error::{ServiceError, echo, log_prefix};
 use super::proto;
-use super::registry::log_prefix;
 
 /// Answers each request of `inbound` with `step` (the Step handler's own work), in order.
 pub fn step_stream<F, Fut>(
