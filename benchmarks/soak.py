@@ -10,8 +10,10 @@ new one started. The server is started here on a free loopback port with `--thre
 
 It prints one row per sample (calls per second, errors, the server's RSS and thread count,
 pools and envs the server holds) and a verdict: PASS when no call failed that was not injected
-(a killed client's calls are not counted), the RSS after warm-up stayed within 10% of its value
-at the end of warm-up, and after every client stopped the server held no pool and no more
+(a killed client's calls are not counted), the RSS after warm-up stayed flat (fitted on the envs
+alive at each sample and the time, since a pool's memory comes and goes with it: what grows
+with time at equal load, projected over the run, within 10% of the idle RSS), and after every
+client stopped the server held no pool and no more
 threads than it ran during warm-up (connections are torn down and their pools freed). Warm-up
 is `--warmup` of the run: make it longer than a client's start and first pools on a slow host.
 
@@ -88,6 +90,20 @@ def run_op(client: hcg.Client, op: str, rng: random.Random) -> None:
             client.probe_grasp(pool)
     finally:
         client.close_pool(pool)
+
+
+def rss_trend(rows: list) -> tuple[float, float, float]:
+    """Least squares of the samples' RSS (kB) on the envs alive and the time: RSS = idle +
+    per_env * envs + drift * minutes. A pool's memory comes and goes with it, so a leak is
+    what grows with time at equal load: (idle, per_env, drift per minute)."""
+    if len(rows) < 3:
+        return (float(rows[0][3]) if rows else 0.0), 0.0, 0.0
+    t = np.array([r[0] / 60.0 for r in rows])
+    envs = np.array([float(r[6]) for r in rows])
+    rss = np.array([float(r[3]) for r in rows])
+    design = np.c_[np.ones(len(rows)), envs, t - t[0]]
+    (idle, per_env, drift), *_ = np.linalg.lstsq(design, rss, rcond=None)
+    return float(idle), float(per_env), float(drift)
 
 
 def rss_kb(pid: int) -> tuple[int, int]:
@@ -205,19 +221,21 @@ def main() -> None:
         print(f"| {t:.0f} | {rate:.1f} | {err} | {rss / 1024:.0f} | {threads} | {pools} | {envs} |")
     print("\ncalls by kind: " + ", ".join(f"{k} {v}" for k, v in sorted(calls.items())))
     print(f"clients killed: {len(killed)}; their calls not counted: {killed_calls}")
-    warm = [r for r in rows if r[0] >= warmup_s]
-    base = warm[0][3] if warm else rss0
-    peak = max((r[3] for r in warm), default=base)
-    flat = peak <= 1.1 * base
+    base, per_env, drift = rss_trend([r for r in rows if r[0] >= warmup_s])
+    minutes_after = args.minutes * (1.0 - args.warmup)
+    flat = drift * minutes_after <= 0.1 * base
     clean = not errors
     freed = after.pools_open == 0 and after.envs_in_use == 0 and threads_end <= warm_threads
     print(
-        f"RSS: {rss0 / 1024:.0f} MB before, {base / 1024:.0f} MB after warm-up, peak "
-        f"{peak / 1024:.0f} MB after it ({'flat' if flat else 'GREW'} within 10%)"
+        f"RSS: {rss0 / 1024:.0f} MB idle before; after warm-up {base / 1024:.0f} MB + "
+        f"{per_env / 1024:.1f} MB per live env, drift {drift / 1024:+.2f} MB/min: "
+        f"{drift * minutes_after / 1024:+.1f} MB over the {minutes_after:.0f} min after warm-up "
+        f"({'flat' if flat else 'GREW'}: within 10% of the idle {base / 1024:.0f} MB is flat)"
     )
     print(
         f"after the soak: {after.pools_open} pools, {after.envs_in_use} envs, threads "
-        f"{threads_end} (before: {threads0}), RSS {rss_end / 1024:.0f} MB"
+        f"{threads_end} (idle before: {threads0}, most during warm-up: {warm_threads}), RSS "
+        f"{rss_end / 1024:.0f} MB"
     )
     for why, n in errors.most_common(10):
         print(f"error x{n}: {why}")
