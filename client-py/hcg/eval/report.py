@@ -13,7 +13,7 @@ from pathlib import Path
 
 from hcg import killpoints
 from hcg.agent.modes import MODES, row_name
-from hcg.data.files import atomic_write
+from hcg.data.files import atomic_write, complete_lines, drop_torn_line
 from hcg.eval.plots import eval_bars
 
 
@@ -24,7 +24,7 @@ def read_episodes(path: Path) -> dict[tuple[str, int], dict]:
     done = {}
     if not path.exists():
         return done
-    for i, line in enumerate(complete_lines(path.read_bytes()), 1):
+    for i, line in enumerate(complete_lines(path), 1):
         if not line.strip():
             continue
         try:
@@ -33,23 +33,6 @@ def read_episodes(path: Path) -> dict[tuple[str, int], dict]:
         except (ValueError, KeyError, TypeError) as e:
             raise ValueError(f"{path}, line {i}, is not an episode ({e}): {line[:80]!r}") from None
     return done
-
-
-def complete_lines(data: bytes) -> list[str]:
-    """The lines of ``data`` that end in a newline (a torn last line is not one)."""
-    end = data.rfind(b"\n") + 1
-    return data[:end].decode().splitlines()
-
-
-def drop_torn_line(path: Path) -> None:
-    """Cuts a last line without its newline off ``path``, so appending starts a fresh line."""
-    if not path.exists():
-        return
-    data = path.read_bytes()
-    end = data.rfind(b"\n") + 1
-    if end < len(data):
-        with open(path, "r+b") as f:
-            f.truncate(end)
 
 
 class EpisodeLogs:

@@ -460,12 +460,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
         let caller = self.caller(&req)?;
         let req = req.into_inner();
         let entry = self.registry.get(&req.pool_id, caller.owner())?;
-        // Ids past the pool's size are refused by `env_ids`; here they only bound the count.
-        let envs = if req.env_ids.is_empty() {
-            entry.num_envs
-        } else {
-            req.env_ids.len().min(entry.num_envs)
-        };
+        let envs = envs_named(&req.env_ids, entry.num_envs);
         let demand = Demand::SaveState {
             envs,
             state_bytes: entry.state_bytes,
@@ -519,12 +514,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
         let caller = self.caller(&req)?;
         let req = req.into_inner();
         let entry = self.registry.get(&req.pool_id, caller.owner())?;
-        // Ids past the pool's size are refused by `env_ids`; here they only bound the count.
-        let envs = if req.env_ids.is_empty() {
-            entry.num_envs
-        } else {
-            req.env_ids.len().min(entry.num_envs)
-        };
+        let envs = envs_named(&req.env_ids, entry.num_envs);
         let _in_flight = admit(&self.registry, Demand::ProbeGrasp { envs })?;
         let reply = self
             .runner
@@ -557,12 +547,7 @@ impl SimulatorRpc for Arc<SimulatorService> {
             kinds.push(proto::ImageKind::Rgb);
         }
         let entry = self.registry.get(&req.pool_id, caller.owner())?;
-        // Ids past the pool's size are refused by `env_ids`; here they only bound the count.
-        let envs = if req.env_ids.is_empty() {
-            entry.num_envs
-        } else {
-            req.env_ids.len().min(entry.num_envs)
-        };
+        let envs = envs_named(&req.env_ids, entry.num_envs);
         let demand = Demand::Render {
             envs,
             image_size: entry.image_size,
@@ -633,5 +618,16 @@ impl SimulatorRpc for Arc<SimulatorService> {
         Ok(Response::new(proto::CloseSessionResponse {
             pools_closed: pools as u32,
         }))
+    }
+}
+
+/// How many envs a request's `env_ids` name in a pool of `num_envs` (empty: all), for its
+/// admission; ids past the pool's size are refused later by `env_ids`, here they only bound
+/// the count.
+fn envs_named(env_ids: &[u32], num_envs: usize) -> usize {
+    if env_ids.is_empty() {
+        num_envs
+    } else {
+        env_ids.len().min(num_envs)
     }
 }
