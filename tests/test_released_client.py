@@ -120,10 +120,10 @@ def test_the_released_client_drives_this_server(server, tmp_path):
         assert old["server_version"] == info.server_version
         assert old["capabilities"] == list(info.capabilities)
         assert old["horizon"] == info.default_options.horizon
-        # The fields the release lacks (sessions_open, max_sessions since 0.5.0) reach the old
-        # client as unknown fields, ignored.
+        # The fields the release lacks reach the old client as unknown fields, ignored:
+        # max_sessions (24, since 0.5.0; sessions_open, 23, is 0 here and so not sent).
         assert info.max_sessions > 0
-        assert {23, 24} <= set(old["unknown_fields"]), old["unknown_fields"]
+        assert 24 in old["unknown_fields"], old["unknown_fields"]
         assert old["num_points"] == OPTIONS["num_points"]
         assert old["remaining_shape"] == [len(SCENES)]  # the wire keeps (B,)
         # The same pool and actions through this checkout's client: the same bytes.
