@@ -16,44 +16,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from test_progress_logs import TINY_STORY
 
 from hcg.data import ExpertDataset
 
+# test_progress_logs's tiny story, with more online steps and eval scenes for the kills to land in.
 TINY = [
-    "collect.clutter_scenes=4",
-    "collect.single_scenes=2",
-    "collect.envs=2",
-    "offline.policy_steps=20",
-    "offline.bc_steps=5",
-    "offline.single_steps=5",
-    "offline.log_every=5",
-    "offline.checkpoint_every=10",
-    "offline.val_fraction=0.25",
-    "dagger.rounds=1",
-    "dagger.episodes=2",
-    "dagger.single_rounds=0",
+    *TINY_STORY,
     "dagger.envs=1",  # two waves: a kill between them leaves one stored
-    "dagger.finetune_steps=5",
-    "online.envs=2",
     "online.env_steps=240",
     "online.warmup_steps=40",
-    "online.updates_per_step=0.25",
     "online.log_every=40",
     "online.checkpoint_every=120",  # 60 steps per actor: each ends an episode (horizon 50)
     "online.exact_resume=true",
-    "eval.obstacle_counts=[3]",
     "eval.scenes_per_count=3",  # a row of 3 episodes on 2 envs: a resume must keep its batches
-    "eval.runs=1",
-    "eval.envs=2",
-    'eval.rows=["hcg"]',
-    "eval.household_rows=[]",
-    "eval.validation_scenes_per_count=1",
-    "eval.validation_runs=1",
-    "eval.household_scenes_per_count=1",
-    "eval.household_runs=1",
-    'eval.validation_rows=["hcg"]',
-    "eval.diversity_scenes=0",
-    "eval.video_episodes=0",
 ]
 
 # Where the killed story dies, one kill per attempt, in the order the stages meet them (the
