@@ -18,6 +18,7 @@ import platform
 import time
 
 import numpy as np
+from env_state import median_s  # the one timing helper of the branching benchmarks
 
 import hcg
 from hcg import launcher
@@ -34,15 +35,6 @@ def rollouts(client: hcg.Client, scenes: int, envs: int, probe: bool) -> tuple[f
         )
     )
     return time.perf_counter() - started, eps
-
-
-def median_call_s(call, repeats: int) -> float:
-    walls = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        call()
-        walls.append(time.perf_counter() - t)
-    return float(np.median(walls))
 
 
 def main() -> None:
@@ -65,13 +57,13 @@ def main() -> None:
             pool = client.create_pool(args.envs, seed=1, **OPTIONS).pool_id
             client.reset(pool)
             still = np.zeros((args.envs, 6), np.float32)
-            step_s = median_call_s(lambda: client.step(pool, still), args.repeats)
-            probe_s = median_call_s(lambda: client.probe_grasp(pool), args.repeats)
+            step_s = median_s(lambda: client.step(pool, still), args.repeats)
+            probe_s = median_s(lambda: client.probe_grasp(pool), args.repeats)
             # The same pool with the hands moved onto the targets: probes that simulate.
             for _ in range(12):
                 client.step(pool, np.tile([0, 0, 0.04, 0, 0, 0], (args.envs, 1)).astype(np.float32))
             tried = client.probe_grasp(pool)["tried"]
-            near_s = median_call_s(lambda: client.probe_grasp(pool), args.repeats)
+            near_s = median_s(lambda: client.probe_grasp(pool), args.repeats)
     print(f"host: {platform.node()}, {os.cpu_count()} CPUs; server threads {args.threads}")
     print(f"\n{args.scenes} expert rollouts, {args.envs} envs, {steps} steps\n")
     print("| rollouts | wall s | s per step |")
