@@ -9,7 +9,9 @@ store must be one where the expert found no plan; every stored step is compared.
 from __future__ import annotations
 
 import json
+import shutil
 from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,9 +21,11 @@ from scipy.spatial.transform import Rotation
 import hcg  # noqa: E402
 from hcg import config as cfg  # noqa: E402
 from hcg.data import ExpertDataset  # noqa: E402
+from hcg.data.collect import collect  # noqa: E402
 from hcg.envs.vector import HcgVectorEnv  # noqa: E402
 from hcg.models.networks import save_networks, seeded_networks  # noqa: E402
-from hcg.train.dagger import acting_modes, dagger_round  # noqa: E402
+from hcg.train import dagger  # noqa: E402
+from hcg.train.dagger import acting_modes, dagger_round, round_seeds  # noqa: E402
 
 
 @pytest.fixture
@@ -31,6 +35,7 @@ def tiny_run(tmp_path):
         [
             "dagger.episodes=3",
             "dagger.single_episodes=2",
+            "dagger.bc_episodes=3",
             "dagger.envs=2",
             "collect.obstacles=[3,4]",
             # The server's own approach corridor (the preset widens it; the test below does).
@@ -43,7 +48,8 @@ def tiny_run(tmp_path):
     run = tmp_path / "run"
     run.mkdir()
     config.save(run / "config.json")
-    save_networks(seeded_networks(config.model_config(), 0), run / "models.pt", {"policy": True})
+    trained = {"policy": True}
+    save_networks(seeded_networks(config.model_config(), 0), run / "models.pt", trained)
     return run, config
 
 
@@ -275,3 +281,169 @@ def test_a_probed_round_labels_each_state_with_what_closing_there_does(
     finally:
         env.close()
     assert compared >= 3
+
+
+def test_bc_rounds_act_with_bc_on_scenes_of_their_own(server, tiny_run, monkeypatch):
+    """BC's own round: BC acts (the ``bc`` mode, in meta.json and every episode's index line)
+    on seeds of BC's range, which no other kind's round plays, and the server's expert labels
+    its states exactly as in the policy's rounds; a rerun plays no stored seed again."""
+    run, config = tiny_run
+    with recorded(monkeypatch) as executed:
+        out = dagger_round(server.address, run, config, torch.device("cpu"), "bc", 1, False)
+    assert out == run / "data" / "dagger_bc_r1"
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["source"] == "dagger"
+    assert {k: meta["rollout"][k] for k in ("kind", "round", "acting", "sampled_fraction")} == {
+        "kind": "bc",
+        "round": 1,
+        "acting": "bc",
+        "sampled_fraction": 0.0,
+    }
+    assert meta["requested_seeds"] == {"first": 2_125_000, "count": 3}
+    assert meta["options"]["min_obstacles"] == 3  # cluttered scenes, as the policy's rounds
+    index = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert {e["scene_seed"]: e["acting"] for e in index} == {
+        2_125_000: "bc",
+        2_125_001: "bc",
+        2_125_002: "bc",
+    }
+    others = {
+        s
+        for kind in ("clutter", "single")
+        for r in (1, 2, 3, 4)
+        for s in round_seeds(config, kind, r)
+    }
+    assert not others & {e["scene_seed"] for e in index}
+    data = ExpertDataset(out)
+    assert compare_round(server.address, config, "bc", data, executed) >= 3
+    # A rerun finds every seed stored: no episode is played (no env reset), nothing added.
+    lines = (out / "episodes.jsonl").read_text()
+    with recorded(monkeypatch) as again:
+        dagger_round(server.address, run, config, torch.device("cpu"), "bc", 1, False)
+    assert again == {} and (out / "episodes.jsonl").read_text() == lines
+
+
+def test_bc_trains_on_the_expert_data_and_its_own_rounds_only(server, tmp_path, monkeypatch):
+    """``train_with_dagger``: each phase's clutter data, as passed to the real offline training.
+    BC's first phase has the expert data alone, each BC fine-tune the expert data and BC's own
+    rounds so far; no BC phase sees the policy's rounds, no policy phase BC's; all of BC's
+    training is timed as the "train bc" stage. With ``dagger.bc_rounds = 0`` BC trains on the
+    expert data alone."""
+    config = cfg.load(
+        "cpu-small",
+        [
+            "offline.policy_steps=2",
+            "offline.bc_steps=2",
+            "offline.single_steps=2",
+            "offline.val_fraction=0.5",
+            "dagger.rounds=1",
+            "dagger.episodes=1",
+            "dagger.single_rounds=0",
+            "dagger.bc_rounds=2",
+            "dagger.bc_episodes=1",
+            "dagger.envs=1",
+            "dagger.finetune_steps=2",
+            "dagger.bc_finetune_steps=2",
+            "collect.obstacles=[3,3]",
+        ],
+    )
+    data = tmp_path / "data"
+    for kind, single in (("clutter", False), ("single", True)):
+        collect(
+            server.address,
+            data / kind,
+            scenes=2,
+            seed=0 if kind == "clutter" else 1_000_000,
+            options=config.scene_options(single=single),
+            rollout={"perturb_probability": 0.0, "noise_seed": 0},
+            envs=2,
+            progress=False,
+        )
+    calls: list[tuple[str, tuple[str, ...], list[str]]] = []
+    real = dagger.train_offline
+    current = {"stage": None}
+
+    def train_offline(run_dir, config, clutter, single, device, progress, phases):
+        roots = [Path(r).name for r in clutter]
+        calls.append((current["stage"], tuple(phases), roots))
+        return real(run_dir, config, clutter, single, device, progress, phases)
+
+    def stage(name, fn):
+        current["stage"] = name
+        return fn()
+
+    monkeypatch.setattr(dagger, "train_offline", train_offline)
+
+    def train(run, config):
+        run.mkdir()
+        config.save(run / "config.json")
+        dagger.train_with_dagger(
+            server.address,
+            run,
+            config,
+            data / "clutter",
+            data / "single",
+            torch.device("cpu"),
+            False,
+            stage,
+        )
+
+    train(tmp_path / "run", config)
+    assert calls == [
+        ("train offline", ("policy", "single"), ["clutter"]),
+        ("dagger", ("policy@r1",), ["clutter", "dagger_clutter_r1"]),
+        ("train bc", ("bc",), ["clutter"]),
+        ("train bc", ("bc@r1",), ["clutter", "dagger_bc_r1"]),
+        ("train bc", ("bc@r2",), ["clutter", "dagger_bc_r1", "dagger_bc_r2"]),
+    ]
+    for r in (1, 2):
+        meta = json.loads((tmp_path / "run" / "data" / f"dagger_bc_r{r}" / "meta.json").read_text())
+        assert meta["rollout"]["acting"] == "bc"
+        # BC's round r acted with the BC of the phase before it.
+        assert ("bc" if r == 1 else "bc@r1") in meta["policy"]["phases_trained"]
+    trained = torch.load(tmp_path / "run" / "models.pt", weights_only=True)["trained"]
+    assert {p for p, done in trained.items() if done and p.startswith("bc")} == {
+        "bc",
+        "bc@r1",
+        "bc@r2",
+    }
+    # A rerun of the finished run trains and plays nothing.
+    models = (tmp_path / "run" / "models.pt").read_bytes()
+    lines = (tmp_path / "run" / "data" / "dagger_bc_r2" / "episodes.jsonl").read_text()
+    dagger.train_with_dagger(
+        server.address,
+        tmp_path / "run",
+        config,
+        data / "clutter",
+        data / "single",
+        torch.device("cpu"),
+        False,
+        stage,
+    )
+    assert (tmp_path / "run" / "models.pt").read_bytes() == models
+    assert (tmp_path / "run" / "data" / "dagger_bc_r2" / "episodes.jsonl").read_text() == lines
+    assert not (tmp_path / "run" / "data" / "dagger_bc_r3").exists()
+    # bc_rounds = 0: BC on the expert data alone, no BC round played (the finished run with
+    # its BC phases and rounds taken out: the rest is stored and not done again).
+    zero = tmp_path / "zero"
+    shutil.copytree(tmp_path / "run", zero)
+    for path in [*zero.glob("data/dagger_bc_*"), *zero.glob("checkpoints/offline_bc*")]:
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    saved = torch.load(zero / "models.pt", weights_only=True)
+    saved["trained"] = {p: v for p, v in saved["trained"].items() if not p.startswith("bc")}
+    torch.save(saved, zero / "models.pt")
+    config.dagger.bc_rounds = 0
+    config.save(zero / "config.json")
+    calls.clear()
+    dagger.train_with_dagger(
+        server.address,
+        zero,
+        config,
+        data / "clutter",
+        data / "single",
+        torch.device("cpu"),
+        False,
+        stage,
+    )
+    assert [c for c in calls if c[0] == "train bc"] == [("train bc", ("bc",), ["clutter"])]
+    assert not list((zero / "data").glob("dagger_bc_*"))

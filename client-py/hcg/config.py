@@ -93,15 +93,22 @@ class DaggerConfig:
     every ``online.replan_every`` steps), or on ``sampled_fraction`` of a round's episodes
     with the plan sampler's draws (the ``sampled`` acting mode: the states the hierarchy's
     own latents lead to); the single-object policy acts alone on scenes without obstacles.
-    Seeds: 2_000_000 + 100_000 * round (clutter), + 50_000 (single)."""
+    BC (the latent-free baseline) has rounds of its own: BC acts (the ``bc`` mode) on its own
+    fresh scenes, the same expert labels them, and BC is fine-tuned on the expert data plus
+    its own rounds only (never the policy's); ``bc_rounds = 0`` leaves BC trained on the
+    expert demonstrations alone. Seeds: 2_000_000 + 100_000 * round (clutter), + 25_000 (BC's),
+    + 50_000 (single)."""
 
     rounds: int = 1
     episodes: int = 64  # cluttered-scene episodes per round
     single_rounds: int = 1
     single_episodes: int = 32
+    bc_rounds: int = 1  # BC's own rounds (0: BC on the expert data alone)
+    bc_episodes: int = 64  # cluttered-scene episodes per BC round
     envs: int = 8
     finetune_steps: int = 600  # policy steps after each round
     single_finetune_steps: int = 300
+    bc_finetune_steps: int = 600  # BC steps after each of its rounds
     expert_action_prob: float = 0.0  # chance per step of executing the expert's action instead
     sampled_fraction: float = 0.0  # share of a round's clutter episodes acted with sampled latents
     # The labelling expert's approach corridor (None: the server's 0.25 rad, 0.025 m): from a

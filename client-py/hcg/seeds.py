@@ -4,8 +4,10 @@ the datasets and the evaluation sets; changing one changes the scenes.
 
 - Expert data (``hcg collect`` in the story): cluttered scenes from ``CLUTTER_DATA``,
   single-object scenes from ``SINGLE_DATA``, one seed per scene in order.
-- DAgger round r (1-based): clutter from ``DAGGER_FIRST + DAGGER_ROUND_STRIDE r``, single
-  objects ``DAGGER_SINGLE_OFFSET`` above that.
+- DAgger round r (1-based): the plan-conditioned policy's clutter from ``DAGGER_FIRST +
+  DAGGER_ROUND_STRIDE r``, BC's own clutter rounds ``DAGGER_BC_OFFSET`` above that, single
+  objects ``DAGGER_SINGLE_OFFSET`` above it; each kind's round holds at most
+  ``DAGGER_SPAN[kind]`` episodes (``dagger_seeds`` refuses more), so no two meet.
 - Evaluation sets: from ``eval.seed`` + the set's offset (``EVAL_SET_OFFSETS``); run r,
   obstacle count k, scene i is ``base + EVAL_RUN_STRIDE r + EVAL_COUNT_STRIDE k + i``, so a set
   spans ``EVAL_SET_SPAN`` seeds. ``eval.seed`` defaults to 500_000: every set lies between the
@@ -23,7 +25,14 @@ CLUTTER_DATA = 0
 SINGLE_DATA = 1_000_000
 DAGGER_FIRST = 2_000_000
 DAGGER_ROUND_STRIDE = 100_000
+DAGGER_BC_OFFSET = 25_000
 DAGGER_SINGLE_OFFSET = 50_000
+DAGGER_OFFSETS = {"clutter": 0, "bc": DAGGER_BC_OFFSET, "single": DAGGER_SINGLE_OFFSET}
+DAGGER_SPAN = {  # a round's seeds of each kind end where the next kind's begin
+    "clutter": DAGGER_BC_OFFSET,
+    "bc": DAGGER_SINGLE_OFFSET - DAGGER_BC_OFFSET,
+    "single": DAGGER_ROUND_STRIDE - DAGGER_SINGLE_OFFSET,
+}
 EVAL_SET_OFFSETS = {"validation": 400_000, "test": 300_000, "household": 100_000}
 # Protocol 1.0's offsets of the sets 2.0 moved: no set plays them (``hcg.eval.sets`` refuses a
 # set that meets them), so the seeds an earlier table read are not read again as fresh.
@@ -41,11 +50,22 @@ def data_seeds(kind: str, scenes: int) -> range:
 
 
 def dagger_first(kind: str, round_index: int) -> int:
-    """The first scene seed of DAgger round ``round_index`` (1-based) for ``kind``."""
-    if kind not in DATA_FIRST:
-        raise ValueError(f"unknown DAgger kind {kind!r}; choose from {list(DATA_FIRST)}")
-    single = DAGGER_SINGLE_OFFSET if kind == "single" else 0
-    return DAGGER_FIRST + DAGGER_ROUND_STRIDE * round_index + single
+    """The first scene seed of DAgger round ``round_index`` (1-based) for ``kind``: "clutter"
+    (the plan-conditioned policy's rounds), "bc" (BC's own) or "single"."""
+    if kind not in DAGGER_OFFSETS:
+        raise ValueError(f"unknown DAgger kind {kind!r}; choose from {list(DAGGER_OFFSETS)}")
+    return DAGGER_FIRST + DAGGER_ROUND_STRIDE * round_index + DAGGER_OFFSETS[kind]
+
+
+def dagger_seeds(kind: str, round_index: int, count: int) -> range:
+    """The ``count`` scene seeds of DAgger round ``round_index`` for ``kind``; a ValueError
+    when they would run into the next kind's (more than ``DAGGER_SPAN[kind]``)."""
+    first = dagger_first(kind, round_index)
+    if not 0 <= count <= DAGGER_SPAN[kind]:
+        raise ValueError(
+            f"a DAgger {kind} round holds 0..{DAGGER_SPAN[kind]} episodes, not {count}"
+        )
+    return range(first, first + count)
 
 
 def eval_base(seed: int, set_name: str) -> int:

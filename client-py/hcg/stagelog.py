@@ -68,12 +68,16 @@ def resume_note(run: str | Path, stage: str, wanted: dict[str, int] | None = Non
             note = dataset_note(data / name, (wanted or {}).get(name))
             if note:
                 facts.append(note)
-    if stage == "dagger" and data.is_dir():
-        facts += [n for d in sorted(data.glob("dagger_*")) if (n := dataset_note(d))]
+    if stage in ("dagger", "train bc") and data.is_dir():
+        bc = stage == "train bc"  # BC's own rounds are its stage's
+        rounds = sorted(data.glob("dagger_*"))
+        facts += [
+            n for d in rounds if d.name.startswith("dagger_bc_") == bc and (n := dataset_note(d))
+        ]
     phases = {
         "train offline": lambda p: p in ("policy", "single"),
-        "dagger": lambda p: "@r" in p,
-        "train bc": lambda p: p == "bc",
+        "dagger": lambda p: "@r" in p and not p.startswith("bc@"),
+        "train bc": lambda p: p == "bc" or p.startswith("bc@"),
         "train online": lambda p: p in ("critic", "classifier"),
     }
     if stage in phases:

@@ -190,9 +190,12 @@ def training_seed_ranges(config: TrainConfig) -> list[tuple[int, int, str]]:
         (seeds.CLUTTER_DATA, c.clutter_scenes, "clutter"),
         (seeds.SINGLE_DATA, c.single_scenes, "single-object"),
     ]
-    for kind, rounds in (("clutter", d.rounds), ("single", d.single_rounds)):
+    for kind, rounds, count in (
+        ("clutter", d.rounds, d.episodes),
+        ("bc", d.bc_rounds, d.bc_episodes),
+        ("single", d.single_rounds, d.single_episodes),
+    ):
         for r in range(1, rounds + 1):
-            count = d.episodes if kind == "clutter" else d.single_episodes
             if count:
                 ranges.append((seeds.dagger_first(kind, r), count, f"DAgger {kind} round {r}"))
     return ranges

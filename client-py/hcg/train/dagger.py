@@ -15,7 +15,10 @@ embedded every ``replan_every`` steps as its latent), or, on ``dagger.sampled_fr
 round's episodes, with the plan sampler's draws (the ``sampled`` mode): the expert's plan tells
 the policy where to go, the sampler's latent where the hierarchy itself would have gone, and
 only the latter visits the states the hierarchy meets when it acts. The single-object policy
-acts alone on scenes without obstacles. Each episode's acting mode is in ``episodes.jsonl``.
+acts alone on scenes without obstacles. BC (the latent-free baseline) has rounds of its own
+(kind ``bc``): it acts alone (the ``bc`` mode) on cluttered scenes of its own seed range, the
+same expert labels them, and BC is fine-tuned on the expert data plus its own rounds, never the
+policy's, so its row's DAgger is its own. Each episode's acting mode is in ``episodes.jsonl``.
 """
 
 from __future__ import annotations
@@ -38,16 +41,21 @@ from hcg.progress import progress_bar
 from hcg.runtime import torch_threads
 from hcg.train.offline import train_offline
 
-KINDS = {"clutter": "expert_plan", "single": "single"}  # dataset kind -> acting mode
+# Dataset kind -> acting mode ("clutter": the plan-conditioned policy; the order fixes each
+# kind's random streams, ``dagger_round``).
+KINDS = {"clutter": "expert_plan", "single": "single", "bc": "bc"}
+
+
+def round_episodes(config: TrainConfig, kind: str) -> int:
+    """Episodes per round of ``kind``."""
+    d = config.dagger
+    return {"clutter": d.episodes, "single": d.single_episodes, "bc": d.bc_episodes}[kind]
 
 
 def round_seeds(config: TrainConfig, kind: str, round_index: int) -> list[int]:
     """Training-split scenes of round ``round_index`` (1-based), disjoint from the expert
-    data's seeds and from every evaluation set (``hcg.seeds``)."""
-    d = config.dagger
-    count = d.episodes if kind == "clutter" else d.single_episodes
-    first = seed_map.dagger_first(kind, round_index)
-    return list(range(first, first + count))
+    data's seeds, from the other kinds' rounds and from every evaluation set (``hcg.seeds``)."""
+    return list(seed_map.dagger_seeds(kind, round_index, round_episodes(config, kind)))
 
 
 def acting_modes(config: TrainConfig, kind: str, seeds: list[int]) -> dict[int, str]:
@@ -117,8 +125,9 @@ def dagger_round(
     round_index: int,
     progress: bool = True,
 ) -> Path:
-    """Runs round ``round_index`` for ``kind`` ("clutter" or "single") with the networks in
-    ``run_dir/models.pt`` and stores it under ``run_dir/data/dagger_<kind>_r<N>`` (returned)."""
+    """Runs round ``round_index`` for ``kind`` ("clutter", "single" or "bc") with the networks
+    in ``run_dir/models.pt`` and stores it under ``run_dir/data/dagger_<kind>_r<N>``
+    (returned)."""
     if kind not in KINDS:
         raise ValueError(f"unknown DAgger kind {kind!r}; choose from {sorted(KINDS)}")
     run_dir = Path(run_dir)
@@ -128,6 +137,8 @@ def dagger_round(
     d = config.dagger
     corridor = labeller_corridor(config)
     seeds = round_seeds(config, kind, round_index)
+    if not seeds:
+        raise ValueError(f"DAgger {kind} round {round_index} has no episodes to play")
     modes = acting_modes(config, kind, seeds)
     with torch_threads(d.threads):
         nets, trained = load_networks(config.model_config(), models, device)
@@ -168,8 +179,8 @@ def dagger_round(
         # The networks file it started from (a resumed round may meet newer weights: say so).
         with open(writer.root / "policy_digest.txt", "a") as f:
             f.write(file_digest(models) + "\n")
-        # The clutter policy acts on the server's groups (the single-object one samples its own).
-        acting = config.scene_options(single=kind == "single", grouping=kind == "clutter")
+        # The clutter policies act on the server's groups (the single-object one samples its own).
+        acting = config.scene_options(single=kind == "single", grouping=kind != "single")
         env = hcg.make_vec(address, min(d.envs, len(seeds)), seed=seeds[0], **acting)
         bar = progress_bar(
             progress,
@@ -186,9 +197,7 @@ def dagger_round(
                 if not left:
                     continue
                 # Each wave's own streams: the same draws whichever waves ran before it.
-                rng = np.random.default_rng(
-                    [config.seed, round_index, 0 if kind == "clutter" else 1, w]
-                )
+                rng = np.random.default_rng([config.seed, round_index, list(KINDS).index(kind), w])
                 agent = Agent(nets, mode, config, env.num_envs, device, seed=seed)
                 for ep in run_labelled(
                     env, agent, wave, d.expert_action_prob, rng, corridor, d.probe_grasps
@@ -318,29 +327,46 @@ def train_with_dagger(
 ) -> None:
     """The offline recipe with DAgger: the policy (with embedding and sampler) and the single
     policy on expert data; then per round, label the current policy's states and fine-tune on
-    the expert data plus every round so far; last, BC on the same data as the final policy.
-    ``stage(name, fn)`` times each part (the story's timings); resumable throughout."""
+    the expert data plus every round so far; last, BC alike with rounds of its own: BC on the
+    expert data, then per BC round (``dagger.bc_rounds``) label BC's own states and fine-tune
+    on the expert data plus BC's rounds so far (never the policy's). ``stage(name, fn)`` times
+    each part (the story's timings: "train offline", "dagger" for the policy's and the single
+    policy's rounds, "train bc" for all of BC's); resumable throughout."""
     stage = stage or (lambda name, fn: fn())
     run_dir = Path(run_dir)
     d = config.dagger
-    clutter_roots, single_roots = [Path(clutter)], [Path(single)]
 
-    def fit(phases):
-        train_offline(run_dir, config, clutter_roots, single_roots, device, progress, phases)
+    def fit(phases, clutter_roots, single_roots=()):
+        train_offline(
+            run_dir,
+            config,
+            list(clutter_roots),
+            [Path(single), *single_roots],
+            device,
+            progress,
+            phases,
+        )
 
-    stage("train offline", lambda: fit(("policy", "single")))
+    stage("train offline", lambda: fit(("policy", "single"), [Path(clutter)]))
 
-    def rounds():
-        for r in range(1, d.rounds + 1):
-            clutter_roots.append(
-                dagger_round(address, run_dir, config, device, "clutter", r, progress)
-            )
-            fit((f"policy@r{r}",))
-        for r in range(1, d.single_rounds + 1):
-            single_roots.append(
-                dagger_round(address, run_dir, config, device, "single", r, progress)
-            )
-            fit((f"single@r{r}",))
+    def rounds(kind: str, count: int, tag: str) -> None:
+        # The roots are made afresh on each call: a stage run again (a server restart) must
+        # train on each round once, as an uninterrupted one does.
+        done: list[Path] = []
+        for r in range(1, count + 1):
+            done.append(dagger_round(address, run_dir, config, device, kind, r, progress))
+            if kind == "single":
+                fit((f"{tag}@r{r}",), [Path(clutter)], done)
+            else:
+                fit((f"{tag}@r{r}",), [Path(clutter), *done])
 
-    stage("dagger", rounds)
-    stage("train bc", lambda: fit(("bc",)))
+    def policy_rounds() -> None:
+        rounds("clutter", d.rounds, "policy")
+        rounds("single", d.single_rounds, "single")
+
+    def bc() -> None:
+        fit(("bc",), [Path(clutter)])  # the expert demonstrations alone
+        rounds("bc", d.bc_rounds, "bc")
+
+    stage("dagger", policy_rounds)
+    stage("train bc", bc)

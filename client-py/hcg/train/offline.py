@@ -10,8 +10,9 @@
 - ``single``: the single-object policy on single-object expert data.
 - ``policy@rN`` / ``single@rN``: the same losses, fine-tuned after DAgger round N on the expert
   data plus every DAgger round so far (``hcg.train.dagger``).
-- ``bc``: the policy architecture with z = 0 (the latent-free baseline), on the same data as
-  the last policy phase.
+- ``bc``: the policy architecture with z = 0 (the latent-free baseline), on the expert data.
+- ``bc@rN``: BC fine-tuned after its own DAgger round N on the expert data plus BC's own
+  rounds so far (``hcg.train.dagger``: BC acts in them; the policy's rounds are not its data).
 
 L_traj is the point-matching pose loss of the expert's action, plus ``goal_weight`` times its
 goal's, plus ``grasp_weight`` times the binary cross-entropy of the grasp decision (the
@@ -147,7 +148,7 @@ def single_loss(nets: Networks, b: dict, config: TrainConfig):
 
 def make_phase(name: str, config: TrainConfig) -> Phase:
     """The phase called ``name``: ``policy``, ``bc``, ``single`` or a DAgger fine-tune
-    ``policy@rN`` / ``single@rN``."""
+    ``policy@rN`` / ``single@rN`` / ``bc@rN``."""
     o = config.offline
     kind, _, tag = name.partition("@")
     if kind == "policy":
@@ -160,7 +161,8 @@ def make_phase(name: str, config: TrainConfig) -> Phase:
             lag=True,
         )
     if kind == "bc":
-        return Phase(name, o.bc_steps, "clutter", lambda n: [n.bc_policy], bc_loss)
+        steps = config.dagger.bc_finetune_steps if tag else o.bc_steps
+        return Phase(name, steps, "clutter", lambda n: [n.bc_policy], bc_loss)
     if kind == "single":
         steps = config.dagger.single_finetune_steps if tag else o.single_steps
         return Phase(name, steps, "single", lambda n: [n.single], single_loss)
