@@ -386,6 +386,12 @@ def test_the_seed_map_keeps_todays_scenes():
     assert list(seeds.data_seeds("single", 2)) == [1_000_000, 1_000_001]
     assert seeds.dagger_first("clutter", 1) == 2_100_000
     assert seeds.dagger_first("single", 2) == 2_250_000
+    # BC's own rounds between the policy's and the single-object ones, each kind held to its span.
+    assert seeds.dagger_first("bc", 1) == 2_125_000
+    assert list(seeds.dagger_seeds("bc", 2, 2)) == [2_225_000, 2_225_001]
+    assert seeds.dagger_seeds("clutter", 1, 25_000)[-1] < seeds.dagger_first("bc", 1)
+    with pytest.raises(ValueError, match="a DAgger bc round holds 0..25000 episodes, not 25001"):
+        seeds.dagger_seeds("bc", 1, 25_001)
     # Protocol 2.0's test and validation ranges (1.0's 500_000 and 700_000 are retired).
     assert [seeds.eval_base(500_000, s) for s in ("test", "household", "validation")] == [
         800_000,

@@ -41,6 +41,8 @@ KILLS = [
     "offline:2:mid",  # the single phase's checkpoint torn (the policy phase's last is #1)
     "dagger:1",  # DAgger round 1's first wave stored, its second not played
     "offline:1:mid",  # policy@r1's checkpoint torn
+    "dagger:1",  # BC's own round 1: its first wave stored (after bc's checkpoint), its second not
+    "offline:1:mid",  # bc@r1's checkpoint torn (bc is trained: this is the first write)
     "online:1",  # the online checkpoint at env step 120 of 240
     "eval:2",  # validation's episode and the first test one written, its row's others not
     "eval:1:mid",  # that row played again whole; its second episode's line torn
@@ -117,7 +119,7 @@ def test_a_story_killed_in_every_stage_ends_as_an_uninterrupted_one(server, unin
     assert "online: resuming at env step" in text
 
     # Datasets: the same episodes per scene seed, every array equal.
-    for name in ("clutter", "single", "dagger_clutter_r1"):
+    for name in ("clutter", "single", "dagger_clutter_r1", "dagger_bc_r1"):
         assert assert_same_datasets(uninterrupted / "data" / name, run / "data" / name) > 0
     # Networks: every tensor equal.
     a = torch.load(uninterrupted / "models.pt", weights_only=True)

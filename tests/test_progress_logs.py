@@ -32,6 +32,9 @@ TINY_STORY = [
     "dagger.single_rounds=0",
     "dagger.envs=2",
     "dagger.finetune_steps=5",
+    "dagger.bc_rounds=1",
+    "dagger.bc_episodes=2",
+    "dagger.bc_finetune_steps=5",
     "online.envs=2",
     "online.env_steps=60",
     "online.warmup_steps=20",
@@ -143,11 +146,11 @@ def test_a_tiny_story_logs_each_stage_and_what_it_resumed_from(server, tmp_path)
     verify = subprocess.run(
         [sys.executable, "-m", "hcg", "verify", str(run)], capture_output=True, text=True
     )
-    assert verify.returncode == 0 and verify.stdout.count("  ok") == 3, verify.stdout
+    assert verify.returncode == 0 and verify.stdout.count("  ok") == 4, verify.stdout
     resumed = dict(re.findall(r"^== (.+?): started .*; resumes from: (.*)$", second, re.M))
     assert resumed["collect"] == "data/clutter 4/4 episodes; data/single 2/2 episodes"
     assert resumed["train offline"] == "trained policy, single"
     assert resumed["dagger"] == "data/dagger_clutter_r1 2 episodes; trained policy@r1"
-    assert resumed["train bc"] == "trained bc"
+    assert resumed["train bc"] == "data/dagger_bc_r1 2 episodes; trained bc, bc@r1"
     assert resumed["train online"] == "trained classifier, critic"
     assert resumed["eval"].startswith("eval/household 1 episodes")
