@@ -2,9 +2,9 @@
 and goes on once it answers on the same address, or fails past the bound naming the address and
 the wait; a pool the restarted server does not know is ``ServerRestarted``, never retried;
 ``hcg.launcher``'s supervisor starts a dead server again on the port the first start bound; and
-a tiny story whose server is SIGKILLed three times under the supervisor (in collection, in a
-DAgger round, in the evaluation) finishes with the datasets, models, evaluation episodes and
-success counts of an undisturbed one."""
+a tiny story whose server is SIGKILLed four times under the supervisor (in collection, in the
+policy's DAgger round, in BC's own round, in the evaluation) finishes with the datasets,
+models, evaluation episodes and success counts of an undisturbed one."""
 
 from __future__ import annotations
 
@@ -245,24 +245,26 @@ def model_tensors(run: Path) -> dict:
 
 
 @pytest.mark.timeout(900)
-def test_a_tiny_story_survives_three_server_kills_with_an_undisturbed_storys_results(tmp_path):
+def test_a_tiny_story_survives_four_server_kills_with_an_undisturbed_storys_results(tmp_path):
     plain, killed = tmp_path / "plain", tmp_path / "killed"
     undisturbed = Story(plain, tmp_path / "plain-server.log", restarts=0)
     undisturbed.finish()
 
-    story = Story(killed, tmp_path / "killed-server.log", restarts=3)
+    story = Story(killed, tmp_path / "killed-server.log", restarts=4)
     # In collection: the first Rollout in flight.
     story.kill_server_at("rollout started")
     # In the DAgger round, as its pool is made; in the evaluation, as its first pool is made.
     story.kill_server_at("pool created", after="== dagger: started")
+    # In BC's own DAgger round, as its pool is made.
+    story.kill_server_at("pool created", after="== train bc: started")
     story.kill_server_at("pool created", after="== eval: started")
     text = story.finish()
-    assert text.count("restarted on the same address") == 3, text[-4000:]
+    assert text.count("restarted on the same address") == 4, text[-4000:]
     reruns = re.findall(r"^== (.+?): the server restarted \(.*re-run 1 of 3", text, re.M)
     assert reruns, text[-6000:]  # at least one stage met a lost pool (the others waited)
     print("\n".join(line for line in text.splitlines() if "restarted" in line))
 
-    for name in ("clutter", "single", "dagger_clutter_r1"):
+    for name in ("clutter", "single", "dagger_clutter_r1", "dagger_bc_r1"):
         a, b = episodes_of(plain / "data" / name), episodes_of(killed / "data" / name)
         assert len(a) > 0 and same_episodes(a, b), name
     for name in ("validation", "test", "household"):
