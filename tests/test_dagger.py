@@ -447,3 +447,20 @@ def test_bc_trains_on_the_expert_data_and_its_own_rounds_only(server, tmp_path, 
     )
     assert [c for c in calls if c[0] == "train bc"] == [("train bc", ("bc",), ["clutter"])]
     assert not list((zero / "data").glob("dagger_bc_*"))
+
+
+def test_every_preset_gives_bc_the_policys_dagger_budget():
+    """BC's own rounds match the policy's in every preset (rounds, episodes, fine-tune steps),
+    and their seeds are BC's own: between the policy's and the single-object rounds'."""
+    for preset in cfg.preset_names():
+        d = cfg.load(preset).dagger
+        assert (d.bc_rounds, d.bc_episodes, d.bc_finetune_steps) == (
+            d.rounds,
+            d.episodes,
+            d.finetune_steps,
+        ), preset
+        config = cfg.load(preset)
+        for r in range(1, d.bc_rounds + 1):
+            bc = round_seeds(config, "bc", r)
+            assert round_seeds(config, "clutter", r)[-1] < bc[0]
+            assert bc[-1] < round_seeds(config, "single", r)[0]
