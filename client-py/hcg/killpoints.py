@@ -4,9 +4,10 @@ checkpoint or unit at ``SITE`` (1-based, counted in this process); with ``SITE:K
 dies in the middle of that write instead, leaving a torn temporary file or line behind.
 
 Sites: ``offline`` (a phase's checkpoint), ``dagger`` (a DAgger round's wave of episodes
-stored), ``online`` (an online checkpoint), ``eval`` (an episode line of ``episodes.jsonl``),
-``chunk`` (a dataset chunk written by ``collect`` or a DAgger round). Unset, every call is a
-no-op costing a dictionary lookup."""
+stored: the policy's, the single-object policy's or BC's own), ``online`` (an online
+checkpoint), ``eval`` (an episode line of ``episodes.jsonl``), ``chunk`` (a dataset chunk
+written by ``collect`` or a DAgger round). Unset, every call is a no-op costing a dictionary
+lookup."""
 
 from __future__ import annotations
 
