@@ -138,3 +138,70 @@ def test_every_mode_names_networks_the_run_holds():
     for name, m in MODES.items():
         assert set(m.needs) <= set(NAMES), name
         assert (m.networks == "none") == (m.actor == "expert"), name
+
+
+def test_latent_ceiling_plays_every_candidate_from_the_branched_states(server, tiny_run):
+    out = tiny_run / "ceiling.json"
+    args = ["--steps", "0,3", "--scales", "0.25,1", "--set", "online.num_latents=3"]
+    done = run_cli(
+        "diagnose",
+        "latent-ceiling",
+        server.address,
+        "--run",
+        str(tiny_run),
+        "--out",
+        str(out),
+        "--quiet",
+        *args,
+    )
+    result = json.loads(out.read_text())
+    config = cfg.load(tiny_run / "config.json", ["online.num_latents=3"])
+    plan = set_plan(config, "validation")
+    seeds = sorted(s for k in plan.obstacle_counts for s in plan.seeds(k, 0))
+    states = result["states"]
+    assert sorted(s["seed"] for s in states if s["step"] == 0) == seeds
+    for s in states:
+        assert set(s["scales"]) == {"0.25", "1"}
+        for c in s["scales"].values():
+            assert len(c["success"]) == len(c["q"]) == 3
+            assert c["pick"] == max(range(3), key=lambda j: c["q"][j])
+        assert s["prior_mean"]["steps"] > s["step"]
+    summary = result["summary"]["0"]["scales"]["1"]
+    wins = [s["scales"]["1"]["success"] for s in states if s["step"] == 0]
+    assert summary["best"]["successes"] == sum(any(w) for w in wins)
+    assert summary["mixed_states"] == sum(any(w) and not all(w) for w in wins)
+    assert "best/3" in done.stdout
+
+    # A continuation from the state saved at step 0 is the episode played from the reset.
+    import numpy as np
+    import torch
+
+    import hcg
+    from hcg.agent.agent import observe
+    from hcg.diagnose.latent_ceiling import HeldLatent, play_out
+    from hcg.diagnose.trained import load_trained_run
+
+    _, nets, _ = load_trained_run(tiny_run, "critic", ["online.num_latents=3"])
+    first = next(s for s in states if s["step"] == 0)
+    k, batch = first["obstacles"], seeds[:2]  # the first 2 scenes branch together
+    options = config.scene_options((k, k), plan.spec.object_set, plan.spec.split, grouping=True)
+    size = 2 * (1 + 3 * 2)  # their branch pool: the same batch size
+    trunk = hcg.make_vec(server.address, 2, seed=plan.seed, **options)
+    env = hcg.make_vec(server.address, size, seed=plan.seed, **options)
+    try:
+        # The prior's mean from the same batch as the diagnostic's (the closed loop can turn
+        # a last-bit difference of the latent into another episode).
+        obs, _ = trunk.reset(seed=batch)
+        cpu = torch.device("cpu")
+        with torch.no_grad():
+            state = nets.sampler.encode_state(observe(nets, obs, cpu, np.arange(2)))
+            z = nets.sampler.decode_prior_mean(state)[batch.index(first["seed"])]
+            obs, info = env.reset(seed=[first["seed"]] * size)
+            actor = HeldLatent(nets, config, size, cpu, 0)
+            actor.hold(z.expand(size, -1))
+            ends = play_out(env, actor, obs, info, np.arange(size) == 0)
+    finally:
+        trunk.close()
+        env.close()
+    mine = first["prior_mean"]
+    assert (ends[0]["termination"], ends[0]["steps"]) == (mine["termination"], mine["steps"])

@@ -1,4 +1,4 @@
-"""``diagnose imitation-gap|label-fit|sampler-gap``: diagnostics of a trained run
+"""``diagnose imitation-gap|label-fit|sampler-gap|latent-ceiling``: diagnostics of a trained run
 (``hcg.diagnose``, the train extra). Each prints its table and writes every number as JSON
 (``--out``, default RUN/<name>.json); none touches the test sets."""
 
@@ -50,6 +50,29 @@ def add_commands(sub) -> None:
     )
     q.add_argument("--reference", default="no_option", help="the row the others are paired with")
     q.set_defaults(func=cmd_sampler_gap)
+    q = which.add_parser(
+        "latent-ceiling",
+        help="from branched states, every latent the critic chooses among played to the end: "
+        "the oracle best of n against the prior's mean and the critic's pick",
+    )
+    add_address(q)
+    add_common(q, "latent_ceiling")
+    q.add_argument(
+        "--steps",
+        default=None,
+        help="comma-separated steps to branch at (default 0, replan_every)",
+    )
+    q.add_argument(
+        "--scales",
+        default=None,
+        help="comma-separated scales of the draws (default online.latent_scale and 1.0)",
+    )
+    q.add_argument("--trunk", default="hcg", help="the agent mode that acts between branchings")
+    q.add_argument(
+        "--scenes-at-once", type=int, default=2, help="scenes branched together (pool size)"
+    )
+    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    q.set_defaults(func=cmd_latent_ceiling)
 
 
 def add_common(p: argparse.ArgumentParser, name: str) -> None:
@@ -108,3 +131,32 @@ def cmd_sampler_gap(args: argparse.Namespace) -> None:
 
     summary = d.sampler_gap(args.address, config, nets, rows, args.reference, on_row)
     write(args, "sampler_gap", summary, d.format_summary(summary))
+
+
+def cmd_latent_ceiling(args: argparse.Namespace) -> None:
+    from hcg.agent.modes import check_rows
+    from hcg.diagnose import latent_ceiling as d
+    from hcg.diagnose.trained import load_trained_run
+    from hcg.progress import progress_bar
+
+    check_rows([args.trunk], "trunk")
+    config, nets, _ = load_trained_run(args.run, "critic", args.set)
+
+    def numbers(text, kind):
+        return None if text is None else [kind(v) for v in text.split(",") if v]
+
+    bar = progress_bar(not args.quiet, desc="branched states", unit="state")
+    try:
+        result = d.latent_ceiling(
+            args.address,
+            config,
+            nets,
+            steps=numbers(args.steps, int),
+            scales=numbers(args.scales, float),
+            trunk=args.trunk,
+            scenes_at_once=args.scenes_at_once,
+            on_state=lambda _: bar.update(1),
+        )
+    finally:
+        bar.close()
+    write(args, "latent_ceiling", result, d.format_summary(result))

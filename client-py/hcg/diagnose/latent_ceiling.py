@@ -1,0 +1,305 @@
+"""How much a perfect critic could gain: from branched env states (``SaveState`` /
+``RestoreState``), every latent plan the critic chooses among is played to the episode's end,
+and so is the prior's mean, on the same state.
+
+HCG acts (the ``trunk``, mode ``hcg`` by default) on validation scenes; at each step of
+``steps`` (default its first two replanning points) each live env's state is saved and
+restored into one env per candidate: the ``online.num_latents`` draws of the plan sampler at
+each scale of ``scales`` (the acting scale ``online.latent_scale``, and the prior's own spread
+1.0) and the decoder at the prior's mean. Each continuation holds its latent to the episode's
+end (no replanning, no option switch), so it is a deterministic function of the state and the
+latent. Per state and scale this gives:
+
+- ``best``: some draw succeeds (the oracle best of n: the ceiling any critic could reach
+  among these proposals);
+- ``critic``: the draw the critic ranks first (its highest min(Q1, Q2)) succeeds;
+- ``draw``: the mean success over the draws (a random pick's expected success);
+- ``prior_mean``: the prior's mean succeeds;
+
+and the critic's share of the ceiling, (critic - prior_mean) / (best - prior_mean), with the
+states where the draws disagree (some succeed, some fail), where a pick can matter at all.
+Rows are paired (the same states): critic and best are each compared with the prior's mean by
+the exact McNemar test. The test sets are never touched. Cost: (1 + n x scales) continuations
+per state; about 13 minutes for 120 scenes at two steps and two scales on 2 cores
+(docs/diagnose.md#latent-ceiling)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+import hcg
+from hcg import seeds as seed_map
+from hcg.agent.agent import Agent, observe
+from hcg.config import TrainConfig
+from hcg.eval.sets import set_plan
+from hcg.eval.stats import mcnemar_exact, wilson_interval
+from hcg.models.networks import Networks
+
+
+class HeldLatent(Agent):
+    """The plan-conditioned policy following latents given to it (``hold``), never replanning
+    and never switching: the continuations' actor."""
+
+    def __init__(self, nets: Networks, config: TrainConfig, num_envs: int, device, seed: int):
+        super().__init__(nets, "sampled", config, num_envs, device, seed)
+
+    def hold(self, z: torch.Tensor) -> None:
+        """Every env starts following its row of ``z`` (num_envs, z_dim) from its current hand
+        pose."""
+        self.reset(np.ones(self.num_envs, bool))
+        self.z = z.to(self.device).clone()
+
+    def _replan(self, rows, seen, obs, info, env, plans=None) -> None:
+        return None
+
+
+def play_out(env, actor: HeldLatent, obs: dict, info: dict, live: np.ndarray) -> list[dict]:
+    """Steps ``env`` from ``obs`` until every env of ``live`` has ended its episode: each one's
+    ending (success, termination, steps). Envs outside ``live`` act zeros and are not read.
+    The networks act on every env at every step, so each env's actions come from a batch of
+    the pool's size whichever have ended (the same numbers as playing it alone in such a pool)."""
+    done = ~np.asarray(live, bool)
+    out: list[dict | None] = [None] * env.num_envs
+    horizon = int(env.pool_options.horizon)
+    for _ in range(horizon + 2):
+        if done.all():
+            break
+        actions, grasp = actor.act(obs, info, env)
+        actions[done], grasp[done] = 0.0, False
+        obs, _, term, trunc, info = env.step(actions, grasp=grasp)
+        ended = np.flatnonzero(~done & (term | trunc))
+        for i in ended:
+            out[i] = {
+                "success": bool(info["success"][i] > 0.5),
+                "termination": str(info["termination_name"][i]),
+                "steps": int(info["step"][i]),
+            }
+        done[ended] = True
+    if not done.all():
+        raise RuntimeError(f"continuations {np.flatnonzero(~done).tolist()} did not end")
+    return [o for o in out if o is not None]
+
+
+def latent_ceiling(
+    address: str,
+    config: TrainConfig,
+    nets: Networks,
+    steps: Sequence[int] | None = None,
+    scales: Sequence[float] | None = None,
+    trunk: str = "hcg",
+    scenes_at_once: int = 2,
+    set_name: str = "validation",
+    on_state: Callable[[dict], None] | None = None,
+) -> dict:
+    """Every branched state of the set's scenes (see the module doc); ``on_state`` sees each
+    state's record as it is done. Returns ``{"states": [...], "summary": {...}, ...}``."""
+    if set_name == "test":
+        raise ValueError("the latent ceiling is a diagnostic: it never reads the test scenes")
+    o = config.online
+    steps = sorted({int(s) for s in (steps if steps is not None else (0, o.replan_every))})
+    scales = [float(s) for s in (scales if scales is not None else (o.latent_scale, 1.0))]
+    scales = list(dict.fromkeys(scales))
+    if not steps or steps[0] < 0 or not scales or min(scales) <= 0:
+        raise ValueError(f"steps must be >= 0 and scales > 0, got {steps} and {scales}")
+    if scenes_at_once < 1:
+        raise ValueError(f"scenes_at_once must be >= 1, got {scenes_at_once}")
+    plan = set_plan(config, set_name)
+    n = int(o.num_latents)
+    per_state = 1 + n * len(scales)  # the prior's mean, then n draws per scale
+    b = scenes_at_once
+    states: list[dict] = []
+    with torch.no_grad():
+        for k in plan.obstacle_counts:
+            options = config.scene_options(
+                (k, k), plan.spec.object_set, plan.spec.split, grouping=True
+            )
+            seeds = [s for r in range(plan.runs) for s in plan.seeds(k, r)]
+            main = hcg.make_vec(address, b, seed=plan.seed, **options)
+            branch = hcg.make_vec(address, b * per_state, seed=plan.seed, **options)
+            try:
+                for first in range(0, len(seeds), b):
+                    batch = seeds[first : first + b]
+                    states += _branch_batch(
+                        main, branch, nets, config, trunk, batch, k, steps, scales, n, on_state
+                    )
+            finally:
+                main.close()
+                branch.close()
+    return {
+        "set": set_name,
+        "trunk": trunk,
+        "steps": steps,
+        "scales": scales,
+        "num_latents": n,
+        "states": states,
+        "summary": summarize(states, steps, scales),
+    }
+
+
+def _branch_batch(main, branch, nets, config, trunk, batch, k, steps, scales, n, on_state):
+    """One batch of scenes: the trunk plays them, branching at each of ``steps``."""
+    b = main.num_envs
+    padded = list(batch) + seed_map.padding(batch[-1], b - len(batch))
+    obs, info = main.reset(seed=padded)
+    seed = int(batch[0])  # every draw of this batch from its first scene: reruns agree
+    acting = Agent(nets, trunk, config, b, torch.device("cpu"), seed)
+    chooser = Agent(nets, "no_option", config, b, torch.device("cpu"), seed + 1)
+    actor = HeldLatent(nets, config, branch.num_envs, torch.device("cpu"), seed + 2)
+    acting.reset(np.ones(b, bool))
+    live = np.arange(b) < len(batch)
+    trunk_end: dict[int, dict] = {}
+    records = []
+    t = 0
+    for step in [*steps, None]:  # None: play the trunk to its end
+        while live.any() and (step is None or t < step):
+            actions, grasp = acting.act(obs, info, main, live)
+            obs, _, term, trunc, info = main.step(actions, grasp=grasp)
+            t += 1
+            for i in np.flatnonzero(live & (term | trunc)):
+                trunk_end[i] = {
+                    "success": bool(info["success"][i] > 0.5),
+                    "termination": str(info["termination_name"][i]),
+                }
+                live[i] = False
+        if step is None or not live.any():
+            break
+        rows = np.flatnonzero(live)
+        records += _branch_at(main, branch, chooser, actor, obs, rows, batch, k, t, scales, n)
+    for r in records:
+        r["trunk"] = trunk_end[r["env"]]
+        del r["env"]
+        if on_state is not None:
+            on_state(r)
+    return records
+
+
+def _branch_at(main, branch, chooser, actor, obs, rows, batch, k, t, scales, n):
+    """The states of trunk envs ``rows`` at step ``t``, each continued once per candidate."""
+    nets = chooser.nets
+    seen = observe(nets, obs, chooser.device, rows)
+    state = nets.sampler.encode_state(seen)
+    candidates = [nets.sampler.decode_prior_mean(state)[:, None]]  # (R, 1, z)
+    for scale in scales:
+        candidates.append(nets.sampler.sample_from_state(state, n, chooser.generator, scale))
+    z = torch.cat(candidates, dim=1)  # (R, 1 + n * scales, z)
+    q1, q2 = nets.critic(seen, z)
+    q = torch.minimum(q1, q2).cpu().numpy()
+    per_state = z.shape[1]
+    blobs = main.save_state(env_ids=[int(i) for i in rows])
+    used = len(rows) * per_state
+    # Every env of the branch pool gets a state; those past ``used`` repeat one and are not read.
+    fill = [blobs[j // per_state] for j in range(used)] + [blobs[0]] * (branch.num_envs - used)
+    held = torch.zeros(branch.num_envs, z.shape[-1])
+    held[:used] = z.reshape(used, -1)
+    obs_b, info_b = branch.restore_state(fill)
+    actor.hold(held)
+    ends = play_out(branch, actor, obs_b, info_b, np.arange(branch.num_envs) < used)
+    records = []
+    for j, i in enumerate(rows):
+        mine = ends[j * per_state : (j + 1) * per_state]
+        rec = {
+            "env": int(i),
+            "seed": int(batch[i]),
+            "obstacles": int(k),
+            "step": int(t),
+            "prior_mean": {"q": float(q[j, 0]), **mine[0]},
+            "scales": {},
+        }
+        for s, scale in enumerate(scales):
+            part = slice(1 + s * n, 1 + (s + 1) * n)
+            qs = q[j, part]
+            rec["scales"][f"{scale:g}"] = {
+                "success": [e["success"] for e in mine[part]],
+                "termination": [e["termination"] for e in mine[part]],
+                "q": [float(v) for v in qs],
+                "pick": int(np.argmax(qs)),
+            }
+        records.append(rec)
+    return records
+
+
+def summarize(states: list[dict], steps: Sequence[int], scales: Sequence[float]) -> dict:
+    """Per branching step and scale: the four rates with Wilson intervals, the critic's share
+    of the ceiling, the mixed states and the paired tests against the prior's mean."""
+    out = {}
+    for t in steps:
+        here = [s for s in states if s["step"] == t]
+        if not here:
+            continue
+        mean_ok = np.array([s["prior_mean"]["success"] for s in here])
+        per_scale = {}
+        for scale in scales:
+            key = f"{scale:g}"
+            wins = np.array([s["scales"][key]["success"] for s in here], bool)  # (S, n)
+            pick = np.array([s["scales"][key]["pick"] for s in here])
+            critic_ok = wins[np.arange(len(here)), pick]
+            best_ok = wins.any(axis=1)
+            mixed = wins.any(axis=1) & ~wins.all(axis=1)
+            entry = {
+                "prior_mean": rate(mean_ok),
+                "critic": rate(critic_ok),
+                "draw": {"success": float(wins.mean())},
+                "best": rate(best_ok),
+                "critic_vs_prior_mean": paired(critic_ok, mean_ok),
+                "best_vs_prior_mean": paired(best_ok, mean_ok),
+                "mixed_states": int(mixed.sum()),
+                # In the states where the pick matters: how often the critic's pick succeeds,
+                # against a random pick's chance there.
+                "critic_in_mixed": float(critic_ok[mixed].mean()) if mixed.any() else None,
+                "chance_in_mixed": float(wins[mixed].mean()) if mixed.any() else None,
+            }
+            gap = best_ok.mean() - mean_ok.mean()
+            entry["critic_share"] = (
+                float((critic_ok.mean() - mean_ok.mean()) / gap) if gap > 0 else None
+            )
+            per_scale[key] = entry
+        trunk_ok = np.array([s["trunk"]["success"] for s in here])
+        out[str(t)] = {"states": len(here), "trunk": rate(trunk_ok), "scales": per_scale}
+    return out
+
+
+def rate(ok: np.ndarray) -> dict:
+    wins, total = int(np.sum(ok)), len(ok)
+    lo, hi = wilson_interval(wins, total)
+    return {"successes": wins, "success": wins / total if total else None, "lo": lo, "hi": hi}
+
+
+def paired(a: np.ndarray, b: np.ndarray) -> dict:
+    only_a, only_b = int(np.sum(a & ~b)), int(np.sum(b & ~a))
+    return {
+        "only_this": only_a,
+        "only_prior_mean": only_b,
+        "p_mcnemar": mcnemar_exact(only_a, only_b),
+    }
+
+
+def format_summary(result: dict) -> str:
+    n = result["num_latents"]
+    lines = [
+        f"latent ceiling on {result['set']}: trunk {result['trunk']}, {n} draws per scale, "
+        "each continuation holding its latent to the episode's end"
+    ]
+    head = ("step", "scale", "states", "mean", "draw", "critic", f"best/{n}", "share", "mixed")
+    lines.append("{:>4} {:>5} {:>6} {:>7} {:>6} {:>7} {:>7} {:>6} {:>12}".format(*head))
+    for t, s in result["summary"].items():
+        for key, e in s["scales"].items():
+            share = "-" if e["critic_share"] is None else f"{e['critic_share']:.2f}"
+            mixed = f"{e['mixed_states']}"
+            if e["critic_in_mixed"] is not None:
+                mixed += f" {e['critic_in_mixed']:.2f}/{e['chance_in_mixed']:.2f}"
+            lines.append(
+                f"{t:>4} {key:>5} {s['states']:>6} {e['prior_mean']['success']:>7.3f} "
+                f"{e['draw']['success']:>6.3f} {e['critic']['success']:>7.3f} "
+                f"{e['best']['success']:>7.3f} {share:>6} {mixed:>12}"
+            )
+        trunk = s["trunk"]
+        lines.append(f"{'':>4} trunk ({result['trunk']}) from these states: {trunk['success']:.3f}")
+    lines.append(
+        "mean: the prior's mean; draw: a random draw's expected success; critic: its pick; "
+        f"best/{n}: some draw succeeds; share: (critic - mean) / (best - mean); mixed: states "
+        "whose draws disagree, the critic's success there / a random pick's"
+    )
+    return "\n".join(lines)
