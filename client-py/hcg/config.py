@@ -199,7 +199,7 @@ class EvalConfig:
     runs: int = 2  # test
     validation_scenes_per_count: int = 4
     validation_runs: int = 1
-    validation_rows: tuple[str, ...] = ("hcg", "expert_plan", "bc", "zero_latent")
+    validation_rows: tuple[str, ...] = ("hcg", "expert_plan", "bc", "zero_latent", "prior_mean")
     household_scenes_per_count: int = 4
     household_runs: int = 1
     household_rows: tuple[str, ...] = ()  # empty: the test set's rows
@@ -221,6 +221,7 @@ class EvalConfig:
         "zero_latent",
         "no_replan",
         "no_option",
+        "prior_mean",
         "open_loop_expert",
         "untrained",
     )
