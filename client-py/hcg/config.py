@@ -189,11 +189,13 @@ class EvalConfig:
       (protocol 2.0's fresh range); ``scenes_per_count`` x ``runs`` per obstacle count.
     - ``household``: the held-out household meshes, seeds ``seed + 100_000 + ...``; its own
       sizes (``household_*``), and the test rows unless ``household_rows`` names others.
+    - ``test_paper_rule``: the test set's scenes with 70-step episodes, rows
+      ``paper_rule_rows`` (the paper's test rule, one row).
 
     Run r of a set uses seeds ``base + 1000 * r + 100 * obstacles + i``. ``diversity_scenes``
     test scenes measure how far apart the sampler's latent plans end (the ``hcg`` row)."""
 
-    sets: tuple[str, ...] = ("validation", "test", "household")
+    sets: tuple[str, ...] = ("validation", "test", "household", "test_paper_rule")
     obstacle_counts: tuple[int, ...] = (3, 4, 5, 6, 7)
     scenes_per_count: int = 4  # test
     runs: int = 2  # test
@@ -203,6 +205,7 @@ class EvalConfig:
     household_scenes_per_count: int = 4
     household_runs: int = 1
     household_rows: tuple[str, ...] = ()  # empty: the test set's rows
+    paper_rule_rows: tuple[str, ...] = ("hcg_paper_rule",)  # the test_paper_rule set's rows
     diversity_scenes: int = 10
     envs: int = 8
     # torch threads while the server simulates beside the agent (0: unchanged). Outcomes are

@@ -5,7 +5,8 @@ reads it. In the full hierarchy (``hcg``) every ``replan_every`` steps the plan 
 ``num_latents`` latent plans, the critic picks the one with the highest min(Q1, Q2) (with
 ``random_latent_prob`` a random one while exploring), the plan-conditioned policy follows it;
 when the option classifier's G(s) passes ``option_threshold`` the single-object policy takes
-over for the rest of the episode. ``open_loop_expert`` plans once from the first step's state,
+over for the rest of the episode (``hcg_paper_rule``: the original's test rule, by the env's
+steps left, ``hcg.agent.modes``). ``open_loop_expert`` plans once from the first step's state,
 then its poses are tracked (each step aims at the next plan pose from where the hand is) and it
 grasps at the end. ``untrained`` is ``hcg`` on freshly initialised networks (same seed).
 
@@ -44,6 +45,11 @@ def observation_tensors(obs: dict, device: torch.device, rows=None) -> tuple[tor
     # The env's (B, 1) (a (B,) before 0.4.0, as datasets and replays still hold it) as (B,).
     remaining = np.asarray(obs["remaining"][sel]).reshape(-1).astype(np.int64)
     return points, joints, torch.as_tensor(remaining, device=device)
+
+
+def remaining_steps(obs: dict, rows) -> np.ndarray:
+    """The env's steps left in each episode of ``rows`` (``obs["remaining"]``), as int64."""
+    return np.asarray(obs["remaining"]).reshape(-1)[rows].astype(np.int64)
 
 
 def observe(nets: Networks, obs: dict, device: torch.device, rows=None) -> Observation:
@@ -104,6 +110,7 @@ class Agent:
         # commanded actions since then composed (what ``policy_odometry`` reads).
         self.latent_from_ee = np.tile(np.eye(4, dtype=np.float32), (num_envs, 1, 1))
         self.t = np.zeros(num_envs, np.int64)  # steps acted in the current episode
+        self.remaining = np.zeros(num_envs, np.int64)  # the env's steps left, this step's obs
         self.switched = np.zeros(num_envs, bool)
         # Online exploration: an episode may switch at a random point of the option window,
         # when the plan steps to go first fall to switch_at (-1: only G decides).
@@ -147,6 +154,8 @@ class Agent:
         rows = np.flatnonzero(active)
         if len(rows) == 0:
             return actions, grasp
+        if "remaining" in obs:  # the expert's rows act without the observation
+            self.remaining[rows] = remaining_steps(obs, rows)
         if self.spec.actor == "expert":
             self._open_loop(rows, info, env, actions, grasp)
         else:
@@ -165,20 +174,31 @@ class Agent:
         self.t[rows] += 1
         return actions, grasp
 
-    def wants_plans(self, active: np.ndarray | None = None) -> bool:
+    def wants_plans(self, active: np.ndarray | None = None, obs: dict | None = None) -> bool:
         """Will ``act`` on ``active`` read the expert's plans (a latent from the expert's plan
         is due now)? Otherwise a caller that plans anyway (DAgger's labels) can let the
-        server plan while the agent acts."""
+        server plan while the agent acts. ``obs``: the observation ``act`` will see (a mode
+        that replans by the env's steps left reads them there)."""
         if self.spec.latent not in ("expert", "oracle"):
             return False
         rows = np.flatnonzero(np.ones(self.num_envs, bool) if active is None else active)
-        return len(self._needs_plan(rows)) > 0
+        left = None if obs is None else remaining_steps(obs, rows)
+        return len(self._needs_plan(rows, left)) > 0
 
     # -- latent plans --------------------------------------------------------------------------
 
-    def _needs_plan(self, rows: np.ndarray) -> np.ndarray:
+    def _needs_plan(self, rows: np.ndarray, remaining: np.ndarray | None = None) -> np.ndarray:
+        """The envs of ``rows`` whose latent is due; ``remaining``: their steps left (default
+        those of the observation ``act`` last read)."""
         every = self.online.replan_every
-        due = np.array([self.spec.replans_at(int(t), every) for t in self.t[rows]], bool)
+        left = self.remaining[rows] if remaining is None else remaining
+        due = np.array(
+            [
+                self.spec.replans_at(int(t), every, int(r))
+                for t, r in zip(self.t[rows], left, strict=True)
+            ],
+            bool,
+        )
         return rows[due & ~self.switched[rows]]
 
     def _replan(self, rows, seen: Observation, obs, info, env, plans=None) -> None:
@@ -323,10 +343,18 @@ class Agent:
         return action.cpu().numpy(), grasp.cpu().numpy()
 
     def _update_switch(self, rows, seen: Observation, steps_to_go) -> None:
-        """The option may fire only inside its window: the last ``option_window`` plan steps."""
+        """The option may fire only inside its window: the last ``option_window`` plan steps
+        (the policy's predicted steps to go), or, in a mode with ``switch_remaining``, with
+        fewer env steps left than that, and is forced with fewer than
+        ``force_switch_remaining`` left, whatever G(s) says."""
         to_go = steps_to_go.cpu().numpy()
-        in_window = to_go <= self.online.option_window
+        spec, left = self.spec, self.remaining[rows]
+        if spec.switch_remaining:
+            in_window = left < spec.switch_remaining
+        else:
+            in_window = to_go <= self.online.option_window
         forced = (self.switch_at[rows] >= 0) & (to_go <= self.switch_at[rows])
+        forced |= left < spec.force_switch_remaining
         if self.online.option_threshold <= 1.0 and in_window.any():
             g = self.nets.classifier(seen)
             g = torch.sigmoid(g).cpu().numpy()

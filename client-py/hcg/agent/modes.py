@@ -17,7 +17,17 @@ Latent sources (``AgentMode.latent``):
 - ``zero``: z = 0. ``none``: the acting network takes no latent.
 
 Replanning (``AgentMode.replan``): ``every`` ``online.replan_every`` steps, ``once`` on an
-episode's first step, ``never``. A switched env (the option fired) replans no more."""
+episode's first step, ``never``; with ``replan_above_remaining`` only while the env has more
+steps left than that (``obs["remaining"]``). A switched env (the option fired) replans no more.
+
+The option (``AgentMode.option``): by default it may fire only in the last
+``online.option_window`` steps of the plan (the policy's predicted steps to go) when G(s) >
+``online.option_threshold``. A mode with ``switch_remaining`` asks instead the env's steps
+left: G(s) > the threshold and fewer than ``switch_remaining`` left, or (forced, whatever G
+says) fewer than ``force_switch_remaining`` left. ``hcg_paper_rule`` is the original's test
+rule this way (docs/evaluation.md#the-papers-test-rule): a new latent every 12 steps while
+more than 28 of its 70 are left (its step < 42), the switch at G > 0.7 with under 15 left or
+forced with under 5."""
 
 from __future__ import annotations
 
@@ -28,6 +38,7 @@ LATENTS = ("critic", "expert", "sampled", "prior_mean", "oracle", "zero", "none"
 REPLANS = ("every", "once", "never")
 ACTORS = ("policy", "bc_policy", "single", "expert")
 NETWORKS = ("trained", "untrained", "none")
+RULE_FIELDS = ("replan_above_remaining", "switch_remaining", "force_switch_remaining")
 
 
 @dataclass(frozen=True)
@@ -43,6 +54,11 @@ class AgentMode:
     networks: str = "trained"  # the run's networks, freshly initialised ones, or none
     needs: tuple[str, ...] = ()  # the networks it runs (``hcg.models.networks.NAMES``)
     plans: bool = False  # asks the server's expert for plans while acting
+    # The rule fields, 0 (off) in every mode but the paper's test rule (the protocol's
+    # definition lists them only where a mode sets them):
+    replan_above_remaining: int = 0  # a new latent only while more steps than this are left
+    switch_remaining: int = 0  # the option fires on G with fewer steps left (0: the window)
+    force_switch_remaining: int = 0  # the switch is forced with fewer steps left (0: never)
 
     def __post_init__(self) -> None:
         for field, value, allowed in (
@@ -53,18 +69,38 @@ class AgentMode:
         ):
             if value not in allowed:
                 raise ValueError(f"mode {self.name!r}: {field} {value!r} not in {allowed}")
+        for field in RULE_FIELDS:
+            if getattr(self, field) < 0:
+                raise ValueError(f"mode {self.name!r}: {field} must be >= 0")
+        if (self.switch_remaining or self.force_switch_remaining) and not self.option:
+            raise ValueError(f"mode {self.name!r}: a switch rule needs option=True")
 
-    def replans_at(self, t: int, replan_every: int) -> bool:
-        """Whether an env that has acted ``t`` steps of its episode (and not switched) chooses
-        its latent now."""
+    def replans_at(self, t: int, replan_every: int, remaining: int | None = None) -> bool:
+        """Whether an env that has acted ``t`` steps of its episode (and not switched), with
+        ``remaining`` steps left in it (the env's ``obs["remaining"]``), chooses its latent
+        now."""
         if self.replan == "never":
             return False
+        if self.replan_above_remaining:
+            if remaining is None:
+                raise ValueError(f"mode {self.name!r} replans by the env's remaining steps")
+            if remaining <= self.replan_above_remaining:
+                return False
         if self.replan == "once":
             return t == 0
         return t % replan_every == 0
 
 
 HIERARCHY = ("sampler", "critic", "policy", "classifier", "single")
+# The original's test rule (docs/evaluation.md#the-papers-test-rule): 70-step episodes, a new
+# latent every replan_every (12) steps while step < 42, the switch on G with under 15 steps left,
+# forced with under 5. The 42 is held as steps left, 70 - 42 = 28, as the rule's other two
+# thresholds are, so the rule reads the env's remaining steps alone; on its 70-step episodes
+# (the test_paper_rule set) that is step < 42 exactly.
+PAPER_HORIZON = 70
+PAPER_REPLAN_UNTIL_STEP = 42
+PAPER_SWITCH_REMAINING = 15
+PAPER_FORCED_SWITCH_REMAINING = 5
 
 MODES: dict[str, AgentMode] = {
     m.name: m
@@ -160,6 +196,18 @@ MODES: dict[str, AgentMode] = {
             "policy",
             needs=("plan_encoder", "sampler", "policy"),
             plans=True,
+        ),
+        AgentMode(
+            "hcg_paper_rule",
+            "HCG, the paper's test rule",
+            "critic",
+            "every",
+            True,
+            "policy",
+            needs=HIERARCHY,
+            replan_above_remaining=PAPER_HORIZON - PAPER_REPLAN_UNTIL_STEP,
+            switch_remaining=PAPER_SWITCH_REMAINING,
+            force_switch_remaining=PAPER_FORCED_SWITCH_REMAINING,
         ),
     )
 }

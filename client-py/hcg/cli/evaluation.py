@@ -85,6 +85,12 @@ def add_commands(sub) -> None:
     )
     p.add_argument("--freeze", metavar="ADDRESS", help="recompute the expert-solved scenes")
     p.add_argument(
+        "--carry",
+        action="store_true",
+        help="write the lock for this version with the lock's expert-solved scenes (a bump "
+        "that only adds sets of frozen scenes and rows)",
+    )
+    p.add_argument(
         "--version",
         dest="protocol_version",
         metavar="V",
@@ -196,6 +202,10 @@ def cmd_protocol(args: argparse.Namespace) -> None:
         lock = freeze_expert_solved(args.freeze, progress=not args.quiet)
         counts = {k: len(v) for k, v in lock["expert_solved"].items()}
         print(f"wrote {protocol.LOCK}: expert-solved scenes per set {counts}")
+    elif getattr(args, "carry", False):
+        lock = protocol.carry_lists()
+        counts = {k: len(v) for k, v in lock["expert_solved"].items()}
+        print(f"wrote {protocol.LOCK}: carried expert-solved scenes per set {counts}")
     lock = protocol.read_lock()
     current = protocol.digest()
     released = lock.get("digests", {}).get(protocol.VERSION)

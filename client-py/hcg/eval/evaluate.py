@@ -181,6 +181,15 @@ def evaluate_rows(
         options = {"horizon": d.horizon}
         if config.collect.grasp_trigger_points is None and d.HasField("grasp_trigger_points"):
             options["grasp_trigger_points"] = d.grasp_trigger_points
+    # Each set's episode length as its pools echoed it (a set may declare its own).
+    horizons = {
+        name: sorted(
+            {r["horizon"] for (n, _), r in unit_results.items() if n == name and "horizon" in r}
+        )
+        for name in names
+    }
+    if any(horizons.values()):
+        options = {**(options or {}), "horizons": horizons}
     combined = {
         "title": f"{title}: " + ", ".join(per_set),
         "preset": config.preset,

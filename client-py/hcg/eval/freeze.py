@@ -1,6 +1,7 @@
 """Freezing the protocol's expert-solved scenes: the ``open_loop_expert`` row (``protocol.
 SOLVER_ROW``, planned once from the true state with the server's iteration-bounded planner, so
-the same on any machine) on every set at the protocol's standard sizes; the seeds it solves
+the same on any machine) on every set at the protocol's standard sizes (a set that plays
+another's scenes, ``protocol.frozen_sets``, has that set's); the seeds it solves
 are written to the lock with the protocol's version (``python -m hcg protocol --freeze``)."""
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ from hcg.eval import protocol
 from hcg.eval.evaluate import evaluate_rows
 from hcg.eval.provenance import git_state
 from hcg.eval.report import read_episodes
-from hcg.eval.sets import EVAL_SETS
 from hcg.runtime import pick_device
 
 
@@ -28,13 +28,13 @@ def freeze_expert_solved(address: str, progress: bool = True) -> dict:
             config,
             agent_rows(None, None, config, pick_device("cpu")),
             out,
-            sets=list(EVAL_SETS),
+            sets=protocol.frozen_sets(),
             rows=[protocol.SOLVER_ROW],
             progress=progress,
             title="Expert-solved scenes",
         )
         solved = {}
-        for name in EVAL_SETS:
+        for name in protocol.frozen_sets():
             episodes = read_episodes(Path(out) / name / "episodes.jsonl")
             solved[name] = sorted(
                 seed

@@ -17,10 +17,15 @@ with results of the same settings.
 Versions (docs/evaluation.md#the-protocol): 1.0 held validation on the train objects and test
 on seeds 500_000..; 2.0 holds validation out (split ``validation``: objects no stage trains on,
 the presets training on split ``fit``), moves test and validation to fresh seed ranges and
-reports every set also on its expert-solved subset. A bump keeps the earlier version in the
+reports every set also on its expert-solved subset; 2.1 adds, leaving 2.0's sets, rows and
+frozen lists as they were, the set ``test_paper_rule`` (the test set's scenes with 70-step
+episodes, its expert-solved subset the test set's) and the row ``hcg_paper_rule`` (the
+original's test rule; docs/evaluation.md#the-papers-test-rule). A bump keeps the earlier version in the
 lock's ``history`` (its definition, expert-solved lists and who froze them), so
 ``definition("1.0")`` and ``python -m hcg protocol --version 1.0`` still print it and its
-digest still checks (``released_definition``)."""
+digest still checks (``released_definition``). A bump that only adds (new sets of scenes already
+frozen, new rows) carries the earlier version's expert-solved lists (``carry_lists``, ``python
+-m hcg protocol --carry``) rather than freezing them again."""
 
 from __future__ import annotations
 
@@ -30,12 +35,12 @@ import json
 from pathlib import Path
 
 from hcg import seeds
-from hcg.agent.modes import MODES
+from hcg.agent.modes import MODES, RULE_FIELDS
 from hcg.config import TrainConfig, load
 from hcg.eval.sets import EVAL_SETS
 
 NAME = "hcg-clutter"
-VERSION = "2.0"
+VERSION = "2.1"
 LOCK = Path(__file__).with_name("protocol_lock.json")
 # The preset whose eval section and scene options are the protocol's standard sizes.
 STANDARD_PRESET = "cpu-small"
@@ -94,6 +99,43 @@ def set_sizes(config: TrainConfig) -> dict[str, dict]:
         },
         "test": {"scenes_per_count": e.scenes_per_count, "runs": e.runs},
         "household": {"scenes_per_count": e.household_scenes_per_count, "runs": e.household_runs},
+        # The test set's scenes (``hcg.eval.sets``): its sizes.
+        "test_paper_rule": {"scenes_per_count": e.scenes_per_count, "runs": e.runs},
+    }
+
+
+def set_horizon(name: str) -> int:
+    """The episode length set ``name``'s pools run (its own, else the protocol's)."""
+    declared = EVAL_SETS[name].horizon
+    return ENV_RULES["horizon"] if declared is None else declared
+
+
+def set_definition(name: str, sizes: dict) -> dict:
+    """What the protocol fixes of set ``name``; a horizon and a borrowed scene set only where
+    the set declares them (so 2.0's sets read as 2.0 defined them)."""
+    s = EVAL_SETS[name]
+    out = {
+        "object_set": s.object_set,
+        "split": s.split,
+        "label": s.label,
+        "seed_offset": s.seed_offset,
+        **sizes,
+    }
+    if s.horizon is not None:
+        out["horizon"] = s.horizon
+    if s.scenes_of is not None:
+        out["scenes_of"] = s.scenes_of
+    return out
+
+
+def row_definition(m) -> dict:
+    """What the protocol fixes of a mode: its table entry less its name and networks, the
+    rule fields (``hcg.agent.modes.RULE_FIELDS``) only where it sets them (so 2.0's rows read
+    as 2.0 defined them)."""
+    return {
+        k: v
+        for k, v in dataclasses.asdict(m).items()
+        if k not in ("name", "needs") and not (k in RULE_FIELDS and not v)
     }
 
 
@@ -129,16 +171,7 @@ def definition(version: str | None = None) -> dict:
     config = standard_config()
     return {
         "name": NAME,
-        "sets": {
-            name: {
-                "object_set": s.object_set,
-                "split": s.split,
-                "label": s.label,
-                "seed_offset": s.seed_offset,
-                **set_sizes(config)[name],
-            }
-            for name, s in EVAL_SETS.items()
-        },
+        "sets": {name: set_definition(name, set_sizes(config)[name]) for name in EVAL_SETS},
         "seeds": {
             "scene": "eval_seed + set offset + run_stride * run + count_stride * obstacles + i",
             "run_stride": seeds.EVAL_RUN_STRIDE,
@@ -149,10 +182,7 @@ def definition(version: str | None = None) -> dict:
         "training": TRAINING,
         "env": ENV_RULES,
         "expert_planner": EXPERT_PLANNER,
-        "rows": {
-            name: {k: v for k, v in dataclasses.asdict(m).items() if k not in ("name", "needs")}
-            for name, m in MODES.items()
-        },
+        "rows": {name: row_definition(m) for name, m in MODES.items()},
         "solver_row": SOLVER_ROW,
         "statistics": STATISTICS,
     }
@@ -245,9 +275,30 @@ def write_lock(expert_solved: dict[str, list[int]], solved_by: dict) -> dict:
     return lock
 
 
+def carry_lists() -> dict:
+    """Writes the lock for ``VERSION`` with the expert-solved lists (and who froze them) of
+    the version the lock holds now: for a bump that adds sets of scenes already frozen and
+    rows, and changes no set's scenes (``tests/test_eval_policy.py`` checks that 2.1 keeps
+    2.0's)."""
+    lock = read_lock()
+    solved_by = dict(lock.get("expert_solved_by", {}))
+    if lock.get("version") not in (None, VERSION):
+        solved_by["carried_from"] = lock["version"]
+    return write_lock(lock["expert_solved"], solved_by)
+
+
+def frozen_sets() -> list[str]:
+    """The sets whose expert-solved scenes the lock freezes (a set playing another's scenes
+    has that set's)."""
+    return [name for name, s in EVAL_SETS.items() if s.scenes_of is None]
+
+
 def expert_solved(set_name: str) -> frozenset[int] | None:
-    """The frozen seeds the protocol's expert solves in ``set_name`` (None if not frozen)."""
-    solved = read_lock().get("expert_solved", {}).get(set_name)
+    """The frozen seeds the protocol's expert solves in ``set_name`` (None if not frozen); a
+    set playing another's scenes (``scenes_of``) has that set's."""
+    spec = EVAL_SETS.get(set_name)
+    key = spec.scenes if spec is not None else set_name
+    solved = read_lock().get("expert_solved", {}).get(key)
     return None if solved is None else frozenset(int(s) for s in solved)
 
 
@@ -278,6 +329,12 @@ def conformance(config: TrainConfig, sets, pool_options: dict | None, server_inf
     if pool_options is not None:
         if pool_options.get("horizon") not in (None, ENV_RULES["horizon"]):
             differs.append(f"horizon {pool_options['horizon']} (protocol {ENV_RULES['horizon']})")
+        # Per set, the horizons its pools echoed: the set's own (``set_horizon``) and no other.
+        for name, seen in (pool_options.get("horizons") or {}).items():
+            seen = [seen] if isinstance(seen, int) else list(seen)
+            want = set_horizon(name) if name in EVAL_SETS else ENV_RULES["horizon"]
+            if any(h != want for h in seen):
+                differs.append(f"{name} horizon {seen} (protocol {want})")
         echoed = pool_options.get("grasp_trigger_points")
         if echoed not in (None, GRASP_TRIGGER_POINTS):
             differs.append(

@@ -27,12 +27,15 @@ REAL_OBSTACLES_KEYS = ("num_obstacles", "obstacles")
 def eval_env(
     address: str, config: TrainConfig, plan: SetPlan, obstacles: int, grouping: bool = True
 ):
-    """One pool for a set's scenes with ``obstacles`` obstacles (asked as min = max); with
+    """One pool for a set's scenes with ``obstacles`` obstacles (asked as min = max), its
+    episodes of the set's horizon (the server's default unless the set declares one); with
     ``grouping`` its observations carry the HCG networks' PointNet++ groups."""
     envs = max(1, min(config.eval.envs, plan.scenes_per_count * plan.runs))
     options = config.scene_options(
         (obstacles, obstacles), plan.spec.object_set, plan.spec.split, grouping=grouping
     )
+    if plan.spec.horizon is not None:
+        options["horizon"] = plan.spec.horizon
     return hcg.make_vec(address, envs, seed=plan.seed, **options)
 
 

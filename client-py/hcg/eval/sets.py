@@ -6,6 +6,10 @@ row of a set on exactly the same scenes; their seeds come from the one seed map 
   training data uses; for every tuning decision (its own sizes and rows: ``eval.validation_*``).
 - ``test``: held-out procedural objects (the test split); for reporting.
 - ``household``: the held-out household meshes (test split); for reporting.
+- ``test_paper_rule``: the test set's scenes (its seeds, objects and sizes) with 70-step
+  episodes, for the original's test rule (``hcg_paper_rule``, its one row by default:
+  ``eval.paper_rule_rows``); its expert-solved subset is the test set's
+  (docs/evaluation.md#the-papers-test-rule).
 
 ``set_plan`` turns the config's ``eval`` section into a set's plan and refuses rows the agent's
 mode table does not know, sizes the seed layout cannot hold, seeds that meet the training
@@ -18,7 +22,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from hcg import seeds
-from hcg.agent.modes import MODES, check_rows
+from hcg.agent.modes import MODES, PAPER_HORIZON, check_rows
 from hcg.config import TrainConfig
 
 # Which parts of a set's objects each split holds (server/core/src/objects.rs): train is fit
@@ -54,6 +58,15 @@ class EvalSet:
     split: str
     seed_offset: int
     label: str
+    # Its pools' episode length (the pool option); None: the protocol's (``ENV_RULES``).
+    horizon: int | None = None
+    # Another set whose scenes (seeds, objects, sizes) and frozen expert-solved subset it plays.
+    scenes_of: str | None = None
+
+    @property
+    def scenes(self) -> str:
+        """The set whose scenes these are (itself, or ``scenes_of``)."""
+        return self.scenes_of or self.name
 
 
 EVAL_SETS = {
@@ -79,6 +92,15 @@ EVAL_SETS = {
             "test",
             seeds.EVAL_SET_OFFSETS["household"],
             "held-out household meshes, test split",
+        ),
+        EvalSet(
+            "test_paper_rule",
+            "procedural",
+            "test",
+            seeds.EVAL_SET_OFFSETS["test"],
+            f"the test set's scenes, {PAPER_HORIZON}-step episodes (the paper's test rule)",
+            horizon=PAPER_HORIZON,
+            scenes_of="test",
         ),
     )
 }
@@ -127,7 +149,9 @@ def set_plan(
         raise ValueError(f"unknown eval set {name!r}; choose from {list(EVAL_SETS)}")
     e = config.eval
     spec = EVAL_SETS[name]
-    if name == "validation":
+    if name == "test_paper_rule":  # the test set's scenes, its own rows
+        scenes, runs, default_rows = e.scenes_per_count, e.runs, e.paper_rule_rows
+    elif name == "validation":
         scenes, runs, default_rows = (
             e.validation_scenes_per_count,
             e.validation_runs,
@@ -156,7 +180,7 @@ def set_plan(
     counts = tuple(int(k) for k in e.obstacle_counts)
     if not counts or any(not 0 <= k < SEED_RUN_STRIDE // SEED_COUNT_STRIDE for k in counts):
         raise ValueError(f"eval.obstacle_counts must be in 0..9, got {list(counts)}")
-    plan = SetPlan(spec, counts, scenes, runs, chosen, seeds.eval_base(e.seed, name))
+    plan = SetPlan(spec, counts, scenes, runs, chosen, seeds.eval_base(e.seed, spec.scenes))
     lo, hi = plan.seed, plan.seed + SET_SEED_SPAN
     for first, n, what in training_seed_ranges(config):
         if n > 0 and lo < first + n and first < hi:

@@ -59,12 +59,14 @@ def play_unit(
     ``policy_for``; ``on_episode`` sees each labelled episode as it ends; ``after(env, out)``
     (if given) runs on the unit's pool once the rows are done and may add to the result.
     ``grouping``: the pool sends the PointNet++ groups the HCG networks read (the scenes are
-    the same either way). Returns ``{"spread": [], "picture": None, "wall_s": seconds}`` and
-    what ``after`` added."""
+    the same either way). Returns ``{"spread": [], "picture": None, "wall_s": seconds,
+    "horizon": the pool's episode length as the server echoed it}`` and what ``after``
+    added."""
     plan, k = unit.plan, unit.obstacles
     started = time.perf_counter()
     out: dict = {"spread": [], "picture": None}
     env = eval_env(address, config, plan, k, grouping=grouping)
+    out["horizon"] = int(env.pool_options.horizon)
     try:
         run_rows(env, plan, k, plan.rows, policy_for, on_episode, unit.done, config.eval.groups)
         if after is not None:
