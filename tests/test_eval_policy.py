@@ -222,7 +222,7 @@ def test_the_protocol_digest_is_guarded_by_its_version(monkeypatch):
 
 def test_protocol_1_0_is_kept_beside_2_0():
     lock = protocol.read_lock()
-    assert protocol.VERSION == "2.0" and protocol.versions() == ["1.0", "2.0"]
+    assert protocol.VERSION == "2.1" and protocol.versions() == ["1.0", "2.0", "2.1"]
     # 1.0 keeps the digest it was released with, and its definition and lists still give it.
     assert lock["digests"]["1.0"].startswith("81da8a3ba367")
     old = protocol.released_definition("1.0")
@@ -233,9 +233,9 @@ def test_protocol_1_0_is_kept_beside_2_0():
         "household": 98,
     }
     # What 2.0 changed: validation on held-out objects, training on fit, fresh seed ranges,
-    # household as it was.
-    new = protocol.definition()
-    assert lock["definition"] == new  # kept for the next bump's history
+    # household as it was (2.1 keeps all of 2.0's: test_protocol_2_1_only_adds_the_paper_rule).
+    new = protocol.released_definition("2.0")["definition"]
+    assert lock["definition"] == protocol.definition()  # kept for the next bump's history
     assert old["definition"]["sets"]["validation"]["split"] == "train"
     assert new["sets"]["validation"]["split"] == "validation"
     assert new["training"] == {"object_set": "procedural", "split": "fit"}

@@ -428,6 +428,11 @@ def test_protocol_2_seed_ranges_are_fresh_and_disjoint(monkeypatch):
     for preset in ("cpu-small", "cpu-long", "paper"):
         config = load(preset)
         plans = {name: sets.set_plan(config, name) for name in sets.EVAL_SETS}
+        # A set playing another's scenes (the paper's test rule on test's) has that set's seeds.
+        for p in plans.values():
+            if p.spec.scenes_of:
+                assert p.seed == plans[p.spec.scenes_of].seed, (preset, p.name)
+        plans = {name: p for name, p in plans.items() if not p.spec.scenes_of}
         spans = {name: range(p.seed, p.seed + seeds.EVAL_SET_SPAN) for name, p in plans.items()}
         retired = {
             f"1.0 {name}": range(config.eval.seed + o, config.eval.seed + o + seeds.EVAL_SET_SPAN)

@@ -261,7 +261,14 @@ def test_train_resume_and_evaluate(server, datasets, tmp_path):
     assert result.returncode == 0, result.stderr
     out = run / "eval"
     results = json.loads((out / "results.json").read_text())
-    assert list(results["sets"]) == ["validation", "test", "household"]
+    assert list(results["sets"]) == ["validation", "test", "household", "test_paper_rule"]
+    # The paper's test rule: its one row, on the test set's scenes, in 70-step episodes.
+    paper = results["sets"]["test_paper_rule"]
+    assert [r["key"] for r in paper["rows"]] == ["hcg_paper_rule"]
+    assert paper["protocol"]["horizon"] == 70 and paper["protocol"]["seed"] == (
+        results["sets"]["test"]["protocol"]["seed"]
+    )
+    assert not any("horizon" in d for d in results["protocol"]["differs"])
     rows = {r["key"]: r for r in results["sets"]["test"]["rows"]}
     assert list(rows) == ["hcg", "zero_latent", "open_loop_expert"]
     for r in rows.values():
@@ -301,7 +308,7 @@ def test_train_resume_and_evaluate(server, datasets, tmp_path):
         timeout=600,
     )
     assert again.returncode == 0, again.stderr
-    for name, count in (("validation", 2), ("test", 6), ("household", 3)):
+    for name, count in (("validation", 2), ("test", 6), ("household", 3), ("test_paper_rule", 2)):
         assert len((out / name / "episodes.jsonl").read_text().splitlines()) == count, name
     second = json.loads((out / "results.json").read_text())
     for name in results["sets"]:

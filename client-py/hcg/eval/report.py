@@ -291,6 +291,18 @@ def markdown_set(results: dict, level: int = 2) -> str:
             "(planned once from the true state) solves, frozen with the protocol's version; the "
             "subset the original paper reports on."
         )
+    if p.get("horizon") is not None:
+        of = p.get("scenes_of")
+        notes.append(
+            f"Episodes here run to {p['horizon']} steps"
+            + (
+                f" on the {of} set's scenes (the same seeds; its expert-solved subset is the "
+                f"{of} set's)"
+                if of
+                else ""
+            )
+            + "; the protocol's other sets run to its horizon."
+        )
     if results.get("wall_s") is not None:
         notes.append(f"This call took {results['wall_s']:.0f} s (episodes read back cost none).")
     lines += ["", " ".join(notes)]
@@ -344,7 +356,8 @@ def markdown(results: dict) -> str:
         + "; ".join(f"`{name}` ({s['title'].split(': ', 1)[-1]})" for name, s in sets.items())
         + ". Tune on `validation` (held-out objects of the validation split, scenes no training "
         "data used); "
-        "`test` and `household` are for reporting. Within a set every row runs on the same "
+        "`test` and `household` are for reporting (`test_paper_rule`: the test scenes with "
+        "the paper's 70-step episodes and test rule). Within a set every row runs on the same "
         "scenes. Rates carry 95% Wilson score intervals over the row's episodes.",
         "",
     ]

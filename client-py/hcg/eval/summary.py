@@ -142,6 +142,8 @@ class SetProtocol:
     obstacle_counts_from: str  # "scene": the counts the env's info reports; "asked"
     episodes_with_other_count: int | None
     expert_solved: int | None = None  # of the set's scenes, those the protocol froze as solved
+    horizon: int | None = None  # the set's own episode length (None: the protocol's)
+    scenes_of: str | None = None  # the set whose scenes it plays (None: its own)
 
 
 @dataclass
@@ -295,6 +297,8 @@ def summarise(
         obstacle_counts_from="scene" if real else "asked",
         episodes_with_other_count=differing if real else None,
         expert_solved=None if solved is None else len(solved.intersection(wanted)),
+        horizon=p.spec.horizon,
+        scenes_of=p.spec.scenes_of,
     )
     title = (
         f"{p.name}: {p.spec.label}, obstacles {counts[0]}-{counts[-1]}"
