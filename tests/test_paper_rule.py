@@ -148,9 +148,7 @@ def test_an_evaluation_records_each_set_s_horizon_and_the_protocol_checks_it(ser
     assert horizons(test=[50], test_paper_rule=[70]) == []
     assert horizons(test_paper_rule=[60]) == ["test_paper_rule horizon [60] (protocol 70)"]
     assert horizons(test=[70]) == ["test horizon [70] (protocol 50)"]
-    assert horizons(test_paper_rule=[70, 50]) == [
-        "test_paper_rule horizon [70, 50] (protocol 70)"
-    ]
+    assert horizons(test_paper_rule=[70, 50]) == ["test_paper_rule horizon [70, 50] (protocol 70)"]
     assert protocol.conformance(standard, names, {"horizon": 70})["differs"] == [
         "horizon 70 (protocol 50)"
     ]

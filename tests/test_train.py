@@ -265,8 +265,9 @@ def test_train_resume_and_evaluate(server, datasets, tmp_path):
     # The paper's test rule: its one row, on the test set's scenes, in 70-step episodes.
     paper = results["sets"]["test_paper_rule"]
     assert [r["key"] for r in paper["rows"]] == ["hcg_paper_rule"]
-    assert paper["protocol"]["horizon"] == 70 and paper["protocol"]["seed"] == (
-        results["sets"]["test"]["protocol"]["seed"]
+    assert (
+        paper["protocol"]["horizon"] == 70
+        and paper["protocol"]["seed"] == (results["sets"]["test"]["protocol"]["seed"])
     )
     assert not any("horizon" in d for d in results["protocol"]["differs"])
     rows = {r["key"]: r for r in results["sets"]["test"]["rows"]}

@@ -20,8 +20,8 @@ the presets training on split ``fit``), moves test and validation to fresh seed 
 reports every set also on its expert-solved subset; 2.1 adds, leaving 2.0's sets, rows and
 frozen lists as they were, the set ``test_paper_rule`` (the test set's scenes with 70-step
 episodes, its expert-solved subset the test set's) and the row ``hcg_paper_rule`` (the
-original's test rule; docs/evaluation.md#the-papers-test-rule). A bump keeps the earlier version in the
-lock's ``history`` (its definition, expert-solved lists and who froze them), so
+original's test rule; docs/evaluation.md#the-papers-test-rule). A bump keeps the earlier
+version in the lock's ``history`` (its definition, expert-solved lists and who froze them), so
 ``definition("1.0")`` and ``python -m hcg protocol --version 1.0`` still print it and its
 digest still checks (``released_definition``). A bump that only adds (new sets of scenes already
 frozen, new rows) carries the earlier version's expert-solved lists (``carry_lists``, ``python
