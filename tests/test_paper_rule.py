@@ -2,8 +2,8 @@
 ``hcg_paper_rule`` replans and switches by the env's steps left exactly as its table entry says
 (a new latent every 12 steps while more than 28 of 70 are left, the switch on G with under 15
 left, forced with under 5), on a real server's observation; the set ``test_paper_rule`` plays
-the test set's scenes in 70-step pools; the protocol (2.1) accepts that set's horizon and no
-other, and keeps 2.0's sets, rows and frozen lists."""
+the test set's scenes in 70-step pools, its rows paired with the test set's; the protocol
+(2.1) accepts that set's horizon and no other, and keeps 2.0's sets, rows and frozen lists."""
 
 from __future__ import annotations
 
@@ -135,8 +135,12 @@ def test_an_evaluation_records_each_set_s_horizon_and_the_protocol_checks_it(ser
     assert results["sets"]["test_paper_rule"]["protocol"]["horizon"] == HORIZON
     differs = results["protocol"]["differs"]
     assert differs and not any("horizon" in d for d in differs)  # only the tiny sizes differ
+    # Its rows paired with the test set's, scene by scene (the same two seeds).
+    across = results["sets"]["test_paper_rule"]["paired_across"]
+    assert across["set"] == "test" and across["rows"]["still"]["still"]["all"]["scenes"] == 2
     md = (tmp_path / "eval" / "results.md").read_text()
     assert "Episodes here run to 70 steps on the test set's scenes" in md
+    assert "Paired with the test set's rows on the same scenes" in md
 
     # The check: the declared horizon passes, any other for that set or another set's fails.
     standard = protocol.standard_config()

@@ -32,7 +32,7 @@ from hcg.eval.report import EpisodeLogs, read_episodes, write_results, write_set
 from hcg.eval.runner import eval_env
 from hcg.eval.sets import SetPlan, set_plan
 from hcg.eval.spread import draw_latent_plans, latent_spread_summary
-from hcg.eval.summary import summarise_set
+from hcg.eval.summary import paired_across, summarise_set
 from hcg.eval.units import EvalUnit, UnitRunner, diversity_quota, local_runner, policy_runner
 from hcg.eval.videos import record_row_videos
 from hcg.models.networks import Networks, acting_networks
@@ -173,6 +173,21 @@ def evaluate_rows(
         bar.close()
         logs.close()
     per_set = {plan.name: per_set[plan.name] for plan in plans}
+    for plan in plans:  # a set on another's scenes, paired with its rows scene by scene
+        of = plan.spec.scenes_of
+        if of is None:
+            continue
+        # That set's episodes: this call's, else those an earlier call left in the folder.
+        of_done = done.get(of) or read_episodes(out / of / "episodes.jsonl")
+        if of_done:
+            per_set[plan.name]["paired_across"] = paired_across(
+                plan,
+                done[plan.name],
+                set_plan(config, of, rows, own),
+                of_done,
+                protocol.expert_solved(plan.name),
+            )
+            write_set(per_set[plan.name], out / plan.name)
     options = None
     if server_info is not None:
         # The pools' horizon and grasp trigger: the server's defaults unless the config sets

@@ -267,6 +267,32 @@ def markdown_set(results: dict, level: int = 2) -> str:
                 f"| {row_name(other)} | {c['scenes']} | {c['both']} | {c['only_reference']} "
                 f"| {c['only_this']} | {c['neither']} | {c['p_mcnemar']:.3g} |"
             )
+    across = results.get("paired_across")
+    if across and any(across["rows"].values()):
+        of = across["set"]
+        lines += [
+            "",
+            f"Paired with the {of} set's rows on the same scenes (the same seeds, the {of} "
+            f"set's rule): scenes, solved by both, only the {of} row, only this row, neither, "
+            "exact McNemar p; then only / only and p on the expert-solved subset.",
+            "",
+            f"| policy | {of} row | scenes | both | only the {of} row | only this row | neither "
+            "| p | subset: only / only | subset p |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for key, refs in across["rows"].items():
+            for ref, c in refs.items():
+                a, sub = c["all"], c.get("expert_solved")
+                subset = (
+                    f"{sub['only_reference']} / {sub['only_this']} | {sub['p_mcnemar']:.3g}"
+                    if sub
+                    else "- | -"
+                )
+                lines.append(
+                    f"| {row_name(key)} | {row_name(ref)} | {a['scenes']} | {a['both']} "
+                    f"| {a['only_reference']} | {a['only_this']} | {a['neither']} "
+                    f"| {a['p_mcnemar']:.3g} | {subset} |"
+                )
     for r in rows:
         if r.get("latent_spread"):
             lines += ["", spread_line(r["latent_spread"])]

@@ -308,6 +308,41 @@ def summarise(
     return SetSummary(p.name, title, protocol, rows)
 
 
+def plan_episodes(plan: SetPlan, done: dict[tuple[str, int], dict]) -> dict[str, list[dict]]:
+    """Per row of the set (``set_rows``) with any: its episodes of the plan's scenes found in
+    ``done``."""
+    wanted = [s for k in plan.obstacle_counts for r in range(plan.runs) for s in plan.seeds(k, r)]
+    rows = {
+        key: [done[(key, s)] for s in wanted if (key, s) in done] for key in set_rows(plan, done)
+    }
+    return {key: eps for key, eps in rows.items() if eps}
+
+
+def paired_across(
+    plan: SetPlan,
+    done: dict[tuple[str, int], dict],
+    other: SetPlan,
+    other_done: dict[tuple[str, int], dict],
+    solved: frozenset | None = None,
+) -> dict:
+    """A set playing another's scenes (``scenes_of``) paired with that set's rows, scene by
+    scene (the same seeds, another rule): ``{"set": other's name, "rows": {row: {other row:
+    {"all": Paired, "expert_solved": Paired or None}}}}`` as plain dicts."""
+    mine, theirs = plan_episodes(plan, done), plan_episodes(other, other_done)
+    out: dict = {}
+    for key, eps in mine.items():
+        out[key] = {}
+        for ref, ref_eps in theirs.items():
+            on = None
+            if solved is not None:
+                on = paired_with(
+                    [ep for ep in ref_eps if ep["seed"] in solved],
+                    [ep for ep in eps if ep["seed"] in solved],
+                )
+            out[key][ref] = {"all": paired_with(ref_eps, eps), "expert_solved": on}
+    return {"set": other.name, "rows": out}
+
+
 def summarise_set(
     plan: SetPlan, done: dict[tuple[str, int], dict], solved: frozenset | None = None
 ) -> dict:
