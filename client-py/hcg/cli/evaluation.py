@@ -25,7 +25,7 @@ def add_commands(sub) -> None:
     )
     p.add_argument(
         "--sets",
-        help="comma-separated evaluation sets (validation, test, household); "
+        help="comma-separated evaluation sets (validation, test, household, test_paper_rule); "
         "default: the config's eval.sets",
     )
     p.add_argument("--out", help="output folder (default RUN/eval)")
@@ -57,8 +57,8 @@ def add_commands(sub) -> None:
     p.add_argument("--out", default="eval-policy", help="output folder (default eval-policy)")
     p.add_argument(
         "--sets",
-        help="comma-separated evaluation sets (validation, test, household); default: the "
-        "config's eval.sets",
+        help="comma-separated evaluation sets (validation, test, household, test_paper_rule); "
+        "default: the config's eval.sets",
     )
     p.add_argument(
         "--rows",
