@@ -25,7 +25,7 @@ def add_commands(sub) -> None:
     )
     p.add_argument(
         "--sets",
-        help="comma-separated evaluation sets (validation, test, household); "
+        help="comma-separated evaluation sets (validation, test, household, test_paper_rule); "
         "default: the config's eval.sets",
     )
     p.add_argument("--out", help="output folder (default RUN/eval)")
@@ -57,8 +57,8 @@ def add_commands(sub) -> None:
     p.add_argument("--out", default="eval-policy", help="output folder (default eval-policy)")
     p.add_argument(
         "--sets",
-        help="comma-separated evaluation sets (validation, test, household); default: the "
-        "config's eval.sets",
+        help="comma-separated evaluation sets (validation, test, household, test_paper_rule); "
+        "default: the config's eval.sets",
     )
     p.add_argument(
         "--rows",
@@ -84,6 +84,12 @@ def add_commands(sub) -> None:
         "bump).",
     )
     p.add_argument("--freeze", metavar="ADDRESS", help="recompute the expert-solved scenes")
+    p.add_argument(
+        "--carry",
+        action="store_true",
+        help="write the lock for this version with the lock's expert-solved scenes (a bump "
+        "that only adds sets of frozen scenes and rows)",
+    )
     p.add_argument(
         "--version",
         dest="protocol_version",
@@ -196,6 +202,10 @@ def cmd_protocol(args: argparse.Namespace) -> None:
         lock = freeze_expert_solved(args.freeze, progress=not args.quiet)
         counts = {k: len(v) for k, v in lock["expert_solved"].items()}
         print(f"wrote {protocol.LOCK}: expert-solved scenes per set {counts}")
+    elif getattr(args, "carry", False):
+        lock = protocol.carry_lists()
+        counts = {k: len(v) for k, v in lock["expert_solved"].items()}
+        print(f"wrote {protocol.LOCK}: carried expert-solved scenes per set {counts}")
     lock = protocol.read_lock()
     current = protocol.digest()
     released = lock.get("digests", {}).get(protocol.VERSION)

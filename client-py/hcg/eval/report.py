@@ -267,6 +267,32 @@ def markdown_set(results: dict, level: int = 2) -> str:
                 f"| {row_name(other)} | {c['scenes']} | {c['both']} | {c['only_reference']} "
                 f"| {c['only_this']} | {c['neither']} | {c['p_mcnemar']:.3g} |"
             )
+    across = results.get("paired_across")
+    if across and any(across["rows"].values()):
+        of = across["set"]
+        lines += [
+            "",
+            f"Paired with the {of} set's rows on the same scenes (the same seeds, the {of} "
+            f"set's rule): scenes, solved by both, only the {of} row, only this row, neither, "
+            "exact McNemar p; then only / only and p on the expert-solved subset.",
+            "",
+            f"| policy | {of} row | scenes | both | only the {of} row | only this row | neither "
+            "| p | subset: only / only | subset p |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for key, refs in across["rows"].items():
+            for ref, c in refs.items():
+                a, sub = c["all"], c.get("expert_solved")
+                subset = (
+                    f"{sub['only_reference']} / {sub['only_this']} | {sub['p_mcnemar']:.3g}"
+                    if sub
+                    else "- | -"
+                )
+                lines.append(
+                    f"| {row_name(key)} | {row_name(ref)} | {a['scenes']} | {a['both']} "
+                    f"| {a['only_reference']} | {a['only_this']} | {a['neither']} "
+                    f"| {a['p_mcnemar']:.3g} | {subset} |"
+                )
     for r in rows:
         if r.get("latent_spread"):
             lines += ["", spread_line(r["latent_spread"])]
@@ -290,6 +316,18 @@ def markdown_set(results: dict, level: int = 2) -> str:
             "Expert-solved scenes: the scenes of this set the protocol's expert "
             "(planned once from the true state) solves, frozen with the protocol's version; the "
             "subset the original paper reports on."
+        )
+    if p.get("horizon") is not None:
+        of = p.get("scenes_of")
+        notes.append(
+            f"Episodes here run to {p['horizon']} steps"
+            + (
+                f" on the {of} set's scenes (the same seeds; its expert-solved subset is the "
+                f"{of} set's)"
+                if of
+                else ""
+            )
+            + "; the protocol's other sets run to its horizon."
         )
     if results.get("wall_s") is not None:
         notes.append(f"This call took {results['wall_s']:.0f} s (episodes read back cost none).")
@@ -344,7 +382,8 @@ def markdown(results: dict) -> str:
         + "; ".join(f"`{name}` ({s['title'].split(': ', 1)[-1]})" for name, s in sets.items())
         + ". Tune on `validation` (held-out objects of the validation split, scenes no training "
         "data used); "
-        "`test` and `household` are for reporting. Within a set every row runs on the same "
+        "`test` and `household` are for reporting (`test_paper_rule`: the test scenes with "
+        "the paper's 70-step episodes and test rule). Within a set every row runs on the same "
         "scenes. Rates carry 95% Wilson score intervals over the row's episodes.",
         "",
     ]
