@@ -125,6 +125,14 @@ class OnlineConfig:
     warmup_steps: int = 400  # env steps before the first update
     batch_size: int = 32
     replay_size: int = 20_000
+    # The share of every critic batch (round(expert_fraction * batch_size) rows) drawn from the
+    # demonstration replay: the run's clutter expert and DAgger episodes, each step with the
+    # frozen plan encoder's embedding of the expert's plan from it and the episode's return
+    # (hcg.train.expert_replay; the original's is 0.5, from successful expert episodes). It
+    # holds at most expert_replay_size steps (whole episodes, a seeded choice), each 2 clouds
+    # of float16 plus their cached groups: 14.0 kB per step at cpu-small's sizes.
+    expert_fraction: float = 0.0
+    expert_replay_size: int = 10_000
     # Sample the PointNet++ groups of each transition's two clouds once, when its episode enters
     # the replay, instead of in every update that draws it (each is drawn ~8 times at cpu-small's
     # rates): the same indices, as the update samples them from the stored float16 clouds. Holds

@@ -135,6 +135,9 @@ def _run_story(
         ),
     )
     train_with_dagger(address, run, config, clutter, single, device, progress, stage)
-    stage("train online", lambda: train_online(address, run, config, device, progress))
+    stage(
+        "train online",
+        lambda: train_online(address, run, config, device, progress, expert_data=clutter),
+    )
     stage("eval", lambda: evaluate(address, run, config, device, progress=progress))
     return timings

@@ -33,6 +33,11 @@ def add_commands(sub) -> None:
     add_address(q)
     add_run_args(q)
     add_ray_args(q, "acting (online.actors actors; the learner stays here)")
+    q.add_argument(
+        "--data",
+        help="cluttered-scene expert dataset folder for the demonstration replay "
+        "(online.expert_fraction; default RUN/data/clutter); the run's DAgger rounds join it",
+    )
     q.set_defaults(func=cmd_train_online)
 
 
@@ -85,12 +90,16 @@ def cmd_train_online(args: argparse.Namespace) -> None:
             config.online.actors = args.actors
         stats = []
         events = None if args.quiet else print
-        train_online_on_ray(args.ray, args.run, config, device, not args.quiet, events, stats)
+        train_online_on_ray(
+            args.ray, args.run, config, device, not args.quiet, events, stats, args.data
+        )
         for line in ray_summary(stats, "calls"):
             print(line)
     else:
         from hcg.train.online import train_online
 
-        train_online(args.address, args.run, config, device, progress=not args.quiet)
+        train_online(
+            args.address, args.run, config, device, progress=not args.quiet, expert_data=args.data
+        )
     draw_curves(Path(args.run))
     print(f"online training done: {Path(args.run) / 'models.pt'}")

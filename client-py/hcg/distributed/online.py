@@ -98,12 +98,14 @@ def train_online_on_ray(
     progress: bool = True,
     on_event=None,
     stats_out: list | None = None,
+    expert_data: str | Path | None = None,
 ) -> Networks:
     """``hcg.train.online.train_online`` with the acting on the cluster at ``ray_address``;
-    the work loop's ``RunStats`` are appended to ``stats_out``."""
+    the work loop's ``RunStats`` are appended to ``stats_out``. ``expert_data``: as there (the
+    demonstration replay, on the learner)."""
     o = config.online
     with torch_threads(o.threads):
-        learning = OnlineLearning(run_dir, config, device, progress)
+        learning = OnlineLearning(run_dir, config, device, progress, expert_data)
         if learning.complete:
             return learning.nets
         try:

@@ -6,7 +6,9 @@ vector env on the server) act with the full hierarchy, exploring: the critic pic
 ``random_latent_prob``, and with probability ``SWITCH_PROB`` an episode switches to the
 single-object policy at a random point of its option window (so G learns what switching there
 leads to). Finished episodes go
-into the replay buffer; updates regress the twin critic on the mixed target
+into the replay buffer (with ``online.expert_fraction``, that share of every critic batch comes
+from a demonstration replay of the run's expert and DAgger episodes: ``hcg.train.expert_replay``);
+updates regress the twin critic on the mixed target
 0.5 (r + gamma max_z' Q_target(s', z')) + 0.5 gamma^(T-t) r_T, over steps the plan policy acted,
 and G on the episode's success, over steps at or after the switch. A checkpoint (critic, target,
 classifier, optimisers, replay, counters, torch's random state) is written every
@@ -44,6 +46,7 @@ from hcg.models.observation import Observation
 from hcg.models.pointnet2 import Groups, pack_groups, unpack_groups
 from hcg.progress import progress_bar
 from hcg.runtime import rng_state, set_rng_state, torch_threads
+from hcg.train.expert_replay import build_expert_replay, expert_folders
 from hcg.train.replay import Replay, episode_targets, stored_cloud
 from hcg.train.runlog import RunLog
 
@@ -62,6 +65,10 @@ class Learner:
         nets.classifier.requires_grad_(True)
         self.critic_opt = torch.optim.Adam(nets.critic.parameters(), lr=o.critic_lr)
         self.classifier_opt = torch.optim.Adam(nets.classifier.parameters(), lr=o.classifier_lr)
+        if not 0.0 <= o.expert_fraction <= 1.0:
+            raise ValueError(f"online.expert_fraction must be in [0, 1], got {o.expert_fraction}")
+        # Rows of every critic batch from the demonstration replay (when one is given).
+        self.expert_rows = int(round(o.expert_fraction * o.batch_size))
 
     def groups(self, b: dict, key: str, points: torch.Tensor) -> Groups:
         """The batch's groups of ``points`` (every state encoder of a preset samples alike):
@@ -71,10 +78,28 @@ class Learner:
             return unpack_groups(encoder.config.encoder, b[key], points.shape[1])
         return encoder.groups(points)
 
-    def update(self, replay: Replay, rng: np.random.Generator) -> dict[str, float]:
+    def batch(
+        self, replay: Replay, rng: np.random.Generator, expert: Replay | None = None
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """A critic batch of ``online.batch_size`` rows, the last ``expert_rows`` of them from
+        the demonstration replay ``expert`` (none without one), and which rows those are."""
+        n_expert = self.expert_rows if expert is not None else 0
+        size = self.config.online.batch_size
+        b = replay.sample(size - n_expert, rng, self.device, where=None)
+        if n_expert:
+            e = expert.sample(n_expert, rng, self.device, where=None)
+            b = {k: torch.cat([b[k], e[k]]) for k in b}
+        is_expert = torch.arange(size, device=self.device) >= size - n_expert
+        return b, is_expert
+
+    def update(
+        self, replay: Replay, rng: np.random.Generator, expert: Replay | None = None
+    ) -> dict[str, float]:
+        """One update of the critic (on a batch with ``expert_rows`` rows from ``expert``, the
+        demonstration replay) and of the classifier (on the online replay alone)."""
         nets, o = self.nets, self.config.online
         out: dict[str, float] = {}
-        b = replay.sample(o.batch_size, rng, self.device, where=None)
+        b, is_expert = self.batch(replay, rng, expert)
         keep = ~b["switched"]
         if keep.any():
             with torch.no_grad():
@@ -104,6 +129,11 @@ class Learner:
                 q_mean=q1[keep].mean().item(),
                 target_mean=y[keep].mean().item(),
             )
+            if expert is not None and self.expert_rows:
+                out["expert_share"] = is_expert[keep].float().mean().item()
+                for name, rows in (("q_expert", keep & is_expert), ("q_online", keep & ~is_expert)):
+                    if rows.any():
+                        out[name] = q1[rows].mean().item()
         g = replay.sample(o.batch_size, rng, self.device, where="option_mask")
         if g is not None:
             logits = nets.classifier(Observation.of(g, self.groups(g, "groups", g["points"])))
@@ -126,20 +156,30 @@ class Learner:
 
 
 def train_online(
-    address: str, run_dir: str | Path, config: TrainConfig, device: torch.device, progress=True
+    address: str,
+    run_dir: str | Path,
+    config: TrainConfig,
+    device: torch.device,
+    progress=True,
+    expert_data: str | Path | None = None,
 ) -> Networks:
     """Trains the critic and the classifier until ``online.env_steps``; resumes from the last
-    checkpoint. Needs ``models.pt`` from ``train offline``."""
+    checkpoint. Needs ``models.pt`` from ``train offline``. ``expert_data``: the clutter
+    expert dataset the demonstration replay reads (``online.expert_fraction``; by default
+    ``RUN/data/clutter``), with the run's clutter DAgger rounds."""
     with torch_threads(config.online.threads):
-        return _train_online(address, run_dir, config, device, progress)
+        return _train_online(address, run_dir, config, device, progress, expert_data)
 
 
 class OnlineLearning:
     """The learner's side of online training: the networks, the replay buffer, the updates,
     the log and the checkpoints, fed finished episodes by whoever acts (one local vector env
-    here, or actors on a cluster: ``hcg.distributed.online``). Resumes from the checkpoint."""
+    here, or actors on a cluster: ``hcg.distributed.online``). Resumes from the checkpoint.
+    With ``online.expert_fraction`` its critic batches draw that share from a demonstration
+    replay of ``expert_data`` (the clutter expert dataset, by default ``RUN/data/clutter``) and
+    the run's clutter DAgger rounds (``hcg.train.expert_replay``)."""
 
-    def __init__(self, run_dir, config: TrainConfig, device, progress: bool):
+    def __init__(self, run_dir, config: TrainConfig, device, progress: bool, expert_data=None):
         self.run_dir = run_dir = Path(run_dir)
         models_path = run_dir / "models.pt"
         if not models_path.exists():
@@ -159,6 +199,17 @@ class OnlineLearning:
         self.replay = Replay(
             o.replay_size, config.collect.num_points, model_config.z_dim, self.group_size
         )
+        # The demonstration replay (``online.expert_fraction``), rebuilt alike on a resume.
+        self.expert_replay: Replay | None = None
+        if self.learner.expert_rows:
+            self.expert_replay = build_expert_replay(
+                self.nets,
+                expert_folders(run_dir, config, expert_data),
+                config,
+                device,
+                self.group_size,
+                self.cloud_groups,
+            )
         self.rng = np.random.default_rng(config.seed + 11)
         self.ckpt_path = run_dir / "checkpoints" / "online.pt"
         self.env_steps, self.updates, self.episodes, self.credit = 0, 0, 0, 0.0
@@ -234,7 +285,7 @@ class OnlineLearning:
             self.credit -= 1.0
             if self.replay.size < o.warmup_steps:
                 continue
-            for k, v in self.learner.update(self.replay, self.rng).items():
+            for k, v in self.learner.update(self.replay, self.rng, self.expert_replay).items():
                 self.stats.setdefault(k, []).append(v)
             self.updates += 1
         env_steps = self.env_steps
@@ -364,8 +415,8 @@ def exploring_agent(nets, config: TrainConfig, num_envs: int, device, seed: int)
     )
 
 
-def _train_online(address, run_dir, config: TrainConfig, device, progress) -> Networks:
-    learning = OnlineLearning(run_dir, config, device, progress)
+def _train_online(address, run_dir, config: TrainConfig, device, progress, expert_data) -> Networks:
+    learning = OnlineLearning(run_dir, config, device, progress, expert_data)
     if learning.complete:
         return learning.nets
     o = config.online
