@@ -88,13 +88,14 @@ def episode_rows(
     targets = episode_targets(reward, ep["termination"] == "success", gamma)
     remaining = np.asarray(ep["remaining"], np.int64)
     joints = np.asarray(ep["joints"], np.float32)
+    cloud = points.astype(np.float16)  # as the replay stores it (half the memory meanwhile)
     rows = {
-        "points": points,
+        "points": cloud,
         "joints": joints,
         "remaining": remaining,
         "reward": reward,
         "done": done.astype(np.float32),
-        "next_points": points[following],
+        "next_points": cloud[following],
         "next_joints": joints[following],
         "next_remaining": remaining[following],
         "switched": np.zeros(n, bool),
@@ -147,19 +148,26 @@ def build_expert_replay(
         group_size,
     )
     added = 0
-    for j in chosen:
-        dataset, i = episodes[j]
-        rows = episode_rows(nets, dataset.episode(i), config.offline.plan_steps, o.gamma, device)
-        if rows is None:
-            continue
-        step = rows.pop("step")
-        if group_size:
-            groups = cloud_groups(rows["points"])
-            # A step's next state is the next stored step, kept too (only leading steps drop).
-            rows["groups"] = groups
-            rows["next_groups"] = groups[np.minimum(np.arange(len(step)) + 1, len(step) - 1)]
-        replay.add_episode(rows)
-        added += 1
+    for dataset in dict.fromkeys(d for d, _ in episodes):  # the folders, in order
+        mine = [j for j in chosen if episodes[j][0] is dataset]
+        # Read in the folder's own order (each chunk loaded and checked once), added in
+        # scene-seed order (a resumed collection stores its episodes in another order).
+        built = {}
+        for j in sorted(mine, key=lambda j: episodes[j][1]):
+            ep = dataset.episode(episodes[j][1])
+            built[j] = episode_rows(nets, ep, config.offline.plan_steps, o.gamma, device)
+        for j in mine:
+            rows = built.pop(j)
+            if rows is None:
+                continue
+            step = rows.pop("step")
+            if group_size:
+                groups = cloud_groups(rows["points"])
+                # The next state is the next stored step, kept too (only leading steps drop).
+                rows["groups"] = groups
+                rows["next_groups"] = groups[np.minimum(np.arange(len(step)) + 1, len(step) - 1)]
+            replay.add_episode(rows)
+            added += 1
     if replay.size == 0:
         raise ValueError(
             f"online.expert_fraction {o.expert_fraction}: no expert step with a plan in "
