@@ -193,3 +193,9 @@ def test_a_resumed_online_stage_builds_the_same_demonstration_replay(run, tmp_pa
     assert (a.size, a.capacity) == (b.size, b.capacity)
     for k in a.data:
         assert np.array_equal(a.data[k], b.data[k]), k
+
+
+def test_a_missing_expert_dataset_is_named(run, tmp_path):
+    config = config_of(run)
+    with pytest.raises(ValueError, match="no expert dataset at .*train online --data"):
+        expert_folders(run, config, tmp_path / "nothing")

@@ -40,12 +40,17 @@ SEED_OFFSET = 13  # the episode permutation's generator: config.seed + this
 def expert_folders(run_dir: str | Path, config: TrainConfig, clutter=None) -> list[Path]:
     """The run's clutter expert dataset (``clutter``, by default ``RUN/data/clutter``, the
     story's) and its clutter DAgger rounds ``RUN/data/dagger_clutter_r1 ..`` up to
-    ``dagger.rounds`` (those that exist), in that order."""
+    ``dagger.rounds`` (those that exist), in that order. Raises ValueError when the expert
+    dataset is not there."""
     run_dir = Path(run_dir)
-    folders = [Path(clutter) if clutter is not None else run_dir / "data" / "clutter"]
-    for r in range(1, config.dagger.rounds + 1):
-        folders.append(run_dir / "data" / f"dagger_clutter_r{r}")
-    return [f for f in folders if (f / "meta.json").exists()]
+    expert = Path(clutter) if clutter is not None else run_dir / "data" / "clutter"
+    if not (expert / "meta.json").exists():
+        raise ValueError(
+            f"online.expert_fraction {config.online.expert_fraction}: no expert dataset at "
+            f"{expert}; name the clutter expert dataset (`train online --data FOLDER`)"
+        )
+    rounds = [run_dir / "data" / f"dagger_clutter_r{r}" for r in range(1, config.dagger.rounds + 1)]
+    return [expert, *(f for f in rounds if (f / "meta.json").exists())]
 
 
 def episode_rows(
@@ -171,7 +176,7 @@ def build_expert_replay(
     if replay.size == 0:
         raise ValueError(
             f"online.expert_fraction {o.expert_fraction}: no expert step with a plan in "
-            f"{[str(f) for f in folders] or 'no dataset folder'}"
+            f"{[str(f) for f in folders]}"
         )
     print(
         f"online: demonstration replay of {replay.size} steps from {added} episodes of "
