@@ -132,6 +132,14 @@ class OnlineConfig:
     warmup_steps: int = 400  # env steps before the first update
     batch_size: int = 32
     replay_size: int = 20_000
+    # The share of every critic batch (round(expert_fraction * batch_size) rows) drawn from the
+    # demonstration replay: the run's clutter expert and DAgger episodes, each step with the
+    # frozen plan encoder's embedding of the expert's plan from it and the episode's return
+    # (hcg.train.expert_replay; the original's is 0.5, from successful expert episodes). It
+    # holds at most expert_replay_size steps (whole episodes, a seeded choice), each 2 clouds
+    # of float16 plus their cached groups: 14.0 kB per step at cpu-small's sizes.
+    expert_fraction: float = 0.0
+    expert_replay_size: int = 10_000
     # Sample the PointNet++ groups of each transition's two clouds once, when its episode enters
     # the replay, instead of in every update that draws it (each is drawn ~8 times at cpu-small's
     # rates): the same indices, as the update samples them from the stored float16 clouds. Holds
@@ -196,20 +204,23 @@ class EvalConfig:
       (protocol 2.0's fresh range); ``scenes_per_count`` x ``runs`` per obstacle count.
     - ``household``: the held-out household meshes, seeds ``seed + 100_000 + ...``; its own
       sizes (``household_*``), and the test rows unless ``household_rows`` names others.
+    - ``test_paper_rule``: the test set's scenes with 70-step episodes, rows
+      ``paper_rule_rows`` (the paper's test rule, one row).
 
     Run r of a set uses seeds ``base + 1000 * r + 100 * obstacles + i``. ``diversity_scenes``
     test scenes measure how far apart the sampler's latent plans end (the ``hcg`` row)."""
 
-    sets: tuple[str, ...] = ("validation", "test", "household")
+    sets: tuple[str, ...] = ("validation", "test", "household", "test_paper_rule")
     obstacle_counts: tuple[int, ...] = (3, 4, 5, 6, 7)
     scenes_per_count: int = 4  # test
     runs: int = 2  # test
     validation_scenes_per_count: int = 4
     validation_runs: int = 1
-    validation_rows: tuple[str, ...] = ("hcg", "expert_plan", "bc", "zero_latent")
+    validation_rows: tuple[str, ...] = ("hcg", "expert_plan", "bc", "zero_latent", "prior_mean")
     household_scenes_per_count: int = 4
     household_runs: int = 1
     household_rows: tuple[str, ...] = ()  # empty: the test set's rows
+    paper_rule_rows: tuple[str, ...] = ("hcg_paper_rule",)  # the test_paper_rule set's rows
     diversity_scenes: int = 10
     envs: int = 8
     # torch threads while the server simulates beside the agent (0: unchanged). Outcomes are
@@ -228,6 +239,7 @@ class EvalConfig:
         "zero_latent",
         "no_replan",
         "no_option",
+        "prior_mean",
         "open_loop_expert",
         "untrained",
     )
