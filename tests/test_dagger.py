@@ -374,9 +374,10 @@ def test_bc_trains_on_the_expert_data_and_its_own_rounds_only(server, tmp_path, 
 
     monkeypatch.setattr(dagger, "train_offline", train_offline)
 
-    def train(run, config):
-        run.mkdir()
-        config.save(run / "config.json")
+    def train(run, config, fresh=True):
+        if fresh:
+            run.mkdir()
+            config.save(run / "config.json")
         dagger.train_with_dagger(
             server.address,
             run,
@@ -410,16 +411,7 @@ def test_bc_trains_on_the_expert_data_and_its_own_rounds_only(server, tmp_path, 
     # A rerun of the finished run trains and plays nothing.
     models = (tmp_path / "run" / "models.pt").read_bytes()
     lines = (tmp_path / "run" / "data" / "dagger_bc_r2" / "episodes.jsonl").read_text()
-    dagger.train_with_dagger(
-        server.address,
-        tmp_path / "run",
-        config,
-        data / "clutter",
-        data / "single",
-        torch.device("cpu"),
-        False,
-        stage,
-    )
+    train(tmp_path / "run", config, fresh=False)
     assert (tmp_path / "run" / "models.pt").read_bytes() == models
     assert (tmp_path / "run" / "data" / "dagger_bc_r2" / "episodes.jsonl").read_text() == lines
     assert not (tmp_path / "run" / "data" / "dagger_bc_r3").exists()
@@ -435,16 +427,7 @@ def test_bc_trains_on_the_expert_data_and_its_own_rounds_only(server, tmp_path, 
     config.dagger.bc_rounds = 0
     config.save(zero / "config.json")
     calls.clear()
-    dagger.train_with_dagger(
-        server.address,
-        zero,
-        config,
-        data / "clutter",
-        data / "single",
-        torch.device("cpu"),
-        False,
-        stage,
-    )
+    train(zero, config, fresh=False)
     assert [c for c in calls if c[0] == "train bc"] == [("train bc", ("bc",), ["clutter"])]
     assert not list((zero / "data").glob("dagger_bc_*"))
 

@@ -25,6 +25,17 @@ def resample_plan(ee_from_plan: np.ndarray, length: int, k: int) -> tuple[np.nda
     return out, len(pick)
 
 
+def resample_episode_plans(ep: dict, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """``resample_plan`` for every step of a dataset episode (its ``ee_from_plan`` and
+    ``plan_length``): the poses (T, k, 4, 4) and their counts (T,)."""
+    n = ep["points"].shape[0]
+    plans = np.empty((n, k, 4, 4), np.float32)
+    lengths = np.empty(n, np.int64)
+    for t in range(n):
+        plans[t], lengths[t] = resample_plan(ep["ee_from_plan"][t], int(ep["plan_length"][t]), k)
+    return plans, lengths
+
+
 def points_in_plan_frames(xyz_ee: torch.Tensor, ee_from_plan: torch.Tensor) -> torch.Tensor:
     """The cloud (B, P, 3), ``ee`` frame, seen from each plan pose (B, K, 4, 4): the inverse of
     ``ee_from_plan[k]`` applied to every point -> (B, K, P, 3)."""

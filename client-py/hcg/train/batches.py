@@ -15,7 +15,7 @@ import torch
 
 from hcg.data import ExpertDataset
 from hcg.models.losses import pose6_to_matrix
-from hcg.models.plan_encoder import resample_plan
+from hcg.models.plan_encoder import resample_episode_plans
 from hcg.models.pointnet2 import pack_groups, sample_groups
 from hcg.models.policies import target_only_points
 from hcg.models.sizes import PointNet2Config
@@ -128,12 +128,7 @@ def load_expert_steps(
 
 def _append_episode(parts: dict, ep: dict, i: int, plan_steps: int, hindsight: bool) -> None:
     n = ep["points"].shape[0]
-    plans = np.empty((n, plan_steps, 4, 4), np.float32)
-    lengths = np.empty(n, np.int64)
-    for t in range(n):
-        plans[t], lengths[t] = resample_plan(
-            ep["ee_from_plan"][t], int(ep["plan_length"][t]), plan_steps
-        )
+    plans, lengths = resample_episode_plans(ep, plan_steps)
     parts["points"].append(ep["points"].astype(np.float32))
     parts["joints"].append(ep["joints"].astype(np.float32))
     parts["remaining"].append(ep["remaining"].astype(np.int64))

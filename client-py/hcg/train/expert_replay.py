@@ -30,7 +30,7 @@ import torch
 from hcg.config import TrainConfig
 from hcg.data import ExpertDataset
 from hcg.models.networks import Networks
-from hcg.models.plan_encoder import resample_plan
+from hcg.models.plan_encoder import resample_episode_plans
 from hcg.train.replay import Replay, episode_targets
 
 CHUNK = 64  # steps per plan-encoder call while filling (fixed: the same sums on every build)
@@ -59,12 +59,7 @@ def episode_rows(
     """One dataset episode's transitions for the replay (without groups), or None when no step
     of it has a plan."""
     n = ep["points"].shape[0]
-    plans = np.empty((n, plan_steps, 4, 4), np.float32)
-    lengths = np.empty(n, np.int64)
-    for t in range(n):
-        plans[t], lengths[t] = resample_plan(
-            ep["ee_from_plan"][t], int(ep["plan_length"][t]), plan_steps
-        )
+    plans, lengths = resample_episode_plans(ep, plan_steps)
     planned = np.flatnonzero(lengths > 0)
     if len(planned) == 0:
         return None
