@@ -42,13 +42,12 @@ def observation_tensors(obs: dict, device: torch.device, rows=None) -> tuple[tor
     sel = slice(None) if rows is None else rows
     points = torch.as_tensor(np.asarray(obs["points"][sel]), dtype=torch.float32, device=device)
     joints = torch.as_tensor(np.asarray(obs["joints"][sel]), dtype=torch.float32, device=device)
-    # The env's (B, 1) (a (B,) before 0.4.0, as datasets and replays still hold it) as (B,).
-    remaining = np.asarray(obs["remaining"][sel]).reshape(-1).astype(np.int64)
-    return points, joints, torch.as_tensor(remaining, device=device)
+    return points, joints, torch.as_tensor(remaining_steps(obs, sel), device=device)
 
 
 def remaining_steps(obs: dict, rows) -> np.ndarray:
-    """The env's steps left in each episode of ``rows`` (``obs["remaining"]``), as int64."""
+    """The env's steps left in each episode of ``rows`` (``obs["remaining"]``), as int64 (B,):
+    the env's (B, 1), or a (B,) as datasets and replays from before 0.4.0 hold it."""
     return np.asarray(obs["remaining"]).reshape(-1)[rows].astype(np.int64)
 
 

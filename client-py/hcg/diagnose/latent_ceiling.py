@@ -146,7 +146,7 @@ def _branch_batch(main, branch, nets, config, trunk, batch, k, steps, scales, n,
     obs, info = main.reset(seed=padded)
     seed = int(batch[0])  # every draw of this batch from its first scene: reruns agree
     acting = Agent(nets, trunk, config, b, torch.device("cpu"), seed)
-    chooser = Agent(nets, "no_option", config, b, torch.device("cpu"), seed + 1)
+    draws = torch.Generator().manual_seed(seed + 1)  # the candidates' draws
     actor = HeldLatent(nets, config, branch.num_envs, torch.device("cpu"), seed + 2)
     acting.reset(np.ones(b, bool))
     live = np.arange(b) < len(batch)
@@ -167,7 +167,7 @@ def _branch_batch(main, branch, nets, config, trunk, batch, k, steps, scales, n,
         if step is None or not live.any():
             break
         rows = np.flatnonzero(live)
-        records += _branch_at(main, branch, chooser, actor, obs, rows, batch, k, t, scales, n)
+        records += _branch_at(main, branch, nets, draws, actor, obs, rows, batch, k, t, scales, n)
     for r in records:
         r["trunk"] = trunk_end[r["env"]]
         del r["env"]
@@ -176,14 +176,14 @@ def _branch_batch(main, branch, nets, config, trunk, batch, k, steps, scales, n,
     return records
 
 
-def _branch_at(main, branch, chooser, actor, obs, rows, batch, k, t, scales, n):
-    """The states of trunk envs ``rows`` at step ``t``, each continued once per candidate."""
-    nets = chooser.nets
-    seen = observe(nets, obs, chooser.device, rows)
+def _branch_at(main, branch, nets, draws, actor, obs, rows, batch, k, t, scales, n):
+    """The states of trunk envs ``rows`` at step ``t``, each continued once per candidate
+    (the sampler's draws from the generator ``draws``)."""
+    seen = observe(nets, obs, torch.device("cpu"), rows)
     state = nets.sampler.encode_state(seen)
     candidates = [nets.sampler.decode_prior_mean(state)[:, None]]  # (R, 1, z)
     for scale in scales:
-        candidates.append(nets.sampler.sample_from_state(state, n, chooser.generator, scale))
+        candidates.append(nets.sampler.sample_from_state(state, n, draws, scale))
     z = torch.cat(candidates, dim=1)  # (R, 1 + n * scales, z)
     q1, q2 = nets.critic(seen, z)
     q = torch.minimum(q1, q2).cpu().numpy()
