@@ -143,6 +143,7 @@ def test_every_mode_names_networks_the_run_holds():
 def test_latent_ceiling_plays_every_candidate_from_the_branched_states(server, tiny_run):
     out = tiny_run / "ceiling.json"
     args = ["--steps", "0,3", "--scales", "0.25,1", "--set", "online.num_latents=3"]
+    args += ["--twins", "0.01"]
     done = run_cli(
         "diagnose",
         "latent-ceiling",
@@ -171,6 +172,16 @@ def test_latent_ceiling_plays_every_candidate_from_the_branched_states(server, t
     assert summary["best"]["successes"] == sum(any(w) for w in wins)
     assert summary["mixed_states"] == sum(any(w) and not all(w) for w in wins)
     assert "best/3" in done.stdout
+    # Each candidate's twin: its own outcome, counted against the candidate's.
+    twins = [s["scales"]["1"]["twin_success"] for s in states if s["step"] == 0]
+    assert all(len(t) == 3 for t in twins)
+    pairs = [p for ws, ts in zip(wins, twins, strict=True) for p in zip(ws, ts, strict=True)]
+    assert summary["twins"]["twin_agreement"] == pytest.approx(
+        sum(w == t for w, t in pairs) / len(pairs)
+    )
+    replayed = sum(any(w) and t[w.index(True)] for w, t in zip(wins, twins, strict=True))
+    assert summary["twins"]["best_replayed"]["successes"] == replayed
+    assert "replayed" in done.stdout
 
     # A continuation from the state saved at step 0 is the episode played from the reset.
     import numpy as np
@@ -185,7 +196,7 @@ def test_latent_ceiling_plays_every_candidate_from_the_branched_states(server, t
     first = next(s for s in states if s["step"] == 0)
     k, batch = first["obstacles"], seeds[:2]  # the first 2 scenes branch together
     options = config.scene_options((k, k), plan.spec.object_set, plan.spec.split, grouping=True)
-    size = 2 * (1 + 3 * 2)  # their branch pool: the same batch size
+    size = 2 * (1 + 3 * 2) * 2  # their branch pool (each candidate and its twin): the same size
     trunk = hcg.make_vec(server.address, 2, seed=plan.seed, **options)
     env = hcg.make_vec(server.address, size, seed=plan.seed, **options)
     try:

@@ -71,6 +71,13 @@ def add_commands(sub) -> None:
     q.add_argument(
         "--scenes-at-once", type=int, default=2, help="scenes branched together (pool size)"
     )
+    q.add_argument(
+        "--twins",
+        type=float,
+        default=0.0,
+        metavar="EPS",
+        help="also play every candidate's twin, its latent + EPS N(0, I) (0: none)",
+    )
     q.add_argument("--quiet", action="store_true", help="no progress bar")
     q.set_defaults(func=cmd_latent_ceiling)
 
@@ -156,6 +163,7 @@ def cmd_latent_ceiling(args: argparse.Namespace) -> None:
             trunk=args.trunk,
             scenes_at_once=args.scenes_at_once,
             on_state=lambda _: bar.update(1),
+            twin_eps=args.twins,
         )
     finally:
         bar.close()

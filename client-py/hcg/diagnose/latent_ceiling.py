@@ -18,6 +18,12 @@ latent. Per state and scale this gives:
 
 and the critic's share of the ceiling, (critic - prior_mean) / (best - prior_mean), with the
 states where the draws disagree (some succeed, some fail), where a pick can matter at all.
+
+With ``twin_eps`` > 0 every candidate also plays a twin, its latent plus ``twin_eps`` N(0, I),
+from the same state in the same pool: how often a latent and its near twin end alike, against
+two of the draws, and ``best`` and ``critic`` replayed (the twin of the oracle's pick, and of the
+critic's, succeeds). A ceiling that its own picks' twins do not keep is the closed loop's
+sensitivity, not a choice a critic smooth in the latent can make.
 Rows are paired (the same states): critic and best are each compared with the prior's mean by
 the exact McNemar test. The test sets are never touched. Cost: (1 + n x scales) continuations
 per state; about 13 minutes for 120 scenes at two steps and two scales on 2 cores
@@ -93,6 +99,7 @@ def latent_ceiling(
     scenes_at_once: int = 2,
     set_name: str = "validation",
     on_state: Callable[[dict], None] | None = None,
+    twin_eps: float = 0.0,
 ) -> dict:
     """Every branched state of the set's scenes (see the module doc); ``on_state`` sees each
     state's record as it is done. Returns ``{"states": [...], "summary": {...}, ...}``."""
@@ -106,9 +113,12 @@ def latent_ceiling(
         raise ValueError(f"steps must be >= 0 and scales > 0, got {steps} and {scales}")
     if scenes_at_once < 1:
         raise ValueError(f"scenes_at_once must be >= 1, got {scenes_at_once}")
+    if not twin_eps >= 0:
+        raise ValueError(f"twin_eps must be >= 0, got {twin_eps}")
     plan = set_plan(config, set_name)
     n = int(o.num_latents)
     per_state = 1 + n * len(scales)  # the prior's mean, then n draws per scale
+    per_state *= 2 if twin_eps > 0 else 1  # then the twin of each
     b = scenes_at_once
     states: list[dict] = []
     with torch.no_grad():
@@ -123,7 +133,18 @@ def latent_ceiling(
                 for first in range(0, len(seeds), b):
                     batch = seeds[first : first + b]
                     states += _branch_batch(
-                        main, branch, nets, config, trunk, batch, k, steps, scales, n, on_state
+                        main,
+                        branch,
+                        nets,
+                        config,
+                        trunk,
+                        batch,
+                        k,
+                        steps,
+                        scales,
+                        n,
+                        on_state,
+                        twin_eps,
                     )
             finally:
                 main.close()
@@ -134,12 +155,15 @@ def latent_ceiling(
         "steps": steps,
         "scales": scales,
         "num_latents": n,
+        "twin_eps": float(twin_eps),
         "states": states,
         "summary": summarize(states, steps, scales),
     }
 
 
-def _branch_batch(main, branch, nets, config, trunk, batch, k, steps, scales, n, on_state):
+def _branch_batch(
+    main, branch, nets, config, trunk, batch, k, steps, scales, n, on_state, twin_eps
+):
     """One batch of scenes: the trunk plays them, branching at each of ``steps``."""
     b = main.num_envs
     padded = list(batch) + seed_map.padding(batch[-1], b - len(batch))
@@ -147,6 +171,7 @@ def _branch_batch(main, branch, nets, config, trunk, batch, k, steps, scales, n,
     seed = int(batch[0])  # every draw of this batch from its first scene: reruns agree
     acting = Agent(nets, trunk, config, b, torch.device("cpu"), seed)
     draws = torch.Generator().manual_seed(seed + 1)  # the candidates' draws
+    nudges = torch.Generator().manual_seed(seed + 3)  # their twins' (the draws as without)
     actor = HeldLatent(nets, config, branch.num_envs, torch.device("cpu"), seed + 2)
     acting.reset(np.ones(b, bool))
     live = np.arange(b) < len(batch)
@@ -167,7 +192,9 @@ def _branch_batch(main, branch, nets, config, trunk, batch, k, steps, scales, n,
         if step is None or not live.any():
             break
         rows = np.flatnonzero(live)
-        records += _branch_at(main, branch, nets, draws, actor, obs, rows, batch, k, t, scales, n)
+        records += _branch_at(
+            main, branch, nets, (draws, nudges, twin_eps), actor, obs, rows, batch, k, t, scales, n
+        )
     for r in records:
         r["trunk"] = trunk_end[r["env"]]
         del r["env"]
@@ -176,15 +203,19 @@ def _branch_batch(main, branch, nets, config, trunk, batch, k, steps, scales, n,
     return records
 
 
-def _branch_at(main, branch, nets, draws, actor, obs, rows, batch, k, t, scales, n):
+def _branch_at(main, branch, nets, sources, actor, obs, rows, batch, k, t, scales, n):
     """The states of trunk envs ``rows`` at step ``t``, each continued once per candidate
-    (the sampler's draws from the generator ``draws``)."""
+    (the sampler's draws from the generator ``draws``) and, with ``twin_eps`` > 0, once per
+    twin (``nudges``' noise)."""
+    draws, nudges, twin_eps = sources
     seen = observe(nets, obs, torch.device("cpu"), rows)
     state = nets.sampler.encode_state(seen)
     candidates = [nets.sampler.decode_prior_mean(state)[:, None]]  # (R, 1, z)
     for scale in scales:
         candidates.append(nets.sampler.sample_from_state(state, n, draws, scale))
     z = torch.cat(candidates, dim=1)  # (R, 1 + n * scales, z)
+    if twin_eps > 0:
+        z = torch.cat([z, z + twin_eps * torch.randn(z.shape, generator=nudges)], dim=1)
     q1, q2 = nets.critic(seen, z)
     q = torch.minimum(q1, q2).cpu().numpy()
     per_state = z.shape[1]
@@ -198,8 +229,10 @@ def _branch_at(main, branch, nets, draws, actor, obs, rows, batch, k, t, scales,
     actor.hold(held)
     ends = play_out(branch, actor, obs_b, info_b, np.arange(branch.num_envs) < used)
     records = []
+    half = 1 + n * len(scales)
     for j, i in enumerate(rows):
         mine = ends[j * per_state : (j + 1) * per_state]
+        twins = mine[half:]
         rec = {
             "env": int(i),
             "seed": int(batch[i]),
@@ -208,6 +241,8 @@ def _branch_at(main, branch, nets, draws, actor, obs, rows, batch, k, t, scales,
             "prior_mean": {"q": float(q[j, 0]), **mine[0]},
             "scales": {},
         }
+        if twins:
+            rec["prior_mean"]["twin_success"] = twins[0]["success"]
         for s, scale in enumerate(scales):
             part = slice(1 + s * n, 1 + (s + 1) * n)
             qs = q[j, part]
@@ -217,6 +252,8 @@ def _branch_at(main, branch, nets, draws, actor, obs, rows, batch, k, t, scales,
                 "q": [float(v) for v in qs],
                 "pick": int(np.argmax(qs)),
             }
+            if twins:
+                rec["scales"][f"{scale:g}"]["twin_success"] = [e["success"] for e in twins[part]]
         records.append(rec)
     return records
 
@@ -255,10 +292,42 @@ def summarize(states: list[dict], steps: Sequence[int], scales: Sequence[float])
             entry["critic_share"] = (
                 float((critic_ok.mean() - mean_ok.mean()) / gap) if gap > 0 else None
             )
+            if "twin_success" in here[0]["scales"][key]:
+                twins = np.array([s["scales"][key]["twin_success"] for s in here], bool)
+                entry["twins"] = twin_summary(wins, twins, pick)
             per_scale[key] = entry
         trunk_ok = np.array([s["trunk"]["success"] for s in here])
         out[str(t)] = {"states": len(here), "trunk": rate(trunk_ok), "scales": per_scale}
+        if "twin_success" in here[0]["prior_mean"]:
+            twin_ok = np.array([s["prior_mean"]["twin_success"] for s in here], bool)
+            out[str(t)]["prior_mean_twin_agreement"] = float(np.mean(twin_ok == mean_ok))
     return out
+
+
+def twin_summary(wins: np.ndarray, twins: np.ndarray, pick: np.ndarray) -> dict:
+    """Draws ``wins`` (S, n) against their twins: how often a draw and its twin end alike,
+    how often two different draws of a state do, and the oracle's and the critic's picks
+    replayed by their twins (the oracle picks a state's first successful draw; none: fails)."""
+    s, n = wins.shape
+    rows = np.arange(s)
+    pairs = [(a, b) for a in range(n) for b in range(a + 1, n)]
+    mixed = wins.any(axis=1) & ~wins.all(axis=1)
+
+    def agreement(x, y_of):
+        return float(np.mean([x[:, a] == y_of(x)[:, b] for a, b in pairs])) if pairs else None
+
+    oracle = np.argmax(wins, axis=1)  # the first success, or 0 where none succeeds
+    return {
+        "twin_agreement": float(np.mean(wins == twins)),
+        "draw_agreement": agreement(wins, lambda x: x),
+        "twin_agreement_in_mixed": float(np.mean(wins[mixed] == twins[mixed]))
+        if mixed.any()
+        else None,
+        "draw_agreement_in_mixed": agreement(wins[mixed], lambda x: x) if mixed.any() else None,
+        "best_replayed": rate(wins.any(axis=1) & twins[rows, oracle]),
+        "critic_replayed": rate(twins[rows, pick]),
+        "twin_draw": {"success": float(twins.mean())},
+    }
 
 
 def rate(ok: np.ndarray) -> dict:
@@ -297,9 +366,32 @@ def format_summary(result: dict) -> str:
             )
         trunk = s["trunk"]
         lines.append(f"{'':>4} trunk ({result['trunk']}) from these states: {trunk['success']:.3f}")
+    if result.get("twin_eps", 0) > 0:
+        lines += format_twins(result)
     lines.append(
         "mean: the prior's mean; draw: a random draw's expected success; critic: its pick; "
         f"best/{n}: some draw succeeds; share: (critic - mean) / (best - mean); mixed: states "
         "whose draws disagree, the critic's success there / a random pick's"
     )
     return "\n".join(lines)
+
+
+def format_twins(result: dict) -> list[str]:
+    def f(v):
+        return "-" if v is None else f"{v:.2f}"
+
+    lines = [
+        f"twins: every candidate again with its latent + {result['twin_eps']:g} N(0, I), from the "
+        "same state; agree: a draw and its twin end alike, or two draws of a state do"
+    ]
+    head = ("step", "scale", "agree:twin", "draws", "mixed:twin", "draws", "best", "replayed")
+    lines.append("{:>4} {:>5} {:>10} {:>6} {:>10} {:>6} {:>6} {:>8}".format(*head))
+    for t, s in result["summary"].items():
+        for key, e in s["scales"].items():
+            w = e["twins"]
+            lines.append(
+                f"{t:>4} {key:>5} {f(w['twin_agreement']):>10} {f(w['draw_agreement']):>6} "
+                f"{f(w['twin_agreement_in_mixed']):>10} {f(w['draw_agreement_in_mixed']):>6} "
+                f"{e['best']['success']:>6.3f} {w['best_replayed']['success']:>8.3f}"
+            )
+    return lines
