@@ -15,6 +15,9 @@ the datasets and the evaluation sets; changing one changes the scenes.
   ranges (test 800_000.., validation 900_000..); protocol 1.0's (``RETIRED_EVAL_SET_OFFSETS``:
   test 500_000.., validation 700_000..) are read by no set now, so 2.0's test scenes are
   scenes no earlier table read.
+- Branch labels (``hcg.train.branch_critic``): clutter scenes of the run's training objects
+  from ``BRANCH_LABELS``, laid out as an evaluation set (``eval_scene``), above every DAgger
+  round a preset can run.
 - Envs of a batch with no counted episode play ``last seed + PAD_OFFSET + j``.
 
 Online actors draw hashed 64-bit seeds (``hcg.envs``), not from this map."""
@@ -41,6 +44,7 @@ EVAL_RUN_STRIDE = 1000
 EVAL_COUNT_STRIDE = 100
 EVAL_SET_SPAN = 100_000
 PAD_OFFSET = 10_000
+BRANCH_LABELS = 5_000_000  # DAgger round r starts at 2_000_000 + 100_000 r: r < 30 stays below
 DATA_FIRST = {"clutter": CLUTTER_DATA, "single": SINGLE_DATA}
 
 

@@ -1,4 +1,5 @@
-"""``train offline|dagger|online``: training a run folder's networks (the train extra)."""
+"""``train offline|dagger|online|branch-critic``: training a run folder's networks (the train
+extra)."""
 
 from __future__ import annotations
 
@@ -39,6 +40,24 @@ def add_commands(sub) -> None:
         "(online.expert_fraction; default RUN/data/clutter); the run's DAgger rounds join it",
     )
     q.set_defaults(func=cmd_train_online)
+    q = stage.add_parser(
+        "branch-critic",
+        help="the critic fitted to branched continuations: which latent wins from a state",
+    )
+    add_address(q)
+    add_run_args(q)
+    q.add_argument(
+        "--scenes", type=int, default=20, help="label scenes per obstacle count (training objects)"
+    )
+    q.add_argument("--updates", type=int, default=2000, help="critic updates on the labels")
+    q.add_argument("--steps", help="comma-separated steps to branch at (default 0, replan_every)")
+    q.add_argument(
+        "--scales", help="comma-separated scales of the draws (default online.latent_scale, 1.0)"
+    )
+    q.add_argument(
+        "--scenes-at-once", type=int, default=2, help="scenes branched together (pool size)"
+    )
+    q.set_defaults(func=cmd_train_branch_critic)
 
 
 def run_config(args: argparse.Namespace, free: tuple[str, ...] = ()):
@@ -103,3 +122,33 @@ def cmd_train_online(args: argparse.Namespace) -> None:
         )
     draw_curves(Path(args.run))
     print(f"online training done: {Path(args.run) / 'models.pt'}")
+
+
+def cmd_train_branch_critic(args: argparse.Namespace) -> None:
+    from hcg.train.branch_critic import train_branch_critic
+
+    config, _ = run_config(args)
+
+    def numbers(text, kind):
+        return None if text is None else [kind(v) for v in text.split(",") if v]
+
+    done = train_branch_critic(
+        args.address,
+        args.run,
+        config,
+        scenes_per_count=args.scenes,
+        updates=args.updates,
+        steps=numbers(args.steps, int),
+        scales=numbers(args.scales, float),
+        scenes_at_once=args.scenes_at_once,
+        progress=not args.quiet,
+    )
+    auc = ", ".join(
+        f"{k[4:]} {v:.3f}" if v is not None else f"{k[4:]} -"
+        for k, v in done.items()
+        if k.startswith("auc_")
+    )
+    print(
+        f"branch critic: {done['states']} labelled states ({done['held_out']} held out), "
+        f"ranking AUC in the mixed states: {auc}; {Path(args.run) / 'models.pt'}"
+    )

@@ -38,7 +38,7 @@ import torch
 
 import hcg
 from hcg import seeds as seed_map
-from hcg.agent.agent import Agent, observe
+from hcg.agent.agent import Agent, observation_tensors, observe
 from hcg.config import TrainConfig
 from hcg.eval.sets import set_plan
 from hcg.eval.stats import mcnemar_exact, wilson_interval
@@ -116,39 +116,24 @@ def latent_ceiling(
     if not twin_eps >= 0:
         raise ValueError(f"twin_eps must be >= 0, got {twin_eps}")
     plan = set_plan(config, set_name)
+    scenes = []
+    for k in plan.obstacle_counts:
+        options = config.scene_options((k, k), plan.spec.object_set, plan.spec.split)
+        scenes.append((k, [s for r in range(plan.runs) for s in plan.seeds(k, r)], options))
     n = int(o.num_latents)
-    per_state = 1 + n * len(scales)  # the prior's mean, then n draws per scale
-    per_state *= 2 if twin_eps > 0 else 1  # then the twin of each
-    b = scenes_at_once
-    states: list[dict] = []
-    with torch.no_grad():
-        for k in plan.obstacle_counts:
-            options = config.scene_options(
-                (k, k), plan.spec.object_set, plan.spec.split, grouping=True
-            )
-            seeds = [s for r in range(plan.runs) for s in plan.seeds(k, r)]
-            main = hcg.make_vec(address, b, seed=plan.seed, **options)
-            branch = hcg.make_vec(address, b * per_state, seed=plan.seed, **options)
-            try:
-                for first in range(0, len(seeds), b):
-                    batch = seeds[first : first + b]
-                    states += _branch_batch(
-                        main,
-                        branch,
-                        nets,
-                        config,
-                        trunk,
-                        batch,
-                        k,
-                        steps,
-                        scales,
-                        n,
-                        on_state,
-                        twin_eps,
-                    )
-            finally:
-                main.close()
-                branch.close()
+    states = branch_scenes(
+        address,
+        config,
+        nets,
+        scenes,
+        steps,
+        scales,
+        trunk,
+        scenes_at_once,
+        on_state,
+        twin_eps,
+        pool_seed=plan.seed,
+    )
     return {
         "set": set_name,
         "trunk": trunk,
@@ -161,10 +146,62 @@ def latent_ceiling(
     }
 
 
-def _branch_batch(
-    main, branch, nets, config, trunk, batch, k, steps, scales, n, on_state, twin_eps
-):
+def branch_scenes(
+    address: str,
+    config: TrainConfig,
+    nets: Networks,
+    scenes: Sequence[tuple[int, Sequence[int], dict]],
+    steps: Sequence[int],
+    scales: Sequence[float],
+    trunk: str = "hcg",
+    scenes_at_once: int = 2,
+    on_state: Callable[[dict], None] | None = None,
+    twin_eps: float = 0.0,
+    pool_seed: int = 0,
+    keep_inputs: bool = False,
+) -> list[dict]:
+    """The branched states' records of ``scenes``, (obstacle count, seeds, pool options) per
+    group (see the module doc). ``keep_inputs``: each record also holds, under ``"inputs"``,
+    what the critic read there: the observation's ``points``, ``joints`` and ``remaining``
+    and every candidate's ``z`` (in the record's order: the prior's mean, then each scale's
+    draws, then the twins)."""
+    n = int(config.online.num_latents)
+    per_state = 1 + n * len(scales)  # the prior's mean, then n draws per scale
+    per_state *= 2 if twin_eps > 0 else 1  # then the twin of each
+    b = scenes_at_once
+    states: list[dict] = []
+    grouping = config.scene_options(grouping=True)["grouping"]
+    with torch.no_grad():
+        for k, seeds, options in scenes:
+            options = dict(options, grouping=grouping)
+            main = hcg.make_vec(address, b, seed=pool_seed, **options)
+            branch = hcg.make_vec(address, b * per_state, seed=pool_seed, **options)
+            try:
+                for first in range(0, len(seeds), b):
+                    batch = list(seeds[first : first + b])
+                    states += _branch_batch(
+                        main,
+                        branch,
+                        nets,
+                        config,
+                        trunk,
+                        batch,
+                        k,
+                        steps,
+                        scales,
+                        n,
+                        on_state,
+                        (twin_eps, keep_inputs),
+                    )
+            finally:
+                main.close()
+                branch.close()
+    return states
+
+
+def _branch_batch(main, branch, nets, config, trunk, batch, k, steps, scales, n, on_state, extra):
     """One batch of scenes: the trunk plays them, branching at each of ``steps``."""
+    twin_eps, keep_inputs = extra
     b = main.num_envs
     padded = list(batch) + seed_map.padding(batch[-1], b - len(batch))
     obs, info = main.reset(seed=padded)
@@ -195,9 +232,14 @@ def _branch_batch(
         records += _branch_at(
             main, branch, nets, (draws, nudges, twin_eps), actor, obs, rows, batch, k, t, scales, n
         )
+        if keep_inputs:
+            _keep_inputs(records[-len(rows) :], obs, rows)
     for r in records:
         r["trunk"] = trunk_end[r["env"]]
         del r["env"]
+        z = r.pop("z")
+        if "inputs" in r:
+            r["inputs"]["z"] = z
         if on_state is not None:
             on_state(r)
     return records
@@ -243,12 +285,14 @@ def _branch_at(main, branch, nets, sources, actor, obs, rows, batch, k, t, scale
         }
         if twins:
             rec["prior_mean"]["twin_success"] = twins[0]["success"]
+        rec["z"] = z[j].numpy()  # read by _keep_inputs, dropped otherwise
         for s, scale in enumerate(scales):
             part = slice(1 + s * n, 1 + (s + 1) * n)
             qs = q[j, part]
             rec["scales"][f"{scale:g}"] = {
                 "success": [e["success"] for e in mine[part]],
                 "termination": [e["termination"] for e in mine[part]],
+                "steps": [e["steps"] for e in mine[part]],
                 "q": [float(v) for v in qs],
                 "pick": int(np.argmax(qs)),
             }
@@ -256,6 +300,17 @@ def _branch_at(main, branch, nets, sources, actor, obs, rows, batch, k, t, scale
                 rec["scales"][f"{scale:g}"]["twin_success"] = [e["success"] for e in twins[part]]
         records.append(rec)
     return records
+
+
+def _keep_inputs(records: list[dict], obs: dict, rows: np.ndarray) -> None:
+    """The observation each branched state's critic read (``observation_tensors``' rows)."""
+    points, joints, remaining = observation_tensors(obs, torch.device("cpu"), rows)
+    for j, r in enumerate(records):
+        r["inputs"] = {
+            "points": points[j].numpy(),
+            "joints": joints[j].numpy(),
+            "remaining": remaining[j].numpy(),
+        }
 
 
 def summarize(states: list[dict], steps: Sequence[int], scales: Sequence[float]) -> dict:
