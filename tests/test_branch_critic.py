@@ -45,7 +45,7 @@ def test_labels_are_plain_continuations_and_the_fit_repeats(server, tmp_path):
 
     done = branch_critic(server.address, run)
     assert "10 labelled states (1 held out)" in done.stdout
-    labels = torch.load(run / "data" / "branch_labels" / "k3.npz", weights_only=False)
+    labels = dict(np.load(run / "data" / "branch_labels" / "k3.npz"))
     assert labels["seed"].tolist() == label_seeds(3, 10)
     assert held_out(labels).tolist() == [False] * 9 + [True]
     assert labels["z"].shape[:2] == labels["success"].shape == (10, 1 + 3)

@@ -23,6 +23,7 @@ and by evaluating HCG with it (docs/reports/diagnostics.md#branch-labels)."""
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -33,7 +34,7 @@ import torch.nn.functional as F
 from hcg import seeds as seed_map
 from hcg.config import TrainConfig
 from hcg.diagnose.latent_ceiling import branch_scenes
-from hcg.models.networks import Networks, save_atomic
+from hcg.models.networks import Networks
 from hcg.models.observation import Observation
 
 LABEL_FILE = "k{k}.npz"
@@ -94,8 +95,9 @@ def collect_labels(
                 pool_seed=config.seed,
                 keep_inputs=True,
             )
-            save_atomic(label_arrays(states, scales, config.online.gamma), path)
-        parts.append(torch.load(path, weights_only=False))
+            save_labels(label_arrays(states, scales, config.online.gamma), path)
+        with np.load(path) as part:
+            parts.append(dict(part))
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
 
@@ -122,6 +124,16 @@ def label_arrays(states: list[dict], scales: Sequence[float], gamma: float) -> d
         "step": t,
         "obstacles": np.array([s["obstacles"] for s in states]),
     }
+
+
+def save_labels(arrays: dict, path: Path) -> None:
+    """``arrays`` as a numpy ``.npz`` at ``path``, whole or not at all."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
 def _key(scale: float) -> str:
