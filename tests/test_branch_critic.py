@@ -1,6 +1,6 @@
 """``python -m hcg train branch-critic``: labels from branched continuations on the run's own
 training objects, each what a plain env does when it holds that latent from that state, and
-the critic fitted to them, again the same on a second call."""
+the critic fitted to them, again the same on a second call; more scenes add to the labels."""
 
 from __future__ import annotations
 
@@ -27,8 +27,9 @@ TINY = [
 PHASES = ("policy", "bc", "single", "critic", "classifier")
 
 
-def branch_critic(address: str, run) -> subprocess.CompletedProcess:
-    args = ["--scenes", "10", "--updates", "30", "--steps", "0", "--scales", "1", "--quiet"]
+def branch_critic(address: str, run, scenes: int = 10) -> subprocess.CompletedProcess:
+    args = ["--scenes", str(scenes), "--updates", "30", "--steps", "0", "--scales", "1"]
+    args.append("--quiet")
     cmd = [sys.executable, "-m", "hcg", "train", "branch-critic", address, "--run", str(run)]
     done = subprocess.run(cmd + args, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr
@@ -45,7 +46,7 @@ def test_labels_are_plain_continuations_and_the_fit_repeats(server, tmp_path):
 
     done = branch_critic(server.address, run)
     assert "10 labelled states (1 held out)" in done.stdout
-    labels = dict(np.load(run / "data" / "branch_labels" / "k3.npz"))
+    labels = dict(np.load(run / "data" / "branch_labels" / "k3_s0-10.npz"))
     assert labels["seed"].tolist() == label_seeds(3, 10)
     assert held_out(labels).tolist() == [False] * 9 + [True]
     assert labels["z"].shape[:2] == labels["success"].shape == (10, 1 + 3)
@@ -81,13 +82,20 @@ def test_labels_are_plain_continuations_and_the_fit_repeats(server, tmp_path):
     assert steps[0] == 0 and steps[-1] == 30
 
     # A second call reads the same labels and fits the same critic from the same start.
-    stamp = (run / "data" / "branch_labels" / "k3.npz").stat().st_mtime_ns
+    stamp = (run / "data" / "branch_labels" / "k3_s0-10.npz").stat().st_mtime_ns
     branch_critic(server.address, run)
-    assert (run / "data" / "branch_labels" / "k3.npz").stat().st_mtime_ns == stamp
+    assert (run / "data" / "branch_labels" / "k3_s0-10.npz").stat().st_mtime_ns == stamp
     again, _ = load_networks(config.model_config(), run / "models.pt", torch.device("cpu"))
     assert all(torch.equal(after[k], again.critic.state_dict()[k]) for k in after)
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records if r["phase"] == "branch_critic"] == steps
+
+    # More scenes add to the labels there: scenes 10 and 11 only are played.
+    done = branch_critic(server.address, run, scenes=12)
+    assert "12 labelled states (1 held out)" in done.stdout
+    added = dict(np.load(run / "data" / "branch_labels" / "k3_s10-12.npz"))
+    assert added["seed"].tolist() == label_seeds(3, 12)[10:]
+    assert (run / "data" / "branch_labels" / "k3_s0-10.npz").stat().st_mtime_ns == stamp
 
 
 def test_mixed_auc_counts_pairs_within_disagreeing_states():

@@ -7,8 +7,9 @@ of ``steps`` every live env's state is saved and restored into one env per candi
 prior's mean and ``online.num_latents`` draws at each of ``scales``, each held to its episode's
 end (``hcg.diagnose.latent_ceiling.branch_scenes``). Each (state, latent) is a label: that
 continuation's discounted return, gamma^(T - t - 1) r_T for an episode ending at T with
-success r_T. One file per obstacle count (``RUN/data/branch_labels/k{K}.npz``), so a killed
-collection goes on from the counts it finished.
+success r_T. A file per obstacle count and range of scenes (``RUN/data/branch_labels/
+k{K}_s{A}-{B}.npz``, numpy), so a killed collection goes on from the counts it finished and a
+second call with more scenes adds to them.
 
 ``fit_critic``: the critic (Q1 and Q2) regresses those returns; every batch holds whole states
 (all their candidates), so it learns how the latents of one state rank, not only the state's
@@ -37,7 +38,7 @@ from hcg.diagnose.latent_ceiling import branch_scenes
 from hcg.models.networks import Networks
 from hcg.models.observation import Observation
 
-LABEL_FILE = "k{k}.npz"
+LABEL_FILE = "k{k}_s{first}-{end}.npz"  # obstacle count k, scenes first..end-1
 HELD_OUT_EVERY = 10  # scene i with i % 10 == 9 is held out
 
 
@@ -60,14 +61,14 @@ def collect_labels(
     scenes_at_once: int = 2,
     on_state: Callable[[dict], None] | None = None,
 ) -> dict[str, np.ndarray]:
-    """The labels of every obstacle count of ``eval.obstacle_counts`` (``scenes_per_count``
-    scenes each), collected into ``out`` or read from it where an earlier call wrote them with
-    the same settings."""
+    """The labels of the first ``scenes_per_count`` label scenes of every obstacle count of
+    ``eval.obstacle_counts``, read from ``out`` where an earlier call wrote them with the same
+    settings, the rest collected into it (a file per count and range of scenes, so that a
+    larger ``scenes_per_count`` adds scenes to the ones there)."""
     if config.dagger.rounds >= 30:
         raise ValueError("branch labels' seeds meet DAgger round 30's: use fewer rounds")
     out.mkdir(parents=True, exist_ok=True)
     settings = {
-        "scenes_per_count": scenes_per_count,
         "steps": [int(s) for s in steps],
         "scales": [float(s) for s in scales],
         "num_latents": int(config.online.num_latents),
@@ -80,14 +81,15 @@ def collect_labels(
     meta.write_text(json.dumps(settings, indent=1) + "\n")
     parts = []
     for k in config.eval.obstacle_counts:
-        path = out / LABEL_FILE.format(k=k)
-        if not path.exists():
+        have = label_files(out, k)
+        done = max((end for _, end, _ in have), default=0)
+        if done < scenes_per_count:
             options = config.scene_options((k, k))
             states = branch_scenes(
                 address,
                 config,
                 nets,
-                [(k, label_seeds(k, scenes_per_count), options)],
+                [(k, label_seeds(k, scenes_per_count)[done:], options)],
                 steps,
                 scales,
                 scenes_at_once=scenes_at_once,
@@ -95,10 +97,31 @@ def collect_labels(
                 pool_seed=config.seed,
                 keep_inputs=True,
             )
+            path = out / LABEL_FILE.format(k=k, first=done, end=scenes_per_count)
             save_labels(label_arrays(states, scales, config.online.gamma), path)
-        with np.load(path) as part:
-            parts.append(dict(part))
+            have = label_files(out, k)
+        wanted = set(label_seeds(k, scenes_per_count))
+        for _, _, path in have:
+            with np.load(path) as part:
+                keep = np.isin(part["seed"], list(wanted))
+                parts.append({key: part[key][keep] for key in part.files})
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
+
+def label_files(out: Path, k: int) -> list[tuple[int, int, Path]]:
+    """The label files of obstacle count ``k`` in ``out``: (first scene, end, path), in order;
+    a ValueError where they do not cover scenes 0.. without a gap."""
+    found = []
+    for path in out.glob(f"k{k}_s*.npz"):
+        first, _, end = path.stem.split("_s", 1)[1].partition("-")
+        found.append((int(first), int(end), path))
+    found.sort()
+    covered = 0
+    for first, end, path in found:
+        if first != covered:
+            raise ValueError(f"{path}: label scenes {covered}..{first - 1} are missing")
+        covered = end
+    return found
 
 
 def label_arrays(states: list[dict], scales: Sequence[float], gamma: float) -> dict:
