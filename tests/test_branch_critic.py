@@ -99,8 +99,9 @@ def test_labels_are_plain_continuations_and_the_fit_repeats(server, tmp_path):
 
 
 def test_mixed_auc_counts_pairs_within_disagreeing_states():
-    q = np.array([[0.9, 0.1, 0.5], [0.2, 0.3, 0.4], [0.5, 0.5, 0.1]])
-    wins = np.array([[True, False, False], [True, True, True], [True, False, False]])
-    # State 0: 2 of 2 pairs right; state 1 has no failure; state 2: one right, one tie.
-    assert mixed_auc(q, wins) == pytest.approx((2 + 1.5) / 4)
+    q = np.array([[0.9, 0.1, 0.5], [0.2, 0.3, 0.4], [0.5, 0.5, 0.1], [0.1, 0.3, 0.2]])
+    wins = np.array([[1, 0, 0], [1, 1, 1], [1, 0, 0], [1, 1, 0]], bool)
+    # State 0: 2 of 2 pairs right; state 1 has no failure; state 2: one right, one tie;
+    # state 3: 1 of 2 right.
+    assert mixed_auc(q, wins) == pytest.approx((1 + 0.75 + 0.5) / 3)
     assert mixed_auc(q[1:2], wins[1:2]) is None

@@ -15,8 +15,8 @@ second call with more scenes adds to them.
 (all their candidates), so it learns how the latents of one state rank, not only the state's
 value. The target critic is set to the result. A tenth of the label scenes (every tenth seed)
 is held out: the log gives, on the training and the held-out scenes, the ranking AUC in the
-mixed states (where some of a state's draws succeed and some fail), the chance that
-min(Q1, Q2) ranks a succeeding draw above a failing one.
+mixed states (where some of a state's draws succeed and some fail): per state, the chance
+that min(Q1, Q2) ranks a succeeding draw above a failing one, averaged over those states.
 
 What it bought is measured by the latent ceiling's critic share and AUC on the validation set
 and by evaluating HCG with it (docs/reports/diagnostics.md#branch-labels)."""
@@ -243,78 +243,12 @@ def ranking(nets: Networks, labels: dict, chunk: int = 16) -> dict:
 
 
 def mixed_auc(q: np.ndarray, wins: np.ndarray) -> float | None:
-    """Within each state, the chance that a succeeding draw's value is above a failing one's
-    (ties count half), over the states where the draws disagree."""
-    hits, pairs = 0.0, 0
+    """The mean, over the states where the draws disagree, of the chance that a succeeding
+    draw's value is above a failing one's (ties count half)."""
+    per_state = []
     for qs, ws in zip(q, wins, strict=True):
         good, bad = qs[ws], qs[~ws]
         if len(good) and len(bad):
             diff = good[:, None] - bad[None, :]
-            hits += float((diff > 0).sum() + 0.5 * (diff == 0).sum())
-            pairs += diff.size
-    return hits / pairs if pairs else None
-
-
-def train_branch_critic(
-    address: str,
-    run: str | Path,
-    config: TrainConfig,
-    scenes_per_count: int = 20,
-    updates: int = 2000,
-    steps: Sequence[int] | None = None,
-    scales: Sequence[float] | None = None,
-    scenes_at_once: int = 2,
-    progress: bool = True,
-) -> dict:
-    """The whole command on run folder ``run`` (its critic trained online): labels into
-    ``RUN/data/branch_labels``, then the critic fitted and saved in ``models.pt`` (phase
-    ``branch_critic``). The networks before it are kept in
-    ``RUN/checkpoints/before_branch_critic.pt`` and every call starts from them, so a second
-    call fits the same critic again instead of fitting it twice."""
-    from hcg.models.networks import load_networks, save_networks
-    from hcg.progress import progress_bar
-    from hcg.train.runlog import RunLog
-
-    run = Path(run)
-    before = run / "checkpoints" / "before_branch_critic.pt"
-    source = before if before.exists() else run / "models.pt"
-    nets, trained = load_networks(config.model_config(), source, torch.device("cpu"))
-    if not trained.get("critic"):
-        raise ValueError(f"{run}: the critic is not trained yet (train online first)")
-    if not before.exists():
-        before.parent.mkdir(parents=True, exist_ok=True)
-        save_networks(nets, before, trained)
-    o = config.online
-    steps = sorted({int(s) for s in (steps if steps is not None else (0, o.replan_every))})
-    scales = list(dict.fromkeys(float(s) for s in (scales or (o.latent_scale, 1.0))))
-    bar = progress_bar(progress, desc="branch labels", unit="state")
-    try:
-        nets.eval()
-        labels = collect_labels(
-            address,
-            config,
-            nets,
-            run / "data" / "branch_labels",
-            scenes_per_count,
-            steps,
-            scales,
-            scenes_at_once,
-            on_state=lambda _: bar.update(1),
-        )
-    finally:
-        bar.close()
-    runlog = RunLog(run)
-    runlog.truncate("branch_critic", -1)
-    try:
-        last = fit_critic(
-            nets,
-            labels,
-            config,
-            updates,
-            seed=config.seed,
-            log=lambda r: runlog.log(r.pop("phase"), r.pop("step"), **r),
-        )
-    finally:
-        runlog.close()
-    save_networks(nets, run / "models.pt", dict(trained, branch_critic=True))
-    return {"states": int(len(labels["seed"])), "held_out": int(held_out(labels).sum()), **last}
+            per_state.append(((diff > 0).sum() + 0.5 * (diff == 0).sum()) / diff.size)
+    return float(np.mean(per_state)) if per_state else None
