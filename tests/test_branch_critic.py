@@ -15,7 +15,7 @@ import torch
 import hcg
 from hcg import config as cfg
 from hcg import seeds
-from hcg.diagnose.latent_ceiling import HeldLatent, play_out
+from hcg.agent.branching import HeldLatent, play_out
 from hcg.models.networks import load_networks, save_networks, seeded_networks
 from hcg.train.branch_critic import held_out, label_seeds, mixed_auc
 

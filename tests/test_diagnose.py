@@ -189,7 +189,7 @@ def test_latent_ceiling_plays_every_candidate_from_the_branched_states(server, t
 
     import hcg
     from hcg.agent.agent import observe
-    from hcg.diagnose.latent_ceiling import HeldLatent, play_out
+    from hcg.agent.branching import HeldLatent, play_out
     from hcg.diagnose.trained import load_trained_run
 
     _, nets, _ = load_trained_run(tiny_run, "critic", ["online.num_latents=3"])

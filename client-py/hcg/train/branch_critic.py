@@ -5,7 +5,7 @@ item 3; ``python -m hcg train branch-critic``).
 seeds no other stage plays (``seeds.BRANCH_LABELS``, laid out as an evaluation set); at each
 of ``steps`` every live env's state is saved and restored into one env per candidate, the
 prior's mean and ``online.num_latents`` draws at each of ``scales``, each held to its episode's
-end (``hcg.diagnose.latent_ceiling.branch_scenes``). Each (state, latent) is a label: that
+end (``hcg.agent.branching.branch_scenes``). Each (state, latent) is a label: that
 continuation's discounted return, gamma^(T - t - 1) r_T for an episode ending at T with
 success r_T. A file per obstacle count and range of scenes (``RUN/data/branch_labels/
 k{K}_s{A}-{B}.npz``, numpy), so a killed collection goes on from the counts it finished and a
@@ -33,10 +33,12 @@ import torch
 import torch.nn.functional as F
 
 from hcg import seeds as seed_map
+from hcg.agent.branching import branch_scenes
 from hcg.config import TrainConfig
-from hcg.diagnose.latent_ceiling import branch_scenes
-from hcg.models.networks import Networks
+from hcg.models.networks import Networks, load_networks, save_networks
 from hcg.models.observation import Observation
+from hcg.progress import progress_bar
+from hcg.train.runlog import RunLog
 
 LABEL_FILE = "k{k}_s{first}-{end}.npz"  # obstacle count k, scenes first..end-1
 HELD_OUT_EVERY = 10  # scene i with i % 10 == 9 is held out
@@ -252,3 +254,64 @@ def mixed_auc(q: np.ndarray, wins: np.ndarray) -> float | None:
             diff = good[:, None] - bad[None, :]
             per_state.append(((diff > 0).sum() + 0.5 * (diff == 0).sum()) / diff.size)
     return float(np.mean(per_state)) if per_state else None
+
+
+def train_branch_critic(
+    address: str,
+    run: str | Path,
+    config: TrainConfig,
+    scenes_per_count: int = 20,
+    updates: int = 2000,
+    steps: Sequence[int] | None = None,
+    scales: Sequence[float] | None = None,
+    scenes_at_once: int = 2,
+    progress: bool = True,
+) -> dict:
+    """The whole command on run folder ``run`` (its critic trained online): labels into
+    ``RUN/data/branch_labels``, then the critic fitted and saved in ``models.pt`` (phase
+    ``branch_critic``). The networks before it are kept in
+    ``RUN/checkpoints/before_branch_critic.pt`` and every call starts from them, so a second
+    call fits the same critic again instead of fitting it twice."""
+    run = Path(run)
+    before = run / "checkpoints" / "before_branch_critic.pt"
+    source = before if before.exists() else run / "models.pt"
+    nets, trained = load_networks(config.model_config(), source, torch.device("cpu"))
+    if not trained.get("critic"):
+        raise ValueError(f"{run}: the critic is not trained yet (train online first)")
+    if not before.exists():
+        before.parent.mkdir(parents=True, exist_ok=True)
+        save_networks(nets, before, trained)
+    o = config.online
+    steps = sorted({int(s) for s in (steps if steps is not None else (0, o.replan_every))})
+    scales = list(dict.fromkeys(float(s) for s in (scales or (o.latent_scale, 1.0))))
+    bar = progress_bar(progress, desc="branch labels", unit="state")
+    try:
+        nets.eval()
+        labels = collect_labels(
+            address,
+            config,
+            nets,
+            run / "data" / "branch_labels",
+            scenes_per_count,
+            steps,
+            scales,
+            scenes_at_once,
+            on_state=lambda _: bar.update(1),
+        )
+    finally:
+        bar.close()
+    runlog = RunLog(run)
+    runlog.truncate("branch_critic", -1)
+    try:
+        last = fit_critic(
+            nets,
+            labels,
+            config,
+            updates,
+            seed=config.seed,
+            log=lambda r: runlog.log(r.pop("phase"), r.pop("step"), **r),
+        )
+    finally:
+        runlog.close()
+    save_networks(nets, run / "models.pt", dict(trained, branch_critic=True))
+    return {"states": int(len(labels["seed"])), "held_out": int(held_out(labels).sum()), **last}
