@@ -105,3 +105,16 @@ def test_mixed_auc_counts_pairs_within_disagreeing_states():
     # state 3: 1 of 2 right.
     assert mixed_auc(q, wins) == pytest.approx((1 + 0.75 + 0.5) / 3)
     assert mixed_auc(q[1:2], wins[1:2]) is None
+
+
+def test_a_folder_without_a_trained_critic_is_refused(tmp_path):
+    cmd = [sys.executable, "-m", "hcg", "train", "branch-critic", "127.0.0.1:1", "--run"]
+    empty = subprocess.run(cmd + [str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert empty.returncode == 1 and "no models.pt" in empty.stderr
+    assert not (tmp_path / "config.json").exists()  # nothing written to a folder it refused
+    config = cfg.load("cpu-small", TINY)
+    config.save(tmp_path / "config.json")
+    nets = seeded_networks(config.model_config(), config.seed)
+    save_networks(nets, tmp_path / "models.pt", {"policy": True})
+    untrained = subprocess.run(cmd + [str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert untrained.returncode == 1 and "critic is not trained" in untrained.stderr

@@ -127,6 +127,8 @@ def cmd_train_online(args: argparse.Namespace) -> None:
 def cmd_train_branch_critic(args: argparse.Namespace) -> None:
     from hcg.train.branch_critic import train_branch_critic
 
+    if not (Path(args.run) / "models.pt").exists():
+        raise ValueError(f"{args.run}: no models.pt (a trained run folder, its online stage done)")
     config, _ = run_config(args)
 
     def numbers(text, kind):
