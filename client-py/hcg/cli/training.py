@@ -47,7 +47,7 @@ def add_commands(sub) -> None:
     add_address(q)
     add_run_args(q)
     q.add_argument(
-        "--scenes", type=int, default=20, help="label scenes per obstacle count (training objects)"
+        "--scenes", type=int, default=24, help="label scenes per obstacle count (training objects)"
     )
     q.add_argument("--updates", type=int, default=2000, help="critic updates on the labels")
     q.add_argument("--steps", help="comma-separated steps to branch at (default 0, replan_every)")

@@ -260,7 +260,7 @@ def train_branch_critic(
     address: str,
     run: str | Path,
     config: TrainConfig,
-    scenes_per_count: int = 20,
+    scenes_per_count: int = 24,
     updates: int = 2000,
     steps: Sequence[int] | None = None,
     scales: Sequence[float] | None = None,
@@ -309,7 +309,9 @@ def train_branch_critic(
             config,
             updates,
             seed=config.seed,
-            log=lambda r: runlog.log(r.pop("phase"), r.pop("step"), **r),
+            log=lambda r: runlog.log(
+                r["phase"], r["step"], **{k: v for k, v in r.items() if k not in ("phase", "step")}
+            ),
         )
     finally:
         runlog.close()
