@@ -272,6 +272,14 @@ def train_branch_critic(
     ``branch_critic``). The networks before it are kept in
     ``RUN/checkpoints/before_branch_critic.pt`` and every call starts from them, so a second
     call fits the same critic again instead of fitting it twice."""
+    o = config.online
+    steps = sorted({int(s) for s in (steps if steps is not None else (0, o.replan_every))})
+    scales = list(dict.fromkeys(float(s) for s in (scales or (o.latent_scale, 1.0))))
+    if not steps or steps[0] < 0 or not min(scales) > 0 or updates < 1:
+        raise ValueError(
+            f"steps must be >= 0, scales > 0 and updates >= 1, got {steps}, {scales}, {updates}"
+        )
+    label_seeds(0, scenes_per_count)  # raises for a count the seed layout cannot hold
     run = Path(run)
     before = run / "checkpoints" / "before_branch_critic.pt"
     source = before if before.exists() else run / "models.pt"
@@ -281,9 +289,6 @@ def train_branch_critic(
     if not before.exists():
         before.parent.mkdir(parents=True, exist_ok=True)
         save_networks(nets, before, trained)
-    o = config.online
-    steps = sorted({int(s) for s in (steps if steps is not None else (0, o.replan_every))})
-    scales = list(dict.fromkeys(float(s) for s in (scales or (o.latent_scale, 1.0))))
     bar = progress_bar(progress, desc="branch labels", unit="state")
     try:
         nets.eval()
