@@ -19,7 +19,7 @@ import torch
 
 import hcg
 from hcg import seeds as seed_map
-from hcg.agent.agent import Agent, observation_tensors, observe
+from hcg.agent.agent import Agent, observe
 from hcg.config import TrainConfig
 from hcg.models.networks import Networks
 
@@ -68,6 +68,21 @@ def play_out(env, actor: HeldLatent, obs: dict, info: dict, live: np.ndarray) ->
     return [o for o in out if o is not None]
 
 
+def branch_points(
+    config: TrainConfig, steps: Sequence[int] | None, scales: Sequence[float] | None
+) -> tuple[list[int], list[float]]:
+    """The steps to branch at (default 0 and ``online.replan_every``: HCG's first two choices),
+    sorted and distinct, and the draws' scales (default the acting scale and the prior's own
+    1.0), distinct in their order; a ValueError for a step below 0 or a scale not above 0."""
+    o = config.online
+    steps = sorted({int(s) for s in (steps if steps is not None else (0, o.replan_every))})
+    scales = [float(s) for s in (scales if scales is not None else (o.latent_scale, 1.0))]
+    scales = list(dict.fromkeys(scales))
+    if not steps or steps[0] < 0 or not scales or not min(scales) > 0:
+        raise ValueError(f"steps must be >= 0 and scales > 0, got {steps} and {scales}")
+    return steps, scales
+
+
 def branch_scenes(
     address: str,
     config: TrainConfig,
@@ -113,7 +128,8 @@ def branch_scenes(
                         scales,
                         n,
                         on_state,
-                        (twin_eps, keep_inputs),
+                        twin_eps=twin_eps,
+                        keep_inputs=keep_inputs,
                     )
             finally:
                 main.close()
@@ -121,9 +137,23 @@ def branch_scenes(
     return states
 
 
-def _branch_batch(main, branch, nets, config, trunk, batch, k, steps, scales, n, on_state, extra):
+def _branch_batch(
+    main,
+    branch,
+    nets,
+    config,
+    trunk,
+    batch,
+    k,
+    steps,
+    scales,
+    n,
+    on_state,
+    *,
+    twin_eps,
+    keep_inputs,
+):
     """One batch of scenes: the trunk plays them, branching at each of ``steps``."""
-    twin_eps, keep_inputs = extra
     b = main.num_envs
     padded = list(batch) + seed_map.padding(batch[-1], b - len(batch))
     obs, info = main.reset(seed=padded)
@@ -152,26 +182,51 @@ def _branch_batch(main, branch, nets, config, trunk, batch, k, steps, scales, n,
             break
         rows = np.flatnonzero(live)
         records += _branch_at(
-            main, branch, nets, (draws, nudges, twin_eps), actor, obs, rows, batch, k, t, scales, n
+            main,
+            branch,
+            nets,
+            actor,
+            obs,
+            rows,
+            batch,
+            k,
+            t,
+            scales,
+            n,
+            draws=draws,
+            nudges=nudges,
+            twin_eps=twin_eps,
+            keep_inputs=keep_inputs,
         )
-        if keep_inputs:
-            _keep_inputs(records[-len(rows) :], obs, rows)
     for r in records:
         r["trunk"] = trunk_end[r["env"]]
         del r["env"]
-        z = r.pop("z")
-        if "inputs" in r:
-            r["inputs"]["z"] = z
         if on_state is not None:
             on_state(r)
     return records
 
 
-def _branch_at(main, branch, nets, sources, actor, obs, rows, batch, k, t, scales, n):
+def _branch_at(
+    main,
+    branch,
+    nets,
+    actor,
+    obs,
+    rows,
+    batch,
+    k,
+    t,
+    scales,
+    n,
+    *,
+    draws,
+    nudges,
+    twin_eps,
+    keep_inputs,
+):
     """The states of trunk envs ``rows`` at step ``t``, each continued once per candidate
     (the sampler's draws from the generator ``draws``) and, with ``twin_eps`` > 0, once per
-    twin (``nudges``' noise)."""
-    draws, nudges, twin_eps = sources
+    twin (``nudges``' noise); with ``keep_inputs`` each record holds what the critic read."""
     seen = observe(nets, obs, torch.device("cpu"), rows)
     state = nets.sampler.encode_state(seen)
     candidates = [nets.sampler.decode_prior_mean(state)[:, None]]  # (R, 1, z)
@@ -207,7 +262,13 @@ def _branch_at(main, branch, nets, sources, actor, obs, rows, batch, k, t, scale
         }
         if twins:
             rec["prior_mean"]["twin_success"] = twins[0]["success"]
-        rec["z"] = z[j].numpy()  # read by _keep_inputs, dropped otherwise
+        if keep_inputs:
+            rec["inputs"] = {
+                "points": seen.points[j].numpy(),
+                "joints": seen.joints[j].numpy(),
+                "remaining": seen.remaining[j].numpy(),
+                "z": z[j].numpy(),
+            }
         for s, scale in enumerate(scales):
             part = slice(1 + s * n, 1 + (s + 1) * n)
             qs = q[j, part]
@@ -222,14 +283,3 @@ def _branch_at(main, branch, nets, sources, actor, obs, rows, batch, k, t, scale
                 rec["scales"][f"{scale:g}"]["twin_success"] = [e["success"] for e in twins[part]]
         records.append(rec)
     return records
-
-
-def _keep_inputs(records: list[dict], obs: dict, rows: np.ndarray) -> None:
-    """The observation each branched state's critic read (``observation_tensors``' rows)."""
-    points, joints, remaining = observation_tensors(obs, torch.device("cpu"), rows)
-    for j, r in enumerate(records):
-        r["inputs"] = {
-            "points": points[j].numpy(),
-            "joints": joints[j].numpy(),
-            "remaining": remaining[j].numpy(),
-        }

@@ -55,6 +55,11 @@ def parse_range(text: str) -> tuple[int, int]:
     return int(lo), int(hi or lo)
 
 
+def comma_numbers(text: str | None, kind=int) -> list | None:
+    """``0,12`` -> [0, 12] (each ``kind``); None stays None (the command's default)."""
+    return None if text is None else [kind(v) for v in text.split(",") if v]
+
+
 def ray_summary(stats, what: str) -> list[str]:
     """One line per Ray work loop's stats (``hcg.distributed.cluster.RunStats``)."""
     return [

@@ -8,7 +8,7 @@ import argparse
 import json
 from pathlib import Path
 
-from hcg.cli.args import add_address
+from hcg.cli.args import add_address, comma_numbers
 
 # The train extra (torch) loads inside the command (see hcg/cli/__init__.py).
 
@@ -149,17 +149,14 @@ def cmd_latent_ceiling(args: argparse.Namespace) -> None:
     check_rows([args.trunk], "trunk")
     config, nets, _ = load_trained_run(args.run, "critic", args.set)
 
-    def numbers(text, kind):
-        return None if text is None else [kind(v) for v in text.split(",") if v]
-
     bar = progress_bar(not args.quiet, desc="branched states", unit="state")
     try:
         result = d.latent_ceiling(
             args.address,
             config,
             nets,
-            steps=numbers(args.steps, int),
-            scales=numbers(args.scales, float),
+            steps=comma_numbers(args.steps, int),
+            scales=comma_numbers(args.scales, float),
             trunk=args.trunk,
             scenes_at_once=args.scenes_at_once,
             on_state=lambda _: bar.update(1),

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hcg.cli.args import add_address, add_ray_args, add_run_args, ray_summary
+from hcg.cli.args import add_address, add_ray_args, add_run_args, comma_numbers, ray_summary
 from hcg.config import TrainConfig, for_run
 
 # The train extra (torch) and the ray extra load inside the commands that need them (see
@@ -131,17 +131,14 @@ def cmd_train_branch_critic(args: argparse.Namespace) -> None:
         raise ValueError(f"{args.run}: no models.pt (a trained run folder, its online stage done)")
     config, _ = run_config(args)
 
-    def numbers(text, kind):
-        return None if text is None else [kind(v) for v in text.split(",") if v]
-
     done = train_branch_critic(
         args.address,
         args.run,
         config,
         scenes_per_count=args.scenes,
         updates=args.updates,
-        steps=numbers(args.steps, int),
-        scales=numbers(args.scales, float),
+        steps=comma_numbers(args.steps, int),
+        scales=comma_numbers(args.scales, float),
         scenes_at_once=args.scenes_at_once,
         progress=not args.quiet,
     )

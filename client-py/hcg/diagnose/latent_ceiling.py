@@ -35,7 +35,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from hcg.agent.branching import branch_scenes
+from hcg.agent.branching import branch_points, branch_scenes
 from hcg.config import TrainConfig
 from hcg.eval.sets import set_plan
 from hcg.eval.stats import mcnemar_exact, wilson_interval
@@ -58,12 +58,7 @@ def latent_ceiling(
     state's record as it is done. Returns ``{"states": [...], "summary": {...}, ...}``."""
     if set_name == "test":
         raise ValueError("the latent ceiling is a diagnostic: it never reads the test scenes")
-    o = config.online
-    steps = sorted({int(s) for s in (steps if steps is not None else (0, o.replan_every))})
-    scales = [float(s) for s in (scales if scales is not None else (o.latent_scale, 1.0))]
-    scales = list(dict.fromkeys(scales))
-    if not steps or steps[0] < 0 or not scales or min(scales) <= 0:
-        raise ValueError(f"steps must be >= 0 and scales > 0, got {steps} and {scales}")
+    steps, scales = branch_points(config, steps, scales)
     if scenes_at_once < 1:
         raise ValueError(f"scenes_at_once must be >= 1, got {scenes_at_once}")
     if not twin_eps >= 0:
@@ -73,7 +68,7 @@ def latent_ceiling(
     for k in plan.obstacle_counts:
         options = config.scene_options((k, k), plan.spec.object_set, plan.spec.split)
         scenes.append((k, [s for r in range(plan.runs) for s in plan.seeds(k, r)], options))
-    n = int(o.num_latents)
+    n = int(config.online.num_latents)
     states = branch_scenes(
         address,
         config,

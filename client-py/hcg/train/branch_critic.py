@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 
 from hcg import seeds as seed_map
-from hcg.agent.branching import branch_scenes
+from hcg.agent.branching import branch_points, branch_scenes
 from hcg.config import TrainConfig
 from hcg.models.networks import Networks, load_networks, save_networks
 from hcg.models.observation import Observation
@@ -133,7 +133,7 @@ def label_arrays(states: list[dict], scales: Sequence[float], gamma: float) -> d
     Candidate 0 is the prior's mean, then ``num_latents`` draws per scale."""
     success, ended = [], []
     for s in states:
-        draws = [s["scales"][_key(scale)] for scale in scales]
+        draws = [s["scales"][f"{scale:g}"] for scale in scales]
         success.append([s["prior_mean"]["success"]] + [ok for d in draws for ok in d["success"]])
         ended.append([s["prior_mean"]["steps"]] + [n for d in draws for n in d["steps"]])
     t = np.array([s["step"] for s in states])
@@ -159,10 +159,6 @@ def save_labels(arrays: dict, path: Path) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
-
-
-def _key(scale: float) -> str:
-    return f"{scale:g}"
 
 
 def held_out(labels: dict) -> np.ndarray:
@@ -272,13 +268,9 @@ def train_branch_critic(
     ``branch_critic``). The networks before it are kept in
     ``RUN/checkpoints/before_branch_critic.pt`` and every call starts from them, so a second
     call fits the same critic again instead of fitting it twice."""
-    o = config.online
-    steps = sorted({int(s) for s in (steps if steps is not None else (0, o.replan_every))})
-    scales = list(dict.fromkeys(float(s) for s in (scales or (o.latent_scale, 1.0))))
-    if not steps or steps[0] < 0 or not min(scales) > 0 or updates < 1:
-        raise ValueError(
-            f"steps must be >= 0, scales > 0 and updates >= 1, got {steps}, {scales}, {updates}"
-        )
+    steps, scales = branch_points(config, steps, scales)
+    if updates < 1:
+        raise ValueError(f"updates must be >= 1, got {updates}")
     label_seeds(0, scenes_per_count)  # raises for a count the seed layout cannot hold
     run = Path(run)
     before = run / "checkpoints" / "before_branch_critic.pt"
