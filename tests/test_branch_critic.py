@@ -119,5 +119,7 @@ def test_a_folder_without_a_trained_critic_is_refused(tmp_path):
     untrained = subprocess.run(cmd + [str(tmp_path)], capture_output=True, text=True, timeout=120)
     assert untrained.returncode == 1 and "critic is not trained" in untrained.stderr
     for bad, says in ((["--scales", "0,1"], "scales > 0"), (["--scenes", "101"], "1..100 scenes")):
-        done = subprocess.run(cmd + [str(tmp_path), *bad], capture_output=True, text=True)
+        done = subprocess.run(
+            cmd + [str(tmp_path), *bad], capture_output=True, text=True, timeout=120
+        )
         assert done.returncode == 1 and says in done.stderr, done.stderr
