@@ -18,6 +18,9 @@ the datasets and the evaluation sets; changing one changes the scenes.
 - Branch labels (``hcg.train.branch_critic``): clutter scenes of the run's training objects
   from ``BRANCH_LABELS``, laid out as an evaluation set (``eval_scene``), above every DAgger
   round a preset can run.
+- Single-object RL fine-tune (``hcg.train.single_rl``): obstacle-free scenes of the run's
+  training objects from ``SINGLE_RL``, wave w's env i playing ``SINGLE_RL + w * envs + i``,
+  at most ``SINGLE_RL_SPAN`` episodes, above the branch labels'.
 - Envs of a batch with no counted episode play ``last seed + PAD_OFFSET + j``.
 
 Online actors draw hashed 64-bit seeds (``hcg.envs``), not from this map."""
@@ -45,6 +48,8 @@ EVAL_COUNT_STRIDE = 100
 EVAL_SET_SPAN = 100_000
 PAD_OFFSET = 10_000
 BRANCH_LABELS = 5_000_000  # DAgger round r starts at 2_000_000 + 100_000 r: r < 30 stays below
+SINGLE_RL = 6_000_000  # the branch labels' span 5_000_000 .. 5_100_000 lies below
+SINGLE_RL_SPAN = 1_000_000
 DATA_FIRST = {"clutter": CLUTTER_DATA, "single": SINGLE_DATA}
 
 

@@ -36,7 +36,7 @@ def parser() -> argparse.ArgumentParser:
     sub = top.add_subparsers(dest="command", required=True)
     server.add_commands(sub)  # info, health, render
     datasets.add_commands(sub)  # collect, verify, export
-    training.add_commands(sub)  # train offline|dagger|online|branch-critic
+    training.add_commands(sub)  # train offline|dagger|online|branch-critic|single-rl
     evaluation.add_commands(sub)  # eval, eval-policy, protocol
     diagnose.add_commands(sub)  # diagnose imitation-gap|label-fit|sampler-gap|latent-ceiling
     story.add_commands(sub)  # story

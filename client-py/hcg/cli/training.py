@@ -1,5 +1,5 @@
-"""``train offline|dagger|online|branch-critic``: training a run folder's networks (the train
-extra)."""
+"""``train offline|dagger|online|branch-critic|single-rl``: training a run folder's networks
+(the train extra)."""
 
 from __future__ import annotations
 
@@ -58,6 +58,29 @@ def add_commands(sub) -> None:
         "--scenes-at-once", type=int, default=2, help="scenes branched together (pool size)"
     )
     q.set_defaults(func=cmd_train_branch_critic)
+    q = stage.add_parser(
+        "single-rl",
+        help="the single-object policy fine-tuned by TD3 with a BC term on obstacle-free scenes",
+    )
+    add_address(q)
+    add_run_args(q)
+    q.add_argument("--env-steps", type=int, default=2000, help="env steps to act (last wave ends)")
+    q.add_argument(
+        "--updates-per-step", type=float, default=0.25, help="critic updates per env step"
+    )
+    q.add_argument("--bc-weight", type=float, default=1.0, help="weight of the BC term")
+    q.add_argument("--rl-weight", type=float, default=0.1, help="weight of the -Q/mean|Q| term")
+    q.add_argument(
+        "--noise",
+        type=float,
+        default=0.1,
+        help="exploration noise: standard deviation as a fraction of the action's clip bound",
+    )
+    q.add_argument("--envs", type=int, default=8, help="scenes played at once (a wave)")
+    q.add_argument(
+        "--log-every", type=int, default=0, help="env steps per log record (0: online.log_every)"
+    )
+    q.set_defaults(func=cmd_train_single_rl)
 
 
 def run_config(args: argparse.Namespace, free: tuple[str, ...] = ()):
@@ -150,4 +173,31 @@ def cmd_train_branch_critic(args: argparse.Namespace) -> None:
     print(
         f"branch critic: {done['states']} labelled states ({done['held_out']} held out), "
         f"ranking AUC in the mixed states: {auc}; {Path(args.run) / 'models.pt'}"
+    )
+
+
+def cmd_train_single_rl(args: argparse.Namespace) -> None:
+    from hcg.train.single_rl import Settings, train_single_rl
+
+    settings = Settings(
+        env_steps=args.env_steps,
+        updates_per_step=args.updates_per_step,
+        bc_weight=args.bc_weight,
+        rl_weight=args.rl_weight,
+        noise=args.noise,
+        envs=args.envs,
+        log_every=args.log_every,
+    )
+    settings.check()
+    if not (Path(args.run) / "models.pt").exists():
+        raise ValueError(
+            f"{args.run}: no models.pt (a trained run folder, its single policy trained)"
+        )
+    config, _ = run_config(args)
+    done = train_single_rl(args.address, args.run, config, settings, progress=not args.quiet)
+    print(
+        f"single-object RL: {done['env_steps']} env steps, {done['episodes']} episodes "
+        f"(success {done['success_rate_all']:.3f} while exploring), "
+        f"{done['critic_updates']} critic and {done['actor_updates']} actor updates; "
+        f"{Path(args.run) / 'models.pt'}"
     )

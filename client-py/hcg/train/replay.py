@@ -47,12 +47,22 @@ def stored_cloud(points: np.ndarray) -> np.ndarray:
 
 
 class Replay:
-    def __init__(self, capacity: int, num_points: int, z_dim: int, group_size: int = 0):
+    def __init__(
+        self,
+        capacity: int,
+        num_points: int,
+        z_dim: int,
+        group_size: int = 0,
+        fields: dict | None = None,
+    ):
+        """``fields``: the rows' fields, as ``FIELDS`` (the default) gives them; another
+        stage's own (``hcg.train.single_rl``: the executed action instead of z)."""
+        fields = FIELDS if fields is None else fields
         self.capacity = capacity
-        self.fields = list(FIELDS) + (list(GROUP_FIELDS) if group_size else [])
+        self.fields = list(fields) + (list(GROUP_FIELDS) if group_size else [])
         self.data = {
             k: np.zeros((capacity, *shape(num_points, z_dim)), dtype)
-            for k, (shape, dtype) in FIELDS.items()
+            for k, (shape, dtype) in fields.items()
         }
         for k in GROUP_FIELDS if group_size else ():
             self.data[k] = np.zeros((capacity, group_size), np.int16)
