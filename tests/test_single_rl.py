@@ -8,6 +8,7 @@ bad arguments and folders are refused before anything runs."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -42,6 +43,7 @@ from hcg.train.single_rl import (
 
 PHASES = ("policy", "bc", "single", "critic", "classifier")
 CPU = torch.device("cpu")
+HORIZON = 20  # the in-process tests' episodes: short, as the stage's are (its policy grasps)
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +141,7 @@ def test_stored_actions_are_the_noisy_ones_sent_and_replay_the_episode(
     nets, _ = load_networks(config.model_config(), run.parent / "start.pt", CPU)
     options = config.scene_options(single=True)
     sent = recording_env(monkeypatch)
-    env = hcg.make_vec(server.address, 2, seed=seeds.SINGLE_RL, **options)
+    env = hcg.make_vec(server.address, 2, seed=seeds.SINGLE_RL, horizon=HORIZON, **options)
     try:
         bound = env.single_action_space.high
         agent = Agent(nets.eval(), "single", config, 2, CPU, 0)
@@ -160,7 +162,7 @@ def test_stored_actions_are_the_noisy_ones_sent_and_replay_the_episode(
     # The stored actions (and grasp requests), replayed on the same scene, give the episode.
     monkeypatch.undo()
     for seed, (rows, success) in zip(wave_seeds(0, 2), episodes, strict=True):  # env order
-        env = hcg.make_vec(server.address, 1, seed=seed, **options)
+        env = hcg.make_vec(server.address, 1, seed=seed, horizon=HORIZON, **options)
         try:
             obs, _ = env.reset(seed=[seed])
             for t, (action, grasp) in enumerate(zip(rows["action"], rows["grasp"], strict=True)):
@@ -176,7 +178,8 @@ def test_without_the_rl_term_the_critic_cannot_steer_the_actor(server, tiny_run)
     run, config = tiny_run
     path = run.parent / "start.pt"
     demos = load_demonstrations(run, config)
-    env = hcg.make_vec(server.address, 2, seed=seeds.SINGLE_RL, **config.scene_options(single=True))
+    options = config.scene_options(single=True)
+    env = hcg.make_vec(server.address, 2, seed=seeds.SINGLE_RL, horizon=HORIZON, **options)
     try:
         nets, _ = load_networks(config.model_config(), path, CPU)
         bound = env.single_action_space.high
@@ -201,7 +204,7 @@ def test_without_the_rl_term_the_critic_cannot_steer_the_actor(server, tiny_run)
                 p.add_(torch.randn(p.shape, generator=other) * 0.1)
             learner.critic_target.load_state_dict(learner.critic.state_dict())
         rng = np.random.default_rng(1)
-        for _ in range(4):
+        for _ in range(2):  # the second critic update brings the actor's (POLICY_DELAY)
             learner.update(replay, rng)
         return {k: v.clone() for k, v in nets.single.state_dict().items()}
 
@@ -232,13 +235,16 @@ def test_bad_arguments_and_folders_are_refused(tmp_path):
     save_networks(nets, tmp_path / "models.pt", {"single": True})
     assert "no single-object expert dataset" in refused(tmp_path)
     assert not (tmp_path / "checkpoints").exists()
+    assert "noise must be in [0, 1]" in refused(tmp_path, "--noise", "2")  # through the CLI
     for bad, says in (
-        (["--noise", "2"], "noise must be in [0, 1]"),
-        (["--envs", "0"], "envs must be an integer in 1..64"),
-        (["--env-steps", "0"], "env_steps must be an integer"),
-        (["--updates-per-step", "0"], "updates_per_step must be > 0"),
-        (["--rl-weight", "-1"], "rl_weight must be in"),
-        (["--bc-weight", "0", "--rl-weight", "0"], "both 0"),
-        (["--bc-weight", "nan"], "bc_weight must be in"),
+        ({"envs": 0}, "envs must be an integer in 1..64"),
+        ({"env_steps": 0}, "env_steps must be an integer"),
+        ({"updates_per_step": 0.0}, "updates_per_step must be > 0"),
+        ({"rl_weight": -1.0}, "rl_weight must be in"),
+        ({"bc_weight": 0.0, "rl_weight": 0.0}, "both 0"),
+        ({"bc_weight": float("nan")}, "bc_weight must be in"),
+        ({"log_every": -1}, "log_every must be"),
     ):
-        assert says in refused(tmp_path, *bad)
+        with pytest.raises(ValueError, match=re.escape(says)):
+            Settings(**bad).check()
+    Settings().check()
