@@ -15,7 +15,9 @@ step knows its Monte-Carlo return), and waves follow until ``env_steps`` steps w
 last wave is played out).
 
 Critic: a fresh twin Q(s, a) (``hcg.models.critic.ActionCritic``, seeded by the run's seed),
-on the env's sparse success reward. Its target is TD3's, min over the target twins at the
+on the env's sparse reward (on an episode's last step: +1 success, -1 collision, else 0). The
+action it scores is the arm's; the grasp decision is the policy's own and learns from the BC
+term alone. Its target is TD3's, min over the target twins at the
 target actor's action with clipped smoothing noise (``TARGET_NOISE`` of the bound, clipped at
 ``TARGET_NOISE_CLIP``), mixed half and half with the Monte-Carlo return as the online stage's
 (``hcg.models.losses.critic_target``, ``hcg.train.replay.episode_targets``).
