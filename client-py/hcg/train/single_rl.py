@@ -68,6 +68,7 @@ from hcg.progress import progress_bar
 from hcg.runtime import torch_threads
 from hcg.train.batches import ExpertSteps, load_expert_steps, split_episodes, with_groups
 from hcg.train.offline import make_optimizer, single_loss
+from hcg.train.replay import FIELDS as REPLAY_FIELDS
 from hcg.train.replay import Replay, episode_targets, stored_cloud
 from hcg.train.runlog import RunLog
 
@@ -79,20 +80,23 @@ WARMUP_EPISODES = 4  # no updates until the replay holds this many episodes
 MAX_UPDATES_PER_STEP = 16.0
 MAX_ENVS = 64
 
+# The replay's rows: the clutter replay's fields (``hcg.train.replay.FIELDS``) less the plan's
+# and the option's, plus the action sent and whether the agent grasped.
+_STATE = ("points", "joints", "remaining")
+_OUTCOME = (
+    "reward",
+    "done",
+    "mc_return",
+    "next_points",
+    "next_joints",
+    "next_remaining",
+    "success",
+)
 FIELDS = {
-    # name: (per-row shape given P and (unused) z_dim, dtype), as ``hcg.train.replay.FIELDS``
-    "points": (lambda p, z: (p, 4), np.float16),
-    "joints": (lambda p, z: (9,), np.float32),
-    "remaining": (lambda p, z: (), np.int64),
+    **{k: REPLAY_FIELDS[k] for k in _STATE},
     "action": (lambda p, z: (6,), np.float32),  # the action sent (executed unless grasping)
     "grasp": (lambda p, z: (), bool),  # the agent asked to grasp (the arm did not move)
-    "reward": (lambda p, z: (), np.float32),
-    "done": (lambda p, z: (), np.float32),
-    "mc_return": (lambda p, z: (), np.float32),
-    "next_points": (lambda p, z: (p, 4), np.float16),
-    "next_joints": (lambda p, z: (9,), np.float32),
-    "next_remaining": (lambda p, z: (), np.int64),
-    "success": (lambda p, z: (), np.float32),
+    **{k: REPLAY_FIELDS[k] for k in _OUTCOME},
 }
 
 
