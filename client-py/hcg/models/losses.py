@@ -1,6 +1,7 @@
 """Losses and targets of the HCG method: the gripper point-matching pose loss (with the
 differentiable rotation-vector maps it needs), the plan sampler's ELBO, the critic's mixed
-TD / Monte-Carlo target, and the option classifier's masked cross-entropy.
+TD / Monte-Carlo target (and the target networks' Polyak step), and the option classifier's
+masked cross-entropy.
 
 Poses are 6 numbers ``[dx, dy, dz, rx, ry, rz]``: a translation in metres and a rotation vector
 (axis * angle, radians) in the current ``ee`` frame, as the env's actions are.
@@ -153,6 +154,13 @@ def critic_target(
         not_done = 1.0 - done.to(reward.dtype)
         td = reward + gamma * not_done * next_q_max
         return 0.5 * td + 0.5 * mc_return
+
+
+def soft_update(net: torch.nn.Module, target: torch.nn.Module, tau: float) -> None:
+    """Moves every parameter of ``target`` a fraction ``tau`` towards ``net``'s (Polyak)."""
+    with torch.no_grad():
+        for p, t in zip(net.parameters(), target.parameters(), strict=True):
+            t.lerp_(p, tau)
 
 
 def option_loss(

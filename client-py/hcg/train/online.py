@@ -34,7 +34,7 @@ import hcg
 from hcg.agent.agent import Agent
 from hcg.config import TrainConfig
 from hcg.envs.groups import GroupSteps
-from hcg.models.losses import critic_target, option_loss
+from hcg.models.losses import critic_target, option_loss, soft_update
 from hcg.models.networks import (
     Networks,
     load_checkpoint,
@@ -47,7 +47,7 @@ from hcg.models.pointnet2 import Groups, pack_groups, unpack_groups
 from hcg.progress import progress_bar
 from hcg.runtime import rng_state, set_rng_state, torch_threads
 from hcg.train.expert_replay import build_expert_replay, expert_folders
-from hcg.train.replay import Replay, episode_targets, stored_cloud
+from hcg.train.replay import Replay, episode_rows, stored_cloud
 from hcg.train.runlog import RunLog
 
 SWITCH_PROB = 0.3
@@ -119,11 +119,7 @@ class Learner:
             loss.backward()
             torch.nn.utils.clip_grad_norm_(nets.critic.parameters(), 10.0)
             self.critic_opt.step()
-            with torch.no_grad():
-                for p, t in zip(
-                    nets.critic.parameters(), nets.critic_target.parameters(), strict=True
-                ):
-                    t.lerp_(p, o.tau)
+            soft_update(nets.critic, nets.critic_target, o.tau)
             out.update(
                 critic_loss=loss.item(),
                 q_mean=q1[keep].mean().item(),
@@ -478,8 +474,7 @@ def _train_online(address, run_dir, config: TrainConfig, device, progress, exper
 
 def finish_episode(steps: list[dict], success: bool, gamma: float) -> dict[str, np.ndarray]:
     """One finished episode's rows for the replay buffer, with returns and option labels."""
-    rows = {k: np.stack([np.asarray(s[k]) for s in steps]) for k in steps[0]}
-    rows.update(episode_targets(rows["reward"], success, gamma))
+    rows = episode_rows(steps, success, gamma)
     switched = rows["switched"]
     # G(s) learns from the steps the single-object policy took over (from the switch on).
     rows["option_mask"] = switched.copy()

@@ -27,6 +27,14 @@ FIELDS = {
 }
 
 
+def episode_rows(steps: list[dict], success: bool, gamma: float) -> dict[str, np.ndarray]:
+    """One finished episode's steps (dicts of the same keys) stacked into rows, with their
+    Monte-Carlo returns and success labels (``episode_targets``)."""
+    rows = {k: np.stack([np.asarray(s[k]) for s in steps]) for k in steps[0]}
+    rows.update(episode_targets(rows["reward"], success, gamma))
+    return rows
+
+
 def episode_targets(rewards: np.ndarray, success: bool, gamma: float) -> dict[str, np.ndarray]:
     """Monte-Carlo returns gamma^(T - t) r_T of a sparse-reward episode of len(rewards) steps,
     and the success label of every step."""

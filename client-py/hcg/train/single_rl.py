@@ -59,7 +59,7 @@ from hcg import seeds as seed_map
 from hcg.agent.agent import Agent
 from hcg.config import TrainConfig
 from hcg.models.critic import ActionCritic
-from hcg.models.losses import critic_target
+from hcg.models.losses import critic_target, soft_update
 from hcg.models.networks import Networks, load_networks, save_atomic, save_networks
 from hcg.models.observation import Observation
 from hcg.models.pointnet2 import pack_groups, unpack_groups
@@ -69,7 +69,7 @@ from hcg.runtime import torch_threads
 from hcg.train.batches import ExpertSteps, load_expert_steps, split_episodes, with_groups
 from hcg.train.offline import make_optimizer, single_loss
 from hcg.train.replay import FIELDS as REPLAY_FIELDS
-from hcg.train.replay import Replay, episode_targets, stored_cloud
+from hcg.train.replay import Replay, episode_rows, stored_cloud
 from hcg.train.runlog import RunLog
 
 TAG = "single_rl"
@@ -226,8 +226,7 @@ def play_wave(
             )
             if done[i]:
                 success = bool(next_info["success"][i])
-                episode = {k: np.stack([np.asarray(s[k]) for s in steps[i]]) for k in steps[i][0]}
-                episode.update(episode_targets(episode["reward"], success, gamma))
+                episode = episode_rows(steps[i], success, gamma)
                 ended[i] = (episode, success)
                 active[i] = False
                 if on_episode is not None:
@@ -329,10 +328,8 @@ class SingleRL:
             torch.nn.utils.clip_grad_norm_(self.actor.parameters(), 10.0)
             self.actor_opt.step()
             self.actor_updates += 1
-        with torch.no_grad():
-            for net, target in ((self.critic, self.critic_target), (self.actor, self.actor_target)):
-                for p, t in zip(net.parameters(), target.parameters(), strict=True):
-                    t.lerp_(p, o.tau)
+        soft_update(self.critic, self.critic_target, o.tau)
+        soft_update(self.actor, self.actor_target, o.tau)
         return out
 
     def state_dict(self) -> dict:
