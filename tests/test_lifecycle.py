@@ -142,6 +142,7 @@ def test_a_killed_client_frees_its_pool(start_server):
     finally:
         proc.kill()
         proc.wait(timeout=10)
+        proc.stdout.close()
 
 
 def test_idle_pools_are_closed(start_server):

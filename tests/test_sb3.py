@@ -22,6 +22,12 @@ ROOT = Path(__file__).resolve().parents[1]
 OPTIONS = {"num_points": 64, "max_obstacles": 3, "horizon": 16}
 
 
+def checker_said(caught) -> list[str]:
+    """What a checker warned, less the ResourceWarnings the garbage collector may raise inside
+    the block for files some earlier test left open."""
+    return [str(w.message) for w in caught if not issubclass(w.category, ResourceWarning)]
+
+
 def docs_block() -> str:
     """The Python block of docs/envs.md's Stable-Baselines3 section."""
     text = (ROOT / "docs" / "envs.md").read_text()
@@ -50,7 +56,7 @@ def test_sb3_check_env_passes_on_the_registered_env(server):
             check_env(env)
         # What SB3 only advises: points is (P, 4), not a flat vector or an image, and the
         # action bounds are the server's metres and radians, not [-1, 1].
-        advice = [str(w.message) for w in caught]
+        advice = checker_said(caught)
         assert len(advice) == 2, advice
         assert "unconventional shape" in advice[0] and "symmetric and normalized" in advice[1]
     finally:
@@ -68,9 +74,8 @@ def test_gymnasium_checkers_pass_on_the_bounded_spaces(server):
             gymnasium_check_env(single)
         # Only the points' x, y, z are unbounded (hcg.envs.spaces says why): a minimum of
         # -infinity and a maximum of infinity, nothing else.
-        assert len(caught) == 2 and all("infinity" in str(w.message) for w in caught), [
-            str(w.message) for w in caught
-        ]
+        said = checker_said(caught)
+        assert len(said) == 2 and all("infinity" in text for text in said), said
         # The vector env (gymnasium 1.4 has no checker of its own): gymnasium's space checks
         # on its single spaces, and every reset and step observation inside its batched space.
         check_space_limit(vector.single_observation_space, "observation")

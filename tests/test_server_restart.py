@@ -192,6 +192,7 @@ class Story:
     def finish(self, timeout_s: float = 600) -> str:
         code = self.proc.wait(timeout=timeout_s)
         self._reader.join(timeout=10)
+        self.proc.stdout.close()
         assert code == 0, self.text()[-6000:]
         return self.text()
 

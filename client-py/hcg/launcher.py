@@ -159,6 +159,11 @@ class Server:
         self.returncode = self.proc.wait(timeout=timeout_s)
         for t in self._threads:
             t.join(timeout=5)  # the last log lines
+        if not any(t.is_alive() for t in self._threads):
+            # Closed here, not left to the garbage collector's ResourceWarning.
+            for pipe in (self.proc.stdout, self.proc.stderr):
+                if pipe is not None:
+                    pipe.close()
         return self.returncode
 
     def stop(self, timeout_s: float = 20.0, expect: int | None = None) -> int:
